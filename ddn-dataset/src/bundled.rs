@@ -19,10 +19,7 @@ use crate::object::ObjectType;
 
 /// The theme files, in the order their demands are numbered.
 pub const THEMES: [(&str, &str); 6] = [
-    (
-        "furniture",
-        include_str!("../data/bundled/furniture.json"),
-    ),
+    ("furniture", include_str!("../data/bundled/furniture.json")),
     ("cooking", include_str!("../data/bundled/cooking.json")),
     ("tableware", include_str!("../data/bundled/tableware.json")),
     ("bathroom", include_str!("../data/bundled/bathroom.json")),

@@ -300,7 +300,10 @@ impl fmt::Display for Quirk {
                 demand,
                 first,
                 second,
-            } => write!(f, "{demand:?} is in both the {first} and the {second} split"),
+            } => write!(
+                f,
+                "{demand:?} is in both the {first} and the {second} split"
+            ),
             Quirk::Unassigned { demand } => write!(f, "{demand:?} is in no split"),
         }
     }
@@ -545,7 +548,10 @@ mod tests {
     #[test]
     fn hard_rules() {
         use ObjectType::*;
-        let ok = vec![demand("I am thirsty.", &[Cup, Mug]), demand("I am cold.", &[Bed])];
+        let ok = vec![
+            demand("I am thirsty.", &[Cup, Mug]),
+            demand("I am cold.", &[Bed]),
+        ];
         assert!(Dataset::new("t", ok.clone(), vec![], Splits::default()).is_ok());
         let dup = vec![demand("a", &[Cup]), demand("a", &[Mug])];
         assert!(Dataset::new("t", dup, vec![], Splits::default()).is_err());

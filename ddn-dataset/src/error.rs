@@ -70,7 +70,9 @@ pub enum DatasetError {
     },
 
     /// The same demand is in two splits that must be disjoint.
-    #[error("demand {demand:?} is in both the {first} and the {second} split; they must be disjoint")]
+    #[error(
+        "demand {demand:?} is in both the {first} and the {second} split; they must be disjoint"
+    )]
     SplitOverlap {
         /// The demand.
         demand: String,

@@ -318,7 +318,10 @@ mod tests {
         assert_eq!(ObjectType::TVStand.phrase(), "tv stand");
         assert_eq!(ObjectType::CD.phrase(), "cd");
         assert_eq!(ObjectType::TableTopDecor.phrase(), "table top decor");
-        assert_eq!(ObjectType::ToiletPaperHanger.phrase(), "toilet paper hanger");
+        assert_eq!(
+            ObjectType::ToiletPaperHanger.phrase(),
+            "toilet paper hanger"
+        );
         assert_eq!(ObjectType::Box.phrase(), "box");
         assert_eq!(camel_to_phrase("HTMLParser"), "html parser");
     }

@@ -243,9 +243,10 @@ pub fn load(dir: impl AsRef<Path>) -> Result<(Dataset, LoadReport)> {
         }
     }
 
-    let name = dir
-        .file_name()
-        .map_or_else(|| dir.display().to_string(), |n| n.to_string_lossy().into_owned());
+    let name = dir.file_name().map_or_else(
+        || dir.display().to_string(),
+        |n| n.to_string_lossy().into_owned(),
+    );
     let dataset = Dataset::new(name, demands, orphans, Splits::new(members))?;
     report.quirks.extend(dataset.quirks());
     Ok((dataset, report))
@@ -413,10 +414,9 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         path: path.to_owned(),
         source,
     };
-    let file_name = path.file_name().map_or_else(
-        || "out".to_owned(),
-        |n| n.to_string_lossy().into_owned(),
-    );
+    let file_name = path
+        .file_name()
+        .map_or_else(|| "out".to_owned(), |n| n.to_string_lossy().into_owned());
     let tmp = path.with_file_name(format!(".{file_name}.tmp{}", std::process::id()));
     let mut f = std::fs::File::create(&tmp).map_err(io)?;
     f.write_all(bytes).map_err(io)?;

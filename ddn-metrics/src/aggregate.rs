@@ -53,9 +53,8 @@ impl MeanStd {
         }
         let n = xs.len() as f64;
         let mean = xs.iter().sum::<f64>() / n;
-        let std = (xs.len() > 1).then(|| {
-            (xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt()
-        });
+        let std = (xs.len() > 1)
+            .then(|| (xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt());
         Some(MeanStd { mean, std })
     }
 
@@ -332,8 +331,18 @@ mod tests {
     fn interleaved_records_aggregate_like_sorted_ones() {
         let a = Setting::SeenHouseSeenInstruction;
         let b = Setting::SeenHouseUnseenInstruction;
-        let mixed = [rec(a, 0, true), rec(b, 0, false), rec(a, 0, false), rec(b, 0, true)];
-        let sorted = [rec(a, 0, true), rec(a, 0, false), rec(b, 0, false), rec(b, 0, true)];
+        let mixed = [
+            rec(a, 0, true),
+            rec(b, 0, false),
+            rec(a, 0, false),
+            rec(b, 0, true),
+        ];
+        let sorted = [
+            rec(a, 0, true),
+            rec(a, 0, false),
+            rec(b, 0, false),
+            rec(b, 0, true),
+        ];
         assert_eq!(
             Summary::from_records(&mixed, Judge::DDN).unwrap(),
             Summary::from_records(&sorted, Judge::DDN).unwrap()

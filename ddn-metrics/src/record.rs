@@ -176,8 +176,7 @@ impl Judge {
         r.objects.iter().filter(move |o| {
             o.in_frame
                 && o.distance_m <= self.max_distance_m
-                && r
-                    .satisfying_types
+                && r.satisfying_types
                     .iter()
                     .any(|t| self.type_match.matches(&o.object_type, t))
         })

@@ -82,7 +82,10 @@ fn bundled_sentences_are_original() {
         .filter(|d| theirs.contains(&d.text.trim().to_lowercase()))
         .map(|d| d.text.as_str())
         .collect();
-    assert!(copied.is_empty(), "copied from the official files: {copied:?}");
+    assert!(
+        copied.is_empty(),
+        "copied from the official files: {copied:?}"
+    );
 }
 
 #[test]

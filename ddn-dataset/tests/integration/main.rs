@@ -1,5 +1,8 @@
 //! Integration tests of ddn-dataset: one binary, one module per concern.
 
+// Test helpers outside #[test] functions unwrap too: a failure there is a test failure.
+#![allow(clippy::unwrap_used)]
+
 mod bundled;
 mod malformed;
 mod official;

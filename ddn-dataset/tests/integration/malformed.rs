@@ -54,7 +54,9 @@ fn small_folder_loads() {
 #[test]
 fn syntax_error_names_file_line_and_column() {
     let dir = small_folder();
-    rewrite(dir.path(), "instruction.json", |t| t.replacen("],", "],,", 1));
+    rewrite(dir.path(), "instruction.json", |t| {
+        t.replacen("],", "],,", 1)
+    });
     let e = official::load(dir.path()).unwrap_err();
     match &e {
         DatasetError::Json {
@@ -73,21 +75,41 @@ fn syntax_error_names_file_line_and_column() {
 #[test]
 fn unknown_type_suggests_the_valid_name() {
     let dir = small_folder();
-    rewrite(dir.path(), "instruction.json", |t| t.replace("\"Sofa\"", "\"Sofaa\""));
+    rewrite(dir.path(), "instruction.json", |t| {
+        t.replace("\"Sofa\"", "\"Sofaa\"")
+    });
     let e = official::load(dir.path()).unwrap_err();
     let msg = e.to_string();
     assert!(
-        matches!(e, DatasetError::UnknownObjectInFile { line: 8, column: 9, .. }),
+        matches!(
+            e,
+            DatasetError::UnknownObjectInFile {
+                line: 8,
+                column: 9,
+                ..
+            }
+        ),
         "{msg}"
     );
     assert!(msg.contains("instruction.json:8:9:"), "{msg}");
-    assert!(msg.contains("Sofaa") && msg.contains("did you mean Sofa"), "{msg}");
-    assert!(msg.contains("I want to sit down."), "names the demand: {msg}");
+    assert!(
+        msg.contains("Sofaa") && msg.contains("did you mean Sofa"),
+        "{msg}"
+    );
+    assert!(
+        msg.contains("I want to sit down."),
+        "names the demand: {msg}"
+    );
 
     let dir = small_folder();
-    rewrite(dir.path(), "answer.json", |t| t.replace("\"Mug\"", "\"Mugg\""));
+    rewrite(dir.path(), "answer.json", |t| {
+        t.replace("\"Mug\"", "\"Mugg\"")
+    });
     let msg = official::load(dir.path()).unwrap_err().to_string();
-    assert!(msg.contains("answer.json:") && msg.contains("did you mean Mug"), "{msg}");
+    assert!(
+        msg.contains("answer.json:") && msg.contains("did you mean Mug"),
+        "{msg}"
+    );
 }
 
 #[test]
@@ -99,8 +121,14 @@ fn answer_that_is_not_the_inverse_is_an_error() {
     let e = official::load(dir.path()).unwrap_err();
     let msg = e.to_string();
     // answer.json lists types in vocabulary order: Bed, Chair, Cup (line 8), ...
-    assert!(matches!(e, DatasetError::Inconsistent { line: 8, .. }), "{msg}");
-    assert!(msg.contains("answer.json:8:") && msg.contains("Cup"), "{msg}");
+    assert!(
+        matches!(e, DatasetError::Inconsistent { line: 8, .. }),
+        "{msg}"
+    );
+    assert!(
+        msg.contains("answer.json:8:") && msg.contains("Cup"),
+        "{msg}"
+    );
     assert!(msg.contains("missing [\"I am thirsty.\"]"), "{msg}");
 }
 
@@ -112,7 +140,10 @@ fn split_that_disagrees_with_instruction_json_is_an_error() {
     });
     let msg = official::load(dir.path()).unwrap_err().to_string();
     assert!(msg.contains("instruction_unseen.json:2:"), "{msg}");
-    assert!(msg.contains("[Chair, Stool]") && msg.contains("[Chair, Sofa]"), "{msg}");
+    assert!(
+        msg.contains("[Chair, Stool]") && msg.contains("[Chair, Sofa]"),
+        "{msg}"
+    );
 
     let dir = small_folder();
     rewrite(dir.path(), "instruction_small.json", |t| {
@@ -129,7 +160,10 @@ fn duplicate_keys_and_wrong_shapes_are_errors() {
         t.replacen('{', "{\n    \"I am cold.\": [],", 1)
     });
     let msg = official::load(dir.path()).unwrap_err().to_string();
-    assert!(msg.contains("appears twice") && msg.contains("LGO_all.json:"), "{msg}");
+    assert!(
+        msg.contains("appears twice") && msg.contains("LGO_all.json:"),
+        "{msg}"
+    );
 
     let dir = small_folder();
     std::fs::write(dir.path().join("answer.json"), "[1, 2]").unwrap();
@@ -146,7 +180,10 @@ fn missing_files_and_folders_are_named() {
     let msg = official::load(dir.path().join("nope"))
         .unwrap_err()
         .to_string();
-    assert!(msg.contains("nope") && msg.contains("official DDN layout"), "{msg}");
+    assert!(
+        msg.contains("nope") && msg.contains("official DDN layout"),
+        "{msg}"
+    );
 }
 
 #[test]

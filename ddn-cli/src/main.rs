@@ -1,0 +1,65 @@
+//! The `ddn` command line: one binary for every step of the DDN pipeline.
+//!
+//! Exit codes: 0 on success, 1 when the command fails (the error and its causes are printed
+//! as one sentence each), 2 on a usage error.
+
+mod dataset_cmd;
+mod plots;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// Demand-driven navigation (DDN) on one CPU: datasets, simulation, training, evaluation.
+///
+/// Start with `ddn dataset stats` to see the bundled dataset, or
+/// `ddn dataset validate --official DIR` to check a copy of the official DDN files.
+#[derive(Debug, Parser)]
+#[command(name = "ddn", version, propagate_version = true, max_term_width = 100)]
+struct Cli {
+    /// Log more (-v: debug, -vv: trace); `RUST_LOG` overrides.
+    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
+    verbose: u8,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Inspect, validate and export demand datasets (bundled or official).
+    #[command(subcommand)]
+    Dataset(dataset_cmd::DatasetCommand),
+}
+
+fn init_logging(verbose: u8) {
+    let default = match verbose {
+        0 => "warn",
+        1 => "debug",
+        _ => "trace",
+    };
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+}
+
+fn main() -> ExitCode {
+    // clap exits with 2 on usage errors and 0 for --help / --version.
+    let cli = Cli::parse();
+    init_logging(cli.verbose);
+    let result = match cli.command {
+        Command::Dataset(cmd) => dataset_cmd::run(cmd),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            for cause in e.chain().skip(1) {
+                eprintln!("  caused by: {cause}");
+            }
+            ExitCode::FAILURE
+        }
+    }
+}

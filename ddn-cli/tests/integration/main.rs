@@ -1,0 +1,156 @@
+//! End-to-end tests of the `ddn` binary: exit codes, messages, files written.
+
+// Test helpers outside #[test] functions unwrap too: a failure there is a test failure.
+#![allow(clippy::unwrap_used)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn ddn(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_ddn"))
+        .args(args)
+        .output()
+        .expect("run ddn")
+}
+
+fn text(o: &Output) -> (String, String) {
+    (
+        String::from_utf8_lossy(&o.stdout).into_owned(),
+        String::from_utf8_lossy(&o.stderr).into_owned(),
+    )
+}
+
+fn official_dir() -> Option<PathBuf> {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/ddn-official-dataset");
+    dir.join("instruction.json").is_file().then_some(dir)
+}
+
+#[test]
+fn stats_on_the_bundled_dataset_with_plots() {
+    let out = tempfile::tempdir().unwrap();
+    let plots = out.path().join("plots");
+    let json = out.path().join("stats.json");
+    let o = ddn(&[
+        "dataset",
+        "stats",
+        "--plots",
+        plots.to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    let (stdout, stderr) = text(&o);
+    assert_eq!(o.status.code(), Some(0), "{stderr}");
+    assert!(stdout.contains("dataset: bundled"), "{stdout}");
+    assert!(
+        stdout.contains("object types used:       109 of 109"),
+        "{stdout}"
+    );
+    assert!(stdout.contains("no warnings"), "{stdout}");
+    for f in [
+        "types_per_instruction.png",
+        "words_per_instruction.png",
+        "instructions_per_type.png",
+        "top_words.png",
+    ] {
+        let bytes = std::fs::read(plots.join(f)).unwrap();
+        assert_eq!(&bytes[1..4], b"PNG", "{f}");
+        assert!(
+            bytes.len() > 5_000,
+            "{f} looks empty: {} bytes",
+            bytes.len()
+        );
+    }
+    let stats: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(json).unwrap()).unwrap();
+    assert_eq!(stats["types_used"], 109);
+}
+
+#[test]
+fn stats_on_the_official_dataset_reports_its_figures() {
+    let Some(dir) = official_dir() else {
+        eprintln!("skipped: no official dataset beside the repository");
+        return;
+    };
+    let o = ddn(&["dataset", "stats", "--official", dir.to_str().unwrap()]);
+    let (stdout, stderr) = text(&o);
+    assert_eq!(o.status.code(), Some(0), "{stderr}");
+    for want in [
+        "instructions:            2419",
+        "pairs as listed:         5596",
+        "object types used:       109 of 109",
+        "seen               174",
+        "unseen             300",
+        "attribute-train   1692",
+        "attribute-val      241",
+        "attribute-test     485",
+        "lists CounterTop twice",
+        "has an empty LG list",
+        "is in both the unseen and the attribute-train split",
+    ] {
+        assert!(stdout.contains(want), "missing {want:?} in:\n{stdout}");
+    }
+}
+
+#[test]
+fn export_then_validate_round_trips() {
+    let out = tempfile::tempdir().unwrap();
+    let dir = out.path().join("export");
+    let o = ddn(&["dataset", "export", "--out", dir.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o).1);
+    let o = ddn(&["dataset", "validate", "--official", dir.to_str().unwrap()]);
+    let (stdout, stderr) = text(&o);
+    assert_eq!(o.status.code(), Some(0), "{stderr}");
+    assert!(
+        stdout.contains("valid (") && stdout.contains("no warnings"),
+        "{stdout}"
+    );
+}
+
+fn corrupt(dir: &Path, file: &str, from: &str, to: &str) {
+    let p = dir.join(file);
+    let t = std::fs::read_to_string(&p).unwrap();
+    assert!(t.contains(from));
+    std::fs::write(&p, t.replacen(from, to, 1)).unwrap();
+}
+
+#[test]
+fn malformed_dataset_fails_with_location_and_exit_code_1() {
+    let out = tempfile::tempdir().unwrap();
+    let dir = out.path().join("bad");
+    assert!(
+        ddn(&["dataset", "export", "--out", dir.to_str().unwrap()])
+            .status
+            .success()
+    );
+    corrupt(&dir, "instruction.json", "\"Sofa\"", "\"Sofaa\"");
+    let o = ddn(&["dataset", "validate", "--official", dir.to_str().unwrap()]);
+    let (_, stderr) = text(&o);
+    assert_eq!(o.status.code(), Some(1), "{stderr}");
+    assert!(
+        stderr.starts_with("error: cannot load the official dataset"),
+        "{stderr}"
+    );
+    assert!(stderr.contains("caused by: "), "{stderr}");
+    assert!(
+        stderr.contains("instruction.json:") && stderr.contains("did you mean Sofa"),
+        "{stderr}"
+    );
+
+    corrupt(&dir, "instruction.json", "\"Sofaa\"", "\"Sofa\"");
+    corrupt(&dir, "answer_small.json", "\"", "");
+    let o = ddn(&["dataset", "stats", "--official", dir.to_str().unwrap()]);
+    let (_, stderr) = text(&o);
+    assert_eq!(o.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("answer_small.json:2:"), "{stderr}");
+}
+
+#[test]
+fn usage_errors_exit_with_2() {
+    let o = ddn(&["dataset", "stats", "--no-such-flag"]);
+    assert_eq!(o.status.code(), Some(2));
+    let o = ddn(&["frobnicate"]);
+    assert_eq!(o.status.code(), Some(2));
+    let o = ddn(&["--help"]);
+    assert_eq!(o.status.code(), Some(0));
+    assert!(text(&o).0.contains("dataset"));
+}
