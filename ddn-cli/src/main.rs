@@ -4,7 +4,9 @@
 //! as one sentence each), 2 on a usage error.
 
 mod dataset_cmd;
+mod images;
 mod plots;
+mod sim_cmd;
 
 use std::process::ExitCode;
 
@@ -29,6 +31,9 @@ enum Command {
     /// Inspect, validate and export demand datasets (bundled or official).
     #[command(subcommand)]
     Dataset(dataset_cmd::DatasetCommand),
+    /// Generate, load and render houses with the embedded simulator.
+    #[command(subcommand)]
+    Sim(sim_cmd::SimCommand),
 }
 
 fn init_logging(verbose: u8) {
@@ -51,6 +56,7 @@ fn main() -> ExitCode {
     init_logging(cli.verbose);
     let result = match cli.command {
         Command::Dataset(cmd) => dataset_cmd::run(cmd),
+        Command::Sim(cmd) => sim_cmd::run(cmd),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

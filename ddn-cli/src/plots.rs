@@ -8,7 +8,7 @@ use plotters::prelude::*;
 
 static FONT: Once = Once::new();
 
-fn register_font() {
+pub fn register_font() {
     FONT.call_once(|| {
         // The bytes are DejaVu Sans, compiled in; a failure here would leave labels blank,
         // which the chart tests would catch.

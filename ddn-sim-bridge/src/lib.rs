@@ -1,14 +1,66 @@
 //! # ddn-sim-bridge
 //!
-//! The environment side of Demand-Driven Navigation (DDN): the `Simulator` trait (actions,
-//! poses, observations, step outcomes, in plain Rust types without candle), the embedded
-//! simulator that reproduces AI2-THOR's navigation semantics as DDN uses them (procedural
-//! ProcTHOR-like houses, the ProcTHOR house-JSON loader, a CPU renderer, reachability and the
-//! A* expert, episodes), and later the bridge to a real AI2-THOR process behind the same trait.
+//! The environment side of Demand-Driven Navigation (DDN): the [`Simulator`] trait (actions,
+//! poses, observations and step outcomes in plain Rust types, no candle), and the embedded
+//! simulator [`EmbeddedSim`] that reproduces AI2-THOR's navigation semantics as DDN uses them,
+//! fast enough that data collection and evaluation take seconds on a CPU.
 //!
-//! It depends on `ddn-dataset` (object types, demands) and `ddn-metrics` (boxes and the facts
-//! a judge needs); `ddn-policy` drives it.
+//! - **Kinematics** (DDN's AI2-THOR settings): MoveAhead 0.25 m, all or nothing, for a
+//!   capsule of radius 0.2 m and height 1.8 m; positions on a 0.05 m lattice (ties round away
+//!   from zero, so a move and its reverse cancel exactly); RotateLeft/Right 30°; LookUp/Down
+//!   30° within a horizon of [-30°, 60°]; camera 1.576 m above the floor, vertical field of
+//!   view 90°, 300×300 by default; 100 steps. See [`action`] and [`nav`].
+//! - **Houses**: a seeded generator of ProcTHOR-like houses whose object statistics and sizes
+//!   are ProcTHOR's own ([`generator`], [`tables`]), and a loader for ProcTHOR house JSON
+//!   ([`procthor`]).
+//! - **Rendering**: a CPU rasteriser producing RGB, depth and instance ids ([`render`]), with
+//!   per-object shapes and colours ([`shapes`]); per-object boxes from the segmentation.
+//! - **Visibility**: both AI2-THOR's `visible` flag and DDN's success fact
+//!   ([`ObjectView::visible`], [`ObjectView::in_success_range`]).
 //!
-//! **Status:** not built yet. This crate holds no simulator today; nothing in it pretends to
-//! work. The design is issue #3 (simulator) and issue #4 (experts, episodes) of the tracker.
+//! It depends on `ddn-dataset` (object types) and `ddn-metrics` (boxes, judge facts);
+//! `ddn-policy` drives it. [`conformance::run_all`] checks any implementation of the trait.
+//!
+//! ```
+//! use std::sync::Arc;
+//! use ddn_sim_bridge::{Action, EmbeddedSim, EpisodeStart, GeneratorConfig, SimConfig, Simulator};
+//!
+//! let house = Arc::new(ddn_sim_bridge::generate_house(42, &GeneratorConfig::default())?);
+//! let start = ddn_sim_bridge::conformance::a_start(&house)?;
+//! let mut sim = EmbeddedSim::new(SimConfig::default())?;
+//! let obs = sim.reset(&start)?;
+//! let frame = obs.frame.expect("rendering is on");
+//! assert_eq!(frame.rgb.len(), 300 * 300 * 3);
+//! let out = sim.step(Action::RotateLeft)?;
+//! assert!(out.success && !out.done);
+//! assert_eq!(out.observation.pose.yaw_deg(), 330);
+//! let views = sim.object_views()?;
+//! assert_eq!(views.len(), house.objects.len());
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
 #![warn(missing_docs)]
+
+pub mod action;
+pub mod conformance;
+mod error;
+pub mod generator;
+pub mod geometry;
+pub mod house;
+pub mod nav;
+pub mod procthor;
+pub mod render;
+pub mod shapes;
+mod sim;
+pub mod tables;
+
+pub use action::{Action, Pose};
+pub use error::{Result, SimError};
+pub use generator::{GeneratorConfig, HouseSplit, generate_house};
+pub use house::{House, Object, Room, RoomType, Support, Wall};
+pub use nav::NavGrid;
+pub use procthor::{LoadedHouse, load_house, parse_house};
+pub use render::{CameraConfig, Detection, Frame, Renderer, Scene};
+pub use sim::{
+    EmbeddedSim, EpisodeStart, MAX_STEPS, ObjectView, Observation, PreparedHouse, SimConfig,
+    Simulator, StepOutcome, VISIBILITY_M,
+};

@@ -154,3 +154,55 @@ fn usage_errors_exit_with_2() {
     assert_eq!(o.status.code(), Some(0));
     assert!(text(&o).0.contains("dataset"));
 }
+
+#[test]
+fn sim_render_writes_frames_and_a_map() {
+    let out = tempfile::tempdir().unwrap();
+    let dir = out.path().join("render");
+    let o = ddn(&[
+        "sim",
+        "render",
+        "--house",
+        "12",
+        "--size",
+        "64",
+        "--views",
+        "2",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    let (stdout, stderr) = text(&o);
+    assert_eq!(o.status.code(), Some(0), "{stderr}");
+    for f in [
+        "view0_yaw0_rgb.png",
+        "view0_yaw0_depth.png",
+        "view0_yaw0_seg.png",
+        "view1_yaw180_rgb.png",
+        "topdown.png",
+    ] {
+        let bytes = std::fs::read(dir.join(f)).unwrap_or_else(|e| panic!("{f}: {e}\n{stdout}"));
+        assert_eq!(&bytes[1..4], b"PNG", "{f}");
+    }
+}
+
+#[test]
+fn sim_errors_name_the_house() {
+    let o = ddn(&["sim", "info", "--house", "no-such-house.json"]);
+    let (_, stderr) = text(&o);
+    assert_eq!(o.status.code(), Some(1), "{stderr}");
+    assert!(
+        stderr.contains("neither a seed") && stderr.contains("no-such-house.json"),
+        "{stderr}"
+    );
+    let empty = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../shared/procthor-sample-houses/empty_house.json");
+    if empty.is_file() {
+        let o = ddn(&["sim", "info", "--house", empty.to_str().unwrap()]);
+        let (_, stderr) = text(&o);
+        assert_eq!(o.status.code(), Some(1), "{stderr}");
+        assert!(
+            stderr.contains("empty_house.json") && stderr.contains("no rooms"),
+            "{stderr}"
+        );
+    }
+}

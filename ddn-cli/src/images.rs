@@ -1,0 +1,167 @@
+//! Pictures: frames as PNG (the `image` crate) and top-down maps (plotters).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, anyhow};
+use ddn_sim_bridge::house::Support;
+use ddn_sim_bridge::{Frame, House, Pose, RoomType};
+use image::{GrayImage, RgbImage};
+use plotters::prelude::*;
+
+/// Depth shown as grey: 0 m white, this far and beyond black.
+const DEPTH_RANGE_M: f32 = 6.0;
+
+/// A colour per instance id for segmentation pictures (0 is black).
+fn id_color(id: u16) -> [u8; 3] {
+    if id == 0 {
+        return [0, 0, 0];
+    }
+    let h = (id as u32).wrapping_mul(2_654_435_761);
+    [
+        (h >> 24) as u8 | 0x20,
+        (h >> 16) as u8 | 0x20,
+        (h >> 8) as u8 | 0x20,
+    ]
+}
+
+/// Writes `<tag>_rgb.png`, `<tag>_depth.png` and `<tag>_seg.png`.
+pub fn write_frame(dir: &Path, tag: &str, frame: &Frame) -> Result<Vec<PathBuf>> {
+    let (w, h) = (frame.width, frame.height);
+    let rgb = RgbImage::from_raw(w, h, frame.rgb.clone())
+        .ok_or_else(|| anyhow!("frame buffer has the wrong size"))?;
+    let depth = GrayImage::from_fn(w, h, |x, y| {
+        let d = frame.depth[(y * w + x) as usize];
+        let v = if d.is_finite() {
+            255.0 * (1.0 - (d / DEPTH_RANGE_M).clamp(0.0, 1.0))
+        } else {
+            0.0
+        };
+        image::Luma([v as u8])
+    });
+    let seg = RgbImage::from_fn(w, h, |x, y| {
+        image::Rgb(id_color(frame.ids[(y * w + x) as usize]))
+    });
+    let mut out = Vec::new();
+    for (name, save) in [
+        (
+            "rgb",
+            Box::new(move |p: &Path| rgb.save(p)) as Box<dyn Fn(&Path) -> image::ImageResult<()>>,
+        ),
+        ("depth", Box::new(move |p: &Path| depth.save(p))),
+        ("seg", Box::new(move |p: &Path| seg.save(p))),
+    ] {
+        let path = dir.join(format!("{tag}_{name}.png"));
+        save(&path).with_context(|| format!("cannot write {}", path.display()))?;
+        out.push(path);
+    }
+    Ok(out)
+}
+
+fn room_color(t: RoomType) -> RGBColor {
+    match t {
+        RoomType::Kitchen => RGBColor(250, 236, 200),
+        RoomType::LivingRoom => RGBColor(214, 234, 248),
+        RoomType::Bedroom => RGBColor(232, 218, 239),
+        RoomType::Bathroom => RGBColor(209, 242, 235),
+    }
+}
+
+/// A top-down map: rooms coloured by type, walls (door openings left open), objects as
+/// footprints with their type names, agent poses as arrows and an optional path.
+pub fn top_down(path: &Path, house: &House, agents: &[Pose], trail: &[[f32; 2]]) -> Result<()> {
+    crate::plots::register_font();
+    let [x0, z0, x1, z1] = house.bounds();
+    let scale = 900.0 / (x1 - x0).max(z1 - z0).max(1.0);
+    let (w, h) = (
+        ((x1 - x0) * scale) as u32 + 60,
+        ((z1 - z0) * scale) as u32 + 60,
+    );
+    let to_px = |p: [f32; 2]| -> (i32, i32) {
+        (
+            30 + ((p[0] - x0) * scale) as i32,
+            30 + ((z1 - p[1]) * scale) as i32,
+        )
+    };
+    let draw = || -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
+        let root = BitMapBackend::new(path, (w, h)).into_drawing_area();
+        root.fill(&WHITE)?;
+        for r in &house.rooms {
+            let pts: Vec<(i32, i32)> = r.polygon.iter().map(|p| to_px(*p)).collect();
+            root.draw(&Polygon::new(pts, room_color(r.room_type).filled()))?;
+        }
+        for r in &house.rooms {
+            let n = r.polygon.len() as f32;
+            let c = [
+                r.polygon.iter().map(|p| p[0]).sum::<f32>() / n,
+                r.polygon.iter().map(|p| p[1]).sum::<f32>() / n,
+            ];
+            let (px, py) = to_px(c);
+            root.draw(&Text::new(
+                r.room_type.name(),
+                (px - 30, py - 8),
+                ("sans-serif", 16)
+                    .into_font()
+                    .color(&RGBColor(120, 120, 120)),
+            ))?;
+        }
+        for o in &house.objects {
+            if o.support == Support::On {
+                continue;
+            }
+            let c = o.footprint().corners();
+            let pts: Vec<(i32, i32)> = c.iter().map(|p| to_px(*p)).collect();
+            let color = match o.support {
+                Support::Structure => RGBColor(170, 120, 60),
+                Support::Wall => RGBColor(90, 90, 160),
+                _ => RGBColor(150, 150, 150),
+            };
+            root.draw(&Polygon::new(pts.clone(), color.mix(0.55).filled()))?;
+            let mut ring = pts.clone();
+            ring.push(pts[0]);
+            root.draw(&PathElement::new(ring, color.stroke_width(1)))?;
+        }
+        for wall in &house.walls {
+            for (a, b) in wall.blocking_segments() {
+                root.draw(&PathElement::new(
+                    vec![to_px(a), to_px(b)],
+                    BLACK.stroke_width(3),
+                ))?;
+            }
+        }
+        // Labels after walls so they stay readable; small objects listed under their parent.
+        for o in &house.objects {
+            if o.support == Support::On || o.support == Support::Structure {
+                continue;
+            }
+            let (px, py) = to_px(o.planar());
+            root.draw(&Text::new(
+                o.object_type.as_str(),
+                (px - 20, py - 5),
+                ("sans-serif", 11).into_font().color(&BLACK),
+            ))?;
+        }
+        if trail.len() > 1 {
+            let pts: Vec<(i32, i32)> = trail.iter().map(|p| to_px(*p)).collect();
+            root.draw(&PathElement::new(
+                pts,
+                RGBColor(220, 40, 40).stroke_width(2),
+            ))?;
+        }
+        for a in agents {
+            let (s, c) = (a.yaw_deg() as f32).to_radians().sin_cos();
+            let p = [a.x(), a.z()];
+            let tip = to_px([p[0] + 0.35 * s, p[1] + 0.35 * c]);
+            let l = to_px([p[0] - 0.15 * c - 0.1 * s, p[1] + 0.15 * s - 0.1 * c]);
+            let r = to_px([p[0] + 0.15 * c - 0.1 * s, p[1] - 0.15 * s - 0.1 * c]);
+            root.draw(&Polygon::new(
+                vec![tip, l, r],
+                RGBColor(220, 40, 40).filled(),
+            ))?;
+        }
+        root.present()?;
+        Ok(())
+    };
+    draw()
+        .map_err(|e| anyhow!("{e}"))
+        .with_context(|| format!("cannot draw the map {}", path.display()))
+}

@@ -1,0 +1,301 @@
+//! `ddn sim …`: look at houses and what the agent sees.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Subcommand};
+use ddn_sim_bridge::{
+    CameraConfig, EmbeddedSim, GeneratorConfig, House, HouseSplit, NavGrid, Pose, PreparedHouse,
+    SimConfig, Simulator, generate_house, load_house,
+};
+
+#[derive(Debug, Subcommand)]
+pub enum SimCommand {
+    /// Write first-person RGB, depth and segmentation PNGs and a top-down map of a house.
+    Render(RenderArgs),
+    /// Print a house's rooms, objects and navigable area.
+    Info {
+        #[command(flatten)]
+        house: HouseArg,
+    },
+    /// Generate many houses and report how many object types each holds (compare with
+    /// ProcTHOR-10K: about 35-38 distinct types per house).
+    Stats {
+        /// Houses to generate.
+        #[arg(long, default_value_t = 200)]
+        houses: u64,
+        /// Which split's seeds.
+        #[arg(long, value_enum, default_value_t = SplitArg::Train)]
+        split: SplitArg,
+    },
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum SplitArg {
+    Train,
+    Val,
+    Test,
+}
+
+impl From<SplitArg> for HouseSplit {
+    fn from(s: SplitArg) -> Self {
+        match s {
+            SplitArg::Train => HouseSplit::Train,
+            SplitArg::Val => HouseSplit::Val,
+            SplitArg::Test => HouseSplit::Test,
+        }
+    }
+}
+
+/// A generated house (a seed) or a ProcTHOR house JSON file.
+#[derive(Debug, Args)]
+pub struct HouseArg {
+    /// A house seed (generated; train seeds are 0-999999, val 1000000-1999999, test
+    /// 2000000-2999999) or a ProcTHOR house JSON file.
+    #[arg(long, value_name = "SEED|FILE")]
+    house: String,
+}
+
+#[derive(Debug, Args)]
+pub struct RenderArgs {
+    #[command(flatten)]
+    house: HouseArg,
+    /// Output folder.
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// Image size in pixels (square).
+    #[arg(long, default_value_t = 300)]
+    size: u32,
+    /// Agent pose "x,z,yaw,horizon" in metres and degrees (default: the file's agent pose,
+    /// or a free spot near the middle of the largest room).
+    #[arg(long, value_name = "X,Z,YAW,HORIZON")]
+    pose: Option<String>,
+    /// Also render this many views turning right by 360/N degrees.
+    #[arg(long, default_value_t = 4)]
+    views: u32,
+}
+
+impl HouseArg {
+    pub fn load(&self) -> Result<(House, Option<Pose>)> {
+        if let Ok(seed) = self.house.parse::<u64>() {
+            let h = generate_house(seed, &GeneratorConfig::default())
+                .with_context(|| format!("cannot generate house {seed}"))?;
+            return Ok((h, None));
+        }
+        let path = Path::new(&self.house);
+        if !path.exists() {
+            bail!(
+                "--house {:?} is neither a seed (a whole number) nor an existing ProcTHOR JSON file",
+                self.house
+            );
+        }
+        let loaded =
+            load_house(path).with_context(|| format!("cannot load house {}", path.display()))?;
+        for w in &loaded.warnings {
+            tracing::warn!("{w}");
+            eprintln!("warning: {w}");
+        }
+        Ok((loaded.house, loaded.agent))
+    }
+}
+
+fn parse_pose(s: &str) -> Result<Pose> {
+    let v: Vec<f32> = s
+        .split(',')
+        .map(|x| x.trim().parse::<f32>())
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("--pose {s:?}: expected four numbers x,z,yaw,horizon"))?;
+    if v.len() != 4 {
+        bail!(
+            "--pose {s:?}: expected four numbers x,z,yaw,horizon, got {}",
+            v.len()
+        );
+    }
+    Ok(Pose::from_metres(v[0], v[1], v[2], v[3]))
+}
+
+/// A free node near the middle of the largest room.
+fn default_pose(house: &House, nav: &NavGrid) -> Option<Pose> {
+    let room = house.rooms.iter().max_by(|a, b| {
+        ddn_sim_bridge::geometry::polygon_area(&a.polygon)
+            .abs()
+            .total_cmp(&ddn_sim_bridge::geometry::polygon_area(&b.polygon).abs())
+    })?;
+    let n = room.polygon.len() as f32;
+    let cx = room.polygon.iter().map(|p| p[0]).sum::<f32>() / n;
+    let cz = room.polygon.iter().map(|p| p[1]).sum::<f32>() / n;
+    let c = Pose::from_metres(cx, cz, 0.0, 0.0);
+    let d = nav.distances_to([(c.ix, c.iz)]);
+    // The nearest free node to the centre by straight-line distance.
+    let (w, h, ox, oz) = nav.extent();
+    let _ = d;
+    let mut best: Option<(i64, Pose)> = None;
+    for r in 0..h as i32 {
+        for col in 0..w as i32 {
+            let (ix, iz) = (ox + col, oz + r);
+            if nav.is_free(ix, iz) {
+                let dd = (ix - c.ix) as i64 * (ix - c.ix) as i64
+                    + (iz - c.iz) as i64 * (iz - c.iz) as i64;
+                if best.is_none_or(|(b, _)| dd < b) {
+                    best = Some((
+                        dd,
+                        Pose {
+                            ix,
+                            iz,
+                            yaw: 0,
+                            horizon: 0,
+                        },
+                    ));
+                }
+            }
+        }
+    }
+    best.map(|b| b.1)
+}
+
+pub fn run(cmd: SimCommand) -> Result<()> {
+    match cmd {
+        SimCommand::Render(args) => render(args),
+        SimCommand::Info { house } => {
+            let (house, agent) = house.load()?;
+            let prepared =
+                PreparedHouse::new(Arc::new(house)).context("the house cannot be simulated")?;
+            let h = &prepared.house;
+            println!(
+                "house {}: {} rooms, {} walls, {} objects, {} distinct types",
+                h.name,
+                h.rooms.len(),
+                h.walls.len(),
+                h.objects.len(),
+                h.object_types().len()
+            );
+            for (i, r) in h.rooms.iter().enumerate() {
+                let area = ddn_sim_bridge::geometry::polygon_area(&r.polygon).abs();
+                let n = h.objects.iter().filter(|o| o.room == Some(i)).count();
+                println!(
+                    "  {:<10} {:<10} {:>6.2} m²  {:>3} objects",
+                    r.id,
+                    r.room_type.name(),
+                    area,
+                    n
+                );
+            }
+            println!(
+                "  free lattice nodes: {} ({:.1} m² at 0.05 m)",
+                prepared.nav.free_count(),
+                prepared.nav.free_count() as f32 * 0.0025
+            );
+            if let Some(p) = agent.or_else(|| default_pose(h, &prepared.nav)) {
+                let d = prepared.nav.distances_from(p.ix, p.iz);
+                println!("  reachable from {p}: {} nodes", d.count());
+            }
+            println!(
+                "  types: {}",
+                h.object_types()
+                    .iter()
+                    .map(|t| t.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+            Ok(())
+        }
+        SimCommand::Stats { houses, split } => {
+            let split: HouseSplit = split.into();
+            let cfg = GeneratorConfig::default();
+            // ProcTHOR-10K's house index (house_idx_obj_*.json) never lists these 17 of the 109
+            // types (structure and fixtures), so they are left out of the comparison.
+            const UNLISTED: [&str; 17] = [
+                "AluminumFoil",
+                "Blinds",
+                "Doorframe",
+                "Doorway",
+                "Faucet",
+                "Footstool",
+                "HandTowel",
+                "HandTowelHolder",
+                "LightSwitch",
+                "ScrubBrush",
+                "ShowerCurtain",
+                "ShowerHead",
+                "ToiletPaperHanger",
+                "Towel",
+                "TowelHolder",
+                "WateringCan",
+                "Window",
+            ];
+            let mut types = Vec::new();
+            let mut all_types = Vec::new();
+            let mut rooms = Vec::new();
+            let mut objects = Vec::new();
+            let t0 = std::time::Instant::now();
+            for i in 0..houses {
+                let h = generate_house(split.seed(i), &cfg)?;
+                let t = h.object_types();
+                all_types.push(t.len());
+                types.push(t.iter().filter(|t| !UNLISTED.contains(&t.as_str())).count());
+                rooms.push(h.rooms.len());
+                objects.push(h.objects.len());
+            }
+            let secs = t0.elapsed().as_secs_f64();
+            let mean = |v: &[usize]| v.iter().sum::<usize>() as f64 / v.len().max(1) as f64;
+            let mut sorted = types.clone();
+            sorted.sort();
+            println!(
+                "{houses} {split:?} houses in {secs:.2} s ({:.0} houses/s): rooms mean {:.2}; objects mean {:.1}; distinct types per house (all 109) mean {:.2}; of the 92 ProcTHOR-10K's index lists: mean {:.2}, median {}, min {}, max {}",
+                houses as f64 / secs,
+                mean(&rooms),
+                mean(&objects),
+                mean(&all_types),
+                mean(&types),
+                sorted.get(sorted.len() / 2).copied().unwrap_or(0),
+                sorted.first().copied().unwrap_or(0),
+                sorted.last().copied().unwrap_or(0)
+            );
+            println!(
+                "ProcTHOR-10K (house_idx_obj_val.json, 1,000 houses): mean 35.75, median 38, min 4, max 70"
+            );
+            Ok(())
+        }
+    }
+}
+
+fn render(args: RenderArgs) -> Result<()> {
+    let (house, agent) = args.house.load()?;
+    let prepared = PreparedHouse::new(Arc::new(house)).context("the house cannot be simulated")?;
+    let pose = match &args.pose {
+        Some(s) => parse_pose(s)?,
+        None => agent
+            .filter(|p| prepared.nav.admits(p))
+            .or_else(|| default_pose(&prepared.house, &prepared.nav))
+            .context("the house has no free floor for the agent")?,
+    };
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create {}", args.out.display()))?;
+    let cam = CameraConfig::with_size(args.size, args.size);
+    let mut sim = EmbeddedSim::new(SimConfig {
+        camera: cam,
+        render: true,
+    })?;
+    sim.reset_prepared(&prepared, pose, ddn_sim_bridge::MAX_STEPS)
+        .with_context(|| format!("pose {pose} is not free floor of {}", prepared.house.name))?;
+    let views = args.views.max(1);
+    let turns_per_view = (12 / views).max(1);
+    let mut written = Vec::new();
+    for v in 0..views {
+        let frame = sim.render_now()?.clone();
+        let p = sim.pose().context("no pose")?;
+        let tag = format!("view{v}_yaw{}", p.yaw_deg());
+        written.extend(crate::images::write_frame(&args.out, &tag, &frame)?);
+        for _ in 0..turns_per_view {
+            sim.step(ddn_sim_bridge::Action::RotateRight)?;
+        }
+    }
+    let map = args.out.join("topdown.png");
+    crate::images::top_down(&map, &prepared.house, &[pose], &[])?;
+    written.push(map);
+    for p in written {
+        println!("wrote {}", p.display());
+    }
+    Ok(())
+}

@@ -1,0 +1,421 @@
+//! A loader for ProcTHOR house JSON (schema 1.0.0), the format AI2-THOR's `Controller(scene=
+//! house)` takes: rooms with `floorPolygon` and `roomType`; walls with their `polygon` (and
+//! `empty` for open-plan boundaries); doors and windows that cut `holePolygon`s into the walls
+//! they name; objects with `assetId`, `position` (the centre of the bounding box), `rotation`
+//! and nested `children` in world coordinates.
+//!
+//! Geometry comes from the asset extents compiled into [`crate::tables`]: an unknown `assetId`
+//! falls back to the median extents of its type, with a warning. An object whose type is not
+//! one of DDN's 109 is skipped, with a warning.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use ddn_dataset::ObjectType;
+use serde::Deserialize;
+
+use crate::action::Pose;
+use crate::error::{Result, SimError};
+use crate::house::{
+    Hole, HoleKind, House, Object, Room, RoomType, Support, Wall, validate_polygon,
+};
+use crate::tables::Tables;
+
+#[derive(Deserialize)]
+struct Xyz {
+    #[serde(default)]
+    x: f32,
+    #[serde(default)]
+    y: f32,
+    #[serde(default)]
+    z: f32,
+}
+
+#[derive(Deserialize)]
+#[serde(rename_all = "camelCase")]
+struct JRoom {
+    id: String,
+    room_type: String,
+    floor_polygon: Vec<Xyz>,
+}
+
+#[derive(Deserialize)]
+struct JWall {
+    id: String,
+    polygon: Vec<Xyz>,
+    #[serde(default)]
+    empty: bool,
+}
+
+#[derive(Deserialize)]
+#[serde(rename_all = "camelCase")]
+struct JHole {
+    id: String,
+    #[serde(default)]
+    asset_id: Option<String>,
+    wall0: String,
+    #[serde(default)]
+    wall1: Option<String>,
+    hole_polygon: Vec<Xyz>,
+    #[serde(default)]
+    asset_position: Option<Xyz>,
+}
+
+#[derive(Deserialize)]
+#[serde(rename_all = "camelCase")]
+struct JObject {
+    id: String,
+    #[serde(default)]
+    asset_id: Option<String>,
+    position: Xyz,
+    #[serde(default)]
+    rotation: Option<Xyz>,
+    #[serde(default)]
+    children: Vec<JObject>,
+}
+
+#[derive(Deserialize)]
+struct JAgent {
+    #[serde(default)]
+    horizon: f32,
+    position: Xyz,
+    #[serde(default)]
+    rotation: Option<Xyz>,
+}
+
+#[derive(Deserialize, Default)]
+struct JMeta {
+    #[serde(default)]
+    schema: Option<String>,
+    #[serde(default)]
+    agent: Option<JAgent>,
+}
+
+#[derive(Deserialize)]
+struct JHouse {
+    #[serde(default)]
+    metadata: Option<JMeta>,
+    rooms: Vec<JRoom>,
+    #[serde(default)]
+    walls: Vec<JWall>,
+    #[serde(default)]
+    doors: Vec<JHole>,
+    #[serde(default)]
+    windows: Vec<JHole>,
+    #[serde(default)]
+    objects: Vec<JObject>,
+}
+
+/// A loaded ProcTHOR house.
+#[derive(Clone, Debug)]
+pub struct LoadedHouse {
+    /// The house.
+    pub house: House,
+    /// The agent pose in `metadata.agent`, when the file has one.
+    pub agent: Option<Pose>,
+    /// What was approximated or skipped, one sentence each.
+    pub warnings: Vec<String>,
+}
+
+/// Loads a ProcTHOR house JSON file.
+pub fn load_house(path: impl AsRef<Path>) -> Result<LoadedHouse> {
+    let path = path.as_ref();
+    let text = std::fs::read_to_string(path).map_err(|source| SimError::Io {
+        path: path.to_owned(),
+        source,
+    })?;
+    parse_house(&text, &path.display().to_string())
+}
+
+/// Parses ProcTHOR house JSON; `origin` names the source in errors.
+pub fn parse_house(text: &str, origin: &str) -> Result<LoadedHouse> {
+    let j: JHouse = serde_json::from_str(text).map_err(|e| SimError::Json {
+        path: origin.into(),
+        line: e.line(),
+        column: e.column(),
+        message: {
+            let m = e.to_string();
+            m.rfind(" at line ")
+                .map_or(m.clone(), |i| m[..i].to_owned())
+        },
+    })?;
+    let invalid = |element: String, message: String| SimError::InvalidHouse {
+        origin: origin.to_owned(),
+        element,
+        message,
+    };
+    let mut warnings = Vec::new();
+    if let Some(s) = j
+        .metadata
+        .as_ref()
+        .and_then(|m| m.schema.as_deref())
+        .filter(|s| *s != "1.0.0")
+    {
+        warnings.push(format!("schema {s:?} is not 1.0.0; reading it as 1.0.0"));
+    }
+    if j.rooms.is_empty() {
+        return Err(invalid(
+            "rooms".into(),
+            "the house has no rooms; a house needs at least one room with a floorPolygon (is this an empty ProcTHOR scene?)".into(),
+        ));
+    }
+    let mut rooms = Vec::with_capacity(j.rooms.len());
+    for (i, r) in j.rooms.iter().enumerate() {
+        let polygon: Vec<[f32; 2]> = r.floor_polygon.iter().map(|p| [p.x, p.z]).collect();
+        validate_polygon(&polygon)
+            .map_err(|m| invalid(format!("rooms[{i}] ({}).floorPolygon", r.id), m))?;
+        let room_type = RoomType::parse(&r.room_type).ok_or_else(|| {
+            invalid(
+                format!("rooms[{i}] ({}).roomType", r.id),
+                format!(
+                    "{:?} is not one of Kitchen, LivingRoom, Bedroom, Bathroom",
+                    r.room_type
+                ),
+            )
+        })?;
+        rooms.push(Room {
+            id: r.id.clone(),
+            room_type,
+            polygon,
+        });
+    }
+
+    // Walls: ProcTHOR lists each boundary once per side (room side and exterior side);
+    // keep one segment per boundary, merging the openings of both sides.
+    let mut walls: Vec<Wall> = Vec::new();
+    let mut by_id: HashMap<String, usize> = HashMap::new();
+    let mut by_key: HashMap<[i64; 4], usize> = HashMap::new();
+    for (i, w) in j.walls.iter().enumerate() {
+        if w.polygon.len() < 2 {
+            return Err(invalid(
+                format!("walls[{i}] ({}).polygon", w.id),
+                "needs at least 2 points".into(),
+            ));
+        }
+        if w.empty {
+            continue; // an open-plan boundary
+        }
+        let a = [w.polygon[0].x, w.polygon[0].z];
+        let b = w
+            .polygon
+            .iter()
+            .map(|p| [p.x, p.z])
+            .find(|p| (p[0] - a[0]).abs() + (p[1] - a[1]).abs() > 1e-4)
+            .ok_or_else(|| {
+                invalid(
+                    format!("walls[{i}] ({}).polygon", w.id),
+                    "has zero length".into(),
+                )
+            })?;
+        let height = w
+            .polygon
+            .iter()
+            .map(|p| p.y)
+            .fold(0.0f32, f32::max)
+            .max(1.0);
+        let q = |v: f32| (v * 100.0).round() as i64;
+        let mut key = [q(a[0]), q(a[1]), q(b[0]), q(b[1])];
+        if (key[2], key[3]) < (key[0], key[1]) {
+            key = [key[2], key[3], key[0], key[1]];
+        }
+        match by_key.get(&key) {
+            Some(&k) => {
+                by_id.insert(w.id.clone(), k);
+            }
+            None => {
+                walls.push(Wall {
+                    id: w.id.clone(),
+                    a,
+                    b,
+                    height,
+                    holes: Vec::new(),
+                });
+                by_key.insert(key, walls.len() - 1);
+                by_id.insert(w.id.clone(), walls.len() - 1);
+            }
+        }
+    }
+    let mut objects: Vec<Object> = Vec::new();
+    let tables = Tables::get();
+    for (list, kind, name) in [
+        (&j.doors, HoleKind::Door, "doors"),
+        (&j.windows, HoleKind::Window, "windows"),
+    ] {
+        for (i, d) in list.iter().enumerate() {
+            let Some(&wi) = by_id
+                .get(&d.wall0)
+                .or_else(|| d.wall1.as_ref().and_then(|w| by_id.get(w)))
+            else {
+                warnings.push(format!(
+                    "{name}[{i}] ({}) names wall {:?}, which is missing or empty; skipped",
+                    d.id, d.wall0
+                ));
+                continue;
+            };
+            if d.hole_polygon.len() < 2 {
+                return Err(invalid(
+                    format!("{name}[{i}] ({}).holePolygon", d.id),
+                    "needs 2 corners".into(),
+                ));
+            }
+            let (p, q) = (&d.hole_polygon[0], &d.hole_polygon[1]);
+            // The hole is measured from the first point of the wall it names; when the kept
+            // segment runs the other way, mirror it.
+            let (wa, wb, len) = (walls[wi].a, walls[wi].b, walls[wi].length());
+            let named_first = j
+                .walls
+                .iter()
+                .find(|w| w.id == d.wall0)
+                .and_then(|w| w.polygon.first())
+                .map(|p0| [p0.x, p0.z]);
+            let flip =
+                named_first.is_some_and(|p0| (p0[0] - wa[0]).abs() + (p0[1] - wa[1]).abs() > 1e-3);
+            let (mut t0, mut t1) = (p.x.min(q.x), p.x.max(q.x));
+            if flip {
+                (t0, t1) = (len - t1, len - t0);
+            }
+            let hole = Hole {
+                t0: t0.clamp(0.0, len),
+                t1: t1.clamp(0.0, len),
+                y0: p.y.min(q.y),
+                y1: p.y.max(q.y),
+                kind,
+            };
+            walls[wi].holes.push(hole);
+            // The door or window itself, as an object of its type.
+            let asset = d.asset_id.as_deref().and_then(|a| tables.asset(a));
+            let t = asset
+                .map(|a| a.object_type)
+                .unwrap_or(if kind == HoleKind::Door {
+                    ObjectType::Doorway
+                } else {
+                    ObjectType::Window
+                });
+            let mid = (hole.t0 + hole.t1) / 2.0;
+            let at = walls[wi].at(mid);
+            let cy = d
+                .asset_position
+                .as_ref()
+                .map_or((hole.y0 + hole.y1) / 2.0, |ap| ap.y);
+            let dx = wb[0] - wa[0];
+            let dz = wb[1] - wa[1];
+            objects.push(Object {
+                id: d.id.clone(),
+                object_type: t,
+                asset_id: d.asset_id.clone(),
+                center: [at[0], cy, at[1]],
+                size: [hole.t1 - hole.t0, hole.y1 - hole.y0, 0.1],
+                yaw_deg: dx.atan2(dz).to_degrees() - 90.0,
+                room: None,
+                parent: None,
+                support: Support::Structure,
+            });
+        }
+    }
+    for w in &mut walls {
+        w.holes.sort_by(|a, b| a.t0.total_cmp(&b.t0));
+    }
+
+    fn add(
+        o: &JObject,
+        parent: Option<usize>,
+        path: String,
+        objects: &mut Vec<Object>,
+        warnings: &mut Vec<String>,
+    ) {
+        let tables = Tables::get();
+        let asset = o.asset_id.as_deref().and_then(|a| tables.asset(a));
+        let prefix = o.id.split('|').next().unwrap_or(&o.id);
+        let t = match asset
+            .map(|a| a.object_type)
+            .or_else(|| ObjectType::parse(prefix).ok())
+        {
+            Some(t) => t,
+            None => {
+                warnings.push(format!(
+                    "{path} ({}): asset {:?} is not one of DDN's 109 object types; skipped",
+                    o.id,
+                    o.asset_id.as_deref().unwrap_or("?")
+                ));
+                return;
+            }
+        };
+        let size = match asset {
+            Some(a) => a.size,
+            None => {
+                warnings.push(format!(
+                    "{path} ({}): unknown assetId {:?}; using the typical size of {t}",
+                    o.id,
+                    o.asset_id.as_deref().unwrap_or("")
+                ));
+                tables.typical_size(t)
+            }
+        };
+        let pl = tables.placement(t);
+        let support = if pl.structure {
+            Support::Structure
+        } else if parent.is_some() {
+            Support::On
+        } else if pl.wall {
+            Support::Wall
+        } else {
+            Support::Floor
+        };
+        objects.push(Object {
+            id: o.id.clone(),
+            object_type: t,
+            asset_id: o.asset_id.clone(),
+            center: [o.position.x, o.position.y, o.position.z],
+            size,
+            yaw_deg: o.rotation.as_ref().map_or(0.0, |r| r.y),
+            room: None,
+            parent,
+            support,
+        });
+        let me = objects.len() - 1;
+        for (k, c) in o.children.iter().enumerate() {
+            add(
+                c,
+                Some(me),
+                format!("{path}.children[{k}]"),
+                objects,
+                warnings,
+            );
+        }
+    }
+    for (i, o) in j.objects.iter().enumerate() {
+        add(
+            o,
+            None,
+            format!("objects[{i}]"),
+            &mut objects,
+            &mut warnings,
+        );
+    }
+    let ceiling_m = walls.iter().map(|w| w.height).fold(2.5f32, f32::max);
+    let mut house = House {
+        name: origin.to_owned(),
+        rooms,
+        walls,
+        objects,
+        ceiling_m,
+    };
+    for k in 0..house.objects.len() {
+        let p = house.objects[k].planar();
+        house.objects[k].room = house.room_at(p);
+    }
+    house.validate()?;
+    let agent = j.metadata.and_then(|m| m.agent).map(|a| {
+        Pose::from_metres(
+            a.position.x,
+            a.position.z,
+            a.rotation.map_or(0.0, |r| r.y),
+            a.horizon,
+        )
+    });
+    Ok(LoadedHouse {
+        house,
+        agent,
+        warnings,
+    })
+}

@@ -1,0 +1,659 @@
+//! A CPU rasteriser: RGB, depth and instance ids per pixel, from the agent's camera.
+//!
+//! The scene is triangles: floors and ceilings (room polygons), walls as zero-thickness
+//! two-sided quads cut around their openings, and every object as the coloured boxes of its
+//! [`crate::shapes`]. Each frame transforms the triangles of the objects whose bounding sphere
+//! meets the view frustum, clips them at the near plane and rasterises them with a depth
+//! buffer (1/z interpolated in screen space, which is exact for perspective). Shading is flat:
+//! a fixed light direction, so faces of one box differ in brightness.
+//!
+//! Camera (AI2-THOR's, as DDN sets it): eye 1.576 m above the floor, vertical field of view
+//! 90°, square pixels, positive horizon looks down. Depth is the distance along the camera's
+//! forward axis, in metres, as AI2-THOR's depth frames give it.
+
+use ddn_metrics::BBox;
+use serde::{Deserialize, Serialize};
+
+use crate::action::Pose;
+use crate::error::{Result, SimError};
+use crate::geometry::triangulate;
+use crate::house::{House, RoomType, Wall};
+use crate::shapes::{Tone, colors, parts};
+
+/// The camera's settings.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CameraConfig {
+    /// Image width in pixels.
+    pub width: u32,
+    /// Image height in pixels.
+    pub height: u32,
+    /// Vertical field of view in degrees.
+    pub vfov_deg: f32,
+    /// Eye height above the floor in metres.
+    pub eye_height_m: f32,
+}
+
+impl Default for CameraConfig {
+    fn default() -> Self {
+        CameraConfig {
+            width: 300,
+            height: 300,
+            vfov_deg: 90.0,
+            eye_height_m: 1.576,
+        }
+    }
+}
+
+impl CameraConfig {
+    /// A camera of `width`×`height` with DDN's other settings.
+    pub fn with_size(width: u32, height: u32) -> Self {
+        CameraConfig {
+            width,
+            height,
+            ..CameraConfig::default()
+        }
+    }
+
+    /// Checks the settings.
+    pub fn check(&self) -> Result<()> {
+        if self.width == 0 || self.height == 0 || self.width > 4096 || self.height > 4096 {
+            return Err(SimError::Config(format!(
+                "image size {}x{} must be within 1..=4096 on each side",
+                self.width, self.height
+            )));
+        }
+        if !(10.0..=170.0).contains(&self.vfov_deg) {
+            return Err(SimError::Config(format!(
+                "vertical field of view {}° must be within 10..=170",
+                self.vfov_deg
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// What an instance id in the segmentation refers to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Instance {
+    /// `house.objects[i]`.
+    Object(usize),
+    /// The floor of `house.rooms[i]`.
+    Floor(usize),
+    /// The ceiling of `house.rooms[i]`.
+    Ceiling(usize),
+    /// `house.walls[i]`.
+    Wall(usize),
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Tri {
+    v: [[f32; 3]; 3],
+    n: [f32; 3],
+    color: [u8; 3],
+    id: u16,
+    two_sided: bool,
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Group {
+    start: u32,
+    end: u32,
+    center: [f32; 3],
+    radius: f32,
+}
+
+/// The triangles of a house, built once and rendered from any pose.
+#[derive(Clone, Debug)]
+pub struct Scene {
+    tris: Vec<Tri>,
+    groups: Vec<Group>,
+    instances: Vec<Instance>,
+    num_objects: usize,
+}
+
+const LIGHT: [f32; 3] = [0.35, 0.8, 0.48];
+
+fn shade(c: [u8; 3], n: [f32; 3], two_sided: bool) -> [u8; 3] {
+    let d = n[0] * LIGHT[0] + n[1] * LIGHT[1] + n[2] * LIGHT[2];
+    // A two-sided face is lit on whichever side the light falls.
+    let l = if two_sided { d.abs() } else { d.max(0.0) };
+    let k = 0.55 + 0.45 * l;
+    [
+        (c[0] as f32 * k) as u8,
+        (c[1] as f32 * k) as u8,
+        (c[2] as f32 * k) as u8,
+    ]
+}
+
+fn darker(c: [u8; 3]) -> [u8; 3] {
+    [c[0] / 2 + 10, c[1] / 2 + 10, c[2] / 2 + 10]
+}
+
+impl Scene {
+    /// Builds the triangles of `house`. Instance ids: object `i` is `i + 1`; floors,
+    /// ceilings and walls follow; 0 means no instance.
+    pub fn build(house: &House) -> Result<Scene> {
+        let mut s = Scene {
+            tris: Vec::new(),
+            groups: Vec::new(),
+            instances: Vec::new(),
+            num_objects: house.objects.len(),
+        };
+        let total = house.objects.len() + 2 * house.rooms.len() + house.walls.len();
+        if total >= u16::MAX as usize {
+            return Err(SimError::InvalidHouse {
+                origin: house.name.clone(),
+                element: "objects".into(),
+                message: format!("{total} instances; at most 65,534 can be rendered"),
+            });
+        }
+        for (i, o) in house.objects.iter().enumerate() {
+            let id = s.begin(Instance::Object(i));
+            let (main, accent) = colors(o.object_type);
+            let (y0, _) = o.y_range();
+            let (sn, cs) = o.yaw_deg.to_radians().sin_cos();
+            let ax = [cs, 0.0, -sn];
+            let az = [sn, 0.0, cs];
+            for part in parts(o.object_type) {
+                let c = match part.tone {
+                    Tone::Main => main,
+                    Tone::Dark => darker(main),
+                    Tone::Accent => accent,
+                };
+                let lo = [
+                    (part.min[0] - 0.5) * o.size[0],
+                    y0 + part.min[1] * o.size[1],
+                    (part.min[2] - 0.5) * o.size[2],
+                ];
+                let hi = [
+                    (part.max[0] - 0.5) * o.size[0],
+                    y0 + part.max[1] * o.size[1],
+                    (part.max[2] - 0.5) * o.size[2],
+                ];
+                s.push_box(o.center, ax, az, lo, hi, c, id);
+            }
+            s.end();
+        }
+        for (i, r) in house.rooms.iter().enumerate() {
+            let (floor_c, ceil_c) = match r.room_type {
+                RoomType::Kitchen => ([150, 140, 120], [236, 236, 230]),
+                RoomType::LivingRoom => ([135, 100, 70], [240, 238, 232]),
+                RoomType::Bedroom => ([160, 120, 90], [238, 236, 240]),
+                RoomType::Bathroom => ([190, 195, 200], [240, 242, 244]),
+            };
+            let tris = triangulate(&r.polygon);
+            let id = s.begin(Instance::Floor(i));
+            for t in &tris {
+                let p = |k: usize| [r.polygon[t[k]][0], 0.0, r.polygon[t[k]][1]];
+                s.push_tri([p(0), p(1), p(2)], [0.0, 1.0, 0.0], floor_c, id, true);
+            }
+            s.end();
+            let id = s.begin(Instance::Ceiling(i));
+            for t in &tris {
+                let p = |k: usize| [r.polygon[t[k]][0], house.ceiling_m, r.polygon[t[k]][1]];
+                s.push_tri([p(0), p(1), p(2)], [0.0, -1.0, 0.0], ceil_c, id, true);
+            }
+            s.end();
+        }
+        for (i, w) in house.walls.iter().enumerate() {
+            let id = s.begin(Instance::Wall(i));
+            // Pale walls, a little darker low down to show the floor line.
+            for [t0, t1, y0, y1] in wall_pieces(w) {
+                let a = w.at(t0);
+                let b = w.at(t1);
+                let q = [
+                    [a[0], y0, a[1]],
+                    [b[0], y0, b[1]],
+                    [b[0], y1, b[1]],
+                    [a[0], y1, a[1]],
+                ];
+                let d = [w.b[0] - w.a[0], w.b[1] - w.a[1]];
+                let len = (d[0] * d[0] + d[1] * d[1]).sqrt().max(1e-6);
+                let n = [-d[1] / len, 0.0, d[0] / len];
+                let c = if y1 <= 0.12 {
+                    [150, 145, 140]
+                } else {
+                    [222, 218, 210]
+                };
+                s.push_tri([q[0], q[1], q[2]], n, c, id, true);
+                s.push_tri([q[0], q[2], q[3]], n, c, id, true);
+            }
+            s.end();
+        }
+        Ok(s)
+    }
+
+    fn begin(&mut self, inst: Instance) -> u16 {
+        self.instances.push(inst);
+        self.groups.push(Group {
+            start: self.tris.len() as u32,
+            end: self.tris.len() as u32,
+            center: [0.0; 3],
+            radius: 0.0,
+        });
+        self.instances.len() as u16
+    }
+
+    fn end(&mut self) {
+        let Some(g) = self.groups.last_mut() else {
+            return;
+        };
+        g.end = self.tris.len() as u32;
+        let tris = &self.tris[g.start as usize..g.end as usize];
+        let (mut lo, mut hi) = ([f32::MAX; 3], [f32::MIN; 3]);
+        for v in tris.iter().flat_map(|t| t.v.iter()) {
+            for k in 0..3 {
+                lo[k] = lo[k].min(v[k]);
+                hi[k] = hi[k].max(v[k]);
+            }
+        }
+        if tris.is_empty() {
+            return;
+        }
+        g.center = [
+            (lo[0] + hi[0]) / 2.0,
+            (lo[1] + hi[1]) / 2.0,
+            (lo[2] + hi[2]) / 2.0,
+        ];
+        g.radius = ((hi[0] - lo[0]).powi(2) + (hi[1] - lo[1]).powi(2) + (hi[2] - lo[2]).powi(2))
+            .sqrt()
+            / 2.0;
+    }
+
+    fn push_tri(&mut self, v: [[f32; 3]; 3], n: [f32; 3], c: [u8; 3], id: u16, two_sided: bool) {
+        self.tris.push(Tri {
+            v,
+            n,
+            color: shade(c, n, two_sided),
+            id,
+            two_sided,
+        });
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn push_box(
+        &mut self,
+        c: [f32; 3],
+        ax: [f32; 3],
+        az: [f32; 3],
+        lo: [f32; 3],
+        hi: [f32; 3],
+        col: [u8; 3],
+        id: u16,
+    ) {
+        let w = |x: f32, y: f32, z: f32| {
+            [
+                c[0] + x * ax[0] + z * az[0],
+                y,
+                c[2] + x * ax[2] + z * az[2],
+            ]
+        };
+        let p = [
+            w(lo[0], lo[1], lo[2]),
+            w(hi[0], lo[1], lo[2]),
+            w(hi[0], hi[1], lo[2]),
+            w(lo[0], hi[1], lo[2]),
+            w(lo[0], lo[1], hi[2]),
+            w(hi[0], lo[1], hi[2]),
+            w(hi[0], hi[1], hi[2]),
+            w(lo[0], hi[1], hi[2]),
+        ];
+        let neg = |v: [f32; 3]| [-v[0], -v[1], -v[2]];
+        let faces: [([usize; 4], [f32; 3]); 6] = [
+            ([0, 3, 2, 1], neg(az)),          // back (-z)
+            ([4, 5, 6, 7], az),               // front (+z)
+            ([0, 4, 7, 3], neg(ax)),          // left (-x)
+            ([1, 2, 6, 5], ax),               // right (+x)
+            ([3, 7, 6, 2], [0.0, 1.0, 0.0]),  // top
+            ([0, 1, 5, 4], [0.0, -1.0, 0.0]), // bottom
+        ];
+        for (f, n) in faces {
+            self.push_tri([p[f[0]], p[f[1]], p[f[2]]], n, col, id, false);
+            self.push_tri([p[f[0]], p[f[2]], p[f[3]]], n, col, id, false);
+        }
+    }
+
+    /// What instance id `id` (≥ 1) refers to.
+    pub fn instance(&self, id: u16) -> Option<Instance> {
+        (id as usize)
+            .checked_sub(1)
+            .and_then(|i| self.instances.get(i).copied())
+    }
+
+    /// Number of objects (ids `1..=n` are objects).
+    pub fn num_objects(&self) -> usize {
+        self.num_objects
+    }
+
+    /// Number of triangles.
+    pub fn num_triangles(&self) -> usize {
+        self.tris.len()
+    }
+}
+
+/// The rectangles [t0, t1, y0, y1] of a wall that remain around its openings.
+fn wall_pieces(w: &Wall) -> Vec<[f32; 4]> {
+    let mut out = Vec::new();
+    let (l, h) = (w.length(), w.height);
+    let mut t = 0.0f32;
+    for hole in &w.holes {
+        if hole.t0 > t {
+            out.push([t, hole.t0, 0.0, h]);
+        }
+        if hole.y0 > 0.0 {
+            out.push([hole.t0, hole.t1, 0.0, hole.y0]);
+        }
+        if hole.y1 < h {
+            out.push([hole.t0, hole.t1, hole.y1, h]);
+        }
+        t = t.max(hole.t1);
+    }
+    if t < l {
+        out.push([t, l, 0.0, h]);
+    }
+    out
+}
+
+/// One rendered view.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Frame {
+    /// Width in pixels.
+    pub width: u32,
+    /// Height in pixels.
+    pub height: u32,
+    /// RGB, row-major, 3 bytes per pixel.
+    pub rgb: Vec<u8>,
+    /// Depth along the view axis in metres (infinite where nothing was drawn).
+    pub depth: Vec<f32>,
+    /// Instance id per pixel (0: none); see [`Scene::instance`].
+    pub ids: Vec<u16>,
+    /// Ids `1..=objects` are objects.
+    pub objects: u16,
+}
+
+/// An object's presence in a frame.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Detection {
+    /// Index into `house.objects`.
+    pub object: usize,
+    /// Pixels it covers.
+    pub pixels: u32,
+    /// Its box (half-open pixel extents), AI2-THOR's `instance_detections2D`.
+    pub bbox: BBox,
+}
+
+impl Frame {
+    /// An empty frame of the camera's size.
+    pub fn new(cam: &CameraConfig) -> Frame {
+        let n = (cam.width * cam.height) as usize;
+        Frame {
+            width: cam.width,
+            height: cam.height,
+            rgb: vec![0; 3 * n],
+            depth: vec![f32::INFINITY; n],
+            ids: vec![0; n],
+            objects: 0,
+        }
+    }
+
+    /// Every object with at least one pixel, with its pixel count and box, in object order.
+    pub fn detections(&self) -> Vec<Detection> {
+        let n = self.objects as usize;
+        // (pixels, min x, min y, max x, max y)
+        let mut acc = vec![(0u32, u32::MAX, u32::MAX, 0u32, 0u32); n + 1];
+        let w = self.width as usize;
+        for (row, line) in self.ids.chunks_exact(w).enumerate() {
+            for (col, &id) in line.iter().enumerate() {
+                let id = id as usize;
+                if id == 0 || id > n {
+                    continue;
+                }
+                let a = &mut acc[id];
+                a.0 += 1;
+                a.1 = a.1.min(col as u32);
+                a.2 = a.2.min(row as u32);
+                a.3 = a.3.max(col as u32);
+                a.4 = a.4.max(row as u32);
+            }
+        }
+        acc.iter()
+            .enumerate()
+            .skip(1)
+            .filter(|(_, a)| a.0 > 0)
+            .map(|(id, a)| Detection {
+                object: id - 1,
+                pixels: a.0,
+                bbox: BBox::from_inclusive(a.1, a.2, a.3, a.4),
+            })
+            .collect()
+    }
+}
+
+/// Renders scenes; holds the scratch buffers so frames allocate nothing.
+#[derive(Clone, Debug)]
+pub struct Renderer {
+    cam: CameraConfig,
+    inv_z: Vec<f32>,
+    focal: f32,
+    order: Vec<(f32, u32)>,
+}
+
+const NEAR: f32 = 0.05;
+const EDGE_EPS: f32 = 1e-5;
+
+impl Renderer {
+    /// A renderer for `cam`.
+    pub fn new(cam: CameraConfig) -> Result<Renderer> {
+        cam.check()?;
+        let focal = (cam.height as f32 / 2.0) / (cam.vfov_deg.to_radians() / 2.0).tan();
+        Ok(Renderer {
+            cam,
+            inv_z: vec![0.0; (cam.width * cam.height) as usize],
+            focal,
+            order: Vec::new(),
+        })
+    }
+
+    /// The camera.
+    pub fn camera(&self) -> &CameraConfig {
+        &self.cam
+    }
+
+    /// Renders `scene` from `pose` into `frame` (which must have the camera's size).
+    pub fn render(&mut self, scene: &Scene, pose: &Pose, frame: &mut Frame) {
+        let (w, h) = (self.cam.width as usize, self.cam.height as usize);
+        if frame.rgb.len() != 3 * w * h {
+            *frame = Frame::new(&self.cam);
+        }
+        frame.objects = scene.num_objects as u16;
+        frame.rgb.fill(0);
+        frame.ids.fill(0);
+        self.inv_z.fill(0.0);
+
+        let eye = [pose.x(), self.cam.eye_height_m, pose.z()];
+        let (st, ct) = (pose.yaw_deg() as f32).to_radians().sin_cos();
+        let (sp, cp) = (pose.horizon_deg() as f32).to_radians().sin_cos();
+        let fwd = [st * cp, -sp, ct * cp];
+        let right = [ct, 0.0, -st];
+        let up = [st * sp, cp, ct * sp];
+        let f = self.focal;
+        let (hw, hh) = (w as f32 / 2.0, h as f32 / 2.0);
+        // Half-angle tangents of the frustum, for sphere culling.
+        let tx = hw / f;
+        let ty = hh / f;
+        let kx = (1.0 + tx * tx).sqrt();
+        let ky = (1.0 + ty * ty).sqrt();
+        let to_cam = |p: [f32; 3]| {
+            let d = [p[0] - eye[0], p[1] - eye[1], p[2] - eye[2]];
+            [
+                d[0] * right[0] + d[1] * right[1] + d[2] * right[2],
+                d[0] * up[0] + d[1] * up[1] + d[2] * up[2],
+                d[0] * fwd[0] + d[1] * fwd[1] + d[2] * fwd[2],
+            ]
+        };
+        // Cull groups by their bounding spheres, then draw near ones first so that the depth
+        // test rejects most hidden pixels before they are written.
+        let mut order = std::mem::take(&mut self.order);
+        order.clear();
+        for (k, g) in scene.groups.iter().enumerate() {
+            let c = to_cam(g.center);
+            let r = g.radius;
+            if c[2] < NEAR - r
+                || c[0] - tx * c[2] > r * kx
+                || -c[0] - tx * c[2] > r * kx
+                || c[1] - ty * c[2] > r * ky
+                || -c[1] - ty * c[2] > r * ky
+            {
+                continue;
+            }
+            order.push(((c[2] - r).max(0.0), k as u32));
+        }
+        order.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        for &(_, k) in &order {
+            let g = &scene.groups[k as usize];
+            for t in &scene.tris[g.start as usize..g.end as usize] {
+                if !t.two_sided {
+                    let d = [eye[0] - t.v[0][0], eye[1] - t.v[0][1], eye[2] - t.v[0][2]];
+                    if d[0] * t.n[0] + d[1] * t.n[1] + d[2] * t.n[2] <= 0.0 {
+                        continue;
+                    }
+                }
+                let cv = [to_cam(t.v[0]), to_cam(t.v[1]), to_cam(t.v[2])];
+                let mut poly = [[0.0f32; 3]; 4];
+                let n = clip_near(&cv, &mut poly);
+                if n < 3 {
+                    continue;
+                }
+                let mut s = [[0.0f32; 3]; 4];
+                for k in 0..n {
+                    let iz = 1.0 / poly[k][2];
+                    s[k] = [hw + f * poly[k][0] * iz, hh - f * poly[k][1] * iz, iz];
+                }
+                for k in 1..n - 1 {
+                    self.raster(frame, [s[0], s[k], s[k + 1]], t.color, t.id);
+                }
+            }
+        }
+        self.order = order;
+        for (d, iz) in frame.depth.iter_mut().zip(&self.inv_z) {
+            *d = if *iz > 0.0 { 1.0 / iz } else { f32::INFINITY };
+        }
+    }
+
+    /// Rasterises one screen-space triangle (x, y, 1/z per vertex). For each row it solves
+    /// the three edge inequalities for the span of pixel centres inside, so no pixel outside
+    /// the triangle is visited; 1/z is stepped along the span.
+    #[inline]
+    fn raster(&mut self, frame: &mut Frame, v: [[f32; 3]; 3], color: [u8; 3], id: u16) {
+        let (w, h) = (self.cam.width as i32, self.cam.height as i32);
+        let area =
+            (v[1][0] - v[0][0]) * (v[2][1] - v[0][1]) - (v[1][1] - v[0][1]) * (v[2][0] - v[0][0]);
+        if area.abs() < 1e-12 {
+            return;
+        }
+        let min_y = (v[0][1].min(v[1][1]).min(v[2][1]) - 0.5).ceil().max(0.0) as i32;
+        let max_y = ((v[0][1].max(v[1][1]).max(v[2][1]) - 0.5).floor() as i32).min(h - 1);
+        if min_y > max_y {
+            return;
+        }
+        let inv_area = 1.0 / area;
+        // Barycentric weight of the vertex opposite edge (a, b): e(x, y) = A x + B y + C,
+        // normalised so that the three are ≥ 0 inside and sum to 1.
+        let edge = |a: [f32; 3], b: [f32; 3]| {
+            let (dx, dy) = ((b[0] - a[0]) * inv_area, (b[1] - a[1]) * inv_area);
+            (-dy, dx, dy * a[0] - dx * a[1])
+        };
+        let e = [edge(v[1], v[2]), edge(v[2], v[0]), edge(v[0], v[1])];
+        // 1/z is affine in screen space: iz(x, y) = Σ w_k z_k.
+        let za = e[0].0 * v[0][2] + e[1].0 * v[1][2] + e[2].0 * v[2][2];
+        let zb = e[0].1 * v[0][2] + e[1].1 * v[1][2] + e[2].1 * v[2][2];
+        let zc = e[0].2 * v[0][2] + e[1].2 * v[1][2] + e[2].2 * v[2][2];
+        let wmax = (w - 1) as f32;
+        for y in min_y..=max_y {
+            let py = y as f32 + 0.5;
+            // Intersect the three half-lines in x (pixel centre at x + 0.5).
+            let (mut lo, mut hi) = (0.0f32, wmax);
+            let mut empty = false;
+            for (a, b, c) in e {
+                let r = b * py + c + EDGE_EPS;
+                if a > 0.0 {
+                    lo = lo.max((-r / a - 0.5).ceil());
+                } else if a < 0.0 {
+                    hi = hi.min((-r / a - 0.5).floor());
+                } else if r < 0.0 {
+                    empty = true;
+                }
+            }
+            if empty || lo > hi {
+                continue;
+            }
+            let (x0, x1) = (lo as usize, hi as usize);
+            let row = y as usize * w as usize;
+            let mut iz = za * (x0 as f32 + 0.5) + zb * py + zc;
+            let zbuf = &mut self.inv_z[row + x0..=row + x1];
+            let ids = &mut frame.ids[row + x0..=row + x1];
+            let rgb = &mut frame.rgb[3 * (row + x0)..3 * (row + x1 + 1)];
+            for (k, (zb_px, id_px)) in zbuf.iter_mut().zip(ids.iter_mut()).enumerate() {
+                if iz > *zb_px {
+                    *zb_px = iz;
+                    *id_px = id;
+                    rgb[3 * k..3 * k + 3].copy_from_slice(&color);
+                }
+                iz += za;
+            }
+        }
+    }
+}
+
+/// Clips a camera-space triangle against z = NEAR; writes the polygon into `out` and
+/// returns its vertex count (0, 3 or 4).
+fn clip_near(v: &[[f32; 3]; 3], out: &mut [[f32; 3]; 4]) -> usize {
+    let mut n = 0;
+    for k in 0..3 {
+        let a = v[k];
+        let b = v[(k + 1) % 3];
+        let ain = a[2] >= NEAR;
+        let bin = b[2] >= NEAR;
+        if ain {
+            out[n] = a;
+            n += 1;
+        }
+        if ain != bin {
+            let t = (NEAR - a[2]) / (b[2] - a[2]);
+            out[n] = [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]), NEAR];
+            n += 1;
+        }
+    }
+    n
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn near_clipping() {
+        let mut out = [[0.0; 3]; 4];
+        let all_in = [[0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [0.0, 1.0, 1.0]];
+        assert_eq!(clip_near(&all_in, &mut out), 3);
+        let one_out = [[0.0, 0.0, -1.0], [1.0, 0.0, 1.0], [0.0, 1.0, 1.0]];
+        assert_eq!(clip_near(&one_out, &mut out), 4);
+        assert!(out.iter().all(|p| p[2] >= NEAR - 1e-6));
+        let all_out = [[0.0, 0.0, -1.0], [1.0, 0.0, -1.0], [0.0, 1.0, -2.0]];
+        assert_eq!(clip_near(&all_out, &mut out), 0);
+    }
+
+    #[test]
+    fn camera_config_is_checked() {
+        assert!(CameraConfig::with_size(0, 10).check().is_err());
+        assert!(
+            CameraConfig {
+                vfov_deg: 200.0,
+                ..CameraConfig::default()
+            }
+            .check()
+            .is_err()
+        );
+        assert!(CameraConfig::default().check().is_ok());
+    }
+}
