@@ -348,6 +348,13 @@ fn aabb_overlap(a: &Aabb, b: &Aabb, margin: f32) -> bool {
     a[0] < b[2] + margin && b[0] < a[2] + margin && a[1] < b[3] + margin && b[1] < a[3] + margin
 }
 
+/// Where an object stands and how big it is.
+struct Geometry {
+    center: [f32; 3],
+    size: [f32; 3],
+    yaw_deg: f32,
+}
+
 struct Door {
     room: usize,
     /// Centre of the opening and the inward normal of `room`.
@@ -507,18 +514,18 @@ impl<'a> Builder<'a> {
                 };
                 let asset = self.pick_asset(t, rng);
                 let yaw = if e.n[0] != 0.0 { 90.0 } else { 0.0 };
-                let id = self.next_id(t, e.a, false);
-                self.house.objects.push(Object {
-                    id,
-                    object_type: t,
-                    asset_id: asset.as_ref().map(|a| a.0.clone()),
-                    center: [at[0], self.cfg.door_height_m / 2.0, at[1]],
-                    size: [w + 0.1, self.cfg.door_height_m + 0.05, 0.1],
-                    yaw_deg: yaw,
-                    room: Some(e.a),
-                    parent: None,
-                    support: Support::Structure,
-                });
+                self.add(
+                    t,
+                    e.a,
+                    asset.as_ref().map(|a| a.0.clone()),
+                    Geometry {
+                        center: [at[0], self.cfg.door_height_m / 2.0, at[1]],
+                        size: [w + 0.1, self.cfg.door_height_m + 0.05, 0.1],
+                        yaw_deg: yaw,
+                    },
+                    None,
+                    Support::Structure,
+                );
             } else if e.b.is_none() {
                 let p = if types[e.a] == RoomType::Bathroom {
                     self.cfg.window / 2.0
@@ -539,36 +546,31 @@ impl<'a> Builder<'a> {
                     let at = [(e.p[0] + e.q[0]) / 2.0, (e.p[1] + e.q[1]) / 2.0];
                     let yaw = if e.n[0] != 0.0 { 90.0 } else { 0.0 };
                     let asset = tables.nth_asset(ObjectType::Window, rng.random_range(0..1000));
-                    let id = self.next_id(ObjectType::Window, e.a, false);
-                    self.house.objects.push(Object {
-                        id,
-                        object_type: ObjectType::Window,
-                        asset_id: asset.map(|a| a.id.clone()),
-                        center: [at[0], (y0 + y1) / 2.0, at[1]],
-                        size: [w, y1 - y0, 0.06],
-                        yaw_deg: yaw,
-                        room: Some(e.a),
-                        parent: None,
-                        support: Support::Structure,
-                    });
+                    self.add(
+                        ObjectType::Window,
+                        e.a,
+                        asset.map(|a| a.id.clone()),
+                        Geometry {
+                            center: [at[0], (y0 + y1) / 2.0, at[1]],
+                            size: [w, y1 - y0, 0.06],
+                            yaw_deg: yaw,
+                        },
+                        None,
+                        Support::Structure,
+                    );
                     // Blinds over a window, as often as ProcTHOR puts them in this room type.
                     let f = tables.placement(ObjectType::Blinds).in_room(types[e.a]);
                     if f > 0 && rng.random_bool(if f == 2 { 0.5 } else { 0.25 }) {
                         let n = e.n;
-                        let id = self.next_id(ObjectType::Blinds, e.a, false);
-                        self.house.objects.push(Object {
-                            id,
-                            object_type: ObjectType::Blinds,
-                            asset_id: tables
-                                .nth_asset(ObjectType::Blinds, 0)
-                                .map(|a| a.id.clone()),
+                        let asset = tables
+                            .nth_asset(ObjectType::Blinds, 0)
+                            .map(|a| a.id.clone());
+                        let g = Geometry {
                             center: [at[0] + n[0] * 0.06, 1.75, at[1] + n[1] * 0.06],
                             size: [w + 0.1, 0.7, 0.05],
                             yaw_deg: yaw,
-                            room: Some(e.a),
-                            parent: None,
-                            support: Support::Wall,
-                        });
+                        };
+                        self.add(ObjectType::Blinds, e.a, asset, g, None, Support::Wall);
                     }
                 }
             }
@@ -584,6 +586,32 @@ impl<'a> Builder<'a> {
                 holes,
             });
         }
+    }
+
+    /// Adds an object with the next id of its type in `room` (ProcTHOR's `Type|room|n`, or
+    /// `Type|surface|room|n` for objects standing on another); returns its index.
+    fn add(
+        &mut self,
+        t: ObjectType,
+        room: usize,
+        asset_id: Option<String>,
+        g: Geometry,
+        parent: Option<usize>,
+        support: Support,
+    ) -> usize {
+        let id = self.next_id(t, room, support == Support::On);
+        self.house.objects.push(Object {
+            id,
+            object_type: t,
+            asset_id,
+            center: g.center,
+            size: g.size,
+            yaw_deg: g.yaw_deg,
+            room: Some(room),
+            parent,
+            support,
+        });
+        self.house.objects.len() - 1
     }
 
     fn next_id(&mut self, t: ObjectType, room: usize, surface: bool) -> String {
@@ -799,19 +827,12 @@ impl<'a> Builder<'a> {
                 placed.pop();
                 continue;
             }
-            let id = self.next_id(t, room, false);
-            self.house.objects.push(Object {
-                id,
-                object_type: t,
-                asset_id: Some(asset.clone()),
+            let g = Geometry {
                 center: [cx, size[1] / 2.0, cz],
                 size,
                 yaw_deg: yaw,
-                room: Some(room),
-                parent: None,
-                support: Support::Floor,
-            });
-            return Some(self.house.objects.len() - 1);
+            };
+            return Some(self.add(t, room, Some(asset.clone()), g, None, Support::Floor));
         }
         None
     }
@@ -887,18 +908,19 @@ impl<'a> Builder<'a> {
                 placed.pop();
                 continue;
             }
-            let id = self.next_id(ObjectType::Chair, room, false);
-            self.house.objects.push(Object {
-                id,
-                object_type: ObjectType::Chair,
-                asset_id: Some(asset),
+            let g = Geometry {
                 center: [cx, size[1] / 2.0, cz],
                 size,
                 yaw_deg: yaw.rem_euclid(360.0),
-                room: Some(room),
-                parent: None,
-                support: Support::Floor,
-            });
+            };
+            self.add(
+                ObjectType::Chair,
+                room,
+                Some(asset),
+                g,
+                None,
+                Support::Floor,
+            );
             n += 1;
         }
     }
@@ -977,18 +999,12 @@ impl<'a> Builder<'a> {
                 } else {
                     top + size[1] / 2.0
                 };
-                let id = self.next_id(t, room, true);
-                self.house.objects.push(Object {
-                    id,
-                    object_type: t,
-                    asset_id: Some(asset.clone()),
+                let g = Geometry {
                     center: [wx, cy, wz],
                     size,
                     yaw_deg: p.yaw_deg,
-                    room: Some(room),
-                    parent: Some(parent),
-                    support: Support::On,
-                });
+                };
+                self.add(t, room, Some(asset.clone()), g, Some(parent), Support::On);
                 done = true;
                 break;
             }
@@ -1095,36 +1111,29 @@ impl<'a> Builder<'a> {
                 if in_door || on_window || off_wall || behind_furniture {
                     continue;
                 }
-                let id = self.next_id(t, room, false);
-                self.house.objects.push(Object {
-                    id,
-                    object_type: t,
-                    asset_id: Some(asset.clone()),
+                let g = Geometry {
                     center: [cx, y, cz],
                     size,
                     yaw_deg: yaw,
-                    room: Some(room),
-                    parent: None,
-                    support: Support::Wall,
-                });
-                let holder = self.house.objects.len() - 1;
+                };
+                let holder = self.add(t, room, Some(asset.clone()), g, None, Support::Wall);
                 match t {
                     ObjectType::ShowerHead => {
                         // A curtain in front of the shower head.
                         if let Some((ca, cs)) = self.pick_asset(ObjectType::ShowerCurtain, rng) {
                             let (s, c) = yaw.to_radians().sin_cos();
-                            let id = self.next_id(ObjectType::ShowerCurtain, room, false);
-                            self.house.objects.push(Object {
-                                id,
-                                object_type: ObjectType::ShowerCurtain,
-                                asset_id: Some(ca),
-                                center: [cx + s * 0.75, 1.05, cz + c * 0.75],
-                                size: [cs[0].min(1.2), 1.9, 0.04],
-                                yaw_deg: yaw,
-                                room: Some(room),
-                                parent: None,
-                                support: Support::Wall,
-                            });
+                            self.add(
+                                ObjectType::ShowerCurtain,
+                                room,
+                                Some(ca),
+                                Geometry {
+                                    center: [cx + s * 0.75, 1.05, cz + c * 0.75],
+                                    size: [cs[0].min(1.2), 1.9, 0.04],
+                                    yaw_deg: yaw,
+                                },
+                                None,
+                                Support::Wall,
+                            );
                         }
                     }
                     _ if !tables.children_of(t).is_empty() => self.decorate(holder, rng),

@@ -18,6 +18,29 @@
 //! - **Visibility**: both AI2-THOR's `visible` flag and DDN's success fact
 //!   ([`ObjectView::visible`], [`ObjectView::in_success_range`]).
 //!
+//! ## Where the embedded simulator differs from AI2-THOR
+//!
+//! Where AI2-THOR's controller code and the DDN environment are silent, ddn follows
+//! AI2-THOR; where it cannot, it says so here.
+//! - **Collision shapes.** AI2-THOR collides with mesh colliders; ddn with each object's
+//!   bounding-box footprint (and zero-thickness walls). Concave assets therefore block more:
+//!   an L-shaped ProcTHOR counter blocks its whole bounding rectangle, so a pose AI2-THOR
+//!   allows inside the L can be blocked here (train_4.json's saved agent pose is one).
+//! - **Grid.** AI2-THOR moves continuously and snaps only with `snapToGrid`; DDN's 30° turns
+//!   make that snapping matter. ddn always snaps to 0.05 m, rounding ties away from zero, so
+//!   the twelve moves are the exact 0.25 m vectors (0, 5), (3, 4), (4, 3), … in lattice ticks.
+//! - **Sweep.** AI2-THOR's capsule cast stops a move at the first contact and then rejects
+//!   it; ddn rejects a move whose swept disk (the segment between the two centres inflated
+//!   by 0.2 m) touches any blocking footprint or wall — the same all-or-nothing rule.
+//! - **Looks and Done** behave as in AI2-THOR: a look past the horizon limit fails and
+//!   changes nothing; Done ends the episode and always succeeds.
+//! - **Pictures.** Flat-shaded coloured boxes, not Unity's materials: types are recognisable
+//!   by colour and silhouette ([`shapes`]), which is what a perception model trained on these
+//!   frames can use; it will not transfer to AI2-THOR's images without retraining.
+//! - **Depth** is the distance along the camera's forward axis (AI2-THOR's depth frame);
+//!   `visible` uses the camera-to-centre distance (AI2-THOR's `visibilityDistance` 1.5 m),
+//!   DDN's success uses the planar agent-to-centre distance.
+//!
 //! It depends on `ddn-dataset` (object types) and `ddn-metrics` (boxes, judge facts);
 //! `ddn-policy` drives it. [`conformance::run_all`] checks any implementation of the trait.
 //!

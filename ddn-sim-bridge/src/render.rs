@@ -94,10 +94,31 @@ struct Tri {
     two_sided: bool,
 }
 
+/// An oriented box: its eight corners and, per face, the outward normal and shaded colour.
+#[derive(Clone, Copy, Debug)]
+struct SBox {
+    corners: [[f32; 3]; 8],
+    normals: [[f32; 3]; 6],
+    colors: [[u8; 3]; 6],
+}
+
+/// Corner indices of the six faces of an [`SBox`], counter-clockwise seen from outside.
+const FACES: [[usize; 4]; 6] = [
+    [0, 3, 2, 1],
+    [4, 5, 6, 7],
+    [0, 4, 7, 3],
+    [1, 2, 6, 5],
+    [3, 7, 6, 2],
+    [0, 1, 5, 4],
+];
+
 #[derive(Clone, Copy, Debug)]
 struct Group {
     start: u32,
     end: u32,
+    box_start: u32,
+    box_end: u32,
+    id: u16,
     center: [f32; 3],
     radius: f32,
 }
@@ -106,6 +127,7 @@ struct Group {
 #[derive(Clone, Debug)]
 pub struct Scene {
     tris: Vec<Tri>,
+    boxes: Vec<SBox>,
     groups: Vec<Group>,
     instances: Vec<Instance>,
     num_objects: usize,
@@ -135,6 +157,7 @@ impl Scene {
     pub fn build(house: &House) -> Result<Scene> {
         let mut s = Scene {
             tris: Vec::new(),
+            boxes: Vec::new(),
             groups: Vec::new(),
             instances: Vec::new(),
             num_objects: house.objects.len(),
@@ -148,7 +171,7 @@ impl Scene {
             });
         }
         for (i, o) in house.objects.iter().enumerate() {
-            let id = s.begin(Instance::Object(i));
+            s.begin(Instance::Object(i));
             let (main, accent) = colors(o.object_type);
             let (y0, _) = o.y_range();
             let (sn, cs) = o.yaw_deg.to_radians().sin_cos();
@@ -170,7 +193,7 @@ impl Scene {
                     y0 + part.max[1] * o.size[1],
                     (part.max[2] - 0.5) * o.size[2],
                 ];
-                s.push_box(o.center, ax, az, lo, hi, c, id);
+                s.push_box(o.center, ax, az, lo, hi, c);
             }
             s.end();
         }
@@ -225,13 +248,17 @@ impl Scene {
 
     fn begin(&mut self, inst: Instance) -> u16 {
         self.instances.push(inst);
+        let id = self.instances.len() as u16;
         self.groups.push(Group {
             start: self.tris.len() as u32,
             end: self.tris.len() as u32,
+            box_start: self.boxes.len() as u32,
+            box_end: self.boxes.len() as u32,
+            id,
             center: [0.0; 3],
             radius: 0.0,
         });
-        self.instances.len() as u16
+        id
     }
 
     fn end(&mut self) {
@@ -239,15 +266,18 @@ impl Scene {
             return;
         };
         g.end = self.tris.len() as u32;
+        g.box_end = self.boxes.len() as u32;
         let tris = &self.tris[g.start as usize..g.end as usize];
+        let boxes = &self.boxes[g.box_start as usize..g.box_end as usize];
         let (mut lo, mut hi) = ([f32::MAX; 3], [f32::MIN; 3]);
-        for v in tris.iter().flat_map(|t| t.v.iter()) {
+        let corners = boxes.iter().flat_map(|b| b.corners.iter());
+        for v in tris.iter().flat_map(|t| t.v.iter()).chain(corners) {
             for k in 0..3 {
                 lo[k] = lo[k].min(v[k]);
                 hi[k] = hi[k].max(v[k]);
             }
         }
-        if tris.is_empty() {
+        if tris.is_empty() && boxes.is_empty() {
             return;
         }
         g.center = [
@@ -270,7 +300,8 @@ impl Scene {
         });
     }
 
-    #[allow(clippy::too_many_arguments)]
+    /// Adds a box spanning `lo`..`hi` in the frame (`ax`, up, `az`) centred at `c` (y is
+    /// absolute) to the open group.
     fn push_box(
         &mut self,
         c: [f32; 3],
@@ -279,7 +310,6 @@ impl Scene {
         lo: [f32; 3],
         hi: [f32; 3],
         col: [u8; 3],
-        id: u16,
     ) {
         let w = |x: f32, y: f32, z: f32| {
             [
@@ -299,18 +329,14 @@ impl Scene {
             w(lo[0], hi[1], hi[2]),
         ];
         let neg = |v: [f32; 3]| [-v[0], -v[1], -v[2]];
-        let faces: [([usize; 4], [f32; 3]); 6] = [
-            ([0, 3, 2, 1], neg(az)),          // back (-z)
-            ([4, 5, 6, 7], az),               // front (+z)
-            ([0, 4, 7, 3], neg(ax)),          // left (-x)
-            ([1, 2, 6, 5], ax),               // right (+x)
-            ([3, 7, 6, 2], [0.0, 1.0, 0.0]),  // top
-            ([0, 1, 5, 4], [0.0, -1.0, 0.0]), // bottom
-        ];
-        for (f, n) in faces {
-            self.push_tri([p[f[0]], p[f[1]], p[f[2]]], n, col, id, false);
-            self.push_tri([p[f[0]], p[f[2]], p[f[3]]], n, col, id, false);
-        }
+        // Same order as FACES: back, front, left, right, top, bottom.
+        let normals = [neg(az), az, neg(ax), ax, [0.0, 1.0, 0.0], [0.0, -1.0, 0.0]];
+        let colors = normals.map(|n| shade(col, n, false));
+        self.boxes.push(SBox {
+            corners: p,
+            normals,
+            colors,
+        });
     }
 
     /// What instance id `id` (≥ 1) refers to.
@@ -511,6 +537,26 @@ impl Renderer {
         order.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
         for &(_, k) in &order {
             let g = &scene.groups[k as usize];
+            for b in &scene.boxes[g.box_start as usize..g.box_end as usize] {
+                // Eight corners to camera space once; up to three faces face the eye.
+                let cc = b.corners.map(to_cam);
+                for (f, face) in FACES.iter().enumerate() {
+                    let n = b.normals[f];
+                    let p0 = b.corners[face[0]];
+                    let d = [eye[0] - p0[0], eye[1] - p0[1], eye[2] - p0[2]];
+                    if d[0] * n[0] + d[1] * n[1] + d[2] * n[2] <= 0.0 {
+                        continue;
+                    }
+                    for tri in [[face[0], face[1], face[2]], [face[0], face[2], face[3]]] {
+                        self.clip_and_raster(
+                            frame,
+                            [cc[tri[0]], cc[tri[1]], cc[tri[2]]],
+                            b.colors[f],
+                            g.id,
+                        );
+                    }
+                }
+            }
             for t in &scene.tris[g.start as usize..g.end as usize] {
                 if !t.two_sided {
                     let d = [eye[0] - t.v[0][0], eye[1] - t.v[0][1], eye[2] - t.v[0][2]];
@@ -519,24 +565,38 @@ impl Renderer {
                     }
                 }
                 let cv = [to_cam(t.v[0]), to_cam(t.v[1]), to_cam(t.v[2])];
-                let mut poly = [[0.0f32; 3]; 4];
-                let n = clip_near(&cv, &mut poly);
-                if n < 3 {
-                    continue;
-                }
-                let mut s = [[0.0f32; 3]; 4];
-                for k in 0..n {
-                    let iz = 1.0 / poly[k][2];
-                    s[k] = [hw + f * poly[k][0] * iz, hh - f * poly[k][1] * iz, iz];
-                }
-                for k in 1..n - 1 {
-                    self.raster(frame, [s[0], s[k], s[k + 1]], t.color, t.id);
-                }
+                self.clip_and_raster(frame, cv, t.color, t.id);
             }
         }
         self.order = order;
         for (d, iz) in frame.depth.iter_mut().zip(&self.inv_z) {
             *d = if *iz > 0.0 { 1.0 / iz } else { f32::INFINITY };
+        }
+    }
+
+    /// Clips a camera-space triangle at the near plane, projects it and rasterises it.
+    #[inline]
+    fn clip_and_raster(&mut self, frame: &mut Frame, cv: [[f32; 3]; 3], color: [u8; 3], id: u16) {
+        if cv[0][2] < NEAR && cv[1][2] < NEAR && cv[2][2] < NEAR {
+            return;
+        }
+        let mut poly = [[0.0f32; 3]; 4];
+        let n = clip_near(&cv, &mut poly);
+        if n < 3 {
+            return;
+        }
+        let (hw, hh, f) = (
+            self.cam.width as f32 / 2.0,
+            self.cam.height as f32 / 2.0,
+            self.focal,
+        );
+        let mut s = [[0.0f32; 3]; 4];
+        for k in 0..n {
+            let iz = 1.0 / poly[k][2];
+            s[k] = [hw + f * poly[k][0] * iz, hh - f * poly[k][1] * iz, iz];
+        }
+        for k in 1..n - 1 {
+            self.raster(frame, [s[0], s[k], s[k + 1]], color, id);
         }
     }
 
@@ -569,17 +629,18 @@ impl Renderer {
         let zb = e[0].1 * v[0][2] + e[1].1 * v[1][2] + e[2].1 * v[2][2];
         let zc = e[0].2 * v[0][2] + e[1].2 * v[1][2] + e[2].2 * v[2][2];
         let wmax = (w - 1) as f32;
+        let inv_a = e.map(|(a, _, _)| if a != 0.0 { 1.0 / a } else { 0.0 });
         for y in min_y..=max_y {
             let py = y as f32 + 0.5;
             // Intersect the three half-lines in x (pixel centre at x + 0.5).
             let (mut lo, mut hi) = (0.0f32, wmax);
             let mut empty = false;
-            for (a, b, c) in e {
+            for ((a, b, c), ia) in e.iter().zip(inv_a) {
                 let r = b * py + c + EDGE_EPS;
-                if a > 0.0 {
-                    lo = lo.max((-r / a - 0.5).ceil());
-                } else if a < 0.0 {
-                    hi = hi.min((-r / a - 0.5).floor());
+                if *a > 0.0 {
+                    lo = lo.max((-r * ia - 0.5).ceil());
+                } else if *a < 0.0 {
+                    hi = hi.min((-r * ia - 0.5).floor());
                 } else if r < 0.0 {
                     empty = true;
                 }
