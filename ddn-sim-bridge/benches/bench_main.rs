@@ -6,8 +6,8 @@ use std::sync::Arc;
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use ddn_sim_bridge::{
-    Action, CameraConfig, EmbeddedSim, GeneratorConfig, HouseSplit, PreparedHouse, SimConfig,
-    Simulator, conformance, generate_house,
+    Action, CameraConfig, EmbeddedSim, Frame, GeneratorConfig, HouseSplit, PreparedHouse, Renderer,
+    SimConfig, Simulator, conformance, generate_house,
 };
 
 fn setup(seed: u64) -> (PreparedHouse, ddn_sim_bridge::Pose) {
@@ -51,31 +51,50 @@ fn steps(c: &mut Criterion) {
     g.finish();
 }
 
+/// A fixed tour of 48 poses through the house (a walk with turns and looks), so every run
+/// renders the same mix of views whatever the number of iterations.
+fn tour(prepared: &PreparedHouse, start: ddn_sim_bridge::Pose) -> Vec<ddn_sim_bridge::Pose> {
+    let mut sim = EmbeddedSim::new(SimConfig {
+        render: false,
+        ..SimConfig::default()
+    })
+    .expect("sim");
+    sim.reset_prepared(prepared, start, u32::MAX)
+        .expect("reset");
+    let mut poses = Vec::new();
+    let mut k = 0usize;
+    while poses.len() < 48 {
+        let out = sim.step(WALK[k % WALK.len()]).expect("step");
+        if !out.success && WALK[k % WALK.len()] == Action::MoveAhead {
+            sim.step(Action::RotateRight).expect("step");
+        }
+        poses.push(sim.pose().expect("pose"));
+        k += 1;
+    }
+    poses
+}
+
 fn frames(c: &mut Criterion) {
     let (prepared, pose) = setup(5);
+    let poses = tour(&prepared, pose);
     let mut g = c.benchmark_group("render_frame");
-    for size in [300u32, 128] {
+    for (size, culling) in [(300u32, true), (128, true), (300, false), (128, false)] {
         let cam = CameraConfig::with_size(size, size);
-        let mut sim = EmbeddedSim::new(SimConfig {
-            camera: cam,
-            render: true,
-        })
-        .expect("sim");
-        sim.reset_prepared(&prepared, pose, u32::MAX)
-            .expect("reset");
+        let mut renderer = Renderer::new(cam).expect("renderer");
+        renderer.set_occlusion_culling(culling);
+        let mut frame = Frame::new(&cam);
+        let name = if culling {
+            "rgb_depth_ids"
+        } else {
+            "rgb_depth_ids_no_culling"
+        };
         g.throughput(Throughput::Elements(1));
-        g.bench_with_input(BenchmarkId::new("rgb_depth_ids", size), &size, |b, _| {
+        g.bench_with_input(BenchmarkId::new(name, size), &size, |b, _| {
             let mut k = 0usize;
             b.iter(|| {
-                // Every step renders a new pose (rotations always change the view).
-                let a = if k.is_multiple_of(3) {
-                    Action::MoveAhead
-                } else {
-                    Action::RotateRight
-                };
+                renderer.render(&prepared.scene, &poses[k % poses.len()], &mut frame);
                 k += 1;
-                let out = sim.step(a).expect("step");
-                black_box(out.observation.frame.map(|f| f.ids[0]));
+                black_box(frame.ids[0])
             })
         });
     }

@@ -200,6 +200,11 @@ pub fn generate_house(seed: u64, cfg: &GeneratorConfig) -> Result<House> {
     Ok(b.house)
 }
 
+/// The point a fraction `u` of the way from `p` to `q`.
+fn along(p: [f32; 2], q: [f32; 2], u: f32) -> [f32; 2] {
+    [p[0] + u * (q[0] - p[0]), p[1] + u * (q[1] - p[1])]
+}
+
 fn snap05(m: f32) -> f32 {
     (m * 20.0).round() / 20.0
 }
@@ -494,7 +499,7 @@ impl<'a> Builder<'a> {
                     y1: self.cfg.door_height_m,
                     kind: HoleKind::Door,
                 });
-                let at = [(e.p[0] + e.q[0]) / 2.0, (e.p[1] + e.q[1]) / 2.0];
+                let at = along(e.p, e.q, (t0 + w / 2.0) / len); // the opening's centre
                 self.doors.push(Door {
                     room: e.a,
                     at,
@@ -543,7 +548,7 @@ impl<'a> Builder<'a> {
                         y1,
                         kind: HoleKind::Window,
                     });
-                    let at = [(e.p[0] + e.q[0]) / 2.0, (e.p[1] + e.q[1]) / 2.0];
+                    let at = along(e.p, e.q, (t0 + w / 2.0) / len); // the opening's centre
                     let yaw = if e.n[0] != 0.0 { 90.0 } else { 0.0 };
                     let asset = tables.nth_asset(ObjectType::Window, rng.random_range(0..1000));
                     self.add(

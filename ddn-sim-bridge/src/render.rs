@@ -204,19 +204,30 @@ impl Scene {
                 RoomType::Bedroom => ([160, 120, 90], [238, 236, 240]),
                 RoomType::Bathroom => ([190, 195, 200], [240, 242, 244]),
             };
-            let tris = triangulate(&r.polygon);
-            let id = s.begin(Instance::Floor(i));
-            for t in &tris {
-                let p = |k: usize| [r.polygon[t[k]][0], 0.0, r.polygon[t[k]][1]];
-                s.push_tri([p(0), p(1), p(2)], [0.0, 1.0, 0.0], floor_c, id, true);
+            // Floors and ceilings are cut into 1 m cells, each its own group, so that the
+            // occlusion test can drop the parts of other rooms hidden behind walls.
+            let pieces = floor_cells(&r.polygon);
+            for (inst, y, n, c) in [
+                (Instance::Floor(i), 0.0, [0.0, 1.0, 0.0], floor_c),
+                (
+                    Instance::Ceiling(i),
+                    house.ceiling_m,
+                    [0.0, -1.0, 0.0],
+                    ceil_c,
+                ),
+            ] {
+                let id = s.begin(inst);
+                for (k, cell) in pieces.iter().enumerate() {
+                    if k > 0 {
+                        s.split(id);
+                    }
+                    for t in cell {
+                        let p = |q: [f32; 2]| [q[0], y, q[1]];
+                        s.push_tri([p(t[0]), p(t[1]), p(t[2])], n, c, id, true);
+                    }
+                }
+                s.end();
             }
-            s.end();
-            let id = s.begin(Instance::Ceiling(i));
-            for t in &tris {
-                let p = |k: usize| [r.polygon[t[k]][0], house.ceiling_m, r.polygon[t[k]][1]];
-                s.push_tri([p(0), p(1), p(2)], [0.0, -1.0, 0.0], ceil_c, id, true);
-            }
-            s.end();
         }
         for (i, w) in house.walls.iter().enumerate() {
             let id = s.begin(Instance::Wall(i));
@@ -259,6 +270,20 @@ impl Scene {
             radius: 0.0,
         });
         id
+    }
+
+    /// Closes the open group and opens another for the same instance.
+    fn split(&mut self, id: u16) {
+        self.end();
+        self.groups.push(Group {
+            start: self.tris.len() as u32,
+            end: self.tris.len() as u32,
+            box_start: self.boxes.len() as u32,
+            box_end: self.boxes.len() as u32,
+            id,
+            center: [0.0; 3],
+            radius: 0.0,
+        });
     }
 
     fn end(&mut self) {
@@ -355,6 +380,62 @@ impl Scene {
     pub fn num_triangles(&self) -> usize {
         self.tris.len()
     }
+}
+
+/// Side of a floor cell in metres.
+const FLOOR_CELL_M: f32 = 1.0;
+
+/// The floor polygon cut into cells of at most [`FLOOR_CELL_M`]: per cell, its triangles.
+///
+/// A rectilinear polygon (every ProcTHOR and generated room) is cut along one global grid —
+/// its own vertex coordinates plus every metre between them — so neighbouring cells share
+/// whole edges and no T-junction can open a crack between them. Any other polygon is left
+/// whole, as one cell of its triangulation.
+fn floor_cells(poly: &[[f32; 2]]) -> Vec<Vec<[[f32; 2]; 3]>> {
+    let n = poly.len();
+    let rectilinear = (0..n).all(|k| {
+        let (a, b) = (poly[k], poly[(k + 1) % n]);
+        a[0] == b[0] || a[1] == b[1]
+    });
+    if !rectilinear {
+        let tris = triangulate(poly);
+        return vec![
+            tris.iter()
+                .map(|t| [poly[t[0]], poly[t[1]], poly[t[2]]])
+                .collect(),
+        ];
+    }
+    let lines = |axis: usize| {
+        let mut v: Vec<f32> = poly.iter().map(|p| p[axis]).collect();
+        v.sort_by(f32::total_cmp);
+        v.dedup();
+        let mut out = Vec::new();
+        for w in v.windows(2) {
+            let steps = ((w[1] - w[0]) / FLOOR_CELL_M).ceil().max(1.0) as usize;
+            for k in 0..steps {
+                out.push(w[0] + (w[1] - w[0]) * k as f32 / steps as f32);
+            }
+        }
+        out.extend(v.last().copied());
+        out
+    };
+    let (xs, zs) = (lines(0), lines(1));
+    let mut out = Vec::new();
+    for zw in zs.windows(2) {
+        for xw in xs.windows(2) {
+            let c = [(xw[0] + xw[1]) / 2.0, (zw[0] + zw[1]) / 2.0];
+            if crate::geometry::point_in_polygon(c, poly) {
+                let (a, b, cc, d) = (
+                    [xw[0], zw[0]],
+                    [xw[1], zw[0]],
+                    [xw[1], zw[1]],
+                    [xw[0], zw[1]],
+                );
+                out.push(vec![[a, b, cc], [a, cc, d]]);
+            }
+        }
+    }
+    out
 }
 
 /// The rectangles [t0, t1, y0, y1] of a wall that remain around its openings.
@@ -462,10 +543,14 @@ pub struct Renderer {
     inv_z: Vec<f32>,
     focal: f32,
     order: Vec<(f32, u32)>,
+    tiles: Vec<f32>,
+    occlusion: bool,
 }
 
 const NEAR: f32 = 0.05;
 const EDGE_EPS: f32 = 1e-5;
+/// Side of an occlusion tile in pixels.
+const TILE: usize = 16;
 
 impl Renderer {
     /// A renderer for `cam`.
@@ -477,7 +562,16 @@ impl Renderer {
             inv_z: vec![0.0; (cam.width * cam.height) as usize],
             focal,
             order: Vec::new(),
+            tiles: Vec::new(),
+            occlusion: true,
         })
+    }
+
+    /// Turns occlusion culling on (the default) or off. Culling only skips groups whose every
+    /// pixel would fail the depth test, so frames are identical either way; off is for
+    /// checking exactly that, and for timing it.
+    pub fn set_occlusion_culling(&mut self, on: bool) {
+        self.occlusion = on;
     }
 
     /// The camera.
@@ -535,8 +629,27 @@ impl Renderer {
             order.push(((c[2] - r).max(0.0), k as u32));
         }
         order.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-        for &(_, k) in &order {
+        // Occlusion culling on 16×16 tiles: after the near groups are drawn, each tile keeps
+        // the farthest 1/z it holds; a later group whose bounding sphere projects only onto
+        // tiles that are everywhere nearer than the sphere's nearest point is hidden.
+        let mut next_refresh = 0usize;
+        let mut tiles_valid = false;
+        for (rank, &(key, k)) in order.iter().enumerate() {
+            if rank == next_refresh {
+                if rank > 0 {
+                    self.refresh_tiles();
+                    tiles_valid = true;
+                }
+                next_refresh = (rank * 2).max(8);
+            }
             let g = &scene.groups[k as usize];
+            if self.occlusion
+                && tiles_valid
+                && key > NEAR
+                && self.hidden(to_cam(g.center), g.radius)
+            {
+                continue;
+            }
             for b in &scene.boxes[g.box_start as usize..g.box_end as usize] {
                 // Eight corners to camera space once; up to three faces face the eye.
                 let cc = b.corners.map(to_cam);
@@ -572,6 +685,59 @@ impl Renderer {
         for (d, iz) in frame.depth.iter_mut().zip(&self.inv_z) {
             *d = if *iz > 0.0 { 1.0 / iz } else { f32::INFINITY };
         }
+    }
+
+    /// Recomputes each tile's farthest 1/z (0 where a pixel is still empty).
+    fn refresh_tiles(&mut self) {
+        let (w, h) = (self.cam.width as usize, self.cam.height as usize);
+        let (tw, th) = (w.div_ceil(TILE), h.div_ceil(TILE));
+        self.tiles.clear();
+        self.tiles.resize(tw * th, f32::INFINITY);
+        for y in 0..h {
+            let row = &self.inv_z[y * w..(y + 1) * w];
+            let trow = &mut self.tiles[(y / TILE) * tw..(y / TILE + 1) * tw];
+            for (t, chunk) in trow.iter_mut().zip(row.chunks(TILE)) {
+                let m = chunk.iter().copied().fold(f32::INFINITY, f32::min);
+                *t = t.min(m);
+            }
+        }
+    }
+
+    /// Whether a sphere (camera-space centre `c`, radius `r`, entirely beyond the near plane)
+    /// is behind what the tiles already hold.
+    fn hidden(&self, c: [f32; 3], r: f32) -> bool {
+        let z = c[2] - r;
+        if z <= NEAR {
+            return false;
+        }
+        let (w, h) = (self.cam.width as i32, self.cam.height as i32);
+        let (hw, hh, f) = (w as f32 / 2.0, h as f32 / 2.0, self.focal);
+        // The sphere lies in the box c ± r; over z in [z, zmax] the ratio u/z is smallest at
+        // the nearest depth when u < 0 and at the farthest when u ≥ 0 (and the other way for
+        // the largest), which bounds its projection conservatively.
+        let zmax = c[2] + r;
+        let lo = |u: f32| if u < 0.0 { u / z } else { u / zmax };
+        let hi = |u: f32| if u > 0.0 { u / z } else { u / zmax };
+        let x0 = floor_i(hw + f * lo(c[0] - r)).max(0);
+        let x1 = ceil_i(hw + f * hi(c[0] + r)).min(w - 1);
+        let y0 = floor_i(hh - f * hi(c[1] + r)).max(0);
+        let y1 = ceil_i(hh - f * lo(c[1] - r)).min(h - 1);
+        if x0 > x1 || y0 > y1 {
+            return true;
+        }
+        let near_iz = 1.0 / z;
+        let tw = (w as usize).div_ceil(TILE);
+        let (tx0, tx1, ty0, ty1) = (
+            x0 as usize / TILE,
+            x1 as usize / TILE,
+            y0 as usize / TILE,
+            y1 as usize / TILE,
+        );
+        (ty0..=ty1).all(|ty| {
+            self.tiles[ty * tw + tx0..=ty * tw + tx1]
+                .iter()
+                .all(|&t| t > near_iz)
+        })
     }
 
     /// Clips a camera-space triangle at the near plane, projects it and rasterises it.
@@ -611,8 +777,8 @@ impl Renderer {
         if area.abs() < 1e-12 {
             return;
         }
-        let min_y = (v[0][1].min(v[1][1]).min(v[2][1]) - 0.5).ceil().max(0.0) as i32;
-        let max_y = ((v[0][1].max(v[1][1]).max(v[2][1]) - 0.5).floor() as i32).min(h - 1);
+        let min_y = ceil_i(v[0][1].min(v[1][1]).min(v[2][1]) - 0.5).max(0);
+        let max_y = floor_i(v[0][1].max(v[1][1]).max(v[2][1]) - 0.5).min(h - 1);
         if min_y > max_y {
             return;
         }
@@ -628,19 +794,19 @@ impl Renderer {
         let za = e[0].0 * v[0][2] + e[1].0 * v[1][2] + e[2].0 * v[2][2];
         let zb = e[0].1 * v[0][2] + e[1].1 * v[1][2] + e[2].1 * v[2][2];
         let zc = e[0].2 * v[0][2] + e[1].2 * v[1][2] + e[2].2 * v[2][2];
-        let wmax = (w - 1) as f32;
+        let wmax = w - 1;
         let inv_a = e.map(|(a, _, _)| if a != 0.0 { 1.0 / a } else { 0.0 });
         for y in min_y..=max_y {
             let py = y as f32 + 0.5;
             // Intersect the three half-lines in x (pixel centre at x + 0.5).
-            let (mut lo, mut hi) = (0.0f32, wmax);
+            let (mut lo, mut hi) = (0i32, wmax);
             let mut empty = false;
             for ((a, b, c), ia) in e.iter().zip(inv_a) {
                 let r = b * py + c + EDGE_EPS;
                 if *a > 0.0 {
-                    lo = lo.max((-r * ia - 0.5).ceil());
+                    lo = lo.max(ceil_i(-r * ia - 0.5));
                 } else if *a < 0.0 {
-                    hi = hi.min((-r * ia - 0.5).floor());
+                    hi = hi.min(floor_i(-r * ia - 0.5));
                 } else if r < 0.0 {
                     empty = true;
                 }
@@ -654,16 +820,35 @@ impl Renderer {
             let zbuf = &mut self.inv_z[row + x0..=row + x1];
             let ids = &mut frame.ids[row + x0..=row + x1];
             let rgb = &mut frame.rgb[3 * (row + x0)..3 * (row + x1 + 1)];
-            for (k, (zb_px, id_px)) in zbuf.iter_mut().zip(ids.iter_mut()).enumerate() {
+            for ((zb_px, id_px), px) in zbuf
+                .iter_mut()
+                .zip(ids.iter_mut())
+                .zip(rgb.chunks_exact_mut(3))
+            {
                 if iz > *zb_px {
                     *zb_px = iz;
                     *id_px = id;
-                    rgb[3 * k..3 * k + 3].copy_from_slice(&color);
+                    px.copy_from_slice(&color);
                 }
                 iz += za;
             }
         }
     }
+}
+
+/// ⌊x⌋ as an integer, saturating, without a call into libm (the default x86-64 target has
+/// no rounding instruction, and `f32::floor` showed up as 7 % of a frame).
+#[inline]
+fn floor_i(x: f32) -> i32 {
+    let t = x as i32;
+    t - i32::from((t as f32) > x)
+}
+
+/// ⌈x⌉ as an integer, saturating.
+#[inline]
+fn ceil_i(x: f32) -> i32 {
+    let t = x as i32;
+    t + i32::from((t as f32) < x)
 }
 
 /// Clips a camera-space triangle against z = NEAR; writes the polygon into `out` and
@@ -702,6 +887,35 @@ mod tests {
         assert!(out.iter().all(|p| p[2] >= NEAR - 1e-6));
         let all_out = [[0.0, 0.0, -1.0], [1.0, 0.0, -1.0], [0.0, 1.0, -2.0]];
         assert_eq!(clip_near(&all_out, &mut out), 0);
+    }
+
+    #[test]
+    fn floor_cells_cover_the_polygon() {
+        let l = [
+            [0.0, 0.0],
+            [2.5, 0.0],
+            [2.5, 1.2],
+            [1.0, 1.2],
+            [1.0, 3.0],
+            [0.0, 3.0],
+        ];
+        let cells = floor_cells(&l);
+        let area: f32 = cells
+            .iter()
+            .flatten()
+            .map(|t| crate::geometry::polygon_area(&[t[0], t[1], t[2]]).abs())
+            .sum();
+        let want = crate::geometry::polygon_area(&l).abs();
+        assert!((area - want).abs() < 1e-4, "{area} vs {want}");
+        assert!(cells.len() >= 6);
+    }
+
+    #[test]
+    fn integer_rounding() {
+        for x in [-2.5f32, -1.0, -0.2, 0.0, 0.3, 1.0, 7.999, 1e9, -1e9] {
+            assert_eq!(floor_i(x), x.floor() as i32, "{x}");
+            assert_eq!(ceil_i(x), x.ceil() as i32, "{x}");
+        }
     }
 
     #[test]

@@ -130,3 +130,59 @@ fn blocked_moves_leave_the_pose_unchanged() {
     }
     assert!(failed, "never hit a wall in 99 moves");
 }
+
+#[test]
+fn occlusion_culling_changes_no_pixel() {
+    use ddn_sim_bridge::{Frame, Renderer};
+    for (seed, w, h) in [
+        (3u64, 120, 90),
+        (44, 64, 64),
+        (1_000_017, 300, 300),
+        (2_000_009, 160, 120),
+    ] {
+        let house = Arc::new(generate_house(seed, &GeneratorConfig::default()).unwrap());
+        let prepared = PreparedHouse::new(house.clone()).unwrap();
+        let start = conformance::a_start(&house).unwrap();
+        let cam = CameraConfig::with_size(w, h);
+        let mut culled = Renderer::new(cam).unwrap();
+        let mut plain = Renderer::new(cam).unwrap();
+        plain.set_occlusion_culling(false);
+        let (mut a, mut b) = (Frame::new(&cam), Frame::new(&cam));
+        let mut sim = EmbeddedSim::new(SimConfig {
+            camera: cam,
+            render: false,
+        })
+        .unwrap();
+        sim.reset_prepared(&prepared, start.pose, 10_000).unwrap();
+        for k in 0..80 {
+            let act = [
+                Action::MoveAhead,
+                Action::MoveAhead,
+                Action::RotateRight,
+                Action::LookDown,
+                Action::MoveAhead,
+                Action::LookUp,
+            ][k % 6];
+            if !sim.step(act).unwrap().success && act == Action::MoveAhead {
+                sim.step(Action::RotateLeft).unwrap();
+            }
+            let p = sim.pose().unwrap();
+            culled.render(&prepared.scene, &p, &mut a);
+            plain.render(&prepared.scene, &p, &mut b);
+            let empty: Vec<usize> = (0..b.ids.len()).filter(|&j| b.ids[j] == 0).collect();
+            assert!(
+                empty.is_empty(),
+                "seed {seed}, step {k} at {p}: {} pixels show nothing, first at column {}, row {}",
+                empty.len(),
+                empty[0] % w as usize,
+                empty[0] / w as usize
+            );
+            let diff = a.ids.iter().zip(&b.ids).filter(|(x, y)| x != y).count();
+            assert_eq!(
+                diff, 0,
+                "seed {seed}, step {k} at {p}: {diff} pixels differ with culling"
+            );
+            assert_eq!(a, b);
+        }
+    }
+}
