@@ -57,6 +57,36 @@ pub fn write_frame(dir: &Path, tag: &str, frame: &Frame) -> Result<Vec<PathBuf>>
     Ok(out)
 }
 
+/// Writes a frame's RGB as PNG.
+pub fn write_rgb(path: &Path, frame: &Frame) -> Result<()> {
+    let img = RgbImage::from_raw(frame.width, frame.height, frame.rgb.clone())
+        .ok_or_else(|| anyhow!("frame buffer has the wrong size"))?;
+    img.save(path)
+        .with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// Writes frames as an animated GIF, 4 frames per second.
+pub fn write_gif(path: &Path, frames: &[Frame]) -> Result<()> {
+    use image::codecs::gif::{GifEncoder, Repeat};
+    let file =
+        std::fs::File::create(path).with_context(|| format!("cannot write {}", path.display()))?;
+    let mut enc = GifEncoder::new_with_speed(std::io::BufWriter::new(file), 10);
+    enc.set_repeat(Repeat::Infinite)?;
+    for f in frames {
+        let rgba: Vec<u8> = f
+            .rgb
+            .chunks_exact(3)
+            .flat_map(|p| [p[0], p[1], p[2], 255])
+            .collect();
+        let img = image::RgbaImage::from_raw(f.width, f.height, rgba)
+            .ok_or_else(|| anyhow!("frame buffer has the wrong size"))?;
+        let frame = image::Frame::from_parts(img, 0, 0, image::Delay::from_numer_denom_ms(250, 1));
+        enc.encode_frame(frame)
+            .with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    Ok(())
+}
+
 fn room_color(t: RoomType) -> RGBColor {
     match t {
         RoomType::Kitchen => RGBColor(250, 236, 200),

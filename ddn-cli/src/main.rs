@@ -4,6 +4,7 @@
 //! as one sentence each), 2 on a usage error.
 
 mod dataset_cmd;
+mod eval_cmd;
 mod images;
 mod plots;
 mod sim_cmd;
@@ -34,6 +35,11 @@ enum Command {
     /// Generate, load and render houses with the embedded simulator.
     #[command(subcommand)]
     Sim(sim_cmd::SimCommand),
+    /// Evaluate an agent on the four settings' fixed episode lists and print the paper's
+    /// table (NSR, NSPL, SSR as mean(std) over seeds). Rerunning with the same --out resumes.
+    Eval(eval_cmd::EvalArgs),
+    /// Collect A* expert trajectories for imitation learning.
+    Collect(eval_cmd::CollectArgs),
 }
 
 fn init_logging(verbose: u8) {
@@ -57,6 +63,8 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Dataset(cmd) => dataset_cmd::run(cmd),
         Command::Sim(cmd) => sim_cmd::run(cmd),
+        Command::Eval(args) => eval_cmd::eval(args),
+        Command::Collect(args) => eval_cmd::collect(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,13 +1,49 @@
 //! # ddn-policy
 //!
-//! The agents of Demand-Driven Navigation (DDN): the `Agent` trait, the baselines (random,
-//! the A*-following oracle, frontier-based exploration), the learned policy (a transformer
-//! over per-object attribute tokens queried by the demand and the global image feature,
-//! then an LSTM) trained by imitation of A* experts, and the rollout loop that turns an
-//! episode into a `ddn-metrics` episode record.
+//! The agents of Demand-Driven Navigation (DDN) and the loop that runs them: the [`Agent`]
+//! trait (reset with the demand, act on observations, name a box at Done), the baselines
+//! ([`RandomAgent`], the A*-following [`OracleAgent`] and frontier-based exploration with an
+//! oracle recognizer, [`FbeAgent`], the paper's FBE*), the [`rollout`] loop that turns an
+//! episode into a `ddn-metrics` record, and the evaluation runner over fixed episode lists
+//! ([`eval`]): parallel (rayon), deterministic for a seed, and resumable — one JSON line per
+//! finished episode, so an interrupted run loses nothing.
 //!
-//! It depends on `ddn-sim-bridge`, `ddn-attribute`, `ddn-grounding` and `ddn-metrics`.
+//! It depends on `ddn-sim-bridge` (the simulator, episodes, the A* expert) and `ddn-metrics`;
+//! the learned policy (attribute tokens, transformer, LSTM; imitation of the experts) comes
+//! with the attribute space and is not built yet.
 //!
-//! **Status:** not built yet; nothing in it pretends to work. The design is issue #4 of the
-//! tracker.
+//! ```
+//! use std::sync::Arc;
+//! use ddn_policy::{OracleAgent, rollout};
+//! use ddn_sim_bridge::{EmbeddedSim, Expert, ExpertConfig, GeneratorConfig, PreparedHouse, SimConfig};
+//!
+//! let dataset = ddn_dataset::bundled()?;
+//! let house = Arc::new(ddn_sim_bridge::generate_house(3, &GeneratorConfig::default())?);
+//! let prepared = PreparedHouse::new(house.clone())?;
+//! let mut expert = Expert::new(ExpertConfig::default())?;
+//! let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(1);
+//! let episode = (0..50)
+//!     .find_map(|k| {
+//!         ddn_sim_bridge::draw_episode(format!("demo/{k}"), ddn_metrics::Setting::SeenHouseSeenInstruction,
+//!             3, &prepared, &dataset, &mut expert, &mut rng).ok()
+//!     })
+//!     .expect("a satisfiable episode");
+//! let mut sim = EmbeddedSim::new(SimConfig { render: false, ..SimConfig::default() })?;
+//! let out = rollout(&mut sim, &house, &episode, &mut OracleAgent::new(), 0, false)?;
+//! let score = ddn_metrics::Judge::DDN.score(&out.record);
+//! assert!(score.navigation);
+//! assert!((score.spl - 1.0).abs() < 1e-6); // the oracle walks the shortest path
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
 #![warn(missing_docs)]
+
+mod agent;
+mod baselines;
+mod error;
+pub mod eval;
+mod rollout;
+
+pub use agent::{Agent, Oracle, Task};
+pub use baselines::{FbeAgent, OracleAgent, RandomAgent};
+pub use error::{PolicyError, Result};
+pub use rollout::{Rollout, rollout};

@@ -65,7 +65,9 @@
 
 pub mod action;
 pub mod conformance;
+pub mod episode;
 mod error;
+pub mod expert;
 pub mod generator;
 pub mod geometry;
 pub mod house;
@@ -77,7 +79,9 @@ mod sim;
 pub mod tables;
 
 pub use action::{Action, Pose};
+pub use episode::{Episode, Skip, SkipCounts, draw_episode, setting_splits, targets_of};
 pub use error::{Result, SimError};
+pub use expert::{Expert, ExpertConfig, ExpertStats, NoPlan, Plan};
 pub use generator::{GeneratorConfig, HouseSplit, generate_house};
 pub use house::{House, Object, Room, RoomType, Support, Wall};
 pub use nav::NavGrid;

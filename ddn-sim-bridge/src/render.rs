@@ -544,7 +544,9 @@ pub struct Renderer {
     focal: f32,
     order: Vec<(f32, u32)>,
     tiles: Vec<f32>,
+    tiles_valid: bool,
     occlusion: bool,
+    scissor: [i32; 4],
 }
 
 const NEAR: f32 = 0.05;
@@ -563,7 +565,9 @@ impl Renderer {
             focal,
             order: Vec::new(),
             tiles: Vec::new(),
+            tiles_valid: false,
             occlusion: true,
+            scissor: [0, 0, cam.width as i32 - 1, cam.height as i32 - 1],
         })
     }
 
@@ -633,21 +637,17 @@ impl Renderer {
         // the farthest 1/z it holds; a later group whose bounding sphere projects only onto
         // tiles that are everywhere nearer than the sphere's nearest point is hidden.
         let mut next_refresh = 0usize;
-        let mut tiles_valid = false;
+        self.tiles_valid = false;
         for (rank, &(key, k)) in order.iter().enumerate() {
             if rank == next_refresh {
-                if rank > 0 {
+                if rank > 0 && self.occlusion {
                     self.refresh_tiles();
-                    tiles_valid = true;
+                    self.tiles_valid = true;
                 }
                 next_refresh = (rank * 2).max(8);
             }
             let g = &scene.groups[k as usize];
-            if self.occlusion
-                && tiles_valid
-                && key > NEAR
-                && self.hidden(to_cam(g.center), g.radius)
-            {
+            if key > NEAR && self.hidden(to_cam(g.center), g.radius) {
                 continue;
             }
             for b in &scene.boxes[g.box_start as usize..g.box_end as usize] {
@@ -703,12 +703,12 @@ impl Renderer {
         }
     }
 
-    /// Whether a sphere (camera-space centre `c`, radius `r`, entirely beyond the near plane)
-    /// is behind what the tiles already hold.
-    fn hidden(&self, c: [f32; 3], r: f32) -> bool {
+    /// The pixel rectangle [x0, y0, x1, y1] (inclusive, clamped; empty when x0 > x1) that a
+    /// camera-space sphere can cover, or `None` when it reaches the near plane.
+    fn rect_of(&self, c: [f32; 3], r: f32) -> Option<[i32; 4]> {
         let z = c[2] - r;
         if z <= NEAR {
-            return false;
+            return None;
         }
         let (w, h) = (self.cam.width as i32, self.cam.height as i32);
         let (hw, hh, f) = (w as f32 / 2.0, h as f32 / 2.0, self.focal);
@@ -718,15 +718,66 @@ impl Renderer {
         let zmax = c[2] + r;
         let lo = |u: f32| if u < 0.0 { u / z } else { u / zmax };
         let hi = |u: f32| if u > 0.0 { u / z } else { u / zmax };
-        let x0 = floor_i(hw + f * lo(c[0] - r)).max(0);
-        let x1 = ceil_i(hw + f * hi(c[0] + r)).min(w - 1);
-        let y0 = floor_i(hh - f * hi(c[1] + r)).max(0);
-        let y1 = ceil_i(hh - f * lo(c[1] - r)).min(h - 1);
+        Some([
+            floor_i(hw + f * lo(c[0] - r)).max(0),
+            floor_i(hh - f * hi(c[1] + r)).max(0),
+            ceil_i(hw + f * hi(c[0] + r)).min(w - 1),
+            ceil_i(hh - f * lo(c[1] - r)).min(h - 1),
+        ])
+    }
+
+    /// The pixel rectangle a world-space sphere can cover from `pose` (see
+    /// [`Renderer::render_scissored`]); `None` when it reaches the camera's near plane.
+    pub fn sphere_rect(&self, pose: &Pose, center: [f32; 3], radius: f32) -> Option<[i32; 4]> {
+        let eye = [pose.x(), self.cam.eye_height_m, pose.z()];
+        let (st, ct) = (pose.yaw_deg() as f32).to_radians().sin_cos();
+        let (sp, cp) = (pose.horizon_deg() as f32).to_radians().sin_cos();
+        let (fwd, right, up) = (
+            [st * cp, -sp, ct * cp],
+            [ct, 0.0, -st],
+            [st * sp, cp, ct * sp],
+        );
+        let d = [center[0] - eye[0], center[1] - eye[1], center[2] - eye[2]];
+        let dot = |a: [f32; 3]| a[0] * d[0] + a[1] * d[1] + a[2] * d[2];
+        self.rect_of([dot(right), dot(up), dot(fwd)], radius)
+    }
+
+    /// Renders only the pixels inside `rect` ([x0, y0, x1, y1], inclusive); the rest of the
+    /// frame is left empty. Every pixel inside is exactly what [`Renderer::render`] gives.
+    pub fn render_scissored(
+        &mut self,
+        scene: &Scene,
+        pose: &Pose,
+        frame: &mut Frame,
+        rect: [i32; 4],
+    ) {
+        let full = [0, 0, self.cam.width as i32 - 1, self.cam.height as i32 - 1];
+        self.scissor = [
+            rect[0].max(0),
+            rect[1].max(0),
+            rect[2].min(full[2]),
+            rect[3].min(full[3]),
+        ];
+        self.render(scene, pose, frame);
+        self.scissor = full;
+    }
+
+    /// Whether a sphere (camera-space centre `c`, radius `r`) is behind what the tiles
+    /// already hold, or outside the scissor.
+    fn hidden(&self, c: [f32; 3], r: f32) -> bool {
+        let Some([x0, y0, x1, y1]) = self.rect_of(c, r) else {
+            return false;
+        };
+        let [sx0, sy0, sx1, sy1] = self.scissor;
+        let (x0, y0, x1, y1) = (x0.max(sx0), y0.max(sy0), x1.min(sx1), y1.min(sy1));
         if x0 > x1 || y0 > y1 {
             return true;
         }
-        let near_iz = 1.0 / z;
-        let tw = (w as usize).div_ceil(TILE);
+        if !self.tiles_valid {
+            return false;
+        }
+        let near_iz = 1.0 / (c[2] - r);
+        let tw = (self.cam.width as usize).div_ceil(TILE);
         let (tx0, tx1, ty0, ty1) = (
             x0 as usize / TILE,
             x1 as usize / TILE,
@@ -777,8 +828,11 @@ impl Renderer {
         if area.abs() < 1e-12 {
             return;
         }
-        let min_y = ceil_i(v[0][1].min(v[1][1]).min(v[2][1]) - 0.5).max(0);
-        let max_y = floor_i(v[0][1].max(v[1][1]).max(v[2][1]) - 0.5).min(h - 1);
+        let [sx0, sy0, sx1, sy1] = self.scissor;
+        let min_y = ceil_i(v[0][1].min(v[1][1]).min(v[2][1]) - 0.5).max(sy0);
+        let max_y = floor_i(v[0][1].max(v[1][1]).max(v[2][1]) - 0.5)
+            .min(sy1)
+            .min(h - 1);
         if min_y > max_y {
             return;
         }
@@ -799,7 +853,7 @@ impl Renderer {
         for y in min_y..=max_y {
             let py = y as f32 + 0.5;
             // Intersect the three half-lines in x (pixel centre at x + 0.5).
-            let (mut lo, mut hi) = (0i32, wmax);
+            let (mut lo, mut hi) = (sx0, wmax.min(sx1));
             let mut empty = false;
             for ((a, b, c), ia) in e.iter().zip(inv_a) {
                 let r = b * py + c + EDGE_EPS;

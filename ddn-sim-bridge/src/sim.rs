@@ -125,6 +125,10 @@ pub trait Simulator {
 
     /// The current house (object positions and types).
     fn house(&self) -> Option<&House>;
+
+    /// The frame of the current pose, rendered now if the simulator did not render it with
+    /// the last step (agents that look only at Done ask for it then).
+    fn current_frame(&mut self) -> Result<&Frame, Self::Error>;
 }
 
 impl<S: Simulator + ?Sized> Simulator for &mut S {
@@ -144,6 +148,9 @@ impl<S: Simulator + ?Sized> Simulator for &mut S {
     fn house(&self) -> Option<&House> {
         (**self).house()
     }
+    fn current_frame(&mut self) -> Result<&Frame, Self::Error> {
+        (**self).current_frame()
+    }
 }
 
 impl<S: Simulator + ?Sized> Simulator for Box<S> {
@@ -162,6 +169,9 @@ impl<S: Simulator + ?Sized> Simulator for Box<S> {
     }
     fn house(&self) -> Option<&House> {
         (**self).house()
+    }
+    fn current_frame(&mut self) -> Result<&Frame, Self::Error> {
+        (**self).current_frame()
     }
 }
 
@@ -234,6 +244,7 @@ pub struct EmbeddedSim {
     renderer: Renderer,
     frame: Frame,
     run: Option<Running>,
+    known: Vec<PreparedHouse>,
 }
 
 impl EmbeddedSim {
@@ -245,7 +256,14 @@ impl EmbeddedSim {
             cfg,
             renderer,
             run: None,
+            known: Vec::new(),
         })
+    }
+
+    /// Registers prepared houses, so that [`Simulator::reset`] with one of their `Arc`s
+    /// reuses the lattice and triangles instead of rebuilding them.
+    pub fn register(&mut self, houses: impl IntoIterator<Item = PreparedHouse>) {
+        self.known.extend(houses);
     }
 
     /// Starts an episode in an already prepared house (no re-validation, no rebuild).
@@ -341,8 +359,14 @@ impl Simulator for EmbeddedSim {
         let reuse = self
             .run
             .as_ref()
-            .filter(|r| Arc::ptr_eq(&r.prepared.house, &start.house))
-            .map(|r| r.prepared.clone());
+            .map(|r| &r.prepared)
+            .filter(|p| Arc::ptr_eq(&p.house, &start.house))
+            .or_else(|| {
+                self.known
+                    .iter()
+                    .find(|p| Arc::ptr_eq(&p.house, &start.house))
+            })
+            .cloned();
         let prepared = match reuse {
             Some(p) => p,
             None => PreparedHouse::new(start.house.clone())?,
@@ -435,5 +459,9 @@ impl Simulator for EmbeddedSim {
 
     fn house(&self) -> Option<&House> {
         self.run.as_ref().map(|r| &*r.prepared.house)
+    }
+
+    fn current_frame(&mut self) -> Result<&Frame> {
+        self.render_now()
     }
 }

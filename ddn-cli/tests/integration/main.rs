@@ -206,3 +206,95 @@ fn sim_errors_name_the_house() {
         );
     }
 }
+
+#[test]
+fn eval_writes_the_table_and_resumes() {
+    let out = tempfile::tempdir().unwrap();
+    let dir = out.path().join("run");
+    let args = [
+        "eval",
+        "--agent",
+        "random",
+        "--seeds",
+        "2",
+        "--episodes",
+        "3",
+        "--houses",
+        "6",
+        "--size",
+        "64",
+        "--save-episodes",
+        "1",
+        "--out",
+        dir.to_str().unwrap(),
+    ];
+    let o = ddn(&args);
+    let (stdout, stderr) = text(&o);
+    assert_eq!(o.status.code(), Some(0), "{stderr}");
+    assert!(stdout.contains("| random |"), "{stdout}");
+    for f in [
+        "episodes.json",
+        "records.jsonl",
+        "results.md",
+        "results.csv",
+        "results.json",
+    ] {
+        assert!(dir.join(f).is_file(), "{f} missing");
+    }
+    let lines = std::fs::read_to_string(dir.join("records.jsonl"))
+        .unwrap()
+        .lines()
+        .count();
+    assert_eq!(lines, 2 * 4 * 3);
+    let gifs = std::fs::read_dir(dir.join("episodes")).unwrap().count();
+    assert_eq!(gifs, 8, "a GIF and a map for one episode of each setting");
+    // A rerun resumes: nothing is added, the same table comes out.
+    let o2 = ddn(&args);
+    assert_eq!(o2.status.code(), Some(0));
+    assert_eq!(
+        std::fs::read_to_string(dir.join("records.jsonl"))
+            .unwrap()
+            .lines()
+            .count(),
+        lines
+    );
+    assert_eq!(text(&o2).0.lines().next(), stdout.lines().next());
+    // Other settings for the same folder are refused, not mixed in.
+    let mut other = args.to_vec();
+    other[6] = "4";
+    let o3 = ddn(&other);
+    assert_eq!(o3.status.code(), Some(1));
+    assert!(
+        text(&o3).1.contains("drawn with other settings"),
+        "{}",
+        text(&o3).1
+    );
+}
+
+#[test]
+fn collect_writes_expert_trajectories() {
+    let out = tempfile::tempdir().unwrap();
+    let dir = out.path().join("traj");
+    let o = ddn(&[
+        "collect",
+        "--split",
+        "val",
+        "--episodes",
+        "6",
+        "--houses",
+        "4",
+        "--size",
+        "64",
+        "--frames",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    let (stdout, stderr) = text(&o);
+    assert_eq!(o.status.code(), Some(0), "{stderr}");
+    assert!(stdout.contains("6 val trajectories"), "{stdout}");
+    let t = std::fs::read_to_string(dir.join("trajectories.jsonl")).unwrap();
+    assert_eq!(t.lines().count(), 6);
+    let first: serde_json::Value = serde_json::from_str(t.lines().next().unwrap()).unwrap();
+    assert_eq!(first["actions"].as_array().unwrap().last().unwrap(), "Done");
+    assert!(dir.join("frames").read_dir().unwrap().count() == 6);
+}

@@ -4,6 +4,7 @@
 #![allow(clippy::unwrap_used)]
 
 mod determinism;
+mod expert;
 mod procthor;
 mod properties;
 mod simulator;

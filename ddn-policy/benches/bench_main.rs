@@ -1,0 +1,71 @@
+//! Criterion benches of ddn-policy: A* expert plans per second, and rollout steps per second
+//! with rendering (the FBE* baseline, which renders and maps every step).
+
+use std::hint::black_box;
+use std::sync::Arc;
+
+use criterion::{Criterion, Throughput, criterion_group, criterion_main};
+use ddn_policy::eval::{EpisodeListConfig, HouseSet, make_episode_lists};
+use ddn_policy::{FbeAgent, rollout};
+use ddn_sim_bridge::{CameraConfig, EmbeddedSim, Expert, ExpertConfig, SimConfig, targets_of};
+
+fn benches(c: &mut Criterion) {
+    let dataset = ddn_dataset::bundled().expect("dataset");
+    let mut cfg = EpisodeListConfig::new(&dataset);
+    cfg.per_setting = 16;
+    cfg.houses_per_split = 16;
+    let houses = HouseSet::generate(cfg.house_seeds(), &cfg.generator).expect("houses");
+    let lists = make_episode_lists(&dataset, &cfg, &houses).expect("episodes");
+    let episodes = &lists.episodes;
+
+    let mut g = c.benchmark_group("expert");
+    g.sample_size(10);
+    g.throughput(Throughput::Elements(episodes.len() as u64));
+    let mut expert = Expert::new(ExpertConfig::default()).expect("expert");
+    g.bench_function("astar_plans", |b| {
+        b.iter(|| {
+            for e in episodes {
+                let p = houses.get(e.house_seed).expect("house");
+                let t = targets_of(&p.house, &e.satisfying_types);
+                black_box(expert.plan(p, e.start, &t).ok());
+            }
+        })
+    });
+    g.finish();
+
+    let mut g = c.benchmark_group("rollout");
+    g.sample_size(10);
+    let cam = CameraConfig::default();
+    let mut sim = EmbeddedSim::new(SimConfig {
+        camera: cam,
+        render: true,
+    })
+    .expect("sim");
+    sim.register(houses.iter().cloned());
+    let few: Vec<_> = episodes.iter().take(8).collect();
+    let steps: u64 = few
+        .iter()
+        .map(|e| {
+            let h: &Arc<_> = &houses.get(e.house_seed).expect("house").house;
+            rollout(&mut sim, h, e, &mut FbeAgent::new(cam, 0), 0, false)
+                .expect("rollout")
+                .actions
+                .len() as u64
+        })
+        .sum();
+    g.throughput(Throughput::Elements(steps));
+    g.bench_function("fbe_steps_rendered_300", |b| {
+        b.iter(|| {
+            for e in &few {
+                let h = &houses.get(e.house_seed).expect("house").house;
+                black_box(
+                    rollout(&mut sim, h, e, &mut FbeAgent::new(cam, 0), 0, false).expect("rollout"),
+                );
+            }
+        })
+    });
+    g.finish();
+}
+
+criterion_group!(all, benches);
+criterion_main!(all);
