@@ -252,8 +252,8 @@ struct Job<'a> {
 }
 
 /// Runs the agents made by `make_agent` on every (seed, episode) pair not yet in `log`,
-/// appending one JSON line per finished episode, and returns every record (earlier ones
-/// included), in (setting, seed, episode) order. `camera` is the agents' camera.
+/// appending one JSON line per finished episode, and returns the records of all requested
+/// pairs (those of earlier runs included), in (setting, seed, episode) order. `camera` is the agents' camera.
 /// `progress` is called with (done, total) after each batch.
 pub fn evaluate<F>(
     episodes: &[Episode],
@@ -355,6 +355,8 @@ where
         .enumerate()
         .map(|(i, e)| (e.id.as_str(), i))
         .collect();
+    // Only the requested (seed, episode) pairs: the log may hold other seeds of earlier runs.
+    records.retain(|r| seeds.contains(&r.seed) && order.contains_key(r.episode_id.as_str()));
     records.sort_by_key(|r| {
         (
             r.setting,

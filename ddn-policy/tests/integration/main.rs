@@ -148,6 +148,19 @@ fn evaluation_appends_resumes_and_survives_a_torn_line() {
     .unwrap();
     assert_eq!(resumed, all, "a resumed run gives the same records");
     assert_eq!(std::fs::read_to_string(&log).unwrap().lines().count(), 48);
+    // Asking for one seed returns that seed's records only, from the same log.
+    let one = evaluate(
+        &f.lists.episodes,
+        &f.houses,
+        &[1],
+        make,
+        cam,
+        &log,
+        &|_, _| {},
+    )
+    .unwrap();
+    assert_eq!(one.len(), 24);
+    assert!(one.iter().all(|r| r.seed == 1));
     // The table over seeds.
     let s = Summary::from_records(&resumed, Judge::DDN).unwrap();
     assert_eq!(s.per_setting.len(), 4);
