@@ -191,11 +191,7 @@ impl FbeAgent {
         let (w, h) = (frame.width as usize, frame.height as usize);
         let f = (h as f32 / 2.0) / (self.cam.vfov_deg.to_radians() / 2.0).tan();
         let eye = [pose.x(), self.cam.eye_height_m, pose.z()];
-        let (st, ct) = (pose.yaw_deg() as f32).to_radians().sin_cos();
-        let (sp, cp) = (pose.horizon_deg() as f32).to_radians().sin_cos();
-        let fwd = [st * cp, -sp, ct * cp];
-        let right = [ct, 0.0, -st];
-        let up = [st * sp, cp, ct * sp];
+        let (fwd, right, up) = pose.camera_axes();
         let step = (w / 50).max(1);
         for v in (0..h).step_by(step) {
             for u in (0..w).step_by(step) {

@@ -134,6 +134,18 @@ impl Pose {
         self.horizon as i32
     }
 
+    /// The camera's unit axes in world coordinates, (forward, right, up), for this yaw and
+    /// horizon (positive horizons pitch the camera down).
+    pub fn camera_axes(&self) -> ([f32; 3], [f32; 3], [f32; 3]) {
+        let (st, ct) = (self.yaw_deg() as f32).to_radians().sin_cos();
+        let (sp, cp) = (self.horizon_deg() as f32).to_radians().sin_cos();
+        (
+            [st * cp, -sp, ct * cp],
+            [ct, 0.0, -st],
+            [st * sp, cp, ct * sp],
+        )
+    }
+
     /// The lattice offset of one MoveAhead at this yaw.
     pub fn move_delta(&self) -> (i32, i32) {
         MOVE_DELTAS[self.yaw as usize % YAWS]

@@ -247,6 +247,17 @@ impl Expert {
         if !nav.admits(&start) {
             return Err(NoPlan::BadStart);
         }
+        // Objects shut inside a solid part of their parent (eggs in a fridge) can never have
+        // a pixel: leave them out, and stop at once if nothing else is left.
+        let visible_targets: Vec<usize> = targets
+            .iter()
+            .copied()
+            .filter(|&t| !enclosed(&prepared.house, t))
+            .collect();
+        if visible_targets.is_empty() {
+            return Err(NoPlan::NeverVisible);
+        }
+        let targets = &visible_targets[..];
         let h_moves = self.goal_distances(prepared, start, targets)?;
         let budget = self.cfg.max_steps.saturating_sub(1);
         let (eye_h, tan_h, tan_v) = (self.cfg.camera.eye_height_m, self.tan_h, self.tan_v);
@@ -478,6 +489,43 @@ impl Expert {
     }
 }
 
+/// Whether object `i` lies entirely inside one solid part box of its parent, so that no
+/// view can show it (the renderer draws every part as a closed box).
+pub fn enclosed(house: &crate::house::House, i: usize) -> bool {
+    let o = &house.objects[i];
+    let Some(p) = o.parent.map(|k| &house.objects[k]) else {
+        return false;
+    };
+    let (y0, _) = p.y_range();
+    let (s, c) = p.yaw_deg.to_radians().sin_cos();
+    // The child's corners in the parent's unit-cube coordinates.
+    let (cs, cc) = o.yaw_deg.to_radians().sin_cos();
+    let mut corners = Vec::with_capacity(8);
+    for sx in [-0.5f32, 0.5] {
+        for sy in [-0.5f32, 0.5] {
+            for sz in [-0.5f32, 0.5] {
+                let (lx, lz) = (sx * o.size[0], sz * o.size[2]);
+                let wx = o.center[0] + lx * cc + lz * cs;
+                let wz = o.center[2] - lx * cs + lz * cc;
+                let wy = o.center[1] + sy * o.size[1];
+                let (dx, dz) = (wx - p.center[0], wz - p.center[2]);
+                // Inverse of the parent's rotation: local x = d·(cos, -sin), z = d·(sin, cos).
+                let (px, pz) = (dx * c - dz * s, dx * s + dz * c);
+                corners.push([
+                    px / p.size[0] + 0.5,
+                    (wy - y0) / p.size[1],
+                    pz / p.size[2] + 0.5,
+                ]);
+            }
+        }
+    }
+    crate::shapes::parts(p.object_type).iter().any(|part| {
+        corners
+            .iter()
+            .all(|q| (0..3).all(|k| q[k] > part.min[k] && q[k] < part.max[k]))
+    })
+}
+
 /// Whether one of `targets` could be in the view of `pose` (bounding spheres against the
 /// frustum, generously).
 fn may_see(
@@ -489,11 +537,7 @@ fn may_see(
     targets: &[usize],
 ) -> bool {
     let eye = [pose.x(), eye_h, pose.z()];
-    let (st, ct) = (pose.yaw_deg() as f32).to_radians().sin_cos();
-    let (sp, cp) = (pose.horizon_deg() as f32).to_radians().sin_cos();
-    let fwd = [st * cp, -sp, ct * cp];
-    let right = [ct, 0.0, -st];
-    let up = [st * sp, cp, ct * sp];
+    let (fwd, right, up) = pose.camera_axes();
     targets.iter().any(|&t| {
         let o = &prepared.house.objects[t];
         let d = [

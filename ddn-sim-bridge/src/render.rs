@@ -260,6 +260,11 @@ impl Scene {
     fn begin(&mut self, inst: Instance) -> u16 {
         self.instances.push(inst);
         let id = self.instances.len() as u16;
+        self.open_group(id);
+        id
+    }
+
+    fn open_group(&mut self, id: u16) {
         self.groups.push(Group {
             start: self.tris.len() as u32,
             end: self.tris.len() as u32,
@@ -269,21 +274,12 @@ impl Scene {
             center: [0.0; 3],
             radius: 0.0,
         });
-        id
     }
 
     /// Closes the open group and opens another for the same instance.
     fn split(&mut self, id: u16) {
         self.end();
-        self.groups.push(Group {
-            start: self.tris.len() as u32,
-            end: self.tris.len() as u32,
-            box_start: self.boxes.len() as u32,
-            box_end: self.boxes.len() as u32,
-            id,
-            center: [0.0; 3],
-            radius: 0.0,
-        });
+        self.open_group(id);
     }
 
     fn end(&mut self) {
@@ -595,11 +591,7 @@ impl Renderer {
         self.inv_z.fill(0.0);
 
         let eye = [pose.x(), self.cam.eye_height_m, pose.z()];
-        let (st, ct) = (pose.yaw_deg() as f32).to_radians().sin_cos();
-        let (sp, cp) = (pose.horizon_deg() as f32).to_radians().sin_cos();
-        let fwd = [st * cp, -sp, ct * cp];
-        let right = [ct, 0.0, -st];
-        let up = [st * sp, cp, ct * sp];
+        let (fwd, right, up) = pose.camera_axes();
         let f = self.focal;
         let (hw, hh) = (w as f32 / 2.0, h as f32 / 2.0);
         // Half-angle tangents of the frustum, for sphere culling.
@@ -730,13 +722,7 @@ impl Renderer {
     /// [`Renderer::render_scissored`]); `None` when it reaches the camera's near plane.
     pub fn sphere_rect(&self, pose: &Pose, center: [f32; 3], radius: f32) -> Option<[i32; 4]> {
         let eye = [pose.x(), self.cam.eye_height_m, pose.z()];
-        let (st, ct) = (pose.yaw_deg() as f32).to_radians().sin_cos();
-        let (sp, cp) = (pose.horizon_deg() as f32).to_radians().sin_cos();
-        let (fwd, right, up) = (
-            [st * cp, -sp, ct * cp],
-            [ct, 0.0, -st],
-            [st * sp, cp, ct * sp],
-        );
+        let (fwd, right, up) = pose.camera_axes();
         let d = [center[0] - eye[0], center[1] - eye[1], center[2] - eye[2]];
         let dot = |a: [f32; 3]| a[0] * d[0] + a[1] * d[1] + a[2] * d[2];
         self.rect_of([dot(right), dot(up), dot(fwd)], radius)

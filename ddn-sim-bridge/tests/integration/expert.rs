@@ -88,3 +88,71 @@ fn expert_plans_reach_a_seen_target_in_the_simulator() {
     // only show more pixels of an object the coarse one shows).
     assert_eq!(ok, total);
 }
+
+#[test]
+fn enclosed_objects_never_show_a_pixel() {
+    use ddn_sim_bridge::expert::enclosed;
+    let cfg = GeneratorConfig::default();
+    let (mut enclosed_seen, mut checked) = (0, 0);
+    for seed in 0..30u64 {
+        let house = Arc::new(generate_house(seed, &cfg).unwrap());
+        let inside: Vec<usize> = (0..house.objects.len())
+            .filter(|&i| enclosed(&house, i))
+            .collect();
+        for &i in &inside {
+            let parent = house.objects[i]
+                .parent
+                .map(|p| house.objects[p].object_type);
+            assert!(parent.is_some(), "an enclosed object has a parent");
+        }
+        enclosed_seen += inside.len();
+        if inside.is_empty() {
+            continue;
+        }
+        // Walk the house: no frame ever shows an enclosed object.
+        let prepared = PreparedHouse::new(house.clone()).unwrap();
+        let start = ddn_sim_bridge::conformance::a_start(&house).unwrap().pose;
+        let mut sim = EmbeddedSim::new(SimConfig {
+            camera: ddn_sim_bridge::CameraConfig::with_size(96, 96),
+            render: false,
+        })
+        .unwrap();
+        sim.reset_prepared(&prepared, start, 10_000).unwrap();
+        for k in 0..150 {
+            let a = [
+                Action::MoveAhead,
+                Action::MoveAhead,
+                Action::RotateRight,
+                Action::LookDown,
+                Action::MoveAhead,
+                Action::LookUp,
+            ][k % 6];
+            if !sim.step(a).unwrap().success {
+                sim.step(Action::RotateLeft).unwrap();
+            }
+            for v in sim.object_views().unwrap() {
+                if inside.contains(&v.object) {
+                    assert_eq!(
+                        v.pixels, 0,
+                        "house {seed}: enclosed {} shows {} pixels",
+                        v.object_id, v.pixels
+                    );
+                    checked += 1;
+                }
+            }
+        }
+        // Pillows on beds and plates on tables are not enclosed.
+        for (i, o) in house.objects.iter().enumerate() {
+            if matches!(
+                o.object_type,
+                ddn_dataset::ObjectType::Pillow | ddn_dataset::ObjectType::Plate
+            ) {
+                assert!(!enclosed(&house, i), "{}", o.id);
+            }
+        }
+    }
+    assert!(
+        enclosed_seen > 0 && checked > 0,
+        "no enclosed objects found ({enclosed_seen}, {checked})"
+    );
+}
