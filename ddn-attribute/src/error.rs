@@ -1,0 +1,34 @@
+//! The crate's error type.
+
+use std::path::PathBuf;
+
+/// What can go wrong while encoding.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum AttributeError {
+    /// Model files are missing.
+    #[error("{}: {what} not found; run scripts/fetch-models.sh to fetch all-MiniLM-L6-v2 (or point at a folder with config.json, tokenizer.json and model.safetensors)", dir.display())]
+    MissingModel {
+        /// The folder looked in.
+        dir: PathBuf,
+        /// The missing file.
+        what: &'static str,
+    },
+    /// A model file could not be read or parsed.
+    #[error("{}: {message}", path.display())]
+    BadModel {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+    /// The tokenizer failed.
+    #[error("tokenizer: {0}")]
+    Tokenizer(String),
+    /// A tensor operation failed.
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+}
+
+/// The crate's result alias.
+pub type Result<T, E = AttributeError> = std::result::Result<T, E>;
