@@ -22,6 +22,9 @@ pub enum AttributeError {
         /// What is wrong.
         message: String,
     },
+    /// Parts that do not fit together (an encoder and a cache of different dimensions).
+    #[error("{0}")]
+    Mismatch(String),
     /// The tokenizer failed.
     #[error("tokenizer: {0}")]
     Tokenizer(String),

@@ -9,9 +9,10 @@
 //!
 //! It depends on `ddn-dataset`; `ddn-grounding` and `ddn-policy` consume its features.
 //!
-//! **Status:** the [`TextEncoder`] trait and its BERT-family implementation
-//! ([`BertTextEncoder`], all-MiniLM-L6-v2 by default, through candle) are here. The attribute
-//! module, its contrastive training and the evaluation of the space are not built yet.
+//! **Status:** the [`TextEncoder`] trait, its BERT-family implementation ([`BertTextEncoder`],
+//! all-MiniLM-L6-v2 by default, through candle) and the [`EmbeddingCache`] are here. The
+//! attribute module, its contrastive training and the evaluation of the space are not built
+//! yet.
 //!
 //! ```no_run
 //! use ddn_attribute::{BertTextEncoder, TextEncoder};
@@ -24,8 +25,10 @@
 //! ```
 #![warn(missing_docs)]
 
+mod cache;
 mod error;
 mod text;
 
+pub use cache::EmbeddingCache;
 pub use error::{AttributeError, Result};
 pub use text::{BertTextEncoder, DEFAULT_MODEL_DIR, TextEncoder, cosine};
