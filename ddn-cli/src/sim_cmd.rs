@@ -126,10 +126,8 @@ fn default_pose(house: &House, nav: &NavGrid) -> Option<Pose> {
     let cx = room.polygon.iter().map(|p| p[0]).sum::<f32>() / n;
     let cz = room.polygon.iter().map(|p| p[1]).sum::<f32>() / n;
     let c = Pose::from_metres(cx, cz, 0.0, 0.0);
-    let d = nav.distances_to([(c.ix, c.iz)]);
     // The nearest free node to the centre by straight-line distance.
     let (w, h, ox, oz) = nav.extent();
-    let _ = d;
     let mut best: Option<(i64, Pose)> = None;
     for r in 0..h as i32 {
         for col in 0..w as i32 {

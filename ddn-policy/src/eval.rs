@@ -294,7 +294,10 @@ where
             path: log.to_owned(),
             source,
         })?;
-    let frames_needed = make_agent(0, &episodes[0]).uses_frames();
+    let Some(first) = episodes.first() else {
+        return Ok(Vec::new());
+    };
+    let frames_needed = make_agent(0, first).uses_frames();
     let shared: Vec<PreparedHouse> = houses.iter().cloned().collect();
     for batch in jobs.chunks(64) {
         let results: Vec<Result<EpisodeRecord>> = batch

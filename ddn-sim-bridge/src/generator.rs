@@ -827,9 +827,7 @@ impl<'a> Builder<'a> {
             if placed.iter().any(|p| aabb_overlap(p, &fp, 0.05)) {
                 continue;
             }
-            placed.push(fp);
-            if !walkable(b, &placed[..], reserved) {
-                placed.pop();
+            if !reserve(b, placed, fp, reserved) {
                 continue;
             }
             let g = Geometry {
@@ -908,9 +906,7 @@ impl<'a> Builder<'a> {
             if !inside || clash {
                 continue;
             }
-            placed.push(cfp);
-            if !walkable(b, &placed[..], reserved) {
-                placed.pop();
+            if !reserve(b, placed, cfp, reserved) {
                 continue;
             }
             let g = Geometry {
@@ -1147,6 +1143,17 @@ impl<'a> Builder<'a> {
                 break;
             }
         }
+    }
+}
+
+/// Adds footprint `fp` to `placed` if the room stays walkable with it; reports whether it did.
+fn reserve(b: [f32; 4], placed: &mut Vec<Aabb>, fp: Aabb, reserved: usize) -> bool {
+    placed.push(fp);
+    if walkable(b, placed, reserved) {
+        true
+    } else {
+        placed.pop();
+        false
     }
 }
 
