@@ -86,6 +86,17 @@ impl EmbeddingCache {
 
     /// The vectors of `texts`, encoding (in batches of 64) only those not cached yet.
     pub fn embed(&mut self, encoder: &dyn TextEncoder, texts: &[&str]) -> Result<Vec<Vec<f32>>> {
+        self.embed_with_progress(encoder, texts, &mut |_, _| {})
+    }
+
+    /// [`embed`](Self::embed), calling `progress(done, to_encode)` after each batch the
+    /// encoder runs (not at all when everything is cached).
+    pub fn embed_with_progress(
+        &mut self,
+        encoder: &dyn TextEncoder,
+        texts: &[&str],
+        progress: &mut dyn FnMut(usize, usize),
+    ) -> Result<Vec<Vec<f32>>> {
         if encoder.dim() != self.dim {
             return Err(AttributeError::Mismatch(format!(
                 "encoder dimension {} does not match the cache's {}",
@@ -100,6 +111,7 @@ impl EmbeddingCache {
             .collect();
         missing.sort_unstable();
         missing.dedup();
+        let mut done = 0;
         for chunk in missing.chunks(64) {
             for (text, v) in chunk.iter().zip(encoder.encode(chunk)?) {
                 self.index.insert((*text).to_owned(), self.texts.len());
@@ -107,6 +119,8 @@ impl EmbeddingCache {
                 self.rows.extend(v);
                 self.dirty = true;
             }
+            done += chunk.len();
+            progress(done, missing.len());
         }
         Ok(texts
             .iter()

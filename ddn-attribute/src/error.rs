@@ -22,6 +22,24 @@ pub enum AttributeError {
         /// What is wrong.
         message: String,
     },
+    /// A configuration value outside its valid range.
+    #[error("invalid {field} = {value}: expected {expected}")]
+    InvalidConfig {
+        /// The field.
+        field: &'static str,
+        /// Its value.
+        value: String,
+        /// What would be valid.
+        expected: &'static str,
+    },
+    /// A checkpoint or run folder that cannot be used.
+    #[error("{}: {message}", path.display())]
+    Checkpoint {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
     /// Parts that do not fit together (an encoder and a cache of different dimensions).
     #[error("{0}")]
     Mismatch(String),

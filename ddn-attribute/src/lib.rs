@@ -9,10 +9,19 @@
 //!
 //! It depends on `ddn-dataset`; `ddn-grounding` and `ddn-policy` consume its features.
 //!
-//! **Status:** the [`TextEncoder`] trait, its BERT-family implementation ([`BertTextEncoder`],
-//! all-MiniLM-L6-v2 by default, through candle) and the [`EmbeddingCache`] are here. The
-//! attribute module, its contrastive training and the evaluation of the space are not built
-//! yet.
+//! The pieces, in pipeline order:
+//! - [`TextEncoder`] / [`BertTextEncoder`]: all-MiniLM-L6-v2 (or any BERT-family folder)
+//!   through candle, frozen; [`EmbeddingCache`] keeps each text's vector once per model.
+//! - [`ObjectEncoder`]: an object to a feature in the same space; [`TextObjectEncoder`]
+//!   encodes its name (a visual encoder of image crops is a later stage).
+//! - [`AttributeModule`]: (demand feature, object feature) → attribute feature, presets
+//!   [`AttributeConfig::paper`] (6-layer transformer + 2-layer MLP) and
+//!   [`AttributeConfig::mlp`] (the paper's ablation).
+//! - [`contrastive`]: pair sets, batches with the paper's three negative kinds, InfoNCE.
+//! - [`Trainer`]: AdamW with warm-up and cosine decay, validation, atomic checkpoints,
+//!   bit-exact resume.
+//! - [`eval`]: mAP and recall@5 of the satisfying types under held-out demands, against the
+//!   raw text space and chance.
 //!
 //! ```no_run
 //! use ddn_attribute::{BertTextEncoder, TextEncoder};
@@ -26,9 +35,26 @@
 #![warn(missing_docs)]
 
 mod cache;
+pub mod contrastive;
+mod data;
 mod error;
+pub mod eval;
+mod module;
+mod object;
+mod optim;
 mod text;
+mod train;
 
 pub use cache::EmbeddingCache;
+pub use data::AttributeData;
 pub use error::{AttributeError, Result};
+pub use module::{
+    AttributeConfig, AttributeModule, Backbone, FlatTensors, Params, l2_normalize, rows_tensor,
+};
+pub use object::{CachedTextEncoder, ObjectEncoder, TextObjectEncoder};
+pub use optim::{AdamW, AdamWConfig, warmup_cosine};
 pub use text::{BertTextEncoder, DEFAULT_MODEL_DIR, TextEncoder, cosine};
+pub use train::{
+    BEST_FILE, CHECKPOINT_FILE, Features, LogEntry, TrainConfig, TrainState, Trainer,
+    initial_module,
+};

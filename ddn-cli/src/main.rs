@@ -8,6 +8,7 @@ mod eval_cmd;
 mod images;
 mod plots;
 mod sim_cmd;
+mod train_cmd;
 
 use std::process::ExitCode;
 
@@ -40,6 +41,9 @@ enum Command {
     Eval(eval_cmd::EvalArgs),
     /// Collect A* expert trajectories for imitation learning.
     Collect(eval_cmd::CollectArgs),
+    /// Train a stage of DDN (the attribute module) in a resumable run folder.
+    #[command(subcommand)]
+    Train(train_cmd::TrainCommand),
 }
 
 fn init_logging(verbose: u8) {
@@ -65,6 +69,7 @@ fn main() -> ExitCode {
         Command::Sim(cmd) => sim_cmd::run(cmd),
         Command::Eval(args) => eval_cmd::eval(args),
         Command::Collect(args) => eval_cmd::collect(args),
+        Command::Train(cmd) => train_cmd::run(cmd),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

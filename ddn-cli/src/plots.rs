@@ -128,3 +128,145 @@ fn horizontal(path: &Path, title: &str, x: &str, bars: &[(String, f64)]) -> Draw
     root.present()?;
     Ok(())
 }
+
+/// Draws with `draw` into a temporary PNG beside `path`, then renames it over `path`, so a
+/// reader never sees half a picture.
+fn atomic_png(path: &Path, draw: impl FnOnce(&Path) -> DrawResult) -> Result<()> {
+    register_font();
+    let name = path
+        .file_name()
+        .map_or_else(|| "plot.png".into(), |n| n.to_string_lossy().into_owned());
+    let tmp = path.with_file_name(format!(".{name}.tmp.png"));
+    draw(&tmp)
+        .map_err(|e| anyhow!("{e}"))
+        .with_context(|| format!("cannot draw {}", path.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))
+}
+
+const PALETTE: [RGBColor; 10] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
+    RGBColor(188, 189, 34),
+    RGBColor(23, 190, 207),
+];
+
+/// loss.png: the training loss of every step (faint) and its moving average, and the
+/// validation loss, against the step.
+pub fn loss_curves(path: &Path, history: &[ddn_attribute::LogEntry]) -> Result<()> {
+    if history.is_empty() {
+        return Ok(());
+    }
+    let train: Vec<(f64, f64)> = history
+        .iter()
+        .map(|e| (e.step as f64, f64::from(e.train_loss)))
+        .collect();
+    let mut smooth = Vec::with_capacity(train.len());
+    let mut ema = train[0].1;
+    for &(s, l) in &train {
+        ema = 0.9 * ema + 0.1 * l;
+        smooth.push((s, ema));
+    }
+    let val: Vec<(f64, f64)> = history
+        .iter()
+        .filter_map(|e| e.val_loss.map(|v| (e.step as f64, f64::from(v))))
+        .collect();
+    let ymax = train.iter().chain(&val).map(|p| p.1).fold(0.0f64, f64::max) * 1.05;
+    let ymin = train
+        .iter()
+        .chain(&val)
+        .map(|p| p.1)
+        .fold(f64::MAX, f64::min)
+        * 0.95;
+    let xmax = history.last().map_or(1.0, |e| e.step as f64).max(1.0);
+    atomic_png(path, |tmp| {
+        let root = BitMapBackend::new(tmp, (800, 480)).into_drawing_area();
+        root.fill(&WHITE)?;
+        let mut chart = ChartBuilder::on(&root)
+            .caption("Attribute module: InfoNCE loss", ("sans-serif", 22))
+            .margin(14)
+            .x_label_area_size(44)
+            .y_label_area_size(64)
+            .build_cartesian_2d(0.0..xmax, ymin..ymax)?;
+        chart
+            .configure_mesh()
+            .x_desc("step")
+            .y_desc("loss")
+            .label_style(("sans-serif", 14))
+            .draw()?;
+        chart.draw_series(LineSeries::new(
+            train.iter().copied(),
+            RGBColor(170, 190, 220),
+        ))?;
+        chart
+            .draw_series(LineSeries::new(smooth, BAR.stroke_width(2)))?
+            .label("train (moving average)")
+            .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BAR.stroke_width(2)));
+        let red = PALETTE[3];
+        chart
+            .draw_series(LineSeries::new(val.iter().copied(), red.stroke_width(2)))?
+            .label("validation")
+            .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], red.stroke_width(2)));
+        chart.draw_series(val.iter().map(|&p| Circle::new(p, 3, red.filled())))?;
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 14))
+            .draw()?;
+        root.present()?;
+        Ok(())
+    })
+}
+
+/// attributes.png: panels of 2-D points coloured by group, with the group names as legend.
+pub fn projection(
+    path: &Path,
+    groups: &[String],
+    labels: &[usize],
+    panels: [(String, Vec<[f64; 2]>); 2],
+) -> Result<()> {
+    let legend_h = 22 * groups.len() as u32 + 20;
+    atomic_png(path, |tmp| {
+        let root = BitMapBackend::new(tmp, (1400, 640 + legend_h)).into_drawing_area();
+        root.fill(&WHITE)?;
+        let (top, legend) = root.split_vertically(640);
+        let halves = top.split_evenly((1, 2));
+        for (area, (title, pts)) in halves.iter().zip(&panels) {
+            let span = |k: usize| {
+                let lo = pts.iter().map(|p| p[k]).fold(f64::MAX, f64::min);
+                let hi = pts.iter().map(|p| p[k]).fold(f64::MIN, f64::max);
+                let pad = (hi - lo).max(1e-6) * 0.08;
+                (lo - pad)..(hi + pad)
+            };
+            let mut chart = ChartBuilder::on(area)
+                .caption(title, ("sans-serif", 18))
+                .margin(12)
+                .x_label_area_size(30)
+                .y_label_area_size(44)
+                .build_cartesian_2d(span(0), span(1))?;
+            chart
+                .configure_mesh()
+                .x_desc("PC 1")
+                .y_desc("PC 2")
+                .label_style(("sans-serif", 12))
+                .draw()?;
+            chart.draw_series(pts.iter().zip(labels).map(|(p, &g)| {
+                Circle::new((p[0], p[1]), 5, PALETTE[g % PALETTE.len()].filled())
+            }))?;
+        }
+        for (g, name) in groups.iter().enumerate() {
+            let y = 10 + 22 * g as i32;
+            let c = PALETTE[g % PALETTE.len()];
+            legend.draw(&Circle::new((40, y + 8), 6, c.filled()))?;
+            legend.draw(&Text::new(name.clone(), (56, y), ("sans-serif", 16)))?;
+        }
+        root.present()?;
+        Ok(())
+    })
+}

@@ -7,6 +7,8 @@ use std::path::PathBuf;
 
 use ddn_attribute::{AttributeError, BertTextEncoder, TextEncoder, cosine};
 
+mod training;
+
 fn model_dir() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("..")

@@ -298,3 +298,128 @@ fn collect_writes_expert_trajectories() {
     assert_eq!(first["actions"].as_array().unwrap().last().unwrap(), "Done");
     assert!(dir.join("frames").read_dir().unwrap().count() == 6);
 }
+
+fn model_dir() -> String {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("..")
+        .join("models/all-MiniLM-L6-v2")
+        .to_string_lossy()
+        .into_owned()
+}
+
+#[test]
+fn train_attribute_pauses_resumes_evaluates_and_draws() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    let run_s = run.to_str().unwrap();
+    let cache = tmp.path().join("emb.safetensors");
+    let cache_s = cache.to_str().unwrap();
+    let model = model_dir();
+    let base = [
+        "train",
+        "attribute",
+        "--out",
+        run_s,
+        "--model",
+        &model,
+        "--cache",
+        cache_s,
+        "--steps",
+        "4",
+    ];
+    let mut paused = base.to_vec();
+    paused.extend(["--stop-at", "2"]);
+    let o = ddn(&paused);
+    let (_, err) = text(&o);
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("paused at step 2 of 4"), "{err}");
+    assert!(run.join("checkpoint.safetensors").is_file() && cache.is_file());
+    assert!(!run.join("eval.md").exists());
+
+    let o = ddn(&base);
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("at step 2"), "{err}");
+    for row in [
+        "chance",
+        "raw text embeddings",
+        "untrained module",
+        "trained module",
+    ] {
+        assert!(out.contains(&format!("| {row} |")), "{out}");
+    }
+    for f in [
+        "config.json",
+        "best.safetensors",
+        "log.jsonl",
+        "eval.json",
+        "eval.md",
+        "loss.png",
+        "attributes.png",
+    ] {
+        assert!(run.join(f).is_file(), "{f} missing");
+    }
+    let log = std::fs::read_to_string(run.join("log.jsonl")).unwrap();
+    assert_eq!(log.lines().count(), 4);
+    let eval: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("eval.json")).unwrap()).unwrap();
+    assert_eq!(eval.as_array().unwrap().len(), 4);
+    assert!(eval[3]["attribute_test"]["map"].as_f64().unwrap() > 0.0);
+
+    // Other settings in the same folder are refused, naming what differs.
+    let mut other = base.to_vec();
+    let last = other.len() - 1;
+    other[last] = "5";
+    let o = ddn(&other);
+    let (_, err) = text(&o);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        err.contains("train_config") && err.contains("--out"),
+        "{err}"
+    );
+}
+
+#[test]
+fn train_attribute_errors_name_the_fix() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("run");
+    let missing = tmp.path().join("no-model");
+    let o = ddn(&[
+        "train",
+        "attribute",
+        "--out",
+        out.to_str().unwrap(),
+        "--model",
+        missing.to_str().unwrap(),
+    ]);
+    let (_, err) = text(&o);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(err.contains("scripts/fetch-models.sh"), "{err}");
+    let o = ddn(&[
+        "train",
+        "attribute",
+        "--out",
+        out.to_str().unwrap(),
+        "--dataset",
+        "huge",
+    ]);
+    let (_, err) = text(&o);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        err.contains("expected `bundled` or `official DIR`"),
+        "{err}"
+    );
+    let o = ddn(&[
+        "train",
+        "attribute",
+        "--out",
+        out.to_str().unwrap(),
+        "--model",
+        &model_dir(),
+        "--preset",
+        "big",
+    ]);
+    let (_, err) = text(&o);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(err.contains("paper") && err.contains("mlp"), "{err}");
+}

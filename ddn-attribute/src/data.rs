@@ -1,0 +1,148 @@
+//! From a `ddn_dataset::Dataset` to what training and evaluation take: feature tables, the
+//! train and validation pair sets (LG mappings of the attribute splits) and the evaluation
+//! demands (WG types of held-out demands).
+
+use std::collections::HashSet;
+
+use candle_core::Tensor;
+use ddn_dataset::{Dataset, DemandId, ObjectType, Split};
+
+use crate::contrastive::{NameTable, PairSet};
+use crate::error::{AttributeError, Result};
+use crate::eval::EvalDemand;
+use crate::module::rows_tensor;
+use crate::object::ObjectEncoder;
+use crate::text::TextEncoder;
+use crate::train::Features;
+
+/// Everything the attribute stage needs from a dataset, encoded.
+#[derive(Debug)]
+pub struct AttributeData {
+    /// Demand texts, by row of `features.demands` (the dataset's demand order).
+    pub demand_texts: Vec<String>,
+    /// Object names (canonical keys), by row of `features.objects`.
+    pub object_names: NameTable,
+    /// The frozen feature tables.
+    pub features: Features,
+    /// LG pairs of the attribute-train split.
+    pub train: PairSet,
+    /// LG pairs of the attribute-val split.
+    pub val: PairSet,
+    /// Features of the 109 types' names, in `ObjectType::ALL` order.
+    pub type_features: Tensor,
+    /// Attribute-test demands with their WG types.
+    pub test: Vec<EvalDemand>,
+    /// Unseen navigation instructions that are in neither attribute-train nor attribute-val.
+    pub unseen: Vec<EvalDemand>,
+    /// Unseen navigation instructions left out because the module trains or validates on them.
+    pub unseen_overlap: usize,
+    /// Names the data and encoder, for run folders (see [`Trainer::new`](crate::Trainer::new)).
+    pub fingerprint: String,
+}
+
+/// FNV-1a, to fingerprint the training inputs.
+fn fnv(hash: &mut u64, bytes: &[u8]) {
+    for b in bytes {
+        *hash ^= u64::from(*b);
+        *hash = hash.wrapping_mul(0x0100_0000_01b3);
+    }
+}
+
+impl AttributeData {
+    /// Encodes `ds`: every demand through `text`, the LG names of the attribute-train and
+    /// attribute-val demands and the 109 type names (`ObjectType::phrase`) through
+    /// `objects`. `model` names the encoder in the fingerprint.
+    pub fn build(
+        ds: &Dataset,
+        text: &dyn TextEncoder,
+        objects: &dyn ObjectEncoder<Object = str>,
+        model: &str,
+    ) -> Result<AttributeData> {
+        let demand_texts: Vec<String> = ds.demands().iter().map(|d| d.text.clone()).collect();
+        let refs: Vec<&str> = demand_texts.iter().map(String::as_str).collect();
+        let demand_feats = text.encode(&refs)?;
+        let mut names = NameTable::default();
+        let mut hash = 0xcbf2_9ce4_8422_2325u64;
+        let mut pairs = |split: Split, names: &mut NameTable| {
+            let entries: Vec<(u32, Vec<u32>)> = ds
+                .splits()
+                .get(split)
+                .iter()
+                .map(|&id| {
+                    let d = ds.demand(id);
+                    fnv(&mut hash, d.text.as_bytes());
+                    let rows =
+                        d.lg.iter()
+                            .map(|n| {
+                                fnv(&mut hash, n.as_bytes());
+                                names.row(n)
+                            })
+                            .collect();
+                    (id.index() as u32, rows)
+                })
+                .collect();
+            PairSet::new(entries)
+        };
+        let train = pairs(Split::AttributeTrain, &mut names);
+        let val = pairs(Split::AttributeVal, &mut names);
+        if train.num_anchor_demands() < 2 || val.num_anchor_demands() < 2 {
+            return Err(AttributeError::Mismatch(format!(
+                "dataset {:?}: attribute-train has {} and attribute-val {} demands with two or more LG objects; both need at least 2",
+                ds.name(),
+                train.num_anchor_demands(),
+                val.num_anchor_demands()
+            )));
+        }
+        let obj_refs: Vec<&str> = names.texts().iter().map(String::as_str).collect();
+        let object_feats = objects.encode_objects(&obj_refs)?;
+        let phrases: Vec<String> = ObjectType::ALL.iter().map(|t| t.phrase()).collect();
+        let phrase_refs: Vec<&str> = phrases.iter().map(String::as_str).collect();
+        let type_feats = objects.encode_objects(&phrase_refs)?;
+        let (dd, od) = (text.dim(), objects.dim());
+        let features = Features {
+            demands: rows_tensor(&demand_feats, dd)?,
+            objects: rows_tensor(&object_feats, od)?,
+        };
+        let eval_demand = |id: DemandId| EvalDemand {
+            feature: demand_feats[id.index()].clone(),
+            types: ds.demand(id).objects.iter().map(|t| t.index()).collect(),
+        };
+        let test = ds
+            .splits()
+            .get(Split::AttributeTest)
+            .iter()
+            .map(|&id| eval_demand(id))
+            .collect();
+        let seen_by_module: HashSet<DemandId> = [Split::AttributeTrain, Split::AttributeVal]
+            .iter()
+            .flat_map(|s| ds.splits().get(*s).iter().copied())
+            .collect();
+        let unseen_ids = ds.splits().get(Split::Unseen);
+        let unseen: Vec<EvalDemand> = unseen_ids
+            .iter()
+            .filter(|id| !seen_by_module.contains(id))
+            .map(|&id| eval_demand(id))
+            .collect();
+        let fingerprint = format!(
+            "{}: {} train / {} val demands, {} / {} LG pairs, {} object names; encoder {model} ({dd}-d); inputs {hash:016x}",
+            ds.name(),
+            train.len(),
+            val.len(),
+            train.num_pairs(),
+            val.num_pairs(),
+            names.texts().len()
+        );
+        Ok(AttributeData {
+            unseen_overlap: unseen_ids.len() - unseen.len(),
+            demand_texts,
+            object_names: names,
+            features,
+            train,
+            val,
+            type_features: rows_tensor(&type_feats, od)?,
+            test,
+            unseen,
+            fingerprint,
+        })
+    }
+}

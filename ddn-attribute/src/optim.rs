@@ -1,0 +1,236 @@
+//! AdamW with decoupled weight decay, linear warm-up then cosine decay, and global-norm
+//! gradient clipping. Written here rather than taken from candle-nn so that its moments can
+//! be saved in a checkpoint and a resumed run continues bit for bit.
+
+use std::collections::BTreeMap;
+
+use candle_core::Tensor;
+use candle_core::backprop::GradStore;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{AttributeError, Result};
+use crate::module::{FlatTensors, Params};
+
+/// Optimiser settings.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct AdamWConfig {
+    /// Peak learning rate.
+    pub lr: f64,
+    /// First-moment decay.
+    pub beta1: f64,
+    /// Second-moment decay.
+    pub beta2: f64,
+    /// Added to the root of the second moment.
+    pub eps: f64,
+    /// Decoupled weight decay, applied to matrices only (not biases, norms or embeddings).
+    pub weight_decay: f64,
+    /// Clip the global gradient norm to this; 0 turns clipping off.
+    pub max_grad_norm: f64,
+}
+
+impl Default for AdamWConfig {
+    fn default() -> AdamWConfig {
+        AdamWConfig {
+            lr: 1e-3,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            weight_decay: 0.01,
+            max_grad_norm: 1.0,
+        }
+    }
+}
+
+/// Linear warm-up from 0 to `peak` over `warmup` steps, then cosine decay to
+/// `peak * min_ratio` at `total`.
+pub fn warmup_cosine(step: usize, warmup: usize, total: usize, peak: f64, min_ratio: f64) -> f64 {
+    if step < warmup {
+        return peak * (step + 1) as f64 / warmup as f64;
+    }
+    let span = total.saturating_sub(warmup).max(1);
+    let t = ((step - warmup) as f64 / span as f64).min(1.0);
+    let floor = peak * min_ratio;
+    floor + (peak - floor) * 0.5 * (1.0 + (std::f64::consts::PI * t).cos())
+}
+
+/// The optimiser and its state.
+#[derive(Debug)]
+pub struct AdamW {
+    cfg: AdamWConfig,
+    t: usize,
+    m: BTreeMap<String, Tensor>,
+    v: BTreeMap<String, Tensor>,
+}
+
+fn decays(name: &str) -> bool {
+    name.ends_with(".weight") && !name.contains("ln")
+}
+
+impl AdamW {
+    /// Zero moments for every variable of `params`.
+    pub fn new(cfg: AdamWConfig, params: &Params) -> Result<AdamW> {
+        let mut m = BTreeMap::new();
+        let mut v = BTreeMap::new();
+        for (name, var) in params.vars() {
+            m.insert(name.clone(), var.as_tensor().zeros_like()?);
+            v.insert(name.clone(), var.as_tensor().zeros_like()?);
+        }
+        Ok(AdamW { cfg, t: 0, m, v })
+    }
+
+    /// Updates taken so far.
+    pub fn steps(&self) -> usize {
+        self.t
+    }
+
+    /// One update at learning rate `lr`; returns the gradient's global norm before clipping.
+    pub fn step(&mut self, params: &Params, grads: &GradStore, lr: f64) -> Result<f64> {
+        let mut sq = 0.0f64;
+        for (name, var) in params.vars() {
+            let g = grads.get(var.as_tensor()).ok_or_else(|| {
+                AttributeError::Mismatch(format!("no gradient for variable {name:?}"))
+            })?;
+            sq += f64::from(g.sqr()?.sum_all()?.to_scalar::<f32>()?);
+        }
+        let norm = sq.sqrt();
+        let clip = if self.cfg.max_grad_norm > 0.0 && norm > self.cfg.max_grad_norm {
+            self.cfg.max_grad_norm / norm
+        } else {
+            1.0
+        };
+        self.t += 1;
+        let (b1, b2) = (self.cfg.beta1, self.cfg.beta2);
+        let c1 = 1.0 - b1.powi(self.t as i32);
+        let c2 = 1.0 - b2.powi(self.t as i32);
+        for (name, var) in params.vars() {
+            let g = grads
+                .get(var.as_tensor())
+                .ok_or_else(|| AttributeError::Mismatch(format!("no gradient for {name:?}")))?;
+            let g = (g * clip)?;
+            let m = ((&self.m[name] * b1)? + (&g * (1.0 - b1))?)?;
+            let v = ((&self.v[name] * b2)? + (g.sqr()? * (1.0 - b2))?)?;
+            let update = ((&m / c1)? / ((&v / c2)?.sqrt()? + self.cfg.eps)?)?;
+            let theta = var.as_tensor();
+            let theta = if decays(name) {
+                (theta * (1.0 - lr * self.cfg.weight_decay))?
+            } else {
+                theta.clone()
+            };
+            var.set(&(theta - (update * lr)?)?)?;
+            self.m.insert(name.clone(), m);
+            self.v.insert(name.clone(), v);
+        }
+        Ok(norm)
+    }
+
+    /// The moments as flat tensors named `m.<var>` and `v.<var>`, for a checkpoint.
+    pub fn export(&self) -> Result<FlatTensors> {
+        let mut out = BTreeMap::new();
+        for (kind, map) in [("m", &self.m), ("v", &self.v)] {
+            for (name, t) in map {
+                out.insert(
+                    format!("{kind}.{name}"),
+                    (t.dims().to_vec(), t.flatten_all()?.to_vec1::<f32>()?),
+                );
+            }
+        }
+        Ok(out)
+    }
+
+    /// Restores the moments (`prefix` + `m.<var>` / `v.<var>`) and the step count.
+    pub fn import(&mut self, prefix: &str, values: &FlatTensors, steps: usize) -> Result<()> {
+        for (kind, map) in [("m", &mut self.m), ("v", &mut self.v)] {
+            for (name, t) in map.iter_mut() {
+                let key = format!("{prefix}{kind}.{name}");
+                let (shape, flat) = values.get(&key).ok_or_else(|| {
+                    AttributeError::Mismatch(format!("checkpoint has no optimiser tensor {key:?}"))
+                })?;
+                if shape.as_slice() != t.dims() {
+                    return Err(AttributeError::Mismatch(format!(
+                        "optimiser tensor {key:?} has shape {shape:?}, want {:?}",
+                        t.dims()
+                    )));
+                }
+                *t = Tensor::from_vec(flat.clone(), shape.as_slice(), t.device())?;
+            }
+        }
+        self.t = steps;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn schedule_warms_up_then_decays() {
+        let lr = |s| warmup_cosine(s, 10, 110, 1e-3, 0.1);
+        assert!((lr(0) - 1e-4).abs() < 1e-12);
+        assert!((lr(9) - 1e-3).abs() < 1e-12);
+        assert!((lr(10) - 1e-3).abs() < 1e-12);
+        assert!((lr(60) - 5.5e-4).abs() < 1e-9);
+        assert!((lr(110) - 1e-4).abs() < 1e-12);
+        assert!((lr(500) - 1e-4).abs() < 1e-12);
+        for s in 10..110 {
+            assert!(lr(s + 1) <= lr(s));
+        }
+    }
+
+    #[test]
+    fn first_adamw_step_matches_the_closed_form() {
+        // After one step from zero moments, Adam moves each weight by lr·g/(|g|+eps') ≈ lr·sign(g)
+        // (bias-corrected), and AdamW first shrinks matrices by (1 − lr·wd). Biases do not decay.
+        use rand::SeedableRng;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let cfg = crate::AttributeConfig {
+            demand_dim: 3,
+            object_dim: 3,
+            d_model: 2,
+            backbone: crate::Backbone::Mlp { layers: 1 },
+            head_hidden: 4,
+            out_dim: 2,
+            dropout: 0.0,
+        };
+        let (m, params) = crate::AttributeModule::new(&cfg, &mut rng).unwrap();
+        let before = params.export().unwrap();
+        let d = Tensor::new(&[[0.5f32, -1.0, 2.0]], &candle_core::Device::Cpu).unwrap();
+        let loss = m.forward(&d, &d).unwrap().sum_all().unwrap();
+        let grads = loss.backward().unwrap();
+        let mut opt = AdamW::new(
+            AdamWConfig {
+                max_grad_norm: 0.0,
+                weight_decay: 0.5,
+                ..AdamWConfig::default()
+            },
+            &params,
+        )
+        .unwrap();
+        let gvals: BTreeMap<String, Vec<f32>> = params
+            .vars()
+            .iter()
+            .map(|(k, v)| {
+                let g = grads.get(v.as_tensor()).unwrap();
+                (
+                    k.clone(),
+                    g.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                )
+            })
+            .collect();
+        opt.step(&params, &grads, 0.01).unwrap();
+        let after = params.export().unwrap();
+        for (name, (_, b)) in &before {
+            let a = &after[name].1;
+            let decay = if name.ends_with(".weight") {
+                1.0 - 0.01 * 0.5
+            } else {
+                1.0
+            };
+            for ((x0, x1), g) in b.iter().zip(a).zip(&gvals[name]) {
+                let want = x0 * decay - 0.01 * g / (g.abs() + 1e-8);
+                assert!((x1 - want).abs() < 1e-6, "{name}: {x1} vs {want}");
+            }
+        }
+        assert_eq!(opt.steps(), 1);
+    }
+}

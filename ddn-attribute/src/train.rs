@@ -1,0 +1,502 @@
+//! Training the attribute module: seeded batches, AdamW with warm-up and cosine decay,
+//! validation, and checkpoints that let a killed run resume bit for bit.
+//!
+//! Step `s` draws its batch and its dropout masks from ChaCha8 seeded by the run's seed on
+//! stream `s + 1`, so a run resumed from the checkpoint of step `s` takes exactly the steps
+//! the uninterrupted run would have taken.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use serde::{Deserialize, Serialize};
+
+use crate::contrastive::{Batch, PairSet, info_nce};
+use crate::error::{AttributeError, Result};
+use crate::module::{AttributeConfig, AttributeModule, FlatTensors, Params};
+use crate::optim::{AdamW, AdamWConfig, warmup_cosine};
+
+/// The file of the latest checkpoint in a run folder.
+pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
+/// The file of the best-validation weights in a run folder.
+pub const BEST_FILE: &str = "best.safetensors";
+const FORMAT: &str = "ddn-attribute/1";
+
+/// How to train.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    /// Seeds the initial weights, every batch and every dropout mask.
+    pub seed: u64,
+    /// Optimiser steps in all (the cosine schedule ends here).
+    pub steps: usize,
+    /// Anchor demands per batch.
+    pub batch_demands: usize,
+    /// Kind-1 negatives (same demand, an object that does not satisfy it) per anchor.
+    pub neg_same_demand: usize,
+    /// Kind-2 negatives (same object, a demand it does not satisfy) per anchor.
+    pub neg_same_object: usize,
+    /// InfoNCE temperature.
+    pub temperature: f64,
+    /// Linear warm-up steps.
+    pub warmup_steps: usize,
+    /// The learning rate at the end of the cosine decay, as a fraction of the peak.
+    pub min_lr_ratio: f64,
+    /// The optimiser.
+    pub optimizer: AdamWConfig,
+    /// Validate and checkpoint every this many steps (and at the last step).
+    pub val_every: usize,
+    /// Fixed validation batches (drawn once from the seed).
+    pub val_batches: usize,
+}
+
+impl Default for TrainConfig {
+    fn default() -> TrainConfig {
+        TrainConfig {
+            seed: 2023,
+            steps: 400,
+            batch_demands: 64,
+            neg_same_demand: 4,
+            neg_same_object: 4,
+            temperature: 0.1,
+            warmup_steps: 20,
+            min_lr_ratio: 0.05,
+            optimizer: AdamWConfig::default(),
+            val_every: 20,
+            val_batches: 8,
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Checks every value once, up front.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |field, value: String, expected| {
+            Err(AttributeError::InvalidConfig {
+                field,
+                value,
+                expected,
+            })
+        };
+        if self.steps == 0 {
+            return bad("steps", "0".into(), "a positive number of steps");
+        }
+        if self.batch_demands < 2 {
+            return bad(
+                "batch_demands",
+                self.batch_demands.to_string(),
+                "at least 2",
+            );
+        }
+        if !self.temperature.is_finite() || self.temperature <= 0.0 {
+            return bad(
+                "temperature",
+                self.temperature.to_string(),
+                "a positive number",
+            );
+        }
+        if !self.optimizer.lr.is_finite() || self.optimizer.lr <= 0.0 {
+            return bad(
+                "optimizer.lr",
+                self.optimizer.lr.to_string(),
+                "a positive number",
+            );
+        }
+        if !(0.0..=1.0).contains(&self.min_lr_ratio) {
+            return bad(
+                "min_lr_ratio",
+                self.min_lr_ratio.to_string(),
+                "a fraction in [0, 1]",
+            );
+        }
+        if self.val_every == 0 || self.val_batches == 0 {
+            return bad(
+                "val_every / val_batches",
+                format!("{} / {}", self.val_every, self.val_batches),
+                "positive numbers",
+            );
+        }
+        Ok(())
+    }
+}
+
+/// Frozen input features: one table of demand features and one of object features; the
+/// pair sets index their rows.
+#[derive(Clone, Debug)]
+pub struct Features {
+    /// (demands, demand_dim).
+    pub demands: Tensor,
+    /// (objects, object_dim).
+    pub objects: Tensor,
+}
+
+impl Features {
+    /// The input rows of a batch.
+    pub fn gather(&self, batch: &Batch) -> Result<(Tensor, Tensor)> {
+        let di = Tensor::from_slice(&batch.demand_rows, batch.demand_rows.len(), &Device::Cpu)?;
+        let oi = Tensor::from_slice(&batch.object_rows, batch.object_rows.len(), &Device::Cpu)?;
+        Ok((
+            self.demands.index_select(&di, 0)?,
+            self.objects.index_select(&oi, 0)?,
+        ))
+    }
+}
+
+/// One line of the training log.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LogEntry {
+    /// Steps done, this one included.
+    pub step: usize,
+    /// Training loss of this step's batch.
+    pub train_loss: f32,
+    /// Learning rate used.
+    pub lr: f64,
+    /// Gradient norm before clipping.
+    pub grad_norm: f64,
+    /// Validation loss, on validation steps.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub val_loss: Option<f32>,
+    /// Training wall time so far, in seconds, summed over resumed sessions.
+    pub elapsed_s: f64,
+}
+
+/// Where a run stands.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct TrainState {
+    /// Steps done.
+    pub step: usize,
+    /// Every step's log line.
+    pub history: Vec<LogEntry>,
+    /// (step, validation loss, elapsed seconds) of the best validation so far.
+    pub best: Option<(usize, f32, f64)>,
+    /// Training wall time so far, in seconds.
+    pub elapsed_s: f64,
+}
+
+/// A training run of the attribute module.
+#[derive(Debug)]
+pub struct Trainer {
+    module: AttributeModule,
+    params: Params,
+    opt: AdamW,
+    model_cfg: AttributeConfig,
+    cfg: TrainConfig,
+    features: Features,
+    train: PairSet,
+    val_batches: Vec<Batch>,
+    fingerprint: String,
+    state: TrainState,
+}
+
+fn step_rng(seed: u64, stream: u64) -> ChaCha8Rng {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(stream);
+    rng
+}
+
+/// The module a run of seed `seed` starts from (the untrained reference of the evaluation).
+pub fn initial_module(cfg: &AttributeConfig, seed: u64) -> Result<AttributeModule> {
+    Ok(AttributeModule::new(cfg, &mut step_rng(seed, 0))?.0)
+}
+
+impl Trainer {
+    /// A fresh run: weights from `cfg.seed`, validation batches drawn once from `val`.
+    /// `fingerprint` names the data and encoder (dataset, splits, model), so that a run
+    /// folder is never resumed with other inputs.
+    pub fn new(
+        model_cfg: AttributeConfig,
+        cfg: TrainConfig,
+        features: Features,
+        train: PairSet,
+        val: &PairSet,
+        fingerprint: String,
+    ) -> Result<Trainer> {
+        cfg.validate()?;
+        let (module, params) = AttributeModule::new(&model_cfg, &mut step_rng(cfg.seed, 0))?;
+        let opt = AdamW::new(cfg.optimizer.clone(), &params)?;
+        let mut vrng = step_rng(cfg.seed, u64::MAX);
+        let val_batches = (0..cfg.val_batches)
+            .map(|_| {
+                val.sample(
+                    cfg.batch_demands,
+                    cfg.neg_same_demand,
+                    cfg.neg_same_object,
+                    &mut vrng,
+                )
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Trainer {
+            module,
+            params,
+            opt,
+            model_cfg,
+            cfg,
+            features,
+            train,
+            val_batches,
+            fingerprint,
+            state: TrainState::default(),
+        })
+    }
+
+    /// The module (its weights are the current ones).
+    pub fn module(&self) -> &AttributeModule {
+        &self.module
+    }
+
+    /// Its variables.
+    pub fn params(&self) -> &Params {
+        &self.params
+    }
+
+    /// Where the run stands.
+    pub fn state(&self) -> &TrainState {
+        &self.state
+    }
+
+    /// The training configuration.
+    pub fn config(&self) -> &TrainConfig {
+        &self.cfg
+    }
+
+    /// Whether every step is done.
+    pub fn finished(&self) -> bool {
+        self.state.step >= self.cfg.steps
+    }
+
+    /// One optimiser step; returns its log line (without validation).
+    pub fn step(&mut self) -> Result<LogEntry> {
+        let t0 = Instant::now();
+        let s = self.state.step;
+        let mut rng = step_rng(self.cfg.seed, s as u64 + 1);
+        let batch = self.train.sample(
+            self.cfg.batch_demands,
+            self.cfg.neg_same_demand,
+            self.cfg.neg_same_object,
+            &mut rng,
+        )?;
+        let (d, o) = self.features.gather(&batch)?;
+        let y = self.module.forward_train(&d, &o, &mut rng)?;
+        let loss = info_nce(&y, &batch, self.cfg.temperature)?;
+        let grads = loss.backward()?;
+        let lr = warmup_cosine(
+            s,
+            self.cfg.warmup_steps,
+            self.cfg.steps,
+            self.cfg.optimizer.lr,
+            self.cfg.min_lr_ratio,
+        );
+        let grad_norm = self.opt.step(&self.params, &grads, lr)?;
+        self.state.step += 1;
+        self.state.elapsed_s += t0.elapsed().as_secs_f64();
+        Ok(LogEntry {
+            step: self.state.step,
+            train_loss: loss.to_scalar::<f32>()?,
+            lr,
+            grad_norm,
+            val_loss: None,
+            elapsed_s: self.state.elapsed_s,
+        })
+    }
+
+    /// Mean loss over the fixed validation batches, without dropout.
+    pub fn validate(&self) -> Result<f32> {
+        let mut total = 0.0;
+        for b in &self.val_batches {
+            let (d, o) = self.features.gather(b)?;
+            let y = self.module.forward(&d, &o)?;
+            total += info_nce(&y, b, self.cfg.temperature)?.to_scalar::<f32>()?;
+        }
+        Ok(total / self.val_batches.len() as f32)
+    }
+
+    /// Trains in `dir` until the last step, or until `stop_at` steps are done (a pause: the
+    /// checkpoint is written and a later call resumes). Validates and checkpoints every
+    /// `val_every` steps and at the end; the best validation weights go to `best.safetensors`.
+    /// `on_step` sees each log line.
+    pub fn run(
+        &mut self,
+        dir: &Path,
+        stop_at: Option<usize>,
+        on_step: &mut dyn FnMut(&LogEntry, &TrainState),
+    ) -> Result<()> {
+        std::fs::create_dir_all(dir).map_err(|e| AttributeError::Checkpoint {
+            path: dir.to_owned(),
+            message: e.to_string(),
+        })?;
+        while !self.finished() && stop_at.is_none_or(|s| self.state.step < s) {
+            let mut entry = self.step()?;
+            let last = self.finished();
+            let checkpoint = last || entry.step % self.cfg.val_every == 0;
+            if checkpoint {
+                let t0 = Instant::now();
+                let v = self.validate()?;
+                self.state.elapsed_s += t0.elapsed().as_secs_f64();
+                entry.elapsed_s = self.state.elapsed_s;
+                entry.val_loss = Some(v);
+                if self.state.best.is_none_or(|(_, b, _)| v < b) {
+                    self.state.best = Some((entry.step, v, entry.elapsed_s));
+                    self.save_best(&dir.join(BEST_FILE))?;
+                }
+            }
+            self.state.history.push(entry.clone());
+            if checkpoint {
+                self.save_checkpoint(&dir.join(CHECKPOINT_FILE))?;
+            }
+            on_step(&entry, &self.state);
+        }
+        if !self.finished() {
+            self.save_checkpoint(&dir.join(CHECKPOINT_FILE))?;
+        }
+        Ok(())
+    }
+
+    fn metadata(&self) -> Result<HashMap<String, String>> {
+        Ok(HashMap::from([
+            ("format".to_owned(), FORMAT.to_owned()),
+            ("model_config".to_owned(), to_json(&self.model_cfg)?),
+            ("train_config".to_owned(), to_json(&self.cfg)?),
+            ("fingerprint".to_owned(), self.fingerprint.clone()),
+        ]))
+    }
+
+    /// Writes weights, optimiser moments and the run state to `path` (atomically).
+    pub fn save_checkpoint(&self, path: &Path) -> Result<()> {
+        let mut tensors = BTreeMap::new();
+        for (k, v) in self.params.export()? {
+            tensors.insert(format!("model.{k}"), v);
+        }
+        for (k, v) in self.opt.export()? {
+            tensors.insert(format!("opt.{k}"), v);
+        }
+        let mut meta = self.metadata()?;
+        meta.insert("state".to_owned(), to_json(&self.state)?);
+        write_tensors(path, &tensors, meta)
+    }
+
+    /// Writes the current weights alone to `path` (atomically), loadable with
+    /// [`AttributeModule::load`].
+    pub fn save_best(&self, path: &Path) -> Result<()> {
+        let tensors = self
+            .params
+            .export()?
+            .into_iter()
+            .map(|(k, v)| (format!("model.{k}"), v))
+            .collect();
+        let mut meta = self.metadata()?;
+        meta.insert("step".to_owned(), self.state.step.to_string());
+        write_tensors(path, &tensors, meta)
+    }
+
+    /// Continues from the checkpoint at `path`. The checkpoint must come from the same model
+    /// configuration, training configuration and data; otherwise the error says which differs.
+    pub fn resume(&mut self, path: &Path) -> Result<()> {
+        let (tensors, meta) = read_tensors(path)?;
+        let bad = |message: String| AttributeError::Checkpoint {
+            path: path.to_owned(),
+            message,
+        };
+        let ours = self.metadata()?;
+        for key in ["format", "fingerprint", "model_config", "train_config"] {
+            let theirs = meta.get(key).map_or("(missing)", String::as_str);
+            if theirs != ours[key] {
+                return Err(bad(format!(
+                    "this run folder was made with another {key}: {theirs} (now {}); resume with the same settings or use a new --out folder",
+                    ours[key]
+                )));
+            }
+        }
+        let state: TrainState = serde_json::from_str(meta.get("state").map_or("", String::as_str))
+            .map_err(|e| bad(format!("state metadata: {e}")))?;
+        self.params.import("model.", &tensors)?;
+        self.opt.import("opt.", &tensors, state.step)?;
+        self.state = state;
+        Ok(())
+    }
+}
+
+impl AttributeModule {
+    /// Loads a module from a checkpoint or best-weights file written by a [`Trainer`].
+    pub fn load(path: impl AsRef<Path>) -> Result<AttributeModule> {
+        let path = path.as_ref();
+        let (tensors, meta) = read_tensors(path)?;
+        let cfg: AttributeConfig = serde_json::from_str(
+            meta.get("model_config").map_or("", String::as_str),
+        )
+        .map_err(|e| AttributeError::Checkpoint {
+            path: path.to_owned(),
+            message: format!("model_config metadata: {e}"),
+        })?;
+        // The initial values are overwritten; any seed will do.
+        let (module, params) = AttributeModule::new(&cfg, &mut ChaCha8Rng::seed_from_u64(0))?;
+        params.import("model.", &tensors)?;
+        Ok(module)
+    }
+}
+
+fn to_json<T: Serialize>(v: &T) -> Result<String> {
+    serde_json::to_string(v).map_err(|e| AttributeError::Mismatch(e.to_string()))
+}
+
+fn write_tensors(path: &Path, tensors: &FlatTensors, meta: HashMap<String, String>) -> Result<()> {
+    let bad = |message: String| AttributeError::Checkpoint {
+        path: path.to_owned(),
+        message,
+    };
+    let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
+        .iter()
+        .map(|(k, (shape, flat))| {
+            (
+                k.clone(),
+                shape.clone(),
+                flat.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            )
+        })
+        .collect();
+    let views = bytes
+        .iter()
+        .map(|(k, shape, b)| {
+            TensorView::new(Dtype::F32, shape.clone(), b)
+                .map(|v| (k.as_str(), v))
+                .map_err(|e| bad(e.to_string()))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let out = safetensors::serialize(views, Some(meta)).map_err(|e| bad(e.to_string()))?;
+    ddn_dataset::official::write_atomic(path, &out).map_err(|e| bad(e.to_string()))
+}
+
+fn read_tensors(path: &Path) -> Result<(FlatTensors, HashMap<String, String>)> {
+    let bad = |message: String| AttributeError::Checkpoint {
+        path: PathBuf::from(path),
+        message,
+    };
+    let bytes = std::fs::read(path).map_err(|e| bad(e.to_string()))?;
+    let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
+    let meta = header.metadata().clone().unwrap_or_default();
+    if meta.get("format").map(String::as_str) != Some(FORMAT) {
+        return Err(bad(format!(
+            "not an attribute-module checkpoint (format {:?}, want {FORMAT:?})",
+            meta.get("format")
+        )));
+    }
+    let st = SafeTensors::deserialize(&bytes).map_err(|e| bad(e.to_string()))?;
+    let mut out = BTreeMap::new();
+    for (name, view) in st.tensors() {
+        if view.dtype() != Dtype::F32 {
+            return Err(bad(format!(
+                "tensor {name:?} is {:?}, want F32",
+                view.dtype()
+            )));
+        }
+        let flat = view
+            .data()
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
+        out.insert(name, (view.shape().to_vec(), flat));
+    }
+    Ok((out, meta))
+}

@@ -1,0 +1,264 @@
+//! The attribute module's training loop: resume, config checks, learning, and the whole
+//! pipeline on the bundled dataset with the real text encoder.
+
+use std::path::Path;
+
+use candle_core::{Device, Tensor};
+use ddn_attribute::contrastive::PairSet;
+use ddn_attribute::eval::{self, Space};
+use ddn_attribute::{
+    AttributeConfig, AttributeData, AttributeModule, BEST_FILE, Backbone, BertTextEncoder,
+    CHECKPOINT_FILE, Features, TextEncoder, TextObjectEncoder, TrainConfig, Trainer,
+};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::model_dir;
+
+fn tiny_model() -> AttributeConfig {
+    AttributeConfig {
+        demand_dim: 16,
+        object_dim: 16,
+        d_model: 16,
+        backbone: Backbone::Transformer {
+            layers: 2,
+            heads: 2,
+            ffn_dim: 32,
+        },
+        head_hidden: 32,
+        out_dim: 16,
+        dropout: 0.1,
+    }
+}
+
+fn tiny_train(steps: usize) -> TrainConfig {
+    TrainConfig {
+        steps,
+        batch_demands: 8,
+        neg_same_demand: 2,
+        neg_same_object: 2,
+        warmup_steps: 2,
+        val_every: 3,
+        val_batches: 2,
+        ..TrainConfig::default()
+    }
+}
+
+/// Synthetic structure: 12 "themes"; demand d belongs to theme d % 12 and is satisfied by
+/// the 4 objects of its theme (and one random other). Features are a theme direction plus
+/// noise, so there is something to learn.
+fn synthetic() -> (Features, PairSet, PairSet) {
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let themes: Vec<Vec<f32>> = (0..12)
+        .map(|_| (0..16).map(|_| rng.random_range(-1.0f32..1.0)).collect())
+        .collect();
+    let noisy = |v: &[f32], rng: &mut ChaCha8Rng| -> Vec<f32> {
+        v.iter()
+            .map(|x| x + rng.random_range(-0.5f32..0.5))
+            .collect()
+    };
+    let n_demands = 60;
+    let n_objects = 48;
+    let dem: Vec<f32> = (0..n_demands)
+        .flat_map(|d| noisy(&themes[d % 12], &mut rng))
+        .collect();
+    let obj: Vec<f32> = (0..n_objects)
+        .flat_map(|o| noisy(&themes[o / 4], &mut rng))
+        .collect();
+    let features = Features {
+        demands: Tensor::from_vec(dem, (n_demands, 16), &Device::Cpu).unwrap(),
+        objects: Tensor::from_vec(obj, (n_objects, 16), &Device::Cpu).unwrap(),
+    };
+    let mut entries: Vec<(u32, Vec<u32>)> = (0..n_demands as u32)
+        .map(|d| {
+            let t = d % 12;
+            let mut o: Vec<u32> = (0..4).map(|k| t * 4 + k).collect();
+            o.push(rng.random_range(0..n_objects as u32));
+            (d, o)
+        })
+        .collect();
+    let val = PairSet::new(entries.split_off(48));
+    (features, PairSet::new(entries), val)
+}
+
+fn trainer(steps: usize) -> Trainer {
+    let (f, train, val) = synthetic();
+    Trainer::new(
+        tiny_model(),
+        tiny_train(steps),
+        f,
+        train,
+        &val,
+        "synthetic".into(),
+    )
+    .unwrap()
+}
+
+fn weights(t: &Trainer) -> Vec<(String, Vec<f32>)> {
+    t.params()
+        .export()
+        .unwrap()
+        .into_iter()
+        .map(|(k, (_, v))| (k, v))
+        .collect()
+}
+
+#[test]
+fn a_resumed_run_takes_the_same_steps_bit_for_bit() {
+    let dir = tempfile::tempdir().unwrap();
+    let straight = dir.path().join("straight");
+    let paused = dir.path().join("paused");
+    let mut a = trainer(8);
+    a.run(&straight, None, &mut |_, _| {}).unwrap();
+    assert!(a.finished());
+
+    let mut b = trainer(8);
+    b.run(&paused, Some(4), &mut |_, _| {}).unwrap();
+    assert_eq!(b.state().step, 4);
+    drop(b);
+    // A new process: fresh trainer, resumed from the pause's checkpoint.
+    let mut c = trainer(8);
+    c.resume(&paused.join(CHECKPOINT_FILE)).unwrap();
+    assert_eq!(c.state().step, 4);
+    c.run(&paused, None, &mut |_, _| {}).unwrap();
+
+    assert_eq!(weights(&a), weights(&c));
+    let losses = |t: &Trainer| -> Vec<(f32, Option<f32>)> {
+        t.state()
+            .history
+            .iter()
+            .map(|e| (e.train_loss, e.val_loss))
+            .collect()
+    };
+    assert_eq!(losses(&a), losses(&c));
+    assert_eq!(
+        a.state().best.map(|b| (b.0, b.1)),
+        c.state().best.map(|b| (b.0, b.1))
+    );
+}
+
+#[test]
+fn a_run_folder_refuses_other_settings() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut a = trainer(6);
+    a.run(dir.path(), Some(3), &mut |_, _| {}).unwrap();
+    let (f, train, val) = synthetic();
+    let mut other = tiny_train(6);
+    other.optimizer.lr = 5e-4;
+    let mut b = Trainer::new(tiny_model(), other, f, train, &val, "synthetic".into()).unwrap();
+    let e = b
+        .resume(&dir.path().join(CHECKPOINT_FILE))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("train_config") && e.contains("new --out"), "{e}");
+    // Not a checkpoint at all.
+    let junk = dir.path().join("junk.safetensors");
+    std::fs::write(&junk, b"not safetensors").unwrap();
+    let e = b.resume(&junk).unwrap_err().to_string();
+    assert!(e.contains("junk.safetensors"), "{e}");
+}
+
+#[test]
+fn training_lowers_the_validation_loss_and_best_weights_load() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut t = trainer(30);
+    let before = t.validate().unwrap();
+    t.run(dir.path(), None, &mut |_, _| {}).unwrap();
+    let (best_step, best, _) = t.state().best.unwrap();
+    assert!(best < 0.8 * before, "val loss {before} -> {best}");
+    assert!((best_step > 0 && best_step % 3 == 0) || best_step == 30);
+    // best.safetensors reproduces a module; at the best step it equals the trainer's.
+    let loaded = AttributeModule::load(dir.path().join(BEST_FILE)).unwrap();
+    assert_eq!(loaded.config(), &tiny_model());
+    let x = Tensor::ones((3, 16), candle_core::DType::F32, &Device::Cpu).unwrap();
+    let y = loaded.forward(&x, &x).unwrap();
+    assert_eq!(y.dims(), &[3, 16]);
+    if best_step == 30 {
+        let z = t.module().forward(&x, &x).unwrap();
+        assert_eq!(y.to_vec2::<f32>().unwrap(), z.to_vec2::<f32>().unwrap());
+    }
+}
+
+fn exists(dir: &Path, f: &str) -> bool {
+    dir.join(f).is_file()
+}
+
+#[test]
+fn the_bundled_pipeline_with_minilm() {
+    // The real encoder on the bundled dataset: feature tables, pair sets, a short training
+    // run of a narrow module, and the evaluation on held-out demands.
+    let enc = BertTextEncoder::load(model_dir()).unwrap();
+    let ds = ddn_dataset::bundled().unwrap();
+    let objects = TextObjectEncoder::new(&enc);
+    let data = AttributeData::build(&ds, &enc, &objects, "all-MiniLM-L6-v2").unwrap();
+    assert_eq!(data.train.len(), 364);
+    assert_eq!(data.val.len(), 52);
+    assert_eq!(data.test.len(), 105);
+    assert_eq!(data.features.demands.dims(), &[ds.demands().len(), 384]);
+    assert_eq!(data.type_features.dims(), &[109, 384]);
+    assert!(data.fingerprint.contains("bundled") && data.fingerprint.contains("all-MiniLM-L6-v2"));
+    // Every name in the object table is encoded as its canonical key.
+    let one = enc
+        .encode(&[data.object_names.texts()[0].as_str()])
+        .unwrap();
+    let row = data
+        .features
+        .objects
+        .get(0)
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    assert!(ddn_attribute::cosine(&one[0], &row) > 0.9999);
+
+    let raw = eval::ranking(Space::Raw, &data.test, &data.type_features).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let chance = eval::chance(&data.test, 109, 10, &mut rng).unwrap();
+    assert!(
+        raw.map > 2.0 * chance.map,
+        "raw {raw:?} vs chance {chance:?}"
+    );
+
+    let mut cfg = AttributeConfig::paper(384, 384);
+    cfg.d_model = 32;
+    cfg.backbone = Backbone::Transformer {
+        layers: 2,
+        heads: 2,
+        ffn_dim: 64,
+    };
+    cfg.head_hidden = 64;
+    cfg.out_dim = 64;
+    let tc = TrainConfig {
+        steps: 12,
+        batch_demands: 32,
+        warmup_steps: 2,
+        val_every: 6,
+        val_batches: 2,
+        ..TrainConfig::default()
+    };
+    let mut t = Trainer::new(
+        cfg,
+        tc,
+        data.features.clone(),
+        data.train.clone(),
+        &data.val,
+        data.fingerprint.clone(),
+    )
+    .unwrap();
+    let before = t.validate().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    t.run(dir.path(), None, &mut |_, _| {}).unwrap();
+    assert!(exists(dir.path(), CHECKPOINT_FILE) && exists(dir.path(), BEST_FILE));
+    let after = t.state().best.unwrap().1;
+    assert!(after < before, "val loss {before} -> {after}");
+    let trained = eval::ranking(
+        Space::Attribute(t.module()),
+        &data.test,
+        &data.type_features,
+    )
+    .unwrap();
+    assert_eq!(
+        (trained.demands, trained.queries),
+        (raw.demands, raw.queries)
+    );
+    assert!(trained.map > chance.map, "{trained:?}");
+}

@@ -1,0 +1,390 @@
+//! `ddn train attribute`: the demand-conditioned attribute module, trained, evaluated and
+//! drawn, in one resumable run folder.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Subcommand};
+use ddn_attribute::eval::{self, RankingScore, Space};
+use ddn_attribute::{
+    AttributeConfig, AttributeData, AttributeModule, BEST_FILE, BertTextEncoder, CHECKPOINT_FILE,
+    CachedTextEncoder, EmbeddingCache, LogEntry, ObjectEncoder, TextEncoder, TextObjectEncoder,
+    TrainConfig, Trainer, contrastive::object_key, rows_tensor,
+};
+use ddn_dataset::{Dataset, Split};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+use crate::eval_cmd::bar;
+
+#[derive(Debug, Subcommand)]
+pub enum TrainCommand {
+    /// Train the attribute module by demand-conditioned contrastive learning on the LG
+    /// mappings of the attribute-train split, validate on attribute-val, then score the space
+    /// on held-out demands (mAP and recall@5 of satisfying types) against the raw text space
+    /// and the untrained module. Writes config.json, checkpoint.safetensors, best.safetensors,
+    /// log.jsonl, eval.json / eval.md, loss.png and attributes.png to --out. Rerunning with the
+    /// same --out resumes from the last checkpoint.
+    Attribute(AttributeArgs),
+}
+
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+enum Preset {
+    /// The paper's module: a 6-layer transformer encoder over the (demand, object) tokens,
+    /// then a 2-layer MLP to a 512-d attribute feature.
+    Paper,
+    /// The paper's ablation: the transformer replaced by an MLP.
+    Mlp,
+}
+
+#[derive(Debug, Args)]
+pub struct AttributeArgs {
+    /// `bundled`, or `official DIR` for a folder of the official DDN files.
+    #[arg(long, num_args = 1..=2, value_names = ["KIND", "DIR"], default_values_t = ["bundled".to_owned()])]
+    dataset: Vec<String>,
+    /// The run folder.
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// The text encoder's folder (config.json, tokenizer.json, model.safetensors).
+    #[arg(long, value_name = "DIR", default_value = ddn_attribute::DEFAULT_MODEL_DIR)]
+    model: PathBuf,
+    /// Architecture.
+    #[arg(long, value_enum, default_value_t = Preset::Paper)]
+    preset: Preset,
+    /// Optimiser steps (default: 400).
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Anchor demands per batch (default: 64).
+    #[arg(long)]
+    batch: Option<usize>,
+    /// Peak learning rate (default: 1e-3).
+    #[arg(long)]
+    lr: Option<f64>,
+    /// Seed of weights, batches and dropout (default: 2023).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// The embedding cache (default: OUT/embeddings.safetensors).
+    #[arg(long, value_name = "FILE")]
+    cache: Option<PathBuf>,
+    /// Pause after this many steps; the run resumes when the command is run again.
+    #[arg(long, value_name = "STEP")]
+    stop_at: Option<usize>,
+}
+
+fn load_dataset(spec: &[String]) -> Result<Dataset> {
+    match spec {
+        [k] if k == "bundled" => Ok(ddn_dataset::bundled()?),
+        [k, dir] if k == "official" => Ok(ddn_dataset::official::load(Path::new(dir))
+            .with_context(|| format!("cannot load the official dataset in {dir}"))?
+            .0),
+        _ => bail!(
+            "--dataset {}: expected `bundled` or `official DIR`",
+            spec.join(" ")
+        ),
+    }
+}
+
+fn write_json(path: &Path, value: &impl Serialize) -> Result<()> {
+    let text = serde_json::to_string_pretty(value)? + "\n";
+    ddn_dataset::official::write_atomic(path, text.as_bytes())
+        .with_context(|| format!("cannot write {}", path.display()))
+}
+
+#[derive(Serialize)]
+struct RunConfig<'a> {
+    dataset: String,
+    model_dir: String,
+    fingerprint: &'a str,
+    module: &'a AttributeConfig,
+    parameters: usize,
+    training: &'a TrainConfig,
+}
+
+#[derive(Serialize)]
+struct EvalRow {
+    space: &'static str,
+    attribute_test: RankingScore,
+    unseen_instructions: RankingScore,
+}
+
+pub fn run(cmd: TrainCommand) -> Result<()> {
+    match cmd {
+        TrainCommand::Attribute(args) => attribute(args),
+    }
+}
+
+fn attribute(args: AttributeArgs) -> Result<()> {
+    let ds = load_dataset(&args.dataset)?;
+    let out = &args.out;
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let model_name = args
+        .model
+        .file_name()
+        .map_or_else(|| "model".to_owned(), |n| n.to_string_lossy().into_owned());
+    let encoder = BertTextEncoder::load(&args.model).context("cannot load the text encoder")?;
+    let cache_path = args
+        .cache
+        .clone()
+        .unwrap_or_else(|| out.join("embeddings.safetensors"));
+    let cache = EmbeddingCache::open(&cache_path, &model_name, encoder.dim())?;
+    let cached = CachedTextEncoder::new(&encoder, cache);
+
+    // Encode what is not cached yet, with a progress bar: demands, LG names of the attribute
+    // splits (train, val, and test for the projection), the 109 type names.
+    let t0 = Instant::now();
+    let mut texts: Vec<String> = ds.demands().iter().map(|d| d.text.clone()).collect();
+    for split in [
+        Split::AttributeTrain,
+        Split::AttributeVal,
+        Split::AttributeTest,
+    ] {
+        for d in ds.split(split) {
+            texts.extend(d.lg.iter().map(|n| object_key(n)));
+        }
+    }
+    texts.extend(ddn_dataset::ObjectType::ALL.iter().map(|t| t.phrase()));
+    let refs: Vec<&str> = texts.iter().map(String::as_str).collect();
+    let pb = bar(0, "encoding");
+    cached.warm(&refs, &mut |done, total| {
+        pb.set_length(total as u64);
+        pb.set_position(done as u64);
+    })?;
+    pb.finish_and_clear();
+    cached.save()?;
+    let encode_s = t0.elapsed().as_secs_f64();
+    let objects = TextObjectEncoder::new(&cached);
+    let data = AttributeData::build(&ds, &cached, &objects, &model_name)?;
+    eprintln!(
+        "{}: {} train demands ({} pairs), {} val demands, {} distinct object names; texts ready in {encode_s:.1} s",
+        ds.name(),
+        data.train.len(),
+        data.train.num_pairs(),
+        data.val.len(),
+        data.object_names.texts().len()
+    );
+
+    let model_cfg = match args.preset {
+        Preset::Paper => AttributeConfig::paper(encoder.dim(), objects.dim()),
+        Preset::Mlp => AttributeConfig::mlp(encoder.dim(), objects.dim()),
+    };
+    model_cfg.validate()?;
+    let mut cfg = TrainConfig::default();
+    if let Some(s) = args.steps {
+        cfg.steps = s;
+    }
+    if let Some(b) = args.batch {
+        cfg.batch_demands = b;
+    }
+    if let Some(lr) = args.lr {
+        cfg.optimizer.lr = lr;
+    }
+    if let Some(seed) = args.seed {
+        cfg.seed = seed;
+    }
+    let mut trainer = Trainer::new(
+        model_cfg.clone(),
+        cfg.clone(),
+        data.features.clone(),
+        data.train.clone(),
+        &data.val,
+        data.fingerprint.clone(),
+    )?;
+    write_json(
+        &out.join("config.json"),
+        &RunConfig {
+            dataset: args.dataset.join(" "),
+            model_dir: args.model.display().to_string(),
+            fingerprint: &data.fingerprint,
+            module: &model_cfg,
+            parameters: trainer.params().num_params(),
+            training: &cfg,
+        },
+    )?;
+    let ckpt = out.join(CHECKPOINT_FILE);
+    if ckpt.exists() {
+        trainer.resume(&ckpt)?;
+        eprintln!(
+            "resuming {} at step {}",
+            out.display(),
+            trainer.state().step
+        );
+    }
+
+    let pb = bar(cfg.steps as u64, "training");
+    pb.set_position(trainer.state().step as u64);
+    let session = Instant::now();
+    let first = trainer.state().step;
+    let mut last_val = None;
+    trainer.run(out, args.stop_at, &mut |e: &LogEntry, _| {
+        if e.val_loss.is_some() {
+            last_val = e.val_loss;
+        }
+        pb.set_position(e.step as u64);
+        pb.set_message(format!(
+            "loss {:.3} val {}",
+            e.train_loss,
+            last_val.map_or("-".to_owned(), |v| format!("{v:.3}"))
+        ));
+    })?;
+    pb.finish_and_clear();
+    let steps_now = trainer.state().step - first;
+    let session_s = session.elapsed().as_secs_f64();
+    let history = &trainer.state().history;
+    let log: String = history
+        .iter()
+        .map(|e| serde_json::to_string(e).map(|l| l + "\n"))
+        .collect::<Result<_, _>>()?;
+    ddn_dataset::official::write_atomic(&out.join("log.jsonl"), log.as_bytes())?;
+    crate::plots::loss_curves(&out.join("loss.png"), history)?;
+    if steps_now > 0 {
+        let per_step = cfg.batch_demands.min(data.train.num_anchor_demands())
+            * (2 + cfg.neg_same_demand + cfg.neg_same_object);
+        let pairs = (steps_now * per_step) as f64;
+        eprintln!(
+            "trained {steps_now} steps in {session_s:.1} s ({:.0} pairs/s)",
+            pairs / session_s
+        );
+    }
+    if !trainer.finished() {
+        eprintln!(
+            "paused at step {} of {}; run the same command again to resume",
+            trainer.state().step,
+            cfg.steps
+        );
+        return Ok(());
+    }
+    let (best_step, best_val, best_s) = trainer.state().best.unwrap_or((0, f32::NAN, 0.0));
+    eprintln!(
+        "best validation loss {best_val:.4} at step {best_step} after {best_s:.1} s of training ({:.1} s in all)",
+        trainer.state().elapsed_s
+    );
+
+    // Score the space on demands the module never saw.
+    let best = AttributeModule::load(out.join(BEST_FILE))?;
+    let untrained = ddn_attribute::initial_module(&model_cfg, cfg.seed)?;
+    let tf = &data.type_features;
+    let score = |space: Space<'_>| -> Result<(RankingScore, RankingScore)> {
+        Ok((
+            eval::ranking(space, &data.test, tf)?,
+            eval::ranking(space, &data.unseen, tf)?,
+        ))
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+    let n_types = ddn_dataset::ObjectType::ALL.len();
+    let chance = (
+        eval::chance(&data.test, n_types, 20, &mut rng)?,
+        eval::chance(&data.unseen, n_types, 20, &mut rng)?,
+    );
+    let rows = [
+        ("chance", chance),
+        ("raw text embeddings", score(Space::Raw)?),
+        ("untrained module", score(Space::Attribute(&untrained))?),
+        ("trained module", score(Space::Attribute(&best))?),
+    ];
+    let rows: Vec<EvalRow> = rows
+        .into_iter()
+        .map(|(space, (t, u))| EvalRow {
+            space,
+            attribute_test: t,
+            unseen_instructions: u,
+        })
+        .collect();
+    write_json(&out.join("eval.json"), &rows)?;
+    let mut md = format!(
+        "Attribute space on held-out demands ({}): rank the other 108 types by similarity to a satisfying type; relevant = the demand's other satisfying types.\n\n\
+         attribute-test: {} demands with two or more types, {} queries; unseen instructions: {} demands, {} queries ({} unseen instructions left out: the module trains or validates on them).\n\n\
+         | space | test mAP | test R@5 | unseen mAP | unseen R@5 |\n|---|---|---|---|---|\n",
+        ds.name(),
+        rows[0].attribute_test.demands,
+        rows[0].attribute_test.queries,
+        rows[0].unseen_instructions.demands,
+        rows[0].unseen_instructions.queries,
+        data.unseen_overlap,
+    );
+    for r in &rows {
+        md += &format!(
+            "| {} | {:.3} | {:.3} | {:.3} | {:.3} |\n",
+            r.space,
+            r.attribute_test.map,
+            r.attribute_test.recall_at_5,
+            r.unseen_instructions.map,
+            r.unseen_instructions.recall_at_5
+        );
+    }
+    ddn_dataset::official::write_atomic(&out.join("eval.md"), md.as_bytes())?;
+    print!("{md}");
+
+    projection(out, &ds, &objects, &data, &best)?;
+    Ok(())
+}
+
+/// attributes.png: held-out demands' LG objects, raw text features beside attribute features.
+fn projection(
+    out: &Path,
+    ds: &Dataset,
+    objects: &dyn ObjectEncoder<Object = str>,
+    data: &AttributeData,
+    module: &AttributeModule,
+) -> Result<()> {
+    const DEMANDS: usize = 8;
+    let picked: Vec<_> = ds
+        .split(Split::AttributeTest)
+        .filter(|d| d.lg.len() >= 6)
+        .take(DEMANDS)
+        .collect();
+    if picked.len() < 2 {
+        return Ok(());
+    }
+    let mut labels = Vec::new();
+    let mut raw = Vec::new();
+    let mut demand_rows = Vec::new();
+    for (k, d) in picked.iter().enumerate() {
+        let names: Vec<String> = d.lg.iter().map(|n| object_key(n)).collect();
+        let refs: Vec<&str> = names.iter().map(String::as_str).collect();
+        let feats = objects.encode_objects(&refs)?;
+        let row = data
+            .demand_texts
+            .iter()
+            .position(|t| *t == d.text)
+            .context("demand missing from the feature table")?;
+        for f in feats {
+            raw.push(f);
+            labels.push(k);
+            demand_rows.push(row as u32);
+        }
+    }
+    let di = candle_core::Tensor::from_slice(
+        &demand_rows,
+        demand_rows.len(),
+        &candle_core::Device::Cpu,
+    )?;
+    let dem = data.features.demands.index_select(&di, 0)?;
+    let obj = rows_tensor(&raw, objects.dim())?;
+    let attr = ddn_attribute::l2_normalize(&module.forward(&dem, &obj)?)?.to_vec2::<f32>()?;
+    let (raw_xy, raw_share) = eval::pca_2d(&raw)?;
+    let (attr_xy, attr_share) = eval::pca_2d(&attr)?;
+    let names: Vec<String> = picked.iter().map(|d| d.text.clone()).collect();
+    crate::plots::projection(
+        &out.join("attributes.png"),
+        &names,
+        &labels,
+        [
+            (
+                format!(
+                    "raw object text features (PCA, {:.0}% var.)",
+                    100.0 * (raw_share[0] + raw_share[1])
+                ),
+                raw_xy,
+            ),
+            (
+                format!(
+                    "attribute features under the demand (PCA, {:.0}% var.)",
+                    100.0 * (attr_share[0] + attr_share[1])
+                ),
+                attr_xy,
+            ),
+        ],
+    )
+}
