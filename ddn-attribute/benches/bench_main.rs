@@ -75,7 +75,9 @@ fn train(c: &mut Criterion) {
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let (features, train, val) = synthetic(&mut rng);
     let cfg = TrainConfig::default();
-    let pairs = (cfg.batch_demands * (2 + cfg.neg_same_demand + cfg.neg_same_object)) as u64;
+    let pairs = (cfg.batch_demands
+        * ddn_attribute::contrastive::pairs_per_anchor(cfg.neg_same_demand, cfg.neg_same_object))
+        as u64;
     let mut g = c.benchmark_group("attribute_train");
     g.sample_size(10);
     g.throughput(Throughput::Elements(pairs));

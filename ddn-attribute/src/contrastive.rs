@@ -10,7 +10,7 @@
 //!    is the anchor's own object, since that pair is neither kind).
 //!
 //! The loss is symmetric: each positive is also an anchor with the original anchor as its
-//! positive.
+//! positive, with kind-2 negatives of its own object, (*d'*, *p*).
 
 use std::collections::HashMap;
 
@@ -100,8 +100,8 @@ impl PairSet {
         self.objects.iter().map(Vec::len).sum()
     }
 
-    /// Draws a batch of up to `b` distinct anchor demands with `k1` kind-1 and `k2` kind-2
-    /// negatives per anchor.
+    /// Draws a batch of up to `b` distinct anchor demands with `k1` kind-1 negatives per
+    /// demand and `k2` kind-2 negatives per anchor and per positive object.
     pub fn sample(&self, b: usize, k1: usize, k2: usize, rng: &mut impl Rng) -> Result<Batch> {
         let b = b.min(self.anchors.len());
         if b < 2 {
@@ -117,7 +117,7 @@ impl PairSet {
             order.swap(i, j);
         }
         let chosen = &order[..b];
-        let mut demand_rows = Vec::with_capacity(b * (2 + k1 + k2));
+        let mut demand_rows = Vec::with_capacity(b * pairs_per_anchor(k1, k2));
         let mut object_rows = Vec::with_capacity(demand_rows.capacity());
         let mut pos = Vec::with_capacity(b);
         let mut anc = Vec::with_capacity(b);
@@ -150,11 +150,11 @@ impl PairSet {
                 object_rows.push(o);
             }
         }
-        for &a in &anc {
+        for &o in anc.iter().chain(&pos) {
             for _ in 0..k2 {
-                let j = self.draw_demand(rng, a)?;
+                let j = self.draw_demand(rng, o)?;
                 demand_rows.push(self.demands[j]);
-                object_rows.push(a);
+                object_rows.push(o);
             }
         }
         // In-batch column c holds anchor c (c < b) or positive c − b.
@@ -213,9 +213,15 @@ impl PairSet {
     }
 }
 
+/// Pairs per anchor demand in a batch: anchor, positive, `k1` kind-1 negatives and `k2`
+/// kind-2 negatives for each of the two objects.
+pub fn pairs_per_anchor(k1: usize, k2: usize) -> usize {
+    2 + k1 + 2 * k2
+}
+
 /// One contrastive batch, as rows into the feature tables. Rows are laid out as
 /// `b` anchors, `b` positives, `b × k1` kind-1 negatives (anchor-major), `b × k2` kind-2
-/// negatives.
+/// negatives of the anchors' objects, `b × k2` kind-2 negatives of the positives' objects.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Batch {
     /// Demand-feature row of every pair.
@@ -230,7 +236,7 @@ pub struct Batch {
     pub b: usize,
     /// Kind-1 negatives per anchor.
     pub k1: usize,
-    /// Kind-2 negatives per anchor.
+    /// Kind-2 negatives per anchor (and as many per positive).
     pub k2: usize,
 }
 
@@ -268,13 +274,17 @@ pub fn info_nce(features: &Tensor, batch: &Batch, tau: f64) -> Result<Tensor> {
     let n1 = (k1 > 0)
         .then(|| f.narrow(0, 2 * b, b * k1)?.reshape((b, k1, dim)))
         .transpose()?;
-    let n2 = (k2 > 0)
-        .then(|| f.narrow(0, 2 * b + b * k1, b * k2)?.reshape((b, k2, dim)))
-        .transpose()?;
+    let n2 = |start: usize| {
+        (k2 > 0)
+            .then(|| f.narrow(0, start, b * k2)?.reshape((b, k2, dim)))
+            .transpose()
+    };
+    let n2a = n2(2 * b + b * k1)?;
+    let n2p = n2(2 * b + b * k1 + b * k2)?;
     let (mask_a, mask_p) = batch.mask_tensors()?;
-    let side = |x: &Tensor, pos: &Tensor, mask: &Tensor| -> Result<Tensor> {
+    let side = |x: &Tensor, pos: &Tensor, n2: &Option<Tensor>, mask: &Tensor| -> Result<Tensor> {
         let mut parts = vec![(x * pos)?.sum_keepdim(1)?];
-        for n in [&n1, &n2].into_iter().flatten() {
+        for n in [&n1, n2].into_iter().flatten() {
             parts.push(n.broadcast_mul(&x.unsqueeze(1)?)?.sum(D::Minus1)?);
         }
         parts.push((x.matmul(&inb.t()?)? + mask)?);
@@ -284,8 +294,8 @@ pub fn info_nce(features: &Tensor, batch: &Batch, tau: f64) -> Result<Tensor> {
         let lse = (logits.broadcast_sub(&max)?.exp()?.sum_keepdim(1)?.log()? + max)?;
         Ok((lse - logits.narrow(1, 0, 1)?)?.mean_all()?)
     };
-    let la = side(&a, &p, &mask_a)?;
-    let lp = side(&p, &a, &mask_p)?;
+    let la = side(&a, &p, &n2a, &mask_a)?;
+    let lp = side(&p, &a, &n2p, &mask_p)?;
     Ok(((la + lp)? * 0.5)?)
 }
 
@@ -351,7 +361,7 @@ mod tests {
         for _ in 0..50 {
             let bt = s.sample(3, 2, 2, &mut rng).unwrap();
             let (b, k1, k2) = (bt.b, bt.k1, bt.k2);
-            assert_eq!(bt.num_pairs(), b * (2 + k1 + k2));
+            assert_eq!(bt.num_pairs(), b * pairs_per_anchor(k1, k2));
             let objs_of = |d: u32| &sets[d as usize];
             for i in 0..b {
                 let (d, a) = (bt.demand_rows[i], bt.object_rows[i]);
@@ -367,13 +377,15 @@ mod tests {
                         "kind 1 object satisfies"
                     );
                 }
-                for j in 0..k2 {
-                    let r = 2 * b + b * k1 + i * k2 + j;
-                    assert_eq!(bt.object_rows[r], a, "kind 2 keeps the object");
-                    assert!(
-                        !objs_of(bt.demand_rows[r]).contains(&a),
-                        "kind 2 demand satisfied"
-                    );
+                for (block, o) in [(0, a), (1, p)] {
+                    for j in 0..k2 {
+                        let r = 2 * b + b * k1 + block * b * k2 + i * k2 + j;
+                        assert_eq!(bt.object_rows[r], o, "kind 2 keeps the object");
+                        assert!(
+                            !objs_of(bt.demand_rows[r]).contains(&o),
+                            "kind 2 demand satisfied"
+                        );
+                    }
                 }
                 // In-batch: self and own positive masked, others open unless same object.
                 for c in 0..2 * b {
@@ -402,8 +414,9 @@ mod tests {
     fn info_nce_matches_a_hand_computation() {
         // Reference, in plain Python (b = 2, k1 = k2 = 1, dim 2, tau = 0.5):
         //   import math
-        //   F = [[1,0],[0.6,0.8],[0.8,0.6],[0,1],[-1,0],[0.6,-0.8],[0.28,0.96],[-0.6,0.8]]
-        //   # rows: a0 a1 | p0 p1 | n1_0 n1_1 | n2_0 n2_1 (all unit length)
+        //   F = [[1,0],[0.6,0.8],[0.8,0.6],[0,1],[-1,0],[0.6,-0.8],[0.28,0.96],[-0.6,0.8],
+        //        [0.96,0.28],[-0.8,-0.6]]
+        //   # rows: a0 a1 | p0 p1 | n1_0 n1_1 | n2a_0 n2a_1 | n2p_0 n2p_1 (all unit length)
         //   dot = lambda u, v: sum(x * y for x, y in zip(u, v))
         //   def side(x, pos, n1, n2, inb, masked, tau=0.5):
         //       tot = 0
@@ -413,10 +426,10 @@ mod tests {
         //           l = [v / tau for v in l]
         //           tot += math.log(sum(math.exp(v) for v in l)) - l[0]
         //       return tot / 2
-        //   a, p, n1, n2 = F[0:2], F[2:4], F[4:6], F[6:8]
-        //   la = side(a, p, n1, n2, a + p, [{0, 2}, {1, 3}])
-        //   lp = side(p, a, n1, n2, a + p, [{2, 0}, {3, 1}])
-        //   print((la + lp) / 2)   # 1.6087416190
+        //   a, p, n1, n2a, n2p = F[0:2], F[2:4], F[4:6], F[6:8], F[8:10]
+        //   la = side(a, p, n1, n2a, a + p, [{0, 2}, {1, 3}])
+        //   lp = side(p, a, n1, n2p, a + p, [{2, 0}, {3, 1}])
+        //   print((la + lp) / 2)   # 1.0578474417
         let rows = [
             [1.0f32, 0.0],
             [0.6, 0.8],
@@ -426,6 +439,8 @@ mod tests {
             [0.6, -0.8],
             [0.28, 0.96],
             [-0.6, 0.8],
+            [0.96, 0.28],
+            [-0.8, -0.6],
         ];
         // Scale rows to check that the loss normalises them.
         let flat: Vec<f32> = rows
@@ -433,7 +448,7 @@ mod tests {
             .enumerate()
             .flat_map(|(i, r)| r.map(|x| x * (1.0 + i as f32)))
             .collect();
-        let f = Tensor::from_vec(flat, (8, 2), &Device::Cpu).unwrap();
+        let f = Tensor::from_vec(flat, (10, 2), &Device::Cpu).unwrap();
         // Both sides mask the row's own column and its partner's: {i, b + i}.
         let mut mask = vec![0.0; 2 * 4];
         for i in 0..2 {
@@ -441,8 +456,8 @@ mod tests {
             mask[i * 4 + 2 + i] = MASKED;
         }
         let batch = Batch {
-            demand_rows: vec![0; 8],
-            object_rows: (0..8).collect(),
+            demand_rows: vec![0; 10],
+            object_rows: (0..10).collect(),
             mask_anchor: mask.clone(),
             mask_positive: mask,
             b: 2,
@@ -453,6 +468,6 @@ mod tests {
             .unwrap()
             .to_scalar::<f32>()
             .unwrap();
-        assert!((loss - 1.136_733).abs() < 1e-5, "{loss}");
+        assert!((loss - 1.057_847).abs() < 1e-5, "{loss}");
     }
 }

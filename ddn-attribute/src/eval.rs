@@ -9,7 +9,6 @@
 //! satisfying type make no query.
 
 use candle_core::{Device, Tensor};
-use rand::{Rng, RngExt};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{AttributeError, Result};
@@ -138,33 +137,32 @@ pub fn ranking(
     finish(usable.len(), acc)
 }
 
-/// The expected score of a random ranking, estimated over `rounds` seeded shuffles per query.
-pub fn chance(
-    demands: &[EvalDemand],
-    n_types: usize,
-    rounds: usize,
-    rng: &mut impl Rng,
-) -> Result<RankingScore> {
+/// The expected score of a uniformly random ranking, in closed form. With `n` candidates of
+/// which `r` are relevant, the item at rank `k` is relevant with probability `r / n`, and given
+/// that, `1 + (r − 1)(k − 1)/(n − 1)` relevant items are expected among the first `k`; so
+/// E[AP] = (1/n) Σₖ (1 + (r − 1)(k − 1)/(n − 1)) / k and E[recall@5] = min(5, n) / n.
+pub fn chance(demands: &[EvalDemand], n_types: usize) -> Result<RankingScore> {
     let usable: Vec<&EvalDemand> = demands.iter().filter(|d| d.types.len() >= 2).collect();
+    let n = n_types.saturating_sub(1);
     let mut acc = (0usize, 0.0f64, 0.0f64);
     for d in &usable {
-        for &q in &d.types {
-            let relevant: Vec<usize> = d.types.iter().copied().filter(|&t| t != q).collect();
-            let mut cand: Vec<usize> = (0..n_types).filter(|&t| t != q).collect();
-            let (mut ap, mut r5) = (0.0, 0.0);
-            for _ in 0..rounds.max(1) {
-                for i in (1..cand.len()).rev() {
-                    let j = rng.random_range(0..=i);
-                    cand.swap(i, j);
-                }
-                let (a, r) = average_precision(&cand, &relevant, 5);
-                ap += a;
-                r5 += r;
-            }
-            acc.0 += 1;
-            acc.1 += ap / rounds.max(1) as f64;
-            acc.2 += r5 / rounds.max(1) as f64;
-        }
+        let r = (d.types.len() - 1) as f64;
+        let nf = n.max(1) as f64;
+        let ap: f64 = (1..=n)
+            .map(|k| {
+                let others = if n > 1 {
+                    (r - 1.0) * (k - 1) as f64 / (nf - 1.0)
+                } else {
+                    0.0
+                };
+                (1.0 + others) / k as f64
+            })
+            .sum::<f64>()
+            / nf;
+        let r5 = 5.min(n) as f64 / nf;
+        acc.0 += d.types.len();
+        acc.1 += ap * d.types.len() as f64;
+        acc.2 += r5 * d.types.len() as f64;
     }
     finish(usable.len(), acc)
 }
@@ -263,7 +261,7 @@ pub fn pca_2d(points: &[Vec<f32>]) -> Result<(Vec<[f64; 2]>, [f64; 2])> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use rand::SeedableRng;
+    use rand::{RngExt, SeedableRng};
 
     #[test]
     fn average_precision_by_hand() {
@@ -311,10 +309,29 @@ mod tests {
             feature: vec![],
             types: vec![0, 1],
         };
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
-        let s = chance(&[d], 5, 4000, &mut rng).unwrap();
-        assert!((s.map - 0.520_833).abs() < 0.01, "{}", s.map);
+        let s = chance(std::slice::from_ref(&d), 5).unwrap();
+        assert!((s.map - 0.520_833_333).abs() < 1e-6, "{}", s.map);
         assert!((s.recall_at_5 - 1.0).abs() < 1e-12);
+        // Three relevant among 19: against seeded shuffles.
+        let d = EvalDemand {
+            feature: vec![],
+            types: vec![0, 1, 2, 3],
+        };
+        let exact = chance(std::slice::from_ref(&d), 20).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let (mut ap, mut r5, rounds) = (0.0, 0.0, 20_000);
+        let mut cand: Vec<usize> = (1..20).collect();
+        for _ in 0..rounds {
+            for i in (1..cand.len()).rev() {
+                cand.swap(i, rng.random_range(0..=i));
+            }
+            let (a, r) = average_precision(&cand, &[1, 2, 3], 5);
+            ap += a / f64::from(rounds);
+            r5 += r / f64::from(rounds);
+        }
+        assert!((exact.map - ap).abs() < 0.005, "{} vs {ap}", exact.map);
+        assert!((exact.recall_at_5 - 5.0 / 19.0).abs() < 1e-12);
+        assert!((exact.recall_at_5 - r5).abs() < 0.005, "{r5}");
     }
 
     #[test]

@@ -7,6 +7,9 @@
 //! are concatenated and passed through the MLP head. The `mlp` preset is the paper's ablation:
 //! the transformer is replaced by an MLP over the concatenated projections.
 //!
+//! Activations are ReLU, as in PyTorch's `nn.TransformerEncoderLayer` default (the paper does
+//! not name one); GELU's tanh and power kernels took 18% of a training step on this CPU.
+//!
 //! Every operation here carries a gradient: layer norm and softmax are written out
 //! (`layer_norm_slow`, `ops::softmax`) because candle's fused kernels have no backward pass,
 //! and weights and dropout masks come from the caller's seeded RNG because candle's CPU RNG
@@ -33,7 +36,7 @@ pub enum Backbone {
         /// Hidden width of each layer's feed-forward block.
         ffn_dim: usize,
     },
-    /// The paper's ablation: an MLP (GELU between layers) over the concatenated projections.
+    /// The paper's ablation: an MLP (ReLU between layers) over the concatenated projections.
     Mlp {
         /// Hidden layers of width `2 * d_model`.
         layers: usize,
@@ -62,7 +65,7 @@ pub struct AttributeConfig {
 impl AttributeConfig {
     /// The paper's architecture (6-layer transformer encoder, then a 2-layer MLP to 512-d),
     /// narrowed for a 2-core CPU: tokens of width 128 with 4 heads and a 256-wide
-    /// feed-forward block (about 1.2 M parameters with 384-d inputs). The paper's encoder is
+    /// feed-forward block (1.29 M parameters with 384-d inputs). The paper's encoder is
     /// wider (CLIP-sized), but the input is only two tokens and the training set a few
     /// thousand demand-object pairs, so the narrow encoder trains in minutes here while
     /// keeping the depth, the attention between demand and object, and the 512-d output.
@@ -310,31 +313,35 @@ impl Block {
         let flat = self.ln1.forward(x)?.reshape((n * t, d))?;
         let qkv = self.qkv.forward(&flat)?.reshape((n, t, 3, h, dh))?;
         let q = (qkv.narrow(2, 0, 1)?.squeeze(2)? * (1.0 / (dh as f64).sqrt()))?; // (n, t, h, dh)
-        let k = qkv
-            .narrow(2, 1, 1)?
-            .squeeze(2)?
-            .permute((0, 2, 1, 3))?
-            .contiguous()?; // (n, h, t, dh)
-        let v = qkv
-            .narrow(2, 2, 1)?
-            .squeeze(2)?
-            .permute((0, 2, 1, 3))?
-            .contiguous()?;
-        // With two tokens, attention as broadcast products beats t×t batched matmuls.
-        let scores = q
-            .unsqueeze(3)?
-            .broadcast_mul(&k.unsqueeze(1)?)?
-            .sum(D::Minus1)?; // (n, t, h, t)
-        let attn = candle_nn::ops::softmax(&scores, D::Minus1)?;
-        let mixed = attn
-            .unsqueeze(D::Minus1)?
-            .broadcast_mul(&v.unsqueeze(1)?)?
-            .sum(3)? // (n, t, h, dh)
-            .reshape((n * t, d))?;
+        let k = qkv.narrow(2, 1, 1)?.squeeze(2)?;
+        let v = qkv.narrow(2, 2, 1)?.squeeze(2)?;
+        // Token by token: with two tokens, t² dot products over the contiguous last axis are
+        // far cheaper (forward and backward) than batched t×t matmuls or 5-D broadcasts,
+        // whose gradients are strided reductions.
+        let token = |x: &Tensor, i: usize| -> Result<Tensor> {
+            Ok(x.narrow(1, i, 1)?.squeeze(1)?.contiguous()?)
+        };
+        let ks = (0..t).map(|j| token(&k, j)).collect::<Result<Vec<_>>>()?; // (n, h, dh) each
+        let vs = (0..t).map(|j| token(&v, j)).collect::<Result<Vec<_>>>()?;
+        let mut outs = Vec::with_capacity(t);
+        for i in 0..t {
+            let qi = token(&q, i)?;
+            let scores = ks
+                .iter()
+                .map(|kj| Ok((&qi * kj)?.sum_keepdim(D::Minus1)?))
+                .collect::<Result<Vec<_>>>()?;
+            let attn = candle_nn::ops::softmax(&Tensor::cat(&scores, D::Minus1)?, D::Minus1)?; // (n, h, t)
+            let mut o = attn.narrow(D::Minus1, 0, 1)?.broadcast_mul(&vs[0])?;
+            for (j, vj) in vs.iter().enumerate().skip(1) {
+                o = (o + attn.narrow(D::Minus1, j, 1)?.broadcast_mul(vj)?)?;
+            }
+            outs.push(o);
+        }
+        let mixed = Tensor::stack(&outs, 1)?.reshape((n * t, d))?; // (n, t, h, dh) → rows
         let attn_out = dropout(&self.proj.forward(&mixed)?, p, rng.as_deref_mut())?;
         let x = (x + attn_out.reshape((n, t, d))?)?;
         let y = self.ln2.forward(&x)?.reshape((n * t, d))?;
-        let y = self.ff2.forward(&self.ff1.forward(&y)?.gelu()?)?;
+        let y = self.ff2.forward(&self.ff1.forward(&y)?.relu()?)?;
         let y = dropout(&y, p, rng)?;
         Ok((x + y.reshape((n, t, d))?)?)
     }
@@ -352,6 +359,28 @@ enum BackboneImpl {
 
 /// The attribute module (see the module docs). Build it with [`AttributeModule::new`]; its
 /// variables live in the returned [`Params`].
+///
+/// ```
+/// use candle_core::{DType, Device, Tensor};
+/// use ddn_attribute::{AttributeConfig, AttributeModule, l2_normalize};
+/// use rand::SeedableRng;
+///
+/// let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+/// let cfg = AttributeConfig::paper(384, 384);
+/// let (module, params) = AttributeModule::new(&cfg, &mut rng)?;
+/// assert_eq!(params.num_params(), 1_288_192);
+/// // Three (demand, object) pairs of 384-d text features.
+/// let demand = Tensor::ones((3, 384), DType::F32, &Device::Cpu)?;
+/// let object = (Tensor::arange(0f32, 1152.0, &Device::Cpu)?.reshape((3, 384))? * 1e-3)?;
+/// let attributes = l2_normalize(&module.forward(&demand, &object)?)?;
+/// assert_eq!(attributes.dims(), &[3, 512]);
+/// // Same seed, same weights, same bits.
+/// let mut again = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+/// let (twin, _) = AttributeModule::new(&cfg, &mut again)?;
+/// let twin_out = l2_normalize(&twin.forward(&demand, &object)?)?;
+/// assert_eq!(attributes.to_vec2::<f32>()?, twin_out.to_vec2::<f32>()?);
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
 #[derive(Clone, Debug)]
 pub struct AttributeModule {
     cfg: AttributeConfig,
@@ -486,12 +515,12 @@ impl AttributeModule {
             BackboneImpl::Mlp(lins) => {
                 let mut h = Tensor::cat(&[d, o], 1)?;
                 for l in lins {
-                    h = dropout(&l.forward(&h)?.gelu()?, p, rng.as_deref_mut())?;
+                    h = dropout(&l.forward(&h)?.relu()?, p, rng.as_deref_mut())?;
                 }
                 h
             }
         };
-        let h = dropout(&self.head1.forward(&h)?.gelu()?, p, rng)?;
+        let h = dropout(&self.head1.forward(&h)?.relu()?, p, rng)?;
         self.head2.forward(&h)
     }
 }

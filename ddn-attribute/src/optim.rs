@@ -41,8 +41,9 @@ impl Default for AdamWConfig {
     }
 }
 
-/// Linear warm-up from 0 to `peak` over `warmup` steps, then cosine decay to
-/// `peak * min_ratio` at `total`.
+/// The learning rate of step `step` (0-based): linear warm-up to `peak` over the first
+/// `warmup` steps, then cosine decay that would reach `peak * min_ratio` at step `total`
+/// (the last step taken is `total − 1`, a hair above the floor).
 pub fn warmup_cosine(step: usize, warmup: usize, total: usize, peak: f64, min_ratio: f64) -> f64 {
     if step < warmup {
         return peak * (step + 1) as f64 / warmup as f64;

@@ -32,12 +32,14 @@ pub struct BertTextEncoder {
     tokenizer: Tokenizer,
     dim: usize,
     device: Device,
+    id: String,
 }
 
 impl std::fmt::Debug for BertTextEncoder {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("BertTextEncoder")
             .field("dim", &self.dim)
+            .field("id", &self.id)
             .finish_non_exhaustive()
     }
 }
@@ -91,6 +93,7 @@ impl BertTextEncoder {
             path: weights_path.clone(),
             message: e.to_string(),
         })?;
+        let id = model_id(dir, &[text.as_bytes(), &bytes]);
         let vb =
             VarBuilder::from_buffered_safetensors(bytes, DType::F32, &device).map_err(|e| {
                 AttributeError::BadModel {
@@ -107,8 +110,37 @@ impl BertTextEncoder {
             tokenizer,
             dim: config.hidden_size,
             device,
+            id,
         })
     }
+
+    /// Names the model by its folder and a hash of its config and weights, e.g.
+    /// `all-MiniLM-L6-v2@1f0c…`: caches and run folders are keyed by it.
+    pub fn id(&self) -> &str {
+        &self.id
+    }
+}
+
+/// `<folder name>@<64-bit hash of the files>`, hashing 8 bytes at a time (FNV-1a style) so
+/// the 91 MB of weights take a few milliseconds.
+fn model_id(dir: &Path, files: &[&[u8]]) -> String {
+    let mut h = 0xcbf2_9ce4_8422_2325u64;
+    for f in files {
+        let mut words = f.chunks_exact(8);
+        for w in words.by_ref() {
+            let mut b = [0u8; 8];
+            b.copy_from_slice(w);
+            h = (h ^ u64::from_le_bytes(b)).wrapping_mul(0x0100_0000_01b3);
+        }
+        for &b in words.remainder() {
+            h = (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
+        }
+        h = (h ^ f.len() as u64).wrapping_mul(0x0100_0000_01b3);
+    }
+    let name = dir
+        .file_name()
+        .map_or_else(|| "model".to_owned(), |n| n.to_string_lossy().into_owned());
+    format!("{name}@{h:016x}")
 }
 
 impl TextEncoder for BertTextEncoder {

@@ -105,6 +105,13 @@ impl TrainConfig {
                 "a positive number",
             );
         }
+        if self.warmup_steps >= self.steps {
+            return bad(
+                "warmup_steps",
+                self.warmup_steps.to_string(),
+                "fewer warm-up steps than steps",
+            );
+        }
         if !(0.0..=1.0).contains(&self.min_lr_ratio) {
             return bad(
                 "min_lr_ratio",

@@ -166,12 +166,16 @@ pub fn loss_curves(path: &Path, history: &[ddn_attribute::LogEntry]) -> Result<(
         .iter()
         .map(|e| (e.step as f64, f64::from(e.train_loss)))
         .collect();
-    let mut smooth = Vec::with_capacity(train.len());
-    let mut ema = train[0].1;
-    for &(s, l) in &train {
-        ema = 0.9 * ema + 0.1 * l;
-        smooth.push((s, ema));
-    }
+    // Trailing mean over the last 20 steps (fewer at the start, so it does not lag there).
+    let smooth: Vec<(f64, f64)> = (0..train.len())
+        .map(|i| {
+            let w = &train[i.saturating_sub(19)..=i];
+            (
+                train[i].0,
+                w.iter().map(|p| p.1).sum::<f64>() / w.len() as f64,
+            )
+        })
+        .collect();
     let val: Vec<(f64, f64)> = history
         .iter()
         .filter_map(|e| e.val_loss.map(|v| (e.step as f64, f64::from(v))))
@@ -197,6 +201,7 @@ pub fn loss_curves(path: &Path, history: &[ddn_attribute::LogEntry]) -> Result<(
             .configure_mesh()
             .x_desc("step")
             .y_desc("loss")
+            .x_label_formatter(&|v| format!("{v:.0}"))
             .label_style(("sans-serif", 14))
             .draw()?;
         chart.draw_series(LineSeries::new(
@@ -205,7 +210,7 @@ pub fn loss_curves(path: &Path, history: &[ddn_attribute::LogEntry]) -> Result<(
         ))?;
         chart
             .draw_series(LineSeries::new(smooth, BAR.stroke_width(2)))?
-            .label("train (moving average)")
+            .label("train (mean of the last 20 steps)")
             .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BAR.stroke_width(2)));
         let red = PALETTE[3];
         chart

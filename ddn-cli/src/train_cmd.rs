@@ -13,8 +13,6 @@ use ddn_attribute::{
     TrainConfig, Trainer, contrastive::object_key, rows_tensor,
 };
 use ddn_dataset::{Dataset, Split};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 use crate::eval_cmd::bar;
@@ -53,7 +51,8 @@ pub struct AttributeArgs {
     /// Architecture.
     #[arg(long, value_enum, default_value_t = Preset::Paper)]
     preset: Preset,
-    /// Optimiser steps (default: 400).
+    /// Optimiser steps (default: 400 for the official data, 200 for the bundled dataset: a
+    /// fifth of the size, its validation loss bottoms out near step 200).
     #[arg(long)]
     steps: Option<usize>,
     /// Anchor demands per batch (default: 64).
@@ -119,11 +118,10 @@ fn attribute(args: AttributeArgs) -> Result<()> {
     let ds = load_dataset(&args.dataset)?;
     let out = &args.out;
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
-    let model_name = args
-        .model
-        .file_name()
-        .map_or_else(|| "model".to_owned(), |n| n.to_string_lossy().into_owned());
     let encoder = BertTextEncoder::load(&args.model).context("cannot load the text encoder")?;
+    // Keyed by content, not folder name: another model in a folder of the same name gets
+    // neither this cache nor this run.
+    let model_name = encoder.id().to_owned();
     let cache_path = args
         .cache
         .clone()
@@ -171,9 +169,13 @@ fn attribute(args: AttributeArgs) -> Result<()> {
     };
     model_cfg.validate()?;
     let mut cfg = TrainConfig::default();
-    if let Some(s) = args.steps {
-        cfg.steps = s;
-    }
+    cfg.steps = match (args.steps, args.dataset[0].as_str()) {
+        (Some(s), _) => s,
+        (None, "bundled") => 200,
+        (None, _) => cfg.steps,
+    };
+    // Short runs (tests, smoke checks) get a proportionally short warm-up.
+    cfg.warmup_steps = cfg.warmup_steps.min(cfg.steps / 10);
     if let Some(b) = args.batch {
         cfg.batch_demands = b;
     }
@@ -191,6 +193,16 @@ fn attribute(args: AttributeArgs) -> Result<()> {
         &data.val,
         data.fingerprint.clone(),
     )?;
+    let ckpt = out.join(CHECKPOINT_FILE);
+    if ckpt.exists() {
+        trainer.resume(&ckpt)?;
+        eprintln!(
+            "resuming {} at step {}",
+            out.display(),
+            trainer.state().step
+        );
+    }
+    // Written once the folder is known to hold this run (a refused resume leaves it as is).
     write_json(
         &out.join("config.json"),
         &RunConfig {
@@ -202,15 +214,6 @@ fn attribute(args: AttributeArgs) -> Result<()> {
             training: &cfg,
         },
     )?;
-    let ckpt = out.join(CHECKPOINT_FILE);
-    if ckpt.exists() {
-        trainer.resume(&ckpt)?;
-        eprintln!(
-            "resuming {} at step {}",
-            out.display(),
-            trainer.state().step
-        );
-    }
 
     let pb = bar(cfg.steps as u64, "training");
     pb.set_position(trainer.state().step as u64);
@@ -240,7 +243,10 @@ fn attribute(args: AttributeArgs) -> Result<()> {
     crate::plots::loss_curves(&out.join("loss.png"), history)?;
     if steps_now > 0 {
         let per_step = cfg.batch_demands.min(data.train.num_anchor_demands())
-            * (2 + cfg.neg_same_demand + cfg.neg_same_object);
+            * ddn_attribute::contrastive::pairs_per_anchor(
+                cfg.neg_same_demand,
+                cfg.neg_same_object,
+            );
         let pairs = (steps_now * per_step) as f64;
         eprintln!(
             "trained {steps_now} steps in {session_s:.1} s ({:.0} pairs/s)",
@@ -271,11 +277,10 @@ fn attribute(args: AttributeArgs) -> Result<()> {
             eval::ranking(space, &data.unseen, tf)?,
         ))
     };
-    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     let n_types = ddn_dataset::ObjectType::ALL.len();
     let chance = (
-        eval::chance(&data.test, n_types, 20, &mut rng)?,
-        eval::chance(&data.unseen, n_types, 20, &mut rng)?,
+        eval::chance(&data.test, n_types)?,
+        eval::chance(&data.unseen, n_types)?,
     );
     let rows = [
         ("chance", chance),

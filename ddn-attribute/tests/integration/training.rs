@@ -161,7 +161,10 @@ fn a_run_folder_refuses_other_settings() {
 #[test]
 fn training_lowers_the_validation_loss_and_best_weights_load() {
     let dir = tempfile::tempdir().unwrap();
-    let mut t = trainer(30);
+    let (f, train, val) = synthetic();
+    let mut cfg = tiny_train(30);
+    cfg.optimizer.lr = 5e-3;
+    let mut t = Trainer::new(tiny_model(), cfg, f, train, &val, "synthetic".into()).unwrap();
     let before = t.validate().unwrap();
     t.run(dir.path(), None, &mut |_, _| {}).unwrap();
     let (best_step, best, _) = t.state().best.unwrap();
@@ -211,8 +214,7 @@ fn the_bundled_pipeline_with_minilm() {
     assert!(ddn_attribute::cosine(&one[0], &row) > 0.9999);
 
     let raw = eval::ranking(Space::Raw, &data.test, &data.type_features).unwrap();
-    let mut rng = ChaCha8Rng::seed_from_u64(0);
-    let chance = eval::chance(&data.test, 109, 10, &mut rng).unwrap();
+    let chance = eval::chance(&data.test, 109).unwrap();
     assert!(
         raw.map > 2.0 * chance.map,
         "raw {raw:?} vs chance {chance:?}"
