@@ -366,7 +366,9 @@ fn train_attribute_pauses_resumes_evaluates_and_draws() {
     assert_eq!(eval.as_array().unwrap().len(), 4);
     assert!(eval[3]["attribute_test"]["map"].as_f64().unwrap() > 0.0);
 
-    // Other settings in the same folder are refused, naming what differs.
+    // Other settings in the same folder are refused, naming what differs, and the folder's
+    // config.json still describes the run it holds.
+    let config = std::fs::read_to_string(run.join("config.json")).unwrap();
     let mut other = base.to_vec();
     let last = other.len() - 1;
     other[last] = "5";
@@ -376,6 +378,10 @@ fn train_attribute_pauses_resumes_evaluates_and_draws() {
     assert!(
         err.contains("train_config") && err.contains("--out"),
         "{err}"
+    );
+    assert_eq!(
+        std::fs::read_to_string(run.join("config.json")).unwrap(),
+        config
     );
 }
 
