@@ -140,7 +140,7 @@ pub fn ranking(
 /// The expected score of a uniformly random ranking, in closed form. With `n` candidates of
 /// which `r` are relevant, the item at rank `k` is relevant with probability `r / n`, and given
 /// that, `1 + (r − 1)(k − 1)/(n − 1)` relevant items are expected among the first `k`; so
-/// E[AP] = (1/n) Σₖ (1 + (r − 1)(k − 1)/(n − 1)) / k and E[recall@5] = min(5, n) / n.
+/// `E[AP] = (1/n) Σₖ (1 + (r − 1)(k − 1)/(n − 1)) / k` and `E[recall@5] = min(5, n) / n`.
 pub fn chance(demands: &[EvalDemand], n_types: usize) -> Result<RankingScore> {
     let usable: Vec<&EvalDemand> = demands.iter().filter(|d| d.types.len() >= 2).collect();
     let n = n_types.saturating_sub(1);
