@@ -55,6 +55,6 @@ pub use object::{CachedTextEncoder, ObjectEncoder, TextObjectEncoder};
 pub use optim::{AdamW, AdamWConfig, warmup_cosine};
 pub use text::{BertTextEncoder, DEFAULT_MODEL_DIR, TextEncoder, cosine};
 pub use train::{
-    BEST_FILE, CHECKPOINT_FILE, Features, LogEntry, TrainConfig, TrainState, Trainer,
+    BEST_FILE, CHECKPOINT_FILE, Features, LOG_FILE, LogEntry, TrainConfig, TrainState, Trainer,
     initial_module,
 };

@@ -24,6 +24,9 @@ use crate::optim::{AdamW, AdamWConfig, warmup_cosine};
 pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
 /// The file of the best-validation weights in a run folder.
 pub const BEST_FILE: &str = "best.safetensors";
+/// The training log in a run folder: one JSON [`LogEntry`] per step, rewritten with each
+/// checkpoint (so it never runs ahead of the checkpoint a resume starts from).
+pub const LOG_FILE: &str = "log.jsonl";
 const FORMAT: &str = "ddn-attribute/1";
 
 /// How to train.
@@ -352,13 +355,29 @@ impl Trainer {
             self.state.history.push(entry.clone());
             if checkpoint {
                 self.save_checkpoint(&dir.join(CHECKPOINT_FILE))?;
+                self.write_log(&dir.join(LOG_FILE))?;
             }
             on_step(&entry, &self.state);
         }
         if !self.finished() {
             self.save_checkpoint(&dir.join(CHECKPOINT_FILE))?;
+            self.write_log(&dir.join(LOG_FILE))?;
         }
         Ok(())
+    }
+
+    fn write_log(&self, path: &Path) -> Result<()> {
+        let mut text = String::new();
+        for e in &self.state.history {
+            text += &to_json(e)?;
+            text.push('\n');
+        }
+        ddn_dataset::official::write_atomic(path, text.as_bytes()).map_err(|e| {
+            AttributeError::Checkpoint {
+                path: path.to_owned(),
+                message: e.to_string(),
+            }
+        })
     }
 
     fn metadata(&self) -> Result<HashMap<String, String>> {

@@ -235,11 +235,6 @@ fn attribute(args: AttributeArgs) -> Result<()> {
     let steps_now = trainer.state().step - first;
     let session_s = session.elapsed().as_secs_f64();
     let history = &trainer.state().history;
-    let log: String = history
-        .iter()
-        .map(|e| serde_json::to_string(e).map(|l| l + "\n"))
-        .collect::<Result<_, _>>()?;
-    ddn_dataset::official::write_atomic(&out.join("log.jsonl"), log.as_bytes())?;
     crate::plots::loss_curves(&out.join("loss.png"), history)?;
     if steps_now > 0 {
         let per_step = cfg.batch_demands.min(data.train.num_anchor_demands())

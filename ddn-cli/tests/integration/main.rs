@@ -335,6 +335,12 @@ fn train_attribute_pauses_resumes_evaluates_and_draws() {
     assert!(err.contains("paused at step 2 of 4"), "{err}");
     assert!(run.join("checkpoint.safetensors").is_file() && cache.is_file());
     assert!(!run.join("eval.md").exists());
+    let log = std::fs::read_to_string(run.join("log.jsonl")).unwrap();
+    assert_eq!(
+        log.lines().count(),
+        2,
+        "the log of a paused run stops at its checkpoint"
+    );
 
     let o = ddn(&base);
     let (out, err) = text(&o);
