@@ -10,6 +10,19 @@ use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use crate::error::{AttributeError, Result};
 use crate::text::TextEncoder;
 
+/// f32 values as the little-endian bytes of a safetensors F32 tensor.
+pub(crate) fn f32_to_le(values: &[f32]) -> Vec<u8> {
+    values.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+/// The values of a safetensors F32 tensor's little-endian bytes.
+pub(crate) fn f32_from_le(bytes: &[u8]) -> Vec<f32> {
+    bytes
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect()
+}
+
 /// Texts encoded so far, by model.
 #[derive(Clone, Debug)]
 pub struct EmbeddingCache {
@@ -70,11 +83,7 @@ impl EmbeddingCache {
                 texts.len()
             )));
         }
-        cache.rows = t
-            .data()
-            .chunks_exact(4)
-            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-            .collect();
+        cache.rows = f32_from_le(t.data());
         cache.index = texts
             .iter()
             .enumerate()
@@ -150,7 +159,7 @@ impl EmbeddingCache {
             path: self.path.clone(),
             message,
         };
-        let bytes: Vec<u8> = self.rows.iter().flat_map(|x| x.to_le_bytes()).collect();
+        let bytes = f32_to_le(&self.rows);
         let view = TensorView::new(Dtype::F32, vec![self.texts.len(), self.dim], &bytes)
             .map_err(|e| bad(e.to_string()))?;
         let meta = HashMap::from([

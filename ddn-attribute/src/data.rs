@@ -7,22 +7,20 @@ use std::collections::HashSet;
 use candle_core::Tensor;
 use ddn_dataset::{Dataset, DemandId, ObjectType, Split};
 
-use crate::contrastive::{NameTable, PairSet};
+use crate::contrastive::{NameTable, PairSet, object_key};
 use crate::error::{AttributeError, Result};
 use crate::eval::EvalDemand;
 use crate::module::rows_tensor;
 use crate::object::ObjectEncoder;
-use crate::text::TextEncoder;
+use crate::text::{FNV64_START, TextEncoder, fnv64};
 use crate::train::Features;
 
 /// Everything the attribute stage needs from a dataset, encoded.
 #[derive(Debug)]
 pub struct AttributeData {
-    /// Demand texts, by row of `features.demands` (the dataset's demand order).
-    pub demand_texts: Vec<String>,
     /// Object names (canonical keys), by row of `features.objects`.
     pub object_names: NameTable,
-    /// The frozen feature tables.
+    /// The frozen feature tables; row `i` of `features.demands` is the dataset's demand `i`.
     pub features: Features,
     /// LG pairs of the attribute-train split.
     pub train: PairSet,
@@ -40,15 +38,29 @@ pub struct AttributeData {
     pub fingerprint: String,
 }
 
-/// FNV-1a, to fingerprint the training inputs.
-fn fnv(hash: &mut u64, bytes: &[u8]) {
-    for b in bytes {
-        *hash ^= u64::from(*b);
-        *hash = hash.wrapping_mul(0x0100_0000_01b3);
-    }
+/// The splits whose LG names train and validate the module.
+const LG_SPLITS: [Split; 2] = [Split::AttributeTrain, Split::AttributeVal];
+
+fn type_phrases() -> Vec<String> {
+    ObjectType::ALL.iter().map(|t| t.phrase()).collect()
 }
 
 impl AttributeData {
+    /// Every text [`build`](Self::build) encodes: the demands, the canonical LG names
+    /// ([`object_key`]) of the attribute-train and attribute-val demands, and the 109 type
+    /// phrases. A caller that warms a cache with them can show progress while they encode.
+    pub fn texts(ds: &Dataset) -> Vec<String> {
+        let mut texts: Vec<String> = ds.demands().iter().map(|d| d.text.clone()).collect();
+        for split in LG_SPLITS {
+            texts.extend(
+                ds.split(split)
+                    .flat_map(|d| d.lg.iter().map(|n| object_key(n))),
+            );
+        }
+        texts.extend(type_phrases());
+        texts
+    }
+
     /// Encodes `ds`: every demand through `text`, the LG names of the attribute-train and
     /// attribute-val demands and the 109 type names (`ObjectType::phrase`) through
     /// `objects`. `model` names the encoder in the fingerprint.
@@ -58,11 +70,10 @@ impl AttributeData {
         objects: &dyn ObjectEncoder<Object = str>,
         model: &str,
     ) -> Result<AttributeData> {
-        let demand_texts: Vec<String> = ds.demands().iter().map(|d| d.text.clone()).collect();
-        let refs: Vec<&str> = demand_texts.iter().map(String::as_str).collect();
+        let refs: Vec<&str> = ds.demands().iter().map(|d| d.text.as_str()).collect();
         let demand_feats = text.encode(&refs)?;
         let mut names = NameTable::default();
-        let mut hash = 0xcbf2_9ce4_8422_2325u64;
+        let mut hash = FNV64_START;
         let mut pairs = |split: Split, names: &mut NameTable| {
             let entries: Vec<(u32, Vec<u32>)> = ds
                 .splits()
@@ -70,11 +81,11 @@ impl AttributeData {
                 .iter()
                 .map(|&id| {
                     let d = ds.demand(id);
-                    fnv(&mut hash, d.text.as_bytes());
+                    hash = fnv64(hash, d.text.as_bytes());
                     let rows =
                         d.lg.iter()
                             .map(|n| {
-                                fnv(&mut hash, n.as_bytes());
+                                hash = fnv64(hash, n.as_bytes());
                                 names.row(n)
                             })
                             .collect();
@@ -83,8 +94,7 @@ impl AttributeData {
                 .collect();
             PairSet::new(entries)
         };
-        let train = pairs(Split::AttributeTrain, &mut names);
-        let val = pairs(Split::AttributeVal, &mut names);
+        let [train, val] = LG_SPLITS.map(|split| pairs(split, &mut names));
         if train.num_anchor_demands() < 2 || val.num_anchor_demands() < 2 {
             return Err(AttributeError::Mismatch(format!(
                 "dataset {:?}: attribute-train has {} and attribute-val {} demands with two or more LG objects; both need at least 2",
@@ -95,7 +105,7 @@ impl AttributeData {
         }
         let obj_refs: Vec<&str> = names.texts().iter().map(String::as_str).collect();
         let object_feats = objects.encode_objects(&obj_refs)?;
-        let phrases: Vec<String> = ObjectType::ALL.iter().map(|t| t.phrase()).collect();
+        let phrases = type_phrases();
         let phrase_refs: Vec<&str> = phrases.iter().map(String::as_str).collect();
         let type_feats = objects.encode_objects(&phrase_refs)?;
         let (dd, od) = (text.dim(), objects.dim());
@@ -134,7 +144,6 @@ impl AttributeData {
         );
         Ok(AttributeData {
             unseen_overlap: unseen_ids.len() - unseen.len(),
-            demand_texts,
             object_names: names,
             features,
             train,

@@ -162,6 +162,34 @@ impl AttributeConfig {
 /// Named tensors as shapes and flat f32 values (what checkpoints hold).
 pub type FlatTensors = BTreeMap<String, (Vec<usize>, Vec<f32>)>;
 
+/// `t` as (shape, flat values), one entry of [`FlatTensors`].
+pub(crate) fn flatten(t: &Tensor) -> Result<(Vec<usize>, Vec<f32>)> {
+    Ok((t.dims().to_vec(), t.flatten_all()?.to_vec1::<f32>()?))
+}
+
+/// The tensor `key` of `values`, which must have shape `dims`; `what` names the kind of
+/// tensor in the errors ("model", "optimiser").
+pub(crate) fn restore(
+    values: &FlatTensors,
+    key: &str,
+    dims: &[usize],
+    what: &str,
+) -> Result<Tensor> {
+    let (shape, flat) = values.get(key).ok_or_else(|| {
+        AttributeError::Mismatch(format!("checkpoint has no {what} tensor {key:?}"))
+    })?;
+    if shape.as_slice() != dims {
+        return Err(AttributeError::Mismatch(format!(
+            "{what} tensor {key:?} has shape {shape:?} in the checkpoint, want {dims:?}"
+        )));
+    }
+    Ok(Tensor::from_vec(
+        flat.clone(),
+        shape.as_slice(),
+        &Device::Cpu,
+    )?)
+}
+
 /// The trainable variables of a module, by name (sorted, so saving and iterating are
 /// deterministic).
 #[derive(Debug, Default)]
@@ -192,11 +220,7 @@ impl Params {
     pub fn export(&self) -> Result<FlatTensors> {
         self.vars
             .iter()
-            .map(|(k, v)| {
-                let shape = v.dims().to_vec();
-                let flat = v.as_tensor().flatten_all()?.to_vec1::<f32>()?;
-                Ok((k.clone(), (shape, flat)))
-            })
+            .map(|(k, v)| Ok((k.clone(), flatten(v.as_tensor())?)))
             .collect()
     }
 
@@ -204,20 +228,11 @@ impl Params {
     /// or another shape is an error naming it.
     pub fn import(&self, prefix: &str, values: &FlatTensors) -> Result<()> {
         for (name, var) in &self.vars {
-            let key = format!("{prefix}{name}");
-            let (shape, flat) = values.get(&key).ok_or_else(|| {
-                AttributeError::Mismatch(format!("checkpoint has no tensor {key:?}"))
-            })?;
-            if shape.as_slice() != var.dims() {
-                return Err(AttributeError::Mismatch(format!(
-                    "tensor {key:?} has shape {shape:?} in the checkpoint, the module wants {:?}",
-                    var.dims()
-                )));
-            }
-            var.set(&Tensor::from_vec(
-                flat.clone(),
-                shape.as_slice(),
-                &Device::Cpu,
+            var.set(&restore(
+                values,
+                &format!("{prefix}{name}"),
+                var.dims(),
+                "model",
             )?)?;
         }
         Ok(())

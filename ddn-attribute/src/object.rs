@@ -65,15 +65,6 @@ impl<E: TextEncoder> ObjectEncoder for TextObjectEncoder<E> {
     }
 }
 
-impl<T: TextEncoder + ?Sized> TextEncoder for &T {
-    fn dim(&self) -> usize {
-        (**self).dim()
-    }
-    fn encode(&self, texts: &[&str]) -> Result<Vec<Vec<f32>>> {
-        (**self).encode(texts)
-    }
-}
-
 /// A text encoder behind an [`EmbeddingCache`]: texts already cached are not encoded again.
 pub struct CachedTextEncoder<'a> {
     encoder: &'a dyn TextEncoder,

@@ -9,7 +9,7 @@ use candle_core::backprop::GradStore;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{AttributeError, Result};
-use crate::module::{FlatTensors, Params};
+use crate::module::{FlatTensors, Params, flatten, restore};
 
 /// Optimiser settings.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -86,11 +86,17 @@ impl AdamW {
 
     /// One update at learning rate `lr`; returns the gradient's global norm before clipping.
     pub fn step(&mut self, params: &Params, grads: &GradStore, lr: f64) -> Result<f64> {
+        let gs = params
+            .vars()
+            .iter()
+            .map(|(name, var)| {
+                grads.get(var.as_tensor()).ok_or_else(|| {
+                    AttributeError::Mismatch(format!("no gradient for variable {name:?}"))
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
         let mut sq = 0.0f64;
-        for (name, var) in params.vars() {
-            let g = grads.get(var.as_tensor()).ok_or_else(|| {
-                AttributeError::Mismatch(format!("no gradient for variable {name:?}"))
-            })?;
+        for g in &gs {
             sq += f64::from(g.sqr()?.sum_all()?.to_scalar::<f32>()?);
         }
         let norm = sq.sqrt();
@@ -103,10 +109,7 @@ impl AdamW {
         let (b1, b2) = (self.cfg.beta1, self.cfg.beta2);
         let c1 = 1.0 - b1.powi(self.t as i32);
         let c2 = 1.0 - b2.powi(self.t as i32);
-        for (name, var) in params.vars() {
-            let g = grads
-                .get(var.as_tensor())
-                .ok_or_else(|| AttributeError::Mismatch(format!("no gradient for {name:?}")))?;
+        for ((name, var), g) in params.vars().iter().zip(gs) {
             let g = (g * clip)?;
             let m = ((&self.m[name] * b1)? + (&g * (1.0 - b1))?)?;
             let v = ((&self.v[name] * b2)? + (g.sqr()? * (1.0 - b2))?)?;
@@ -129,10 +132,7 @@ impl AdamW {
         let mut out = BTreeMap::new();
         for (kind, map) in [("m", &self.m), ("v", &self.v)] {
             for (name, t) in map {
-                out.insert(
-                    format!("{kind}.{name}"),
-                    (t.dims().to_vec(), t.flatten_all()?.to_vec1::<f32>()?),
-                );
+                out.insert(format!("{kind}.{name}"), flatten(t)?);
             }
         }
         Ok(out)
@@ -142,17 +142,12 @@ impl AdamW {
     pub fn import(&mut self, prefix: &str, values: &FlatTensors, steps: usize) -> Result<()> {
         for (kind, map) in [("m", &mut self.m), ("v", &mut self.v)] {
             for (name, t) in map.iter_mut() {
-                let key = format!("{prefix}{kind}.{name}");
-                let (shape, flat) = values.get(&key).ok_or_else(|| {
-                    AttributeError::Mismatch(format!("checkpoint has no optimiser tensor {key:?}"))
-                })?;
-                if shape.as_slice() != t.dims() {
-                    return Err(AttributeError::Mismatch(format!(
-                        "optimiser tensor {key:?} has shape {shape:?}, want {:?}",
-                        t.dims()
-                    )));
-                }
-                *t = Tensor::from_vec(flat.clone(), shape.as_slice(), t.device())?;
+                *t = restore(
+                    values,
+                    &format!("{prefix}{kind}.{name}"),
+                    t.dims(),
+                    "optimiser",
+                )?;
             }
         }
         self.t = steps;

@@ -21,6 +21,15 @@ pub trait TextEncoder {
     fn encode(&self, texts: &[&str]) -> Result<Vec<Vec<f32>>>;
 }
 
+impl<T: TextEncoder + ?Sized> TextEncoder for &T {
+    fn dim(&self) -> usize {
+        (**self).dim()
+    }
+    fn encode(&self, texts: &[&str]) -> Result<Vec<Vec<f32>>> {
+        (**self).encode(texts)
+    }
+}
+
 /// A BERT-family sentence encoder on candle-transformers' BERT, loaded from a folder with
 /// `config.json`, `tokenizer.json` and `model.safetensors` (sentence-transformers layout):
 /// the tokenizer pads to the longest text of the batch (not to the 128 tokens the shipped
@@ -121,22 +130,27 @@ impl BertTextEncoder {
     }
 }
 
-/// `<folder name>@<64-bit hash of the files>`, hashing 8 bytes at a time (FNV-1a style) so
-/// the 91 MB of weights take a few milliseconds.
-fn model_id(dir: &Path, files: &[&[u8]]) -> String {
-    let mut h = 0xcbf2_9ce4_8422_2325u64;
-    for f in files {
-        let mut words = f.chunks_exact(8);
-        for w in words.by_ref() {
-            let mut b = [0u8; 8];
-            b.copy_from_slice(w);
-            h = (h ^ u64::from_le_bytes(b)).wrapping_mul(0x0100_0000_01b3);
-        }
-        for &b in words.remainder() {
-            h = (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
-        }
-        h = (h ^ f.len() as u64).wrapping_mul(0x0100_0000_01b3);
+/// The start of an [`fnv64`] hash.
+pub(crate) const FNV64_START: u64 = 0xcbf2_9ce4_8422_2325;
+
+/// Mixes `bytes` (and their length, so consecutive pieces cannot run together) into `h`,
+/// 8 bytes at a time, FNV-1a style: the 91 MB of model weights take a few milliseconds.
+pub(crate) fn fnv64(mut h: u64, bytes: &[u8]) -> u64 {
+    let mut words = bytes.chunks_exact(8);
+    for w in words.by_ref() {
+        let mut b = [0u8; 8];
+        b.copy_from_slice(w);
+        h = (h ^ u64::from_le_bytes(b)).wrapping_mul(0x0100_0000_01b3);
     }
+    for &b in words.remainder() {
+        h = (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
+    }
+    (h ^ bytes.len() as u64).wrapping_mul(0x0100_0000_01b3)
+}
+
+/// `<folder name>@<64-bit hash of the files>`.
+fn model_id(dir: &Path, files: &[&[u8]]) -> String {
+    let h = files.iter().fold(FNV64_START, |h, f| fnv64(h, f));
     let name = dir
         .file_name()
         .map_or_else(|| "model".to_owned(), |n| n.to_string_lossy().into_owned());

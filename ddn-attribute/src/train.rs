@@ -15,6 +15,7 @@ use rand_chacha::ChaCha8Rng;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 
+use crate::cache::{f32_from_le, f32_to_le};
 use crate::contrastive::{Batch, PairSet, info_nce};
 use crate::error::{AttributeError, Result};
 use crate::module::{AttributeConfig, AttributeModule, FlatTensors, Params};
@@ -474,13 +475,7 @@ fn write_tensors(path: &Path, tensors: &FlatTensors, meta: HashMap<String, Strin
     };
     let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
         .iter()
-        .map(|(k, (shape, flat))| {
-            (
-                k.clone(),
-                shape.clone(),
-                flat.iter().flat_map(|x| x.to_le_bytes()).collect(),
-            )
-        })
+        .map(|(k, (shape, flat))| (k.clone(), shape.clone(), f32_to_le(flat)))
         .collect();
     let views = bytes
         .iter()
@@ -517,12 +512,7 @@ fn read_tensors(path: &Path) -> Result<(FlatTensors, HashMap<String, String>)> {
                 view.dtype()
             )));
         }
-        let flat = view
-            .data()
-            .chunks_exact(4)
-            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-            .collect();
-        out.insert(name, (view.shape().to_vec(), flat));
+        out.insert(name, (view.shape().to_vec(), f32_from_le(view.data())));
     }
     Ok((out, meta))
 }

@@ -38,15 +38,20 @@ pub struct DatasetArg {
 
 impl DatasetArg {
     fn load(&self) -> Result<Dataset> {
-        Ok(match &self.official {
-            Some(d) => {
-                ddn_dataset::official::load(d)
-                    .with_context(|| format!("cannot load {}", d.display()))?
-                    .0
-            }
-            None => ddn_dataset::bundled()?,
-        })
+        load_dataset(self.official.as_deref())
     }
+}
+
+/// The official dataset in `official`, or the bundled one.
+pub fn load_dataset(official: Option<&Path>) -> Result<Dataset> {
+    Ok(match official {
+        Some(d) => {
+            ddn_dataset::official::load(d)
+                .with_context(|| format!("cannot load the official dataset in {}", d.display()))?
+                .0
+        }
+        None => ddn_dataset::bundled()?,
+    })
 }
 
 #[derive(Debug, Args)]
@@ -94,7 +99,7 @@ fn mix(a: u64, b: &str) -> u64 {
     })
 }
 
-fn write_atomic(path: &Path, text: &str) -> Result<()> {
+pub fn write_atomic(path: &Path, text: &str) -> Result<()> {
     ddn_dataset::official::write_atomic(path, text.as_bytes())
         .with_context(|| format!("cannot write {}", path.display()))
 }

@@ -99,7 +99,6 @@ fn room_color(t: RoomType) -> RGBColor {
 /// A top-down map: rooms coloured by type, walls (door openings left open), objects as
 /// footprints with their type names, agent poses as arrows and an optional path.
 pub fn top_down(path: &Path, house: &House, agents: &[Pose], trail: &[[f32; 2]]) -> Result<()> {
-    crate::plots::register_font();
     let [x0, z0, x1, z1] = house.bounds();
     let scale = 900.0 / (x1 - x0).max(z1 - z0).max(1.0);
     let (w, h) = (
@@ -112,8 +111,8 @@ pub fn top_down(path: &Path, house: &House, agents: &[Pose], trail: &[[f32; 2]])
             30 + ((z1 - p[1]) * scale) as i32,
         )
     };
-    let draw = || -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
-        let root = BitMapBackend::new(path, (w, h)).into_drawing_area();
+    crate::plots::atomic_png(path, "map", |tmp| {
+        let root = BitMapBackend::new(tmp, (w, h)).into_drawing_area();
         root.fill(&WHITE)?;
         for r in &house.rooms {
             let pts: Vec<(i32, i32)> = r.polygon.iter().map(|p| to_px(*p)).collect();
@@ -190,8 +189,5 @@ pub fn top_down(path: &Path, house: &House, agents: &[Pose], trail: &[[f32; 2]])
         }
         root.present()?;
         Ok(())
-    };
-    draw()
-        .map_err(|e| anyhow!("{e}"))
-        .with_context(|| format!("cannot draw the map {}", path.display()))
+    })
 }

@@ -20,7 +20,7 @@ pub fn register_font() {
     });
 }
 
-type DrawResult = std::result::Result<(), Box<dyn std::error::Error + Send + Sync + 'static>>;
+pub type DrawResult = std::result::Result<(), Box<dyn std::error::Error + Send + Sync + 'static>>;
 
 const BAR: RGBColor = RGBColor(52, 101, 164);
 
@@ -33,16 +33,14 @@ pub fn bar_chart(
     value: &str,
     bars: &[(String, f64)],
 ) -> Result<()> {
-    register_font();
     let words = bars.iter().any(|(l, _)| l.len() > 3);
-    let result = if words {
-        horizontal(path, title, value, bars)
-    } else {
-        vertical(path, title, category, value, bars)
-    };
-    result
-        .map_err(|e| anyhow!("{e}"))
-        .with_context(|| format!("cannot draw the chart {}", path.display()))
+    atomic_png(path, "chart", |tmp| {
+        if words {
+            horizontal(tmp, title, value, bars)
+        } else {
+            vertical(tmp, title, category, value, bars)
+        }
+    })
 }
 
 fn max_value(bars: &[(String, f64)]) -> f64 {
@@ -130,8 +128,8 @@ fn horizontal(path: &Path, title: &str, x: &str, bars: &[(String, f64)]) -> Draw
 }
 
 /// Draws with `draw` into a temporary PNG beside `path`, then renames it over `path`, so a
-/// reader never sees half a picture.
-fn atomic_png(path: &Path, draw: impl FnOnce(&Path) -> DrawResult) -> Result<()> {
+/// reader never sees half a picture; a failure says `cannot draw the {what} {path}`.
+pub fn atomic_png(path: &Path, what: &str, draw: impl FnOnce(&Path) -> DrawResult) -> Result<()> {
     register_font();
     let name = path
         .file_name()
@@ -139,7 +137,7 @@ fn atomic_png(path: &Path, draw: impl FnOnce(&Path) -> DrawResult) -> Result<()>
     let tmp = path.with_file_name(format!(".{name}.tmp.png"));
     draw(&tmp)
         .map_err(|e| anyhow!("{e}"))
-        .with_context(|| format!("cannot draw {}", path.display()))?;
+        .with_context(|| format!("cannot draw the {what} {}", path.display()))?;
     std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))
 }
 
@@ -188,7 +186,7 @@ pub fn loss_curves(path: &Path, history: &[ddn_attribute::LogEntry]) -> Result<(
         .fold(f64::MAX, f64::min)
         * 0.95;
     let xmax = history.last().map_or(1.0, |e| e.step as f64).max(1.0);
-    atomic_png(path, |tmp| {
+    atomic_png(path, "loss curves", |tmp| {
         let root = BitMapBackend::new(tmp, (800, 480)).into_drawing_area();
         root.fill(&WHITE)?;
         let mut chart = ChartBuilder::on(&root)
@@ -237,7 +235,7 @@ pub fn projection(
     panels: [(String, Vec<[f64; 2]>); 2],
 ) -> Result<()> {
     let legend_h = 22 * groups.len() as u32 + 20;
-    atomic_png(path, |tmp| {
+    atomic_png(path, "projection", |tmp| {
         let root = BitMapBackend::new(tmp, (1400, 640 + legend_h)).into_drawing_area();
         root.fill(&WHITE)?;
         let (top, legend) = root.split_vertically(640);

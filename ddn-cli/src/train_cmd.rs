@@ -15,7 +15,7 @@ use ddn_attribute::{
 use ddn_dataset::{Dataset, Split};
 use serde::Serialize;
 
-use crate::eval_cmd::bar;
+use crate::eval_cmd::{bar, write_atomic};
 
 #[derive(Debug, Subcommand)]
 pub enum TrainCommand {
@@ -74,10 +74,8 @@ pub struct AttributeArgs {
 
 fn load_dataset(spec: &[String]) -> Result<Dataset> {
     match spec {
-        [k] if k == "bundled" => Ok(ddn_dataset::bundled()?),
-        [k, dir] if k == "official" => Ok(ddn_dataset::official::load(Path::new(dir))
-            .with_context(|| format!("cannot load the official dataset in {dir}"))?
-            .0),
+        [k] if k == "bundled" => crate::eval_cmd::load_dataset(None),
+        [k, dir] if k == "official" => crate::eval_cmd::load_dataset(Some(Path::new(dir))),
         _ => bail!(
             "--dataset {}: expected `bundled` or `official DIR`",
             spec.join(" ")
@@ -86,9 +84,7 @@ fn load_dataset(spec: &[String]) -> Result<Dataset> {
 }
 
 fn write_json(path: &Path, value: &impl Serialize) -> Result<()> {
-    let text = serde_json::to_string_pretty(value)? + "\n";
-    ddn_dataset::official::write_atomic(path, text.as_bytes())
-        .with_context(|| format!("cannot write {}", path.display()))
+    write_atomic(path, &(serde_json::to_string_pretty(value)? + "\n"))
 }
 
 #[derive(Serialize)]
@@ -129,20 +125,13 @@ fn attribute(args: AttributeArgs) -> Result<()> {
     let cache = EmbeddingCache::open(&cache_path, &model_name, encoder.dim())?;
     let cached = CachedTextEncoder::new(&encoder, cache);
 
-    // Encode what is not cached yet, with a progress bar: demands, LG names of the attribute
-    // splits (train, val, and test for the projection), the 109 type names.
+    // Encode what is not cached yet, with a progress bar: what AttributeData::build encodes,
+    // and the attribute-test LG names the projection draws.
     let t0 = Instant::now();
-    let mut texts: Vec<String> = ds.demands().iter().map(|d| d.text.clone()).collect();
-    for split in [
-        Split::AttributeTrain,
-        Split::AttributeVal,
-        Split::AttributeTest,
-    ] {
-        for d in ds.split(split) {
-            texts.extend(d.lg.iter().map(|n| object_key(n)));
-        }
+    let mut texts = AttributeData::texts(&ds);
+    for d in ds.split(Split::AttributeTest) {
+        texts.extend(d.lg.iter().map(|n| object_key(n)));
     }
-    texts.extend(ddn_dataset::ObjectType::ALL.iter().map(|t| t.phrase()));
     let refs: Vec<&str> = texts.iter().map(String::as_str).collect();
     let pb = bar(0, "encoding");
     cached.warm(&refs, &mut |done, total| {
@@ -313,7 +302,7 @@ fn attribute(args: AttributeArgs) -> Result<()> {
             r.unseen_instructions.recall_at_5
         );
     }
-    ddn_dataset::official::write_atomic(&out.join("eval.md"), md.as_bytes())?;
+    write_atomic(&out.join("eval.md"), &md)?;
     print!("{md}");
 
     projection(out, &ds, &objects, &data, &best)?;
@@ -330,8 +319,11 @@ fn projection(
 ) -> Result<()> {
     const DEMANDS: usize = 8;
     let picked: Vec<_> = ds
-        .split(Split::AttributeTest)
-        .filter(|d| d.lg.len() >= 6)
+        .splits()
+        .get(Split::AttributeTest)
+        .iter()
+        .map(|&id| (id, ds.demand(id)))
+        .filter(|(_, d)| d.lg.len() >= 6)
         .take(DEMANDS)
         .collect();
     if picked.len() < 2 {
@@ -340,19 +332,15 @@ fn projection(
     let mut labels = Vec::new();
     let mut raw = Vec::new();
     let mut demand_rows = Vec::new();
-    for (k, d) in picked.iter().enumerate() {
+    for (k, (id, d)) in picked.iter().enumerate() {
         let names: Vec<String> = d.lg.iter().map(|n| object_key(n)).collect();
         let refs: Vec<&str> = names.iter().map(String::as_str).collect();
         let feats = objects.encode_objects(&refs)?;
-        let row = data
-            .demand_texts
-            .iter()
-            .position(|t| *t == d.text)
-            .context("demand missing from the feature table")?;
         for f in feats {
             raw.push(f);
             labels.push(k);
-            demand_rows.push(row as u32);
+            // Demand-feature rows follow the dataset's demand order.
+            demand_rows.push(id.index() as u32);
         }
     }
     let di = candle_core::Tensor::from_slice(
@@ -365,7 +353,7 @@ fn projection(
     let attr = ddn_attribute::l2_normalize(&module.forward(&dem, &obj)?)?.to_vec2::<f32>()?;
     let (raw_xy, raw_share) = eval::pca_2d(&raw)?;
     let (attr_xy, attr_share) = eval::pca_2d(&attr)?;
-    let names: Vec<String> = picked.iter().map(|d| d.text.clone()).collect();
+    let names: Vec<String> = picked.iter().map(|(_, d)| d.text.clone()).collect();
     crate::plots::projection(
         &out.join("attributes.png"),
         &names,

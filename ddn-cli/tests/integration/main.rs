@@ -396,42 +396,22 @@ fn train_attribute_errors_name_the_fix() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("run");
     let missing = tmp.path().join("no-model");
-    let o = ddn(&[
-        "train",
-        "attribute",
-        "--out",
-        out.to_str().unwrap(),
-        "--model",
-        missing.to_str().unwrap(),
-    ]);
-    let (_, err) = text(&o);
-    assert_eq!(o.status.code(), Some(1));
+    let out = out.to_str().unwrap();
+    // `ddn train attribute --out OUT ARGS…` fails with `code`; its stderr.
+    let fails = |args: &[&str], code: i32| -> String {
+        let mut all = vec!["train", "attribute", "--out", out];
+        all.extend_from_slice(args);
+        let o = ddn(&all);
+        assert_eq!(o.status.code(), Some(code), "{args:?}");
+        text(&o).1
+    };
+    let err = fails(&["--model", missing.to_str().unwrap()], 1);
     assert!(err.contains("scripts/fetch-models.sh"), "{err}");
-    let o = ddn(&[
-        "train",
-        "attribute",
-        "--out",
-        out.to_str().unwrap(),
-        "--dataset",
-        "huge",
-    ]);
-    let (_, err) = text(&o);
-    assert_eq!(o.status.code(), Some(1));
+    let err = fails(&["--dataset", "huge"], 1);
     assert!(
         err.contains("expected `bundled` or `official DIR`"),
         "{err}"
     );
-    let o = ddn(&[
-        "train",
-        "attribute",
-        "--out",
-        out.to_str().unwrap(),
-        "--model",
-        &model_dir(),
-        "--preset",
-        "big",
-    ]);
-    let (_, err) = text(&o);
-    assert_eq!(o.status.code(), Some(2));
+    let err = fails(&["--model", &model_dir(), "--preset", "big"], 2);
     assert!(err.contains("paper") && err.contains("mlp"), "{err}");
 }
