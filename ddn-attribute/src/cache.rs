@@ -175,7 +175,7 @@ impl EmbeddingCache {
         if let Some(dir) = self.path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(|e| bad(e.to_string()))?;
         }
-        ddn_dataset::official::write_atomic(&self.path, &out).map_err(|e| bad(e.to_string()))?;
+        ddn_dataset::io::write_atomic(&self.path, &out).map_err(|e| bad(e.to_string()))?;
         self.dirty = false;
         Ok(())
     }

@@ -130,23 +130,7 @@ impl BertTextEncoder {
     }
 }
 
-/// The start of an [`fnv64`] hash.
-pub(crate) const FNV64_START: u64 = 0xcbf2_9ce4_8422_2325;
-
-/// Mixes `bytes` (and their length, so consecutive pieces cannot run together) into `h`,
-/// 8 bytes at a time, FNV-1a style: the 91 MB of model weights take a few milliseconds.
-pub(crate) fn fnv64(mut h: u64, bytes: &[u8]) -> u64 {
-    let mut words = bytes.chunks_exact(8);
-    for w in words.by_ref() {
-        let mut b = [0u8; 8];
-        b.copy_from_slice(w);
-        h = (h ^ u64::from_le_bytes(b)).wrapping_mul(0x0100_0000_01b3);
-    }
-    for &b in words.remainder() {
-        h = (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
-    }
-    (h ^ bytes.len() as u64).wrapping_mul(0x0100_0000_01b3)
-}
+pub(crate) use ddn_dataset::hash::{FNV_OFFSET as FNV64_START, fnv64_words as fnv64};
 
 /// `<folder name>@<64-bit hash of the files>`.
 fn model_id(dir: &Path, files: &[&[u8]]) -> String {

@@ -373,7 +373,7 @@ impl Trainer {
             text += &to_json(e)?;
             text.push('\n');
         }
-        ddn_dataset::official::write_atomic(path, text.as_bytes()).map_err(|e| {
+        ddn_dataset::io::write_atomic(path, text.as_bytes()).map_err(|e| {
             AttributeError::Checkpoint {
                 path: path.to_owned(),
                 message: e.to_string(),
@@ -486,7 +486,7 @@ fn write_tensors(path: &Path, tensors: &FlatTensors, meta: HashMap<String, Strin
         })
         .collect::<Result<Vec<_>>>()?;
     let out = safetensors::serialize(views, Some(meta)).map_err(|e| bad(e.to_string()))?;
-    ddn_dataset::official::write_atomic(path, &out).map_err(|e| bad(e.to_string()))
+    ddn_dataset::io::write_atomic(path, &out).map_err(|e| bad(e.to_string()))
 }
 
 fn read_tensors(path: &Path) -> Result<(FlatTensors, HashMap<String, String>)> {

@@ -138,7 +138,7 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
             }
             if let Some(path) = json {
                 let text = serde_json::to_string_pretty(&stats)?;
-                ddn_dataset::official::write_atomic(&path, text.as_bytes())?;
+                ddn_dataset::io::write_atomic(&path, text.as_bytes())?;
                 println!("wrote {}", path.display());
             }
             Ok(())

@@ -93,14 +93,10 @@ pub fn bar(len: u64, what: &str) -> ProgressBar {
     pb
 }
 
-fn mix(a: u64, b: &str) -> u64 {
-    b.bytes().fold(a ^ 0xcbf2_9ce4_8422_2325, |h, c| {
-        (h ^ c as u64).wrapping_mul(0x100_0000_01b3)
-    })
-}
+use ddn_dataset::hash::keyed_seed as mix;
 
 pub fn write_atomic(path: &Path, text: &str) -> Result<()> {
-    ddn_dataset::official::write_atomic(path, text.as_bytes())
+    ddn_dataset::io::write_atomic(path, text.as_bytes())
         .with_context(|| format!("cannot write {}", path.display()))
 }
 

@@ -38,6 +38,8 @@
 pub mod bundled;
 mod dataset;
 mod error;
+pub mod hash;
+pub mod io;
 mod json;
 mod object;
 pub mod official;

@@ -22,6 +22,7 @@ use crate::dataset::{Dataset, Demand, DemandId, Quirk, Split, Splits};
 use crate::error::{DatasetError, Result};
 use crate::json::{self, OrderedMap};
 use crate::object::ObjectType;
+use crate::io::write_atomic;
 
 /// The WG file.
 pub const INSTRUCTION_FILE: &str = "instruction.json";
@@ -404,23 +405,4 @@ pub fn write_json_atomic(path: &Path, value: &impl Serialize) -> Result<()> {
         .map_err(|e| DatasetError::Invalid(format!("{}: {e}", path.display())))?;
     buf.push(b'\n');
     write_atomic(path, &buf)
-}
-
-/// Writes `bytes` to a temporary file beside `path`, flushes it, then renames it over
-/// `path`: readers see the old file or the new one, never a part.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    use std::io::Write;
-    let io = |source| DatasetError::Io {
-        path: path.to_owned(),
-        source,
-    };
-    let file_name = path
-        .file_name()
-        .map_or_else(|| "out".to_owned(), |n| n.to_string_lossy().into_owned());
-    let tmp = path.with_file_name(format!(".{file_name}.tmp{}", std::process::id()));
-    let mut f = std::fs::File::create(&tmp).map_err(io)?;
-    f.write_all(bytes).map_err(io)?;
-    f.sync_all().map_err(io)?;
-    drop(f);
-    std::fs::rename(&tmp, path).map_err(io)
 }

@@ -118,13 +118,7 @@ pub struct EpisodeLists {
     pub skipped: BTreeMap<Setting, SkipCounts>,
 }
 
-fn mix(a: u64, b: u64) -> u64 {
-    // SplitMix64 of a combined key: decorrelates (seed, setting, index, attempt) streams.
-    let mut z = a ^ b.wrapping_mul(0x9e37_79b9_7f4a_7c15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    z ^ (z >> 31)
-}
+use ddn_dataset::hash::splitmix as mix;
 
 /// Draws the fixed lists: for each setting, `per_setting` episodes, each from its own seeded
 /// stream (so the lists do not depend on thread scheduling), redrawing on a skip.

@@ -8,9 +8,8 @@ use ddn_sim_bridge::{
 };
 
 fn fnv(bytes: impl Iterator<Item = u8>) -> u64 {
-    bytes.fold(0xcbf2_9ce4_8422_2325, |h, b| {
-        (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
-    })
+    let bytes: Vec<u8> = bytes.collect();
+    ddn_dataset::hash::fnv1a(ddn_dataset::hash::FNV_OFFSET, &bytes)
 }
 
 #[test]
