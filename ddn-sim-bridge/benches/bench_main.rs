@@ -6,8 +6,8 @@ use std::sync::Arc;
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use ddn_sim_bridge::{
-    Action, CameraConfig, EmbeddedSim, Frame, GeneratorConfig, HouseSplit, PreparedHouse, Renderer,
-    SimConfig, Simulator, conformance, generate_house,
+    Action, CameraConfig, EmbeddedSim, EpisodeStart, Frame, GeneratorConfig, HouseSplit,
+    PreparedHouse, Renderer, SimConfig, Simulator, conformance, generate_house,
 };
 
 fn setup(seed: u64) -> (PreparedHouse, ddn_sim_bridge::Pose) {
@@ -30,21 +30,27 @@ const WALK: [Action; 8] = [
 
 fn steps(c: &mut Criterion) {
     let (prepared, pose) = setup(5);
-    let mut sim = EmbeddedSim::new(SimConfig {
-        render: false,
-        ..SimConfig::default()
-    })
+    let mut sim = EmbeddedSim::new(
+        SimConfig {
+            render: false,
+            ..SimConfig::default()
+        },
+        prepared,
+    )
     .expect("sim");
     let mut g = c.benchmark_group("step_no_render");
     const N: u64 = 10_000;
     g.throughput(Throughput::Elements(N));
     g.bench_function("10k_steps", |b| {
         b.iter(|| {
-            sim.reset_prepared(&prepared, pose, u32::MAX)
-                .expect("reset");
+            sim.reset(&EpisodeStart {
+                pose,
+                max_steps: u32::MAX,
+            })
+            .expect("reset");
             for k in 0..N as usize {
                 let out = sim.step(WALK[k % WALK.len()]).expect("step");
-                black_box(out.success);
+                black_box(out.success());
             }
         })
     });
@@ -54,18 +60,24 @@ fn steps(c: &mut Criterion) {
 /// A fixed tour of 48 poses through the house (a walk with turns and looks), so every run
 /// renders the same mix of views whatever the number of iterations.
 fn tour(prepared: &PreparedHouse, start: ddn_sim_bridge::Pose) -> Vec<ddn_sim_bridge::Pose> {
-    let mut sim = EmbeddedSim::new(SimConfig {
-        render: false,
-        ..SimConfig::default()
-    })
+    let mut sim = EmbeddedSim::new(
+        SimConfig {
+            render: false,
+            ..SimConfig::default()
+        },
+        prepared.clone(),
+    )
     .expect("sim");
-    sim.reset_prepared(prepared, start, u32::MAX)
-        .expect("reset");
+    sim.reset(&EpisodeStart {
+        pose: start,
+        max_steps: u32::MAX,
+    })
+    .expect("reset");
     let mut poses = Vec::new();
     let mut k = 0usize;
     while poses.len() < 48 {
         let out = sim.step(WALK[k % WALK.len()]).expect("step");
-        if !out.success && WALK[k % WALK.len()] == Action::MoveAhead {
+        if !out.success() && WALK[k % WALK.len()] == Action::MoveAhead {
             sim.step(Action::RotateRight).expect("step");
         }
         poses.push(sim.pose().expect("pose"));

@@ -4,10 +4,11 @@
 //!
 //! ```
 //! use std::sync::Arc;
-//! use ddn_sim_bridge::{conformance, EmbeddedSim, EpisodeStart, GeneratorConfig, SimConfig};
+//! use ddn_sim_bridge::{conformance, EmbeddedSim, GeneratorConfig, PreparedHouse, SimConfig};
 //! let house = Arc::new(ddn_sim_bridge::generate_house(3, &GeneratorConfig::default())?);
 //! let start = conformance::a_start(&house)?;
-//! let make = || EmbeddedSim::new(SimConfig::default()).expect("sim");
+//! let prepared = PreparedHouse::new(house)?;
+//! let make = || EmbeddedSim::new(SimConfig::default(), prepared.clone()).expect("sim");
 //! let passed = conformance::run_all(make, &start)?;
 //! assert_eq!(passed, conformance::CHECKS.len());
 //! # Ok::<(), Box<dyn std::error::Error>>(())
@@ -56,7 +57,6 @@ pub fn a_start(house: &Arc<House>) -> SimResult<EpisodeStart> {
         for c in 0..w as i32 {
             if nav.is_free(ox + c, oz + r) {
                 return Ok(EpisodeStart {
-                    house: house.clone(),
                     pose: Pose {
                         ix: ox + c,
                         iz: oz + r,
@@ -95,7 +95,7 @@ where
 
     // 1: reset.
     let obs = sim.reset(start).map_err(err(1))?;
-    if obs.pose != start.pose || obs.steps != 0 {
+    if obs.pose != start.pose || obs.steps != 0 || !obs.last_action_success {
         return Err(fail(
             1,
             format!(
@@ -117,7 +117,7 @@ where
     // 3: truncation.
     let short = EpisodeStart {
         max_steps: 5,
-        ..start.clone()
+        ..*start
     };
     sim.reset(&short).map_err(err(3))?;
     for k in 1..=5u32 {
@@ -140,7 +140,7 @@ where
     sim.reset(start).map_err(err(4))?;
     for _ in 0..YAWS {
         let out = sim.step(Action::RotateLeft).map_err(err(4))?;
-        if !out.success {
+        if !out.success() {
             return Err(fail(4, "a rotation failed"));
         }
     }
@@ -152,7 +152,7 @@ where
         let out = sim.step(Action::LookUp).map_err(err(4))?;
         let now = out.observation.pose.horizon_deg();
         if h - 30 < HORIZON_MIN_DEG {
-            if out.success || now != h {
+            if out.success() || now != h {
                 return Err(fail(
                     4,
                     format!("LookUp beyond {HORIZON_MIN_DEG}° succeeded"),
@@ -160,7 +160,7 @@ where
             }
             break;
         }
-        if !out.success || now != h - 30 {
+        if !out.success() || now != h - 30 {
             return Err(fail(4, format!("LookUp from {h}° gave {now}°")));
         }
         h = now;
@@ -169,7 +169,7 @@ where
         let out = sim.step(Action::LookDown).map_err(err(4))?;
         let now = out.observation.pose.horizon_deg();
         if h + 30 > HORIZON_MAX_DEG {
-            if out.success || now != h {
+            if out.success() || now != h {
                 return Err(fail(
                     4,
                     format!("LookDown beyond {HORIZON_MAX_DEG}° succeeded"),
@@ -177,7 +177,7 @@ where
             }
             break;
         }
-        if !out.success || now != h + 30 {
+        if !out.success() || now != h + 30 {
             return Err(fail(4, format!("LookDown from {h}° gave {now}°")));
         }
         h = now;
@@ -195,7 +195,7 @@ where
         let after = out.observation.pose;
         if *a == Action::MoveAhead {
             let d = ((after.x() - before.x()).powi(2) + (after.z() - before.z()).powi(2)).sqrt();
-            let ok = if out.success {
+            let ok = if out.success() {
                 (d - 0.25).abs() < 1e-4
             } else {
                 after == before
@@ -203,7 +203,7 @@ where
             if !ok {
                 return Err(fail(
                     5,
-                    format!("MoveAhead (success {}) moved {d:.3} m", out.success),
+                    format!("MoveAhead (success {}) moved {d:.3} m", out.success()),
                 ));
             }
         }

@@ -23,10 +23,11 @@ use rand::{Rng, RngExt};
 use serde::{Deserialize, Serialize};
 
 use crate::action::{Action, Pose};
+use crate::embedded::PreparedHouse;
 use crate::expert::{Expert, NoPlan};
 use crate::generator::HouseSplit;
 use crate::house::House;
-use crate::sim::PreparedHouse;
+use crate::sim::HouseRef;
 
 /// One episode of a fixed evaluation list.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -35,8 +36,8 @@ pub struct Episode {
     pub id: String,
     /// The setting it belongs to.
     pub setting: Setting,
-    /// The generated house's seed.
-    pub house_seed: u64,
+    /// The house.
+    pub house: HouseRef,
     /// Start pose.
     pub start: Pose,
     /// The demand instruction.
@@ -84,18 +85,20 @@ pub fn targets_of(house: &House, types: &[ObjectType]) -> Vec<usize> {
         .collect()
 }
 
-/// Draws one episode in `prepared` (house `house_seed`) for `setting`; `rng` decides the
-/// start and the demand. The demands are those of `split` in `dataset`.
+/// Draws one episode in `prepared` (the house `house`) for `setting`; `rng` decides the
+/// start and the demand. The demands are those of the setting's instruction split in
+/// `dataset`.
 pub fn draw_episode(
     id: String,
     setting: Setting,
-    house_seed: u64,
+    house: HouseRef,
     prepared: &PreparedHouse,
     dataset: &Dataset,
     expert: &mut Expert,
     rng: &mut impl Rng,
 ) -> Result<Episode, Skip> {
     let (_, split) = setting_splits(setting);
+    let house_ref = house;
     let house = &prepared.house;
     let present = house.object_types();
     let candidates: Vec<DemandId> = dataset
@@ -149,7 +152,7 @@ pub fn draw_episode(
     Ok(Episode {
         id,
         setting,
-        house_seed,
+        house: house_ref,
         start: pose,
         demand: demand.text.clone(),
         satisfying_types: demand.objects.clone(),

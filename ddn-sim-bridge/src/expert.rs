@@ -19,9 +19,10 @@ use ddn_metrics::BBox;
 use serde::{Deserialize, Serialize};
 
 use crate::action::{Action, LATTICE_M, Pose};
+use crate::embedded::PreparedHouse;
 use crate::error::Result;
 use crate::render::{CameraConfig, Frame, Renderer};
-use crate::sim::{PreparedHouse, VISIBILITY_M};
+use crate::sim::VISIBILITY_M;
 
 /// Settings of the expert.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]

@@ -46,16 +46,16 @@
 //!
 //! ```
 //! use std::sync::Arc;
-//! use ddn_sim_bridge::{Action, EmbeddedSim, EpisodeStart, GeneratorConfig, SimConfig, Simulator};
+//! use ddn_sim_bridge::{Action, EmbeddedSim, GeneratorConfig, PreparedHouse, SimConfig, Simulator};
 //!
 //! let house = Arc::new(ddn_sim_bridge::generate_house(42, &GeneratorConfig::default())?);
 //! let start = ddn_sim_bridge::conformance::a_start(&house)?;
-//! let mut sim = EmbeddedSim::new(SimConfig::default())?;
+//! let mut sim = EmbeddedSim::new(SimConfig::default(), PreparedHouse::new(house.clone())?)?;
 //! let obs = sim.reset(&start)?;
 //! let frame = obs.frame.expect("rendering is on");
 //! assert_eq!(frame.rgb.len(), 300 * 300 * 3);
 //! let out = sim.step(Action::RotateLeft)?;
-//! assert!(out.success && !out.done);
+//! assert!(out.success() && !out.done);
 //! assert_eq!(out.observation.pose.yaw_deg(), 330);
 //! let views = sim.object_views()?;
 //! assert_eq!(views.len(), house.objects.len());
@@ -65,6 +65,7 @@
 
 pub mod action;
 pub mod conformance;
+mod embedded;
 pub mod episode;
 mod error;
 pub mod expert;
@@ -79,6 +80,7 @@ mod sim;
 pub mod tables;
 
 pub use action::{Action, Pose};
+pub use embedded::{EmbeddedSim, PreparedHouse, SimConfig};
 pub use episode::{Episode, Skip, SkipCounts, draw_episode, setting_splits, targets_of};
 pub use error::{Result, SimError};
 pub use expert::{Expert, ExpertConfig, ExpertStats, NoPlan, Plan};
@@ -88,6 +90,6 @@ pub use nav::NavGrid;
 pub use procthor::{LoadedHouse, load_house, parse_house};
 pub use render::{CameraConfig, Detection, Frame, Renderer, Scene};
 pub use sim::{
-    EmbeddedSim, EpisodeStart, MAX_STEPS, ObjectView, Observation, PreparedHouse, SimConfig,
-    Simulator, StepOutcome, VISIBILITY_M,
+    BadHouseRef, EpisodeStart, HouseRef, MAX_STEPS, ObjectView, Observation, Simulator,
+    StepOutcome, VISIBILITY_M,
 };

@@ -3,8 +3,8 @@
 use std::sync::Arc;
 
 use ddn_sim_bridge::{
-    Action, EmbeddedSim, GeneratorConfig, HouseSplit, SimConfig, Simulator, conformance,
-    generate_house,
+    Action, EmbeddedSim, GeneratorConfig, HouseSplit, PreparedHouse, SimConfig, Simulator,
+    conformance, generate_house,
 };
 
 fn fnv(bytes: impl Iterator<Item = u8>) -> u64 {
@@ -26,10 +26,9 @@ fn same_seed_same_house_same_frames() {
         let start = conformance::a_start(&a).unwrap();
         let mut hashes = Vec::new();
         for house in [&a, &b] {
-            let mut sim = EmbeddedSim::new(SimConfig::default()).unwrap();
-            let mut s = start.clone();
-            s.house = house.clone();
-            sim.reset(&s).unwrap();
+            let prepared = PreparedHouse::new(house.clone()).unwrap();
+            let mut sim = EmbeddedSim::new(SimConfig::default(), prepared).unwrap();
+            sim.reset(&start).unwrap();
             let mut h = Vec::new();
             for k in 0..20 {
                 let act = [

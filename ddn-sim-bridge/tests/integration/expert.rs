@@ -4,8 +4,8 @@
 use std::sync::Arc;
 
 use ddn_sim_bridge::{
-    Action, EmbeddedSim, Expert, ExpertConfig, GeneratorConfig, PreparedHouse, SimConfig,
-    Simulator, generate_house, targets_of,
+    Action, EmbeddedSim, EpisodeStart, Expert, ExpertConfig, GeneratorConfig, PreparedHouse,
+    SimConfig, Simulator, generate_house, targets_of,
 };
 use rand::{RngExt, SeedableRng};
 
@@ -63,15 +63,25 @@ fn expert_plans_reach_a_seen_target_in_the_simulator() {
         };
         assert_eq!(plan.actions.last(), Some(&Action::Done));
         assert_eq!(plan.poses.len(), plan.actions.len());
-        let mut sim = EmbeddedSim::new(SimConfig {
-            render: false,
-            ..SimConfig::default()
+        let mut sim = EmbeddedSim::new(
+            SimConfig {
+                render: false,
+                ..SimConfig::default()
+            },
+            prepared.clone(),
+        )
+        .unwrap();
+        sim.reset(&EpisodeStart {
+            pose: start,
+            max_steps: 100,
         })
         .unwrap();
-        sim.reset_prepared(&prepared, start, 100).unwrap();
         for (k, a) in plan.actions[..plan.actions.len() - 1].iter().enumerate() {
             let out = sim.step(*a).unwrap();
-            assert!(out.success, "house {seed}: expert action {k} ({a}) failed");
+            assert!(
+                out.success(),
+                "house {seed}: expert action {k} ({a}) failed"
+            );
             assert_eq!(out.observation.pose, plan.poses[k + 1]);
         }
         total += 1;
@@ -112,12 +122,19 @@ fn enclosed_objects_never_show_a_pixel() {
         // Walk the house: no frame ever shows an enclosed object.
         let prepared = PreparedHouse::new(house.clone()).unwrap();
         let start = ddn_sim_bridge::conformance::a_start(&house).unwrap().pose;
-        let mut sim = EmbeddedSim::new(SimConfig {
-            camera: ddn_sim_bridge::CameraConfig::with_size(96, 96),
-            render: false,
+        let mut sim = EmbeddedSim::new(
+            SimConfig {
+                camera: ddn_sim_bridge::CameraConfig::with_size(96, 96),
+                render: false,
+            },
+            prepared,
+        )
+        .unwrap();
+        sim.reset(&EpisodeStart {
+            pose: start,
+            max_steps: 10_000,
         })
         .unwrap();
-        sim.reset_prepared(&prepared, start, 10_000).unwrap();
         for k in 0..150 {
             let a = [
                 Action::MoveAhead,
@@ -127,7 +144,7 @@ fn enclosed_objects_never_show_a_pixel() {
                 Action::MoveAhead,
                 Action::LookUp,
             ][k % 6];
-            if !sim.step(a).unwrap().success {
+            if !sim.step(a).unwrap().success() {
                 sim.step(Action::RotateLeft).unwrap();
             }
             for v in sim.object_views().unwrap() {

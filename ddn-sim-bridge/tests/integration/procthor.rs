@@ -49,7 +49,10 @@ fn train_4_loads_with_its_rooms_doors_and_objects() {
     let prepared = PreparedHouse::new(house.clone()).unwrap();
     assert!(prepared.nav.free_count() > 10_000);
     let start = conformance::a_start(&house).unwrap();
-    let make = || ddn_sim_bridge::EmbeddedSim::new(ddn_sim_bridge::SimConfig::default()).unwrap();
+    let make = || {
+        ddn_sim_bridge::EmbeddedSim::new(ddn_sim_bridge::SimConfig::default(), prepared.clone())
+            .unwrap()
+    };
     conformance::run_all(make, &start).unwrap();
 }
 

@@ -60,9 +60,9 @@ proptest! {
             found.unwrap()
         };
         let reach = p.nav.distances_from(start.0, start.1);
-        let mut sim = EmbeddedSim::new(SimConfig { render: false, ..SimConfig::default() }).unwrap();
+        let mut sim = EmbeddedSim::new(SimConfig { render: false, ..SimConfig::default() }, p.clone()).unwrap();
         let pose = ddn_sim_bridge::Pose { ix: start.0, iz: start.1, yaw: 0, horizon: 0 };
-        sim.reset_prepared(p, pose, 10_000).unwrap();
+        sim.reset(&ddn_sim_bridge::EpisodeStart { pose, max_steps: 10_000 }).unwrap();
         for a in actions {
             let out = sim.step(Action::ALL[a]).unwrap();
             let q = out.observation.pose;

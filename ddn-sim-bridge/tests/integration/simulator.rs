@@ -3,8 +3,8 @@
 use std::sync::Arc;
 
 use ddn_sim_bridge::{
-    Action, CameraConfig, EmbeddedSim, GeneratorConfig, HouseSplit, PreparedHouse, SimConfig,
-    Simulator, conformance, generate_house,
+    Action, CameraConfig, EmbeddedSim, EpisodeStart, GeneratorConfig, HouseSplit, PreparedHouse,
+    SimConfig, Simulator, conformance, generate_house,
 };
 
 #[test]
@@ -13,12 +13,16 @@ fn generated_houses_pass_the_conformance_suite() {
     for i in 0..5 {
         let house = Arc::new(generate_house(HouseSplit::Val.seed(i), &cfg).unwrap());
         let start = conformance::a_start(&house).unwrap();
+        let prepared = PreparedHouse::new(house.clone()).unwrap();
         for render in [true, false] {
             let make = || {
-                EmbeddedSim::new(SimConfig {
-                    camera: CameraConfig::with_size(64, 64),
-                    render,
-                })
+                EmbeddedSim::new(
+                    SimConfig {
+                        camera: CameraConfig::with_size(64, 64),
+                        render,
+                    },
+                    prepared.clone(),
+                )
                 .unwrap()
             };
             assert_eq!(
@@ -33,7 +37,11 @@ fn generated_houses_pass_the_conformance_suite() {
 fn frames_have_depth_ids_and_consistent_boxes() {
     let house = Arc::new(generate_house(21, &GeneratorConfig::default()).unwrap());
     let start = conformance::a_start(&house).unwrap();
-    let mut sim = EmbeddedSim::new(SimConfig::default()).unwrap();
+    let mut sim = EmbeddedSim::new(
+        SimConfig::default(),
+        PreparedHouse::new(house.clone()).unwrap(),
+    )
+    .unwrap();
     sim.reset(&start).unwrap();
     for _ in 0..12 {
         let out = sim.step(Action::RotateRight).unwrap();
@@ -64,12 +72,19 @@ fn visibility_and_success_range_differ_as_documented() {
         let house = Arc::new(generate_house(HouseSplit::Train.seed(100 + i), &cfg).unwrap());
         let prepared = PreparedHouse::new(house.clone()).unwrap();
         let start = conformance::a_start(&house).unwrap();
-        let mut sim = EmbeddedSim::new(SimConfig {
-            camera: CameraConfig::with_size(96, 96),
-            render: false,
+        let mut sim = EmbeddedSim::new(
+            SimConfig {
+                camera: CameraConfig::with_size(96, 96),
+                render: false,
+            },
+            prepared,
+        )
+        .unwrap();
+        sim.reset(&EpisodeStart {
+            max_steps: 1000,
+            ..start
         })
         .unwrap();
-        sim.reset_prepared(&prepared, start.pose, 1000).unwrap();
         for k in 0..200 {
             let a = if k % 9 == 4 {
                 Action::RotateLeft
@@ -79,7 +94,7 @@ fn visibility_and_success_range_differ_as_documented() {
                 Action::MoveAhead
             };
             let out = sim.step(a).unwrap();
-            if !out.success && a == Action::MoveAhead {
+            if !out.success() && a == Action::MoveAhead {
                 sim.step(Action::RotateRight).unwrap();
             }
             if k % 10 != 0 {
@@ -111,10 +126,13 @@ fn visibility_and_success_range_differ_as_documented() {
 fn blocked_moves_leave_the_pose_unchanged() {
     let house = Arc::new(generate_house(8, &GeneratorConfig::default()).unwrap());
     let start = conformance::a_start(&house).unwrap();
-    let mut sim = EmbeddedSim::new(SimConfig {
-        camera: CameraConfig::with_size(32, 32),
-        render: false,
-    })
+    let mut sim = EmbeddedSim::new(
+        SimConfig {
+            camera: CameraConfig::with_size(32, 32),
+            render: false,
+        },
+        PreparedHouse::new(house.clone()).unwrap(),
+    )
     .unwrap();
     sim.reset(&start).unwrap();
     // Walk into the nearest wall: eventually a move fails, and the pose stays.
@@ -122,7 +140,7 @@ fn blocked_moves_leave_the_pose_unchanged() {
     for _ in 0..99 {
         let before = sim.pose().unwrap();
         let out = sim.step(Action::MoveAhead).unwrap();
-        if !out.success {
+        if !out.success() {
             assert_eq!(out.observation.pose, before);
             failed = true;
             break;
@@ -148,12 +166,19 @@ fn occlusion_culling_changes_no_pixel() {
         let mut plain = Renderer::new(cam).unwrap();
         plain.set_occlusion_culling(false);
         let (mut a, mut b) = (Frame::new(&cam), Frame::new(&cam));
-        let mut sim = EmbeddedSim::new(SimConfig {
-            camera: cam,
-            render: false,
+        let mut sim = EmbeddedSim::new(
+            SimConfig {
+                camera: cam,
+                render: false,
+            },
+            prepared.clone(),
+        )
+        .unwrap();
+        sim.reset(&EpisodeStart {
+            max_steps: 10_000,
+            ..start
         })
         .unwrap();
-        sim.reset_prepared(&prepared, start.pose, 10_000).unwrap();
         for k in 0..80 {
             let act = [
                 Action::MoveAhead,
@@ -163,7 +188,7 @@ fn occlusion_culling_changes_no_pixel() {
                 Action::MoveAhead,
                 Action::LookUp,
             ][k % 6];
-            if !sim.step(act).unwrap().success && act == Action::MoveAhead {
+            if !sim.step(act).unwrap().success() && act == Action::MoveAhead {
                 sim.step(Action::RotateLeft).unwrap();
             }
             let p = sim.pose().unwrap();
