@@ -2,9 +2,11 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
-use clap::{Args, Subcommand};
-use ddn_dataset::{Dataset, DatasetStats, Quirk};
+use anyhow::{Context, Result, bail};
+use clap::Subcommand;
+use ddn_dataset::{DatasetStats, Quirk};
+
+use crate::args::DatasetArg;
 
 #[derive(Debug, Subcommand)]
 pub enum DatasetCommand {
@@ -12,7 +14,7 @@ pub enum DatasetCommand {
     /// them as PNG charts.
     Stats {
         #[command(flatten)]
-        source: Source,
+        source: DatasetArg,
         /// Write the histograms as PNG charts into this folder.
         #[arg(long, value_name = "DIR")]
         plots: Option<PathBuf>,
@@ -23,60 +25,21 @@ pub enum DatasetCommand {
     /// Check a dataset: hard errors fail with exit code 1, quirks are listed as warnings.
     Validate {
         #[command(flatten)]
-        source: Source,
+        source: DatasetArg,
     },
     /// Write a dataset in the official DDN file layout (instruction.json, answer.json,
     /// the split files, LGO_all.json) so other tools can read it.
     Export {
         #[command(flatten)]
-        source: Source,
-        /// The folder to write (created if needed; files in it are replaced atomically).
+        source: DatasetArg,
+        /// The folder to write (created if needed; each file is written atomically).
         #[arg(long, value_name = "DIR")]
         out: PathBuf,
+        /// Replace dataset files that already exist in --out (without it, existing files
+        /// are an error that lists them).
+        #[arg(long)]
+        force: bool,
     },
-}
-
-/// Which dataset to read.
-#[derive(Debug, Args)]
-pub struct Source {
-    /// A folder in the official DDN layout (e.g. ../shared/ddn-official-dataset); without it
-    /// the bundled dataset compiled into ddn is used.
-    #[arg(long, value_name = "DIR")]
-    official: Option<PathBuf>,
-}
-
-struct Loaded {
-    dataset: Dataset,
-    quirks: Vec<Quirk>,
-    /// Pairs as listed in the files, repeats included (official data only).
-    listed_pairs: Option<usize>,
-}
-
-impl Source {
-    fn load(&self) -> Result<Loaded> {
-        match &self.official {
-            Some(dir) => {
-                let (dataset, report) = ddn_dataset::official::load(dir).with_context(|| {
-                    format!("cannot load the official dataset in {}", dir.display())
-                })?;
-                tracing::debug!(files = report.files.len(), "official dataset loaded");
-                Ok(Loaded {
-                    dataset,
-                    quirks: report.quirks,
-                    listed_pairs: Some(report.listed_pairs),
-                })
-            }
-            None => {
-                let dataset = ddn_dataset::bundled().context("the bundled dataset is invalid")?;
-                let quirks = dataset.quirks();
-                Ok(Loaded {
-                    dataset,
-                    quirks,
-                    listed_pairs: None,
-                })
-            }
-        }
-    }
 }
 
 fn print_quirks(quirks: &[Quirk]) {
@@ -120,7 +83,7 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
             plots,
             json,
         } => {
-            let loaded = source.load()?;
+            let loaded = source.load_report()?;
             let stats = DatasetStats::of(&loaded.dataset);
             print!("{stats}");
             if let Some(listed) = loaded.listed_pairs {
@@ -144,7 +107,7 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
             Ok(())
         }
         DatasetCommand::Validate { source } => {
-            let loaded = source.load()?;
+            let loaded = source.load_report()?;
             let d = &loaded.dataset;
             println!(
                 "{}: valid ({} instructions, {} pairs)",
@@ -155,8 +118,19 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
             print_quirks(&loaded.quirks);
             Ok(())
         }
-        DatasetCommand::Export { source, out } => {
-            let loaded = source.load()?;
+        DatasetCommand::Export { source, out, force } => {
+            let existing: Vec<&str> = ddn_dataset::official::file_names()
+                .into_iter()
+                .filter(|f| out.join(f).exists())
+                .collect();
+            if !existing.is_empty() && !force {
+                bail!(
+                    "{} already holds dataset files that export would replace: {}; pass --force to replace them, or choose another --out",
+                    out.display(),
+                    existing.join(", ")
+                );
+            }
+            let loaded = source.load_report()?;
             let files = ddn_dataset::official::export(&loaded.dataset, &out)
                 .with_context(|| format!("cannot export to {}", out.display()))?;
             println!(

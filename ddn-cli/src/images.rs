@@ -66,7 +66,7 @@ pub fn write_rgb(path: &Path, frame: &Frame) -> Result<()> {
 }
 
 /// Writes frames as an animated GIF, 4 frames per second.
-pub fn write_gif(path: &Path, frames: &[Frame]) -> Result<()> {
+pub fn write_gif(path: &Path, frames: &[std::sync::Arc<Frame>]) -> Result<()> {
     use image::codecs::gif::{GifEncoder, Repeat};
     let file =
         std::fs::File::create(path).with_context(|| format!("cannot write {}", path.display()))?;

@@ -3,6 +3,7 @@
 //! Exit codes: 0 on success, 1 when the command fails (the error and its causes are printed
 //! as one sentence each), 2 on a usage error.
 
+mod args;
 mod dataset_cmd;
 mod eval_cmd;
 mod images;
@@ -74,11 +75,28 @@ fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e}");
+            eprintln!("error: {}", shorten_line(&e.to_string()));
             for cause in e.chain().skip(1) {
-                eprintln!("  caused by: {cause}");
+                eprintln!("  caused by: {}", shorten_line(&cause.to_string()));
             }
             ExitCode::FAILURE
         }
     }
+}
+
+/// A message line cut in the middle when it is long (a 1 MB demand quoted in an error), so
+/// both its start and the end that says what would be valid stay readable.
+pub fn shorten_line(line: &str) -> String {
+    const HEAD: usize = 400;
+    const TAIL: usize = 200;
+    let n = line.chars().count();
+    if n <= HEAD + TAIL + 40 {
+        return line.to_owned();
+    }
+    let head: String = line.chars().take(HEAD).collect();
+    let tail: String = line.chars().skip(n - TAIL).collect();
+    format!(
+        "{head} … ({} characters left out) … {tail}",
+        n - HEAD - TAIL
+    )
 }

@@ -6,8 +6,8 @@ use std::sync::Arc;
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
 use ddn_sim_bridge::{
-    CameraConfig, EmbeddedSim, GeneratorConfig, House, HouseSplit, NavGrid, Pose, PreparedHouse,
-    SimConfig, Simulator, generate_house, load_house,
+    CameraConfig, EmbeddedSim, EpisodeStart, GeneratorConfig, House, HouseRef, HouseSplit, NavGrid,
+    Pose, PreparedHouse, SimConfig, Simulator, generate_house, load_house,
 };
 
 #[derive(Debug, Subcommand)]
@@ -22,8 +22,8 @@ pub enum SimCommand {
     /// Generate many houses and report how many object types each holds (compare with
     /// ProcTHOR-10K: about 35-38 distinct types per house).
     Stats {
-        /// Houses to generate.
-        #[arg(long, default_value_t = 200)]
+        /// Houses to generate (1..=100000).
+        #[arg(long, default_value_t = 200, value_parser = clap::builder::RangedU64ValueParser::<u64>::new().range(1..=100_000))]
         houses: u64,
         /// Which split's seeds.
         #[arg(long, value_enum, default_value_t = SplitArg::Train)]
@@ -53,8 +53,35 @@ impl From<SplitArg> for HouseSplit {
 pub struct HouseArg {
     /// A house seed (generated; train seeds are 0-999999, val 1000000-1999999, test
     /// 2000000-2999999) or a ProcTHOR house JSON file.
-    #[arg(long, value_name = "SEED|FILE")]
-    house: String,
+    #[arg(long, value_name = "SEED|FILE", value_parser = parse_house)]
+    house: HouseRef,
+}
+
+/// `--house`: a whole number is a generator seed, anything else must be an existing file.
+fn parse_house(s: &str) -> Result<HouseRef, String> {
+    if let Ok(seed) = s.parse::<u64>() {
+        return Ok(HouseRef::Seed(seed));
+    }
+    let path = Path::new(s);
+    if path.is_file() {
+        return Ok(HouseRef::File(path.to_owned()));
+    }
+    Err(format!(
+        "{:?} is neither a seed (a whole number) nor an existing ProcTHOR JSON file",
+        ddn_dataset::io::shorten(s, 200)
+    ))
+}
+
+/// The views `--views` may ask for: 360/N degrees must be a whole number of 30° turns.
+const VIEWS: [u32; 6] = [1, 2, 3, 4, 6, 12];
+
+fn parse_views(s: &str) -> Result<u32, String> {
+    match s.parse::<u32>() {
+        Ok(n) if VIEWS.contains(&n) => Ok(n),
+        _ => Err(format!(
+            "{s:?}: the views must split 360° into whole 30° turns, so N is one of 1, 2, 3, 4, 6, 12"
+        )),
+    }
 }
 
 #[derive(Debug, Args)]
@@ -64,53 +91,56 @@ pub struct RenderArgs {
     /// Output folder.
     #[arg(long, value_name = "DIR")]
     out: PathBuf,
-    /// Image size in pixels (square).
-    #[arg(long, default_value_t = 300)]
+    /// Image size in pixels (square, 16..=1024).
+    #[arg(long, default_value_t = 300, value_parser = clap::builder::RangedU64ValueParser::<u32>::new().range(crate::eval_cmd::SIZES))]
     size: u32,
     /// Agent pose "x,z,yaw,horizon" in metres and degrees (default: the file's agent pose,
     /// or a free spot near the middle of the largest room).
-    #[arg(long, value_name = "X,Z,YAW,HORIZON")]
-    pose: Option<String>,
-    /// Also render this many views turning right by 360/N degrees.
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, value_name = "X,Z,YAW,HORIZON", value_parser = parse_pose)]
+    pose: Option<Pose>,
+    /// Render N views, turning right by 360/N degrees between them (N in 1, 2, 3, 4, 6, 12).
+    #[arg(long, default_value_t = 4, value_parser = parse_views)]
     views: u32,
 }
 
 impl HouseArg {
     pub fn load(&self) -> Result<(House, Option<Pose>)> {
-        if let Ok(seed) = self.house.parse::<u64>() {
-            let h = generate_house(seed, &GeneratorConfig::default())
-                .with_context(|| format!("cannot generate house {seed}"))?;
-            return Ok((h, None));
+        match &self.house {
+            HouseRef::Seed(seed) => {
+                let h = generate_house(*seed, &GeneratorConfig::default())
+                    .with_context(|| format!("cannot generate house {seed}"))?;
+                Ok((h, None))
+            }
+            HouseRef::File(path) => {
+                let loaded = load_house(path)
+                    .with_context(|| format!("cannot load house {}", path.display()))?;
+                // Once, plain: warnings go to stderr as text, not through the log.
+                for w in &loaded.warnings {
+                    eprintln!("warning: {}", crate::shorten_line(&w.to_string()));
+                }
+                Ok((loaded.house, loaded.agent))
+            }
+            HouseRef::Scene(s) => {
+                bail!("scene {s:?}: the embedded simulator renders seeds and files")
+            }
         }
-        let path = Path::new(&self.house);
-        if !path.exists() {
-            bail!(
-                "--house {:?} is neither a seed (a whole number) nor an existing ProcTHOR JSON file",
-                self.house
-            );
-        }
-        let loaded =
-            load_house(path).with_context(|| format!("cannot load house {}", path.display()))?;
-        for w in &loaded.warnings {
-            tracing::warn!("{w}");
-            eprintln!("warning: {w}");
-        }
-        Ok((loaded.house, loaded.agent))
     }
 }
 
-fn parse_pose(s: &str) -> Result<Pose> {
+fn parse_pose(s: &str) -> Result<Pose, String> {
+    let bad = || {
+        format!(
+            "{:?}: expected four numbers x,z,yaw,horizon (metres, degrees)",
+            ddn_dataset::io::shorten(s, 100)
+        )
+    };
     let v: Vec<f32> = s
         .split(',')
         .map(|x| x.trim().parse::<f32>())
         .collect::<Result<_, _>>()
-        .with_context(|| format!("--pose {s:?}: expected four numbers x,z,yaw,horizon"))?;
-    if v.len() != 4 {
-        bail!(
-            "--pose {s:?}: expected four numbers x,z,yaw,horizon, got {}",
-            v.len()
-        );
+        .map_err(|_| bad())?;
+    if v.len() != 4 || v.iter().any(|x| !x.is_finite()) {
+        return Err(bad());
     }
     Ok(Pose::from_metres(v[0], v[1], v[2], v[3]))
 }
@@ -261,8 +291,8 @@ pub fn run(cmd: SimCommand) -> Result<()> {
 fn render(args: RenderArgs) -> Result<()> {
     let (house, agent) = args.house.load()?;
     let prepared = PreparedHouse::new(Arc::new(house)).context("the house cannot be simulated")?;
-    let pose = match &args.pose {
-        Some(s) => parse_pose(s)?,
+    let pose = match args.pose {
+        Some(p) => p,
         None => agent
             .filter(|p| prepared.nav.admits(p))
             .or_else(|| default_pose(&prepared.house, &prepared.nav))
@@ -271,14 +301,22 @@ fn render(args: RenderArgs) -> Result<()> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
     let cam = CameraConfig::with_size(args.size, args.size);
-    let mut sim = EmbeddedSim::new(SimConfig {
-        camera: cam,
-        render: true,
-    })?;
-    sim.reset_prepared(&prepared, pose, ddn_sim_bridge::MAX_STEPS)
-        .with_context(|| format!("pose {pose} is not free floor of {}", prepared.house.name))?;
-    let views = args.views.max(1);
-    let turns_per_view = (12 / views).max(1);
+    let name = prepared.house.name.clone();
+    let mut sim = EmbeddedSim::new(
+        SimConfig {
+            camera: cam,
+            render: true,
+        },
+        prepared.clone(),
+    )?;
+    sim.reset(&EpisodeStart {
+        pose,
+        // One turn per 30°, whatever the views: never the step limit.
+        max_steps: u32::MAX,
+    })
+    .with_context(|| format!("pose {pose} is not free floor of {name}"))?;
+    let views = args.views;
+    let turns_per_view = 12 / views;
     let mut written = Vec::new();
     for v in 0..views {
         let frame = sim.render_now()?.clone();

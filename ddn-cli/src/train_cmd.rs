@@ -4,7 +4,8 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
+use clap::builder::RangedU64ValueParser;
 use clap::{Args, Subcommand};
 use ddn_attribute::eval::{self, RankingScore, Space};
 use ddn_attribute::{
@@ -12,10 +13,11 @@ use ddn_attribute::{
     CachedTextEncoder, EmbeddingCache, LogEntry, ObjectEncoder, TextEncoder, TextObjectEncoder,
     TrainConfig, Trainer, contrastive::object_key, rows_tensor,
 };
+use ddn_dataset::io::DirLock;
 use ddn_dataset::{Dataset, Split};
 use serde::Serialize;
 
-use crate::eval_cmd::{bar, write_atomic};
+use crate::args::{DatasetArg, bar, holder, write_atomic};
 
 #[derive(Debug, Subcommand)]
 pub enum TrainCommand {
@@ -39,9 +41,8 @@ enum Preset {
 
 #[derive(Debug, Args)]
 pub struct AttributeArgs {
-    /// `bundled`, or `official DIR` for a folder of the official DDN files.
-    #[arg(long, num_args = 1..=2, value_names = ["KIND", "DIR"], default_values_t = ["bundled".to_owned()])]
-    dataset: Vec<String>,
+    #[command(flatten)]
+    dataset: DatasetArg,
     /// The run folder.
     #[arg(long, value_name = "DIR")]
     out: PathBuf,
@@ -51,15 +52,15 @@ pub struct AttributeArgs {
     /// Architecture.
     #[arg(long, value_enum, default_value_t = Preset::Paper)]
     preset: Preset,
-    /// Optimiser steps (default: 400 for the official data, 200 for the bundled dataset: a
-    /// fifth of the size, its validation loss bottoms out near step 200).
-    #[arg(long)]
+    /// Optimiser steps, 1..=1000000 (default: 400 for the official data, 200 for the bundled
+    /// dataset: a fifth of the size, its validation loss bottoms out near step 200).
+    #[arg(long, value_parser = RangedU64ValueParser::<usize>::new().range(1..=1_000_000))]
     steps: Option<usize>,
-    /// Anchor demands per batch (default: 64).
-    #[arg(long)]
+    /// Anchor demands per batch, 2..=4096 (default: 64).
+    #[arg(long, value_parser = RangedU64ValueParser::<usize>::new().range(2..=4096))]
     batch: Option<usize>,
-    /// Peak learning rate (default: 1e-3).
-    #[arg(long)]
+    /// Peak learning rate, a number in (0, 1] (default: 1e-3).
+    #[arg(long, value_parser = parse_lr)]
     lr: Option<f64>,
     /// Seed of weights, batches and dropout (default: 2023).
     #[arg(long)]
@@ -68,18 +69,14 @@ pub struct AttributeArgs {
     #[arg(long, value_name = "FILE")]
     cache: Option<PathBuf>,
     /// Pause after this many steps; the run resumes when the command is run again.
-    #[arg(long, value_name = "STEP")]
+    #[arg(long, value_name = "STEP", value_parser = RangedU64ValueParser::<usize>::new().range(1..=1_000_000))]
     stop_at: Option<usize>,
 }
 
-fn load_dataset(spec: &[String]) -> Result<Dataset> {
-    match spec {
-        [k] if k == "bundled" => crate::eval_cmd::load_dataset(None),
-        [k, dir] if k == "official" => crate::eval_cmd::load_dataset(Some(Path::new(dir))),
-        _ => bail!(
-            "--dataset {}: expected `bundled` or `official DIR`",
-            spec.join(" ")
-        ),
+fn parse_lr(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && v > 0.0 && v <= 1.0 => Ok(v),
+        _ => Err(format!("{s:?} is not a learning rate in (0, 1]")),
     }
 }
 
@@ -111,9 +108,28 @@ pub fn run(cmd: TrainCommand) -> Result<()> {
 }
 
 fn attribute(args: AttributeArgs) -> Result<()> {
-    let ds = load_dataset(&args.dataset)?;
+    // Every setting is checked before any work (the text encoding takes seconds).
+    let mut cfg = TrainConfig::default();
+    cfg.steps = match (args.steps, &args.dataset.official) {
+        (Some(s), _) => s,
+        (None, None) => 200,
+        (None, Some(_)) => cfg.steps,
+    };
+    // Short runs (tests, smoke checks) get a proportionally short warm-up.
+    cfg.warmup_steps = cfg.warmup_steps.min(cfg.steps / 10);
+    if let Some(b) = args.batch {
+        cfg.batch_demands = b;
+    }
+    if let Some(lr) = args.lr {
+        cfg.optimizer.lr = lr;
+    }
+    if let Some(seed) = args.seed {
+        cfg.seed = seed;
+    }
+    cfg.validate()?;
+    let ds = args.dataset.load()?;
     let out = &args.out;
-    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let _lock = DirLock::acquire(out, &holder())?;
     let encoder = BertTextEncoder::load(&args.model).context("cannot load the text encoder")?;
     // Keyed by content, not folder name: another model in a folder of the same name gets
     // neither this cache nor this run.
@@ -157,23 +173,6 @@ fn attribute(args: AttributeArgs) -> Result<()> {
         Preset::Mlp => AttributeConfig::mlp(encoder.dim(), objects.dim()),
     };
     model_cfg.validate()?;
-    let mut cfg = TrainConfig::default();
-    cfg.steps = match (args.steps, args.dataset[0].as_str()) {
-        (Some(s), _) => s,
-        (None, "bundled") => 200,
-        (None, _) => cfg.steps,
-    };
-    // Short runs (tests, smoke checks) get a proportionally short warm-up.
-    cfg.warmup_steps = cfg.warmup_steps.min(cfg.steps / 10);
-    if let Some(b) = args.batch {
-        cfg.batch_demands = b;
-    }
-    if let Some(lr) = args.lr {
-        cfg.optimizer.lr = lr;
-    }
-    if let Some(seed) = args.seed {
-        cfg.seed = seed;
-    }
     let mut trainer = Trainer::new(
         model_cfg.clone(),
         cfg.clone(),
@@ -195,7 +194,7 @@ fn attribute(args: AttributeArgs) -> Result<()> {
     write_json(
         &out.join("config.json"),
         &RunConfig {
-            dataset: args.dataset.join(" "),
+            dataset: args.dataset.describe(),
             model_dir: args.model.display().to_string(),
             fingerprint: &data.fingerprint,
             module: &model_cfg,

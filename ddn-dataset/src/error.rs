@@ -45,6 +45,34 @@ pub enum DatasetError {
         source: std::io::Error,
     },
 
+    /// A run folder is held by another process.
+    #[error(
+        "{} is in use by another ddn process ({holder}); wait for it to finish, or use another folder",
+        dir.display()
+    )]
+    Locked {
+        /// The folder.
+        dir: PathBuf,
+        /// Who holds it, as the holder wrote it (pid, command, start time).
+        holder: String,
+    },
+
+    /// A run folder was written by a run with other settings.
+    #[error(
+        "{}: this folder was written with {field} = {was}, this run has {field} = {now}; rerun with the same settings or use another folder",
+        path.display()
+    )]
+    IdentityMismatch {
+        /// The identity file.
+        path: PathBuf,
+        /// The first field that differs.
+        field: String,
+        /// Its value in the folder.
+        was: String,
+        /// Its value in this run.
+        now: String,
+    },
+
     /// A file is not valid JSON, or not of the expected shape.
     #[error("{}:{line}:{column}: {message}", path.display())]
     Json {

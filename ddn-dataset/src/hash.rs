@@ -48,6 +48,30 @@ pub fn splitmix(a: u64, b: u64) -> u64 {
     z ^ (z >> 31)
 }
 
+/// A fingerprint of a dataset's content (demands, their WG types and LG names, and the
+/// splits), as 16 hex digits: run folders record it, so a rerun on other data is refused.
+pub fn dataset_fingerprint(ds: &crate::Dataset) -> String {
+    let mut h = FNV_OFFSET;
+    for d in ds.demands() {
+        h = fnv64_words(h, d.text.as_bytes());
+        for t in &d.objects {
+            h = fnv64_words(h, t.as_str().as_bytes());
+        }
+        h = fnv64_words(h, b"|");
+        for n in &d.lg {
+            h = fnv64_words(h, n.as_bytes());
+        }
+        h = fnv64_words(h, b"#");
+    }
+    for split in crate::Split::ALL {
+        h = fnv64_words(h, split.name().as_bytes());
+        for id in ds.splits().get(split) {
+            h = fnv64_words(h, &(id.0 as u64).to_le_bytes());
+        }
+    }
+    format!("{h:016x}")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -58,7 +82,10 @@ mod tests {
         assert_eq!(fnv1a(FNV_OFFSET, b""), 0xcbf2_9ce4_8422_2325);
         assert_eq!(fnv1a(FNV_OFFSET, b"a"), 0xaf63_dc4c_8601_ec8c);
         assert_eq!(keyed_seed(0, "a"), fnv1a(FNV_OFFSET, b"a"));
-        assert_ne!(fnv64_words(FNV_OFFSET, b"ab"), fnv64_words(FNV_OFFSET, b"ba"));
+        assert_ne!(
+            fnv64_words(FNV_OFFSET, b"ab"),
+            fnv64_words(FNV_OFFSET, b"ba")
+        );
         assert_ne!(splitmix(1, 2), splitmix(2, 1));
     }
 }

@@ -20,9 +20,9 @@ use serde::Serialize;
 
 use crate::dataset::{Dataset, Demand, DemandId, Quirk, Split, Splits};
 use crate::error::{DatasetError, Result};
+use crate::io::write_atomic;
 use crate::json::{self, OrderedMap};
 use crate::object::ObjectType;
-use crate::io::write_atomic;
 
 /// The WG file.
 pub const INSTRUCTION_FILE: &str = "instruction.json";
@@ -328,6 +328,18 @@ fn check_inverse(
 fn join(set: &BTreeSet<ObjectType>) -> String {
     let v: Vec<&str> = set.iter().map(|t| t.as_str()).collect();
     format!("[{}]", v.join(", "))
+}
+
+/// The files [`export`] writes, in the order it writes them.
+pub fn file_names() -> Vec<&'static str> {
+    let mut v = vec![INSTRUCTION_FILE, ANSWER_FILE];
+    for split in Split::ALL {
+        let (file, answer) = split_files(split);
+        v.push(file);
+        v.extend(answer);
+    }
+    v.push(LG_FILE);
+    v
 }
 
 /// Writes `dataset` in the official layout into `dir` (created if needed), every file

@@ -2,12 +2,11 @@
 //! with rendering (the FBE* baseline, which renders and maps every step).
 
 use std::hint::black_box;
-use std::sync::Arc;
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use ddn_policy::eval::{EpisodeListConfig, HouseSet, make_episode_lists};
 use ddn_policy::{FbeAgent, rollout};
-use ddn_sim_bridge::{CameraConfig, EmbeddedSim, Expert, ExpertConfig, SimConfig, targets_of};
+use ddn_sim_bridge::{CameraConfig, Expert, ExpertConfig, SimConfig, targets_of};
 
 fn benches(c: &mut Criterion) {
     let dataset = ddn_dataset::bundled().expect("dataset");
@@ -25,7 +24,7 @@ fn benches(c: &mut Criterion) {
     g.bench_function("astar_plans", |b| {
         b.iter(|| {
             for e in episodes {
-                let p = houses.get(e.house_seed).expect("house");
+                let p = houses.get(&e.house).expect("house");
                 let t = targets_of(&p.house, &e.satisfying_types);
                 black_box(expert.plan(p, e.start, &t).ok());
             }
@@ -36,18 +35,20 @@ fn benches(c: &mut Criterion) {
     let mut g = c.benchmark_group("rollout");
     g.sample_size(10);
     let cam = CameraConfig::default();
-    let mut sim = EmbeddedSim::new(SimConfig {
+    let cfg = SimConfig {
         camera: cam,
         render: true,
-    })
-    .expect("sim");
-    sim.register(houses.iter().cloned());
+    };
     let few: Vec<_> = episodes.iter().take(8).collect();
+    let mut sims: Vec<_> = few
+        .iter()
+        .map(|e| houses.simulator(&e.house, cfg).expect("sim"))
+        .collect();
     let steps: u64 = few
         .iter()
-        .map(|e| {
-            let h: &Arc<_> = &houses.get(e.house_seed).expect("house").house;
-            rollout(&mut sim, h, e, &mut FbeAgent::new(cam, 0), 0, false)
+        .zip(&mut sims)
+        .map(|(e, sim)| {
+            rollout(sim, e, &mut FbeAgent::new(cam, 0), 0, false)
                 .expect("rollout")
                 .actions
                 .len() as u64
@@ -56,11 +57,8 @@ fn benches(c: &mut Criterion) {
     g.throughput(Throughput::Elements(steps));
     g.bench_function("fbe_steps_rendered_300", |b| {
         b.iter(|| {
-            for e in &few {
-                let h = &houses.get(e.house_seed).expect("house").house;
-                black_box(
-                    rollout(&mut sim, h, e, &mut FbeAgent::new(cam, 0), 0, false).expect("rollout"),
-                );
+            for (e, sim) in few.iter().zip(&mut sims) {
+                black_box(rollout(sim, e, &mut FbeAgent::new(cam, 0), 0, false).expect("rollout"));
             }
         })
     });

@@ -6,10 +6,12 @@ use std::collections::VecDeque;
 use ddn_metrics::BBox;
 use ddn_sim_bridge::action::{LOOK_DEG, YAWS};
 use ddn_sim_bridge::{Action, CameraConfig, Frame, Observation, Pose, VISIBILITY_M};
+
+use crate::error::PolicyError;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::agent::{Agent, Task};
+use crate::agent::{Agent, Oracle, Task};
 
 /// Uniform over the six actions; at Done, a box chosen uniformly among the instances with
 /// pixels in the frame. Seeded: the same seed gives the same episode.
@@ -28,20 +30,33 @@ impl RandomAgent {
 }
 
 impl Agent for RandomAgent {
+    type Error = PolicyError;
     fn name(&self) -> &str {
         "random"
     }
-    fn reset(&mut self, _task: &Task<'_>) {}
-    fn act(&mut self, _obs: &Observation<'_>) -> Action {
-        Action::ALL[self.rng.random_range(0..Action::ALL.len())]
+    fn reset(&mut self, _task: &Task<'_>) -> Result<(), PolicyError> {
+        Ok(())
     }
-    fn select_box(&mut self, _obs: &Observation<'_>, frame: &Frame) -> Option<BBox> {
+    fn act(&mut self, _obs: &Observation) -> Result<Action, PolicyError> {
+        Ok(Action::ALL[self.rng.random_range(0..Action::ALL.len())])
+    }
+    fn select_box(
+        &mut self,
+        _obs: &Observation,
+        frame: &Frame,
+    ) -> Result<Option<BBox>, PolicyError> {
         let det = frame.detections();
-        (!det.is_empty()).then(|| det[self.rng.random_range(0..det.len())].bbox)
+        Ok((!det.is_empty()).then(|| det[self.rng.random_range(0..det.len())].bbox))
     }
     fn uses_frames(&self) -> bool {
         false
     }
+}
+
+/// The privileged facts a starred baseline needs, or the error that says the runner gave
+/// none.
+fn required<'a>(task: &Task<'a>, agent: &'static str) -> Result<Oracle<'a>, PolicyError> {
+    task.oracle.ok_or(PolicyError::NoOracle(agent))
 }
 
 /// Which target detection an oracle names: the one with most pixels among the targets
@@ -81,22 +96,35 @@ impl OracleAgent {
 }
 
 impl Agent for OracleAgent {
+    type Error = PolicyError;
     fn name(&self) -> &str {
         "oracle"
     }
-    fn reset(&mut self, task: &Task<'_>) {
-        self.plan = task.oracle.expert_actions.iter().copied().collect();
-        self.house = Some(task.oracle.house.clone());
-        self.targets = task.oracle.targets.to_vec();
+    fn reset(&mut self, task: &Task<'_>) -> Result<(), PolicyError> {
+        let oracle = required(task, "oracle")?;
+        self.plan = oracle.expert_actions.iter().copied().collect();
+        self.house = Some(oracle.house.clone());
+        self.targets = oracle.targets.to_vec();
+        Ok(())
     }
-    fn act(&mut self, _obs: &Observation<'_>) -> Action {
-        self.plan.pop_front().unwrap_or(Action::Done)
+    fn act(&mut self, _obs: &Observation) -> Result<Action, PolicyError> {
+        Ok(self.plan.pop_front().unwrap_or(Action::Done))
     }
-    fn select_box(&mut self, obs: &Observation<'_>, frame: &Frame) -> Option<BBox> {
-        oracle_box(&obs.pose, frame, self.house.as_deref()?, &self.targets)
+    fn select_box(
+        &mut self,
+        obs: &Observation,
+        frame: &Frame,
+    ) -> Result<Option<BBox>, PolicyError> {
+        Ok(self
+            .house
+            .as_deref()
+            .and_then(|house| oracle_box(&obs.pose, frame, house, &self.targets)))
     }
     fn uses_frames(&self) -> bool {
         false
+    }
+    fn privileged(&self) -> bool {
+        true
     }
 }
 
@@ -279,25 +307,33 @@ impl FbeAgent {
 }
 
 impl Agent for FbeAgent {
+    type Error = PolicyError;
+
     fn name(&self) -> &str {
         "fbe*"
     }
 
-    fn reset(&mut self, task: &Task<'_>) {
+    fn reset(&mut self, task: &Task<'_>) -> Result<(), PolicyError> {
+        let oracle = required(task, "fbe*")?;
         self.grid.iter_mut().for_each(|g| *g = UNKNOWN);
-        self.house = Some(task.oracle.house.clone());
-        self.targets = task.oracle.targets.to_vec();
+        self.house = Some(oracle.house.clone());
+        self.targets = oracle.targets.to_vec();
         self.spin = 0;
         self.last = None;
+        Ok(())
     }
 
-    fn act(&mut self, obs: &Observation<'_>) -> Action {
+    fn privileged(&self) -> bool {
+        true
+    }
+
+    fn act(&mut self, obs: &Observation) -> Result<Action, PolicyError> {
         let pose = obs.pose;
         if self.last.is_none() {
             self.origin = [pose.x(), pose.z()];
         }
-        let Some(frame) = obs.frame else {
-            return Action::RotateRight; // no frames: nothing to map
+        let Some(frame) = obs.frame.as_deref() else {
+            return Ok(Action::RotateRight); // no frames: nothing to map
         };
         // Oracle recognizer.
         if self
@@ -305,7 +341,7 @@ impl Agent for FbeAgent {
             .as_deref()
             .is_some_and(|house| oracle_box(&pose, frame, house, &self.targets).is_some())
         {
-            return Action::Done;
+            return Ok(Action::Done);
         }
         self.integrate(&pose, frame);
         // A blocked move marks the cell ahead as an obstacle.
@@ -344,10 +380,17 @@ impl Agent for FbeAgent {
                 [self.rng.random_range(0..3)]
         };
         self.last = Some((pose, action));
-        action
+        Ok(action)
     }
 
-    fn select_box(&mut self, obs: &Observation<'_>, frame: &Frame) -> Option<BBox> {
-        oracle_box(&obs.pose, frame, self.house.as_deref()?, &self.targets)
+    fn select_box(
+        &mut self,
+        obs: &Observation,
+        frame: &Frame,
+    ) -> Result<Option<BBox>, PolicyError> {
+        Ok(self
+            .house
+            .as_deref()
+            .and_then(|house| oracle_box(&obs.pose, frame, house, &self.targets)))
     }
 }

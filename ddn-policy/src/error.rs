@@ -18,8 +18,8 @@ pub enum PolicyError {
         #[source]
         source: std::io::Error,
     },
-    /// A line of a records file is not a record.
-    #[error("{}:{line}: not an episode record: {message}", path.display())]
+    /// A line of a JSON-lines file (records, trajectories) is not what it should be.
+    #[error("{}:{line}: {message}", path.display())]
     Json {
         /// The file.
         path: PathBuf,
@@ -27,6 +27,42 @@ pub enum PolicyError {
         line: usize,
         /// The parser's message.
         message: String,
+    },
+    /// A shared file (lock, identity, episode list) could not be used.
+    #[error(transparent)]
+    Dataset(#[from] ddn_dataset::DatasetError),
+    /// A privileged baseline was run without the oracle facts it needs.
+    #[error(
+        "the {0} agent is a privileged baseline and needs the oracle facts, but the runner gave none (it gives them only to agents whose `privileged()` is true)"
+    )]
+    NoOracle(&'static str),
+    /// One episode failed in the simulator or the agent.
+    #[error("episode {episode} (seed {seed}) failed: {source}")]
+    Episode {
+        /// The episode id.
+        episode: String,
+        /// The evaluation seed.
+        seed: u64,
+        /// What failed.
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
+    /// A records file holds the same (seed, episode) twice.
+    #[error(
+        "{}:{line}: a second record for episode {episode} seed {seed} (the first is on line {first}); two runs wrote this folder at once, or a line was copied: remove one, or start a new folder",
+        path.display()
+    )]
+    DuplicateRecord {
+        /// The file.
+        path: PathBuf,
+        /// 1-based line of the second record.
+        line: usize,
+        /// 1-based line of the first.
+        first: usize,
+        /// The episode.
+        episode: String,
+        /// The seed.
+        seed: u64,
     },
     /// The episode lists could not be made or used.
     #[error("{0}")]

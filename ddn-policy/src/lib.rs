@@ -1,12 +1,18 @@
 //! # ddn-policy
 //!
 //! The agents of Demand-Driven Navigation (DDN) and the loop that runs them: the [`Agent`]
-//! trait (reset with the demand, act on observations, name a box at Done), the baselines
+//! trait (reset with the demand, act on observations, name a box at Done; each may fail with
+//! the agent's own error type), the baselines
 //! ([`RandomAgent`], the A*-following [`OracleAgent`] and frontier-based exploration with an
 //! oracle recognizer, [`FbeAgent`], the paper's FBE*), the [`rollout`] loop that turns an
-//! episode into a `ddn-metrics` record, and the evaluation runner over fixed episode lists
-//! ([`eval`]): parallel (rayon), deterministic for a seed, and resumable — one JSON line per
-//! finished episode, so an interrupted run loses nothing.
+//! episode into a `ddn-metrics` record, the fixed episode lists ([`episodes`]), the evaluation
+//! runner ([`eval`]): generic over the simulator (a factory makes one per episode's house),
+//! parallel (rayon), deterministic for a seed, and resumable, in a locked run folder that
+//! records what produced it ([`run`]), and expert trajectories for imitation learning
+//! ([`trajectory`]).
+//!
+//! Privileged facts are opt-in: only an agent whose [`Agent::privileged`] is true (the
+//! starred baselines) is given [`Task::oracle`].
 //!
 //! It depends on `ddn-sim-bridge` (the simulator, episodes, the A* expert) and `ddn-metrics`;
 //! the learned policy (attribute tokens, transformer, LSTM; imitation of the experts) comes
@@ -15,7 +21,7 @@
 //! ```
 //! use std::sync::Arc;
 //! use ddn_policy::{OracleAgent, rollout};
-//! use ddn_sim_bridge::{EmbeddedSim, Expert, ExpertConfig, GeneratorConfig, PreparedHouse, SimConfig};
+//! use ddn_sim_bridge::{EmbeddedSim, Expert, ExpertConfig, GeneratorConfig, HouseRef, PreparedHouse, SimConfig};
 //!
 //! let dataset = ddn_dataset::bundled()?;
 //! let house = Arc::new(ddn_sim_bridge::generate_house(3, &GeneratorConfig::default())?);
@@ -25,11 +31,11 @@
 //! let episode = (0..50)
 //!     .find_map(|k| {
 //!         ddn_sim_bridge::draw_episode(format!("demo/{k}"), ddn_metrics::Setting::SeenHouseSeenInstruction,
-//!             3, &prepared, &dataset, &mut expert, &mut rng).ok()
+//!             HouseRef::Seed(3), &prepared, &dataset, &mut expert, &mut rng).ok()
 //!     })
 //!     .expect("a satisfiable episode");
-//! let mut sim = EmbeddedSim::new(SimConfig { render: false, ..SimConfig::default() })?;
-//! let out = rollout(&mut sim, &house, &episode, &mut OracleAgent::new(), 0, false)?;
+//! let mut sim = EmbeddedSim::new(SimConfig { render: false, ..SimConfig::default() }, prepared)?;
+//! let out = rollout(&mut sim, &episode, &mut OracleAgent::new(), 0, false)?;
 //! let score = ddn_metrics::Judge::DDN.score(&out.record);
 //! assert!(score.navigation);
 //! assert!((score.spl - 1.0).abs() < 1e-6); // the oracle walks the shortest path
@@ -39,11 +45,14 @@
 
 mod agent;
 mod baselines;
+pub mod episodes;
 mod error;
 pub mod eval;
 mod rollout;
+pub mod run;
+pub mod trajectory;
 
 pub use agent::{Agent, Oracle, Task};
 pub use baselines::{FbeAgent, OracleAgent, RandomAgent};
 pub use error::{PolicyError, Result};
-pub use rollout::{Rollout, rollout};
+pub use rollout::{Rollout, RolloutError, rollout};

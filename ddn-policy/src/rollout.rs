@@ -5,7 +5,7 @@ use std::sync::Arc;
 
 use ddn_metrics::{EpisodeRecord, TypeMatch};
 use ddn_sim_bridge::{
-    Action, Episode, EpisodeStart, Frame, House, MAX_STEPS, Observation, Pose, Simulator,
+    Action, Episode, EpisodeStart, Frame, MAX_STEPS, Observation, Pose, Simulator,
 };
 
 use crate::agent::{Agent, Oracle, Task};
@@ -19,115 +19,120 @@ pub struct Rollout {
     pub poses: Vec<Pose>,
     /// The actions taken.
     pub actions: Vec<Action>,
-    /// The frames seen, when asked for (the start first).
-    pub frames: Vec<Frame>,
+    /// The frames seen, when asked for (the start first); shared, not copied.
+    pub frames: Vec<Arc<Frame>>,
 }
 
-/// Runs `agent` on `episode` in `sim`. `house` must be the episode's house (its objects
-/// named by `episode.targets`); `seed` is the evaluation seed written into the record.
-/// With `keep_frames`, every frame is rendered and kept (for pictures).
-pub fn rollout<S: Simulator>(
+/// Why a rollout stopped early: the simulator or the agent failed.
+#[derive(Debug, thiserror::Error)]
+pub enum RolloutError<S, A> {
+    /// The simulator failed.
+    #[error("simulator: {0}")]
+    Sim(#[source] S),
+    /// The agent failed.
+    #[error("agent: {0}")]
+    Agent(#[source] A),
+    /// The simulator's house is not the episode's (a target id is missing from it).
+    #[error(
+        "the simulator's house {house} has no object {target}, a target of episode {episode}: the simulator was made for another house"
+    )]
+    WrongHouse {
+        /// The episode.
+        episode: String,
+        /// The missing target id.
+        target: String,
+        /// The simulator's house.
+        house: String,
+    },
+}
+
+/// Runs `agent` on `episode` in `sim`, which must be a simulator of the episode's house;
+/// `seed` is the evaluation seed written into the record. With `keep_frames`, every frame is
+/// rendered and kept (for pictures). The agent is given the oracle facts only if it is
+/// [`Agent::privileged`].
+pub fn rollout<S, A>(
     sim: &mut S,
-    house: &Arc<House>,
     episode: &Episode,
-    agent: &mut dyn Agent,
+    agent: &mut A,
     seed: u64,
     keep_frames: bool,
-) -> Result<Rollout, S::Error> {
-    let targets: Vec<usize> = house
-        .objects
-        .iter()
-        .enumerate()
-        .filter(|(_, o)| episode.targets.contains(&o.id))
-        .map(|(i, _)| i)
-        .collect();
+) -> Result<Rollout, RolloutError<S::Error, A::Error>>
+where
+    S: Simulator + ?Sized,
+    A: Agent + ?Sized,
+{
+    let house = sim.house().clone();
+    let mut targets = Vec::with_capacity(episode.targets.len());
+    for t in &episode.targets {
+        let i = house
+            .objects
+            .iter()
+            .position(|o| &o.id == t)
+            .ok_or_else(|| RolloutError::WrongHouse {
+                episode: episode.id.clone(),
+                target: t.clone(),
+                house: house.name.clone(),
+            })?;
+        targets.push(i);
+    }
+    targets.sort_unstable();
     let task = Task {
         demand: &episode.demand,
-        oracle: Oracle {
-            house,
+        oracle: agent.privileged().then_some(Oracle {
+            house: &house,
             targets: &targets,
             expert_actions: &episode.expert_actions,
-        },
+        }),
     };
-    let start = EpisodeStart {
-        house: house.clone(),
-        pose: episode.start,
-        max_steps: MAX_STEPS,
-    };
-    agent.reset(&task);
+    agent.reset(&task).map_err(RolloutError::Agent)?;
+    let wants_frames = agent.uses_frames() || keep_frames;
     let mut poses = vec![episode.start];
     let mut actions = Vec::new();
     let mut frames = Vec::new();
-    let wants_frames = agent.uses_frames() || keep_frames;
-    let mut action = {
-        let obs = sim.reset(&start)?;
-        let steps = obs.steps;
+    // The observation the agent acts on; its frame filled in when the agent or the caller
+    // wants frames and the simulator did not render one.
+    let mut observe = |sim: &mut S, mut obs: Observation| {
         if wants_frames && obs.frame.is_none() {
-            let f = sim.current_frame()?.clone();
-            let obs = Observation {
-                pose: episode.start,
-                steps,
-                frame: Some(&f),
-            };
-            if keep_frames {
-                frames.push(f.clone());
-            }
-            agent.act(&obs)
-        } else {
-            if keep_frames {
-                frames.extend(obs.frame.cloned());
-            }
-            agent.act(&obs)
+            obs.frame = Some(sim.current_frame().map_err(RolloutError::Sim)?);
         }
+        if keep_frames {
+            frames.extend(obs.frame.clone());
+        }
+        Ok::<_, RolloutError<S::Error, A::Error>>(obs)
     };
+    let start = EpisodeStart {
+        pose: episode.start,
+        max_steps: MAX_STEPS,
+    };
+    let first = sim.reset(&start).map_err(RolloutError::Sim)?;
+    let mut obs = observe(sim, first)?;
+    let mut action = agent.act(&obs).map_err(RolloutError::Agent)?;
     let mut predicted_box = None;
     let mut called_done = false;
     loop {
         if action == Action::Done {
-            let pose = *poses.last().unwrap_or(&episode.start);
-            let steps = actions.len() as u32;
-            let frame = sim.current_frame()?;
-            let obs = Observation {
-                pose,
-                steps,
-                frame: Some(frame),
+            let frame = match &obs.frame {
+                Some(f) => f.clone(),
+                None => sim.current_frame().map_err(RolloutError::Sim)?,
             };
-            predicted_box = agent.select_box(&obs, frame);
-            sim.step(Action::Done)?;
+            obs.frame = Some(frame.clone());
+            predicted_box = agent
+                .select_box(&obs, &frame)
+                .map_err(RolloutError::Agent)?;
+            sim.step(Action::Done).map_err(RolloutError::Sim)?;
             actions.push(Action::Done);
             called_done = true;
             break;
         }
-        let (pose, steps, truncated) = {
-            let out = sim.step(action)?;
-            (out.observation.pose, out.observation.steps, out.truncated)
-        };
+        let out = sim.step(action).map_err(RolloutError::Sim)?;
         actions.push(action);
-        poses.push(pose);
-        if wants_frames {
-            let f = sim.current_frame()?.clone();
-            if !truncated {
-                let obs = Observation {
-                    pose,
-                    steps,
-                    frame: Some(&f),
-                };
-                action = agent.act(&obs);
-            }
-            if keep_frames {
-                frames.push(f);
-            }
-        } else if !truncated {
-            let obs = Observation {
-                pose,
-                steps,
-                frame: None,
-            };
-            action = agent.act(&obs);
-        }
+        poses.push(out.observation.pose);
+        let truncated = out.truncated;
+        obs = observe(sim, out.observation)?;
         if truncated {
             break;
         }
+        action = agent.act(&obs).map_err(RolloutError::Agent)?;
     }
     // The judge's facts: every object whose type could count under either matching rule.
     let satisfying: Vec<String> = episode
@@ -135,7 +140,7 @@ pub fn rollout<S: Simulator>(
         .iter()
         .map(|t| t.as_str().to_owned())
         .collect();
-    let views = sim.object_views()?;
+    let views = sim.object_views().map_err(RolloutError::Sim)?;
     let objects = views
         .iter()
         .filter(|v| {

@@ -189,7 +189,7 @@ fn sim_render_writes_frames_and_a_map() {
 fn sim_errors_name_the_house() {
     let o = ddn(&["sim", "info", "--house", "no-such-house.json"]);
     let (_, stderr) = text(&o);
-    assert_eq!(o.status.code(), Some(1), "{stderr}");
+    assert_eq!(o.status.code(), Some(2), "a usage error: {stderr}");
     assert!(
         stderr.contains("neither a seed") && stderr.contains("no-such-house.json"),
         "{stderr}"
@@ -259,16 +259,260 @@ fn eval_writes_the_table_and_resumes() {
         lines
     );
     assert_eq!(text(&o2).0.lines().next(), stdout.lines().next());
-    // Other settings for the same folder are refused, not mixed in.
+    // Other settings for the same folder are refused, naming the field, not mixed in.
     let mut other = args.to_vec();
     other[6] = "4";
     let o3 = ddn(&other);
     assert_eq!(o3.status.code(), Some(1));
+    let err = text(&o3).1;
     assert!(
-        text(&o3).1.contains("drawn with other settings"),
-        "{}",
-        text(&o3).1
+        err.contains("episodes.per_setting = 3") && err.contains("episodes.per_setting = 4"),
+        "{err}"
     );
+    // Another agent, or another frame size, into a finished folder: refused too.
+    for (k, v, field) in [(2, "oracle", "agent"), (10, "96", "camera.height")] {
+        let mut other = args.to_vec();
+        other[k] = v;
+        let o = ddn(&other);
+        let err = text(&o).1;
+        assert_eq!(o.status.code(), Some(1), "{err}");
+        assert!(err.contains(&format!("with {field} = ")), "{err}");
+    }
+    // A record line appended twice (or two writers) is an error, never counted twice.
+    let log = dir.join("records.jsonl");
+    let t = std::fs::read_to_string(&log).unwrap();
+    let first = t.lines().next().unwrap().to_owned();
+    std::fs::write(&log, format!("{t}{first}\n")).unwrap();
+    let o4 = ddn(&args);
+    let err = text(&o4).1;
+    assert_eq!(o4.status.code(), Some(1), "{err}");
+    assert!(err.contains("a second record for episode"), "{err}");
+}
+
+/// Runs `ddn eval` twice at once into one folder: one is refused naming the holder, and
+/// the other's records are exactly those of a run alone.
+#[test]
+fn two_evaluations_into_one_folder_one_is_refused() {
+    let out = tempfile::tempdir().unwrap();
+    let run = |dir: &Path| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_ddn"))
+            .args([
+                "eval",
+                "--agent",
+                "random",
+                "--seeds",
+                "2",
+                "--episodes",
+                "4",
+                "--houses",
+                "24",
+                "--size",
+                "48",
+                "--out",
+            ])
+            .arg(dir)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let shared = out.path().join("shared");
+    let (a, b) = (run(&shared), run(&shared));
+    let (a, b) = (a.wait_with_output().unwrap(), b.wait_with_output().unwrap());
+    let codes = [a.status.code(), b.status.code()];
+    assert!(
+        codes == [Some(0), Some(1)] || codes == [Some(1), Some(0)],
+        "{codes:?}: {} / {}",
+        text(&a).1,
+        text(&b).1
+    );
+    let refused = if codes[0] == Some(1) { &a } else { &b };
+    let err = text(refused).1;
+    assert!(
+        err.contains("in use by another ddn process") && err.contains("ddn eval"),
+        "{err}"
+    );
+    let alone = out.path().join("alone");
+    assert!(run(&alone).wait_with_output().unwrap().status.success());
+    let sorted = |dir: &Path| {
+        let mut v: Vec<String> = std::fs::read_to_string(dir.join("records.jsonl"))
+            .unwrap()
+            .lines()
+            .map(str::to_owned)
+            .collect();
+        v.sort();
+        v
+    };
+    assert_eq!(sorted(&shared).len(), 2 * 4 * 4);
+    assert_eq!(sorted(&shared), sorted(&alone));
+    assert_eq!(
+        std::fs::read_to_string(shared.join("results.json")).unwrap(),
+        std::fs::read_to_string(alone.join("results.json")).unwrap()
+    );
+}
+
+/// Every numeric flag has a range, checked before any work: a usage error (exit 2) that
+/// names the value and the range, and nothing written.
+#[test]
+fn out_of_range_flags_are_usage_errors_before_any_work() {
+    let out = tempfile::tempdir().unwrap();
+    let dir = out.path().join("never");
+    let d = dir.to_str().unwrap();
+    for (args, needle) in [
+        (
+            vec!["eval", "--agent", "random", "--episodes", "0", "--out", d],
+            "1..=20000",
+        ),
+        (
+            vec![
+                "eval",
+                "--agent",
+                "random",
+                "--episodes",
+                "100000000",
+                "--out",
+                d,
+            ],
+            "1..=20000",
+        ),
+        (
+            vec!["eval", "--agent", "random", "--houses", "0", "--out", d],
+            "1..=5000",
+        ),
+        (
+            vec![
+                "eval",
+                "--agent",
+                "random",
+                "--houses",
+                "100000000",
+                "--out",
+                d,
+            ],
+            "1..=5000",
+        ),
+        (
+            vec![
+                "eval",
+                "--agent",
+                "random",
+                "--seeds",
+                "18446744073709551615",
+                "--out",
+                d,
+            ],
+            "1..=100",
+        ),
+        (
+            vec![
+                "eval",
+                "--agent",
+                "random",
+                "--seeds",
+                "100000000",
+                "--out",
+                d,
+            ],
+            "1..=100",
+        ),
+        (
+            vec!["eval", "--agent", "random", "--size", "0", "--out", d],
+            "16..=1024",
+        ),
+        (
+            vec![
+                "collect",
+                "--split",
+                "train",
+                "--episodes",
+                "100000000",
+                "--out",
+                d,
+            ],
+            "1..=200000",
+        ),
+        (
+            vec!["train", "attribute", "--steps", "0", "--out", d],
+            "1..=1000000",
+        ),
+        (
+            vec!["train", "attribute", "--batch", "0", "--out", d],
+            "2..=4096",
+        ),
+        (
+            vec!["train", "attribute", "--lr", "nan", "--out", d],
+            "(0, 1]",
+        ),
+        (
+            vec!["sim", "render", "--house", "abc", "--out", d],
+            "neither a seed",
+        ),
+        (
+            vec![
+                "sim", "render", "--house", "3", "--pose", "1,2,3", "--out", d,
+            ],
+            "four numbers",
+        ),
+        (
+            vec!["sim", "render", "--house", "3", "--views", "7", "--out", d],
+            "1, 2, 3, 4, 6, 12",
+        ),
+        (vec!["sim", "stats", "--houses", "0"], "1..=100000"),
+    ] {
+        let o = ddn(&args);
+        let err = text(&o).1;
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
+        assert!(err.contains(needle), "{args:?}: {err}");
+        assert!(!dir.exists(), "{args:?} wrote {}", dir.display());
+    }
+}
+
+#[test]
+fn export_refuses_to_overwrite_a_dataset_without_force() {
+    let out = tempfile::tempdir().unwrap();
+    let dir = out.path().join("export");
+    let d = dir.to_str().unwrap();
+    assert!(ddn(&["dataset", "export", "--out", d]).status.success());
+    corrupt(&dir, "instruction.json", "\"Sofa\"", "\"Sofa\"  ");
+    let before = std::fs::read_to_string(dir.join("instruction.json")).unwrap();
+    let o = ddn(&["dataset", "export", "--out", d]);
+    let err = text(&o).1;
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("--force") && err.contains("instruction.json") && err.contains("LGO_all.json"),
+        "{err}"
+    );
+    assert_eq!(
+        std::fs::read_to_string(dir.join("instruction.json")).unwrap(),
+        before
+    );
+    assert!(
+        ddn(&["dataset", "export", "--out", d, "--force"])
+            .status
+            .success()
+    );
+    assert_ne!(
+        std::fs::read_to_string(dir.join("instruction.json")).unwrap(),
+        before
+    );
+}
+
+#[test]
+fn a_huge_value_in_an_error_is_cut() {
+    let out = tempfile::tempdir().unwrap();
+    let dir = out.path().join("bad");
+    assert!(
+        ddn(&["dataset", "export", "--out", dir.to_str().unwrap()])
+            .status
+            .success()
+    );
+    let huge = "x".repeat(1_000_000);
+    corrupt(&dir, "instruction.json", "\"Sofa\"", &format!("\"{huge}\""));
+    let o = ddn(&["dataset", "validate", "--official", dir.to_str().unwrap()]);
+    let err = text(&o).1;
+    assert_eq!(o.status.code(), Some(1));
+    assert!(err.len() < 5_000, "{} bytes of error", err.len());
+    assert!(err.contains("characters left out"), "{err}");
 }
 
 #[test]
@@ -407,11 +651,13 @@ fn train_attribute_errors_name_the_fix() {
     };
     let err = fails(&["--model", missing.to_str().unwrap()], 1);
     assert!(err.contains("scripts/fetch-models.sh"), "{err}");
-    let err = fails(&["--dataset", "huge"], 1);
+    let err = fails(&["--official", missing.to_str().unwrap()], 1);
     assert!(
-        err.contains("expected `bundled` or `official DIR`"),
+        err.contains("cannot load the official dataset") && err.contains("no-model"),
         "{err}"
     );
+    let err = fails(&["--dataset", "official"], 2);
+    assert!(err.contains("--dataset"), "{err}");
     let err = fails(&["--model", &model_dir(), "--preset", "big"], 2);
     assert!(err.contains("paper") && err.contains("mlp"), "{err}");
 }

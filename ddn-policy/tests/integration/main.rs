@@ -1,7 +1,10 @@
-//! Integration tests of ddn-policy: episode lists, rollouts, the evaluation runner.
+//! Integration tests of ddn-policy: episode lists, rollouts, the evaluation runner, the run
+//! folder, and the simulator seam (a scripted simulator written here).
 
 // Test helpers outside #[test] functions unwrap too: a failure there is a test failure.
 #![allow(clippy::unwrap_used)]
+
+mod scripted;
 
 use std::sync::OnceLock;
 
@@ -10,8 +13,16 @@ use ddn_metrics::{Judge, Setting, Summary};
 use ddn_policy::eval::{
     EpisodeListConfig, EpisodeLists, HouseSet, evaluate, make_episode_lists, read_records,
 };
-use ddn_policy::{Agent, OracleAgent, RandomAgent, rollout};
-use ddn_sim_bridge::{CameraConfig, EmbeddedSim, SimConfig};
+use ddn_policy::run::RecordLog;
+use ddn_policy::{OracleAgent, PolicyError, RandomAgent, rollout};
+use ddn_sim_bridge::{CameraConfig, Episode, HouseRef, SimConfig};
+
+fn sim_cfg(size: u32) -> SimConfig {
+    SimConfig {
+        camera: CameraConfig::with_size(size, size),
+        render: false,
+    }
+}
 
 struct Fixture {
     dataset: Dataset,
@@ -75,20 +86,15 @@ fn episode_lists_are_deterministic_and_cover_the_settings() {
 #[test]
 fn the_oracle_succeeds_with_spl_one_and_random_is_seeded() {
     let f = fixture();
-    let mut sim = EmbeddedSim::new(SimConfig {
-        render: false,
-        ..SimConfig::default()
-    })
-    .unwrap();
     for e in &f.lists.episodes {
-        let house = &f.houses.get(e.house_seed).unwrap().house;
-        let r = rollout(&mut sim, house, e, &mut OracleAgent::new(), 0, false).unwrap();
+        let mut sim = f.houses.simulator(&e.house, sim_cfg(300)).unwrap();
+        let r = rollout(&mut sim, e, &mut OracleAgent::new(), 0, false).unwrap();
         let s = Judge::DDN.score(&r.record);
         assert!(s.navigation && s.selection, "{}: {:?}", e.id, r.record);
         assert!((s.spl - 1.0).abs() < 1e-5, "{}: spl {}", e.id, s.spl);
         // Random: same seed, same episode, same bits.
-        let a = rollout(&mut sim, house, e, &mut RandomAgent::new(7), 0, false).unwrap();
-        let b = rollout(&mut sim, house, e, &mut RandomAgent::new(7), 0, false).unwrap();
+        let a = rollout(&mut sim, e, &mut RandomAgent::new(7), 0, false).unwrap();
+        let b = rollout(&mut sim, e, &mut RandomAgent::new(7), 0, false).unwrap();
         assert_eq!(a.record, b.record);
         assert_eq!(a.actions, b.actions);
     }
@@ -99,34 +105,26 @@ fn evaluation_appends_resumes_and_survives_a_torn_line() {
     let f = fixture();
     let dir = tempfile::tempdir().unwrap();
     let log = dir.path().join("records.jsonl");
-    let make = |seed: u64, e: &ddn_sim_bridge::Episode| -> Box<dyn Agent + Send> {
-        Box::new(RandomAgent::new(seed * 1_000 + e.id.len() as u64))
+    let make = |seed: u64, e: &Episode| RandomAgent::new(seed * 1_000 + e.id.len() as u64);
+    let sims = |h: &HouseRef| f.houses.simulator(h, sim_cfg(64));
+    let run = |seeds: &[u64]| {
+        let mut records = RecordLog::open(&log).unwrap();
+        evaluate(
+            &f.lists.episodes,
+            seeds,
+            sims,
+            make,
+            &mut records,
+            &|_, _| {},
+        )
+        .unwrap()
     };
-    let cam = CameraConfig::with_size(64, 64);
-    let all = evaluate(
-        &f.lists.episodes,
-        &f.houses,
-        &[0, 1],
-        make,
-        cam,
-        &log,
-        &|_, _| {},
-    )
-    .unwrap();
+    let all = run(&[0, 1]);
     assert_eq!(all.len(), 48);
     let text = std::fs::read_to_string(&log).unwrap();
     assert_eq!(text.lines().count(), 48);
     // A rerun finds everything done and adds nothing.
-    let again = evaluate(
-        &f.lists.episodes,
-        &f.houses,
-        &[0, 1],
-        make,
-        cam,
-        &log,
-        &|_, _| {},
-    )
-    .unwrap();
+    let again = run(&[0, 1]);
     assert_eq!(again, all);
     assert_eq!(std::fs::read_to_string(&log).unwrap().lines().count(), 48);
     // Kill mid-write: drop the last 10 records and tear the next one.
@@ -136,29 +134,11 @@ fn evaluation_appends_resumes_and_survives_a_torn_line() {
     torn.push_str(&lines[37][..lines[37].len() / 2]);
     std::fs::write(&log, torn).unwrap();
     assert_eq!(read_records(&log).unwrap().len(), 37);
-    let resumed = evaluate(
-        &f.lists.episodes,
-        &f.houses,
-        &[0, 1],
-        make,
-        cam,
-        &log,
-        &|_, _| {},
-    )
-    .unwrap();
+    let resumed = run(&[0, 1]);
     assert_eq!(resumed, all, "a resumed run gives the same records");
     assert_eq!(std::fs::read_to_string(&log).unwrap().lines().count(), 48);
     // Asking for one seed returns that seed's records only, from the same log.
-    let one = evaluate(
-        &f.lists.episodes,
-        &f.houses,
-        &[1],
-        make,
-        cam,
-        &log,
-        &|_, _| {},
-    )
-    .unwrap();
+    let one = run(&[1]);
     assert_eq!(one.len(), 24);
     assert!(one.iter().all(|r| r.seed == 1));
     // The table over seeds.
@@ -174,4 +154,174 @@ fn a_corrupt_record_line_is_an_error_with_its_line() {
     std::fs::write(&log, "{\"nope\": 1}\n{\"also\": 2}\n").unwrap();
     let e = read_records(&log).unwrap_err().to_string();
     assert!(e.contains("records.jsonl:1:"), "{e}");
+}
+
+#[test]
+fn a_repeated_record_is_an_error_not_counted_twice() {
+    let f = fixture();
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("records.jsonl");
+    let mut records = RecordLog::open(&log).unwrap();
+    evaluate(
+        &f.lists.episodes[..3],
+        &[0],
+        |h: &HouseRef| f.houses.simulator(h, sim_cfg(32)),
+        |_, _| RandomAgent::new(1),
+        &mut records,
+        &|_, _| {},
+    )
+    .unwrap();
+    // Copy the second line to the end: the file now holds (0, episode 1) twice.
+    let text = std::fs::read_to_string(&log).unwrap();
+    let second = text.lines().nth(1).unwrap().to_owned();
+    std::fs::write(&log, format!("{text}{second}\n")).unwrap();
+    let e = read_records(&log).unwrap_err();
+    assert!(
+        matches!(
+            e,
+            PolicyError::DuplicateRecord {
+                line: 4,
+                first: 2,
+                ..
+            }
+        ),
+        "{e}"
+    );
+    assert!(e.to_string().contains("records.jsonl:4"), "{e}");
+    // A complete (newline-terminated) bad last line is damage, not a torn write.
+    std::fs::write(
+        &log,
+        format!("{}\n{{\"x\": 1}}\n", text.lines().next().unwrap()),
+    )
+    .unwrap();
+    let e = read_records(&log).unwrap_err().to_string();
+    assert!(e.contains("records.jsonl:2: not an episode record"), "{e}");
+}
+
+#[test]
+fn the_runner_gives_oracle_facts_only_to_privileged_agents() {
+    let f = fixture();
+    let dir = tempfile::tempdir().unwrap();
+    for privileged in [false, true] {
+        let seen = std::sync::Mutex::new(Vec::new());
+        let mut records = RecordLog::open(&dir.path().join(format!("{privileged}.jsonl"))).unwrap();
+        evaluate(
+            &f.lists.episodes[..4],
+            &[0],
+            |h: &HouseRef| f.houses.simulator(h, sim_cfg(32)),
+            |_, _| scripted::Probe::new(privileged, &seen),
+            &mut records,
+            &|_, _| {},
+        )
+        .unwrap();
+        let seen = seen.into_inner().unwrap();
+        assert_eq!(seen, vec![privileged; 4]);
+    }
+    // A starred baseline run without the facts says so.
+    let e = f.lists.episodes[0].clone();
+    let mut sim = f.houses.simulator(&e.house, sim_cfg(32)).unwrap();
+    let mut oracle = scripted::Unprivileged(OracleAgent::new());
+    let err = rollout(&mut sim, &e, &mut oracle, 0, false)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("privileged baseline"), "{err}");
+}
+
+#[test]
+fn rollout_and_evaluate_drive_a_scripted_simulator() {
+    let episodes = scripted::episodes();
+    // The rollout: a scripted agent walks into the corridor's end and calls Done there.
+    let mut sim = scripted::Corridor::new(&HouseRef::Scene("corridor".into())).unwrap();
+    let r = rollout(
+        &mut sim,
+        &episodes[0],
+        &mut scripted::Walker::new(3),
+        0,
+        true,
+    )
+    .unwrap();
+    assert_eq!(r.actions.len(), 4);
+    assert_eq!(r.frames.len(), 4);
+    assert!(r.record.called_done);
+    assert_eq!(r.record.predicted_box, Some(scripted::TARGET_BOX));
+    let s = Judge::DDN.score(&r.record);
+    assert!(s.navigation && s.selection, "{:?}", r.record);
+    // Blocked moves are reported to the agent (the fourth move hits the wall).
+    let mut sim = scripted::Corridor::new(&HouseRef::Scene("corridor".into())).unwrap();
+    let r = rollout(
+        &mut sim,
+        &episodes[0],
+        &mut scripted::Walker::new(6),
+        0,
+        false,
+    )
+    .unwrap();
+    assert_eq!(r.poses.iter().map(|p| p.iz).max(), Some(3 * 5));
+    // evaluate over two houses and two seeds through the factory, resumable.
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("records.jsonl");
+    let mut records = RecordLog::open(&log).unwrap();
+    let made = std::sync::atomic::AtomicUsize::new(0);
+    let factory = |h: &HouseRef| {
+        made.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        scripted::Corridor::new(h)
+    };
+    let out = evaluate(
+        &episodes,
+        &[0, 1],
+        factory,
+        |seed, _| scripted::Walker::new(2 + seed as u32),
+        &mut records,
+        &|_, _| {},
+    )
+    .unwrap();
+    assert_eq!(out.len(), 4);
+    assert_eq!(made.load(std::sync::atomic::Ordering::Relaxed), 4);
+    let summary = Summary::from_records(&out, Judge::DDN).unwrap();
+    assert_eq!(summary.per_setting.len(), 1);
+    // Seed 0 walks 2 cells (too far), seed 1 walks 3 (in range): NSR 0 then 1.
+    assert!(
+        out.iter()
+            .filter(|r| r.seed == 0)
+            .all(|r| !Judge::DDN.score(r).navigation)
+    );
+    assert!(
+        out.iter()
+            .filter(|r| r.seed == 1)
+            .all(|r| Judge::DDN.score(r).navigation)
+    );
+    // A house the factory does not know fails the run naming the episode.
+    let mut records = RecordLog::open(&dir.path().join("b.jsonl")).unwrap();
+    let mut bad = episodes.clone();
+    bad[1].house = HouseRef::Scene("attic".into());
+    let e = evaluate(
+        &bad,
+        &[0],
+        |h: &HouseRef| scripted::Corridor::new(h),
+        |_, _| scripted::Walker::new(3),
+        &mut records,
+        &|_, _| {},
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("episode scripted/1 (seed 0) failed"), "{e}");
+    assert!(e.contains("attic"), "{e}");
+    // The episode before it was kept.
+    assert_eq!(read_records(&dir.path().join("b.jsonl")).unwrap().len(), 1);
+}
+
+/// The runner's shared types and the baselines can cross threads (checked when this
+/// compiles).
+#[test]
+fn shared_types_are_send_and_sync() {
+    fn send_sync<T: Send + Sync>() {}
+    send_sync::<HouseSet>();
+    send_sync::<EpisodeLists>();
+    send_sync::<RandomAgent>();
+    send_sync::<OracleAgent>();
+    send_sync::<ddn_policy::FbeAgent>();
+    send_sync::<ddn_policy::run::RunFolder>();
+    send_sync::<RecordLog>();
+    send_sync::<ddn_policy::trajectory::Trajectory>();
+    send_sync::<PolicyError>();
 }

@@ -211,3 +211,19 @@ fn occlusion_culling_changes_no_pixel() {
         }
     }
 }
+
+/// The types agents and runners share across threads are `Send` and `Sync` (checked when
+/// this compiles).
+#[test]
+fn shared_types_are_send_and_sync() {
+    fn send_sync<T: Send + Sync>() {}
+    send_sync::<EmbeddedSim>();
+    send_sync::<PreparedHouse>();
+    send_sync::<ddn_sim_bridge::Observation>();
+    send_sync::<ddn_sim_bridge::StepOutcome>();
+    send_sync::<ddn_sim_bridge::Frame>();
+    send_sync::<ddn_sim_bridge::HouseRef>();
+    send_sync::<ddn_sim_bridge::Episode>();
+    send_sync::<ddn_sim_bridge::Expert>();
+    send_sync::<ddn_sim_bridge::SimError>();
+}

@@ -1,0 +1,101 @@
+//! What every command shares: the dataset flag (one convention: `--official DIR`, else the
+//! bundled dataset), progress bars, atomic writes and the run-folder holder string.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use clap::Args;
+use ddn_dataset::{Dataset, Quirk};
+use indicatif::{ProgressBar, ProgressStyle};
+
+/// Which dataset the instructions come from.
+#[derive(Debug, Args)]
+pub struct DatasetArg {
+    /// A folder in the official DDN layout (e.g. ../shared/ddn-official-dataset); without it
+    /// the bundled dataset compiled into ddn is used.
+    #[arg(long, value_name = "DIR")]
+    pub official: Option<PathBuf>,
+}
+
+/// A loaded dataset with what its loader noticed.
+pub struct Loaded {
+    pub dataset: Dataset,
+    pub quirks: Vec<Quirk>,
+    /// Pairs as listed in the files, repeats included (official data only).
+    pub listed_pairs: Option<usize>,
+}
+
+impl DatasetArg {
+    /// The dataset, its quirks and (official data) the pair count as listed.
+    pub fn load_report(&self) -> Result<Loaded> {
+        match &self.official {
+            Some(dir) => {
+                let (dataset, report) = ddn_dataset::official::load(dir).with_context(|| {
+                    format!("cannot load the official dataset in {}", dir.display())
+                })?;
+                tracing::debug!(files = report.files.len(), "official dataset loaded");
+                Ok(Loaded {
+                    dataset,
+                    quirks: report.quirks,
+                    listed_pairs: Some(report.listed_pairs),
+                })
+            }
+            None => {
+                let dataset = ddn_dataset::bundled().context("the bundled dataset is invalid")?;
+                let quirks = dataset.quirks();
+                Ok(Loaded {
+                    dataset,
+                    quirks,
+                    listed_pairs: None,
+                })
+            }
+        }
+    }
+
+    /// The dataset.
+    pub fn load(&self) -> Result<Dataset> {
+        Ok(self.load_report()?.dataset)
+    }
+
+    /// How a run folder's identity names the dataset: `bundled` or `official:DIR`.
+    pub fn describe(&self) -> String {
+        self.official.as_ref().map_or_else(
+            || "bundled".to_owned(),
+            |d| format!("official:{}", d.display()),
+        )
+    }
+}
+
+/// A progress bar of `len` steps labelled `what`.
+pub fn bar(len: u64, what: &str) -> ProgressBar {
+    let pb = ProgressBar::new(len);
+    pb.set_style(
+        ProgressStyle::with_template("{msg:>12} [{bar:40}] {pos}/{len} ({elapsed}, eta {eta})")
+            .map(|s| s.progress_chars("=> "))
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    pb.set_message(what.to_owned());
+    pb
+}
+
+/// Writes `text` to `path` atomically (see `ddn_dataset::io::write_atomic`).
+pub fn write_atomic(path: &Path, text: &str) -> Result<()> {
+    ddn_dataset::io::write_atomic(path, text.as_bytes())
+        .with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// The command line, for run-folder locks: a second process is told who holds the folder.
+pub fn holder() -> String {
+    let args: Vec<String> = std::env::args().collect();
+    let mut line = args.join(" ");
+    if let Some(first) = args.first() {
+        let name = Path::new(first)
+            .file_name()
+            .map_or_else(|| first.clone(), |n| n.to_string_lossy().into_owned());
+        line = std::iter::once(name)
+            .chain(args[1..].iter().cloned())
+            .collect::<Vec<_>>()
+            .join(" ");
+    }
+    line
+}
