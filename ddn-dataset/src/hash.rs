@@ -58,7 +58,10 @@ mod tests {
         assert_eq!(fnv1a(FNV_OFFSET, b""), 0xcbf2_9ce4_8422_2325);
         assert_eq!(fnv1a(FNV_OFFSET, b"a"), 0xaf63_dc4c_8601_ec8c);
         assert_eq!(keyed_seed(0, "a"), fnv1a(FNV_OFFSET, b"a"));
-        assert_ne!(fnv64_words(FNV_OFFSET, b"ab"), fnv64_words(FNV_OFFSET, b"ba"));
+        assert_ne!(
+            fnv64_words(FNV_OFFSET, b"ab"),
+            fnv64_words(FNV_OFFSET, b"ba")
+        );
         assert_ne!(splitmix(1, 2), splitmix(2, 1));
     }
 }

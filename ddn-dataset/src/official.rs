@@ -20,9 +20,9 @@ use serde::Serialize;
 
 use crate::dataset::{Dataset, Demand, DemandId, Quirk, Split, Splits};
 use crate::error::{DatasetError, Result};
+use crate::io::write_atomic;
 use crate::json::{self, OrderedMap};
 use crate::object::ObjectType;
-use crate::io::write_atomic;
 
 /// The WG file.
 pub const INSTRUCTION_FILE: &str = "instruction.json";
