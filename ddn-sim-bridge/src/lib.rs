@@ -11,10 +11,13 @@
 //!   30° within a horizon of [-30°, 60°]; camera 1.576 m above the floor, vertical field of
 //!   view 90°, 300×300 by default; 100 steps. See [`action`] and [`nav`].
 //! - **Houses**: a seeded generator of ProcTHOR-like houses whose object statistics and sizes
-//!   are ProcTHOR's own ([`generator`], [`tables`]), and a loader for ProcTHOR house JSON
-//!   ([`procthor`]).
-//! - **Rendering**: a CPU rasteriser producing RGB, depth and instance ids ([`render`]), with
-//!   per-object shapes and colours ([`shapes`]); per-object boxes from the segmentation.
+//!   are ProcTHOR's own ([`generator`]: room layout, walls with doors and windows, furniture
+//!   that keeps a walkway, objects on receptacles and walls; [`tables`]), and a loader for
+//!   ProcTHOR house JSON ([`procthor`]).
+//! - **Rendering**: a CPU rasteriser producing RGB, depth and instance ids ([`render`]: a
+//!   house's triangles built once into a [`Scene`], drawn by a [`Renderer`]), with per-object
+//!   shapes and colours ([`shapes`]); the [`Frame`] it fills and the per-object boxes read
+//!   from its segmentation ([`Detection`]) are in [`frame`].
 //! - **Visibility**: both AI2-THOR's `visible` flag and DDN's success fact
 //!   ([`ObjectView::visible`], [`ObjectView::in_success_range`]).
 //!
@@ -68,6 +71,7 @@ pub mod conformance;
 pub mod episode;
 mod error;
 pub mod expert;
+pub mod frame;
 pub mod generator;
 pub mod geometry;
 pub mod house;
@@ -82,11 +86,12 @@ pub use action::{Action, Pose};
 pub use episode::{Episode, Skip, SkipCounts, draw_episode, setting_splits, targets_of};
 pub use error::{Result, SimError};
 pub use expert::{Expert, ExpertConfig, ExpertStats, NoPlan, Plan};
+pub use frame::{Detection, Frame};
 pub use generator::{GeneratorConfig, HouseSplit, generate_house};
 pub use house::{House, Object, Room, RoomType, Support, Wall};
 pub use nav::NavGrid;
 pub use procthor::{LoadedHouse, load_house, parse_house};
-pub use render::{CameraConfig, Detection, Frame, Renderer, Scene};
+pub use render::{CameraConfig, Renderer, Scene};
 pub use sim::{
     EmbeddedSim, EpisodeStart, MAX_STEPS, ObjectView, Observation, PreparedHouse, SimConfig,
     Simulator, StepOutcome, VISIBILITY_M,

@@ -1,0 +1,414 @@
+//! The rasteriser: culls groups by bounding sphere and by 16×16-pixel occlusion tiles,
+//! clips at the near plane and fills RGB, depth and ids with a 1/z buffer.
+
+use super::camera::CameraConfig;
+use super::mesh::{FACES, Scene};
+use crate::action::Pose;
+use crate::error::Result;
+use crate::frame::Frame;
+
+/// Renders scenes; holds the scratch buffers so frames allocate nothing.
+#[derive(Clone, Debug)]
+pub struct Renderer {
+    cam: CameraConfig,
+    inv_z: Vec<f32>,
+    focal: f32,
+    order: Vec<(f32, u32)>,
+    tiles: Vec<f32>,
+    tiles_valid: bool,
+    occlusion: bool,
+    scissor: [i32; 4],
+}
+
+const NEAR: f32 = 0.05;
+const EDGE_EPS: f32 = 1e-5;
+/// Side of an occlusion tile in pixels.
+const TILE: usize = 16;
+
+impl Renderer {
+    /// A renderer for `cam`.
+    pub fn new(cam: CameraConfig) -> Result<Renderer> {
+        cam.check()?;
+        let focal = (cam.height as f32 / 2.0) / (cam.vfov_deg.to_radians() / 2.0).tan();
+        Ok(Renderer {
+            cam,
+            inv_z: vec![0.0; (cam.width * cam.height) as usize],
+            focal,
+            order: Vec::new(),
+            tiles: Vec::new(),
+            tiles_valid: false,
+            occlusion: true,
+            scissor: [0, 0, cam.width as i32 - 1, cam.height as i32 - 1],
+        })
+    }
+
+    /// Turns occlusion culling on (the default) or off. Culling only skips groups whose every
+    /// pixel would fail the depth test, so frames are identical either way; off is for
+    /// checking exactly that, and for timing it.
+    pub fn set_occlusion_culling(&mut self, on: bool) {
+        self.occlusion = on;
+    }
+
+    /// The camera.
+    pub fn camera(&self) -> &CameraConfig {
+        &self.cam
+    }
+
+    /// Renders `scene` from `pose` into `frame` (which must have the camera's size).
+    pub fn render(&mut self, scene: &Scene, pose: &Pose, frame: &mut Frame) {
+        let (w, h) = (self.cam.width as usize, self.cam.height as usize);
+        if frame.rgb.len() != 3 * w * h {
+            *frame = Frame::new(&self.cam);
+        }
+        frame.objects = scene.num_objects as u16;
+        frame.rgb.fill(0);
+        frame.ids.fill(0);
+        self.inv_z.fill(0.0);
+
+        let eye = [pose.x(), self.cam.eye_height_m, pose.z()];
+        let (fwd, right, up) = pose.camera_axes();
+        let f = self.focal;
+        let (hw, hh) = (w as f32 / 2.0, h as f32 / 2.0);
+        // Half-angle tangents of the frustum, for sphere culling.
+        let tx = hw / f;
+        let ty = hh / f;
+        let kx = (1.0 + tx * tx).sqrt();
+        let ky = (1.0 + ty * ty).sqrt();
+        let to_cam = |p: [f32; 3]| {
+            let d = [p[0] - eye[0], p[1] - eye[1], p[2] - eye[2]];
+            [
+                d[0] * right[0] + d[1] * right[1] + d[2] * right[2],
+                d[0] * up[0] + d[1] * up[1] + d[2] * up[2],
+                d[0] * fwd[0] + d[1] * fwd[1] + d[2] * fwd[2],
+            ]
+        };
+        // Cull groups by their bounding spheres, then draw near ones first so that the depth
+        // test rejects most hidden pixels before they are written.
+        let mut order = std::mem::take(&mut self.order);
+        order.clear();
+        for (k, g) in scene.groups.iter().enumerate() {
+            let c = to_cam(g.center);
+            let r = g.radius;
+            if c[2] < NEAR - r
+                || c[0] - tx * c[2] > r * kx
+                || -c[0] - tx * c[2] > r * kx
+                || c[1] - ty * c[2] > r * ky
+                || -c[1] - ty * c[2] > r * ky
+            {
+                continue;
+            }
+            order.push(((c[2] - r).max(0.0), k as u32));
+        }
+        order.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        // Occlusion culling on 16×16 tiles: after the near groups are drawn, each tile keeps
+        // the farthest 1/z it holds; a later group whose bounding sphere projects only onto
+        // tiles that are everywhere nearer than the sphere's nearest point is hidden.
+        let mut next_refresh = 0usize;
+        self.tiles_valid = false;
+        for (rank, &(key, k)) in order.iter().enumerate() {
+            if rank == next_refresh {
+                if rank > 0 && self.occlusion {
+                    self.refresh_tiles();
+                    self.tiles_valid = true;
+                }
+                next_refresh = (rank * 2).max(8);
+            }
+            let g = &scene.groups[k as usize];
+            if key > NEAR && self.hidden(to_cam(g.center), g.radius) {
+                continue;
+            }
+            for b in &scene.boxes[g.box_start as usize..g.box_end as usize] {
+                // Eight corners to camera space once; up to three faces face the eye.
+                let cc = b.corners.map(to_cam);
+                for (f, face) in FACES.iter().enumerate() {
+                    let n = b.normals[f];
+                    let p0 = b.corners[face[0]];
+                    let d = [eye[0] - p0[0], eye[1] - p0[1], eye[2] - p0[2]];
+                    if d[0] * n[0] + d[1] * n[1] + d[2] * n[2] <= 0.0 {
+                        continue;
+                    }
+                    for tri in [[face[0], face[1], face[2]], [face[0], face[2], face[3]]] {
+                        self.clip_and_raster(
+                            frame,
+                            [cc[tri[0]], cc[tri[1]], cc[tri[2]]],
+                            b.colors[f],
+                            g.id,
+                        );
+                    }
+                }
+            }
+            for t in &scene.tris[g.start as usize..g.end as usize] {
+                if !t.two_sided {
+                    let d = [eye[0] - t.v[0][0], eye[1] - t.v[0][1], eye[2] - t.v[0][2]];
+                    if d[0] * t.n[0] + d[1] * t.n[1] + d[2] * t.n[2] <= 0.0 {
+                        continue;
+                    }
+                }
+                let cv = [to_cam(t.v[0]), to_cam(t.v[1]), to_cam(t.v[2])];
+                self.clip_and_raster(frame, cv, t.color, t.id);
+            }
+        }
+        self.order = order;
+        for (d, iz) in frame.depth.iter_mut().zip(&self.inv_z) {
+            *d = if *iz > 0.0 { 1.0 / iz } else { f32::INFINITY };
+        }
+    }
+
+    /// Recomputes each tile's farthest 1/z (0 where a pixel is still empty).
+    fn refresh_tiles(&mut self) {
+        let (w, h) = (self.cam.width as usize, self.cam.height as usize);
+        let (tw, th) = (w.div_ceil(TILE), h.div_ceil(TILE));
+        self.tiles.clear();
+        self.tiles.resize(tw * th, f32::INFINITY);
+        for y in 0..h {
+            let row = &self.inv_z[y * w..(y + 1) * w];
+            let trow = &mut self.tiles[(y / TILE) * tw..(y / TILE + 1) * tw];
+            for (t, chunk) in trow.iter_mut().zip(row.chunks(TILE)) {
+                let m = chunk.iter().copied().fold(f32::INFINITY, f32::min);
+                *t = t.min(m);
+            }
+        }
+    }
+
+    /// The pixel rectangle [x0, y0, x1, y1] (inclusive, clamped; empty when x0 > x1) that a
+    /// camera-space sphere can cover, or `None` when it reaches the near plane.
+    fn rect_of(&self, c: [f32; 3], r: f32) -> Option<[i32; 4]> {
+        let z = c[2] - r;
+        if z <= NEAR {
+            return None;
+        }
+        let (w, h) = (self.cam.width as i32, self.cam.height as i32);
+        let (hw, hh, f) = (w as f32 / 2.0, h as f32 / 2.0, self.focal);
+        // The sphere lies in the box c ± r; over z in [z, zmax] the ratio u/z is smallest at
+        // the nearest depth when u < 0 and at the farthest when u ≥ 0 (and the other way for
+        // the largest), which bounds its projection conservatively.
+        let zmax = c[2] + r;
+        let lo = |u: f32| if u < 0.0 { u / z } else { u / zmax };
+        let hi = |u: f32| if u > 0.0 { u / z } else { u / zmax };
+        Some([
+            floor_i(hw + f * lo(c[0] - r)).max(0),
+            floor_i(hh - f * hi(c[1] + r)).max(0),
+            ceil_i(hw + f * hi(c[0] + r)).min(w - 1),
+            ceil_i(hh - f * lo(c[1] - r)).min(h - 1),
+        ])
+    }
+
+    /// The pixel rectangle a world-space sphere can cover from `pose` (see
+    /// [`Renderer::render_scissored`]); `None` when it reaches the camera's near plane.
+    pub fn sphere_rect(&self, pose: &Pose, center: [f32; 3], radius: f32) -> Option<[i32; 4]> {
+        let eye = [pose.x(), self.cam.eye_height_m, pose.z()];
+        let (fwd, right, up) = pose.camera_axes();
+        let d = [center[0] - eye[0], center[1] - eye[1], center[2] - eye[2]];
+        let dot = |a: [f32; 3]| a[0] * d[0] + a[1] * d[1] + a[2] * d[2];
+        self.rect_of([dot(right), dot(up), dot(fwd)], radius)
+    }
+
+    /// Renders only the pixels inside `rect` ([x0, y0, x1, y1], inclusive); the rest of the
+    /// frame is left empty. Every pixel inside is exactly what [`Renderer::render`] gives.
+    pub fn render_scissored(
+        &mut self,
+        scene: &Scene,
+        pose: &Pose,
+        frame: &mut Frame,
+        rect: [i32; 4],
+    ) {
+        let full = [0, 0, self.cam.width as i32 - 1, self.cam.height as i32 - 1];
+        self.scissor = [
+            rect[0].max(0),
+            rect[1].max(0),
+            rect[2].min(full[2]),
+            rect[3].min(full[3]),
+        ];
+        self.render(scene, pose, frame);
+        self.scissor = full;
+    }
+
+    /// Whether a sphere (camera-space centre `c`, radius `r`) is behind what the tiles
+    /// already hold, or outside the scissor.
+    fn hidden(&self, c: [f32; 3], r: f32) -> bool {
+        let Some([x0, y0, x1, y1]) = self.rect_of(c, r) else {
+            return false;
+        };
+        let [sx0, sy0, sx1, sy1] = self.scissor;
+        let (x0, y0, x1, y1) = (x0.max(sx0), y0.max(sy0), x1.min(sx1), y1.min(sy1));
+        if x0 > x1 || y0 > y1 {
+            return true;
+        }
+        if !self.tiles_valid {
+            return false;
+        }
+        let near_iz = 1.0 / (c[2] - r);
+        let tw = (self.cam.width as usize).div_ceil(TILE);
+        let (tx0, tx1, ty0, ty1) = (
+            x0 as usize / TILE,
+            x1 as usize / TILE,
+            y0 as usize / TILE,
+            y1 as usize / TILE,
+        );
+        (ty0..=ty1).all(|ty| {
+            self.tiles[ty * tw + tx0..=ty * tw + tx1]
+                .iter()
+                .all(|&t| t > near_iz)
+        })
+    }
+
+    /// Clips a camera-space triangle at the near plane, projects it and rasterises it.
+    #[inline]
+    fn clip_and_raster(&mut self, frame: &mut Frame, cv: [[f32; 3]; 3], color: [u8; 3], id: u16) {
+        if cv[0][2] < NEAR && cv[1][2] < NEAR && cv[2][2] < NEAR {
+            return;
+        }
+        let mut poly = [[0.0f32; 3]; 4];
+        let n = clip_near(&cv, &mut poly);
+        if n < 3 {
+            return;
+        }
+        let (hw, hh, f) = (
+            self.cam.width as f32 / 2.0,
+            self.cam.height as f32 / 2.0,
+            self.focal,
+        );
+        let mut s = [[0.0f32; 3]; 4];
+        for k in 0..n {
+            let iz = 1.0 / poly[k][2];
+            s[k] = [hw + f * poly[k][0] * iz, hh - f * poly[k][1] * iz, iz];
+        }
+        for k in 1..n - 1 {
+            self.raster(frame, [s[0], s[k], s[k + 1]], color, id);
+        }
+    }
+
+    /// Rasterises one screen-space triangle (x, y, 1/z per vertex). For each row it solves
+    /// the three edge inequalities for the span of pixel centres inside, so no pixel outside
+    /// the triangle is visited; 1/z is stepped along the span.
+    #[inline]
+    fn raster(&mut self, frame: &mut Frame, v: [[f32; 3]; 3], color: [u8; 3], id: u16) {
+        let (w, h) = (self.cam.width as i32, self.cam.height as i32);
+        let area =
+            (v[1][0] - v[0][0]) * (v[2][1] - v[0][1]) - (v[1][1] - v[0][1]) * (v[2][0] - v[0][0]);
+        if area.abs() < 1e-12 {
+            return;
+        }
+        let [sx0, sy0, sx1, sy1] = self.scissor;
+        let min_y = ceil_i(v[0][1].min(v[1][1]).min(v[2][1]) - 0.5).max(sy0);
+        let max_y = floor_i(v[0][1].max(v[1][1]).max(v[2][1]) - 0.5)
+            .min(sy1)
+            .min(h - 1);
+        if min_y > max_y {
+            return;
+        }
+        let inv_area = 1.0 / area;
+        // Barycentric weight of the vertex opposite edge (a, b): e(x, y) = A x + B y + C,
+        // normalised so that the three are ≥ 0 inside and sum to 1.
+        let edge = |a: [f32; 3], b: [f32; 3]| {
+            let (dx, dy) = ((b[0] - a[0]) * inv_area, (b[1] - a[1]) * inv_area);
+            (-dy, dx, dy * a[0] - dx * a[1])
+        };
+        let e = [edge(v[1], v[2]), edge(v[2], v[0]), edge(v[0], v[1])];
+        // 1/z is affine in screen space: iz(x, y) = Σ w_k z_k.
+        let za = e[0].0 * v[0][2] + e[1].0 * v[1][2] + e[2].0 * v[2][2];
+        let zb = e[0].1 * v[0][2] + e[1].1 * v[1][2] + e[2].1 * v[2][2];
+        let zc = e[0].2 * v[0][2] + e[1].2 * v[1][2] + e[2].2 * v[2][2];
+        let wmax = w - 1;
+        let inv_a = e.map(|(a, _, _)| if a != 0.0 { 1.0 / a } else { 0.0 });
+        for y in min_y..=max_y {
+            let py = y as f32 + 0.5;
+            // Intersect the three half-lines in x (pixel centre at x + 0.5).
+            let (mut lo, mut hi) = (sx0, wmax.min(sx1));
+            let mut empty = false;
+            for ((a, b, c), ia) in e.iter().zip(inv_a) {
+                let r = b * py + c + EDGE_EPS;
+                if *a > 0.0 {
+                    lo = lo.max(ceil_i(-r * ia - 0.5));
+                } else if *a < 0.0 {
+                    hi = hi.min(floor_i(-r * ia - 0.5));
+                } else if r < 0.0 {
+                    empty = true;
+                }
+            }
+            if empty || lo > hi {
+                continue;
+            }
+            let (x0, x1) = (lo as usize, hi as usize);
+            let row = y as usize * w as usize;
+            let mut iz = za * (x0 as f32 + 0.5) + zb * py + zc;
+            let zbuf = &mut self.inv_z[row + x0..=row + x1];
+            let ids = &mut frame.ids[row + x0..=row + x1];
+            let rgb = &mut frame.rgb[3 * (row + x0)..3 * (row + x1 + 1)];
+            for ((zb_px, id_px), px) in zbuf
+                .iter_mut()
+                .zip(ids.iter_mut())
+                .zip(rgb.chunks_exact_mut(3))
+            {
+                if iz > *zb_px {
+                    *zb_px = iz;
+                    *id_px = id;
+                    px.copy_from_slice(&color);
+                }
+                iz += za;
+            }
+        }
+    }
+}
+
+/// ⌊x⌋ as an integer, saturating, without a call into libm (the default x86-64 target has
+/// no rounding instruction, and `f32::floor` showed up as 7 % of a frame).
+#[inline]
+fn floor_i(x: f32) -> i32 {
+    let t = x as i32;
+    t - i32::from((t as f32) > x)
+}
+
+/// ⌈x⌉ as an integer, saturating.
+#[inline]
+fn ceil_i(x: f32) -> i32 {
+    let t = x as i32;
+    t + i32::from((t as f32) < x)
+}
+
+/// Clips a camera-space triangle against z = NEAR; writes the polygon into `out` and
+/// returns its vertex count (0, 3 or 4).
+fn clip_near(v: &[[f32; 3]; 3], out: &mut [[f32; 3]; 4]) -> usize {
+    let mut n = 0;
+    for k in 0..3 {
+        let a = v[k];
+        let b = v[(k + 1) % 3];
+        let ain = a[2] >= NEAR;
+        let bin = b[2] >= NEAR;
+        if ain {
+            out[n] = a;
+            n += 1;
+        }
+        if ain != bin {
+            let t = (NEAR - a[2]) / (b[2] - a[2]);
+            out[n] = [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]), NEAR];
+            n += 1;
+        }
+    }
+    n
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn near_clipping() {
+        let mut out = [[0.0; 3]; 4];
+        let all_in = [[0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [0.0, 1.0, 1.0]];
+        assert_eq!(clip_near(&all_in, &mut out), 3);
+        let one_out = [[0.0, 0.0, -1.0], [1.0, 0.0, 1.0], [0.0, 1.0, 1.0]];
+        assert_eq!(clip_near(&one_out, &mut out), 4);
+        assert!(out.iter().all(|p| p[2] >= NEAR - 1e-6));
+        let all_out = [[0.0, 0.0, -1.0], [1.0, 0.0, -1.0], [0.0, 1.0, -2.0]];
+        assert_eq!(clip_near(&all_out, &mut out), 0);
+    }
+
+    #[test]
+    fn integer_rounding() {
+        for x in [-2.5f32, -1.0, -0.2, 0.0, 0.3, 1.0, 7.999, 1e9, -1e9] {
+            assert_eq!(floor_i(x), x.floor() as i32, "{x}");
+            assert_eq!(ceil_i(x), x.ceil() as i32, "{x}");
+        }
+    }
+}
