@@ -15,6 +15,20 @@ pub enum SimError {
         #[source]
         source: std::io::Error,
     },
+    /// A house file (or text) larger than [`crate::limits::MAX_HOUSE_FILE_BYTES`], refused
+    /// before it is parsed.
+    #[error(
+        "{}: {bytes} bytes is more than a house file may have ({limit} bytes; real ProcTHOR houses are under 1 MB)",
+        path.display()
+    )]
+    FileTooLarge {
+        /// The file.
+        path: PathBuf,
+        /// Its size (for a file that is not a regular file, the bytes read before giving up).
+        bytes: u64,
+        /// The limit.
+        limit: u64,
+    },
     /// A house file is not valid JSON or not of the ProcTHOR shape.
     #[error("{}:{line}:{column}: {message}", path.display())]
     Json {

@@ -9,6 +9,10 @@ use crate::error::{Result, SimError};
 use crate::geometry::{
     Obb, P2, point_in_polygon, point_segment_distance, polygon_area, segments_intersect,
 };
+use crate::limits::{
+    self, MAX_ANGLE_DEG, MAX_EXTENT_M, MAX_HEIGHT_M, MAX_OBJECT_SIZE_M, MAX_OBJECTS,
+    MAX_POLYGON_POINTS, MAX_ROOMS, MAX_WALLS,
+};
 
 /// Agent capsule radius in metres (AI2-THOR's default agent).
 pub const AGENT_RADIUS_M: f32 = 0.2;
@@ -238,7 +242,8 @@ pub struct House {
 }
 
 impl House {
-    /// Checks the geometric rules: at least one room; every floor polygon has ≥ 3 distinct
+    /// Checks the geometric rules: at least one room; every count and number within
+    /// [`crate::limits`] ([`House::check_limits`]); every floor polygon has ≥ 3 distinct
     /// points, is a simple closed ring (no edge crossing a non-adjacent one) with non-zero
     /// area; every object's centre lies in some room (wall objects within 0.3 m of one).
     /// Reachability is checked by the navigation grid.
@@ -255,17 +260,12 @@ impl House {
                     .into(),
             ));
         }
+        self.check_limits()?;
         for (i, r) in self.rooms.iter().enumerate() {
             validate_polygon(&r.polygon)
                 .map_err(|m| err(format!("rooms[{i}] ({}).floorPolygon", r.id), m))?;
         }
         for (i, o) in self.objects.iter().enumerate() {
-            if !o.center.iter().chain(o.size.iter()).all(|v| v.is_finite()) {
-                return Err(err(
-                    format!("objects[{i}] ({})", o.id),
-                    "position and size must be finite numbers".into(),
-                ));
-            }
             let p = o.planar();
             let inside = self.rooms.iter().any(|r| point_in_polygon(p, &r.polygon));
             let near = || {
@@ -284,6 +284,127 @@ impl House {
                         p[0], p[1]
                     ),
                 ));
+            }
+        }
+        Ok(())
+    }
+
+    /// Checks every count and number against [`crate::limits`], in time linear in the
+    /// house: counts of rooms, polygon points, walls, openings and objects; every coordinate
+    /// finite and within ±1,000 m; the bounding box of floors and walls at most 64 m per
+    /// side; wall and ceiling heights, openings, object sizes and angles in range. The error
+    /// names the house, the element, the value and the valid range.
+    ///
+    /// [`House::validate`] runs it first; [`NavGrid`](crate::NavGrid) and
+    /// [`Scene`](crate::Scene) run it before they allocate anything sized by the house.
+    pub fn check_limits(&self) -> Result<()> {
+        let err = |element: String, message: String| SimError::InvalidHouse {
+            origin: self.name.clone(),
+            element,
+            message,
+        };
+        let holes: usize = self.walls.iter().map(|w| w.holes.len()).sum();
+        for (n, max, what) in [
+            (self.rooms.len(), MAX_ROOMS, "rooms"),
+            (self.walls.len(), MAX_WALLS, "walls"),
+            (holes, MAX_OBJECTS, "openings in walls"),
+            (self.objects.len(), MAX_OBJECTS, "objects"),
+        ] {
+            limits::count(n, max, what).map_err(|m| err(what.into(), m))?;
+        }
+        // Bounding box of floors and walls, with the element at each end, for the message.
+        let mut lo = [
+            (f32::INFINITY, String::new()),
+            (f32::INFINITY, String::new()),
+        ];
+        let mut hi = [
+            (f32::NEG_INFINITY, String::new()),
+            (f32::NEG_INFINITY, String::new()),
+        ];
+        let mut extend = |p: P2, element: &dyn Fn() -> String| {
+            for k in 0..2 {
+                if p[k] < lo[k].0 {
+                    lo[k] = (p[k], element());
+                }
+                if p[k] > hi[k].0 {
+                    hi[k] = (p[k], element());
+                }
+            }
+        };
+        for (i, r) in self.rooms.iter().enumerate() {
+            let element = || format!("rooms[{i}] ({}).floorPolygon", r.id);
+            limits::count(r.polygon.len(), MAX_POLYGON_POINTS, "points")
+                .map_err(|m| err(element(), m))?;
+            for (k, p) in r.polygon.iter().enumerate() {
+                for (axis, v) in ["x", "z"].into_iter().zip(p) {
+                    limits::coord(*v).map_err(|m| err(format!("{}[{k}].{axis}", element()), m))?;
+                }
+                extend(*p, &element);
+            }
+        }
+        for (i, w) in self.walls.iter().enumerate() {
+            let element = || format!("walls[{i}] ({})", w.id);
+            for (end, p) in [("a", w.a), ("b", w.b)] {
+                for (axis, v) in ["x", "z"].into_iter().zip(p) {
+                    limits::coord(v).map_err(|m| err(format!("{}.{end}.{axis}", element()), m))?;
+                }
+                extend(p, &element);
+            }
+            limits::in_range(w.height, 0.0, MAX_HEIGHT_M, "m")
+                .map_err(|m| err(format!("{}.height", element()), m))?;
+            let len = w.length();
+            for (k, h) in w.holes.iter().enumerate() {
+                let at = |field: &str| format!("{}.holes[{k}].{field}", element());
+                for (field, v) in [("t0", h.t0), ("t1", h.t1)] {
+                    limits::in_range(v, 0.0, len, "m").map_err(|m| err(at(field), m))?;
+                }
+                for (field, v) in [("y0", h.y0), ("y1", h.y1)] {
+                    limits::in_range(v, -MAX_HEIGHT_M, MAX_HEIGHT_M, "m")
+                        .map_err(|m| err(at(field), m))?;
+                }
+            }
+        }
+        limits::in_range(self.ceiling_m, 0.0, MAX_HEIGHT_M, "m")
+            .map_err(|m| err("ceiling".into(), m))?;
+        for k in 0..2 {
+            let ((a, from), (b, to)) = (&lo[k], &hi[k]);
+            if b - a > MAX_EXTENT_M {
+                let axis = ["x", "z"][k];
+                return Err(err(
+                    "extent".into(),
+                    format!(
+                        "floors and walls span {axis} from {} m ({from}) to {} m ({to}), {} m; \
+                         a house may span at most {MAX_EXTENT_M} m on each axis",
+                        limits::number(*a),
+                        limits::number(*b),
+                        limits::number(b - a),
+                    ),
+                ));
+            }
+        }
+        for (i, o) in self.objects.iter().enumerate() {
+            let element = |field: &str| format!("objects[{i}] ({}).{field}", o.id);
+            for (axis, v) in ["x", "y", "z"].into_iter().zip(o.center) {
+                limits::coord(v).map_err(|m| err(element(&format!("center.{axis}")), m))?;
+            }
+            for (axis, v) in ["x", "y", "z"].into_iter().zip(o.size) {
+                limits::in_range(v, 0.0, MAX_OBJECT_SIZE_M, "m")
+                    .map_err(|m| err(element(&format!("size.{axis}")), m))?;
+            }
+            limits::in_range(o.yaw_deg, -MAX_ANGLE_DEG, MAX_ANGLE_DEG, "degrees")
+                .map_err(|m| err(element("yaw"), m))?;
+            for (field, v) in [("room", o.room), ("parent", o.parent)] {
+                let n = if field == "room" {
+                    self.rooms.len()
+                } else {
+                    self.objects.len()
+                };
+                if let Some(v) = v.filter(|v| *v >= n) {
+                    return Err(err(
+                        element(field),
+                        format!("index {v} is out of range: the house has {n}"),
+                    ));
+                }
             }
         }
         Ok(())

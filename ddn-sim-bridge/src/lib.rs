@@ -21,6 +21,19 @@
 //! - **Visibility**: both AI2-THOR's `visible` flag and DDN's success fact
 //!   ([`ObjectView::visible`], [`ObjectView::in_success_range`]).
 //!
+//! ## Valid input
+//!
+//! A house file is untrusted input, so nothing is sized by an unchecked number.
+//! [`load_house`] refuses a file over 16 MiB before reading it; every count and number of a
+//! house is checked against [`limits`] before the lattice or the scene is built from it:
+//! coordinates finite and within ±1,000 m, the house at most 64 m per side, walls and
+//! ceilings at most 20 m high, objects at most 16 m per side, angles within ±3,600°, at most
+//! 64 rooms of at most 64 floor points, 1,024 walls and 4,096 objects (doors, windows and
+//! children included). The error names the house, the element, the value and the valid
+//! range ([`House::check_limits`], run by [`House::validate`], [`NavGrid::try_build`] and
+//! [`Scene::build`]). Real ProcTHOR houses are far inside: `train_4.json` is 79 kB, 14.7 m
+//! across, with 104 objects.
+//!
 //! ## Where the embedded simulator differs from AI2-THOR
 //!
 //! Where AI2-THOR's controller code and the DDN environment are silent, ddn follows
@@ -75,6 +88,7 @@ pub mod frame;
 pub mod generator;
 pub mod geometry;
 pub mod house;
+pub mod limits;
 pub mod nav;
 pub mod procthor;
 pub mod render;

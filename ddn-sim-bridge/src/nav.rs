@@ -11,6 +11,7 @@
 use std::collections::VecDeque;
 
 use crate::action::{LATTICE_M, MOVE_DELTAS, Pose, YAWS};
+use crate::error::Result;
 use crate::geometry::{
     Obb, P2, point_in_polygon, point_segment_distance, segment_segment_distance,
 };
@@ -75,7 +76,28 @@ const BUCKET_M: f32 = 0.5;
 
 impl NavGrid {
     /// Collision-checks every lattice node and move of `house`.
+    ///
+    /// The lattice is sized by the house, so a house outside [`crate::limits`] (which
+    /// [`House::validate`] rejects) is not built: it gets an empty lattice with no free node,
+    /// which callers already treat as "no free floor". [`NavGrid::try_build`] says why.
     pub fn build(house: &House) -> NavGrid {
+        NavGrid::try_build(house).unwrap_or_else(|_| NavGrid {
+            ox: 0,
+            oz: 0,
+            w: 1,
+            h: 1,
+            bits: vec![0],
+        })
+    }
+
+    /// [`NavGrid::build`], or the error of [`House::check_limits`] for a house outside the
+    /// limits (before anything is allocated).
+    pub fn try_build(house: &House) -> Result<NavGrid> {
+        house.check_limits()?;
+        Ok(NavGrid::build_within_limits(house))
+    }
+
+    fn build_within_limits(house: &House) -> NavGrid {
         let r = AGENT_RADIUS_M;
         let mut obstacles: Vec<Obstacle> = Vec::new();
         for w in &house.walls {

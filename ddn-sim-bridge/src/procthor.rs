@@ -9,6 +9,7 @@
 //! one of DDN's 109 is skipped, with a warning.
 
 use std::collections::HashMap;
+use std::io::Read;
 use std::path::Path;
 
 use ddn_dataset::ObjectType;
@@ -18,6 +19,10 @@ use crate::action::Pose;
 use crate::error::{Result, SimError};
 use crate::house::{
     Hole, HoleKind, House, Object, Room, RoomType, Support, Wall, validate_polygon,
+};
+use crate::limits::{
+    self, MAX_ANGLE_DEG, MAX_HOUSE_FILE_BYTES, MAX_OBJECTS, MAX_POLYGON_POINTS, MAX_ROOMS,
+    MAX_WALLS,
 };
 use crate::tables::Tables;
 
@@ -106,6 +111,96 @@ struct JHouse {
     objects: Vec<JObject>,
 }
 
+/// An element of the file and what is wrong with it.
+type Violation = (String, String);
+
+/// Checks the counts and numbers of the file against [`crate::limits`] before anything is
+/// built from them: the loader's own work (matching doors to walls) is quadratic in the
+/// counts, and an infinite coordinate (`1e39` reads as an infinite `f32`) would poison the
+/// geometry. [`House::check_limits`] checks the built house again, whatever made it.
+fn check_limits(j: &JHouse) -> std::result::Result<(), Violation> {
+    fn objects(list: &[JObject]) -> usize {
+        list.iter().map(|o| 1 + objects(&o.children)).sum()
+    }
+    let total = j.doors.len() + j.windows.len() + objects(&j.objects);
+    for (n, max, what) in [
+        (j.rooms.len(), MAX_ROOMS, "rooms"),
+        (j.walls.len(), MAX_WALLS, "walls"),
+        (total, MAX_OBJECTS, "objects"),
+    ] {
+        let message = |m: String| match what {
+            "objects" => format!("{m} (doors, windows and objects with their children)"),
+            _ => m,
+        };
+        limits::count(n, max, what).map_err(|m| (what.to_owned(), message(m)))?;
+    }
+    let points = |list: &[Xyz], element: &dyn Fn() -> String| {
+        limits::count(list.len(), MAX_POLYGON_POINTS, "points").map_err(|m| (element(), m))?;
+        list.iter()
+            .enumerate()
+            .try_for_each(|(k, p)| coords(p, &|| format!("{}[{k}]", element())))
+    };
+    for (i, r) in j.rooms.iter().enumerate() {
+        points(&r.floor_polygon, &|| {
+            format!("rooms[{i}] ({}).floorPolygon", r.id)
+        })?;
+    }
+    for (i, w) in j.walls.iter().enumerate() {
+        points(&w.polygon, &|| format!("walls[{i}] ({}).polygon", w.id))?;
+    }
+    for (list, name) in [(&j.doors, "doors"), (&j.windows, "windows")] {
+        for (i, d) in list.iter().enumerate() {
+            let element = || format!("{name}[{i}] ({})", d.id);
+            points(&d.hole_polygon, &|| format!("{}.holePolygon", element()))?;
+            if let Some(p) = &d.asset_position {
+                coords(p, &|| format!("{}.assetPosition", element()))?;
+            }
+        }
+    }
+    fn object(o: &JObject, path: &str) -> std::result::Result<(), Violation> {
+        let element = || format!("{path} ({})", o.id);
+        coords(&o.position, &|| format!("{}.position", element()))?;
+        if let Some(r) = &o.rotation {
+            angles(r, &|| format!("{}.rotation", element()))?;
+        }
+        o.children
+            .iter()
+            .enumerate()
+            .try_for_each(|(k, c)| object(c, &format!("{path}.children[{k}]")))
+    }
+    for (i, o) in j.objects.iter().enumerate() {
+        object(o, &format!("objects[{i}]"))?;
+    }
+    if let Some(a) = j.metadata.as_ref().and_then(|m| m.agent.as_ref()) {
+        coords(&a.position, &|| "metadata.agent.position".into())?;
+        if let Some(r) = &a.rotation {
+            angles(r, &|| "metadata.agent.rotation".into())?;
+        }
+        limits::in_range(a.horizon, -MAX_ANGLE_DEG, MAX_ANGLE_DEG, "degrees")
+            .map_err(|m| ("metadata.agent.horizon".to_owned(), m))?;
+    }
+    Ok(())
+}
+
+/// Each of x, y, z a coordinate within ±[`limits::MAX_COORD_M`].
+fn coords(p: &Xyz, element: &dyn Fn() -> String) -> std::result::Result<(), Violation> {
+    [("x", p.x), ("y", p.y), ("z", p.z)]
+        .into_iter()
+        .try_for_each(|(axis, v)| {
+            limits::coord(v).map_err(|m| (format!("{}.{axis}", element()), m))
+        })
+}
+
+/// Each of x, y, z an angle within ±[`MAX_ANGLE_DEG`].
+fn angles(p: &Xyz, element: &dyn Fn() -> String) -> std::result::Result<(), Violation> {
+    [("x", p.x), ("y", p.y), ("z", p.z)]
+        .into_iter()
+        .try_for_each(|(axis, v)| {
+            limits::in_range(v, -MAX_ANGLE_DEG, MAX_ANGLE_DEG, "degrees")
+                .map_err(|m| (format!("{}.{axis}", element()), m))
+        })
+}
+
 /// A loaded ProcTHOR house.
 #[derive(Clone, Debug)]
 pub struct LoadedHouse {
@@ -117,18 +212,47 @@ pub struct LoadedHouse {
     pub warnings: Vec<String>,
 }
 
-/// Loads a ProcTHOR house JSON file.
+/// Loads a ProcTHOR house JSON file. A file larger than [`MAX_HOUSE_FILE_BYTES`] (16 MiB)
+/// is refused before it is read; the house is checked against [`crate::limits`].
 pub fn load_house(path: impl AsRef<Path>) -> Result<LoadedHouse> {
     let path = path.as_ref();
-    let text = std::fs::read_to_string(path).map_err(|source| SimError::Io {
+    let io = |source| SimError::Io {
         path: path.to_owned(),
         source,
-    })?;
+    };
+    let too_large = |bytes| SimError::FileTooLarge {
+        path: path.to_owned(),
+        bytes,
+        limit: MAX_HOUSE_FILE_BYTES,
+    };
+    let file = std::fs::File::open(path).map_err(io)?;
+    let size = file.metadata().map_err(io)?.len();
+    if size > MAX_HOUSE_FILE_BYTES {
+        return Err(too_large(size));
+    }
+    // A file that grows meanwhile, or is no regular file (a pipe, /dev/zero), is read only
+    // up to the limit.
+    let mut text = String::new();
+    file.take(MAX_HOUSE_FILE_BYTES + 1)
+        .read_to_string(&mut text)
+        .map_err(io)?;
+    if text.len() as u64 > MAX_HOUSE_FILE_BYTES {
+        return Err(too_large(text.len() as u64));
+    }
     parse_house(&text, &path.display().to_string())
 }
 
-/// Parses ProcTHOR house JSON; `origin` names the source in errors.
+/// Parses ProcTHOR house JSON; `origin` names the source in errors. Text longer than
+/// [`MAX_HOUSE_FILE_BYTES`] is refused unparsed, and every count and number of the house is
+/// checked against [`crate::limits`] before the house is built from it.
 pub fn parse_house(text: &str, origin: &str) -> Result<LoadedHouse> {
+    if text.len() as u64 > MAX_HOUSE_FILE_BYTES {
+        return Err(SimError::FileTooLarge {
+            path: origin.into(),
+            bytes: text.len() as u64,
+            limit: MAX_HOUSE_FILE_BYTES,
+        });
+    }
     let j: JHouse = serde_json::from_str(text).map_err(|e| SimError::Json {
         path: origin.into(),
         line: e.line(),
@@ -144,6 +268,7 @@ pub fn parse_house(text: &str, origin: &str) -> Result<LoadedHouse> {
         element,
         message,
     };
+    check_limits(&j).map_err(|(element, message)| invalid(element, message))?;
     let mut warnings = Vec::new();
     if let Some(s) = j
         .metadata

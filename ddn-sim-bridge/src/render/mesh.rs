@@ -90,8 +90,10 @@ fn darker(c: [u8; 3]) -> [u8; 3] {
 
 impl Scene {
     /// Builds the triangles of `house`. Instance ids: object `i` is `i + 1`; floors,
-    /// ceilings and walls follow; 0 means no instance.
+    /// ceilings and walls follow; 0 means no instance. A house outside [`crate::limits`] is
+    /// an error ([`House::check_limits`]), raised before anything is built.
     pub fn build(house: &House) -> Result<Scene> {
+        house.check_limits()?;
         let mut s = Scene {
             tris: Vec::new(),
             boxes: Vec::new(),

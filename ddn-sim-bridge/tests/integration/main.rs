@@ -5,6 +5,7 @@
 
 mod determinism;
 mod expert;
+mod limits;
 mod procthor;
 mod properties;
 mod simulator;
