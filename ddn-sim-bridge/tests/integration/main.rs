@@ -6,6 +6,7 @@
 mod determinism;
 mod expert;
 mod limits;
+mod malformed;
 mod procthor;
 mod properties;
 mod simulator;
