@@ -311,7 +311,8 @@ impl fmt::Display for Quirk {
 
 /// A DDN dataset: demands with their WG and LG mappings, and the splits.
 ///
-/// Built by [`Dataset::new`], which enforces the hard rules (non-empty, unique instructions;
+/// Built by [`Dataset::new`], which enforces the hard rules (at least one demand; non-empty,
+/// unique instructions;
 /// non-empty WG lists without repeats; splits that name existing demands; each split family
 /// disjoint). [`Dataset::quirks`] reports the soft ones.
 #[derive(Clone, Debug, PartialEq)]
@@ -333,6 +334,11 @@ impl Dataset {
         splits: Splits,
     ) -> Result<Self> {
         let mut by_text = HashMap::with_capacity(demands.len());
+        if demands.is_empty() {
+            return Err(DatasetError::Invalid(
+                "a dataset needs at least one demand".into(),
+            ));
+        }
         if demands.len() > u32::MAX as usize {
             return Err(DatasetError::Invalid("too many demands".into()));
         }

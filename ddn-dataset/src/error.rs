@@ -69,6 +69,16 @@ pub enum DatasetError {
         message: String,
     },
 
+    /// A file of the official layout that lists no demand: an empty dataset or an empty
+    /// split, which would load as a dataset nothing can be trained or tested on.
+    #[error("{}: {message}", path.display())]
+    Empty {
+        /// The file.
+        path: PathBuf,
+        /// What is empty and what is needed.
+        message: String,
+    },
+
     /// The same demand is in two splits that must be disjoint.
     #[error(
         "demand {demand:?} is in both the {first} and the {second} split; they must be disjoint"

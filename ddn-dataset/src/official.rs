@@ -11,7 +11,8 @@
 //! | `instruction_{train,val,test}_check.json` | attribute-module splits |
 //! | `LGO_all.json` | LG: demand → ten free-text object names |
 //!
-//! The `answer_*` files are checked when present; all others are required.
+//! The `answer_*` files are checked when present; all others are required, and
+//! `instruction.json` and each split file must list at least one demand.
 
 use std::collections::{BTreeSet, HashSet};
 use std::path::{Path, PathBuf};
@@ -90,8 +91,9 @@ fn read_wg(path: &Path) -> Result<(String, WgMap)> {
     Ok((text, out))
 }
 
-/// Loads an official-layout dataset folder, checking that `answer.json` is the inverse of
-/// `instruction.json`, that every split file agrees with `instruction.json`, and collecting
+/// Loads an official-layout dataset folder, checking that `instruction.json` and every split
+/// file list at least one demand, that `answer.json` is the inverse of `instruction.json`,
+/// that every split file agrees with `instruction.json`, and collecting
 /// the quirks (repeated objects, empty or repeated LG names, LG entries without WG, split
 /// overlaps across families, stray spaces in LG names, which are trimmed).
 pub fn load(dir: impl AsRef<Path>) -> Result<(Dataset, LoadReport)> {
@@ -110,6 +112,12 @@ pub fn load(dir: impl AsRef<Path>) -> Result<(Dataset, LoadReport)> {
     let wg_path = dir.join(INSTRUCTION_FILE);
     let (wg_text, wg) = read_wg(&wg_path)?;
     report.files.push(wg_path.clone());
+    if wg.is_empty() {
+        return Err(DatasetError::Empty {
+            path: wg_path,
+            message: "lists no demand; a dataset needs at least one".into(),
+        });
+    }
 
     let mut demands = Vec::with_capacity(wg.len());
     for (text, objects) in &wg {
@@ -161,6 +169,9 @@ pub fn load(dir: impl AsRef<Path>) -> Result<(Dataset, LoadReport)> {
         let path = dir.join(file);
         let (text, map) = read_wg(&path)?;
         report.files.push(path.clone());
+        if map.is_empty() {
+            return Err(empty_split(path, split));
+        }
         let mut ids = Vec::with_capacity(map.len());
         for (demand, objects) in &map {
             let line = || json::line_of_json_string(&text, demand);
@@ -253,6 +264,15 @@ pub fn load(dir: impl AsRef<Path>) -> Result<(Dataset, LoadReport)> {
     Ok((dataset, report))
 }
 
+fn empty_split(path: PathBuf, split: Split) -> DatasetError {
+    DatasetError::Empty {
+        path,
+        message: format!(
+            "the {split} split lists no demand; each of the five splits needs at least one"
+        ),
+    }
+}
+
 /// Checks that the answer file at `path` is the inverse of the WG mapping restricted to
 /// `subset` (all demands when `None`).
 fn check_inverse(
@@ -332,9 +352,16 @@ fn join(set: &BTreeSet<ObjectType>) -> String {
 
 /// Writes `dataset` in the official layout into `dir` (created if needed), every file
 /// written to a temporary name and renamed, so a reader never sees half a file. Returns the
-/// files written.
+/// files written. A dataset with an empty split is refused before anything is written:
+/// [`load`] would refuse the folder.
 pub fn export(dataset: &Dataset, dir: impl AsRef<Path>) -> Result<Vec<PathBuf>> {
     let dir = dir.as_ref();
+    if let Some(split) = Split::ALL
+        .into_iter()
+        .find(|s| dataset.splits().get(*s).is_empty())
+    {
+        return Err(empty_split(dir.join(split_files(split).0), split));
+    }
     std::fs::create_dir_all(dir).map_err(|source| DatasetError::Io {
         path: dir.to_owned(),
         source,

@@ -207,3 +207,77 @@ fn bundled_theme_errors_carry_positions() {
     assert!(msg.starts_with("t.json:2:"), "{msg}");
     assert!(msg.contains("did you mean Cup"), "{msg}");
 }
+
+/// Every file of the official layout, answer files included.
+fn official_files() -> Vec<&'static str> {
+    let mut v = vec![
+        official::INSTRUCTION_FILE,
+        official::ANSWER_FILE,
+        official::LG_FILE,
+    ];
+    for split in Split::ALL {
+        let (file, answer) = official::split_files(split);
+        v.push(file);
+        v.extend(answer);
+    }
+    v
+}
+
+#[test]
+fn a_folder_of_empty_objects_is_an_error_naming_instruction_json() {
+    let dir = small_folder();
+    for f in official_files() {
+        std::fs::write(dir.path().join(f), "{}").unwrap();
+    }
+    let e = official::load(dir.path()).unwrap_err();
+    let msg = e.to_string();
+    assert!(
+        matches!(&e, DatasetError::Empty { path, .. } if path.ends_with("instruction.json")),
+        "{msg}"
+    );
+    assert!(
+        msg.ends_with("instruction.json: lists no demand; a dataset needs at least one"),
+        "{msg}"
+    );
+}
+
+#[test]
+fn an_empty_split_is_an_error_naming_its_file() {
+    for split in Split::ALL {
+        let dir = small_folder();
+        let (file, _) = official::split_files(split);
+        std::fs::write(dir.path().join(file), "{}").unwrap();
+        let e = official::load(dir.path()).unwrap_err();
+        let msg = e.to_string();
+        assert!(
+            matches!(&e, DatasetError::Empty { path, .. } if path.ends_with(file)),
+            "{msg}"
+        );
+        assert!(
+            msg.ends_with(&format!(
+                "{file}: the {split} split lists no demand; each of the five splits needs at least one"
+            )),
+            "{msg}"
+        );
+    }
+}
+
+#[test]
+fn export_refuses_an_empty_split_and_an_empty_dataset_is_no_dataset() {
+    let d = Demand {
+        text: "I am thirsty.".into(),
+        objects: vec![ObjectType::Cup],
+        lg: vec![],
+    };
+    let ds = Dataset::new("one", vec![d], vec![], Splits::default()).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let e = official::export(&ds, dir.path()).unwrap_err();
+    assert!(
+        e.to_string()
+            .contains("instruction_small.json: the seen split lists no demand"),
+        "{e}"
+    );
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+    let e = Dataset::new("none", vec![], vec![], Splits::default()).unwrap_err();
+    assert!(e.to_string().contains("at least one demand"), "{e}");
+}

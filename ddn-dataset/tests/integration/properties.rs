@@ -94,7 +94,14 @@ proptest! {
         let splits = Splits::random(n, sizes, &mut rng).unwrap();
         let ds = Dataset::new("p", demands, vec![], splits).unwrap();
         let dir = tempfile::tempdir().unwrap();
-        ddn_dataset::official::export(&ds, dir.path()).unwrap();
+        let exported = ddn_dataset::official::export(&ds, dir.path());
+        if let Some(split) = Split::ALL.into_iter().find(|s| ds.splits().get(*s).is_empty()) {
+            // The official layout needs every split non-empty: export refuses, naming it.
+            let e = exported.unwrap_err().to_string();
+            prop_assert!(e.contains(ddn_dataset::official::split_files(split).0), "{}", e);
+            return Ok(());
+        }
+        exported.unwrap();
         let (back, _) = ddn_dataset::official::load(dir.path()).unwrap();
         // LG lists lose exact repeats (case-insensitive) on load, as documented.
         for (a, b) in back.demands().iter().zip(ds.demands()) {
