@@ -2,7 +2,12 @@
 
 use std::path::Path;
 
-use ddn_dataset::{Dataset, DatasetError, Demand, ObjectType, Split, Splits, official};
+use ddn_dataset::{
+    Dataset, DatasetError, DatasetStats, Demand, ObjectType, Split, Splits, official,
+};
+use proptest::prelude::*;
+use proptest::sample::select;
+use serde_json::Value;
 
 /// A small valid dataset exported in the official layout.
 fn small_folder() -> tempfile::TempDir {
@@ -280,4 +285,88 @@ fn export_refuses_an_empty_split_and_an_empty_dataset_is_no_dataset() {
     assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
     let e = Dataset::new("none", vec![], vec![], Splits::default()).unwrap_err();
     assert!(e.to_string().contains("at least one demand"), "{e}");
+}
+
+/// Names that reach the loader's deeper checks: the small folder's demands, object types,
+/// LG names, and near misses.
+const WORDS: [&str; 10] = [
+    "I am thirsty.",
+    "I want to sit down.",
+    "I am cold.",
+    "Cup",
+    "Mug",
+    "Chair",
+    "Sofa",
+    "Bed",
+    "Sofaa",
+    " glass ",
+];
+
+fn arb_json() -> impl Strategy<Value = Value> {
+    let leaf = prop_oneof![
+        Just(Value::Null),
+        any::<bool>().prop_map(Value::Bool),
+        any::<i64>().prop_map(Value::from),
+        select(&WORDS[..]).prop_map(|s| Value::String(s.into())),
+        "\\PC{0,6}".prop_map(Value::String),
+    ];
+    leaf.prop_recursive(3, 32, 5, |inner| {
+        prop_oneof![
+            prop::collection::vec(inner.clone(), 0..5).prop_map(Value::Array),
+            prop::collection::vec((select(&WORDS[..]), inner), 0..5).prop_map(|kv| {
+                Value::Object(kv.into_iter().map(|(k, v)| (k.to_owned(), v)).collect())
+            }),
+        ]
+    })
+}
+
+/// What one file of the folder is replaced with.
+fn arb_contents() -> impl Strategy<Value = Vec<u8>> {
+    prop_oneof![
+        prop::collection::vec(any::<u8>(), 0..256),
+        arb_json().prop_map(|v| v.to_string().into_bytes()),
+        // An object of demands, each with a list: the shape every file has.
+        prop::collection::vec(
+            (
+                select(&WORDS[..]),
+                prop::collection::vec(select(&WORDS[..]), 0..4)
+            ),
+            0..4
+        )
+        .prop_map(|kv| {
+            let m: serde_json::Map<String, Value> = kv
+                .into_iter()
+                .map(|(k, v)| (k.to_owned(), Value::from(v)))
+                .collect();
+            Value::Object(m).to_string().into_bytes()
+        }),
+    ]
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 96, ..ProptestConfig::default() })]
+
+    /// Whatever the official files hold, loading gives an error or a dataset (whose
+    /// statistics and export work), never a panic.
+    #[test]
+    fn arbitrary_file_contents_are_an_error_or_a_dataset(
+        edits in prop::collection::vec((0usize..11, arb_contents()), 1..4),
+    ) {
+        // A copy of one exported folder: exporting syncs every file, copying does not.
+        static TEMPLATE: std::sync::OnceLock<tempfile::TempDir> = std::sync::OnceLock::new();
+        let template = TEMPLATE.get_or_init(small_folder);
+        let dir = tempfile::tempdir().unwrap();
+        let files = official_files();
+        for f in &files {
+            std::fs::copy(template.path().join(f), dir.path().join(f)).unwrap();
+        }
+        for (f, bytes) in &edits {
+            std::fs::write(dir.path().join(files[*f % files.len()]), bytes).unwrap();
+        }
+        if let Ok((ds, _)) = official::load(dir.path()) {
+            let _ = DatasetStats::of(&ds);
+            let out = tempfile::tempdir().unwrap();
+            official::export(&ds, out.path()).unwrap();
+        }
+    }
 }
