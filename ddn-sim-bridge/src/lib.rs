@@ -11,12 +11,28 @@
 //!   30° within a horizon of [-30°, 60°]; camera 1.576 m above the floor, vertical field of
 //!   view 90°, 300×300 by default; 100 steps. See [`action`] and [`nav`].
 //! - **Houses**: a seeded generator of ProcTHOR-like houses whose object statistics and sizes
-//!   are ProcTHOR's own ([`generator`], [`tables`]), and a loader for ProcTHOR house JSON
-//!   ([`procthor`]).
-//! - **Rendering**: a CPU rasteriser producing RGB, depth and instance ids ([`render`]), with
-//!   per-object shapes and colours ([`shapes`]); per-object boxes from the segmentation.
+//!   are ProcTHOR's own ([`generator`]: room layout, walls with doors and windows, furniture
+//!   that keeps a walkway, objects on receptacles and walls; [`tables`]), and a loader for
+//!   ProcTHOR house JSON ([`procthor`]).
+//! - **Rendering**: a CPU rasteriser producing RGB, depth and instance ids ([`render`]: a
+//!   house's triangles built once into a [`Scene`], drawn by a [`Renderer`]), with per-object
+//!   shapes and colours ([`shapes`]); the [`Frame`] it fills and the per-object boxes read
+//!   from its segmentation ([`Detection`]) are in [`frame`].
 //! - **Visibility**: both AI2-THOR's `visible` flag and DDN's success fact
 //!   ([`ObjectView::visible`], [`ObjectView::in_success_range`]).
+//!
+//! ## Valid input
+//!
+//! A house file is untrusted input, so nothing is sized by an unchecked number.
+//! [`load_house`] refuses a file over 16 MiB before reading it; every count and number of a
+//! house is checked against [`limits`] before the lattice or the scene is built from it:
+//! coordinates finite and within ±1,000 m, the house at most 64 m per side, walls and
+//! ceilings at most 20 m high, objects at most 16 m per side, angles within ±3,600°, at most
+//! 64 rooms of at most 64 floor points, 1,024 walls and 4,096 objects (doors, windows and
+//! children included). The error names the house, the element, the value and the valid
+//! range ([`House::check_limits`], run by [`House::validate`], [`NavGrid::try_build`] and
+//! [`Scene::build`]). Real ProcTHOR houses are far inside: `train_4.json` is 79 kB, 14.7 m
+//! across, with 104 objects.
 //!
 //! ## Where the embedded simulator differs from AI2-THOR
 //!
@@ -69,9 +85,11 @@ mod embedded;
 pub mod episode;
 mod error;
 pub mod expert;
+pub mod frame;
 pub mod generator;
 pub mod geometry;
 pub mod house;
+pub mod limits;
 pub mod nav;
 pub mod procthor;
 pub mod render;
@@ -84,11 +102,12 @@ pub use embedded::{EmbeddedSim, PreparedHouse, SimConfig};
 pub use episode::{Episode, Skip, SkipCounts, draw_episode, setting_splits, targets_of};
 pub use error::{Result, SimError};
 pub use expert::{Expert, ExpertConfig, ExpertStats, NoPlan, Plan};
+pub use frame::{Detection, Frame};
 pub use generator::{GeneratorConfig, HouseSplit, generate_house};
 pub use house::{House, Object, Room, RoomType, Support, Wall};
 pub use nav::NavGrid;
 pub use procthor::{LoadedHouse, load_house, parse_house};
-pub use render::{CameraConfig, Detection, Frame, Renderer, Scene};
+pub use render::{CameraConfig, Renderer, Scene};
 pub use sim::{
     BadHouseRef, EpisodeStart, HouseRef, MAX_STEPS, ObjectView, Observation, Simulator,
     StepOutcome, VISIBILITY_M,

@@ -5,6 +5,8 @@
 
 mod determinism;
 mod expert;
+mod limits;
+mod malformed;
 mod procthor;
 mod properties;
 mod simulator;
