@@ -53,39 +53,51 @@ impl Agent for RandomAgent {
     }
 }
 
-/// The privileged facts a starred baseline needs, or the error that says the runner gave
-/// none.
-fn required<'a>(task: &Task<'a>, agent: &'static str) -> Result<Oracle<'a>, PolicyError> {
-    task.oracle.ok_or(PolicyError::NoOracle(agent))
+/// What a starred baseline keeps of the oracle facts: the house and the targets, to
+/// recognise a target in view and name its box.
+#[derive(Clone, Debug, Default)]
+struct Recognizer {
+    house: Option<std::sync::Arc<ddn_sim_bridge::House>>,
+    targets: Vec<usize>,
 }
 
-/// Which target detection an oracle names: the one with most pixels among the targets
-/// within 1.5 m (planar) of the agent.
-fn oracle_box(
-    pose: &Pose,
-    frame: &Frame,
-    house: &ddn_sim_bridge::House,
-    targets: &[usize],
-) -> Option<BBox> {
-    frame
-        .detections()
-        .into_iter()
-        .filter(|d| targets.contains(&d.object))
-        .filter(|d| {
-            let o = &house.objects[d.object];
-            let (dx, dz) = (o.center[0] - pose.x(), o.center[2] - pose.z());
-            (dx * dx + dz * dz).sqrt() <= VISIBILITY_M
-        })
-        .max_by_key(|d| (d.pixels, std::cmp::Reverse(d.object)))
-        .map(|d| d.bbox)
+impl Recognizer {
+    /// Takes the facts of `task`, or the error that says the runner gave none; returns them
+    /// for the rest of the agent's reset.
+    fn reset<'a>(
+        &mut self,
+        task: &Task<'a>,
+        agent: &'static str,
+    ) -> Result<Oracle<'a>, PolicyError> {
+        let oracle = task.oracle.ok_or(PolicyError::NoOracle(agent))?;
+        self.house = Some(oracle.house.clone());
+        self.targets = oracle.targets.to_vec();
+        Ok(oracle)
+    }
+
+    /// The box a recognizer names: the target detection with most pixels among the targets
+    /// within 1.5 m (planar) of the agent.
+    fn target_box(&self, pose: &Pose, frame: &Frame) -> Option<BBox> {
+        let house = self.house.as_deref()?;
+        frame
+            .detections()
+            .into_iter()
+            .filter(|d| self.targets.contains(&d.object))
+            .filter(|d| {
+                let o = &house.objects[d.object];
+                let (dx, dz) = (o.center[0] - pose.x(), o.center[2] - pose.z());
+                (dx * dx + dz * dz).sqrt() <= VISIBILITY_M
+            })
+            .max_by_key(|d| (d.pixels, std::cmp::Reverse(d.object)))
+            .map(|d| d.bbox)
+    }
 }
 
 /// Follows the A* expert's actions and names the true box: the upper bound (privileged).
 #[derive(Clone, Debug, Default)]
 pub struct OracleAgent {
     plan: VecDeque<Action>,
-    house: Option<std::sync::Arc<ddn_sim_bridge::House>>,
-    targets: Vec<usize>,
+    recognizer: Recognizer,
 }
 
 impl OracleAgent {
@@ -101,10 +113,8 @@ impl Agent for OracleAgent {
         "oracle"
     }
     fn reset(&mut self, task: &Task<'_>) -> Result<(), PolicyError> {
-        let oracle = required(task, "oracle")?;
+        let oracle = self.recognizer.reset(task, "oracle")?;
         self.plan = oracle.expert_actions.iter().copied().collect();
-        self.house = Some(oracle.house.clone());
-        self.targets = oracle.targets.to_vec();
         Ok(())
     }
     fn act(&mut self, _obs: &Observation) -> Result<Action, PolicyError> {
@@ -115,10 +125,7 @@ impl Agent for OracleAgent {
         obs: &Observation,
         frame: &Frame,
     ) -> Result<Option<BBox>, PolicyError> {
-        Ok(self
-            .house
-            .as_deref()
-            .and_then(|house| oracle_box(&obs.pose, frame, house, &self.targets)))
+        Ok(self.recognizer.target_box(&obs.pose, frame))
     }
     fn uses_frames(&self) -> bool {
         false
@@ -147,8 +154,7 @@ pub struct FbeAgent {
     cam: CameraConfig,
     grid: Vec<u8>,
     origin: [f32; 2],
-    house: Option<std::sync::Arc<ddn_sim_bridge::House>>,
-    targets: Vec<usize>,
+    recognizer: Recognizer,
     spin: u32,
     last: Option<(Pose, Action)>,
     rng: ChaCha8Rng,
@@ -161,8 +167,7 @@ impl FbeAgent {
             cam,
             grid: vec![UNKNOWN; GRID * GRID],
             origin: [0.0; 2],
-            house: None,
-            targets: Vec::new(),
+            recognizer: Recognizer::default(),
             spin: 0,
             last: None,
             rng: ChaCha8Rng::seed_from_u64(seed),
@@ -314,10 +319,8 @@ impl Agent for FbeAgent {
     }
 
     fn reset(&mut self, task: &Task<'_>) -> Result<(), PolicyError> {
-        let oracle = required(task, "fbe*")?;
+        self.recognizer.reset(task, "fbe*")?;
         self.grid.iter_mut().for_each(|g| *g = UNKNOWN);
-        self.house = Some(oracle.house.clone());
-        self.targets = oracle.targets.to_vec();
         self.spin = 0;
         self.last = None;
         Ok(())
@@ -336,11 +339,7 @@ impl Agent for FbeAgent {
             return Ok(Action::RotateRight); // no frames: nothing to map
         };
         // Oracle recognizer.
-        if self
-            .house
-            .as_deref()
-            .is_some_and(|house| oracle_box(&pose, frame, house, &self.targets).is_some())
-        {
+        if self.recognizer.target_box(&pose, frame).is_some() {
             return Ok(Action::Done);
         }
         self.integrate(&pose, frame);
@@ -388,9 +387,6 @@ impl Agent for FbeAgent {
         obs: &Observation,
         frame: &Frame,
     ) -> Result<Option<BBox>, PolicyError> {
-        Ok(self
-            .house
-            .as_deref()
-            .and_then(|house| oracle_box(&obs.pose, frame, house, &self.targets)))
+        Ok(self.recognizer.target_box(&obs.pose, frame))
     }
 }

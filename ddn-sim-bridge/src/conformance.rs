@@ -51,7 +51,7 @@ fn fail(check: usize, message: impl Into<String>) -> ConformanceError {
 
 /// A start pose for the suite: the first free lattice node of `house`, facing +z, level.
 pub fn a_start(house: &Arc<House>) -> SimResult<EpisodeStart> {
-    let nav = crate::nav::NavGrid::build(house);
+    let nav = crate::nav::NavGrid::try_build(house)?;
     let (w, h, ox, oz) = nav.extent();
     for r in 0..h as i32 {
         for c in 0..w as i32 {

@@ -6,9 +6,10 @@ use serde::{Deserialize, Serialize};
 
 use crate::action::{Action, Pose};
 use crate::error::{Result, SimError};
+use crate::frame::Frame;
 use crate::house::House;
 use crate::nav::NavGrid;
-use crate::render::{CameraConfig, Frame, Renderer, Scene};
+use crate::render::{CameraConfig, Renderer, Scene};
 use crate::sim::{EpisodeStart, ObjectView, Observation, Simulator, StepOutcome};
 
 /// Settings of the embedded simulator.
@@ -47,7 +48,7 @@ impl PreparedHouse {
     /// with no free floor is an error.
     pub fn new(house: Arc<House>) -> Result<PreparedHouse> {
         house.validate()?;
-        let nav = NavGrid::build(&house);
+        let nav = NavGrid::try_build(&house)?;
         if nav.free_count() == 0 {
             return Err(SimError::InvalidHouse {
                 origin: house.name.clone(),

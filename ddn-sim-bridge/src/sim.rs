@@ -17,8 +17,8 @@ use ddn_metrics::{BBox, ObjectFact};
 use serde::{Deserialize, Serialize};
 
 use crate::action::{Action, Pose};
+use crate::frame::Frame;
 use crate::house::House;
-use crate::render::Frame;
 
 /// DDN's step limit.
 pub const MAX_STEPS: u32 = 100;

@@ -661,3 +661,27 @@ fn train_attribute_errors_name_the_fix() {
     let err = fails(&["--model", &model_dir(), "--preset", "big"], 2);
     assert!(err.contains("paper") && err.contains("mlp"), "{err}");
 }
+
+/// House warnings are printed once, as plain text (no colour codes when stderr is a pipe).
+#[test]
+fn house_warnings_print_once_and_plain() {
+    let house = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../shared/procthor-sample-houses/train_4.json");
+    let Ok(json) = std::fs::read_to_string(&house) else {
+        eprintln!("skipped: no sample houses beside the repository");
+        return;
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let odd = tmp.path().join("odd_schema.json");
+    assert!(json.contains("\"schema\": \"1.0.0\""));
+    std::fs::write(
+        &odd,
+        json.replacen("\"schema\": \"1.0.0\"", "\"schema\": \"9.9.9\"", 1),
+    )
+    .unwrap();
+    let o = ddn(&["sim", "info", "--house", odd.to_str().unwrap()]);
+    let (_, stderr) = text(&o);
+    assert_eq!(o.status.code(), Some(0), "{stderr}");
+    assert_eq!(stderr.matches("is not 1.0.0").count(), 1, "{stderr}");
+    assert!(!stderr.contains('\u{1b}'), "colour codes in {stderr:?}");
+}

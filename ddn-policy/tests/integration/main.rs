@@ -325,3 +325,18 @@ fn shared_types_are_send_and_sync() {
     send_sync::<ddn_policy::trajectory::Trajectory>();
     send_sync::<PolicyError>();
 }
+
+/// A list that cannot be drawn says why, with the skip counts.
+#[test]
+fn an_undrawable_list_names_its_skips() {
+    let f = fixture();
+    let mut cfg = f.lists.config.clone();
+    cfg.per_setting = 2;
+    let e = make_episode_lists(&f.dataset, &cfg, &HouseSet::default())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("in 64 attempts") && e.contains("no house of the split is loaded"),
+        "{e}"
+    );
+}
