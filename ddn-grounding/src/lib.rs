@@ -1,11 +1,42 @@
 //! # ddn-grounding
 //!
-//! The visual-grounding step of Demand-Driven Navigation (DDN): when the agent calls Done,
-//! a classifier over the candidate boxes of the final frame (their attribute features under
-//! the demand) picks the box that satisfies the demand; `ddn-metrics` then judges it
-//! (IoU > 0.5 with a satisfying object's box).
+//! What the Demand-Driven Navigation (DDN) agent sees, and which box it names. Its place in
+//! the pipeline: **perception now** — an RGB frame becomes up to k object proposals (a box,
+//! an objectness score and an embedding in the text encoder's space, so that the attribute
+//! module trained on language applies to what the camera sees) plus a global image feature;
+//! **the visual-grounding selector next** — at Done, a classifier over the final frame's
+//! proposals picks the box that satisfies the demand, which `ddn-metrics` judges (IoU > 0.5
+//! with a satisfying object in range).
 //!
-//! It depends on `ddn-attribute` (features) and `ddn-metrics` (boxes).
+//! It reads plain RGB images ([`RgbImage`]), never a simulator: `ddn-policy` fills them from
+//! simulator frames, so the same code runs on AI2-THOR frames or photos. It depends on
+//! `ddn-attribute` (encoders, the neural-network toolkit) and `ddn-metrics` (boxes).
 //!
-//! **Status:** not built yet; nothing in it pretends to work.
+//! **Status:** the interface ([`Perception`], [`Proposal`], [`Percept`]), the image type,
+//! CenterNet-style box decoding and NMS ([`decode`]), and box matching ([`matching`]) are
+//! built and tested. The learned front end, its training and the selector are not built
+//! yet; nothing here pretends they are.
+//!
+//! ```
+//! use ddn_grounding::decode::{HeadMaps, decode_peaks};
+//! // A 2 × 2 grid at stride 8 with one object centred in cell (0, 1), 6 × 4 pixels.
+//! let heat = [0.1, 0.9, 0.2, 0.3];
+//! let size = [0.0, 6.0, 0.0, 0.0, 0.0, 4.0, 0.0, 0.0];
+//! let offset = [0.0, 0.5, 0.0, 0.0, 0.0, 0.5, 0.0, 0.0];
+//! let maps = HeadMaps { w: 2, h: 2, stride: 8.0, heat: &heat, size: &size, offset: &offset };
+//! let peaks = decode_peaks(&maps, 16, 0.5, 16.0, 16.0);
+//! assert_eq!(peaks.len(), 1);
+//! assert_eq!(peaks[0].bbox, ddn_metrics::BBox::new(9.0, 2.0, 15.0, 6.0));
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
 #![warn(missing_docs)]
+
+pub mod decode;
+mod error;
+mod image;
+pub mod matching;
+mod perception;
+
+pub use error::{GroundingError, Result};
+pub use image::RgbImage;
+pub use perception::{DEFAULT_K, Percept, Perception, Proposal};

@@ -1,0 +1,199 @@
+//! From dense head outputs to boxes: CenterNet-style peak decoding (Zhou et al. 2019,
+//! "Objects as Points", §3) and class-agnostic non-maximum suppression.
+//!
+//! A head predicts, on a grid of cells `stride` pixels apart, an objectness heatmap (one
+//! probability per cell: is an object's centre here?), the object's width and height in
+//! pixels, and the centre's sub-cell offset. An object is a local maximum of the heatmap.
+
+use ddn_metrics::BBox;
+
+/// Dense head outputs on an `h` × `w` grid of cells, `stride` input pixels apart.
+#[derive(Clone, Copy, Debug)]
+pub struct HeadMaps<'a> {
+    /// Grid width in cells.
+    pub w: usize,
+    /// Grid height in cells.
+    pub h: usize,
+    /// Input pixels per cell.
+    pub stride: f32,
+    /// Objectness probabilities, row-major, `h · w`.
+    pub heat: &'a [f32],
+    /// Box width then height in input pixels: two planes of `h · w`.
+    pub size: &'a [f32],
+    /// Centre offset within the cell, x then y, in cells: two planes of `h · w`.
+    pub offset: &'a [f32],
+}
+
+/// A decoded peak: its box, its score and its cell (row-major index into the grid).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Peak {
+    /// The box in input pixels, clipped to `[0, image)`.
+    pub bbox: BBox,
+    /// The heatmap probability at the peak.
+    pub score: f32,
+    /// The peak's cell, `row · w + column`.
+    pub cell: usize,
+}
+
+/// The `k` highest local maxima of the heatmap with a score of at least `min_score`, as
+/// boxes in an image of `image_w` × `image_h` pixels, best first. A cell is a local maximum
+/// when no neighbour in its 3 × 3 window scores higher (CenterNet's max-pool test); on a
+/// plateau of equal scores only the first cell in raster order counts, so one object never
+/// yields two peaks. Inputs of the wrong length give no peaks.
+pub fn decode_peaks(
+    maps: &HeadMaps<'_>,
+    k: usize,
+    min_score: f32,
+    image_w: f32,
+    image_h: f32,
+) -> Vec<Peak> {
+    let n = maps.w * maps.h;
+    if maps.heat.len() != n || maps.size.len() != 2 * n || maps.offset.len() != 2 * n {
+        return Vec::new();
+    }
+    let mut peaks: Vec<(f32, usize)> = Vec::new();
+    for r in 0..maps.h {
+        for c in 0..maps.w {
+            let i = r * maps.w + c;
+            let s = maps.heat[i];
+            if s.is_nan() || s < min_score {
+                continue;
+            }
+            let mut is_peak = true;
+            'window: for rr in r.saturating_sub(1)..=(r + 1).min(maps.h - 1) {
+                for cc in c.saturating_sub(1)..=(c + 1).min(maps.w - 1) {
+                    let j = rr * maps.w + cc;
+                    if j == i {
+                        continue;
+                    }
+                    let t = maps.heat[j];
+                    // Earlier cells win ties, later ones must be strictly lower.
+                    if t > s || (t == s && j < i) {
+                        is_peak = false;
+                        break 'window;
+                    }
+                }
+            }
+            if is_peak {
+                peaks.push((s, i));
+            }
+        }
+    }
+    peaks.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+    peaks.truncate(k);
+    peaks
+        .into_iter()
+        .map(|(score, i)| {
+            let (r, c) = (i / maps.w, i % maps.w);
+            let cx = (c as f32 + maps.offset[i]) * maps.stride;
+            let cy = (r as f32 + maps.offset[n + i]) * maps.stride;
+            let (bw, bh) = (maps.size[i].max(0.0), maps.size[n + i].max(0.0));
+            let bbox = BBox::new(
+                (cx - bw / 2.0).clamp(0.0, image_w),
+                (cy - bh / 2.0).clamp(0.0, image_h),
+                (cx + bw / 2.0).clamp(0.0, image_w),
+                (cy + bh / 2.0).clamp(0.0, image_h),
+            );
+            Peak {
+                bbox,
+                score,
+                cell: i,
+            }
+        })
+        .collect()
+}
+
+/// Greedy class-agnostic non-maximum suppression: visits boxes by descending score (ties
+/// by index) and keeps each one whose IoU with every kept box is at most `iou`. Returns
+/// the indices kept, best first.
+pub fn nms(boxes: &[BBox], scores: &[f32], iou: f32) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..boxes.len().min(scores.len())).collect();
+    order.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]).then(a.cmp(&b)));
+    let mut kept: Vec<usize> = Vec::new();
+    for i in order {
+        if kept.iter().all(|&j| boxes[i].iou(&boxes[j]) <= iou) {
+            kept.push(i);
+        }
+    }
+    kept
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 6 × 8 grid at stride 4 with two hand-made blobs and a plateau.
+    fn maps() -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let (w, h) = (8, 6);
+        let mut heat = vec![0.05f32; w * h];
+        // Blob A peaking at (row 1, col 2) = 0.9, neighbours 0.5.
+        for (r, c, v) in [
+            (1, 2, 0.9),
+            (1, 1, 0.5),
+            (1, 3, 0.5),
+            (0, 2, 0.5),
+            (2, 2, 0.5),
+        ] {
+            heat[r * w + c] = v;
+        }
+        // Blob B at (row 4, col 6) = 0.7.
+        heat[4 * w + 6] = 0.7;
+        heat[4 * w + 5] = 0.3;
+        // A plateau of two equal cells at (row 3, cols 0-1): one peak only.
+        heat[3 * w] = 0.4;
+        heat[3 * w + 1] = 0.4;
+        let mut size = vec![0.0f32; 2 * w * h];
+        let mut offset = vec![0.0f32; 2 * w * h];
+        size[w + 2] = 8.0; // width of A
+        size[w * h + w + 2] = 4.0; // height of A
+        offset[w + 2] = 0.5;
+        offset[w * h + w + 2] = 0.25;
+        size[4 * w + 6] = 100.0; // B: a huge box, clipped to the image
+        size[w * h + 4 * w + 6] = 2.0;
+        (heat, size, offset)
+    }
+
+    #[test]
+    fn decodes_hand_made_heatmaps() {
+        let (heat, size, offset) = maps();
+        let m = HeadMaps {
+            w: 8,
+            h: 6,
+            stride: 4.0,
+            heat: &heat,
+            size: &size,
+            offset: &offset,
+        };
+        let p = decode_peaks(&m, 16, 0.1, 32.0, 24.0);
+        let cells: Vec<usize> = p.iter().map(|p| p.cell).collect();
+        assert_eq!(cells, vec![8 + 2, 4 * 8 + 6, 3 * 8], "{p:?}");
+        // A: centre ((2 + 0.5) · 4, (1 + 0.25) · 4) = (10, 5), 8 × 4.
+        assert_eq!(p[0].bbox, BBox::new(6.0, 3.0, 14.0, 7.0));
+        assert!((p[0].score - 0.9).abs() < 1e-6);
+        // B: centre (24, 16), 100 wide: clipped to [0, 32].
+        assert_eq!(p[1].bbox, BBox::new(0.0, 15.0, 32.0, 17.0));
+        // k and the threshold cut.
+        assert_eq!(decode_peaks(&m, 1, 0.1, 32.0, 24.0).len(), 1);
+        assert_eq!(decode_peaks(&m, 16, 0.8, 32.0, 24.0).len(), 1);
+        // Wrong lengths: nothing.
+        let bad = HeadMaps {
+            heat: &heat[1..],
+            ..m
+        };
+        assert!(decode_peaks(&bad, 16, 0.0, 32.0, 24.0).is_empty());
+    }
+
+    #[test]
+    fn nms_keeps_the_best_of_overlapping_boxes() {
+        let boxes = [
+            BBox::new(0.0, 0.0, 10.0, 10.0),
+            BBox::new(1.0, 1.0, 11.0, 11.0), // IoU 0.68 with the first
+            BBox::new(20.0, 20.0, 30.0, 30.0),
+            BBox::new(0.0, 0.0, 10.0, 10.0), // a copy of the first, lower score
+        ];
+        let scores = [0.6, 0.9, 0.5, 0.4];
+        assert_eq!(nms(&boxes, &scores, 0.5), vec![1, 2]);
+        assert_eq!(nms(&boxes, &scores, 0.7), vec![1, 0, 2]);
+        assert!(nms(&[], &[], 0.5).is_empty());
+    }
+}

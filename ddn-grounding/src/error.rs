@@ -1,0 +1,23 @@
+//! The crate's error type.
+
+/// What can go wrong in perception and grounding.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum GroundingError {
+    /// An image that cannot be used: empty, or its buffer does not match its size.
+    #[error("image: {0}")]
+    Image(String),
+    /// A setting out of range, naming the setting, the value and what is valid.
+    #[error("invalid {field} = {value}: expected {expected}")]
+    InvalidConfig {
+        /// The setting.
+        field: &'static str,
+        /// Its value.
+        value: String,
+        /// What would be valid.
+        expected: &'static str,
+    },
+}
+
+/// The crate's result alias.
+pub type Result<T, E = GroundingError> = std::result::Result<T, E>;

@@ -1,0 +1,133 @@
+//! A plain RGB image: what perception reads, from any source (the embedded simulator's
+//! frames, AI2-THOR's, photos).
+
+use crate::error::{GroundingError, Result};
+
+/// An RGB image, row-major, three bytes a pixel.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct RgbImage {
+    width: u32,
+    height: u32,
+    data: Vec<u8>,
+}
+
+impl RgbImage {
+    /// An image of `width` × `height` pixels from `data` (`3 · width · height` bytes). An
+    /// empty image, or a buffer of another length, is an error naming both sizes.
+    pub fn new(width: u32, height: u32, data: Vec<u8>) -> Result<RgbImage> {
+        if width == 0 || height == 0 {
+            return Err(GroundingError::Image(format!(
+                "{width}x{height} has no pixels; an image needs a positive width and height"
+            )));
+        }
+        let want = 3 * width as usize * height as usize;
+        if data.len() != want {
+            return Err(GroundingError::Image(format!(
+                "{width}x{height} RGB needs {want} bytes, the buffer has {}",
+                data.len()
+            )));
+        }
+        Ok(RgbImage {
+            width,
+            height,
+            data,
+        })
+    }
+
+    /// Width in pixels.
+    pub fn width(&self) -> u32 {
+        self.width
+    }
+
+    /// Height in pixels.
+    pub fn height(&self) -> u32 {
+        self.height
+    }
+
+    /// The bytes, row-major RGB.
+    pub fn as_bytes(&self) -> &[u8] {
+        &self.data
+    }
+
+    /// The pixel at column `x`, row `y`.
+    pub fn pixel(&self, x: u32, y: u32) -> Option<[u8; 3]> {
+        if x >= self.width || y >= self.height {
+            return None;
+        }
+        let i = 3 * (y as usize * self.width as usize + x as usize);
+        Some([self.data[i], self.data[i + 1], self.data[i + 2]])
+    }
+
+    /// The image shrunk by an integer `factor` (each output pixel the mean of a
+    /// `factor` × `factor` block; the right and bottom remainders are dropped): the cheap
+    /// downscale perception uses before its network.
+    pub fn downscale(&self, factor: u32) -> Result<RgbImage> {
+        if factor == 0 || factor > self.width || factor > self.height {
+            return Err(GroundingError::InvalidConfig {
+                field: "downscale factor",
+                value: factor.to_string(),
+                expected: "a whole number from 1 to the image's smaller side",
+            });
+        }
+        let (w, h) = (self.width / factor, self.height / factor);
+        let f = factor as usize;
+        let mut out = Vec::with_capacity(3 * w as usize * h as usize);
+        for y in 0..h as usize {
+            for x in 0..w as usize {
+                let mut acc = [0u32; 3];
+                for dy in 0..f {
+                    let row = (y * f + dy) * self.width as usize;
+                    for dx in 0..f {
+                        let i = 3 * (row + x * f + dx);
+                        for (c, a) in acc.iter_mut().enumerate() {
+                            *a += u32::from(self.data[i + c]);
+                        }
+                    }
+                }
+                let n = (f * f) as u32;
+                out.extend(acc.map(|a| ((a + n / 2) / n) as u8));
+            }
+        }
+        RgbImage::new(w, h, out)
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sizes_are_checked() {
+        assert!(RgbImage::new(0, 3, vec![]).is_err());
+        let e = RgbImage::new(2, 2, vec![0; 11]).unwrap_err().to_string();
+        assert!(e.contains("needs 12 bytes") && e.contains("has 11"), "{e}");
+        let img = RgbImage::new(2, 1, vec![1, 2, 3, 4, 5, 6]).unwrap();
+        assert_eq!(img.pixel(1, 0), Some([4, 5, 6]));
+        assert_eq!(img.pixel(2, 0), None);
+    }
+
+    #[test]
+    fn downscale_averages_blocks() {
+        // 4x2 image: left block all 10, right block 0 and 255.
+        let mut d = Vec::new();
+        for y in 0..2 {
+            for x in 0..4 {
+                let v = if x < 2 {
+                    10
+                } else if (x + y) % 2 == 0 {
+                    0
+                } else {
+                    255
+                };
+                d.extend([v, v, v]);
+            }
+        }
+        let img = RgbImage::new(4, 2, d).unwrap();
+        let s = img.downscale(2).unwrap();
+        assert_eq!((s.width(), s.height()), (2, 1));
+        assert_eq!(s.pixel(0, 0), Some([10; 3]));
+        assert_eq!(s.pixel(1, 0), Some([128; 3]));
+        assert!(img.downscale(0).is_err() && img.downscale(3).is_err());
+    }
+}
