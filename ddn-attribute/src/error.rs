@@ -40,6 +40,16 @@ pub enum AttributeError {
         /// What is wrong.
         message: String,
     },
+    /// A checkpoint whose contents no longer match the checksum it was written with.
+    #[error("{}: damaged file: its contents hash to {found}, but it was written with checksum {expected}; restore it from a copy, or retrain into a new --out folder", path.display())]
+    Checksum {
+        /// The file.
+        path: PathBuf,
+        /// The checksum stored in the file.
+        expected: String,
+        /// The checksum of what the file holds now.
+        found: String,
+    },
     /// Parts that do not fit together (an encoder and a cache of different dimensions).
     #[error("{0}")]
     Mismatch(String),

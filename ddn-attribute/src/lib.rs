@@ -40,6 +40,7 @@ mod data;
 mod error;
 pub mod eval;
 mod module;
+pub mod nn;
 mod object;
 mod optim;
 mod text;

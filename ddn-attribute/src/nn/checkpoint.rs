@@ -1,0 +1,298 @@
+//! Checkpoint files: named f32 tensors and string metadata in one safetensors file, written
+//! atomically (temporary name, then rename) and verified on load.
+//!
+//! Every file carries a `format` (the kind of checkpoint and its version, e.g.
+//! `ddn-attribute/2`) and a `checksum`: FNV-64 (`ddn_dataset::hash::fnv64_words`) over each
+//! tensor's name, shape and little-endian bytes in name order, then over each metadata entry
+//! (key and value, in key order, the checksum itself left out). A file whose contents no
+//! longer hash to its checksum (a flipped bit in the weights, a truncated copy) is refused
+//! with [`AttributeError::Checksum`] rather than loaded as slightly wrong weights.
+//!
+//! Files of the same format family written before checksums existed (`ddn-attribute/1`) are
+//! refused too, with a message saying so: their weights cannot be verified, and a run folder
+//! resumed from an unverifiable checkpoint would no longer be bit-exact by construction.
+//! Retraining the bundled attribute stage takes minutes.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+
+use ddn_dataset::hash::{FNV_OFFSET, fnv64_words};
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+
+use super::params::FlatTensors;
+use crate::error::{AttributeError, Result};
+
+/// The metadata key of the format string.
+pub const FORMAT_KEY: &str = "format";
+/// The metadata key of the checksum.
+pub const CHECKSUM_KEY: &str = "checksum";
+
+/// f32 values as the little-endian bytes of a safetensors F32 tensor.
+pub(crate) fn f32_to_le(values: &[f32]) -> Vec<u8> {
+    values.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+/// The values of a safetensors F32 tensor's little-endian bytes.
+pub(crate) fn f32_from_le(bytes: &[u8]) -> Vec<f32> {
+    bytes
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect()
+}
+
+/// A checkpoint read back: its tensors and its metadata (format and checksum included).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Checkpoint {
+    /// The tensors, by name.
+    pub tensors: FlatTensors,
+    /// The metadata.
+    pub metadata: HashMap<String, String>,
+}
+
+/// The checksum of tensors (name, shape and bytes each) and metadata, as written in files:
+/// `fnv64:` and 16 hex digits.
+fn checksum<'a>(
+    tensors: impl IntoIterator<Item = (&'a str, &'a [usize], &'a [u8])>,
+    metadata: &HashMap<String, String>,
+) -> String {
+    let mut h = FNV_OFFSET;
+    for (name, shape, bytes) in tensors {
+        h = fnv64_words(h, name.as_bytes());
+        let dims: Vec<u8> = shape
+            .iter()
+            .flat_map(|&d| (d as u64).to_le_bytes())
+            .collect();
+        h = fnv64_words(h, &dims);
+        h = fnv64_words(h, bytes);
+    }
+    let sorted: BTreeMap<&String, &String> = metadata
+        .iter()
+        .filter(|(k, _)| k.as_str() != CHECKSUM_KEY)
+        .collect();
+    for (k, v) in sorted {
+        h = fnv64_words(h, k.as_bytes());
+        h = fnv64_words(h, v.as_bytes());
+    }
+    format!("fnv64:{h:016x}")
+}
+
+fn bad(path: &Path, message: String) -> AttributeError {
+    AttributeError::Checkpoint {
+        path: path.to_owned(),
+        message,
+    }
+}
+
+/// Writes `tensors` and `metadata` to `path` as a checkpoint of `format`, with its
+/// checksum, atomically. `metadata` must not use the keys `format` or `checksum`.
+pub fn save(
+    path: &Path,
+    format: &str,
+    tensors: &FlatTensors,
+    mut metadata: HashMap<String, String>,
+) -> Result<()> {
+    for key in [FORMAT_KEY, CHECKSUM_KEY] {
+        if metadata.contains_key(key) {
+            return Err(bad(path, format!("metadata key {key:?} is reserved")));
+        }
+    }
+    metadata.insert(FORMAT_KEY.to_owned(), format.to_owned());
+    let bytes: Vec<(&str, &[usize], Vec<u8>)> = tensors
+        .iter()
+        .map(|(k, (shape, flat))| (k.as_str(), shape.as_slice(), f32_to_le(flat)))
+        .collect();
+    let sum = checksum(
+        bytes.iter().map(|(k, s, b)| (*k, *s, b.as_slice())),
+        &metadata,
+    );
+    metadata.insert(CHECKSUM_KEY.to_owned(), sum);
+    let views = bytes
+        .iter()
+        .map(|(k, shape, b)| {
+            TensorView::new(Dtype::F32, shape.to_vec(), b)
+                .map(|v| (*k, v))
+                .map_err(|e| bad(path, e.to_string()))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let out =
+        safetensors::serialize(views, Some(metadata)).map_err(|e| bad(path, e.to_string()))?;
+    ddn_dataset::io::write_atomic(path, &out).map_err(|e| bad(path, e.to_string()))
+}
+
+/// Reads the checkpoint of `format` at `path` and verifies its checksum. Errors name the
+/// file: another format, a file of this format family that predates checksums, a damaged
+/// file ([`AttributeError::Checksum`]), a tensor that is not f32.
+pub fn load(path: &Path, format: &str) -> Result<Checkpoint> {
+    let bytes = std::fs::read(path).map_err(|e| bad(path, e.to_string()))?;
+    let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|e| bad(path, e.to_string()))?;
+    let metadata = header.metadata().clone().unwrap_or_default();
+    let found_format = metadata.get(FORMAT_KEY).map(String::as_str);
+    let family = |f: &str| f.split('/').next().unwrap_or_default().to_owned();
+    let Some(expected) = metadata.get(CHECKSUM_KEY).cloned() else {
+        return Err(bad(
+            path,
+            match found_format {
+                Some(f) if family(f) == family(format) => format!(
+                    "written before checkpoints carried checksums (format {f:?}, now {format:?}), so its contents cannot be verified; retrain into a new --out folder (or delete this file to start the run over)"
+                ),
+                _ => format!("not a {format:?} checkpoint (format {found_format:?})"),
+            },
+        ));
+    };
+    if found_format != Some(format) {
+        return Err(bad(
+            path,
+            format!("not a {format:?} checkpoint (format {found_format:?})"),
+        ));
+    }
+    let st = SafeTensors::deserialize(&bytes).map_err(|e| bad(path, e.to_string()))?;
+    let mut views = st.tensors();
+    views.sort_by(|a, b| a.0.cmp(&b.0));
+    let found = checksum(
+        views.iter().map(|(k, v)| (k.as_str(), v.shape(), v.data())),
+        &metadata,
+    );
+    if found != expected {
+        return Err(AttributeError::Checksum {
+            path: path.to_owned(),
+            expected,
+            found,
+        });
+    }
+    let mut tensors = BTreeMap::new();
+    for (name, view) in views {
+        if view.dtype() != Dtype::F32 {
+            return Err(bad(
+                path,
+                format!("tensor {name:?} is {:?}, want F32", view.dtype()),
+            ));
+        }
+        tensors.insert(name, (view.shape().to_vec(), f32_from_le(view.data())));
+    }
+    Ok(Checkpoint { tensors, metadata })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample() -> (FlatTensors, HashMap<String, String>) {
+        let tensors = FlatTensors::from([
+            ("model.b".to_owned(), (vec![3], vec![0.5, -1.0, 2.0])),
+            (
+                "model.w".to_owned(),
+                (vec![2, 4], (0..8).map(|i| i as f32 * 0.25).collect()),
+            ),
+        ]);
+        let meta = HashMap::from([("step".to_owned(), "7".to_owned())]);
+        (tensors, meta)
+    }
+
+    #[test]
+    fn round_trips_tensors_and_metadata() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.safetensors");
+        let (tensors, meta) = sample();
+        save(&path, "test/1", &tensors, meta).unwrap();
+        let back = load(&path, "test/1").unwrap();
+        assert_eq!(back.tensors, tensors);
+        assert_eq!(back.metadata["step"], "7");
+        assert_eq!(back.metadata[FORMAT_KEY], "test/1");
+        assert!(back.metadata[CHECKSUM_KEY].starts_with("fnv64:"));
+        let e = load(&path, "other/1").unwrap_err().to_string();
+        assert!(
+            e.contains("c.safetensors") && e.contains("not a \"other/1\""),
+            "{e}"
+        );
+        let e = save(
+            &path,
+            "test/1",
+            &tensors,
+            HashMap::from([("checksum".into(), "x".into())]),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("reserved"), "{e}");
+    }
+
+    #[test]
+    fn flipped_bytes_in_the_weights_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.safetensors");
+        let (tensors, meta) = sample();
+        save(&path, "test/1", &tensors, meta).unwrap();
+        let mut bytes = std::fs::read(&path).unwrap();
+        // The data follow the 8-byte header length and the JSON header; flip 6 bytes of it.
+        let header = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+        let data = 8 + header;
+        assert_eq!(bytes.len() - data, 4 * (3 + 8));
+        for i in [0, 5, 13, 22, 30, 43] {
+            bytes[data + i] ^= 0x5a;
+        }
+        std::fs::write(&path, &bytes).unwrap();
+        let e = load(&path, "test/1").unwrap_err();
+        let AttributeError::Checksum {
+            expected, found, ..
+        } = &e
+        else {
+            panic!("want a checksum error, got {e}");
+        };
+        assert_ne!(expected, found);
+        let msg = e.to_string();
+        assert!(
+            msg.contains("c.safetensors")
+                && msg.contains(expected.as_str())
+                && msg.contains(found.as_str()),
+            "{msg}"
+        );
+    }
+
+    #[test]
+    fn a_changed_metadata_value_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.safetensors");
+        let (tensors, meta) = sample();
+        save(&path, "test/1", &tensors, meta).unwrap();
+        let mut bytes = std::fs::read(&path).unwrap();
+        // Same length, so the header still parses: "step":"7" becomes "step":"8".
+        let needle = b"\"step\":\"7\"";
+        let at = bytes
+            .windows(needle.len())
+            .position(|w| w == needle)
+            .unwrap();
+        bytes[at + needle.len() - 2] = b'8';
+        std::fs::write(&path, &bytes).unwrap();
+        assert!(matches!(
+            load(&path, "test/1"),
+            Err(AttributeError::Checksum { .. })
+        ));
+    }
+
+    #[test]
+    fn files_without_a_checksum_say_why_they_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("old.safetensors");
+        // As the attribute trainer wrote them before checksums: format /1, no checksum.
+        let data = f32_to_le(&[1.0, 2.0]);
+        let view = TensorView::new(Dtype::F32, vec![2], &data).unwrap();
+        let meta = HashMap::from([("format".to_owned(), "test/1".to_owned())]);
+        let out = safetensors::serialize([("model.w", view)], Some(meta)).unwrap();
+        std::fs::write(&path, out).unwrap();
+        let e = load(&path, "test/2").unwrap_err().to_string();
+        assert!(
+            e.contains("old.safetensors")
+                && e.contains("before checkpoints carried checksums")
+                && e.contains("new --out"),
+            "{e}"
+        );
+        // A safetensors file of another kind (no format) is simply not a checkpoint.
+        let view = TensorView::new(Dtype::F32, vec![2], &data).unwrap();
+        let out = safetensors::serialize([("w", view)], None).unwrap();
+        std::fs::write(&path, out).unwrap();
+        let e = load(&path, "test/2").unwrap_err().to_string();
+        assert!(
+            e.contains("not a \"test/2\" checkpoint (format None)"),
+            "{e}"
+        );
+    }
+}

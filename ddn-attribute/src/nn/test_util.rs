@@ -1,0 +1,36 @@
+//! Helpers of the toolkit's unit tests.
+
+use candle_core::{Device, Tensor};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::Params;
+
+/// A CPU tensor of `shape` with values uniform in (−1, 1) from `rng`.
+pub(crate) fn random(shape: &[usize], rng: &mut ChaCha8Rng) -> Tensor {
+    let n = shape.iter().product();
+    let v: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+}
+
+/// CANDLE-NOTES trap 1: after one backward pass of a loss that weighs every value of `y`
+/// by a fixed random factor, every variable of `params` has a non-zero gradient.
+pub(crate) fn assert_all_grads(params: &Params, y: &Tensor) {
+    let r = random(y.dims(), &mut ChaCha8Rng::seed_from_u64(99));
+    let loss = (y * r).unwrap().sum_all().unwrap();
+    let grads = loss.backward().unwrap();
+    assert!(!params.vars().is_empty());
+    for (name, var) in params.vars() {
+        let g = grads
+            .get(var.as_tensor())
+            .unwrap_or_else(|| panic!("no gradient for {name}"));
+        let norm = g
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(norm > 0.0, "zero gradient for {name}");
+    }
+}
