@@ -19,7 +19,7 @@ fn encode(c: &mut Criterion) {
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("..")
         .join(ddn_attribute::DEFAULT_MODEL_DIR);
-    let enc = match BertTextEncoder::load(&dir) {
+    let enc = match BertTextEncoder::load(&dir, &Device::Cpu) {
         Ok(e) => e,
         Err(e) => {
             eprintln!("text encoder bench skipped: {e}");
@@ -83,7 +83,8 @@ fn train(c: &mut Criterion) {
     g.throughput(Throughput::Elements(pairs));
     for preset in ["paper", "mlp"] {
         let model = AttributeConfig::preset(preset, 384, 384).expect("preset");
-        let (module, _params) = AttributeModule::new(&model, &mut rng).expect("module");
+        let (module, _params) =
+            AttributeModule::init(&model, &Device::Cpu, &mut rng).expect("module");
         let batch = train
             .sample(
                 cfg.batch_demands,

@@ -8,20 +8,8 @@ use std::path::{Path, PathBuf};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
 use crate::error::{AttributeError, Result};
+use crate::nn::checkpoint::{f32_from_le, f32_to_le};
 use crate::text::TextEncoder;
-
-/// f32 values as the little-endian bytes of a safetensors F32 tensor.
-pub(crate) fn f32_to_le(values: &[f32]) -> Vec<u8> {
-    values.iter().flat_map(|x| x.to_le_bytes()).collect()
-}
-
-/// The values of a safetensors F32 tensor's little-endian bytes.
-pub(crate) fn f32_from_le(bytes: &[u8]) -> Vec<f32> {
-    bytes
-        .chunks_exact(4)
-        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-        .collect()
-}
 
 /// Texts encoded so far, by model.
 #[derive(Clone, Debug)]

@@ -18,7 +18,7 @@ use candle_core::{D, Device, Tensor};
 use rand::{Rng, RngExt};
 
 use crate::error::{AttributeError, Result};
-use crate::module::l2_normalize;
+use crate::nn::l2_normalize;
 
 /// The additive mask value for pairs excluded from the softmax.
 const MASKED: f32 = -1e9;
@@ -246,12 +246,12 @@ impl Batch {
         self.demand_rows.len()
     }
 
-    /// The masks as tensors.
-    pub fn mask_tensors(&self) -> Result<(Tensor, Tensor)> {
+    /// The masks as tensors on `device`.
+    pub fn mask_tensors(&self, device: &Device) -> Result<(Tensor, Tensor)> {
         let shape = (self.b, 2 * self.b);
         Ok((
-            Tensor::from_slice(&self.mask_anchor, shape, &Device::Cpu)?,
-            Tensor::from_slice(&self.mask_positive, shape, &Device::Cpu)?,
+            Tensor::from_slice(&self.mask_anchor, shape, device)?,
+            Tensor::from_slice(&self.mask_positive, shape, device)?,
         ))
     }
 }
@@ -281,7 +281,7 @@ pub fn info_nce(features: &Tensor, batch: &Batch, tau: f64) -> Result<Tensor> {
     };
     let n2a = n2(2 * b + b * k1)?;
     let n2p = n2(2 * b + b * k1 + b * k2)?;
-    let (mask_a, mask_p) = batch.mask_tensors()?;
+    let (mask_a, mask_p) = batch.mask_tensors(features.device())?;
     let side = |x: &Tensor, pos: &Tensor, n2: &Option<Tensor>, mask: &Tensor| -> Result<Tensor> {
         let mut parts = vec![(x * pos)?.sum_keepdim(1)?];
         for n in [&n1, n2].into_iter().flatten() {

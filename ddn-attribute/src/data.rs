@@ -4,13 +4,13 @@
 
 use std::collections::HashSet;
 
-use candle_core::Tensor;
+use candle_core::{Device, Tensor};
 use ddn_dataset::{Dataset, DemandId, ObjectType, Split};
 
 use crate::contrastive::{NameTable, PairSet, object_key};
 use crate::error::{AttributeError, Result};
 use crate::eval::EvalDemand;
-use crate::module::rows_tensor;
+use crate::nn::rows_tensor;
 use crate::object::ObjectEncoder;
 use crate::text::{FNV64_START, TextEncoder, fnv64};
 use crate::train::Features;
@@ -63,12 +63,14 @@ impl AttributeData {
 
     /// Encodes `ds`: every demand through `text`, the LG names of the attribute-train and
     /// attribute-val demands and the 109 type names (`ObjectType::phrase`) through
-    /// `objects`. `model` names the encoder in the fingerprint.
+    /// `objects`, into feature tables on `device`. `model` names the encoder in the
+    /// fingerprint.
     pub fn build(
         ds: &Dataset,
         text: &dyn TextEncoder,
         objects: &dyn ObjectEncoder<Object = str>,
         model: &str,
+        device: &Device,
     ) -> Result<AttributeData> {
         let refs: Vec<&str> = ds.demands().iter().map(|d| d.text.as_str()).collect();
         let demand_feats = text.encode(&refs)?;
@@ -110,8 +112,8 @@ impl AttributeData {
         let type_feats = objects.encode_objects(&phrase_refs)?;
         let (dd, od) = (text.dim(), objects.dim());
         let features = Features {
-            demands: rows_tensor(&demand_feats, dd)?,
-            objects: rows_tensor(&object_feats, od)?,
+            demands: rows_tensor(&demand_feats, dd, device)?,
+            objects: rows_tensor(&object_feats, od, device)?,
         };
         let eval_demand = |id: DemandId| EvalDemand {
             feature: demand_feats[id.index()].clone(),
@@ -148,7 +150,7 @@ impl AttributeData {
             features,
             train,
             val,
-            type_features: rows_tensor(&type_feats, od)?,
+            type_features: rows_tensor(&type_feats, od, device)?,
             test,
             unseen,
             fingerprint,

@@ -8,11 +8,12 @@
 //! recall@5 (relevant types among the top five, over all relevant types). Demands with one
 //! satisfying type make no query.
 
-use candle_core::{Device, Tensor};
+use candle_core::Tensor;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{AttributeError, Result};
-use crate::module::{AttributeModule, l2_normalize};
+use crate::module::AttributeModule;
+use crate::nn::l2_normalize;
 
 /// A demand to evaluate: its text feature and the rows of its satisfying types in the type
 /// table.
@@ -121,7 +122,7 @@ pub fn ranking(
                         flat.extend_from_slice(&d.feature);
                     }
                 }
-                let dem = Tensor::from_vec(flat, (c * n_types, dim), &Device::Cpu)?;
+                let dem = Tensor::from_vec(flat, (c * n_types, dim), type_features.device())?;
                 let obj = type_features.repeat((c, 1))?;
                 let y = l2_normalize(&module.forward(&dem, &obj)?)?;
                 let out = y.dim(1)?;
@@ -261,6 +262,7 @@ pub fn pca_2d(points: &[Vec<f32>]) -> Result<(Vec<[f64; 2]>, [f64; 2])> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use candle_core::Device;
     use rand::{RngExt, SeedableRng};
 
     #[test]

@@ -18,15 +18,16 @@
 //!   [`AttributeConfig::paper`] (6-layer transformer + 2-layer MLP) and
 //!   [`AttributeConfig::mlp`] (the paper's ablation).
 //! - [`contrastive`]: pair sets, batches with the paper's three negative kinds, InfoNCE.
-//! - [`Trainer`]: AdamW with warm-up and cosine decay, validation, atomic checkpoints,
-//!   bit-exact resume.
+//! - [`Trainer`]: AdamW with warm-up and cosine decay, validation, atomic checkpoints
+//!   with checksums, bit-exact resume.
 //! - [`eval`]: mAP and recall@5 of the satisfying types under held-out demands, against the
 //!   raw text space and chance.
 //!
 //! ```no_run
+//! use candle_core::Device;
 //! use ddn_attribute::{BertTextEncoder, TextEncoder};
 //! // Fetch the weights first: scripts/fetch-models.sh
-//! let enc = BertTextEncoder::load("models/all-MiniLM-L6-v2")?;
+//! let enc = BertTextEncoder::load("models/all-MiniLM-L6-v2", &Device::Cpu)?;
 //! let v = enc.encode(&["I am thirsty.", "a cup"])?;
 //! assert_eq!(v.len(), 2);
 //! assert_eq!(v[0].len(), enc.dim());
@@ -42,18 +43,15 @@ pub mod eval;
 mod module;
 pub mod nn;
 mod object;
-mod optim;
 mod text;
 mod train;
 
 pub use cache::EmbeddingCache;
 pub use data::AttributeData;
 pub use error::{AttributeError, Result};
-pub use module::{
-    AttributeConfig, AttributeModule, Backbone, FlatTensors, Params, l2_normalize, rows_tensor,
-};
+pub use module::{AttributeConfig, AttributeModule, Backbone};
+pub use nn::{AdamW, AdamWConfig, FlatTensors, Params, l2_normalize, rows_tensor, warmup_cosine};
 pub use object::{CachedTextEncoder, ObjectEncoder, TextObjectEncoder};
-pub use optim::{AdamW, AdamWConfig, warmup_cosine};
 pub use text::{BertTextEncoder, DEFAULT_MODEL_DIR, TextEncoder, cosine};
 pub use train::{
     BEST_FILE, CHECKPOINT_FILE, Features, LOG_FILE, LogEntry, TrainConfig, TrainState, Trainer,

@@ -10,18 +10,15 @@
 //! Activations are ReLU, as in PyTorch's `nn.TransformerEncoderLayer` default (the paper does
 //! not name one); GELU's tanh and power kernels took 18% of a training step on this CPU.
 //!
-//! Every operation here carries a gradient: layer norm and softmax are written out
-//! (`layer_norm_slow`, `ops::softmax`) because candle's fused kernels have no backward pass,
-//! and weights and dropout masks come from the caller's seeded RNG because candle's CPU RNG
-//! cannot be seeded.
+//! The module is assembled from the [`nn`](crate::nn) toolkit, so every operation carries a
+//! gradient and weights and dropout masks come from the caller's seeded RNG.
 
-use std::collections::BTreeMap;
-
-use candle_core::{D, DType, Device, Tensor, Var};
-use rand::{Rng, RngExt};
+use candle_core::{Device, Tensor};
+use rand::Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{AttributeError, Result};
+use crate::nn::{Init, LayerNorm, Linear, Mlp, Params, Scope, TransformerBlock};
 
 /// What sits between the input projections and the MLP head.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -159,221 +156,25 @@ impl AttributeConfig {
     }
 }
 
-/// Named tensors as shapes and flat f32 values (what checkpoints hold).
-pub type FlatTensors = BTreeMap<String, (Vec<usize>, Vec<f32>)>;
-
-/// `t` as (shape, flat values), one entry of [`FlatTensors`].
-pub(crate) fn flatten(t: &Tensor) -> Result<(Vec<usize>, Vec<f32>)> {
-    Ok((t.dims().to_vec(), t.flatten_all()?.to_vec1::<f32>()?))
-}
-
-/// The tensor `key` of `values`, which must have shape `dims`; `what` names the kind of
-/// tensor in the errors ("model", "optimiser").
-pub(crate) fn restore(
-    values: &FlatTensors,
-    key: &str,
-    dims: &[usize],
-    what: &str,
-) -> Result<Tensor> {
-    let (shape, flat) = values.get(key).ok_or_else(|| {
-        AttributeError::Mismatch(format!("checkpoint has no {what} tensor {key:?}"))
-    })?;
-    if shape.as_slice() != dims {
-        return Err(AttributeError::Mismatch(format!(
-            "{what} tensor {key:?} has shape {shape:?} in the checkpoint, want {dims:?}"
-        )));
-    }
-    Ok(Tensor::from_vec(
-        flat.clone(),
-        shape.as_slice(),
-        &Device::Cpu,
-    )?)
-}
-
-/// The trainable variables of a module, by name (sorted, so saving and iterating are
-/// deterministic).
-#[derive(Debug, Default)]
-pub struct Params {
-    vars: BTreeMap<String, Var>,
-}
-
-impl Params {
-    fn add(&mut self, name: String, shape: &[usize], values: Vec<f32>) -> Result<Tensor> {
-        let t = Tensor::from_vec(values, shape, &Device::Cpu)?;
-        let var = Var::from_tensor(&t)?;
-        let out = var.as_tensor().clone();
-        self.vars.insert(name, var);
-        Ok(out)
-    }
-
-    /// The variables, by name.
-    pub fn vars(&self) -> &BTreeMap<String, Var> {
-        &self.vars
-    }
-
-    /// Scalar parameters in all.
-    pub fn num_params(&self) -> usize {
-        self.vars.values().map(|v| v.elem_count()).sum()
-    }
-
-    /// Every variable as flat f32 values with its shape.
-    pub fn export(&self) -> Result<FlatTensors> {
-        self.vars
-            .iter()
-            .map(|(k, v)| Ok((k.clone(), flatten(v.as_tensor())?)))
-            .collect()
-    }
-
-    /// Overwrites every variable from `values` (names prefixed by `prefix`); a missing name
-    /// or another shape is an error naming it.
-    pub fn import(&self, prefix: &str, values: &FlatTensors) -> Result<()> {
-        for (name, var) in &self.vars {
-            var.set(&restore(
-                values,
-                &format!("{prefix}{name}"),
-                var.dims(),
-                "model",
-            )?)?;
-        }
-        Ok(())
-    }
-}
-
-/// Uniform in ±1/√fan_in, PyTorch's default for `nn.Linear` weights and biases.
-fn uniform(rng: &mut impl Rng, n: usize, fan_in: usize) -> Vec<f32> {
-    let bound = 1.0 / (fan_in as f32).sqrt();
-    (0..n).map(|_| rng.random_range(-bound..bound)).collect()
-}
-
-#[derive(Clone, Debug)]
-struct Linear {
-    w: Tensor,
-    b: Tensor,
-}
-
-impl Linear {
-    fn new(
-        params: &mut Params,
-        name: &str,
-        din: usize,
-        dout: usize,
-        rng: &mut impl Rng,
-    ) -> Result<Linear> {
-        let w = params.add(
-            format!("{name}.weight"),
-            &[dout, din],
-            uniform(rng, dout * din, din),
-        )?;
-        let b = params.add(format!("{name}.bias"), &[dout], uniform(rng, dout, din))?;
-        Ok(Linear { w, b })
-    }
-
-    /// `x` of shape (n, din) to (n, dout).
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(x.matmul(&self.w.t()?)?.broadcast_add(&self.b)?)
-    }
-}
-
-#[derive(Clone, Debug)]
-struct LayerNorm {
-    g: Tensor,
-    b: Tensor,
-}
-
-impl LayerNorm {
-    fn new(params: &mut Params, name: &str, d: usize) -> Result<LayerNorm> {
-        let g = params.add(format!("{name}.weight"), &[d], vec![1.0; d])?;
-        let b = params.add(format!("{name}.bias"), &[d], vec![0.0; d])?;
-        Ok(LayerNorm { g, b })
-    }
-
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(candle_nn::ops::layer_norm_slow(x, &self.g, &self.b, 1e-5)?)
-    }
-}
-
-/// Seeded inverted dropout: keeps each value with probability 1 − p and scales it by
-/// 1 / (1 − p). `None` (evaluation) or p = 0 is the identity.
-fn dropout<R: Rng>(x: &Tensor, p: f32, rng: Option<&mut R>) -> Result<Tensor> {
-    let Some(rng) = rng else {
-        return Ok(x.clone());
-    };
-    if p == 0.0 {
-        return Ok(x.clone());
-    }
-    let scale = 1.0 / (1.0 - p);
-    let mask: Vec<f32> = (0..x.elem_count())
-        .map(|_| if rng.random::<f32>() < p { 0.0 } else { scale })
-        .collect();
-    let mask = Tensor::from_vec(mask, x.shape(), x.device())?;
-    Ok(x.mul(&mask)?)
-}
-
-#[derive(Clone, Debug)]
-struct Block {
-    ln1: LayerNorm,
-    qkv: Linear,
-    proj: Linear,
-    ln2: LayerNorm,
-    ff1: Linear,
-    ff2: Linear,
-    heads: usize,
-}
-
-impl Block {
-    /// `x` of shape (n, t, d).
-    fn forward<R: Rng>(&self, x: &Tensor, p: f32, mut rng: Option<&mut R>) -> Result<Tensor> {
-        let (n, t, d) = x.dims3()?;
-        let (h, dh) = (self.heads, d / self.heads);
-        let flat = self.ln1.forward(x)?.reshape((n * t, d))?;
-        let qkv = self.qkv.forward(&flat)?.reshape((n, t, 3, h, dh))?;
-        let q = (qkv.narrow(2, 0, 1)?.squeeze(2)? * (1.0 / (dh as f64).sqrt()))?; // (n, t, h, dh)
-        let k = qkv.narrow(2, 1, 1)?.squeeze(2)?;
-        let v = qkv.narrow(2, 2, 1)?.squeeze(2)?;
-        // Token by token: with two tokens, t² dot products over the contiguous last axis are
-        // far cheaper (forward and backward) than batched t×t matmuls or 5-D broadcasts,
-        // whose gradients are strided reductions.
-        let token = |x: &Tensor, i: usize| -> Result<Tensor> {
-            Ok(x.narrow(1, i, 1)?.squeeze(1)?.contiguous()?)
-        };
-        let ks = (0..t).map(|j| token(&k, j)).collect::<Result<Vec<_>>>()?; // (n, h, dh) each
-        let vs = (0..t).map(|j| token(&v, j)).collect::<Result<Vec<_>>>()?;
-        let mut outs = Vec::with_capacity(t);
-        for i in 0..t {
-            let qi = token(&q, i)?;
-            let scores = ks
-                .iter()
-                .map(|kj| Ok((&qi * kj)?.sum_keepdim(D::Minus1)?))
-                .collect::<Result<Vec<_>>>()?;
-            let attn = candle_nn::ops::softmax(&Tensor::cat(&scores, D::Minus1)?, D::Minus1)?; // (n, h, t)
-            let mut o = attn.narrow(D::Minus1, 0, 1)?.broadcast_mul(&vs[0])?;
-            for (j, vj) in vs.iter().enumerate().skip(1) {
-                o = (o + attn.narrow(D::Minus1, j, 1)?.broadcast_mul(vj)?)?;
-            }
-            outs.push(o);
-        }
-        let mixed = Tensor::stack(&outs, 1)?.reshape((n * t, d))?; // (n, t, h, dh) → rows
-        let attn_out = dropout(&self.proj.forward(&mixed)?, p, rng.as_deref_mut())?;
-        let x = (x + attn_out.reshape((n, t, d))?)?;
-        let y = self.ln2.forward(&x)?.reshape((n * t, d))?;
-        let y = self.ff2.forward(&self.ff1.forward(&y)?.relu()?)?;
-        let y = dropout(&y, p, rng)?;
-        Ok((x + y.reshape((n, t, d))?)?)
-    }
-}
-
 #[derive(Clone, Debug)]
 enum BackboneImpl {
     Transformer {
         type_emb: Tensor,
-        blocks: Vec<Block>,
+        blocks: Vec<TransformerBlock>,
         ln_f: LayerNorm,
     },
-    Mlp(Vec<Linear>),
+    Mlp(Option<Mlp>),
 }
 
-/// The attribute module (see the module docs). Build it with [`AttributeModule::new`]; its
-/// variables live in the returned [`Params`].
+/// The attribute module: two input projections, a backbone over the (demand, object) token
+/// pair, a two-layer MLP head (paper, Section 4.1; the transformer is an [`nn::TransformerBlock`](crate::nn::TransformerBlock)
+/// stack). Build it in a scope of a [`Params`] store with [`AttributeModule::new`], or in a
+/// store of its own with [`AttributeModule::init`].
+///
+/// Its variables, as checkpoints name them: `demand_in.*`, `object_in.*`; for the
+/// transformer `type_embedding`, `encoder.{layer}.{ln1,qkv,proj,ln2,ff1,ff2}.*` and
+/// `encoder.ln_f.*`; for the MLP backbone `mlp.{layer}.*`; then `head.0.*`, `head.1.*`
+/// (`weight` and `bias` each).
 ///
 /// ```
 /// use candle_core::{DType, Device, Tensor};
@@ -382,7 +183,7 @@ enum BackboneImpl {
 ///
 /// let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
 /// let cfg = AttributeConfig::paper(384, 384);
-/// let (module, params) = AttributeModule::new(&cfg, &mut rng)?;
+/// let (module, params) = AttributeModule::init(&cfg, &Device::Cpu, &mut rng)?;
 /// assert_eq!(params.num_params(), 1_288_192);
 /// // Three (demand, object) pairs of 384-d text features.
 /// let demand = Tensor::ones((3, 384), DType::F32, &Device::Cpu)?;
@@ -391,7 +192,7 @@ enum BackboneImpl {
 /// assert_eq!(attributes.dims(), &[3, 512]);
 /// // Same seed, same weights, same bits.
 /// let mut again = rand_chacha::ChaCha8Rng::seed_from_u64(7);
-/// let (twin, _) = AttributeModule::new(&cfg, &mut again)?;
+/// let (twin, _) = AttributeModule::init(&cfg, &Device::Cpu, &mut again)?;
 /// let twin_out = l2_normalize(&twin.forward(&demand, &object)?)?;
 /// assert_eq!(attributes.to_vec2::<f32>()?, twin_out.to_vec2::<f32>()?);
 /// # Ok::<(), Box<dyn std::error::Error>>(())
@@ -402,79 +203,70 @@ pub struct AttributeModule {
     demand_in: Linear,
     object_in: Linear,
     backbone: BackboneImpl,
-    head1: Linear,
-    head2: Linear,
+    head: Mlp,
 }
 
 impl AttributeModule {
-    /// A module of `cfg` with weights drawn from `rng` (uniform ±1/√fan_in for linear layers,
-    /// N(0, 0.02²)-like small uniform values for the token-type embedding, unit layer norms).
-    pub fn new(cfg: &AttributeConfig, rng: &mut impl Rng) -> Result<(AttributeModule, Params)> {
+    /// A module of `cfg` with its variables in `s` (named as in the [type's
+    /// docs](AttributeModule), under the scope's prefix), drawn from `rng`: uniform ±1/√fan_in for linear layers, uniform
+    /// ±0.035 (about N(0, 0.02²)) for the token-type embedding, unit layer norms. Variables
+    /// are drawn in a fixed order, so a seed fixes every weight.
+    pub fn new(
+        cfg: &AttributeConfig,
+        mut s: Scope<'_>,
+        rng: &mut (impl Rng + ?Sized),
+    ) -> Result<AttributeModule> {
         cfg.validate()?;
-        let mut params = Params::default();
         let d = cfg.d_model;
-        let demand_in = Linear::new(&mut params, "demand_in", cfg.demand_dim, d, rng)?;
-        let object_in = Linear::new(&mut params, "object_in", cfg.object_dim, d, rng)?;
+        let p = cfg.dropout;
+        let demand_in = Linear::new(s.pp("demand_in"), cfg.demand_dim, d, rng)?;
+        let object_in = Linear::new(s.pp("object_in"), cfg.object_dim, d, rng)?;
         let backbone = match cfg.backbone {
             Backbone::Transformer {
                 layers,
                 heads,
                 ffn_dim,
             } => {
-                let type_emb = params.add(
-                    "type_embedding".into(),
-                    &[2, d],
-                    (0..2 * d)
-                        .map(|_| rng.random_range(-0.035f32..0.035))
-                        .collect(),
-                )?;
-                let mut blocks = Vec::with_capacity(layers);
-                for l in 0..layers {
-                    let n = format!("encoder.{l}");
-                    blocks.push(Block {
-                        ln1: LayerNorm::new(&mut params, &format!("{n}.ln1"), d)?,
-                        qkv: Linear::new(&mut params, &format!("{n}.qkv"), d, 3 * d, rng)?,
-                        proj: Linear::new(&mut params, &format!("{n}.proj"), d, d, rng)?,
-                        ln2: LayerNorm::new(&mut params, &format!("{n}.ln2"), d)?,
-                        ff1: Linear::new(&mut params, &format!("{n}.ff1"), d, ffn_dim, rng)?,
-                        ff2: Linear::new(&mut params, &format!("{n}.ff2"), ffn_dim, d, rng)?,
-                        heads,
-                    });
-                }
-                let ln_f = LayerNorm::new(&mut params, "encoder.ln_f", d)?;
+                let type_emb = s.var("type_embedding", &[2, d], Init::Uniform(0.035), rng)?;
+                let mut enc = s.pp("encoder");
+                let blocks = (0..layers)
+                    .map(|l| {
+                        TransformerBlock::new(enc.pp(&l.to_string()), d, heads, ffn_dim, p, rng)
+                    })
+                    .collect::<Result<Vec<_>>>()?;
+                let ln_f = LayerNorm::new(enc.pp("ln_f"), d)?;
                 BackboneImpl::Transformer {
                     type_emb,
                     blocks,
                     ln_f,
                 }
             }
-            Backbone::Mlp { layers } => {
-                let mut lins = Vec::with_capacity(layers);
-                for l in 0..layers {
-                    lins.push(Linear::new(
-                        &mut params,
-                        &format!("mlp.{l}"),
-                        2 * d,
-                        2 * d,
-                        rng,
-                    )?);
-                }
-                BackboneImpl::Mlp(lins)
-            }
+            Backbone::Mlp { layers } => BackboneImpl::Mlp(
+                (layers > 0)
+                    .then(|| Mlp::new(s.pp("mlp"), &vec![2 * d; layers + 1], p, rng))
+                    .transpose()?
+                    .map(Mlp::activate_output),
+            ),
         };
-        let head1 = Linear::new(&mut params, "head.0", 2 * d, cfg.head_hidden, rng)?;
-        let head2 = Linear::new(&mut params, "head.1", cfg.head_hidden, cfg.out_dim, rng)?;
-        Ok((
-            AttributeModule {
-                cfg: cfg.clone(),
-                demand_in,
-                object_in,
-                backbone,
-                head1,
-                head2,
-            },
-            params,
-        ))
+        let head = Mlp::new(s.pp("head"), &[2 * d, cfg.head_hidden, cfg.out_dim], p, rng)?;
+        Ok(AttributeModule {
+            cfg: cfg.clone(),
+            demand_in,
+            object_in,
+            backbone,
+            head,
+        })
+    }
+
+    /// A module of `cfg` in a new [`Params`] store on `device` (see [`new`](Self::new)).
+    pub fn init(
+        cfg: &AttributeConfig,
+        device: &Device,
+        rng: &mut (impl Rng + ?Sized),
+    ) -> Result<(AttributeModule, Params)> {
+        let mut params = Params::new(device);
+        let module = AttributeModule::new(cfg, params.root(), rng)?;
+        Ok((module, params))
     }
 
     /// Its configuration.
@@ -493,12 +285,12 @@ impl AttributeModule {
         &self,
         demand: &Tensor,
         object: &Tensor,
-        rng: &mut impl Rng,
+        rng: &mut (impl Rng + ?Sized),
     ) -> Result<Tensor> {
         self.forward_impl(demand, object, Some(rng))
     }
 
-    fn forward_impl<R: Rng>(
+    fn forward_impl<R: Rng + ?Sized>(
         &self,
         demand: &Tensor,
         object: &Tensor,
@@ -512,7 +304,6 @@ impl AttributeModule {
                 self.cfg.demand_dim, self.cfg.object_dim
             )));
         }
-        let p = self.cfg.dropout;
         let d = self.demand_in.forward(demand)?;
         let o = self.object_in.forward(object)?;
         let h = match &self.backbone {
@@ -523,52 +314,26 @@ impl AttributeModule {
             } => {
                 let mut x = Tensor::stack(&[d, o], 1)?.broadcast_add(&type_emb.unsqueeze(0)?)?;
                 for b in blocks {
-                    x = b.forward(&x, p, rng.as_deref_mut())?;
+                    x = b.forward_t(&x, None, rng.as_deref_mut())?;
                 }
                 ln_f.forward(&x)?.reshape((n, 2 * self.cfg.d_model))?
             }
-            BackboneImpl::Mlp(lins) => {
-                let mut h = Tensor::cat(&[d, o], 1)?;
-                for l in lins {
-                    h = dropout(&l.forward(&h)?.relu()?, p, rng.as_deref_mut())?;
+            BackboneImpl::Mlp(mlp) => {
+                let h = Tensor::cat(&[d, o], 1)?;
+                match mlp {
+                    Some(m) => m.forward_t(&h, rng.as_deref_mut())?,
+                    None => h,
                 }
-                h
             }
         };
-        let h = dropout(&self.head1.forward(&h)?.relu()?, p, rng)?;
-        self.head2.forward(&h)
+        self.head.forward_t(&h, rng)
     }
-}
-
-/// Rows scaled to unit L2 norm.
-pub fn l2_normalize(x: &Tensor) -> Result<Tensor> {
-    let norm = x
-        .sqr()?
-        .sum_keepdim(D::Minus1)?
-        .sqrt()?
-        .clamp(1e-12, f64::MAX)?;
-    Ok(x.broadcast_div(&norm)?)
-}
-
-/// A (rows, dim) f32 tensor from row vectors of one length.
-pub fn rows_tensor(rows: &[Vec<f32>], dim: usize) -> Result<Tensor> {
-    let mut flat = Vec::with_capacity(rows.len() * dim);
-    for (i, r) in rows.iter().enumerate() {
-        if r.len() != dim {
-            return Err(AttributeError::Mismatch(format!(
-                "row {i} has {} values, want {dim}",
-                r.len()
-            )));
-        }
-        flat.extend_from_slice(r);
-    }
-    Ok(Tensor::from_vec(flat, (rows.len(), dim), &Device::Cpu)?.to_dtype(DType::F32)?)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use rand::SeedableRng;
+    use rand::{RngExt, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
     fn inputs(n: usize, dd: usize, od: usize, rng: &mut ChaCha8Rng) -> (Tensor, Tensor) {
@@ -609,7 +374,7 @@ mod tests {
         ] {
             let mut rng = ChaCha8Rng::seed_from_u64(1);
             let cfg = small(backbone.clone());
-            let (m, params) = AttributeModule::new(&cfg, &mut rng).unwrap();
+            let (m, params) = AttributeModule::init(&cfg, &Device::Cpu, &mut rng).unwrap();
             let (d, o) = inputs(5, 12, 10, &mut rng);
             let y = m.forward_train(&d, &o, &mut rng).unwrap();
             assert_eq!(y.dims(), &[5, 6]);
@@ -645,7 +410,7 @@ mod tests {
         });
         let run = || {
             let mut rng = ChaCha8Rng::seed_from_u64(7);
-            let (m, _) = AttributeModule::new(&cfg, &mut rng).unwrap();
+            let (m, _) = AttributeModule::init(&cfg, &Device::Cpu, &mut rng).unwrap();
             let (d, o) = inputs(4, 12, 10, &mut rng);
             let train = m
                 .forward_train(&d, &o, &mut rng)
@@ -670,7 +435,7 @@ mod tests {
             heads: 4,
             ffn_dim: 12,
         });
-        let (m, _) = AttributeModule::new(&cfg, &mut rng).unwrap();
+        let (m, _) = AttributeModule::init(&cfg, &Device::Cpu, &mut rng).unwrap();
         let (d, o) = inputs(6, 12, 10, &mut rng);
         let all = m.forward(&d, &o).unwrap().to_vec2::<f32>().unwrap();
         let one = m
@@ -705,11 +470,75 @@ mod tests {
     #[test]
     fn preset_sizes() {
         let mut rng = ChaCha8Rng::seed_from_u64(0);
-        let (_, p) = AttributeModule::new(&AttributeConfig::paper(384, 384), &mut rng).unwrap();
-        let (_, q) = AttributeModule::new(&AttributeConfig::mlp(384, 384), &mut rng).unwrap();
+        let (_, p) =
+            AttributeModule::init(&AttributeConfig::paper(384, 384), &Device::Cpu, &mut rng)
+                .unwrap();
+        let (_, q) =
+            AttributeModule::init(&AttributeConfig::mlp(384, 384), &Device::Cpu, &mut rng).unwrap();
         // 2×(384·128+128) in + 6×(LN + 128·384+384 + 128·128+128 + LN + 128·256+256 +
         // 256·128+128) + type emb + LN + 256·512+512 + 512·512+512.
         assert_eq!(p.num_params(), 1_288_192);
         assert!(q.num_params() < p.num_params());
+    }
+
+    fn bits_hash(t: &Tensor) -> String {
+        let v = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let bytes: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+        format!(
+            "{:016x}",
+            ddn_dataset::hash::fnv64_words(ddn_dataset::hash::FNV_OFFSET, &bytes)
+        )
+    }
+
+    #[test]
+    fn presets_compute_the_bits_of_the_module_before_the_toolkit() {
+        // FNV-64 of the output bits, pinned from module.rs before the nn toolkit (3909526):
+        // seed 7, weights then five random (demand, object) rows, evaluation then training
+        // (dropout masks drawn after the inputs).
+        for (preset, eval, train) in [
+            ("paper", "3dd9ceb9b8fe1e6f", "65d1585b1cd4151c"),
+            ("mlp", "dce87fd371acfb7e", "41ec88bacaf09e74"),
+        ] {
+            let mut rng = ChaCha8Rng::seed_from_u64(7);
+            let cfg = AttributeConfig::preset(preset, 384, 384).unwrap();
+            let (m, _) = AttributeModule::init(&cfg, &Device::Cpu, &mut rng).unwrap();
+            let (d, o) = inputs(5, 384, 384, &mut rng);
+            assert_eq!(bits_hash(&m.forward(&d, &o).unwrap()), eval, "{preset}");
+            let t = m.forward_train(&d, &o, &mut rng).unwrap();
+            assert_eq!(bits_hash(&t), train, "{preset}");
+        }
+    }
+
+    #[test]
+    fn names_and_decay_are_those_of_the_checkpoints() {
+        // Checkpoints name tensors as before the toolkit, and AdamW decays the same set the
+        // old rule picked: names ending in `.weight` without `ln`.
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        for cfg in [
+            AttributeConfig::paper(384, 384),
+            AttributeConfig::mlp(384, 384),
+        ] {
+            let (_, p) = AttributeModule::init(&cfg, &Device::Cpu, &mut rng).unwrap();
+            for name in p.vars().keys() {
+                let old_rule = name.ends_with(".weight") && !name.contains("ln");
+                assert_eq!(p.decays(name), old_rule, "{name}");
+            }
+            assert!(p.get("demand_in.weight").is_some() && p.get("head.1.bias").is_some());
+            if matches!(cfg.backbone, Backbone::Transformer { .. }) {
+                for n in [
+                    "type_embedding",
+                    "encoder.5.qkv.weight",
+                    "encoder.0.ln2.bias",
+                    "encoder.ln_f.weight",
+                    "encoder.3.ff2.bias",
+                ] {
+                    assert!(p.get(n).is_some(), "{n}");
+                }
+                assert_eq!(p.vars().len(), 4 + 1 + 6 * 12 + 2 + 4);
+            } else {
+                assert!(p.get("mlp.1.weight").is_some());
+                assert_eq!(p.vars().len(), 4 + 4 + 4);
+            }
+        }
     }
 }

@@ -66,8 +66,8 @@ fn need(dir: &Path, name: &'static str) -> Result<PathBuf> {
 }
 
 impl BertTextEncoder {
-    /// Loads the model in `dir` on the CPU.
-    pub fn load(dir: impl AsRef<Path>) -> Result<BertTextEncoder> {
+    /// Loads the model in `dir` onto `device`.
+    pub fn load(dir: impl AsRef<Path>, device: &Device) -> Result<BertTextEncoder> {
         let dir = dir.as_ref();
         let config_path = need(dir, "config.json")?;
         let tokenizer_path = need(dir, "tokenizer.json")?;
@@ -95,7 +95,7 @@ impl BertTextEncoder {
                 ..TruncationParams::default()
             }))
             .map_err(|e| AttributeError::Tokenizer(e.to_string()))?;
-        let device = Device::Cpu;
+        let device = device.clone();
         // SAFETY-free path: read the file into memory rather than mmap it (unsafe_code is
         // forbidden in this workspace); the model is 91 MB.
         let bytes = std::fs::read(&weights_path).map_err(|e| AttributeError::BadModel {
@@ -121,6 +121,11 @@ impl BertTextEncoder {
             device,
             id,
         })
+    }
+
+    /// The device the model runs on.
+    pub fn device(&self) -> &Device {
+        &self.device
     }
 
     /// Names the model by its folder and a hash of its config and weights, e.g.

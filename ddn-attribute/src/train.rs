@@ -6,20 +6,18 @@
 //! the uninterrupted run would have taken.
 
 use std::collections::{BTreeMap, HashMap};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 
-use crate::cache::{f32_from_le, f32_to_le};
 use crate::contrastive::{Batch, PairSet, info_nce};
 use crate::error::{AttributeError, Result};
-use crate::module::{AttributeConfig, AttributeModule, FlatTensors, Params};
-use crate::optim::{AdamW, AdamWConfig, warmup_cosine};
+use crate::module::{AttributeConfig, AttributeModule};
+use crate::nn::{AdamW, AdamWConfig, Params, checkpoint, warmup_cosine};
 
 /// The file of the latest checkpoint in a run folder.
 pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
@@ -28,7 +26,8 @@ pub const BEST_FILE: &str = "best.safetensors";
 /// The training log in a run folder: one JSON [`LogEntry`] per step, rewritten with each
 /// checkpoint (so it never runs ahead of the checkpoint a resume starts from).
 pub const LOG_FILE: &str = "log.jsonl";
-const FORMAT: &str = "ddn-attribute/1";
+/// The checkpoint format: `/2` added the checksum.
+const FORMAT: &str = "ddn-attribute/2";
 
 /// How to train.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -147,8 +146,9 @@ pub struct Features {
 impl Features {
     /// The input rows of a batch.
     pub fn gather(&self, batch: &Batch) -> Result<(Tensor, Tensor)> {
-        let di = Tensor::from_slice(&batch.demand_rows, batch.demand_rows.len(), &Device::Cpu)?;
-        let oi = Tensor::from_slice(&batch.object_rows, batch.object_rows.len(), &Device::Cpu)?;
+        let device = self.demands.device();
+        let di = Tensor::from_slice(&batch.demand_rows, batch.demand_rows.len(), device)?;
+        let oi = Tensor::from_slice(&batch.object_rows, batch.object_rows.len(), device)?;
         Ok((
             self.demands.index_select(&di, 0)?,
             self.objects.index_select(&oi, 0)?,
@@ -208,15 +208,21 @@ fn step_rng(seed: u64, stream: u64) -> ChaCha8Rng {
     rng
 }
 
-/// The module a run of seed `seed` starts from (the untrained reference of the evaluation).
-pub fn initial_module(cfg: &AttributeConfig, seed: u64) -> Result<AttributeModule> {
-    Ok(AttributeModule::new(cfg, &mut step_rng(seed, 0))?.0)
+/// The module a run of seed `seed` starts from (the untrained reference of the evaluation),
+/// on `device`.
+pub fn initial_module(
+    cfg: &AttributeConfig,
+    seed: u64,
+    device: &Device,
+) -> Result<AttributeModule> {
+    Ok(AttributeModule::init(cfg, device, &mut step_rng(seed, 0))?.0)
 }
 
 impl Trainer {
     /// A fresh run: weights from `cfg.seed`, validation batches drawn once from `val`.
     /// `fingerprint` names the data and encoder (dataset, splits, model), so that a run
-    /// folder is never resumed with other inputs.
+    /// folder is never resumed with other inputs. The module lives on the device of the
+    /// feature tables.
     pub fn new(
         model_cfg: AttributeConfig,
         cfg: TrainConfig,
@@ -226,7 +232,11 @@ impl Trainer {
         fingerprint: String,
     ) -> Result<Trainer> {
         cfg.validate()?;
-        let (module, params) = AttributeModule::new(&model_cfg, &mut step_rng(cfg.seed, 0))?;
+        let (module, params) = AttributeModule::init(
+            &model_cfg,
+            features.demands.device(),
+            &mut step_rng(cfg.seed, 0),
+        )?;
         let opt = AdamW::new(cfg.optimizer.clone(), &params)?;
         let mut vrng = step_rng(cfg.seed, u64::MAX);
         let val_batches = (0..cfg.val_batches)
@@ -383,7 +393,6 @@ impl Trainer {
 
     fn metadata(&self) -> Result<HashMap<String, String>> {
         Ok(HashMap::from([
-            ("format".to_owned(), FORMAT.to_owned()),
             ("model_config".to_owned(), to_json(&self.model_cfg)?),
             ("train_config".to_owned(), to_json(&self.cfg)?),
             ("fingerprint".to_owned(), self.fingerprint.clone()),
@@ -401,7 +410,7 @@ impl Trainer {
         }
         let mut meta = self.metadata()?;
         meta.insert("state".to_owned(), to_json(&self.state)?);
-        write_tensors(path, &tensors, meta)
+        checkpoint::save(path, FORMAT, &tensors, meta)
     }
 
     /// Writes the current weights alone to `path` (atomically), loadable with
@@ -415,19 +424,23 @@ impl Trainer {
             .collect();
         let mut meta = self.metadata()?;
         meta.insert("step".to_owned(), self.state.step.to_string());
-        write_tensors(path, &tensors, meta)
+        checkpoint::save(path, FORMAT, &tensors, meta)
     }
 
     /// Continues from the checkpoint at `path`. The checkpoint must come from the same model
     /// configuration, training configuration and data; otherwise the error says which differs.
+    /// A damaged file (its checksum does not match) is refused.
     pub fn resume(&mut self, path: &Path) -> Result<()> {
-        let (tensors, meta) = read_tensors(path)?;
+        let checkpoint::Checkpoint {
+            tensors,
+            metadata: meta,
+        } = checkpoint::load(path, FORMAT)?;
         let bad = |message: String| AttributeError::Checkpoint {
             path: path.to_owned(),
             message,
         };
         let ours = self.metadata()?;
-        for key in ["format", "fingerprint", "model_config", "train_config"] {
+        for key in ["fingerprint", "model_config", "train_config"] {
             let theirs = meta.get(key).map_or("(missing)", String::as_str);
             if theirs != ours[key] {
                 return Err(bad(format!(
@@ -446,10 +459,14 @@ impl Trainer {
 }
 
 impl AttributeModule {
-    /// Loads a module from a checkpoint or best-weights file written by a [`Trainer`].
-    pub fn load(path: impl AsRef<Path>) -> Result<AttributeModule> {
+    /// Loads a module onto `device` from a checkpoint or best-weights file written by a
+    /// [`Trainer`]; a damaged file (its checksum does not match) is refused.
+    pub fn load(path: impl AsRef<Path>, device: &Device) -> Result<AttributeModule> {
         let path = path.as_ref();
-        let (tensors, meta) = read_tensors(path)?;
+        let checkpoint::Checkpoint {
+            tensors,
+            metadata: meta,
+        } = checkpoint::load(path, FORMAT)?;
         let cfg: AttributeConfig = serde_json::from_str(
             meta.get("model_config").map_or("", String::as_str),
         )
@@ -458,7 +475,8 @@ impl AttributeModule {
             message: format!("model_config metadata: {e}"),
         })?;
         // The initial values are overwritten; any seed will do.
-        let (module, params) = AttributeModule::new(&cfg, &mut ChaCha8Rng::seed_from_u64(0))?;
+        let (module, params) =
+            AttributeModule::init(&cfg, device, &mut ChaCha8Rng::seed_from_u64(0))?;
         params.import("model.", &tensors)?;
         Ok(module)
     }
@@ -466,53 +484,4 @@ impl AttributeModule {
 
 fn to_json<T: Serialize>(v: &T) -> Result<String> {
     serde_json::to_string(v).map_err(|e| AttributeError::Mismatch(e.to_string()))
-}
-
-fn write_tensors(path: &Path, tensors: &FlatTensors, meta: HashMap<String, String>) -> Result<()> {
-    let bad = |message: String| AttributeError::Checkpoint {
-        path: path.to_owned(),
-        message,
-    };
-    let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
-        .iter()
-        .map(|(k, (shape, flat))| (k.clone(), shape.clone(), f32_to_le(flat)))
-        .collect();
-    let views = bytes
-        .iter()
-        .map(|(k, shape, b)| {
-            TensorView::new(Dtype::F32, shape.clone(), b)
-                .map(|v| (k.as_str(), v))
-                .map_err(|e| bad(e.to_string()))
-        })
-        .collect::<Result<Vec<_>>>()?;
-    let out = safetensors::serialize(views, Some(meta)).map_err(|e| bad(e.to_string()))?;
-    ddn_dataset::io::write_atomic(path, &out).map_err(|e| bad(e.to_string()))
-}
-
-fn read_tensors(path: &Path) -> Result<(FlatTensors, HashMap<String, String>)> {
-    let bad = |message: String| AttributeError::Checkpoint {
-        path: PathBuf::from(path),
-        message,
-    };
-    let bytes = std::fs::read(path).map_err(|e| bad(e.to_string()))?;
-    let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
-    let meta = header.metadata().clone().unwrap_or_default();
-    if meta.get("format").map(String::as_str) != Some(FORMAT) {
-        return Err(bad(format!(
-            "not an attribute-module checkpoint (format {:?}, want {FORMAT:?})",
-            meta.get("format")
-        )));
-    }
-    let st = SafeTensors::deserialize(&bytes).map_err(|e| bad(e.to_string()))?;
-    let mut out = BTreeMap::new();
-    for (name, view) in st.tensors() {
-        if view.dtype() != Dtype::F32 {
-            return Err(bad(format!(
-                "tensor {name:?} is {:?}, want F32",
-                view.dtype()
-            )));
-        }
-        out.insert(name, (view.shape().to_vec(), f32_from_le(view.data())));
-    }
-    Ok((out, meta))
 }

@@ -5,6 +5,8 @@
 
 use std::path::PathBuf;
 
+use candle_core::Device;
+
 use ddn_attribute::{AttributeError, BertTextEncoder, TextEncoder, cosine};
 
 mod training;
@@ -22,7 +24,7 @@ fn minilm_matches_the_sentence_transformers_reference() {
     //                 "He drove to the stadium."]); model.similarity(e, e)
     //   -> [[1.0000, 0.6660, 0.1046], [0.6660, 1.0000, 0.1411], [0.1046, 0.1411, 1.0000]]
     // .ci/run fetches the weights (scripts/fetch-models.sh) before the tests.
-    let enc = BertTextEncoder::load(model_dir()).unwrap();
+    let enc = BertTextEncoder::load(model_dir(), &Device::Cpu).unwrap();
     assert_eq!(enc.dim(), 384);
     let e = enc
         .encode(&[
@@ -47,7 +49,7 @@ fn minilm_matches_the_sentence_transformers_reference() {
 fn padding_does_not_change_an_embedding() {
     // A sentence alone and in a batch with a much longer one: mean pooling over the
     // attention mask must ignore the padding.
-    let enc = BertTextEncoder::load(model_dir()).unwrap();
+    let enc = BertTextEncoder::load(model_dir(), &Device::Cpu).unwrap();
     let alone = enc.encode(&["I am thirsty."]).unwrap();
     let batch = enc
         .encode(&["I am thirsty.", "I would like something cold and refreshing to drink after a very long walk in the sun."])
@@ -59,7 +61,7 @@ fn padding_does_not_change_an_embedding() {
 #[test]
 fn a_missing_model_says_how_to_fetch_it() {
     let dir = std::env::temp_dir().join("ddn-no-model-here");
-    let e = BertTextEncoder::load(&dir).unwrap_err();
+    let e = BertTextEncoder::load(&dir, &Device::Cpu).unwrap_err();
     assert!(matches!(e, AttributeError::MissingModel { .. }));
     assert!(e.to_string().contains("scripts/fetch-models.sh"), "{e}");
 }

@@ -138,6 +138,76 @@ fn a_resumed_run_takes_the_same_steps_bit_for_bit() {
 }
 
 #[test]
+fn the_training_loop_keeps_its_bits() {
+    // Pinned from the trainer before the nn toolkit (3909526): 8 steps of the tiny model on
+    // the synthetic data. The values are f32/f64 bit patterns of each step's train loss, lr,
+    // gradient norm and validation loss, and an FNV-64 of the final weights.
+    let dir = tempfile::tempdir().unwrap();
+    let mut a = trainer(8);
+    a.run(dir.path(), None, &mut |_, _| {}).unwrap();
+    let mut h = ddn_dataset::hash::FNV_OFFSET;
+    for (k, v) in weights(&a) {
+        h = ddn_dataset::hash::fnv64_words(h, k.as_bytes());
+        let bytes: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+        h = ddn_dataset::hash::fnv64_words(h, &bytes);
+    }
+    let log: Vec<String> = a
+        .state()
+        .history
+        .iter()
+        .map(|e| {
+            format!(
+                "{:08x}/{:016x}/{:016x}/{:?}",
+                e.train_loss.to_bits(),
+                e.lr.to_bits(),
+                e.grad_norm.to_bits(),
+                e.val_loss.map(f32::to_bits)
+            )
+        })
+        .collect();
+    assert_eq!(
+        log.join(" "),
+        "4049ea44/3f40624dd2f1a9fc/4039265027ee5348/None 404db686/3f50624dd2f1a9fc/40373f6031462417/None \
+         405b5456/3f50624dd2f1a9fc/403dd3c4f633ce0a/Some(1074372378) 400f460e/3f4eaec63a204c9e/40357b8fe36e3234/None \
+         402af8fa/3f48fc504816f007/40350a91ee3ca7ba/None 403cb19a/3f413404ea4a8c15/4037e45f42dfa12a/Some(1073763724) \
+         400be554/3f32d77318fc504a/4030a30f760063b5/None 404e3601/3f1dca1cd3a65c6e/403950436b8a6691/Some(1073672246)"
+    );
+    assert_eq!(format!("{h:016x}"), "42e12e2286f3d211");
+}
+
+#[test]
+fn damaged_checkpoints_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut a = trainer(6);
+    a.run(dir.path(), Some(3), &mut |_, _| {}).unwrap();
+    for file in [CHECKPOINT_FILE, BEST_FILE] {
+        let path = dir.path().join(file);
+        let mut bytes = std::fs::read(&path).unwrap();
+        // Six bytes of the weights: the tensor data follow the 8-byte length and the header.
+        let data = 8 + u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+        for i in 0..6 {
+            bytes[data + 100 + 37 * i] ^= 0xff;
+        }
+        std::fs::write(&path, &bytes).unwrap();
+        let e = AttributeModule::load(&path, &Device::Cpu).unwrap_err();
+        assert!(
+            matches!(e, ddn_attribute::AttributeError::Checksum { .. }),
+            "{e}"
+        );
+        let msg = e.to_string();
+        assert!(
+            msg.contains(file) && msg.contains("damaged") && msg.contains("fnv64:"),
+            "{msg}"
+        );
+    }
+    let e = trainer(6)
+        .resume(&dir.path().join(CHECKPOINT_FILE))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("damaged"), "{e}");
+}
+
+#[test]
 fn a_run_folder_refuses_other_settings() {
     let dir = tempfile::tempdir().unwrap();
     let mut a = trainer(6);
@@ -171,7 +241,7 @@ fn training_lowers_the_validation_loss_and_best_weights_load() {
     assert!(best < 0.8 * before, "val loss {before} -> {best}");
     assert!((best_step > 0 && best_step % 3 == 0) || best_step == 30);
     // best.safetensors reproduces a module; at the best step it equals the trainer's.
-    let loaded = AttributeModule::load(dir.path().join(BEST_FILE)).unwrap();
+    let loaded = AttributeModule::load(dir.path().join(BEST_FILE), &Device::Cpu).unwrap();
     assert_eq!(loaded.config(), &tiny_model());
     let x = Tensor::ones((3, 16), candle_core::DType::F32, &Device::Cpu).unwrap();
     let y = loaded.forward(&x, &x).unwrap();
@@ -190,10 +260,10 @@ fn exists(dir: &Path, f: &str) -> bool {
 fn the_bundled_pipeline_with_minilm() {
     // The real encoder on the bundled dataset: feature tables, pair sets, a short training
     // run of a narrow module, and the evaluation on held-out demands.
-    let enc = BertTextEncoder::load(model_dir()).unwrap();
+    let enc = BertTextEncoder::load(model_dir(), &Device::Cpu).unwrap();
     let ds = ddn_dataset::bundled().unwrap();
     let objects = TextObjectEncoder::new(&enc);
-    let data = AttributeData::build(&ds, &enc, &objects, "all-MiniLM-L6-v2").unwrap();
+    let data = AttributeData::build(&ds, &enc, &objects, "all-MiniLM-L6-v2", &Device::Cpu).unwrap();
     assert_eq!(data.train.len(), 364);
     assert_eq!(data.val.len(), 52);
     assert_eq!(data.test.len(), 105);
