@@ -114,7 +114,9 @@ fn attribute(args: AttributeArgs) -> Result<()> {
     let ds = load_dataset(&args.dataset)?;
     let out = &args.out;
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
-    let encoder = BertTextEncoder::load(&args.model).context("cannot load the text encoder")?;
+    let device = candle_core::Device::Cpu;
+    let encoder =
+        BertTextEncoder::load(&args.model, &device).context("cannot load the text encoder")?;
     // Keyed by content, not folder name: another model in a folder of the same name gets
     // neither this cache nor this run.
     let model_name = encoder.id().to_owned();
@@ -142,7 +144,7 @@ fn attribute(args: AttributeArgs) -> Result<()> {
     cached.save()?;
     let encode_s = t0.elapsed().as_secs_f64();
     let objects = TextObjectEncoder::new(&cached);
-    let data = AttributeData::build(&ds, &cached, &objects, &model_name)?;
+    let data = AttributeData::build(&ds, &cached, &objects, &model_name, &device)?;
     eprintln!(
         "{}: {} train demands ({} pairs), {} val demands, {} distinct object names; texts ready in {encode_s:.1} s",
         ds.name(),
@@ -252,8 +254,8 @@ fn attribute(args: AttributeArgs) -> Result<()> {
     );
 
     // Score the space on demands the module never saw.
-    let best = AttributeModule::load(out.join(BEST_FILE))?;
-    let untrained = ddn_attribute::initial_module(&model_cfg, cfg.seed)?;
+    let best = AttributeModule::load(out.join(BEST_FILE), &device)?;
+    let untrained = ddn_attribute::initial_module(&model_cfg, cfg.seed, &device)?;
     let tf = &data.type_features;
     let score = |space: Space<'_>| -> Result<(RankingScore, RankingScore)> {
         Ok((
@@ -343,13 +345,10 @@ fn projection(
             demand_rows.push(id.index() as u32);
         }
     }
-    let di = candle_core::Tensor::from_slice(
-        &demand_rows,
-        demand_rows.len(),
-        &candle_core::Device::Cpu,
-    )?;
+    let device = data.features.demands.device();
+    let di = candle_core::Tensor::from_slice(&demand_rows, demand_rows.len(), device)?;
     let dem = data.features.demands.index_select(&di, 0)?;
-    let obj = rows_tensor(&raw, objects.dim())?;
+    let obj = rows_tensor(&raw, objects.dim(), device)?;
     let attr = ddn_attribute::l2_normalize(&module.forward(&dem, &obj)?)?.to_vec2::<f32>()?;
     let (raw_xy, raw_share) = eval::pca_2d(&raw)?;
     let (attr_xy, attr_share) = eval::pca_2d(&attr)?;
