@@ -26,7 +26,7 @@ pub const BEST_FILE: &str = "best.safetensors";
 /// The training log in a run folder: one JSON [`LogEntry`] per step, rewritten with each
 /// checkpoint (so it never runs ahead of the checkpoint a resume starts from).
 pub const LOG_FILE: &str = "log.jsonl";
-/// The checkpoint format: `/2` added the checksum.
+/// The checkpoint format: `/2` added the checksum and exact floats in the stored state.
 const FORMAT: &str = "ddn-attribute/2";
 
 /// How to train.
@@ -409,7 +409,10 @@ impl Trainer {
             tensors.insert(format!("opt.{k}"), v);
         }
         let mut meta = self.metadata()?;
-        meta.insert("state".to_owned(), to_json(&self.state)?);
+        meta.insert(
+            "state".to_owned(),
+            to_json(&StoredState::from(&self.state))?,
+        );
         checkpoint::save(path, FORMAT, &tensors, meta)
     }
 
@@ -449,8 +452,9 @@ impl Trainer {
                 )));
             }
         }
-        let state: TrainState = serde_json::from_str(meta.get("state").map_or("", String::as_str))
+        let state: StoredState = serde_json::from_str(meta.get("state").map_or("", String::as_str))
             .map_err(|e| bad(format!("state metadata: {e}")))?;
+        let state = TrainState::from(state);
         self.params.import("model.", &tensors)?;
         self.opt.import("opt.", &tensors, state.step)?;
         self.state = state;
@@ -484,4 +488,167 @@ impl AttributeModule {
 
 fn to_json<T: Serialize>(v: &T) -> Result<String> {
     serde_json::to_string(v).map_err(|e| AttributeError::Mismatch(e.to_string()))
+}
+
+/// A float kept exactly in the checkpoint's JSON state: as the text of Rust's shortest
+/// round-trip form (`{:?}`), parsed back with `str::parse`, which rounds correctly.
+/// serde_json's default float parser does not always: it read `lr` 0.0009970132996992903
+/// back as …905, so the log of a resumed run differed in the last digits from that of an
+/// uninterrupted one (issue 10). Text also keeps infinities and NaN (as the one `NaN`),
+/// which JSON numbers cannot hold.
+#[derive(Clone, Copy, Debug)]
+struct Exact<T>(T);
+
+impl<T: std::fmt::Debug> Serialize for Exact<T> {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        s.serialize_str(&format!("{:?}", self.0))
+    }
+}
+
+impl<'de, T: std::str::FromStr> Deserialize<'de> for Exact<T> {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        let text = String::deserialize(d)?;
+        text.parse()
+            .map(Exact)
+            .map_err(|_| serde::de::Error::custom(format!("not a number: {text:?}")))
+    }
+}
+
+/// A [`LogEntry`] as the checkpoint stores it.
+#[derive(Serialize, Deserialize)]
+struct StoredEntry {
+    step: usize,
+    train_loss: Exact<f32>,
+    lr: Exact<f64>,
+    grad_norm: Exact<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    val_loss: Option<Exact<f32>>,
+    elapsed_s: Exact<f64>,
+}
+
+/// A [`TrainState`] as the checkpoint stores it (`state` metadata).
+#[derive(Serialize, Deserialize)]
+struct StoredState {
+    step: usize,
+    history: Vec<StoredEntry>,
+    best: Option<(usize, Exact<f32>, Exact<f64>)>,
+    elapsed_s: Exact<f64>,
+}
+
+impl From<&TrainState> for StoredState {
+    fn from(s: &TrainState) -> StoredState {
+        StoredState {
+            step: s.step,
+            history: s
+                .history
+                .iter()
+                .map(|e| StoredEntry {
+                    step: e.step,
+                    train_loss: Exact(e.train_loss),
+                    lr: Exact(e.lr),
+                    grad_norm: Exact(e.grad_norm),
+                    val_loss: e.val_loss.map(Exact),
+                    elapsed_s: Exact(e.elapsed_s),
+                })
+                .collect(),
+            best: s.best.map(|(step, v, t)| (step, Exact(v), Exact(t))),
+            elapsed_s: Exact(s.elapsed_s),
+        }
+    }
+}
+
+impl From<StoredState> for TrainState {
+    fn from(s: StoredState) -> TrainState {
+        TrainState {
+            step: s.step,
+            history: s
+                .history
+                .into_iter()
+                .map(|e| LogEntry {
+                    step: e.step,
+                    train_loss: e.train_loss.0,
+                    lr: e.lr.0,
+                    grad_norm: e.grad_norm.0,
+                    val_loss: e.val_loss.map(|v| v.0),
+                    elapsed_s: e.elapsed_s.0,
+                })
+                .collect(),
+            best: s.best.map(|(step, v, t)| (step, v.0, t.0)),
+            elapsed_s: s.elapsed_s.0,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stored_states_keep_every_bit() {
+        // Values serde_json's default parser reads back a unit in the last place off, and
+        // the ones JSON numbers cannot hold.
+        let odd = [
+            0.0009970132996992903,
+            0.0009529602122536491,
+            1e-300,
+            5e-5,
+            f64::NAN,
+            f64::INFINITY,
+            -0.0,
+        ];
+        let state = TrainState {
+            step: odd.len(),
+            history: odd
+                .iter()
+                .enumerate()
+                .map(|(i, &x)| LogEntry {
+                    step: i + 1,
+                    train_loss: x as f32,
+                    lr: x,
+                    grad_norm: if x.is_nan() { x } else { -2.0 * x },
+                    val_loss: (i % 2 == 0).then_some(x as f32 * 3.0),
+                    elapsed_s: x * 7.0,
+                })
+                .collect(),
+            best: Some((3, 0.1 + 0.2, 1.0 / 3.0)),
+            elapsed_s: 2.0f64.sqrt(),
+        };
+        let text = to_json(&StoredState::from(&state)).unwrap();
+        let back = TrainState::from(serde_json::from_str::<StoredState>(&text).unwrap());
+        let bits = |s: &TrainState| -> Vec<u64> {
+            let mut v: Vec<u64> = s
+                .history
+                .iter()
+                .flat_map(|e| {
+                    [
+                        e.step as u64,
+                        u64::from(e.train_loss.to_bits()),
+                        e.lr.to_bits(),
+                        e.grad_norm.to_bits(),
+                        e.val_loss.map_or(u64::MAX, |x| u64::from(x.to_bits())),
+                        e.elapsed_s.to_bits(),
+                    ]
+                })
+                .collect();
+            let (a, b, c) = s.best.unwrap();
+            v.extend([
+                a as u64,
+                u64::from(b.to_bits()),
+                c.to_bits(),
+                s.elapsed_s.to_bits(),
+                s.step as u64,
+            ]);
+            v
+        };
+        assert_eq!(bits(&state), bits(&back));
+        let e = serde_json::from_str::<StoredState>(&text.replacen(
+            "\"step\":1,\"train_loss\":\"",
+            "\"step\":1,\"train_loss\":\"x",
+            1,
+        ))
+        .err()
+        .map(|e| e.to_string())
+        .unwrap_or_default();
+        assert!(e.contains("not a number"), "{e}");
+    }
 }

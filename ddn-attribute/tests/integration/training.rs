@@ -8,7 +8,8 @@ use ddn_attribute::contrastive::PairSet;
 use ddn_attribute::eval::{self, Space};
 use ddn_attribute::{
     AttributeConfig, AttributeData, AttributeModule, BEST_FILE, Backbone, BertTextEncoder,
-    CHECKPOINT_FILE, Features, TextEncoder, TextObjectEncoder, TrainConfig, Trainer,
+    CHECKPOINT_FILE, Features, LOG_FILE, LogEntry, TextEncoder, TextObjectEncoder, TrainConfig,
+    Trainer,
 };
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -135,6 +136,55 @@ fn a_resumed_run_takes_the_same_steps_bit_for_bit() {
         a.state().best.map(|b| (b.0, b.1)),
         c.state().best.map(|b| (b.0, b.1))
     );
+}
+
+/// A log entry's numbers as bits, elapsed time left out.
+fn entry_bits(e: &LogEntry) -> (usize, u32, u64, u64, Option<u32>) {
+    (
+        e.step,
+        e.train_loss.to_bits(),
+        e.lr.to_bits(),
+        e.grad_norm.to_bits(),
+        e.val_loss.map(f32::to_bits),
+    )
+}
+
+/// log.jsonl's lines with the elapsed time (the last field) cut off.
+fn log_lines(dir: &Path) -> Vec<String> {
+    std::fs::read_to_string(dir.join(LOG_FILE))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let (head, _) = l.split_once(",\"elapsed_s\":").unwrap();
+            head.to_owned()
+        })
+        .collect()
+}
+
+#[test]
+fn a_resumed_run_writes_the_same_log() {
+    // Issue 10: the log of a run paused at step 13 and resumed differed from the straight
+    // run's in the last digits of `lr` at steps 4 and 7 (0.0009970132996992903 read back as
+    // …905): the state in the checkpoint went through serde_json's inexact float parser.
+    let dir = tempfile::tempdir().unwrap();
+    let (straight, paused) = (dir.path().join("straight"), dir.path().join("paused"));
+    let mut a = trainer(30);
+    a.run(&straight, None, &mut |_, _| {}).unwrap();
+    let mut b = trainer(30);
+    b.run(&paused, Some(13), &mut |_, _| {}).unwrap();
+    drop(b);
+    let mut c = trainer(30);
+    c.resume(&paused.join(CHECKPOINT_FILE)).unwrap();
+    c.run(&paused, None, &mut |_, _| {}).unwrap();
+    let bits = |t: &Trainer| t.state().history.iter().map(entry_bits).collect::<Vec<_>>();
+    assert_eq!(bits(&a), bits(&c));
+    assert_eq!(
+        a.state().best.map(|(s, v, _)| (s, v.to_bits())),
+        c.state().best.map(|(s, v, _)| (s, v.to_bits()))
+    );
+    let (la, lc) = (log_lines(&straight), log_lines(&paused));
+    assert_eq!(la.len(), 30);
+    assert_eq!(la, lc);
 }
 
 #[test]
