@@ -81,6 +81,17 @@ impl EmbeddingCache {
         Ok(cache)
     }
 
+    /// The vectors of `texts` if every one is cached (encoding nothing), else `None`.
+    pub fn lookup(&self, texts: &[&str]) -> Option<Vec<Vec<f32>>> {
+        texts
+            .iter()
+            .map(|t| {
+                let i = *self.index.get(*t)?;
+                Some(self.rows[i * self.dim..(i + 1) * self.dim].to_vec())
+            })
+            .collect()
+    }
+
     /// The vectors of `texts`, encoding (in batches of 64) only those not cached yet.
     pub fn embed(&mut self, encoder: &dyn TextEncoder, texts: &[&str]) -> Result<Vec<Vec<f32>>> {
         self.embed_with_progress(encoder, texts, &mut |_, _| {})
@@ -126,6 +137,11 @@ impl EmbeddingCache {
                 self.rows[i * self.dim..(i + 1) * self.dim].to_vec()
             })
             .collect())
+    }
+
+    /// The vector dimension.
+    pub fn dim(&self) -> usize {
+        self.dim
     }
 
     /// Texts cached.
@@ -205,6 +221,9 @@ mod tests {
         assert_eq!(a[0], a[2]);
         c.embed(&enc, &["mug", "kettle"]).unwrap();
         assert_eq!(enc.calls.get(), 3);
+        assert_eq!(c.lookup(&["cup", "kettle"]).unwrap()[0], a[0]);
+        assert!(c.lookup(&["cup", "teapot"]).is_none());
+        assert_eq!(enc.calls.get(), 3, "lookups encode nothing");
         c.save().unwrap();
         let mut back = EmbeddingCache::open(&path, "fake", 4).unwrap();
         assert_eq!(back.len(), 3);

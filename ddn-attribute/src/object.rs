@@ -1,7 +1,7 @@
 //! Object encoders: what turns an object (its name now, an image crop later) into the
 //! feature the attribute module takes.
 
-use std::cell::RefCell;
+use std::sync::{PoisonError, RwLock};
 
 use crate::cache::EmbeddingCache;
 use crate::error::Result;
@@ -66,40 +66,53 @@ impl<E: TextEncoder> ObjectEncoder for TextObjectEncoder<E> {
 }
 
 /// A text encoder behind an [`EmbeddingCache`]: texts already cached are not encoded again.
+///
+/// `Send + Sync`, so agents on several threads can share one: lookups of cached texts take
+/// a read lock and run side by side; encoding what is missing takes the write lock (the
+/// encoder itself already uses every core).
 pub struct CachedTextEncoder<'a> {
-    encoder: &'a dyn TextEncoder,
-    cache: RefCell<EmbeddingCache>,
+    encoder: &'a (dyn TextEncoder + Sync),
+    cache: RwLock<EmbeddingCache>,
 }
 
 impl std::fmt::Debug for CachedTextEncoder<'_> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("CachedTextEncoder")
-            .field("cached", &self.cache.borrow().len())
+            .field("cached", &self.read().len())
             .finish_non_exhaustive()
     }
 }
 
 impl<'a> CachedTextEncoder<'a> {
     /// `encoder` behind `cache`.
-    pub fn new(encoder: &'a dyn TextEncoder, cache: EmbeddingCache) -> Self {
+    pub fn new(encoder: &'a (dyn TextEncoder + Sync), cache: EmbeddingCache) -> Self {
         CachedTextEncoder {
             encoder,
-            cache: RefCell::new(cache),
+            cache: RwLock::new(cache),
         }
+    }
+
+    // A panic while holding the lock leaves the cache consistent (each text's row and index
+    // entry are added together), so a poisoned lock is used as is.
+    fn read(&self) -> std::sync::RwLockReadGuard<'_, EmbeddingCache> {
+        self.cache.read().unwrap_or_else(PoisonError::into_inner)
+    }
+
+    fn write(&self) -> std::sync::RwLockWriteGuard<'_, EmbeddingCache> {
+        self.cache.write().unwrap_or_else(PoisonError::into_inner)
     }
 
     /// Encodes what is missing of `texts` with a progress callback (see
     /// [`EmbeddingCache::embed_with_progress`]).
     pub fn warm(&self, texts: &[&str], progress: &mut dyn FnMut(usize, usize)) -> Result<()> {
-        self.cache
-            .borrow_mut()
+        self.write()
             .embed_with_progress(self.encoder, texts, progress)
             .map(|_| ())
     }
 
     /// Writes the cache if it changed.
     pub fn save(&self) -> Result<()> {
-        self.cache.borrow_mut().save()
+        self.write().save()
     }
 }
 
@@ -108,6 +121,15 @@ impl TextEncoder for CachedTextEncoder<'_> {
         self.encoder.dim()
     }
     fn encode(&self, texts: &[&str]) -> Result<Vec<Vec<f32>>> {
-        self.cache.borrow_mut().embed(self.encoder, texts)
+        {
+            let cache = self.read();
+            // A cache of another dimension falls through to `embed`, which says so.
+            if cache.dim() == self.encoder.dim()
+                && let Some(hit) = cache.lookup(texts)
+            {
+                return Ok(hit);
+            }
+        }
+        self.write().embed(self.encoder, texts)
     }
 }

@@ -9,6 +9,7 @@ use candle_core::Device;
 
 use ddn_attribute::{AttributeError, BertTextEncoder, TextEncoder, cosine};
 
+mod send_sync;
 mod training;
 
 fn model_dir() -> PathBuf {
