@@ -23,6 +23,39 @@
 //! - [`eval`]: mAP and recall@5 of the satisfying types under held-out demands, against the
 //!   raw text space and chance.
 //!
+//! Underneath sits [`nn`], the workspace's neural-network toolkit, which the attribute
+//! module is built from and the later trainable stages (perception, the policy's
+//! transformer decoder and LSTM, the grounding classifier) build on: a seeded parameter
+//! store with candle-style scoped names ([`nn::Params`], [`nn::Scope`]), layers with a
+//! `forward(&self, x)` convention ([`nn::Linear`], [`nn::LayerNorm`], seeded
+//! [`nn::Dropout`], [`nn::Mlp`], the N-token [`nn::TransformerBlock`] with padding masks, the
+//! cross-attending [`nn::DecoderBlock`], [`nn::Lstm`]), [`AdamW`] with checkpointable
+//! moments, and checksummed checkpoint files ([`nn::checkpoint`]). Every layer is built from
+//! ops that carry gradients (never candle's fused layer norm or softmax) and draws its
+//! randomness from the caller's RNG, and none assumes the CPU: tensors go where the
+//! caller's [`Params`] or inputs live.
+//!
+//! ```
+//! use candle_core::{Device, Tensor};
+//! use ddn_attribute::nn::{Linear, Params};
+//! use rand::SeedableRng;
+//!
+//! let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+//! let mut params = Params::new(&Device::Cpu);
+//! let proj = Linear::new(params.pp("policy").pp("proj"), 3, 2, &mut rng)?;
+//! assert_eq!(params.num_params(), 3 * 2 + 2);
+//! assert!(params.decays("policy.proj.weight") && !params.decays("policy.proj.bias"));
+//! // (batch, tokens, 3) → (batch, tokens, 2), row by row: x Wᵀ + b.
+//! let x = Tensor::new(&[[[1f32, 0.0, 0.0], [0.0, 0.0, 0.0]]], &Device::Cpu)?;
+//! let y = proj.forward(&x)?.to_vec3::<f32>()?;
+//! let (w, b) = (proj.weight().to_vec2::<f32>()?, proj.bias().unwrap().to_vec1::<f32>()?);
+//! assert_eq!(y[0][1], b); // a zero row gives the bias
+//! assert_eq!(y[0][0], [w[0][0] + b[0], w[1][0] + b[1]]);
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
+//!
+//! Encoding with the bundled text encoder:
+//!
 //! ```no_run
 //! use candle_core::Device;
 //! use ddn_attribute::{BertTextEncoder, TextEncoder};
