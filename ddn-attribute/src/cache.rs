@@ -8,20 +8,8 @@ use std::path::{Path, PathBuf};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
 use crate::error::{AttributeError, Result};
+use crate::nn::checkpoint::{f32_from_le, f32_to_le};
 use crate::text::TextEncoder;
-
-/// f32 values as the little-endian bytes of a safetensors F32 tensor.
-pub(crate) fn f32_to_le(values: &[f32]) -> Vec<u8> {
-    values.iter().flat_map(|x| x.to_le_bytes()).collect()
-}
-
-/// The values of a safetensors F32 tensor's little-endian bytes.
-pub(crate) fn f32_from_le(bytes: &[u8]) -> Vec<f32> {
-    bytes
-        .chunks_exact(4)
-        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-        .collect()
-}
 
 /// Texts encoded so far, by model.
 #[derive(Clone, Debug)]
@@ -93,6 +81,17 @@ impl EmbeddingCache {
         Ok(cache)
     }
 
+    /// The vectors of `texts` if every one is cached (encoding nothing), else `None`.
+    pub fn lookup(&self, texts: &[&str]) -> Option<Vec<Vec<f32>>> {
+        texts
+            .iter()
+            .map(|t| {
+                let i = *self.index.get(*t)?;
+                Some(self.rows[i * self.dim..(i + 1) * self.dim].to_vec())
+            })
+            .collect()
+    }
+
     /// The vectors of `texts`, encoding (in batches of 64) only those not cached yet.
     pub fn embed(&mut self, encoder: &dyn TextEncoder, texts: &[&str]) -> Result<Vec<Vec<f32>>> {
         self.embed_with_progress(encoder, texts, &mut |_, _| {})
@@ -138,6 +137,11 @@ impl EmbeddingCache {
                 self.rows[i * self.dim..(i + 1) * self.dim].to_vec()
             })
             .collect())
+    }
+
+    /// The vector dimension.
+    pub fn dim(&self) -> usize {
+        self.dim
     }
 
     /// Texts cached.
@@ -217,6 +221,9 @@ mod tests {
         assert_eq!(a[0], a[2]);
         c.embed(&enc, &["mug", "kettle"]).unwrap();
         assert_eq!(enc.calls.get(), 3);
+        assert_eq!(c.lookup(&["cup", "kettle"]).unwrap()[0], a[0]);
+        assert!(c.lookup(&["cup", "teapot"]).is_none());
+        assert_eq!(enc.calls.get(), 3, "lookups encode nothing");
         c.save().unwrap();
         let mut back = EmbeddingCache::open(&path, "fake", 4).unwrap();
         assert_eq!(back.len(), 3);

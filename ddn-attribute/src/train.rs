@@ -6,20 +6,18 @@
 //! the uninterrupted run would have taken.
 
 use std::collections::{BTreeMap, HashMap};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 
-use crate::cache::{f32_from_le, f32_to_le};
 use crate::contrastive::{Batch, PairSet, info_nce};
 use crate::error::{AttributeError, Result};
-use crate::module::{AttributeConfig, AttributeModule, FlatTensors, Params};
-use crate::optim::{AdamW, AdamWConfig, warmup_cosine};
+use crate::module::{AttributeConfig, AttributeModule};
+use crate::nn::{AdamW, AdamWConfig, Params, checkpoint, warmup_cosine};
 
 /// The file of the latest checkpoint in a run folder.
 pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
@@ -28,7 +26,8 @@ pub const BEST_FILE: &str = "best.safetensors";
 /// The training log in a run folder: one JSON [`LogEntry`] per step, rewritten with each
 /// checkpoint (so it never runs ahead of the checkpoint a resume starts from).
 pub const LOG_FILE: &str = "log.jsonl";
-const FORMAT: &str = "ddn-attribute/1";
+/// The checkpoint format: `/2` added the checksum and exact floats in the stored state.
+const FORMAT: &str = "ddn-attribute/2";
 
 /// How to train.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -147,8 +146,9 @@ pub struct Features {
 impl Features {
     /// The input rows of a batch.
     pub fn gather(&self, batch: &Batch) -> Result<(Tensor, Tensor)> {
-        let di = Tensor::from_slice(&batch.demand_rows, batch.demand_rows.len(), &Device::Cpu)?;
-        let oi = Tensor::from_slice(&batch.object_rows, batch.object_rows.len(), &Device::Cpu)?;
+        let device = self.demands.device();
+        let di = Tensor::from_slice(&batch.demand_rows, batch.demand_rows.len(), device)?;
+        let oi = Tensor::from_slice(&batch.object_rows, batch.object_rows.len(), device)?;
         Ok((
             self.demands.index_select(&di, 0)?,
             self.objects.index_select(&oi, 0)?,
@@ -208,15 +208,21 @@ fn step_rng(seed: u64, stream: u64) -> ChaCha8Rng {
     rng
 }
 
-/// The module a run of seed `seed` starts from (the untrained reference of the evaluation).
-pub fn initial_module(cfg: &AttributeConfig, seed: u64) -> Result<AttributeModule> {
-    Ok(AttributeModule::new(cfg, &mut step_rng(seed, 0))?.0)
+/// The module a run of seed `seed` starts from (the untrained reference of the evaluation),
+/// on `device`.
+pub fn initial_module(
+    cfg: &AttributeConfig,
+    seed: u64,
+    device: &Device,
+) -> Result<AttributeModule> {
+    Ok(AttributeModule::init(cfg, device, &mut step_rng(seed, 0))?.0)
 }
 
 impl Trainer {
     /// A fresh run: weights from `cfg.seed`, validation batches drawn once from `val`.
     /// `fingerprint` names the data and encoder (dataset, splits, model), so that a run
-    /// folder is never resumed with other inputs.
+    /// folder is never resumed with other inputs. The module lives on the device of the
+    /// feature tables.
     pub fn new(
         model_cfg: AttributeConfig,
         cfg: TrainConfig,
@@ -226,7 +232,11 @@ impl Trainer {
         fingerprint: String,
     ) -> Result<Trainer> {
         cfg.validate()?;
-        let (module, params) = AttributeModule::new(&model_cfg, &mut step_rng(cfg.seed, 0))?;
+        let (module, params) = AttributeModule::init(
+            &model_cfg,
+            features.demands.device(),
+            &mut step_rng(cfg.seed, 0),
+        )?;
         let opt = AdamW::new(cfg.optimizer.clone(), &params)?;
         let mut vrng = step_rng(cfg.seed, u64::MAX);
         let val_batches = (0..cfg.val_batches)
@@ -383,7 +393,6 @@ impl Trainer {
 
     fn metadata(&self) -> Result<HashMap<String, String>> {
         Ok(HashMap::from([
-            ("format".to_owned(), FORMAT.to_owned()),
             ("model_config".to_owned(), to_json(&self.model_cfg)?),
             ("train_config".to_owned(), to_json(&self.cfg)?),
             ("fingerprint".to_owned(), self.fingerprint.clone()),
@@ -400,8 +409,11 @@ impl Trainer {
             tensors.insert(format!("opt.{k}"), v);
         }
         let mut meta = self.metadata()?;
-        meta.insert("state".to_owned(), to_json(&self.state)?);
-        write_tensors(path, &tensors, meta)
+        meta.insert(
+            "state".to_owned(),
+            to_json(&StoredState::from(&self.state))?,
+        );
+        checkpoint::save(path, FORMAT, &tensors, meta)
     }
 
     /// Writes the current weights alone to `path` (atomically), loadable with
@@ -415,19 +427,23 @@ impl Trainer {
             .collect();
         let mut meta = self.metadata()?;
         meta.insert("step".to_owned(), self.state.step.to_string());
-        write_tensors(path, &tensors, meta)
+        checkpoint::save(path, FORMAT, &tensors, meta)
     }
 
     /// Continues from the checkpoint at `path`. The checkpoint must come from the same model
     /// configuration, training configuration and data; otherwise the error says which differs.
+    /// A damaged file (its checksum does not match) is refused.
     pub fn resume(&mut self, path: &Path) -> Result<()> {
-        let (tensors, meta) = read_tensors(path)?;
+        let checkpoint::Checkpoint {
+            tensors,
+            metadata: meta,
+        } = checkpoint::load(path, FORMAT)?;
         let bad = |message: String| AttributeError::Checkpoint {
             path: path.to_owned(),
             message,
         };
         let ours = self.metadata()?;
-        for key in ["format", "fingerprint", "model_config", "train_config"] {
+        for key in ["fingerprint", "model_config", "train_config"] {
             let theirs = meta.get(key).map_or("(missing)", String::as_str);
             if theirs != ours[key] {
                 return Err(bad(format!(
@@ -436,8 +452,9 @@ impl Trainer {
                 )));
             }
         }
-        let state: TrainState = serde_json::from_str(meta.get("state").map_or("", String::as_str))
+        let state: StoredState = serde_json::from_str(meta.get("state").map_or("", String::as_str))
             .map_err(|e| bad(format!("state metadata: {e}")))?;
+        let state = TrainState::from(state);
         self.params.import("model.", &tensors)?;
         self.opt.import("opt.", &tensors, state.step)?;
         self.state = state;
@@ -446,10 +463,14 @@ impl Trainer {
 }
 
 impl AttributeModule {
-    /// Loads a module from a checkpoint or best-weights file written by a [`Trainer`].
-    pub fn load(path: impl AsRef<Path>) -> Result<AttributeModule> {
+    /// Loads a module onto `device` from a checkpoint or best-weights file written by a
+    /// [`Trainer`]; a damaged file (its checksum does not match) is refused.
+    pub fn load(path: impl AsRef<Path>, device: &Device) -> Result<AttributeModule> {
         let path = path.as_ref();
-        let (tensors, meta) = read_tensors(path)?;
+        let checkpoint::Checkpoint {
+            tensors,
+            metadata: meta,
+        } = checkpoint::load(path, FORMAT)?;
         let cfg: AttributeConfig = serde_json::from_str(
             meta.get("model_config").map_or("", String::as_str),
         )
@@ -458,7 +479,8 @@ impl AttributeModule {
             message: format!("model_config metadata: {e}"),
         })?;
         // The initial values are overwritten; any seed will do.
-        let (module, params) = AttributeModule::new(&cfg, &mut ChaCha8Rng::seed_from_u64(0))?;
+        let (module, params) =
+            AttributeModule::init(&cfg, device, &mut ChaCha8Rng::seed_from_u64(0))?;
         params.import("model.", &tensors)?;
         Ok(module)
     }
@@ -468,51 +490,165 @@ fn to_json<T: Serialize>(v: &T) -> Result<String> {
     serde_json::to_string(v).map_err(|e| AttributeError::Mismatch(e.to_string()))
 }
 
-fn write_tensors(path: &Path, tensors: &FlatTensors, meta: HashMap<String, String>) -> Result<()> {
-    let bad = |message: String| AttributeError::Checkpoint {
-        path: path.to_owned(),
-        message,
-    };
-    let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
-        .iter()
-        .map(|(k, (shape, flat))| (k.clone(), shape.clone(), f32_to_le(flat)))
-        .collect();
-    let views = bytes
-        .iter()
-        .map(|(k, shape, b)| {
-            TensorView::new(Dtype::F32, shape.clone(), b)
-                .map(|v| (k.as_str(), v))
-                .map_err(|e| bad(e.to_string()))
-        })
-        .collect::<Result<Vec<_>>>()?;
-    let out = safetensors::serialize(views, Some(meta)).map_err(|e| bad(e.to_string()))?;
-    ddn_dataset::io::write_atomic(path, &out).map_err(|e| bad(e.to_string()))
+/// A float kept exactly in the checkpoint's JSON state: as the text of Rust's shortest
+/// round-trip form (`{:?}`), parsed back with `str::parse`, which rounds correctly.
+/// serde_json's default float parser does not always: it read `lr` 0.0009970132996992903
+/// back as …905, so the log of a resumed run differed in the last digits from that of an
+/// uninterrupted one (issue 10). Text also keeps infinities and NaN (as the one `NaN`),
+/// which JSON numbers cannot hold.
+#[derive(Clone, Copy, Debug)]
+struct Exact<T>(T);
+
+impl<T: std::fmt::Debug> Serialize for Exact<T> {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        s.serialize_str(&format!("{:?}", self.0))
+    }
 }
 
-fn read_tensors(path: &Path) -> Result<(FlatTensors, HashMap<String, String>)> {
-    let bad = |message: String| AttributeError::Checkpoint {
-        path: PathBuf::from(path),
-        message,
-    };
-    let bytes = std::fs::read(path).map_err(|e| bad(e.to_string()))?;
-    let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
-    let meta = header.metadata().clone().unwrap_or_default();
-    if meta.get("format").map(String::as_str) != Some(FORMAT) {
-        return Err(bad(format!(
-            "not an attribute-module checkpoint (format {:?}, want {FORMAT:?})",
-            meta.get("format")
-        )));
+impl<'de, T: std::str::FromStr> Deserialize<'de> for Exact<T> {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        let text = String::deserialize(d)?;
+        text.parse()
+            .map(Exact)
+            .map_err(|_| serde::de::Error::custom(format!("not a number: {text:?}")))
     }
-    let st = SafeTensors::deserialize(&bytes).map_err(|e| bad(e.to_string()))?;
-    let mut out = BTreeMap::new();
-    for (name, view) in st.tensors() {
-        if view.dtype() != Dtype::F32 {
-            return Err(bad(format!(
-                "tensor {name:?} is {:?}, want F32",
-                view.dtype()
-            )));
+}
+
+/// A [`LogEntry`] as the checkpoint stores it.
+#[derive(Serialize, Deserialize)]
+struct StoredEntry {
+    step: usize,
+    train_loss: Exact<f32>,
+    lr: Exact<f64>,
+    grad_norm: Exact<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    val_loss: Option<Exact<f32>>,
+    elapsed_s: Exact<f64>,
+}
+
+/// A [`TrainState`] as the checkpoint stores it (`state` metadata).
+#[derive(Serialize, Deserialize)]
+struct StoredState {
+    step: usize,
+    history: Vec<StoredEntry>,
+    best: Option<(usize, Exact<f32>, Exact<f64>)>,
+    elapsed_s: Exact<f64>,
+}
+
+impl From<&TrainState> for StoredState {
+    fn from(s: &TrainState) -> StoredState {
+        StoredState {
+            step: s.step,
+            history: s
+                .history
+                .iter()
+                .map(|e| StoredEntry {
+                    step: e.step,
+                    train_loss: Exact(e.train_loss),
+                    lr: Exact(e.lr),
+                    grad_norm: Exact(e.grad_norm),
+                    val_loss: e.val_loss.map(Exact),
+                    elapsed_s: Exact(e.elapsed_s),
+                })
+                .collect(),
+            best: s.best.map(|(step, v, t)| (step, Exact(v), Exact(t))),
+            elapsed_s: Exact(s.elapsed_s),
         }
-        out.insert(name, (view.shape().to_vec(), f32_from_le(view.data())));
     }
-    Ok((out, meta))
+}
+
+impl From<StoredState> for TrainState {
+    fn from(s: StoredState) -> TrainState {
+        TrainState {
+            step: s.step,
+            history: s
+                .history
+                .into_iter()
+                .map(|e| LogEntry {
+                    step: e.step,
+                    train_loss: e.train_loss.0,
+                    lr: e.lr.0,
+                    grad_norm: e.grad_norm.0,
+                    val_loss: e.val_loss.map(|v| v.0),
+                    elapsed_s: e.elapsed_s.0,
+                })
+                .collect(),
+            best: s.best.map(|(step, v, t)| (step, v.0, t.0)),
+            elapsed_s: s.elapsed_s.0,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stored_states_keep_every_bit() {
+        // Values serde_json's default parser reads back a unit in the last place off, and
+        // the ones JSON numbers cannot hold.
+        let odd = [
+            0.0009970132996992903,
+            0.0009529602122536491,
+            1e-300,
+            5e-5,
+            f64::NAN,
+            f64::INFINITY,
+            -0.0,
+        ];
+        let state = TrainState {
+            step: odd.len(),
+            history: odd
+                .iter()
+                .enumerate()
+                .map(|(i, &x)| LogEntry {
+                    step: i + 1,
+                    train_loss: x as f32,
+                    lr: x,
+                    grad_norm: if x.is_nan() { x } else { -2.0 * x },
+                    val_loss: (i % 2 == 0).then_some(x as f32 * 3.0),
+                    elapsed_s: x * 7.0,
+                })
+                .collect(),
+            best: Some((3, 0.1 + 0.2, 1.0 / 3.0)),
+            elapsed_s: 2.0f64.sqrt(),
+        };
+        let text = to_json(&StoredState::from(&state)).unwrap();
+        let back = TrainState::from(serde_json::from_str::<StoredState>(&text).unwrap());
+        let bits = |s: &TrainState| -> Vec<u64> {
+            let mut v: Vec<u64> = s
+                .history
+                .iter()
+                .flat_map(|e| {
+                    [
+                        e.step as u64,
+                        u64::from(e.train_loss.to_bits()),
+                        e.lr.to_bits(),
+                        e.grad_norm.to_bits(),
+                        e.val_loss.map_or(u64::MAX, |x| u64::from(x.to_bits())),
+                        e.elapsed_s.to_bits(),
+                    ]
+                })
+                .collect();
+            let (a, b, c) = s.best.unwrap();
+            v.extend([
+                a as u64,
+                u64::from(b.to_bits()),
+                c.to_bits(),
+                s.elapsed_s.to_bits(),
+                s.step as u64,
+            ]);
+            v
+        };
+        assert_eq!(bits(&state), bits(&back));
+        let e = serde_json::from_str::<StoredState>(&text.replacen(
+            "\"step\":1,\"train_loss\":\"",
+            "\"step\":1,\"train_loss\":\"x",
+            1,
+        ))
+        .err()
+        .map(|e| e.to_string())
+        .unwrap_or_default();
+        assert!(e.contains("not a number"), "{e}");
+    }
 }

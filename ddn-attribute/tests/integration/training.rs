@@ -8,7 +8,8 @@ use ddn_attribute::contrastive::PairSet;
 use ddn_attribute::eval::{self, Space};
 use ddn_attribute::{
     AttributeConfig, AttributeData, AttributeModule, BEST_FILE, Backbone, BertTextEncoder,
-    CHECKPOINT_FILE, Features, TextEncoder, TextObjectEncoder, TrainConfig, Trainer,
+    CHECKPOINT_FILE, Features, LOG_FILE, LogEntry, TextEncoder, TextObjectEncoder, TrainConfig,
+    Trainer,
 };
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -137,6 +138,125 @@ fn a_resumed_run_takes_the_same_steps_bit_for_bit() {
     );
 }
 
+/// A log entry's numbers as bits, elapsed time left out.
+fn entry_bits(e: &LogEntry) -> (usize, u32, u64, u64, Option<u32>) {
+    (
+        e.step,
+        e.train_loss.to_bits(),
+        e.lr.to_bits(),
+        e.grad_norm.to_bits(),
+        e.val_loss.map(f32::to_bits),
+    )
+}
+
+/// log.jsonl's lines with the elapsed time (the last field) cut off.
+fn log_lines(dir: &Path) -> Vec<String> {
+    std::fs::read_to_string(dir.join(LOG_FILE))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let (head, _) = l.split_once(",\"elapsed_s\":").unwrap();
+            head.to_owned()
+        })
+        .collect()
+}
+
+#[test]
+fn a_resumed_run_writes_the_same_log() {
+    // Issue 10: the log of a run paused at step 13 and resumed differed from the straight
+    // run's in the last digits of `lr` at steps 4 and 7 (0.0009970132996992903 read back as
+    // …905): the state in the checkpoint went through serde_json's inexact float parser.
+    let dir = tempfile::tempdir().unwrap();
+    let (straight, paused) = (dir.path().join("straight"), dir.path().join("paused"));
+    let mut a = trainer(30);
+    a.run(&straight, None, &mut |_, _| {}).unwrap();
+    let mut b = trainer(30);
+    b.run(&paused, Some(13), &mut |_, _| {}).unwrap();
+    drop(b);
+    let mut c = trainer(30);
+    c.resume(&paused.join(CHECKPOINT_FILE)).unwrap();
+    c.run(&paused, None, &mut |_, _| {}).unwrap();
+    let bits = |t: &Trainer| t.state().history.iter().map(entry_bits).collect::<Vec<_>>();
+    assert_eq!(bits(&a), bits(&c));
+    assert_eq!(
+        a.state().best.map(|(s, v, _)| (s, v.to_bits())),
+        c.state().best.map(|(s, v, _)| (s, v.to_bits()))
+    );
+    let (la, lc) = (log_lines(&straight), log_lines(&paused));
+    assert_eq!(la.len(), 30);
+    assert_eq!(la, lc);
+}
+
+#[test]
+fn the_training_loop_keeps_its_bits() {
+    // Pinned from the trainer before the nn toolkit (3909526): 8 steps of the tiny model on
+    // the synthetic data. The values are f32/f64 bit patterns of each step's train loss, lr,
+    // gradient norm and validation loss, and an FNV-64 of the final weights.
+    let dir = tempfile::tempdir().unwrap();
+    let mut a = trainer(8);
+    a.run(dir.path(), None, &mut |_, _| {}).unwrap();
+    let mut h = ddn_dataset::hash::FNV_OFFSET;
+    for (k, v) in weights(&a) {
+        h = ddn_dataset::hash::fnv64_words(h, k.as_bytes());
+        let bytes: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+        h = ddn_dataset::hash::fnv64_words(h, &bytes);
+    }
+    let log: Vec<String> = a
+        .state()
+        .history
+        .iter()
+        .map(|e| {
+            format!(
+                "{:08x}/{:016x}/{:016x}/{:?}",
+                e.train_loss.to_bits(),
+                e.lr.to_bits(),
+                e.grad_norm.to_bits(),
+                e.val_loss.map(f32::to_bits)
+            )
+        })
+        .collect();
+    assert_eq!(
+        log.join(" "),
+        "4049ea44/3f40624dd2f1a9fc/4039265027ee5348/None 404db686/3f50624dd2f1a9fc/40373f6031462417/None \
+         405b5456/3f50624dd2f1a9fc/403dd3c4f633ce0a/Some(1074372378) 400f460e/3f4eaec63a204c9e/40357b8fe36e3234/None \
+         402af8fa/3f48fc504816f007/40350a91ee3ca7ba/None 403cb19a/3f413404ea4a8c15/4037e45f42dfa12a/Some(1073763724) \
+         400be554/3f32d77318fc504a/4030a30f760063b5/None 404e3601/3f1dca1cd3a65c6e/403950436b8a6691/Some(1073672246)"
+    );
+    assert_eq!(format!("{h:016x}"), "42e12e2286f3d211");
+}
+
+#[test]
+fn damaged_checkpoints_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut a = trainer(6);
+    a.run(dir.path(), Some(3), &mut |_, _| {}).unwrap();
+    for file in [CHECKPOINT_FILE, BEST_FILE] {
+        let path = dir.path().join(file);
+        let mut bytes = std::fs::read(&path).unwrap();
+        // Six bytes of the weights: the tensor data follow the 8-byte length and the header.
+        let data = 8 + u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+        for i in 0..6 {
+            bytes[data + 100 + 37 * i] ^= 0xff;
+        }
+        std::fs::write(&path, &bytes).unwrap();
+        let e = AttributeModule::load(&path, &Device::Cpu).unwrap_err();
+        assert!(
+            matches!(e, ddn_attribute::AttributeError::Checksum { .. }),
+            "{e}"
+        );
+        let msg = e.to_string();
+        assert!(
+            msg.contains(file) && msg.contains("damaged") && msg.contains("fnv64:"),
+            "{msg}"
+        );
+    }
+    let e = trainer(6)
+        .resume(&dir.path().join(CHECKPOINT_FILE))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("damaged"), "{e}");
+}
+
 #[test]
 fn a_run_folder_refuses_other_settings() {
     let dir = tempfile::tempdir().unwrap();
@@ -171,7 +291,7 @@ fn training_lowers_the_validation_loss_and_best_weights_load() {
     assert!(best < 0.8 * before, "val loss {before} -> {best}");
     assert!((best_step > 0 && best_step % 3 == 0) || best_step == 30);
     // best.safetensors reproduces a module; at the best step it equals the trainer's.
-    let loaded = AttributeModule::load(dir.path().join(BEST_FILE)).unwrap();
+    let loaded = AttributeModule::load(dir.path().join(BEST_FILE), &Device::Cpu).unwrap();
     assert_eq!(loaded.config(), &tiny_model());
     let x = Tensor::ones((3, 16), candle_core::DType::F32, &Device::Cpu).unwrap();
     let y = loaded.forward(&x, &x).unwrap();
@@ -190,10 +310,10 @@ fn exists(dir: &Path, f: &str) -> bool {
 fn the_bundled_pipeline_with_minilm() {
     // The real encoder on the bundled dataset: feature tables, pair sets, a short training
     // run of a narrow module, and the evaluation on held-out demands.
-    let enc = BertTextEncoder::load(model_dir()).unwrap();
+    let enc = BertTextEncoder::load(model_dir(), &Device::Cpu).unwrap();
     let ds = ddn_dataset::bundled().unwrap();
     let objects = TextObjectEncoder::new(&enc);
-    let data = AttributeData::build(&ds, &enc, &objects, "all-MiniLM-L6-v2").unwrap();
+    let data = AttributeData::build(&ds, &enc, &objects, "all-MiniLM-L6-v2", &Device::Cpu).unwrap();
     assert_eq!(data.train.len(), 364);
     assert_eq!(data.val.len(), 52);
     assert_eq!(data.test.len(), 105);

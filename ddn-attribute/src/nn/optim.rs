@@ -8,8 +8,8 @@ use candle_core::Tensor;
 use candle_core::backprop::GradStore;
 use serde::{Deserialize, Serialize};
 
+use super::params::{FlatTensors, Params, flatten, restore};
 use crate::error::{AttributeError, Result};
-use crate::module::{FlatTensors, Params, flatten, restore};
 
 /// Optimiser settings.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -54,17 +54,14 @@ pub fn warmup_cosine(step: usize, warmup: usize, total: usize, peak: f64, min_ra
     floor + (peak - floor) * 0.5 * (1.0 + (std::f64::consts::PI * t).cos())
 }
 
-/// The optimiser and its state.
+/// The optimiser and its state. Weight decay applies to the variables their layers created
+/// as decayed ([`Params::decays`]: weight matrices, not biases, norms or embeddings).
 #[derive(Debug)]
 pub struct AdamW {
     cfg: AdamWConfig,
     t: usize,
     m: BTreeMap<String, Tensor>,
     v: BTreeMap<String, Tensor>,
-}
-
-fn decays(name: &str) -> bool {
-    name.ends_with(".weight") && !name.contains("ln")
 }
 
 impl AdamW {
@@ -115,7 +112,7 @@ impl AdamW {
             let v = ((&self.v[name] * b2)? + (g.sqr()? * (1.0 - b2))?)?;
             let update = ((&m / c1)? / ((&v / c2)?.sqrt()? + self.cfg.eps)?)?;
             let theta = var.as_tensor();
-            let theta = if decays(name) {
+            let theta = if params.decays(name) {
                 (theta * (1.0 - lr * self.cfg.weight_decay))?
             } else {
                 theta.clone()
@@ -147,6 +144,7 @@ impl AdamW {
                     &format!("{prefix}{kind}.{name}"),
                     t.dims(),
                     "optimiser",
+                    t.device(),
                 )?;
             }
         }
@@ -176,22 +174,20 @@ mod tests {
     #[test]
     fn first_adamw_step_matches_the_closed_form() {
         // After one step from zero moments, Adam moves each weight by lr·g/(|g|+eps') ≈ lr·sign(g)
-        // (bias-corrected), and AdamW first shrinks matrices by (1 − lr·wd). Biases do not decay.
+        // (bias-corrected), and AdamW first shrinks matrices by (1 − lr·wd). Biases and norm
+        // gains do not decay.
+        use crate::nn::{LayerNorm, Mlp};
+        use candle_core::Device;
         use rand::SeedableRng;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-        let cfg = crate::AttributeConfig {
-            demand_dim: 3,
-            object_dim: 3,
-            d_model: 2,
-            backbone: crate::Backbone::Mlp { layers: 1 },
-            head_hidden: 4,
-            out_dim: 2,
-            dropout: 0.0,
-        };
-        let (m, params) = crate::AttributeModule::new(&cfg, &mut rng).unwrap();
+        let mut params = Params::new(&Device::Cpu);
+        let ln = LayerNorm::new(params.pp("ln"), 3).unwrap();
+        let mlp = Mlp::new(params.pp("mlp"), &[3, 4, 2], 0.0, &mut rng).unwrap();
         let before = params.export().unwrap();
-        let d = Tensor::new(&[[0.5f32, -1.0, 2.0]], &candle_core::Device::Cpu).unwrap();
-        let loss = m.forward(&d, &d).unwrap().sum_all().unwrap();
+        let d = Tensor::new(&[[0.5f32, -1.0, 2.0], [1.0, 0.0, -0.5]], &Device::Cpu).unwrap();
+        let target = Tensor::new(&[[1.0f32, -2.0], [0.5, 3.0]], &Device::Cpu).unwrap();
+        let y = mlp.forward(&ln.forward(&d).unwrap()).unwrap();
+        let loss = (y - target).unwrap().sqr().unwrap().sum_all().unwrap();
         let grads = loss.backward().unwrap();
         let mut opt = AdamW::new(
             AdamWConfig {
@@ -215,9 +211,15 @@ mod tests {
             .collect();
         opt.step(&params, &grads, 0.01).unwrap();
         let after = params.export().unwrap();
+        let decayed: Vec<&str> = before
+            .keys()
+            .map(String::as_str)
+            .filter(|n| params.decays(n))
+            .collect();
+        assert_eq!(decayed, ["mlp.0.weight", "mlp.1.weight"]);
         for (name, (_, b)) in &before {
             let a = &after[name].1;
-            let decay = if name.ends_with(".weight") {
+            let decay = if params.decays(name) {
                 1.0 - 0.01 * 0.5
             } else {
                 1.0
@@ -228,5 +230,28 @@ mod tests {
             }
         }
         assert_eq!(opt.steps(), 1);
+    }
+
+    #[test]
+    fn moments_round_trip_through_export() {
+        use candle_core::Device;
+        let mut params = Params::new(&Device::Cpu);
+        let w = params.pp("l").const_var("w", &[2, 2], 0.5).unwrap();
+        let loss = (&w * &w).unwrap().sum_all().unwrap();
+        let mut opt = AdamW::new(AdamWConfig::default(), &params).unwrap();
+        opt.step(&params, &loss.backward().unwrap(), 0.1).unwrap();
+        let saved: FlatTensors = opt
+            .export()
+            .unwrap()
+            .into_iter()
+            .map(|(k, v)| (format!("opt.{k}"), v))
+            .collect();
+        assert_eq!(saved.keys().collect::<Vec<_>>(), ["opt.m.l.w", "opt.v.l.w"]);
+        let mut back = AdamW::new(AdamWConfig::default(), &params).unwrap();
+        back.import("opt.", &saved, 1).unwrap();
+        assert_eq!(back.export().unwrap(), opt.export().unwrap());
+        assert_eq!(back.steps(), 1);
+        let e = back.import("x.", &saved, 1).unwrap_err().to_string();
+        assert!(e.contains("optimiser tensor \"x.m.l.w\""), "{e}");
     }
 }
