@@ -378,26 +378,7 @@ mod tests {
             let (d, o) = inputs(5, 12, 10, &mut rng);
             let y = m.forward_train(&d, &o, &mut rng).unwrap();
             assert_eq!(y.dims(), &[5, 6]);
-            // A loss that depends on every output non-trivially.
-            let target = Tensor::arange(0f32, 30., &Device::Cpu)
-                .unwrap()
-                .reshape((5, 6))
-                .unwrap();
-            let loss = (y - target).unwrap().sqr().unwrap().sum_all().unwrap();
-            let grads = loss.backward().unwrap();
-            for (name, var) in params.vars() {
-                let g = grads
-                    .get(var.as_tensor())
-                    .unwrap_or_else(|| panic!("{backbone:?}: no gradient for {name}"));
-                let norm = g
-                    .sqr()
-                    .unwrap()
-                    .sum_all()
-                    .unwrap()
-                    .to_scalar::<f32>()
-                    .unwrap();
-                assert!(norm > 0.0, "{backbone:?}: zero gradient for {name}");
-            }
+            crate::nn::test_util::assert_all_grads(&params, &y);
         }
     }
 

@@ -1,5 +1,6 @@
-//! Criterion benches of ddn-policy: A* expert plans per second, and rollout steps per second
-//! with rendering (the FBE* baseline, which renders and maps every step).
+//! Criterion benches of ddn-policy: A* expert plans per second, rollout steps per second
+//! with rendering (the FBE* baseline, which renders and maps every step), and labelled
+//! frames per second for perception.
 
 use std::hint::black_box;
 
@@ -65,5 +66,27 @@ fn benches(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(all, benches);
+/// Labelled frames for perception: render, detect, label (both cores).
+fn frames(c: &mut Criterion) {
+    use ddn_policy::frames::{FrameConfig, sample_frames};
+    let houses = HouseSet::generate(
+        (0..8).map(|i| ddn_sim_bridge::HouseSplit::Train.seed(i)),
+        &Default::default(),
+    )
+    .expect("houses");
+    let mut g = c.benchmark_group("frames");
+    g.sample_size(10);
+    for size in [128u32, 300] {
+        let mut cfg = FrameConfig::new(ddn_sim_bridge::HouseSplit::Train);
+        cfg.camera = CameraConfig::with_size(size, size);
+        cfg.houses = 8;
+        g.throughput(Throughput::Elements(64));
+        g.bench_function(format!("labelled_64_at_{size}"), |b| {
+            b.iter(|| black_box(sample_frames(&houses, &cfg, 64).expect("frames")))
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(all, benches, frames);
 criterion_main!(all);

@@ -8,8 +8,8 @@
 //! episode into a `ddn-metrics` record, the fixed episode lists ([`episodes`]), the evaluation
 //! runner ([`eval`]): generic over the simulator (a factory makes one per episode's house),
 //! parallel (rayon), deterministic for a seed, and resumable, in a locked run folder that
-//! records what produced it ([`run`]), and expert trajectories for imitation learning
-//! ([`trajectory`]).
+//! records what produced it ([`run`]), expert trajectories for imitation learning
+//! ([`trajectory`]), and labelled frames for training perception ([`frames`]).
 //!
 //! Privileged facts are opt-in: only an agent whose [`Agent::privileged`] is true (the
 //! starred baselines) is given [`Task::oracle`].
@@ -48,6 +48,7 @@ mod baselines;
 pub mod episodes;
 mod error;
 pub mod eval;
+pub mod frames;
 mod rollout;
 pub mod run;
 pub mod trajectory;

@@ -340,3 +340,43 @@ fn an_undrawable_list_names_its_skips() {
         "{e}"
     );
 }
+
+/// Labelled frames: deterministic, every heading and horizon drawn, labels that agree with
+/// the pixels, nothing below the pixel floor.
+#[test]
+fn labelled_frames_are_seeded_and_consistent() {
+    use ddn_policy::frames::{FrameConfig, sample_frames};
+    let houses = HouseSet::generate(
+        (0..4).map(|i| ddn_sim_bridge::HouseSplit::Val.seed(i)),
+        &Default::default(),
+    )
+    .unwrap();
+    let mut cfg = FrameConfig::new(ddn_sim_bridge::HouseSplit::Val);
+    cfg.camera = CameraConfig::with_size(96, 96);
+    cfg.houses = 4;
+    cfg.min_pixels = 30;
+    let a = sample_frames(&houses, &cfg, 40).unwrap();
+    let b = sample_frames(&houses, &cfg, 40).unwrap();
+    assert_eq!(a, b);
+    assert_eq!(a.len(), 40);
+    let horizons: std::collections::BTreeSet<i8> = a.iter().map(|f| f.pose.horizon).collect();
+    assert!(horizons.len() >= 3, "{horizons:?}");
+    let mut labelled = 0;
+    for f in &a {
+        assert_eq!((f.image.width(), f.image.height()), (96, 96));
+        for o in &f.objects {
+            assert!(o.pixels >= 30);
+            assert!(o.bbox.area() >= o.pixels as f32);
+            assert!(o.bbox.x1 <= 96.0 && o.bbox.y1 <= 96.0);
+            labelled += 1;
+        }
+    }
+    assert!(labelled > 40, "only {labelled} objects in 40 frames");
+    // Another seed, other frames; no houses, an error naming the house.
+    cfg.seed = 1;
+    assert_ne!(sample_frames(&houses, &cfg, 40).unwrap(), a);
+    let e = sample_frames(&HouseSet::default(), &cfg, 1)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("not among the 0 loaded houses"), "{e}");
+}

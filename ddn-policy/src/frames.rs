@@ -1,0 +1,149 @@
+//! Labelled frames for training and measuring perception: first-person views at random
+//! reachable poses (every heading and horizon) in a set of houses, each with the boxes of
+//! the objects in view, from the simulator's instance ids (ground truth, never an agent's
+//! input). This is where the simulator and ddn-grounding's plain images meet.
+
+use ddn_dataset::ObjectType;
+use ddn_dataset::hash::splitmix;
+use ddn_grounding::RgbImage;
+use ddn_metrics::BBox;
+use ddn_sim_bridge::action::{HORIZON_MAX_DEG, HORIZON_MIN_DEG, LOOK_DEG, YAWS};
+use ddn_sim_bridge::{
+    CameraConfig, EpisodeStart, Frame, HouseRef, HouseSplit, Pose, SimConfig, Simulator,
+};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::episodes::HouseSet;
+use crate::error::{PolicyError, Result};
+
+/// The simulator's frame as a plain RGB image.
+pub fn rgb_image(frame: &Frame) -> Result<RgbImage> {
+    RgbImage::new(frame.width, frame.height, frame.rgb.clone())
+        .map_err(|e| PolicyError::Episodes(format!("frame to image: {e}")))
+}
+
+/// One object in a labelled frame.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LabelledBox {
+    /// Its box in the frame.
+    pub bbox: BBox,
+    /// Its type.
+    pub object_type: ObjectType,
+    /// Its pixels in the frame.
+    pub pixels: u32,
+    /// Its id in the house.
+    pub object_id: String,
+}
+
+/// A frame with its ground truth.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LabelledFrame {
+    /// The house.
+    pub house: HouseRef,
+    /// Where the camera stood.
+    pub pose: Pose,
+    /// The picture.
+    pub image: RgbImage,
+    /// The objects with at least [`FrameConfig::min_pixels`] pixels, in object order.
+    pub objects: Vec<LabelledBox>,
+}
+
+/// How frames are sampled.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FrameConfig {
+    /// The camera.
+    pub camera: CameraConfig,
+    /// Objects with fewer pixels are not labelled (too small to box reliably).
+    pub min_pixels: u32,
+    /// The house split (training houses for training, validation houses for choices, test
+    /// houses for reported figures).
+    pub split: HouseSplit,
+    /// Houses of the split to draw from (its first seeds).
+    pub houses: u64,
+    /// Seed of the draw.
+    pub seed: u64,
+}
+
+impl FrameConfig {
+    /// 300 × 300 frames, objects of at least 50 pixels, 100 training houses, seed 0.
+    pub fn new(split: HouseSplit) -> FrameConfig {
+        FrameConfig {
+            camera: CameraConfig::default(),
+            min_pixels: 50,
+            split,
+            houses: 100,
+            seed: 0,
+        }
+    }
+}
+
+/// Samples `n` labelled frames: frame `i` draws, from its own seeded stream, a house of
+/// the split, a free lattice node, one of the 12 headings and one of the horizons, so the
+/// frames do not depend on thread scheduling. `houses` must hold the split's first
+/// `cfg.houses` seeds.
+pub fn sample_frames(houses: &HouseSet, cfg: &FrameConfig, n: usize) -> Result<Vec<LabelledFrame>> {
+    if cfg.houses == 0 {
+        return Err(PolicyError::Episodes(
+            "frame sampling needs at least one house".into(),
+        ));
+    }
+    let sim_cfg = SimConfig {
+        camera: cfg.camera,
+        render: false,
+    };
+    let horizons: Vec<i8> = (HORIZON_MIN_DEG..=HORIZON_MAX_DEG)
+        .step_by(LOOK_DEG as usize)
+        .map(|h| h as i8)
+        .collect();
+    (0..n)
+        .into_par_iter()
+        .map(|i| {
+            let mut rng = ChaCha8Rng::seed_from_u64(splitmix(cfg.seed, i as u64));
+            let house = HouseRef::Seed(cfg.split.seed(rng.random_range(0..cfg.houses)));
+            let prepared = houses.require(&house)?;
+            let (w, h, ox, oz) = prepared.nav.extent();
+            // Rejection sampling of a free node: the lattice of a valid house has one.
+            let (ix, iz) = loop {
+                let (ix, iz) = (
+                    ox + rng.random_range(0..w as i32),
+                    oz + rng.random_range(0..h as i32),
+                );
+                if prepared.nav.is_free(ix, iz) {
+                    break (ix, iz);
+                }
+            };
+            let pose = Pose {
+                ix,
+                iz,
+                yaw: rng.random_range(0..YAWS) as u8,
+                horizon: horizons[rng.random_range(0..horizons.len())],
+            };
+            let mut sim = houses.simulator(&house, sim_cfg)?;
+            sim.reset(&EpisodeStart { pose, max_steps: 1 })?;
+            let frame = sim.current_frame()?;
+            let objects = frame
+                .detections()
+                .into_iter()
+                .filter(|d| d.pixels >= cfg.min_pixels)
+                .map(|d| {
+                    let o = &sim.house().objects[d.object];
+                    LabelledBox {
+                        bbox: d.bbox,
+                        object_type: o.object_type,
+                        pixels: d.pixels,
+                        object_id: o.id.clone(),
+                    }
+                })
+                .collect();
+            Ok(LabelledFrame {
+                house,
+                pose,
+                image: rgb_image(&frame)?,
+                objects,
+            })
+        })
+        .collect()
+}
