@@ -7,6 +7,12 @@ pub enum GroundingError {
     /// An image that cannot be used: empty, or its buffer does not match its size.
     #[error("image: {0}")]
     Image(String),
+    /// A tensor operation or a model file failed.
+    #[error(transparent)]
+    Model(#[from] ddn_attribute::AttributeError),
+    /// A tensor operation failed.
+    #[error(transparent)]
+    Tensor(#[from] candle_core::Error),
     /// A setting out of range, naming the setting, the value and what is valid.
     #[error("invalid {field} = {value}: expected {expected}")]
     InvalidConfig {

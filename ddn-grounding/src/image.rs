@@ -90,6 +90,57 @@ impl RgbImage {
         }
         RgbImage::new(w, h, out)
     }
+
+    /// The image resampled to `width` × `height` by area averaging: each output pixel is
+    /// the mean of the input pixels its footprint covers (weighted by the overlap), so
+    /// small objects fade rather than vanish when the image shrinks.
+    pub fn resize(&self, width: u32, height: u32) -> Result<RgbImage> {
+        if width == 0 || height == 0 {
+            return Err(GroundingError::InvalidConfig {
+                field: "resize",
+                value: format!("{width}x{height}"),
+                expected: "a positive width and height",
+            });
+        }
+        let (sw, sh) = (
+            self.width as f32 / width as f32,
+            self.height as f32 / height as f32,
+        );
+        // Per output column: (first input column, its weights); the same for rows.
+        let spans = |n_out: u32, scale: f32, n_in: u32| -> Vec<(usize, Vec<f32>)> {
+            (0..n_out)
+                .map(|o| {
+                    let (a, b) = (o as f32 * scale, (o as f32 + 1.0) * scale);
+                    let first = a.floor() as usize;
+                    let last = (b.ceil() as usize).min(n_in as usize).max(first + 1);
+                    let w: Vec<f32> = (first..last)
+                        .map(|i| ((i + 1) as f32).min(b) - (i as f32).max(a))
+                        .map(|w| w.max(0.0))
+                        .collect();
+                    let total: f32 = w.iter().sum::<f32>().max(f32::MIN_POSITIVE);
+                    (first, w.into_iter().map(|x| x / total).collect())
+                })
+                .collect()
+        };
+        let (cols, rows) = (spans(width, sw, self.width), spans(height, sh, self.height));
+        let mut out = Vec::with_capacity(3 * width as usize * height as usize);
+        for (r0, rw) in &rows {
+            for (c0, cw) in &cols {
+                let mut acc = [0f32; 3];
+                for (dr, wr) in rw.iter().enumerate() {
+                    let row = (r0 + dr) * self.width as usize;
+                    for (dc, wc) in cw.iter().enumerate() {
+                        let i = 3 * (row + c0 + dc);
+                        for (c, a) in acc.iter_mut().enumerate() {
+                            *a += wr * wc * f32::from(self.data[i + c]);
+                        }
+                    }
+                }
+                out.extend(acc.map(|a| a.round().clamp(0.0, 255.0) as u8));
+            }
+        }
+        RgbImage::new(width, height, out)
+    }
 }
 
 #[cfg(test)]
@@ -129,5 +180,19 @@ mod tests {
         assert_eq!(s.pixel(0, 0), Some([10; 3]));
         assert_eq!(s.pixel(1, 0), Some([128; 3]));
         assert!(img.downscale(0).is_err() && img.downscale(3).is_err());
+    }
+
+    #[test]
+    fn resize_averages_areas() {
+        let img = RgbImage::new(4, 2, (0..24).map(|i| (i * 10) as u8).collect()).unwrap();
+        // Halving by area equals the 2×2 block mean.
+        assert_eq!(img.resize(2, 1).unwrap(), img.downscale(2).unwrap());
+        // Same size: unchanged.
+        assert_eq!(img.resize(4, 2).unwrap(), img);
+        // 300 → 128 keeps a flat colour flat.
+        let flat = RgbImage::new(300, 300, vec![77; 270_000]).unwrap();
+        let s = flat.resize(128, 128).unwrap();
+        assert!(s.as_bytes().iter().all(|&b| b == 77));
+        assert!(img.resize(0, 1).is_err());
     }
 }

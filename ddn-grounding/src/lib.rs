@@ -33,10 +33,12 @@
 
 pub mod decode;
 mod error;
+pub mod front_end;
 mod image;
 pub mod matching;
 mod perception;
 
 pub use error::{GroundingError, Result};
+pub use front_end::{FrontEnd, FrontEndConfig, Heads};
 pub use image::RgbImage;
 pub use perception::{DEFAULT_K, Percept, Perception, Proposal};

@@ -16,7 +16,8 @@
 //!   evaluation): [`Linear`], [`LayerNorm`], [`Dropout`], [`Mlp`], [`SelfAttention`],
 //!   [`CrossAttention`], the pre-norm [`TransformerBlock`] (self-attention over
 //!   (batch, tokens, dim) with an optional key padding mask, [`padding_mask`]) and
-//!   [`DecoderBlock`] (plus cross-attention over memory tokens), and the stacked [`Lstm`].
+//!   [`DecoderBlock`] (plus cross-attention over memory tokens), the stacked [`Lstm`], and
+//!   [`Conv2d`] for image backbones.
 //! - [`AdamW`] with [`warmup_cosine`]: moments that export and import, so a resumed run
 //!   continues bit for bit.
 //! - [`checkpoint`]: safetensors files with string metadata, written atomically, with a
@@ -51,6 +52,7 @@
 
 mod attention;
 pub mod checkpoint;
+mod conv;
 mod layers;
 mod lstm;
 mod ops;
@@ -60,6 +62,7 @@ mod params;
 pub(crate) mod test_util;
 
 pub use attention::{CrossAttention, DecoderBlock, SelfAttention, TransformerBlock, padding_mask};
+pub use conv::Conv2d;
 pub use layers::{Dropout, LayerNorm, Linear, Mlp};
 pub use lstm::{Lstm, LstmState};
 pub use ops::{l2_normalize, rows_tensor};
