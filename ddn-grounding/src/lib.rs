@@ -35,6 +35,7 @@ pub mod decode;
 mod error;
 pub mod front_end;
 mod image;
+pub mod loss;
 pub mod matching;
 mod perception;
 

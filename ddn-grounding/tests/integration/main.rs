@@ -1,0 +1,95 @@
+//! Integration tests of ddn-grounding: the front end learns boxes and type embeddings on
+//! synthetic frames (coloured rectangles, no simulator).
+
+#![allow(clippy::unwrap_used)]
+
+use candle_core::{Device, Tensor};
+use ddn_attribute::nn::{AdamW, AdamWConfig, l2_normalize};
+use ddn_grounding::loss::{LossWeights, Target, grid_targets, losses};
+use ddn_grounding::{FrontEnd, FrontEndConfig, RgbImage};
+use ddn_metrics::BBox;
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+const TYPES: usize = 3;
+const COLOURS: [[u8; 3]; TYPES] = [[220, 40, 40], [40, 200, 60], [50, 60, 230]];
+
+/// A 64 × 64 grey frame with one or two rectangles; type = colour.
+fn frame(rng: &mut ChaCha8Rng) -> (RgbImage, Vec<Target>) {
+    let mut px = vec![128u8; 64 * 64 * 3];
+    let mut targets = Vec::new();
+    for _ in 0..rng.random_range(1..=2) {
+        let t = rng.random_range(0..TYPES);
+        let (w, h) = (rng.random_range(10..24), rng.random_range(10..24));
+        let (x0, y0) = (rng.random_range(0..64 - w), rng.random_range(0..64 - h));
+        for y in y0..y0 + h {
+            for x in x0..x0 + w {
+                px[3 * (y * 64 + x)..3 * (y * 64 + x) + 3].copy_from_slice(&COLOURS[t]);
+            }
+        }
+        targets.push(Target {
+            bbox: BBox::new(x0 as f32, y0 as f32, (x0 + w) as f32, (y0 + h) as f32),
+            type_index: t,
+        });
+    }
+    (RgbImage::new(64, 64, px).unwrap(), targets)
+}
+
+#[test]
+fn a_short_run_on_synthetic_frames_lowers_every_loss() {
+    let cfg = FrontEndConfig {
+        input: 64,
+        widths: vec![8, 16, 16, 16],
+        dim: 8,
+        k: 4,
+        min_score: 0.05,
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let (fe, params) = FrontEnd::init(&cfg, &Device::Cpu, &mut rng).unwrap();
+    let table: Vec<f32> = (0..TYPES * 8)
+        .map(|_| rng.random_range(-1.0f32..1.0))
+        .collect();
+    let phrases =
+        l2_normalize(&Tensor::from_vec(table, (TYPES, 8), &Device::Cpu).unwrap()).unwrap();
+    let data: Vec<_> = (0..16).map(|_| frame(&mut rng)).collect();
+    let images: Vec<RgbImage> = data.iter().map(|d| d.0.clone()).collect();
+    let targets: Vec<_> = data
+        .iter()
+        .map(|d| grid_targets(&cfg, 64.0, 64.0, &d.1))
+        .collect();
+    let x = fe.input_tensor(&images).unwrap();
+    let mut opt = AdamW::new(
+        AdamWConfig {
+            lr: 3e-3,
+            ..AdamWConfig::default()
+        },
+        &params,
+    )
+    .unwrap();
+    let w = LossWeights::default();
+    let first = losses(&fe.forward(&x).unwrap(), &targets, &phrases, &w).unwrap();
+    for _ in 0..60 {
+        let l = losses(&fe.forward(&x).unwrap(), &targets, &phrases, &w).unwrap();
+        let grads = l.total.backward().unwrap();
+        opt.step(&params, &grads, 3e-3).unwrap();
+    }
+    let last = losses(&fe.forward(&x).unwrap(), &targets, &phrases, &w).unwrap();
+    assert!(
+        last.heat < first.heat * 0.7,
+        "heat {} → {}",
+        first.heat,
+        last.heat
+    );
+    assert!(
+        last.size < first.size,
+        "size {} → {}",
+        first.size,
+        last.size
+    );
+    assert!(
+        last.embedding < first.embedding * 0.8,
+        "embedding {} → {}",
+        first.embedding,
+        last.embedding
+    );
+}
