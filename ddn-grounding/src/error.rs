@@ -13,6 +13,9 @@ pub enum GroundingError {
     /// A tensor operation failed.
     #[error(transparent)]
     Tensor(#[from] candle_core::Error),
+    /// A checkpoint that cannot be used (another run's, damaged, unreadable).
+    #[error("checkpoint: {0}")]
+    Checkpoint(String),
     /// A setting out of range, naming the setting, the value and what is valid.
     #[error("invalid {field} = {value}: expected {expected}")]
     InvalidConfig {

@@ -38,6 +38,7 @@ mod image;
 pub mod loss;
 pub mod matching;
 mod perception;
+pub mod train;
 
 pub use error::{GroundingError, Result};
 pub use front_end::{FrontEnd, FrontEndConfig, Heads};

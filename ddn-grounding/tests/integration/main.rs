@@ -93,3 +93,70 @@ fn a_short_run_on_synthetic_frames_lowers_every_loss() {
         last.embedding
     );
 }
+
+#[test]
+fn a_paused_run_resumes_to_the_same_bits_and_a_damaged_or_foreign_checkpoint_is_refused() {
+    use ddn_grounding::train::{PerceptionTrainConfig, PerceptionTrainer, TrainingSet};
+    let cfg = FrontEndConfig {
+        input: 32,
+        widths: vec![4, 8, 8],
+        dim: 8,
+        k: 4,
+        min_score: 0.05,
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let table: Vec<f32> = (0..TYPES * 8)
+        .map(|_| rng.random_range(-1.0f32..1.0))
+        .collect();
+    let phrases =
+        l2_normalize(&Tensor::from_vec(table, (TYPES, 8), &Device::Cpu).unwrap()).unwrap();
+    let frames: Vec<_> = (0..12).map(|_| frame(&mut rng)).collect();
+    let data = || TrainingSet::new(&cfg, &frames, "synthetic-12".into()).unwrap();
+    let tc = PerceptionTrainConfig {
+        steps: 8,
+        batch: 4,
+        lr: 2e-3,
+        warmup: 2,
+        seed: 1,
+    };
+    let mut straight = PerceptionTrainer::new(&cfg, tc.clone(), data(), phrases.clone()).unwrap();
+    while !straight.finished() {
+        straight.step().unwrap();
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let ck = dir.path().join("checkpoint.safetensors");
+    let mut first = PerceptionTrainer::new(&cfg, tc.clone(), data(), phrases.clone()).unwrap();
+    for _ in 0..3 {
+        first.step().unwrap();
+    }
+    first.save_checkpoint(&ck).unwrap();
+    let mut resumed = PerceptionTrainer::new(&cfg, tc.clone(), data(), phrases.clone()).unwrap();
+    resumed.resume(&ck).unwrap();
+    assert_eq!(resumed.steps_done(), 3);
+    while !resumed.finished() {
+        resumed.step().unwrap();
+    }
+    assert_eq!(resumed.log(), straight.log());
+    assert_eq!(
+        resumed.params().export().unwrap(),
+        straight.params().export().unwrap()
+    );
+    // Other settings: refused, naming them.
+    let other = PerceptionTrainConfig {
+        seed: 2,
+        ..tc.clone()
+    };
+    let mut t = PerceptionTrainer::new(&cfg, other, data(), phrases.clone()).unwrap();
+    let e = t.resume(&ck).unwrap_err().to_string();
+    assert!(e.contains("train_config"), "{e}");
+    // Six flipped bytes in the weights: the checksum catches them.
+    let mut bytes = std::fs::read(&ck).unwrap();
+    let n = bytes.len();
+    for b in &mut bytes[n - 6..] {
+        *b ^= 0x5a;
+    }
+    std::fs::write(&ck, bytes).unwrap();
+    let mut t = PerceptionTrainer::new(&cfg, tc, data(), phrases).unwrap();
+    let e = t.resume(&ck).unwrap_err().to_string();
+    assert!(e.contains("checksum"), "{e}");
+}

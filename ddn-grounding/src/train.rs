@@ -1,0 +1,316 @@
+//! Training the front end: AdamW with warm-up and cosine decay over frames resized once to
+//! the network's input, batches drawn from a seeded stream per step, atomic checkpoints with
+//! the optimiser's moments and the log, and bit-exact resume.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use candle_core::Tensor;
+use ddn_attribute::nn::{AdamW, AdamWConfig, Params, checkpoint, warmup_cosine};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{GroundingError, Result};
+use crate::front_end::{FrontEnd, FrontEndConfig};
+use crate::image::RgbImage;
+use crate::loss::{GridTargets, LossWeights, Target, grid_targets, losses};
+
+/// The checkpoint format of a perception run.
+pub const FORMAT: &str = "ddn-perception/1";
+
+/// How the front end is trained.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PerceptionTrainConfig {
+    /// Optimiser steps.
+    pub steps: usize,
+    /// Frames per batch.
+    pub batch: usize,
+    /// Peak learning rate.
+    pub lr: f64,
+    /// Linear warm-up steps.
+    pub warmup: usize,
+    /// Seed of the weights and the batches.
+    pub seed: u64,
+}
+
+impl Default for PerceptionTrainConfig {
+    fn default() -> Self {
+        PerceptionTrainConfig {
+            steps: 1500,
+            batch: 32,
+            lr: 2e-3,
+            warmup: 50,
+            seed: 2023,
+        }
+    }
+}
+
+impl PerceptionTrainConfig {
+    /// Checks every setting, naming the first bad one.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |field, value: String, expected| {
+            Err(GroundingError::InvalidConfig {
+                field,
+                value,
+                expected,
+            })
+        };
+        if !(1..=1_000_000).contains(&self.steps) {
+            return bad("steps", self.steps.to_string(), "1..=1000000");
+        }
+        if !(1..=1024).contains(&self.batch) {
+            return bad("batch", self.batch.to_string(), "1..=1024 frames");
+        }
+        if !(self.lr.is_finite() && self.lr > 0.0 && self.lr <= 1.0) {
+            return bad("lr", self.lr.to_string(), "a learning rate in (0, 1]");
+        }
+        if self.warmup >= self.steps {
+            return bad("warmup", self.warmup.to_string(), "fewer warm-up steps than steps");
+        }
+        Ok(())
+    }
+}
+
+/// One logged step: the loss parts and the learning rate.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PerceptionLogEntry {
+    /// 1-based step.
+    pub step: usize,
+    /// The weighted total.
+    pub total: f32,
+    /// Focal heatmap loss.
+    pub heat: f32,
+    /// Size L1.
+    pub size: f32,
+    /// Offset L1.
+    pub offset: f32,
+    /// Embedding InfoNCE.
+    pub embedding: f32,
+    /// Learning rate.
+    pub lr: f32,
+}
+
+impl PerceptionLogEntry {
+    fn bits(&self) -> (usize, [u32; 6]) {
+        (
+            self.step,
+            [self.total, self.heat, self.size, self.offset, self.embedding, self.lr].map(f32::to_bits),
+        )
+    }
+
+    fn from_bits((step, b): (usize, [u32; 6])) -> PerceptionLogEntry {
+        let [total, heat, size, offset, embedding, lr] = b.map(f32::from_bits);
+        PerceptionLogEntry {
+            step,
+            total,
+            heat,
+            size,
+            offset,
+            embedding,
+            lr,
+        }
+    }
+}
+
+/// Training frames: images resized to the input once, and their grid targets.
+#[derive(Clone, Debug)]
+pub struct TrainingSet {
+    images: Vec<RgbImage>,
+    targets: Vec<GridTargets>,
+    fingerprint: String,
+}
+
+impl TrainingSet {
+    /// Builds the set from frames and their objects (boxes in each frame's own pixels).
+    /// `fingerprint` names the data (which frames, which phrases) for resume checks.
+    pub fn new(
+        cfg: &FrontEndConfig,
+        frames: &[(RgbImage, Vec<Target>)],
+        fingerprint: String,
+    ) -> Result<TrainingSet> {
+        if frames.is_empty() {
+            return Err(GroundingError::Image("a training set needs at least one frame".into()));
+        }
+        let s = cfg.input as u32;
+        let mut images = Vec::with_capacity(frames.len());
+        let mut targets = Vec::with_capacity(frames.len());
+        for (img, objects) in frames {
+            targets.push(grid_targets(cfg, img.width() as f32, img.height() as f32, objects));
+            images.push(img.resize(s, s)?);
+        }
+        Ok(TrainingSet {
+            images,
+            targets,
+            fingerprint,
+        })
+    }
+
+    /// Frames in the set.
+    pub fn len(&self) -> usize {
+        self.images.len()
+    }
+
+    /// Whether it has none (never: [`TrainingSet::new`] refuses that).
+    pub fn is_empty(&self) -> bool {
+        self.images.is_empty()
+    }
+}
+
+/// The trainer of a front end.
+pub struct PerceptionTrainer {
+    fe: FrontEnd,
+    params: Params,
+    opt: AdamW,
+    cfg: PerceptionTrainConfig,
+    weights: LossWeights,
+    data: TrainingSet,
+    phrases: Tensor,
+    step: usize,
+    log: Vec<PerceptionLogEntry>,
+}
+
+impl PerceptionTrainer {
+    /// A trainer of a new front end (weights from `ChaCha8Rng::seed_from_u64(seed)`) on
+    /// `data`, against `phrases`, the (types, dim) L2-normalised type-phrase embeddings.
+    pub fn new(
+        model: &FrontEndConfig,
+        cfg: PerceptionTrainConfig,
+        data: TrainingSet,
+        phrases: Tensor,
+    ) -> Result<PerceptionTrainer> {
+        cfg.validate()?;
+        let device = phrases.device().clone();
+        let (fe, params) = FrontEnd::init(model, &device, &mut ChaCha8Rng::seed_from_u64(cfg.seed))?;
+        let opt = AdamW::new(
+            AdamWConfig {
+                lr: cfg.lr,
+                ..AdamWConfig::default()
+            },
+            &params,
+        )?;
+        Ok(PerceptionTrainer {
+            fe,
+            params,
+            opt,
+            cfg,
+            weights: LossWeights::default(),
+            data,
+            phrases,
+            step: 0,
+            log: Vec::new(),
+        })
+    }
+
+    /// The front end being trained.
+    pub fn front_end(&self) -> &FrontEnd {
+        &self.fe
+    }
+
+    /// Its variables.
+    pub fn params(&self) -> &Params {
+        &self.params
+    }
+
+    /// Steps taken.
+    pub fn steps_done(&self) -> usize {
+        self.step
+    }
+
+    /// Whether every step is taken.
+    pub fn finished(&self) -> bool {
+        self.step >= self.cfg.steps
+    }
+
+    /// The log so far.
+    pub fn log(&self) -> &[PerceptionLogEntry] {
+        &self.log
+    }
+
+    /// One step. Step s draws its batch from `ChaCha8Rng::seed_from_u64(seed)` on stream
+    /// s + 1, so a resumed run takes the same steps as one never stopped.
+    pub fn step(&mut self) -> Result<PerceptionLogEntry> {
+        let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed);
+        rng.set_stream(self.step as u64 + 1);
+        let mut order: Vec<usize> = (0..self.data.len()).collect();
+        order.shuffle(&mut rng);
+        order.truncate(self.cfg.batch.min(self.data.len()));
+        let images: Vec<RgbImage> = order.iter().map(|&i| self.data.images[i].clone()).collect();
+        let targets: Vec<GridTargets> = order.iter().map(|&i| self.data.targets[i].clone()).collect();
+        let heads = self.fe.forward(&self.fe.input_tensor(&images)?)?;
+        let l = losses(&heads, &targets, &self.phrases, &self.weights)?;
+        let lr = warmup_cosine(self.step, self.cfg.warmup, self.cfg.steps, self.cfg.lr, 0.05);
+        let grads = l.total.backward()?;
+        self.opt.step(&self.params, &grads, lr)?;
+        self.step += 1;
+        let e = PerceptionLogEntry {
+            step: self.step,
+            total: l.total.to_scalar()?,
+            heat: l.heat,
+            size: l.size,
+            offset: l.offset,
+            embedding: l.embedding,
+            lr: lr as f32,
+        };
+        self.log.push(e);
+        Ok(e)
+    }
+
+    fn metadata(&self) -> Result<HashMap<String, String>> {
+        Ok(HashMap::from([
+            ("model_config".to_owned(), to_json(self.fe.config())?),
+            ("train_config".to_owned(), to_json(&self.cfg)?),
+            ("fingerprint".to_owned(), self.data.fingerprint.clone()),
+        ]))
+    }
+
+    /// Writes weights, moments, settings and the log to `path`, atomically.
+    pub fn save_checkpoint(&self, path: &Path) -> Result<()> {
+        let mut tensors = std::collections::BTreeMap::new();
+        for (k, v) in self.params.export()? {
+            tensors.insert(format!("model.{k}"), v);
+        }
+        for (k, v) in self.opt.export()? {
+            tensors.insert(format!("opt.{k}"), v);
+        }
+        let mut meta = self.metadata()?;
+        meta.insert("step".into(), self.step.to_string());
+        let log: Vec<_> = self.log.iter().map(PerceptionLogEntry::bits).collect();
+        meta.insert("log".into(), to_json(&log)?);
+        Ok(checkpoint::save(path, FORMAT, &tensors, meta)?)
+    }
+
+    /// Resumes from a checkpoint written by [`PerceptionTrainer::save_checkpoint`] with the
+    /// same settings and data; anything else is refused naming what differs.
+    pub fn resume(&mut self, path: &Path) -> Result<()> {
+        let ck = checkpoint::load(path, FORMAT)?;
+        let ours = self.metadata()?;
+        for key in ["fingerprint", "model_config", "train_config"] {
+            let theirs = ck.metadata.get(key).map_or("(missing)", String::as_str);
+            if theirs != ours[key] {
+                return Err(GroundingError::Checkpoint(format!(
+                    "{}: made with another {key}: {theirs} (now {}); resume with the same settings or use a new --out folder",
+                    path.display(),
+                    ours[key]
+                )));
+            }
+        }
+        let bad = |what: &str| GroundingError::Checkpoint(format!("{}: bad {what} metadata", path.display()));
+        let step: usize = ck.metadata.get("step").and_then(|s| s.parse().ok()).ok_or_else(|| bad("step"))?;
+        let log: Vec<(usize, [u32; 6])> = ck
+            .metadata
+            .get("log")
+            .and_then(|s| serde_json::from_str(s).ok())
+            .ok_or_else(|| bad("log"))?;
+        self.params.import("model.", &ck.tensors)?;
+        self.opt.import("opt.", &ck.tensors, step)?;
+        self.step = step;
+        self.log = log.into_iter().map(PerceptionLogEntry::from_bits).collect();
+        Ok(())
+    }
+}
+
+fn to_json<T: Serialize>(v: &T) -> Result<String> {
+    serde_json::to_string(v).map_err(|e| GroundingError::Checkpoint(e.to_string()))
+}
