@@ -33,6 +33,7 @@
 
 pub mod decode;
 mod error;
+pub mod eval;
 pub mod front_end;
 mod image;
 pub mod loss;

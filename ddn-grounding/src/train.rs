@@ -7,8 +7,8 @@ use std::path::Path;
 
 use candle_core::Tensor;
 use ddn_attribute::nn::{AdamW, AdamWConfig, Params, checkpoint, warmup_cosine};
-use rand::seq::SliceRandom;
 use rand::SeedableRng;
+use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
@@ -67,7 +67,11 @@ impl PerceptionTrainConfig {
             return bad("lr", self.lr.to_string(), "a learning rate in (0, 1]");
         }
         if self.warmup >= self.steps {
-            return bad("warmup", self.warmup.to_string(), "fewer warm-up steps than steps");
+            return bad(
+                "warmup",
+                self.warmup.to_string(),
+                "fewer warm-up steps than steps",
+            );
         }
         Ok(())
     }
@@ -96,7 +100,15 @@ impl PerceptionLogEntry {
     fn bits(&self) -> (usize, [u32; 6]) {
         (
             self.step,
-            [self.total, self.heat, self.size, self.offset, self.embedding, self.lr].map(f32::to_bits),
+            [
+                self.total,
+                self.heat,
+                self.size,
+                self.offset,
+                self.embedding,
+                self.lr,
+            ]
+            .map(f32::to_bits),
         )
     }
 
@@ -131,13 +143,20 @@ impl TrainingSet {
         fingerprint: String,
     ) -> Result<TrainingSet> {
         if frames.is_empty() {
-            return Err(GroundingError::Image("a training set needs at least one frame".into()));
+            return Err(GroundingError::Image(
+                "a training set needs at least one frame".into(),
+            ));
         }
         let s = cfg.input as u32;
         let mut images = Vec::with_capacity(frames.len());
         let mut targets = Vec::with_capacity(frames.len());
         for (img, objects) in frames {
-            targets.push(grid_targets(cfg, img.width() as f32, img.height() as f32, objects));
+            targets.push(grid_targets(
+                cfg,
+                img.width() as f32,
+                img.height() as f32,
+                objects,
+            ));
             images.push(img.resize(s, s)?);
         }
         Ok(TrainingSet {
@@ -182,7 +201,8 @@ impl PerceptionTrainer {
     ) -> Result<PerceptionTrainer> {
         cfg.validate()?;
         let device = phrases.device().clone();
-        let (fe, params) = FrontEnd::init(model, &device, &mut ChaCha8Rng::seed_from_u64(cfg.seed))?;
+        let (fe, params) =
+            FrontEnd::init(model, &device, &mut ChaCha8Rng::seed_from_u64(cfg.seed))?;
         let opt = AdamW::new(
             AdamWConfig {
                 lr: cfg.lr,
@@ -237,10 +257,19 @@ impl PerceptionTrainer {
         order.shuffle(&mut rng);
         order.truncate(self.cfg.batch.min(self.data.len()));
         let images: Vec<RgbImage> = order.iter().map(|&i| self.data.images[i].clone()).collect();
-        let targets: Vec<GridTargets> = order.iter().map(|&i| self.data.targets[i].clone()).collect();
+        let targets: Vec<GridTargets> = order
+            .iter()
+            .map(|&i| self.data.targets[i].clone())
+            .collect();
         let heads = self.fe.forward(&self.fe.input_tensor(&images)?)?;
         let l = losses(&heads, &targets, &self.phrases, &self.weights)?;
-        let lr = warmup_cosine(self.step, self.cfg.warmup, self.cfg.steps, self.cfg.lr, 0.05);
+        let lr = warmup_cosine(
+            self.step,
+            self.cfg.warmup,
+            self.cfg.steps,
+            self.cfg.lr,
+            0.05,
+        );
         let grads = l.total.backward()?;
         self.opt.step(&self.params, &grads, lr)?;
         self.step += 1;
@@ -296,8 +325,14 @@ impl PerceptionTrainer {
                 )));
             }
         }
-        let bad = |what: &str| GroundingError::Checkpoint(format!("{}: bad {what} metadata", path.display()));
-        let step: usize = ck.metadata.get("step").and_then(|s| s.parse().ok()).ok_or_else(|| bad("step"))?;
+        let bad = |what: &str| {
+            GroundingError::Checkpoint(format!("{}: bad {what} metadata", path.display()))
+        };
+        let step: usize = ck
+            .metadata
+            .get("step")
+            .and_then(|s| s.parse().ok())
+            .ok_or_else(|| bad("step"))?;
         let log: Vec<(usize, [u32; 6])> = ck
             .metadata
             .get("log")
