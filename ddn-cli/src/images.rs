@@ -191,3 +191,41 @@ pub fn top_down(path: &Path, house: &House, agents: &[Pose], trail: &[[f32; 2]])
         Ok(())
     })
 }
+
+/// Writes `image` as PNG with `boxes` drawn on it, each with its label above it.
+pub fn boxes_png(
+    path: &Path,
+    image: &ddn_grounding::RgbImage,
+    boxes: &[(ddn_metrics::BBox, String)],
+) -> Result<()> {
+    crate::plots::register_font();
+    let (w, h) = (image.width(), image.height());
+    let mut buf = image.as_bytes().to_vec();
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        for (i, (b, label)) in boxes.iter().enumerate() {
+            let c = [RED, BLUE, GREEN, MAGENTA, CYAN, YELLOW, BLACK, WHITE][i % 8];
+            let (x0, y0) = (b.x0 as i32, b.y0 as i32);
+            let (x1, y1) = ((b.x1 as i32 - 1).max(x0), (b.y1 as i32 - 1).max(y0));
+            root.draw(&Rectangle::new([(x0, y0), (x1, y1)], c.stroke_width(2)))
+                .map_err(|e| anyhow!("{e}"))?;
+            root.draw(&Text::new(
+                label.clone(),
+                (x0 + 2, (y0 - 12).max(0)),
+                ("sans-serif", 11).into_font().color(&c),
+            ))
+            .map_err(|e| anyhow!("{e}"))?;
+        }
+        root.present().map_err(|e| anyhow!("{e}"))?;
+    }
+    let img =
+        RgbImage::from_raw(w, h, buf).ok_or_else(|| anyhow!("frame buffer has the wrong size"))?;
+    let bytes = {
+        let mut out = std::io::Cursor::new(Vec::new());
+        img.write_to(&mut out, image::ImageFormat::Png)
+            .with_context(|| format!("cannot encode {}", path.display()))?;
+        out.into_inner()
+    };
+    ddn_dataset::io::write_atomic(path, &bytes)
+        .with_context(|| format!("cannot write {}", path.display()))
+}

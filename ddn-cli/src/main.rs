@@ -7,6 +7,7 @@ mod args;
 mod dataset_cmd;
 mod eval_cmd;
 mod images;
+mod perception_cmd;
 mod plots;
 mod sim_cmd;
 mod train_cmd;

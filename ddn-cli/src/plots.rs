@@ -273,3 +273,76 @@ pub fn projection(
         Ok(())
     })
 }
+
+/// loss.png of a perception run: the total and each part of the loss, as 20-step means.
+pub fn perception_curves(
+    path: &Path,
+    log: &[ddn_grounding::train::PerceptionLogEntry],
+) -> Result<()> {
+    if log.is_empty() {
+        return Ok(());
+    }
+    type Part = (
+        &'static str,
+        fn(&ddn_grounding::train::PerceptionLogEntry) -> f32,
+    );
+    let parts: [Part; 5] = [
+        ("total", |e| e.total),
+        ("heatmap (focal)", |e| e.heat),
+        ("size L1 (cells)", |e| e.size),
+        ("offset L1 (cells)", |e| e.offset),
+        ("embedding InfoNCE", |e| e.embedding),
+    ];
+    let series: Vec<(&str, Vec<(f64, f64)>)> = parts
+        .iter()
+        .map(|(name, f)| {
+            let v: Vec<f64> = log.iter().map(|e| f64::from(f(e))).collect();
+            let pts = (0..v.len())
+                .map(|i| {
+                    let w = &v[i.saturating_sub(19)..=i];
+                    (log[i].step as f64, w.iter().sum::<f64>() / w.len() as f64)
+                })
+                .collect();
+            (*name, pts)
+        })
+        .collect();
+    let ymax = series
+        .iter()
+        .flat_map(|s| s.1.iter().map(|p| p.1))
+        .fold(0.0f64, f64::max)
+        .max(1e-3)
+        * 1.05;
+    let xmax = log.last().map_or(1.0, |e| e.step as f64).max(1.0);
+    atomic_png(path, "loss curves", |tmp| {
+        let root = BitMapBackend::new(tmp, (800, 480)).into_drawing_area();
+        root.fill(&WHITE)?;
+        let mut chart = ChartBuilder::on(&root)
+            .caption("Perception front end: training loss", ("sans-serif", 22))
+            .margin(14)
+            .x_label_area_size(44)
+            .y_label_area_size(64)
+            .build_cartesian_2d(0.0..xmax, 0.0..ymax)?;
+        chart
+            .configure_mesh()
+            .x_desc("step")
+            .y_desc("loss (mean of the last 20 steps)")
+            .x_label_formatter(&|v| format!("{v:.0}"))
+            .label_style(("sans-serif", 14))
+            .draw()?;
+        for (i, (name, pts)) in series.iter().enumerate() {
+            let c = PALETTE[i % PALETTE.len()];
+            chart
+                .draw_series(LineSeries::new(pts.iter().copied(), c.stroke_width(2)))?
+                .label(*name)
+                .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], c.stroke_width(2)));
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 14))
+            .draw()?;
+        root.present()?;
+        Ok(())
+    })
+}

@@ -28,6 +28,12 @@ pub enum TrainCommand {
     /// log.jsonl, eval.json / eval.md, loss.png and attributes.png to --out. Rerunning with the
     /// same --out resumes from the last checkpoint.
     Attribute(AttributeArgs),
+    /// Train the perception front end (boxes and text-space embeddings from one CNN pass)
+    /// on labelled frames of training houses, then score it on test houses: box recall and
+    /// precision among the top 16 proposals, and type top-1/top-5 of matched proposals,
+    /// by object size. Writes run.json, checkpoint.safetensors, log.jsonl, loss.png,
+    /// eval.json and examples/ to --out; rerunning with the same --out resumes.
+    Perception(crate::perception_cmd::PerceptionArgs),
 }
 
 #[derive(Clone, Copy, Debug, clap::ValueEnum)]
@@ -104,6 +110,7 @@ struct EvalRow {
 pub fn run(cmd: TrainCommand) -> Result<()> {
     match cmd {
         TrainCommand::Attribute(args) => attribute(args),
+        TrainCommand::Perception(args) => crate::perception_cmd::perception(args),
     }
 }
 

@@ -12,10 +12,16 @@
 //! simulator frames, so the same code runs on AI2-THOR frames or photos. It depends on
 //! `ddn-attribute` (encoders, the neural-network toolkit) and `ddn-metrics` (boxes).
 //!
-//! **Status:** the interface ([`Perception`], [`Proposal`], [`Percept`]), the image type,
-//! CenterNet-style box decoding and NMS ([`decode`]), and box matching ([`matching`]) are
-//! built and tested. The learned front end, its training and the selector are not built
-//! yet; nothing here pretends they are.
+//! The pieces:
+//! - [`Perception`], [`Proposal`], [`Percept`]: the interface; [`RgbImage`]: the input.
+//! - [`FrontEnd`] ([`front_end`]): the learned front end, a small CNN with CenterNet-style
+//!   heads and a per-cell embedding in the text space; [`decode`]: peaks and NMS.
+//! - [`loss`] and [`train`]: its targets, losses (focal, L1, symmetric InfoNCE against the
+//!   type phrases) and a resumable trainer; [`eval`] and [`matching`]: its scores.
+//!
+//! **Status:** perception is built, trained by `ddn train perception` and scored; the
+//! segmentation-proposal upper bound, the language → vision transfer measurement and the
+//! visual-grounding selector are not built yet.
 //!
 //! ```
 //! use ddn_grounding::decode::{HeadMaps, decode_peaks};

@@ -106,12 +106,15 @@ impl AdamW {
         let (b1, b2) = (self.cfg.beta1, self.cfg.beta2);
         let c1 = 1.0 - b1.powi(self.t as i32);
         let c2 = 1.0 - b2.powi(self.t as i32);
+        // Everything here is detached from the autograd graph: a moment that kept the op
+        // that made it would chain every earlier step's gradients (and their graphs) into
+        // memory, about 75 MB a step for the perception front end.
         for ((name, var), g) in params.vars().iter().zip(gs) {
-            let g = (g * clip)?;
-            let m = ((&self.m[name] * b1)? + (&g * (1.0 - b1))?)?;
-            let v = ((&self.v[name] * b2)? + (g.sqr()? * (1.0 - b2))?)?;
+            let g = (g.detach() * clip)?;
+            let m = ((&self.m[name] * b1)? + (&g * (1.0 - b1))?)?.detach();
+            let v = ((&self.v[name] * b2)? + (g.sqr()? * (1.0 - b2))?)?.detach();
             let update = ((&m / c1)? / ((&v / c2)?.sqrt()? + self.cfg.eps)?)?;
-            let theta = var.as_tensor();
+            let theta = &var.as_tensor().detach();
             let theta = if params.decays(name) {
                 (theta * (1.0 - lr * self.cfg.weight_decay))?
             } else {
@@ -247,6 +250,9 @@ mod tests {
             .map(|(k, v)| (format!("opt.{k}"), v))
             .collect();
         assert_eq!(saved.keys().collect::<Vec<_>>(), ["opt.m.l.w", "opt.v.l.w"]);
+        // The moments keep no autograd graph: one that did would chain every step's
+        // gradients into memory (this leaked about 75 MB a step in a CNN's training).
+        assert!(opt.m.values().chain(opt.v.values()).all(|t| !t.track_op()));
         let mut back = AdamW::new(AdamWConfig::default(), &params).unwrap();
         back.import("opt.", &saved, 1).unwrap();
         assert_eq!(back.export().unwrap(), opt.export().unwrap());

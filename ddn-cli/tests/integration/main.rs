@@ -685,3 +685,71 @@ fn house_warnings_print_once_and_plain() {
     assert_eq!(stderr.matches("is not 1.0.0").count(), 1, "{stderr}");
     assert!(!stderr.contains('\u{1b}'), "colour codes in {stderr:?}");
 }
+
+/// `ddn train perception` on a few frames: pause and resume give the log of a straight run,
+/// the folder holds every file, and other settings are refused naming the field.
+#[test]
+fn train_perception_pauses_resumes_and_scores() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = |dir: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "train",
+            "perception",
+            "--frames",
+            "24",
+            "--steps",
+            "6",
+            "--batch",
+            "4",
+            "--houses",
+            "4",
+            "--eval-frames",
+            "8",
+            "--size",
+            "64",
+            "--model",
+        ];
+        let m = model_dir();
+        args.push(&m);
+        args.extend(["--out", dir.to_str().unwrap()]);
+        args.extend_from_slice(extra);
+        let o = ddn(&args);
+        let (stdout, stderr) = text(&o);
+        (o.status.code(), stdout, stderr)
+    };
+    let straight = tmp.path().join("straight");
+    let (code, stdout, stderr) = run(&straight, &[]);
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(stdout.contains("box recall@16"), "{stdout}");
+    for f in [
+        "run.json",
+        "checkpoint.safetensors",
+        "log.jsonl",
+        "loss.png",
+        "eval.json",
+    ] {
+        assert!(straight.join(f).is_file(), "{f} missing");
+    }
+    let eval: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(straight.join("eval.json")).unwrap())
+            .unwrap();
+    assert_eq!(eval["k"], 16);
+    assert_eq!(eval["bins"][0]["bin"], "all");
+    assert!(straight.join("examples").read_dir().unwrap().count() == 8);
+    let paused = tmp.path().join("paused");
+    let (code, _, stderr) = run(&paused, &["--stop-at", "2"]);
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(stderr.contains("paused at step 2 of 6"), "{stderr}");
+    let (code, _, stderr) = run(&paused, &[]);
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(stderr.contains("resuming"), "{stderr}");
+    let log = |d: &Path| std::fs::read_to_string(d.join("log.jsonl")).unwrap();
+    assert_eq!(log(&paused), log(&straight));
+    assert_eq!(
+        std::fs::read_to_string(paused.join("eval.json")).unwrap(),
+        std::fs::read_to_string(straight.join("eval.json")).unwrap()
+    );
+    let (code, _, stderr) = run(&paused, &["--seed", "7"]);
+    assert_eq!(code, Some(1), "{stderr}");
+    assert!(stderr.contains("frame_config.seed = 2023"), "{stderr}");
+}

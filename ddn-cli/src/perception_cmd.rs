@@ -1,0 +1,297 @@
+//! `ddn train perception`: the learned front end, trained on labelled frames of training
+//! houses, checkpointed and resumable, then scored on test houses.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use clap::Args;
+use clap::builder::RangedU64ValueParser;
+use ddn_attribute::{BertTextEncoder, TextEncoder};
+use ddn_dataset::ObjectType;
+use ddn_dataset::hash::{FNV_OFFSET, fnv64_words};
+use ddn_dataset::io::{DirLock, check_identity};
+use ddn_grounding::eval::{GroundTruth, PerceptionScores, nearest_type, score};
+use ddn_grounding::loss::Target;
+use ddn_grounding::train::{PerceptionTrainConfig, PerceptionTrainer, TrainingSet};
+use ddn_grounding::{FrontEndConfig, Perception, RgbImage};
+use ddn_policy::eval::HouseSet;
+use ddn_policy::frames::{FrameConfig, LabelledFrame, sample_frames};
+use ddn_sim_bridge::{CameraConfig, GeneratorConfig, HouseSplit};
+use serde_json::json;
+
+use crate::args::{bar, holder, write_atomic};
+
+/// The checkpoint of a perception run folder.
+const CHECKPOINT: &str = "checkpoint.safetensors";
+
+#[derive(Debug, Args)]
+pub struct PerceptionArgs {
+    /// The run folder (run.json, checkpoint.safetensors, log.jsonl, eval.json, loss.png,
+    /// examples/). Rerunning with the same settings resumes.
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// Training frames, drawn at random reachable poses of training houses (1..=50000).
+    #[arg(long, default_value_t = 3000, value_parser = RangedU64ValueParser::<usize>::new().range(1..=50_000))]
+    frames: usize,
+    /// Optimiser steps (1..=1000000).
+    #[arg(long, default_value_t = 1500, value_parser = RangedU64ValueParser::<usize>::new().range(1..=1_000_000))]
+    steps: usize,
+    /// Frames per batch (1..=1024).
+    #[arg(long, default_value_t = 32, value_parser = RangedU64ValueParser::<usize>::new().range(1..=1024))]
+    batch: usize,
+    /// Seed of the frames, the weights and the batches.
+    #[arg(long, default_value_t = 2023)]
+    seed: u64,
+    /// Training houses to draw frames from (1..=5000).
+    #[arg(long, default_value_t = 200, value_parser = RangedU64ValueParser::<u64>::new().range(1..=5000))]
+    houses: u64,
+    /// Test-house frames to score (1..=20000).
+    #[arg(long, default_value_t = 500, value_parser = RangedU64ValueParser::<usize>::new().range(1..=20_000))]
+    eval_frames: usize,
+    /// Frame size of the camera, square (16..=1024); frames are resized to the network's
+    /// 128 × 128 input.
+    #[arg(long, default_value_t = 300, value_parser = RangedU64ValueParser::<u32>::new().range(crate::eval_cmd::SIZES))]
+    size: u32,
+    /// The text encoder's folder, for the type phrases the embeddings are trained against.
+    #[arg(long, value_name = "DIR", default_value = ddn_attribute::DEFAULT_MODEL_DIR)]
+    model: PathBuf,
+    /// Pause after this many steps; the run resumes when the command is run again.
+    #[arg(long, value_name = "STEP", value_parser = RangedU64ValueParser::<usize>::new().range(1..=1_000_000))]
+    stop_at: Option<usize>,
+}
+
+/// Frames and their objects as the trainer and the scorer want them.
+fn split(frames: &[LabelledFrame]) -> (Vec<(RgbImage, Vec<Target>)>, Vec<Vec<GroundTruth>>) {
+    let index = |t: ObjectType| ObjectType::ALL.iter().position(|&x| x == t).unwrap_or(0);
+    let train = frames
+        .iter()
+        .map(|f| {
+            let targets = f
+                .objects
+                .iter()
+                .map(|o| Target {
+                    bbox: o.bbox,
+                    type_index: index(o.object_type),
+                })
+                .collect();
+            (f.image.clone(), targets)
+        })
+        .collect();
+    let truths = frames
+        .iter()
+        .map(|f| {
+            f.objects
+                .iter()
+                .map(|o| GroundTruth {
+                    bbox: o.bbox,
+                    type_index: index(o.object_type),
+                    pixels: o.pixels,
+                })
+                .collect()
+        })
+        .collect();
+    (train, truths)
+}
+
+fn houses(split: HouseSplit, n: u64) -> Result<HouseSet> {
+    HouseSet::generate((0..n).map(|i| split.seed(i)), &GeneratorConfig::default())
+        .context("cannot build the houses")
+}
+
+pub fn perception(args: PerceptionArgs) -> Result<()> {
+    let t0 = Instant::now();
+    let model = FrontEndConfig::new(384);
+    let train_cfg = PerceptionTrainConfig {
+        steps: args.steps,
+        batch: args.batch,
+        seed: args.seed,
+        warmup: PerceptionTrainConfig::default().warmup.min(args.steps / 10),
+        ..PerceptionTrainConfig::default()
+    };
+    train_cfg.validate()?;
+    let camera = CameraConfig::with_size(args.size, args.size);
+    let mut frame_cfg = FrameConfig::new(HouseSplit::Train);
+    frame_cfg.camera = camera;
+    frame_cfg.houses = args.houses;
+    frame_cfg.seed = args.seed;
+    let out = &args.out;
+    let _lock = DirLock::acquire(out, &holder())?;
+    let device = candle_core::Device::Cpu;
+    let encoder =
+        BertTextEncoder::load(&args.model, &device).context("cannot load the text encoder")?;
+    check_identity(
+        out,
+        &json!({
+            "command": "train perception",
+            "ddn_version": env!("CARGO_PKG_VERSION"),
+            "frames": args.frames,
+            "frame_config": frame_cfg,
+            "model": model,
+            "training": train_cfg,
+            "text_encoder": encoder.id(),
+            "eval_frames": args.eval_frames,
+        }),
+    )?;
+    // The 109 type phrases ("arm chair"), embedded once by the frozen text encoder.
+    let phrases: Vec<String> = ObjectType::ALL.iter().map(|t| t.phrase()).collect();
+    let refs: Vec<&str> = phrases.iter().map(String::as_str).collect();
+    let table = encoder.encode(&refs)?;
+    let flat: Vec<f32> = table.iter().flatten().copied().collect();
+    let phrase_tensor = candle_core::Tensor::from_vec(flat, (table.len(), encoder.dim()), &device)?;
+
+    let pb = bar(args.frames as u64, "frames");
+    let train_houses = houses(HouseSplit::Train, args.houses)?;
+    let frames = sample_frames(&train_houses, &frame_cfg, args.frames)?;
+    pb.finish_and_clear();
+    drop(train_houses);
+    let (train, _) = split(&frames);
+    let objects: usize = train.iter().map(|t| t.1.len()).sum();
+    let fingerprint = {
+        let mut h = FNV_OFFSET;
+        for f in &frames {
+            h = fnv64_words(h, f.image.as_bytes());
+        }
+        format!("{h:016x}/{}", encoder.id())
+    };
+    drop(frames);
+    let data = TrainingSet::new(&model, &train, fingerprint)?;
+    drop(train);
+    eprintln!(
+        "{} training frames ({objects} objects of >= {} px) ready in {:.1} s",
+        data.len(),
+        frame_cfg.min_pixels,
+        t0.elapsed().as_secs_f64()
+    );
+    let mut trainer = PerceptionTrainer::new(&model, train_cfg.clone(), data, phrase_tensor)?;
+    let ckpt = out.join(CHECKPOINT);
+    if ckpt.exists() {
+        trainer.resume(&ckpt)?;
+        eprintln!(
+            "resuming {} at step {}",
+            out.display(),
+            trainer.steps_done()
+        );
+    }
+    let pb = bar(train_cfg.steps as u64, "training");
+    pb.set_position(trainer.steps_done() as u64);
+    let t_train = Instant::now();
+    let first = trainer.steps_done();
+    while !trainer.finished() && args.stop_at.is_none_or(|s| trainer.steps_done() < s) {
+        let e = trainer.step()?;
+        pb.set_position(e.step as u64);
+        pb.set_message(format!("loss {:.3}", e.total));
+        if e.step % 100 == 0 {
+            save(&trainer, out)?;
+        }
+    }
+    save(&trainer, out)?;
+    pb.finish_and_clear();
+    let trained = trainer.steps_done() - first;
+    if trained > 0 {
+        let s = t_train.elapsed().as_secs_f64();
+        eprintln!(
+            "trained {trained} steps in {s:.1} s ({:.1} frames/s)",
+            (trained * train_cfg.batch) as f64 / s
+        );
+    }
+    if !trainer.finished() {
+        eprintln!(
+            "paused at step {} of {}; run the same command to resume",
+            trainer.steps_done(),
+            train_cfg.steps
+        );
+        return Ok(());
+    }
+    crate::plots::perception_curves(&out.join("loss.png"), trainer.log())?;
+
+    // Scores on test houses (never used for a choice).
+    let t_eval = Instant::now();
+    let mut test_cfg = frame_cfg;
+    test_cfg.split = HouseSplit::Test;
+    test_cfg.houses = 50;
+    let test_houses = houses(HouseSplit::Test, test_cfg.houses)?;
+    let test = sample_frames(&test_houses, &test_cfg, args.eval_frames)?;
+    let fe = trainer.front_end();
+    let mut percepts = Vec::with_capacity(test.len());
+    for chunk in test.chunks(32) {
+        let images: Vec<RgbImage> = chunk.iter().map(|f| f.image.clone()).collect();
+        percepts.extend(fe.perceive_batch(&images)?);
+    }
+    let (_, truths) = split(&test);
+    let scores = score(&percepts, &truths, &table, fe.k());
+    write_atomic(
+        &out.join("eval.json"),
+        &serde_json::to_string_pretty(&scores)?,
+    )?;
+    print_scores(&scores);
+    examples(&out.join("examples"), &test, &percepts, &table)?;
+    eprintln!(
+        "scored {} test frames in {:.1} s; whole command {:.1} s; wrote {}",
+        test.len(),
+        t_eval.elapsed().as_secs_f64(),
+        t0.elapsed().as_secs_f64(),
+        out.display()
+    );
+    Ok(())
+}
+
+fn save(trainer: &PerceptionTrainer, out: &Path) -> Result<()> {
+    trainer.save_checkpoint(&out.join(CHECKPOINT))?;
+    let mut text = String::new();
+    for e in trainer.log() {
+        text.push_str(&serde_json::to_string(e)?);
+        text.push('\n');
+    }
+    write_atomic(&out.join("log.jsonl"), &text)
+}
+
+fn print_scores(s: &PerceptionScores) {
+    let pct = |v: Option<f64>| v.map_or("-".to_owned(), |v| format!("{:.3}", v));
+    println!(
+        "test houses, {} frames, top {}: box precision {}",
+        s.frames,
+        s.k,
+        pct(s.box_precision_at_k)
+    );
+    println!(
+        "| objects | n | box recall@{} | type top-1 | type top-5 |",
+        s.k
+    );
+    println!("|---|---:|---:|---:|---:|");
+    for b in &s.bins {
+        println!(
+            "| {} | {} | {} | {} | {} |",
+            b.bin,
+            b.objects,
+            pct(b.box_recall_at_k),
+            pct(b.type_top1),
+            pct(b.type_top5)
+        );
+    }
+}
+
+/// The first 12 test frames with their proposals drawn, each labelled by its nearest type
+/// phrase.
+fn examples(
+    dir: &Path,
+    frames: &[LabelledFrame],
+    percepts: &[ddn_grounding::Percept],
+    table: &[Vec<f32>],
+) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    for (i, (f, p)) in frames.iter().zip(percepts).take(12).enumerate() {
+        let boxes: Vec<(ddn_metrics::BBox, String)> = p
+            .proposals
+            .iter()
+            .take(8)
+            .map(|q| {
+                let t = nearest_type(&q.embedding, table)
+                    .map_or(ObjectType::ALL[0], |t| ObjectType::ALL[t]);
+                (q.bbox, format!("{} {:.2}", t.phrase(), q.objectness))
+            })
+            .collect();
+        crate::images::boxes_png(&dir.join(format!("{i:02}.png")), &f.image, &boxes)?;
+    }
+    Ok(())
+}
