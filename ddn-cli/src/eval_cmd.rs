@@ -76,16 +76,13 @@ pub struct EvalArgs {
 
 type BoxedAgent = Box<dyn Agent<Error = PolicyError> + Send>;
 
-fn make_agent(
-    agent: AgentArg,
-    camera: CameraConfig,
-    seed: u64,
-    e: &ddn_sim_bridge::Episode,
-) -> BoxedAgent {
+/// The agent of one episode; `stream` seeds its randomness (`keyed_seed(eval seed,
+/// episode id)`, so every (seed, episode) pair has its own stream).
+fn make_agent(agent: AgentArg, camera: CameraConfig, stream: u64) -> BoxedAgent {
     match agent {
-        AgentArg::Random => Box::new(RandomAgent::new(keyed_seed(seed, &e.id))),
+        AgentArg::Random => Box::new(RandomAgent::new(stream)),
         AgentArg::Oracle => Box::new(OracleAgent::new()),
-        AgentArg::Fbe => Box::new(FbeAgent::new(camera, keyed_seed(seed, &e.id))),
+        AgentArg::Fbe => Box::new(FbeAgent::new(camera, stream)),
     }
 }
 
@@ -97,9 +94,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     cfg.houses_per_split = args.houses;
     let camera = CameraConfig::with_size(args.size, args.size);
     let agent_arg = args.agent;
-    let name = make_agent(agent_arg, camera, 0, &placeholder_episode())
-        .name()
-        .to_owned();
+    let name = make_agent(agent_arg, camera, 0).name().to_owned();
     let identity = json!({
         "command": "eval",
         "ddn_version": env!("CARGO_PKG_VERSION"),
@@ -140,7 +135,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         &lists.episodes,
         &seeds,
         |h: &HouseRef| houses.simulator(h, sim_cfg),
-        |seed, e| make_agent(agent_arg, camera, seed, e),
+        |seed, e| make_agent(agent_arg, camera, keyed_seed(seed, &e.id)),
         &mut log,
         &|done, _| pb.set_position(done as u64),
     )?;
@@ -164,26 +159,6 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     Ok(())
 }
 
-/// An episode only for asking an agent its name.
-fn placeholder_episode() -> ddn_sim_bridge::Episode {
-    ddn_sim_bridge::Episode {
-        id: String::new(),
-        setting: Setting::SeenHouseSeenInstruction,
-        house: HouseRef::Seed(0),
-        start: ddn_sim_bridge::Pose {
-            ix: 0,
-            iz: 0,
-            yaw: 0,
-            horizon: 0,
-        },
-        demand: String::new(),
-        satisfying_types: Vec::new(),
-        targets: Vec::new(),
-        expert_actions: Vec::new(),
-        shortest_path_m: 0.0,
-    }
-}
-
 fn save_episodes(
     args: &EvalArgs,
     run: &RunFolder,
@@ -205,7 +180,7 @@ fn save_episodes(
             .take(args.save_episodes)
         {
             let mut sim = houses.simulator(&e.house, cfg)?;
-            let mut agent = make_agent(args.agent, camera, 0, e);
+            let mut agent = make_agent(args.agent, camera, keyed_seed(0, &e.id));
             let r = rollout(&mut sim, e, &mut agent, 0, true)?;
             let stem = e.id.replace('/', "_");
             let gif = dir.join(format!("{stem}.gif"));

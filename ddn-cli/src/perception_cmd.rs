@@ -61,8 +61,11 @@ pub struct PerceptionArgs {
     stop_at: Option<usize>,
 }
 
+/// A frame with its training targets.
+type TrainFrame = (RgbImage, Vec<Target>);
+
 /// Frames and their objects as the trainer and the scorer want them.
-fn split(frames: &[LabelledFrame]) -> (Vec<(RgbImage, Vec<Target>)>, Vec<Vec<GroundTruth>>) {
+fn split(frames: &[LabelledFrame]) -> (Vec<TrainFrame>, Vec<Vec<GroundTruth>>) {
     let index = |t: ObjectType| ObjectType::ALL.iter().position(|&x| x == t).unwrap_or(0);
     let train = frames
         .iter()
