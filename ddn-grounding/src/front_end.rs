@@ -37,6 +37,19 @@ pub struct FrontEndConfig {
 }
 
 impl FrontEndConfig {
+    /// A tiny front end for the crate's tests: 32 × 32 input, widths 4-8-8, 6-d
+    /// embeddings, k = 5.
+    #[cfg(test)]
+    pub(crate) fn tiny() -> FrontEndConfig {
+        FrontEndConfig {
+            input: 32,
+            widths: vec![4, 8, 8],
+            dim: 6,
+            k: 5,
+            min_score: 0.0,
+        }
+    }
+
     /// The default: 128 × 128 input, widths 16-32-64-64, k = 16, embeddings of `dim`.
     pub fn new(dim: usize) -> FrontEndConfig {
         FrontEndConfig {
@@ -324,13 +337,7 @@ mod tests {
     use super::*;
 
     fn small() -> FrontEndConfig {
-        FrontEndConfig {
-            input: 32,
-            widths: vec![4, 8, 8],
-            dim: 6,
-            k: 5,
-            min_score: 0.0,
-        }
+        FrontEndConfig::tiny()
     }
 
     fn image(seed: u8, w: u32, h: u32) -> RgbImage {
@@ -384,19 +391,8 @@ mod tests {
             + heads.global.sum_all().unwrap())
         .unwrap();
         let grads = loss.backward().unwrap();
-        for (name, var) in params.vars() {
-            let g = grads
-                .get(var.as_tensor())
-                .unwrap_or_else(|| panic!("no gradient for {name}"));
-            let n = g
-                .sqr()
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
-            assert!(n > 0.0, "zero gradient for {name}");
-        }
+        let missing = ddn_attribute::nn::missing_gradients(&params, &grads).unwrap();
+        assert!(missing.is_empty(), "no or zero gradient for {missing:?}");
     }
 
     #[test]

@@ -225,13 +225,7 @@ mod tests {
     use super::*;
 
     fn cfg() -> FrontEndConfig {
-        FrontEndConfig {
-            input: 32,
-            widths: vec![4, 8, 8],
-            dim: 6,
-            k: 5,
-            min_score: 0.0,
-        }
+        FrontEndConfig::tiny()
     }
 
     #[test]

@@ -67,4 +67,4 @@ pub use layers::{Dropout, LayerNorm, Linear, Mlp};
 pub use lstm::{Lstm, LstmState};
 pub use ops::{l2_normalize, rows_tensor};
 pub use optim::{AdamW, AdamWConfig, warmup_cosine};
-pub use params::{FlatTensors, Init, Params, Scope, flatten, restore};
+pub use params::{FlatTensors, Init, Params, Scope, flatten, missing_gradients, restore};

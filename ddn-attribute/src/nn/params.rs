@@ -241,6 +241,26 @@ impl Scope<'_> {
     }
 }
 
+/// The variables of `params` that `grads` gives no gradient, or an all-zero one, by name.
+/// CANDLE-NOTES trap 1: candle's fused layer norm and softmax pass no gradient and nothing
+/// errors; every trainable model's tests check that this is empty after one backward pass.
+pub fn missing_gradients(
+    params: &Params,
+    grads: &candle_core::backprop::GradStore,
+) -> Result<Vec<String>> {
+    let mut out = Vec::new();
+    for (name, var) in params.vars() {
+        let norm = match grads.get(var.as_tensor()) {
+            Some(g) => g.sqr()?.sum_all()?.to_scalar::<f32>()?,
+            None => 0.0,
+        };
+        if norm <= 0.0 {
+            out.push(name.clone());
+        }
+    }
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -20,17 +20,6 @@ pub(crate) fn assert_all_grads(params: &Params, y: &Tensor) {
     let loss = (y * r).unwrap().sum_all().unwrap();
     let grads = loss.backward().unwrap();
     assert!(!params.vars().is_empty());
-    for (name, var) in params.vars() {
-        let g = grads
-            .get(var.as_tensor())
-            .unwrap_or_else(|| panic!("no gradient for {name}"));
-        let norm = g
-            .sqr()
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
-        assert!(norm > 0.0, "zero gradient for {name}");
-    }
+    let missing = super::missing_gradients(params, &grads).unwrap();
+    assert!(missing.is_empty(), "no or zero gradient for {missing:?}");
 }
