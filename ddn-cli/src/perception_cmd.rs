@@ -46,7 +46,11 @@ pub struct PerceptionArgs {
     /// Training houses to draw frames from (1..=5000).
     #[arg(long, default_value_t = 200, value_parser = RangedU64ValueParser::<u64>::new().range(1..=5000))]
     houses: u64,
-    /// Test-house frames to score (1..=20000).
+    /// Which houses the scores come from: `test` for reported figures, `val` (validation
+    /// houses, seeds 1000000+) for making choices.
+    #[arg(long, value_enum, default_value_t = EvalSplit::Test)]
+    eval_split: EvalSplit,
+    /// Frames to score (1..=20000).
     #[arg(long, default_value_t = 500, value_parser = RangedU64ValueParser::<usize>::new().range(1..=20_000))]
     eval_frames: usize,
     /// Frame size of the camera, square (16..=1024); frames are resized to the network's
@@ -63,6 +67,15 @@ pub struct PerceptionArgs {
 
 /// A frame with its training targets.
 type TrainFrame = (RgbImage, Vec<Target>);
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum EvalSplit {
+    /// Validation houses: for choices.
+    Val,
+    /// Test houses: for the reported figures.
+    Test,
+}
 
 /// Frames and their objects as the trainer and the scorer want them.
 fn split(frames: &[LabelledFrame]) -> (Vec<TrainFrame>, Vec<Vec<GroundTruth>>) {
@@ -134,6 +147,7 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
             "training": train_cfg,
             "text_encoder": encoder.id(),
             "eval_frames": args.eval_frames,
+            "eval_split": args.eval_split,
         }),
     )?;
     // The 109 type phrases ("arm chair"), embedded once by the frozen text encoder.
@@ -208,12 +222,15 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
     }
     crate::plots::perception_curves(&out.join("loss.png"), trainer.log())?;
 
-    // Scores on test houses (never used for a choice).
+    // Scores on 50 houses of the chosen split (test figures are never used for a choice).
     let t_eval = Instant::now();
     let mut test_cfg = frame_cfg;
-    test_cfg.split = HouseSplit::Test;
+    test_cfg.split = match args.eval_split {
+        EvalSplit::Val => HouseSplit::Val,
+        EvalSplit::Test => HouseSplit::Test,
+    };
     test_cfg.houses = 50;
-    let test_houses = houses(HouseSplit::Test, test_cfg.houses)?;
+    let test_houses = houses(test_cfg.split, test_cfg.houses)?;
     let test = sample_frames(&test_houses, &test_cfg, args.eval_frames)?;
     let fe = trainer.front_end();
     let mut percepts = Vec::with_capacity(test.len());
@@ -227,10 +244,16 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
         &out.join("eval.json"),
         &serde_json::to_string_pretty(&scores)?,
     )?;
-    print_scores(&scores);
+    print_scores(
+        &scores,
+        match args.eval_split {
+            EvalSplit::Val => "validation",
+            EvalSplit::Test => "test",
+        },
+    );
     examples(&out.join("examples"), &test, &percepts, &table)?;
     eprintln!(
-        "scored {} test frames in {:.1} s; whole command {:.1} s; wrote {}",
+        "scored {} frames in {:.1} s; whole command {:.1} s; wrote {}",
         test.len(),
         t_eval.elapsed().as_secs_f64(),
         t0.elapsed().as_secs_f64(),
@@ -249,10 +272,11 @@ fn save(trainer: &PerceptionTrainer, out: &Path) -> Result<()> {
     write_atomic(&out.join("log.jsonl"), &text)
 }
 
-fn print_scores(s: &PerceptionScores) {
+fn print_scores(s: &PerceptionScores, split: &str) {
     let pct = |v: Option<f64>| v.map_or("-".to_owned(), |v| format!("{:.3}", v));
     println!(
-        "test houses, {} frames, top {}: box precision {}",
+        "{} houses, {} frames, top {}: box precision {}",
+        split,
         s.frames,
         s.k,
         pct(s.box_precision_at_k)

@@ -720,6 +720,7 @@ fn train_perception_pauses_resumes_and_scores() {
     let straight = tmp.path().join("straight");
     let (code, stdout, stderr) = run(&straight, &[]);
     assert_eq!(code, Some(0), "{stderr}");
+    assert!(stdout.starts_with("test houses, 8 frames"), "{stdout}");
     assert!(stdout.contains("box recall@16"), "{stdout}");
     for f in [
         "run.json",
@@ -752,4 +753,13 @@ fn train_perception_pauses_resumes_and_scores() {
     let (code, _, stderr) = run(&paused, &["--seed", "7"]);
     assert_eq!(code, Some(1), "{stderr}");
     assert!(stderr.contains("frame_config.seed = 2023"), "{stderr}");
+    // Validation houses for choices: another folder, other frames, labelled as such.
+    let val = tmp.path().join("val");
+    let (code, stdout, stderr) = run(&val, &["--eval-split", "val"]);
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(
+        stdout.starts_with("validation houses, 8 frames"),
+        "{stdout}"
+    );
+    assert!(stdout.contains("box recall@16"));
 }
