@@ -154,6 +154,82 @@ const PALETTE: [RGBColor; 10] = [
     RGBColor(23, 190, 207),
 ];
 
+/// One line of a [`line_chart`]: its points, colour and width, a legend label (none: not
+/// in the legend) and whether its points are marked.
+struct Line {
+    label: Option<String>,
+    points: Vec<(f64, f64)>,
+    color: RGBColor,
+    width: u32,
+    dots: bool,
+}
+
+/// Trailing means over the last 20 points (fewer at the start, so the curve does not lag
+/// there).
+fn trailing_mean(points: &[(f64, f64)]) -> Vec<(f64, f64)> {
+    (0..points.len())
+        .map(|i| {
+            let w = &points[i.saturating_sub(19)..=i];
+            (
+                points[i].0,
+                w.iter().map(|p| p.1).sum::<f64>() / w.len() as f64,
+            )
+        })
+        .collect()
+}
+
+/// A chart of `lines` against the step, with a legend, written atomically to `path`.
+fn line_chart(
+    path: &Path,
+    title: &str,
+    y_desc: &str,
+    y: std::ops::Range<f64>,
+    lines: &[Line],
+) -> Result<()> {
+    let xmax = lines
+        .iter()
+        .flat_map(|l| l.points.iter().map(|p| p.0))
+        .fold(1.0f64, f64::max);
+    atomic_png(path, "loss curves", |tmp| {
+        let root = BitMapBackend::new(tmp, (800, 480)).into_drawing_area();
+        root.fill(&WHITE)?;
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 22))
+            .margin(14)
+            .x_label_area_size(44)
+            .y_label_area_size(64)
+            .build_cartesian_2d(0.0..xmax, y)?;
+        chart
+            .configure_mesh()
+            .x_desc("step")
+            .y_desc(y_desc)
+            .x_label_formatter(&|v| format!("{v:.0}"))
+            .label_style(("sans-serif", 14))
+            .draw()?;
+        for l in lines {
+            let (c, w) = (l.color, l.width);
+            let series =
+                chart.draw_series(LineSeries::new(l.points.iter().copied(), c.stroke_width(w)))?;
+            if let Some(label) = &l.label {
+                series.label(label.as_str()).legend(move |(x, y)| {
+                    PathElement::new([(x, y), (x + 20, y)], c.stroke_width(w))
+                });
+            }
+            if l.dots {
+                chart.draw_series(l.points.iter().map(|&p| Circle::new(p, 3, c.filled())))?;
+            }
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 14))
+            .draw()?;
+        root.present()?;
+        Ok(())
+    })
+}
+
 /// loss.png: the training loss of every step (faint) and its moving average, and the
 /// validation loss, against the step.
 pub fn loss_curves(path: &Path, history: &[ddn_attribute::LogEntry]) -> Result<()> {
@@ -163,16 +239,6 @@ pub fn loss_curves(path: &Path, history: &[ddn_attribute::LogEntry]) -> Result<(
     let train: Vec<(f64, f64)> = history
         .iter()
         .map(|e| (e.step as f64, f64::from(e.train_loss)))
-        .collect();
-    // Trailing mean over the last 20 steps (fewer at the start, so it does not lag there).
-    let smooth: Vec<(f64, f64)> = (0..train.len())
-        .map(|i| {
-            let w = &train[i.saturating_sub(19)..=i];
-            (
-                train[i].0,
-                w.iter().map(|p| p.1).sum::<f64>() / w.len() as f64,
-            )
-        })
         .collect();
     let val: Vec<(f64, f64)> = history
         .iter()
@@ -185,46 +251,36 @@ pub fn loss_curves(path: &Path, history: &[ddn_attribute::LogEntry]) -> Result<(
         .map(|p| p.1)
         .fold(f64::MAX, f64::min)
         * 0.95;
-    let xmax = history.last().map_or(1.0, |e| e.step as f64).max(1.0);
-    atomic_png(path, "loss curves", |tmp| {
-        let root = BitMapBackend::new(tmp, (800, 480)).into_drawing_area();
-        root.fill(&WHITE)?;
-        let mut chart = ChartBuilder::on(&root)
-            .caption("Attribute module: InfoNCE loss", ("sans-serif", 22))
-            .margin(14)
-            .x_label_area_size(44)
-            .y_label_area_size(64)
-            .build_cartesian_2d(0.0..xmax, ymin..ymax)?;
-        chart
-            .configure_mesh()
-            .x_desc("step")
-            .y_desc("loss")
-            .x_label_formatter(&|v| format!("{v:.0}"))
-            .label_style(("sans-serif", 14))
-            .draw()?;
-        chart.draw_series(LineSeries::new(
-            train.iter().copied(),
-            RGBColor(170, 190, 220),
-        ))?;
-        chart
-            .draw_series(LineSeries::new(smooth, BAR.stroke_width(2)))?
-            .label("train (mean of the last 20 steps)")
-            .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BAR.stroke_width(2)));
-        let red = PALETTE[3];
-        chart
-            .draw_series(LineSeries::new(val.iter().copied(), red.stroke_width(2)))?
-            .label("validation")
-            .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], red.stroke_width(2)));
-        chart.draw_series(val.iter().map(|&p| Circle::new(p, 3, red.filled())))?;
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 14))
-            .draw()?;
-        root.present()?;
-        Ok(())
-    })
+    let lines = [
+        Line {
+            label: None,
+            points: train.clone(),
+            color: RGBColor(170, 190, 220),
+            width: 1,
+            dots: false,
+        },
+        Line {
+            label: Some("train (mean of the last 20 steps)".into()),
+            points: trailing_mean(&train),
+            color: BAR,
+            width: 2,
+            dots: false,
+        },
+        Line {
+            label: Some("validation".into()),
+            points: val,
+            color: PALETTE[3],
+            width: 2,
+            dots: true,
+        },
+    ];
+    line_chart(
+        path,
+        "Attribute module: InfoNCE loss",
+        "loss",
+        ymin..ymax,
+        &lines,
+    )
 }
 
 /// attributes.png: panels of 2-D points coloured by group, with the group names as legend.
@@ -293,56 +349,34 @@ pub fn perception_curves(
         ("offset L1 (cells)", |e| e.offset),
         ("embedding InfoNCE", |e| e.embedding),
     ];
-    let series: Vec<(&str, Vec<(f64, f64)>)> = parts
+    let lines: Vec<Line> = parts
         .iter()
-        .map(|(name, f)| {
-            let v: Vec<f64> = log.iter().map(|e| f64::from(f(e))).collect();
-            let pts = (0..v.len())
-                .map(|i| {
-                    let w = &v[i.saturating_sub(19)..=i];
-                    (log[i].step as f64, w.iter().sum::<f64>() / w.len() as f64)
-                })
+        .enumerate()
+        .map(|(i, (name, f))| {
+            let raw: Vec<(f64, f64)> = log
+                .iter()
+                .map(|e| (e.step as f64, f64::from(f(e))))
                 .collect();
-            (*name, pts)
+            Line {
+                label: Some((*name).to_owned()),
+                points: trailing_mean(&raw),
+                color: PALETTE[i % PALETTE.len()],
+                width: 2,
+                dots: false,
+            }
         })
         .collect();
-    let ymax = series
+    let ymax = lines
         .iter()
-        .flat_map(|s| s.1.iter().map(|p| p.1))
+        .flat_map(|l| l.points.iter().map(|p| p.1))
         .fold(0.0f64, f64::max)
         .max(1e-3)
         * 1.05;
-    let xmax = log.last().map_or(1.0, |e| e.step as f64).max(1.0);
-    atomic_png(path, "loss curves", |tmp| {
-        let root = BitMapBackend::new(tmp, (800, 480)).into_drawing_area();
-        root.fill(&WHITE)?;
-        let mut chart = ChartBuilder::on(&root)
-            .caption("Perception front end: training loss", ("sans-serif", 22))
-            .margin(14)
-            .x_label_area_size(44)
-            .y_label_area_size(64)
-            .build_cartesian_2d(0.0..xmax, 0.0..ymax)?;
-        chart
-            .configure_mesh()
-            .x_desc("step")
-            .y_desc("loss (mean of the last 20 steps)")
-            .x_label_formatter(&|v| format!("{v:.0}"))
-            .label_style(("sans-serif", 14))
-            .draw()?;
-        for (i, (name, pts)) in series.iter().enumerate() {
-            let c = PALETTE[i % PALETTE.len()];
-            chart
-                .draw_series(LineSeries::new(pts.iter().copied(), c.stroke_width(2)))?
-                .label(*name)
-                .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], c.stroke_width(2)));
-        }
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 14))
-            .draw()?;
-        root.present()?;
-        Ok(())
-    })
+    line_chart(
+        path,
+        "Perception front end: training loss",
+        "loss (mean of the last 20 steps)",
+        0.0..ymax,
+        &lines,
+    )
 }
