@@ -65,9 +65,7 @@ pub struct PerceptionArgs {
     stop_at: Option<usize>,
 }
 
-/// A frame with its training targets.
-type TrainFrame = (RgbImage, Vec<Target>);
-
+/// Which houses a perception run is scored on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum EvalSplit {
@@ -77,10 +75,12 @@ pub enum EvalSplit {
     Test,
 }
 
-/// Frames and their objects as the trainer and the scorer want them.
-fn split(frames: &[LabelledFrame]) -> (Vec<TrainFrame>, Vec<Vec<GroundTruth>>) {
-    let index = |t: ObjectType| ObjectType::ALL.iter().position(|&x| x == t).unwrap_or(0);
-    let train = frames
+/// A frame with its training targets.
+type TrainFrame = (RgbImage, Vec<Target>);
+
+/// Frames with their objects as training targets.
+fn training_frames(frames: &[LabelledFrame]) -> Vec<TrainFrame> {
+    frames
         .iter()
         .map(|f| {
             let targets = f
@@ -88,26 +88,29 @@ fn split(frames: &[LabelledFrame]) -> (Vec<TrainFrame>, Vec<Vec<GroundTruth>>) {
                 .iter()
                 .map(|o| Target {
                     bbox: o.bbox,
-                    type_index: index(o.object_type),
+                    type_index: o.object_type.index(),
                 })
                 .collect();
             (f.image.clone(), targets)
         })
-        .collect();
-    let truths = frames
+        .collect()
+}
+
+/// The objects of each frame as the scorer wants them.
+fn ground_truth(frames: &[LabelledFrame]) -> Vec<Vec<GroundTruth>> {
+    frames
         .iter()
         .map(|f| {
             f.objects
                 .iter()
                 .map(|o| GroundTruth {
                     bbox: o.bbox,
-                    type_index: index(o.object_type),
+                    type_index: o.object_type.index(),
                     pixels: o.pixels,
                 })
                 .collect()
         })
-        .collect();
-    (train, truths)
+        .collect()
 }
 
 fn houses(split: HouseSplit, n: u64) -> Result<HouseSet> {
@@ -162,7 +165,7 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
     let frames = sample_frames(&train_houses, &frame_cfg, args.frames)?;
     pb.finish_and_clear();
     drop(train_houses);
-    let (train, _) = split(&frames);
+    let train = training_frames(&frames);
     let objects: usize = train.iter().map(|t| t.1.len()).sum();
     let fingerprint = {
         let mut h = FNV_OFFSET;
@@ -238,7 +241,7 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
         let images: Vec<RgbImage> = chunk.iter().map(|f| f.image.clone()).collect();
         percepts.extend(fe.perceive_batch(&images)?);
     }
-    let (_, truths) = split(&test);
+    let truths = ground_truth(&test);
     let scores = score(&percepts, &truths, &table, fe.k());
     write_atomic(
         &out.join("eval.json"),

@@ -28,5 +28,20 @@ pub enum GroundingError {
     },
 }
 
+impl GroundingError {
+    /// [`GroundingError::InvalidConfig`] as an `Err`, for the `validate` methods.
+    pub(crate) fn invalid<T>(
+        field: &'static str,
+        value: String,
+        expected: &'static str,
+    ) -> Result<T> {
+        Err(GroundingError::InvalidConfig {
+            field,
+            value,
+            expected,
+        })
+    }
+}
+
 /// The crate's result alias.
 pub type Result<T, E = GroundingError> = std::result::Result<T, E>;

@@ -68,13 +68,7 @@ impl FrontEndConfig {
 
     /// Checks every setting, naming the first bad one.
     pub fn validate(&self) -> Result<()> {
-        let bad = |field, value: String, expected| {
-            Err(GroundingError::InvalidConfig {
-                field,
-                value,
-                expected,
-            })
-        };
+        let bad = GroundingError::invalid;
         if self.widths.is_empty() || self.widths.contains(&0) || self.widths.len() > 8 {
             return bad(
                 "widths",

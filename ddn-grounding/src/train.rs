@@ -50,13 +50,7 @@ impl Default for PerceptionTrainConfig {
 impl PerceptionTrainConfig {
     /// Checks every setting, naming the first bad one.
     pub fn validate(&self) -> Result<()> {
-        let bad = |field, value: String, expected| {
-            Err(GroundingError::InvalidConfig {
-                field,
-                value,
-                expected,
-            })
-        };
+        let bad = GroundingError::invalid;
         if !(1..=1_000_000).contains(&self.steps) {
             return bad("steps", self.steps.to_string(), "1..=1000000");
         }

@@ -53,24 +53,24 @@ impl HouseSet {
         self.houses.get(house)
     }
 
+    fn missing(&self, house: &HouseRef) -> String {
+        format!(
+            "house {house} is not among the {} loaded houses",
+            self.len()
+        )
+    }
+
     /// The house `house`, or an error naming it.
     pub fn require(&self, house: &HouseRef) -> Result<&PreparedHouse> {
-        self.get(house).ok_or_else(|| {
-            PolicyError::Episodes(format!(
-                "house {house} is not among the {} loaded houses",
-                self.len()
-            ))
-        })
+        self.get(house)
+            .ok_or_else(|| PolicyError::Episodes(self.missing(house)))
     }
 
     /// An embedded simulator in `house`: the factory the evaluation runner takes.
     pub fn simulator(&self, house: &HouseRef, cfg: SimConfig) -> Result<EmbeddedSim, SimError> {
-        let prepared = self.get(house).ok_or_else(|| {
-            SimError::Config(format!(
-                "house {house} is not among the {} loaded houses",
-                self.len()
-            ))
-        })?;
+        let prepared = self
+            .get(house)
+            .ok_or_else(|| SimError::Config(self.missing(house)))?;
         EmbeddedSim::new(cfg, prepared.clone())
     }
 
