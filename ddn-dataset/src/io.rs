@@ -80,7 +80,7 @@ impl DirLock {
         let text = format!(
             "pid {}, `{}`, since unix time {since}",
             std::process::id(),
-            crate::io::shorten(holder, 200)
+            shorten(holder, 200)
         );
         file.set_len(0).map_err(io(&path))?;
         file.rewind().map_err(io(&path))?;

@@ -119,6 +119,11 @@ pub struct RecordLog {
     records: Vec<EpisodeRecord>,
     /// (seed, episode id) → 1-based line.
     lines: HashMap<(u64, String), usize>,
+    /// The 1-based line the next appended record gets.
+    next_line: usize,
+    /// The file ends in a complete record without its newline (edited by hand): the next
+    /// append starts with one, so two records never share a line.
+    needs_newline: bool,
 }
 
 impl RecordLog {
@@ -130,6 +135,8 @@ impl RecordLog {
             path: path.to_owned(),
             records: Vec::new(),
             lines: HashMap::new(),
+            next_line: 1,
+            needs_newline: false,
         };
         if !path.exists() {
             return Ok(log);
@@ -146,12 +153,16 @@ impl RecordLog {
             let line = raw.trim_end_matches('\n');
             if line.trim().is_empty() {
                 good_bytes += raw.len() as u64;
+                log.next_line = i + 2;
+                log.needs_newline = !raw.ends_with('\n');
                 continue;
             }
             match serde_json::from_str::<EpisodeRecord>(line) {
                 Ok(r) => {
                     log.insert(r, i + 1)?;
                     good_bytes += raw.len() as u64;
+                    log.next_line = i + 2;
+                    log.needs_newline = !raw.ends_with('\n');
                 }
                 // Only an unterminated last line can be a torn write.
                 Err(e) if i + 1 == n && !raw.ends_with('\n') => {
@@ -206,7 +217,11 @@ impl RecordLog {
     /// Appends `batch` and syncs it to disk. A record already in the log is refused.
     pub fn append(&mut self, batch: Vec<EpisodeRecord>) -> Result<()> {
         let mut text = String::new();
-        let first_line = self.records.len() + 1;
+        if self.needs_newline {
+            text.push('\n');
+        }
+        let first_line = self.next_line;
+        let n = batch.len();
         for (k, r) in batch.into_iter().enumerate() {
             text.push_str(&serde_json::to_string(&r).map_err(|e| PolicyError::Json {
                 path: self.path.clone(),
@@ -233,7 +248,10 @@ impl RecordLog {
             .map_err(io)?;
         file.write_all(text.as_bytes())
             .and_then(|_| file.sync_data())
-            .map_err(io)
+            .map_err(io)?;
+        self.next_line += n;
+        self.needs_newline = false;
+        Ok(())
     }
 }
 

@@ -188,6 +188,23 @@ fn a_repeated_record_is_an_error_not_counted_twice() {
         "{e}"
     );
     assert!(e.to_string().contains("records.jsonl:4"), "{e}");
+    // A complete last record without its newline (edited by hand): the next append starts
+    // a new line, so the file stays one record a line.
+    let lines: Vec<&str> = text.lines().collect();
+    std::fs::write(&log, format!("{}\n\n{}", lines[0], lines[1])).unwrap();
+    let mut records = RecordLog::open(&log).unwrap();
+    evaluate(
+        &f.lists.episodes[2..3],
+        &[0],
+        |h: &HouseRef| f.houses.simulator(h, sim_cfg(32)),
+        |_, _| RandomAgent::new(1),
+        &mut records,
+        &|_, _| {},
+    )
+    .unwrap();
+    let after = std::fs::read_to_string(&log).unwrap();
+    assert_eq!(after.lines().count(), 4, "{after}");
+    assert_eq!(read_records(&log).unwrap().len(), 3);
     // A complete (newline-terminated) bad last line is damage, not a torn write.
     std::fs::write(
         &log,
