@@ -28,6 +28,9 @@ pub struct AttributeData {
     pub val: PairSet,
     /// Features of the 109 types' names, in `ObjectType::ALL` order.
     pub type_features: Tensor,
+    /// Attribute-val demands with their WG types (for choices made downstream, e.g. in
+    /// perception's transfer measurement on validation houses).
+    pub validation: Vec<EvalDemand>,
     /// Attribute-test demands with their WG types.
     pub test: Vec<EvalDemand>,
     /// Unseen navigation instructions that are in neither attribute-train nor attribute-val.
@@ -119,12 +122,15 @@ impl AttributeData {
             feature: demand_feats[id.index()].clone(),
             types: ds.demand(id).objects.iter().map(|t| t.index()).collect(),
         };
-        let test = ds
-            .splits()
-            .get(Split::AttributeTest)
-            .iter()
-            .map(|&id| eval_demand(id))
-            .collect();
+        let of_split = |split: Split| -> Vec<EvalDemand> {
+            ds.splits()
+                .get(split)
+                .iter()
+                .map(|&id| eval_demand(id))
+                .collect()
+        };
+        let validation = of_split(Split::AttributeVal);
+        let test = of_split(Split::AttributeTest);
         let seen_by_module: HashSet<DemandId> = [Split::AttributeTrain, Split::AttributeVal]
             .iter()
             .flat_map(|s| ds.splits().get(*s).iter().copied())
@@ -151,6 +157,7 @@ impl AttributeData {
             train,
             val,
             type_features: rows_tensor(&type_feats, od, device)?,
+            validation,
             test,
             unseen,
             fingerprint,

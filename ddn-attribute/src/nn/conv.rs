@@ -27,11 +27,25 @@ impl Conv2d {
     /// `cin` → `cout` channels, a `k` × `k` kernel, `stride`, and `(k - 1) / 2` padding (so
     /// stride 1 keeps the size and stride 2 halves it, rounding up).
     pub fn new(
+        s: Scope<'_>,
+        cin: usize,
+        cout: usize,
+        k: usize,
+        stride: usize,
+        rng: &mut (impl Rng + ?Sized),
+    ) -> Result<Conv2d> {
+        Conv2d::with_bias(s, cin, cout, k, stride, None, rng)
+    }
+
+    /// [`Conv2d::new`] with every bias set to `bias` instead of drawn (a detector's prior
+    /// on its objectness logits, say); `None` draws it as `new` does.
+    pub fn with_bias(
         mut s: Scope<'_>,
         cin: usize,
         cout: usize,
         k: usize,
         stride: usize,
+        bias: Option<f32>,
         rng: &mut (impl Rng + ?Sized),
     ) -> Result<Conv2d> {
         if cin == 0 || cout == 0 || k == 0 || stride == 0 {
@@ -41,7 +55,8 @@ impl Conv2d {
         }
         let fan_in = cin * k * k;
         let w = s.decayed_var("weight", &[cout, cin, k, k], Init::fan_in(fan_in), rng)?;
-        let b = s.var("bias", &[cout], Init::fan_in(fan_in), rng)?;
+        let init = bias.map_or(Init::fan_in(fan_in), Init::Const);
+        let b = s.var("bias", &[cout], init, rng)?;
         Ok(Conv2d {
             w,
             b,
