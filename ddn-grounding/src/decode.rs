@@ -1,9 +1,11 @@
-//! From dense head outputs to boxes: CenterNet-style peak decoding (Zhou et al. 2019,
-//! "Objects as Points", §3) and class-agnostic non-maximum suppression.
+//! From dense head outputs to boxes: peak decoding (CenterNet, Zhou et al. 2019, "Objects
+//! as Points", §3, with TTFNet's distance-to-sides boxes, Liu et al. 2020) and
+//! class-agnostic non-maximum suppression.
 //!
 //! A head predicts, on a grid of cells `stride` pixels apart, an objectness heatmap (one
-//! probability per cell: is an object's centre here?), the object's width and height in
-//! pixels, and the centre's sub-cell offset. An object is a local maximum of the heatmap.
+//! probability per cell: is an object's centre here?) and, at every cell, the distances
+//! from the cell's centre to the left, top, right and bottom sides of the object's box. An
+//! object is a local maximum of the heatmap; its box is read at that cell.
 
 use ddn_metrics::BBox;
 
@@ -18,10 +20,9 @@ pub struct HeadMaps<'a> {
     pub stride: f32,
     /// Objectness probabilities, row-major, `h · w`.
     pub heat: &'a [f32],
-    /// Box width then height in input pixels: two planes of `h · w`.
-    pub size: &'a [f32],
-    /// Centre offset within the cell, x then y, in cells: two planes of `h · w`.
-    pub offset: &'a [f32],
+    /// Distances from each cell's centre (`(column + 0.5) · stride`, likewise for rows) to
+    /// the box's left, top, right and bottom sides, in input pixels: four planes of `h · w`.
+    pub ltrb: &'a [f32],
 }
 
 /// A decoded peak: its box, its score and its cell (row-major index into the grid).
@@ -48,7 +49,7 @@ pub fn decode_peaks(
     image_h: f32,
 ) -> Vec<Peak> {
     let n = maps.w * maps.h;
-    if maps.heat.len() != n || maps.size.len() != 2 * n || maps.offset.len() != 2 * n {
+    if maps.heat.len() != n || maps.ltrb.len() != 4 * n {
         return Vec::new();
     }
     let mut peaks: Vec<(f32, usize)> = Vec::new();
@@ -85,14 +86,14 @@ pub fn decode_peaks(
         .into_iter()
         .map(|(score, i)| {
             let (r, c) = (i / maps.w, i % maps.w);
-            let cx = (c as f32 + maps.offset[i]) * maps.stride;
-            let cy = (r as f32 + maps.offset[n + i]) * maps.stride;
-            let (bw, bh) = (maps.size[i].max(0.0), maps.size[n + i].max(0.0));
+            let cx = (c as f32 + 0.5) * maps.stride;
+            let cy = (r as f32 + 0.5) * maps.stride;
+            let d = |plane: usize| maps.ltrb[plane * n + i].max(0.0);
             let bbox = BBox::new(
-                (cx - bw / 2.0).clamp(0.0, image_w),
-                (cy - bh / 2.0).clamp(0.0, image_h),
-                (cx + bw / 2.0).clamp(0.0, image_w),
-                (cy + bh / 2.0).clamp(0.0, image_h),
+                (cx - d(0)).clamp(0.0, image_w),
+                (cy - d(1)).clamp(0.0, image_h),
+                (cx + d(2)).clamp(0.0, image_w),
+                (cy + d(3)).clamp(0.0, image_h),
             );
             Peak {
                 bbox,
@@ -123,9 +124,10 @@ mod tests {
     use super::*;
 
     /// A 6 × 8 grid at stride 4 with two hand-made blobs and a plateau.
-    fn maps() -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    fn maps() -> (Vec<f32>, Vec<f32>) {
         let (w, h) = (8, 6);
-        let mut heat = vec![0.05f32; w * h];
+        let n = w * h;
+        let mut heat = vec![0.05f32; n];
         // Blob A peaking at (row 1, col 2) = 0.9, neighbours 0.5.
         for (r, c, v) in [
             (1, 2, 0.9),
@@ -142,42 +144,47 @@ mod tests {
         // A plateau of two equal cells at (row 3, cols 0-1): one peak only.
         heat[3 * w] = 0.4;
         heat[3 * w + 1] = 0.4;
-        let mut size = vec![0.0f32; 2 * w * h];
-        let mut offset = vec![0.0f32; 2 * w * h];
-        size[w + 2] = 8.0; // width of A
-        size[w * h + w + 2] = 4.0; // height of A
-        offset[w + 2] = 0.5;
-        offset[w * h + w + 2] = 0.25;
-        size[4 * w + 6] = 100.0; // B: a huge box, clipped to the image
-        size[w * h + 4 * w + 6] = 2.0;
-        (heat, size, offset)
+        let mut ltrb = vec![0.0f32; 4 * n];
+        // A: 3 left, 1 up, 5 right, 2 down of its cell's centre.
+        for (plane, v) in [3.0, 1.0, 5.0, 2.0].into_iter().enumerate() {
+            ltrb[plane * n + w + 2] = v;
+        }
+        // B: a huge box, clipped to the image; a negative distance counts as 0.
+        for (plane, v) in [100.0, 1.0, 100.0, -4.0].into_iter().enumerate() {
+            ltrb[plane * n + 4 * w + 6] = v;
+        }
+        (heat, ltrb)
     }
 
     #[test]
     fn decodes_hand_made_heatmaps() {
-        let (heat, size, offset) = maps();
+        let (heat, ltrb) = maps();
         let m = HeadMaps {
             w: 8,
             h: 6,
             stride: 4.0,
             heat: &heat,
-            size: &size,
-            offset: &offset,
+            ltrb: &ltrb,
         };
         let p = decode_peaks(&m, 16, 0.1, 32.0, 24.0);
         let cells: Vec<usize> = p.iter().map(|p| p.cell).collect();
         assert_eq!(cells, vec![8 + 2, 4 * 8 + 6, 3 * 8], "{p:?}");
-        // A: centre ((2 + 0.5) · 4, (1 + 0.25) · 4) = (10, 5), 8 × 4.
-        assert_eq!(p[0].bbox, BBox::new(6.0, 3.0, 14.0, 7.0));
+        // A: cell centre ((2 + 0.5) · 4, (1 + 0.5) · 4) = (10, 6).
+        assert_eq!(p[0].bbox, BBox::new(7.0, 5.0, 15.0, 8.0));
         assert!((p[0].score - 0.9).abs() < 1e-6);
-        // B: centre (24, 16), 100 wide: clipped to [0, 32].
-        assert_eq!(p[1].bbox, BBox::new(0.0, 15.0, 32.0, 17.0));
+        // B: centre (26, 18), 100 to each side: clipped to [0, 32]; bottom 0.
+        assert_eq!(p[1].bbox, BBox::new(0.0, 17.0, 32.0, 18.0));
         // k and the threshold cut.
         assert_eq!(decode_peaks(&m, 1, 0.1, 32.0, 24.0).len(), 1);
         assert_eq!(decode_peaks(&m, 16, 0.8, 32.0, 24.0).len(), 1);
         // Wrong lengths: nothing.
         let bad = HeadMaps {
             heat: &heat[1..],
+            ..m
+        };
+        assert!(decode_peaks(&bad, 16, 0.0, 32.0, 24.0).is_empty());
+        let bad = HeadMaps {
+            ltrb: &ltrb[4..],
             ..m
         };
         assert!(decode_peaks(&bad, 16, 0.0, 32.0, 24.0).is_empty());

@@ -1,86 +1,125 @@
 //! The learned perception front end: one small CNN pass over a downscaled frame gives
-//! class-agnostic boxes (CenterNet-style heads: objectness heatmap, box size, centre
-//! offset) and, at every cell, an embedding trained against the frozen text encoder's
-//! embeddings of the 109 type phrases, so a proposal's embedding lives where the attribute
-//! module expects an object name's feature. Its pooled backbone features are the global
+//! class-agnostic boxes and, for each box, an embedding trained against the frozen text
+//! encoder's embeddings of the 109 type phrases, so a proposal's embedding lives where the
+//! attribute module expects an object name's feature. Its pooled features are the global
 //! image feature (the paper's MAE/ResNet feature).
 //!
-//! Sizes, from CANDLE-NOTES' measurements on this 2-core CPU: at 128 × 128 a 4-layer net of
-//! widths 16-32-64-64 (strides 2-2-2-1, total stride 8: a 16 × 16 grid) costs about 3 ms
-//! a frame forward and trains at about 70 frames/s; width costs quadratically, so the
-//! early layers stay thin.
+//! The net is a small encoder–decoder of 3 × 3 convolutions. A stem (stride 2), a fine
+//! stage (stride 4) and a coarse stage (stride 8) keep the early layers thin; a context
+//! stage (two convolutions at stride 16) widens the receptive field to most of the input,
+//! which a box head must see to size a bed that fills the frame. The context is upsampled,
+//! added to the coarse features and refined by one more convolution (stride 8: the
+//! embeddings and the global feature); that is upsampled again and fused with the fine
+//! features by a 1 × 1 convolution and one hidden 1 × 1 layer (stride 4: the box heads,
+//! 1 × 1 convolutions). The embedding head is a linear map applied only where an embedding
+//! is wanted (a proposal's cell; an object's, in training), not at every cell. The box
+//! heads follow TTFNet (Liu et al. 2020, "Training-Time-Friendly Network for Real-Time
+//! Object Detection"): an objectness heatmap as in CenterNet, and at every cell the
+//! distances from the cell's centre to the box's four sides, trained with a GIoU loss at
+//! every cell of an object's central Gaussian region rather than at its centre cell alone —
+//! many more box samples an object, which is what makes it train in minutes.
+//!
+//! Sizes, from CANDLE-NOTES' measurements on this 2-core CPU (convolution backward ≈ 6×
+//! the forward) and choices made on validation houses: at 128 × 128 with widths 16-32-64
+//! and a 32-channel neck the net is about 60 MFLOP a frame, a third of it the refining
+//! convolution; with the hidden layer it raised validation box recall@16 from 0.41 to 0.49
+//! at the same steps, while a second refining convolution added 0.01 for 13% more training
+//! time and was left out. See the crate's criterion bench for its speed.
 
 use candle_core::{DType, Device, Tensor};
-use ddn_attribute::nn::{Conv2d, Params, Scope};
+use ddn_attribute::nn::{Conv2d, Linear, Params, Scope};
+use ddn_metrics::BBox;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::decode::{HeadMaps, decode_peaks};
+use crate::decode::{HeadMaps, decode_peaks, nms};
 use crate::error::{GroundingError, Result};
 use crate::image::RgbImage;
 use crate::perception::{DEFAULT_K, Percept, Perception, Proposal};
 
+/// Input pixels per cell of the box heads' grid.
+pub const FINE_STRIDE: usize = 4;
+/// Input pixels per cell of the embedding grid.
+pub const COARSE_STRIDE: usize = 8;
+/// The input must be a multiple of this (the context stage's stride).
+pub const INPUT_MULTIPLE: usize = 16;
+
 /// The front end's sizes.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct FrontEndConfig {
-    /// The side of the square network input, pixels (frames are resized to it).
+    /// The side of the square network input, pixels (frames are resized to it); a multiple
+    /// of 16.
     pub input: usize,
-    /// Backbone widths; every layer is a 3 × 3 convolution, stride 2 for the first three
-    /// and 1 after, so the grid stride is 8 with four or more layers.
-    pub widths: Vec<usize>,
+    /// Widths of the stem (stride 2), the fine stage (stride 4) and the coarse and context
+    /// stages (stride 8, one convolution, and stride 16, two).
+    pub widths: [usize; 3],
+    /// Channels of the stride-4 fusion the box heads read.
+    pub neck: usize,
     /// Embedding dimension: the text encoder's (384 for MiniLM).
     pub dim: usize,
     /// Proposals a frame.
     pub k: usize,
     /// The lowest objectness a proposal may have.
     pub min_score: f32,
+    /// Proposals overlapping a better one by more than this IoU are dropped (1 keeps all).
+    pub nms_iou: f32,
 }
 
 impl FrontEndConfig {
-    /// A tiny front end for the crate's tests: 32 × 32 input, widths 4-8-8, 6-d
-    /// embeddings, k = 5.
+    /// A tiny front end for the crate's tests: 32 × 32 input, widths 4-8-8, a 4-channel
+    /// neck, 6-d embeddings, k = 5.
     #[cfg(test)]
     pub(crate) fn tiny() -> FrontEndConfig {
         FrontEndConfig {
             input: 32,
-            widths: vec![4, 8, 8],
+            widths: [4, 8, 8],
+            neck: 4,
             dim: 6,
             k: 5,
             min_score: 0.0,
+            nms_iou: 1.0,
         }
     }
 
-    /// The default: 128 × 128 input, widths 16-32-64-64, k = 16, embeddings of `dim`.
+    /// The default: 128 × 128 input, widths 16-32-64, a 32-channel neck, k = 16,
+    /// embeddings of `dim`.
     pub fn new(dim: usize) -> FrontEndConfig {
         FrontEndConfig {
             input: 128,
-            widths: vec![16, 32, 64, 64],
+            widths: [16, 32, 64],
+            neck: 32,
             dim,
             k: DEFAULT_K,
             min_score: 0.05,
+            nms_iou: 0.7,
         }
     }
 
-    /// The grid stride in input pixels.
-    pub fn stride(&self) -> usize {
-        1 << self.widths.len().min(3)
+    /// Cells a side of the box heads' grid.
+    pub fn fine_grid(&self) -> usize {
+        self.input / FINE_STRIDE
+    }
+
+    /// Cells a side of the embedding grid.
+    pub fn coarse_grid(&self) -> usize {
+        self.input / COARSE_STRIDE
     }
 
     /// Checks every setting, naming the first bad one.
     pub fn validate(&self) -> Result<()> {
         let bad = GroundingError::invalid;
-        if self.widths.is_empty() || self.widths.contains(&0) || self.widths.len() > 8 {
+        if self.widths.contains(&0) || self.neck == 0 {
             return bad(
                 "widths",
-                format!("{:?}", self.widths),
-                "1 to 8 positive widths",
+                format!("{:?} (neck {})", self.widths, self.neck),
+                "positive widths and neck",
             );
         }
-        if !(16..=1024).contains(&self.input) || !self.input.is_multiple_of(self.stride()) {
+        if !(16..=1024).contains(&self.input) || !self.input.is_multiple_of(INPUT_MULTIPLE) {
             return bad(
                 "input",
                 self.input.to_string(),
-                "16..=1024 pixels, a multiple of the grid stride",
+                "16..=1024 pixels, a multiple of 16",
             );
         }
         if self.dim == 0 {
@@ -96,22 +135,24 @@ impl FrontEndConfig {
                 "a probability in [0, 1)",
             );
         }
+        if !(self.nms_iou > 0.0 && self.nms_iou <= 1.0) {
+            return bad("nms_iou", self.nms_iou.to_string(), "an IoU in (0, 1]");
+        }
         Ok(())
     }
 }
 
-/// The heads' outputs for a batch, on a grid of `h` × `w` cells.
+/// The heads' outputs for a batch.
 #[derive(Clone, Debug)]
 pub struct Heads {
-    /// Objectness logits, (n, 1, h, w).
+    /// Objectness logits on the fine grid, (n, 1, h, w).
     pub heat_logits: Tensor,
-    /// Box width and height in cells, (n, 2, h, w).
-    pub size: Tensor,
-    /// Centre offset within the cell, x and y in cells, (n, 2, h, w).
-    pub offset: Tensor,
-    /// Embeddings, not normalised, (n, dim, h, w).
-    pub embedding: Tensor,
-    /// The global feature: backbone features averaged over the grid, (n, last width).
+    /// Distances from each fine cell's centre to the left, top, right and bottom sides of
+    /// its box, in fine cells (positive), (n, 4, h, w).
+    pub ltrb: Tensor,
+    /// Coarse features, (n, coarse width, h / 2, w / 2): the embedding head's input.
+    pub coarse: Tensor,
+    /// The global feature: coarse features averaged over the grid, (n, coarse width).
     pub global: Tensor,
 }
 
@@ -119,10 +160,13 @@ pub struct Heads {
 #[derive(Clone, Debug)]
 pub struct FrontEnd {
     cfg: FrontEndConfig,
-    backbone: Vec<Conv2d>,
+    backbone: [Conv2d; 5],
+    refine: Conv2d,
+    neck: Conv2d,
+    hidden: Conv2d,
     heat: Conv2d,
     boxes: Conv2d,
-    embed: Conv2d,
+    embed: Linear,
     device: Device,
 }
 
@@ -130,8 +174,19 @@ pub struct FrontEnd {
 /// instead of 0.5 (Zhou et al. 2019, §4; Lin et al. 2017, focal loss §4.1).
 const HEAT_PRIOR_BIAS: f32 = -2.19;
 
+/// `x` (n, c, h, w) to (n, c, 2h, 2w), nearest neighbour, through a broadcast (candle's
+/// `upsample_nearest2d` backward overwrites, instead of adding to, a gradient its input
+/// already has from another path).
+fn up2(x: &Tensor) -> Result<Tensor> {
+    let (n, c, h, w) = x.dims4()?;
+    Ok(x.reshape((n, c, h, 1, w, 1))?
+        .broadcast_as((n, c, h, 2, w, 2))?
+        .reshape((n, c, 2 * h, 2 * w))?)
+}
+
 impl FrontEnd {
-    /// A front end with weights drawn from `rng` into `s`'s store.
+    /// A front end with weights drawn from `rng` into `s`'s store; the heatmap bias starts
+    /// at CenterNet's prior.
     pub fn new(
         cfg: &FrontEndConfig,
         mut s: Scope<'_>,
@@ -139,26 +194,40 @@ impl FrontEnd {
     ) -> Result<FrontEnd> {
         cfg.validate()?;
         let device = s.device().clone();
-        let mut backbone = Vec::new();
-        let mut cin = 3;
-        for (i, &w) in cfg.widths.iter().enumerate() {
-            let stride = if i < 3 { 2 } else { 1 };
-            backbone.push(Conv2d::new(
+        let [ws, wf, wc] = cfg.widths;
+        let layers = [
+            (3, ws, 2),
+            (ws, wf, 2),
+            (wf, wc, 2),
+            (wc, wc, 2),
+            (wc, wc, 1),
+        ];
+        let mut convs = Vec::with_capacity(layers.len());
+        for (i, (cin, cout, stride)) in layers.into_iter().enumerate() {
+            convs.push(Conv2d::new(
                 s.pp(&format!("backbone.{i}")),
                 cin,
-                w,
+                cout,
                 3,
                 stride,
                 rng,
             )?);
-            cin = w;
         }
-        let heat = Conv2d::new(s.pp("heat"), cin, 1, 1, 1, rng)?;
-        let boxes = Conv2d::new(s.pp("boxes"), cin, 4, 1, 1, rng)?;
-        let embed = Conv2d::new(s.pp("embed"), cin, cfg.dim, 1, 1, rng)?;
+        let backbone: [Conv2d; 5] = convs
+            .try_into()
+            .map_err(|_| GroundingError::Image("five backbone layers".into()))?;
+        let refine = Conv2d::new(s.pp("refine"), wc, wc, 3, 1, rng)?;
+        let neck = Conv2d::new(s.pp("neck"), wc + wf, cfg.neck, 1, 1, rng)?;
+        let hidden = Conv2d::new(s.pp("hidden"), cfg.neck, cfg.neck, 1, 1, rng)?;
+        let heat = Conv2d::with_bias(s.pp("heat"), cfg.neck, 1, 1, 1, Some(HEAT_PRIOR_BIAS), rng)?;
+        let boxes = Conv2d::new(s.pp("boxes"), cfg.neck, 4, 1, 1, rng)?;
+        let embed = Linear::new(s.pp("embed"), wc, cfg.dim, rng)?;
         Ok(FrontEnd {
             cfg: cfg.clone(),
             backbone,
+            refine,
+            neck,
+            hidden,
             heat,
             boxes,
             embed,
@@ -174,12 +243,16 @@ impl FrontEnd {
     ) -> Result<(FrontEnd, Params)> {
         let mut params = Params::new(device);
         let fe = FrontEnd::new(cfg, params.root(), rng)?;
-        // The heatmap bias starts at the prior (the draw above is kept, so the RNG stream
-        // does not depend on this choice).
-        if let Some(b) = params.get("heat.bias") {
-            b.set(&Tensor::full(HEAT_PRIOR_BIAS, 1, device)?)?;
-        }
         Ok((fe, params))
+    }
+
+    /// The same network with another decoding: `k`, `min_score` and `nms_iou` from `cfg`
+    /// (the other sizes must be this one's; they are kept).
+    pub fn with_decoding(mut self, cfg: FrontEndConfig) -> FrontEnd {
+        self.cfg.k = cfg.k;
+        self.cfg.min_score = cfg.min_score;
+        self.cfg.nms_iou = cfg.nms_iou;
+        self
     }
 
     /// The sizes.
@@ -188,15 +261,17 @@ impl FrontEnd {
     }
 
     /// Images to the network's input: resized to `input`², channels first, scaled to about
-    /// [-2, 2] ((v / 255 - 0.5) / 0.25), (n, 3, input, input).
+    /// [-2, 2] ((v / 255 - 0.5) / 0.25), (n, 3, input, input). An empty image is an error.
     pub fn input_tensor(&self, images: &[RgbImage]) -> Result<Tensor> {
         let s = self.cfg.input;
         let mut v = Vec::with_capacity(images.len() * 3 * s * s);
         for img in images {
+            let resized;
             let r = if img.width() as usize == s && img.height() as usize == s {
-                img.clone()
+                img
             } else {
-                img.resize(s as u32, s as u32)?
+                resized = img.resize(s as u32, s as u32)?;
+                &resized
             };
             let px = r.as_bytes();
             for c in 0..3 {
@@ -213,23 +288,28 @@ impl FrontEnd {
 
     /// The heads on a batch of input tensors (see [`FrontEnd::input_tensor`]).
     pub fn forward(&self, x: &Tensor) -> Result<Heads> {
-        let mut f = x.clone();
-        for conv in &self.backbone {
-            f = conv.forward(&f)?.relu()?;
-        }
-        let b = self.boxes.forward(&f)?;
+        let b = &self.backbone;
+        let stem = b[0].forward(x)?.relu()?;
+        let fine = b[1].forward(&stem)?.relu()?;
+        let coarse = b[2].forward(&fine)?.relu()?;
+        let context = b[4].forward(&b[3].forward(&coarse)?.relu()?)?.relu()?;
+        let coarse = self.refine.forward(&(coarse + up2(&context)?)?)?.relu()?;
+        let fused = Tensor::cat(&[&up2(&coarse)?, &fine], 1)?;
+        let neck = self.neck.forward(&fused)?.relu()?;
+        let neck = self.hidden.forward(&neck)?.relu()?;
+        let raw = self.boxes.forward(&neck)?;
         Ok(Heads {
-            heat_logits: self.heat.forward(&f)?,
-            size: b.narrow(1, 0, 2)?,
-            offset: b.narrow(1, 2, 2)?,
-            embedding: self.embed.forward(&f)?,
-            global: f.mean((2, 3))?,
+            heat_logits: self.heat.forward(&neck)?,
+            ltrb: raw.clamp(-6f32, 6f32)?.exp()?,
+            global: coarse.mean((2, 3))?,
+            coarse,
         })
     }
 
     /// Decodes the heads of image `i` of a batch into proposals in an image of
-    /// `width` × `height` pixels: the top k heatmap peaks, each with the L2-normalised
-    /// embedding of its cell.
+    /// `width` × `height` pixels: the heatmap's peaks, best first, non-maximum suppressed at
+    /// `nms_iou`, at most k, each with the L2-normalised embedding of the coarse cell
+    /// under its box's centre.
     pub fn proposals(
         &self,
         heads: &Heads,
@@ -238,40 +318,129 @@ impl FrontEnd {
         height: u32,
     ) -> Result<Vec<Proposal>> {
         let (_, _, h, w) = heads.heat_logits.dims4()?;
-        let stride = self.cfg.stride() as f32;
         let heat: Vec<f32> = sigmoid(&heads.heat_logits.get(i)?)?
             .flatten_all()?
             .to_vec1()?;
-        let size: Vec<f32> = (heads.size.get(i)? * f64::from(stride))?
+        let ltrb: Vec<f32> = (heads.ltrb.get(i)? * FINE_STRIDE as f64)?
             .flatten_all()?
             .to_vec1()?;
-        let offset: Vec<f32> = heads.offset.get(i)?.flatten_all()?.to_vec1()?;
         let maps = HeadMaps {
             w,
             h,
-            stride,
+            stride: FINE_STRIDE as f32,
             heat: &heat,
-            size: &size,
-            offset: &offset,
+            ltrb: &ltrb,
         };
         let s = self.cfg.input as f32;
-        let peaks = decode_peaks(&maps, self.cfg.k, self.cfg.min_score, s, s);
-        let emb = heads.embedding.get(i)?.flatten_from(1)?; // (dim, h·w)
+        let k = self.cfg.k;
+        let mut peaks = decode_peaks(&maps, 4 * k, self.cfg.min_score, s, s);
+        if self.cfg.nms_iou < 1.0 {
+            let boxes: Vec<BBox> = peaks.iter().map(|p| p.bbox).collect();
+            let scores: Vec<f32> = peaks.iter().map(|p| p.score).collect();
+            let kept = nms(&boxes, &scores, self.cfg.nms_iou);
+            peaks = kept.into_iter().map(|j| peaks[j]).collect();
+        }
+        peaks.truncate(k);
         let (sx, sy) = (width as f32 / s, height as f32 / s);
-        peaks
-            .into_iter()
+        let boxes: Vec<(BBox, f32)> = peaks
+            .iter()
             .map(|p| {
-                let e: Vec<f32> = emb.narrow(1, p.cell, 1)?.flatten_all()?.to_vec1()?;
+                let b = p.bbox;
+                (
+                    BBox::new(b.x0 * sx, b.y0 * sy, b.x1 * sx, b.y1 * sy),
+                    p.score,
+                )
+            })
+            .collect();
+        self.embed_boxes(heads, i, &boxes, width, height)
+    }
+
+    /// Proposals for given boxes of image `i` (in its `width` × `height` pixels), each with
+    /// its objectness and the L2-normalised embedding of the coarse cell under its centre.
+    /// With the boxes of the simulator's instance ids this is the segmentation-proposal
+    /// upper bound (privileged).
+    pub fn embed_boxes(
+        &self,
+        heads: &Heads,
+        i: usize,
+        boxes: &[(BBox, f32)],
+        width: u32,
+        height: u32,
+    ) -> Result<Vec<Proposal>> {
+        if width == 0 || height == 0 {
+            return Err(GroundingError::Image(format!(
+                "boxes of a {width} × {height} image"
+            )));
+        }
+        let g = self.cfg.coarse_grid();
+        let cell = |v: f32, extent: u32| -> usize {
+            ((v / extent as f32 * g as f32).floor().max(0.0) as usize).min(g - 1)
+        };
+        let rows: Vec<u32> = boxes
+            .iter()
+            .map(|(b, _)| {
+                let (cx, cy) = ((b.x0 + b.x1) / 2.0, (b.y0 + b.y1) / 2.0);
+                (i * g * g + cell(cy, height) * g + cell(cx, width)) as u32
+            })
+            .collect();
+        if rows.is_empty() {
+            return Ok(Vec::new());
+        }
+        let n = rows.len();
+        let emb = self.embed_rows(heads, &Tensor::from_vec(rows, n, &self.device)?)?;
+        let emb: Vec<Vec<f32>> = emb.to_dtype(DType::F32)?.to_vec2()?;
+        Ok(boxes
+            .iter()
+            .zip(emb)
+            .map(|(&(bbox, objectness), e)| {
                 let norm = e.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
-                Ok(Proposal {
-                    bbox: ddn_metrics::BBox::new(
-                        p.bbox.x0 * sx,
-                        p.bbox.y0 * sy,
-                        p.bbox.x1 * sx,
-                        p.bbox.y1 * sy,
-                    ),
-                    objectness: p.score,
-                    embedding: e.into_iter().map(|x| x / norm).collect(),
+                Proposal {
+                    bbox,
+                    objectness,
+                    embedding: e.iter().map(|x| x / norm).collect(),
+                }
+            })
+            .collect())
+    }
+
+    /// The embeddings (not normalised), (m, dim), of the coarse cells `rows` of a batch:
+    /// indices into its (image, row, column) cells, row-major.
+    pub fn embed_rows(&self, heads: &Heads, rows: &Tensor) -> Result<Tensor> {
+        let (n, c, h, w) = heads.coarse.dims4()?;
+        let f = heads
+            .coarse
+            .permute((0, 2, 3, 1))?
+            .reshape((n * h * w, c))?
+            .index_select(rows, 0)?;
+        Ok(self.embed.forward(&f)?)
+    }
+
+    /// The segmentation-proposal upper bound (privileged, * in tables): for each image,
+    /// proposals at the given boxes (from the simulator's instance ids) with objectness 1
+    /// and the embeddings of the same learned head.
+    pub fn perceive_boxes(&self, images: &[RgbImage], boxes: &[Vec<BBox>]) -> Result<Vec<Percept>> {
+        if images.len() != boxes.len() {
+            return Err(GroundingError::Image(format!(
+                "{} images but {} box lists",
+                images.len(),
+                boxes.len()
+            )));
+        }
+        if images.is_empty() {
+            return Ok(Vec::new());
+        }
+        let heads = self.forward(&self.input_tensor(images)?)?;
+        let global = heads.global.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+        images
+            .iter()
+            .zip(boxes)
+            .zip(global)
+            .enumerate()
+            .map(|(i, ((img, b), global))| {
+                let b: Vec<(BBox, f32)> = b.iter().map(|&b| (b, 1.0)).collect();
+                Ok(Percept {
+                    proposals: self.embed_boxes(&heads, i, &b, img.width(), img.height())?,
+                    global,
                 })
             })
             .collect()
@@ -295,7 +464,7 @@ impl Perception for FrontEnd {
     }
 
     fn global_dim(&self) -> usize {
-        self.cfg.widths.last().copied().unwrap_or(0)
+        self.cfg.widths[2]
     }
 
     fn perceive(&self, image: &RgbImage) -> Result<Percept> {
@@ -345,15 +514,18 @@ mod tests {
     fn shapes_proposals_and_seeds() {
         let cfg = small();
         let mut rng = ChaCha8Rng::seed_from_u64(1);
-        let (fe, _) = FrontEnd::init(&cfg, &Device::Cpu, &mut rng).unwrap();
+        let (fe, params) = FrontEnd::init(&cfg, &Device::Cpu, &mut rng).unwrap();
+        // The heatmap bias starts at the prior.
+        let b: Vec<f32> = params.get("heat.bias").unwrap().to_vec1().unwrap();
+        assert_eq!(b, vec![HEAT_PRIOR_BIAS]);
         let x = fe
             .input_tensor(&[image(3, 64, 48), image(5, 32, 32)])
             .unwrap();
         assert_eq!(x.dims(), &[2, 3, 32, 32]);
         let heads = fe.forward(&x).unwrap();
-        assert_eq!(heads.heat_logits.dims(), &[2, 1, 4, 4]);
-        assert_eq!(heads.size.dims(), &[2, 2, 4, 4]);
-        assert_eq!(heads.embedding.dims(), &[2, 6, 4, 4]);
+        assert_eq!(heads.heat_logits.dims(), &[2, 1, 8, 8]);
+        assert_eq!(heads.ltrb.dims(), &[2, 4, 8, 8]);
+        assert_eq!(heads.coarse.dims(), &[2, 8, 4, 4]);
         assert_eq!(heads.global.dims(), &[2, 8]);
         let p = fe.perceive(&image(3, 64, 48)).unwrap();
         assert!(!p.proposals.is_empty() && p.proposals.len() <= 5);
@@ -364,10 +536,49 @@ mod tests {
             assert!((n - 1.0).abs() < 1e-4);
             assert!(q.bbox.x1 <= 64.0 && q.bbox.y1 <= 48.0);
         }
+        // Another decoding of the same network: at most 2 proposals, same best ones.
+        let two = fe.clone().with_decoding(FrontEndConfig {
+            k: 2,
+            ..cfg.clone()
+        });
+        let p2 = two.perceive(&image(3, 64, 48)).unwrap();
+        assert_eq!(p2.proposals[..], p.proposals[..2.min(p.proposals.len())]);
         // Same seed, same bits.
         let (fe2, _) =
             FrontEnd::init(&cfg, &Device::Cpu, &mut ChaCha8Rng::seed_from_u64(1)).unwrap();
         assert_eq!(fe2.perceive(&image(3, 64, 48)).unwrap(), p);
+    }
+
+    #[test]
+    fn given_boxes_take_the_embedding_under_their_centre() {
+        let cfg = small();
+        let (fe, _) =
+            FrontEnd::init(&cfg, &Device::Cpu, &mut ChaCha8Rng::seed_from_u64(4)).unwrap();
+        let img = image(9, 64, 64);
+        let heads = fe
+            .forward(&fe.input_tensor(std::slice::from_ref(&img)).unwrap())
+            .unwrap();
+        // A 64-pixel image on a 4 × 4 coarse grid: 16 pixels a cell. Centre (40, 8) is
+        // cell (row 0, column 2).
+        let b = BBox::new(36.0, 0.0, 44.0, 16.0);
+        let p = fe.embed_boxes(&heads, 0, &[(b, 0.3)], 64, 64).unwrap();
+        let row = Tensor::new(&[2u32], &Device::Cpu).unwrap();
+        let col: Vec<f32> = fe
+            .embed_rows(&heads, &row)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let n = col.iter().map(|x| x * x).sum::<f32>().sqrt();
+        for (a, c) in p[0].embedding.iter().zip(&col) {
+            assert!((a - c / n).abs() < 1e-5);
+        }
+        assert_eq!((p[0].bbox, p[0].objectness), (b, 0.3));
+        let seg = fe.perceive_boxes(&[img], &[vec![b]]).unwrap();
+        assert_eq!(seg[0].proposals[0].embedding, p[0].embedding);
+        assert!(fe.perceive_boxes(&[], &[vec![b]]).is_err());
+        assert!(fe.embed_boxes(&heads, 0, &[(b, 1.0)], 0, 64).is_err());
     }
 
     #[test]
@@ -378,11 +589,13 @@ mod tests {
         let heads = fe
             .forward(&fe.input_tensor(&[image(7, 32, 32)]).unwrap())
             .unwrap();
+        // Only the heads' losses (the global feature is not trained directly): the
+        // context stage must get its gradient through both upsampling paths.
+        let rows = Tensor::new(&[0u32, 5, 15], &Device::Cpu).unwrap();
+        let emb = fe.embed_rows(&heads, &rows).unwrap();
         let loss = (heads.heat_logits.sum_all().unwrap()
-            + heads.size.sqr().unwrap().sum_all().unwrap()
-            + heads.offset.sum_all().unwrap()
-            + heads.embedding.sqr().unwrap().sum_all().unwrap()
-            + heads.global.sum_all().unwrap())
+            + heads.ltrb.sqr().unwrap().sum_all().unwrap()
+            + emb.sqr().unwrap().sum_all().unwrap())
         .unwrap();
         let grads = loss.backward().unwrap();
         let missing = ddn_attribute::nn::missing_gradients(&params, &grads).unwrap();
@@ -390,12 +603,29 @@ mod tests {
     }
 
     #[test]
+    fn upsampling_adds_gradients_from_every_path() {
+        let x = candle_core::Var::new(&[[[[1f32, 2.0], [3.0, 4.0]]]], &Device::Cpu).unwrap();
+        let u = up2(x.as_tensor()).unwrap();
+        let u_v: Vec<Vec<f32>> = u.get(0).unwrap().get(0).unwrap().to_vec2().unwrap();
+        assert_eq!(u_v[1], vec![1.0, 1.0, 2.0, 2.0]);
+        assert_eq!(u_v[2], vec![3.0, 3.0, 4.0, 4.0]);
+        // Two paths into x: 1 from the sum of x, 4 from its four copies.
+        let loss = (u.sum_all().unwrap() + x.as_tensor().sum_all().unwrap()).unwrap();
+        let g = loss.backward().unwrap();
+        let gx: Vec<f32> = g.get(&x).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(gx, vec![5.0; 4]);
+    }
+
+    #[test]
     fn bad_configs_name_their_field() {
         let mut c = small();
-        c.input = 30;
+        c.input = 40;
         assert!(c.validate().unwrap_err().to_string().contains("input"));
         let mut c = small();
         c.k = 0;
         assert!(c.validate().unwrap_err().to_string().contains("k = 0"));
+        let mut c = small();
+        c.nms_iou = 0.0;
+        assert!(c.validate().unwrap_err().to_string().contains("nms_iou"));
     }
 }

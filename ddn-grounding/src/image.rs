@@ -58,6 +58,22 @@ impl RgbImage {
         Some([self.data[i], self.data[i + 1], self.data[i + 2]])
     }
 
+    /// The left–right mirror image.
+    pub fn mirrored(&self) -> RgbImage {
+        let w = self.width as usize;
+        let mut data = Vec::with_capacity(self.data.len());
+        for row in self.data.chunks_exact(3 * w.max(1)) {
+            for px in row.chunks_exact(3).rev() {
+                data.extend_from_slice(px);
+            }
+        }
+        RgbImage {
+            width: self.width,
+            height: self.height,
+            data,
+        }
+    }
+
     /// The image shrunk by an integer `factor` (each output pixel the mean of a
     /// `factor` × `factor` block; the right and bottom remainders are dropped): the cheap
     /// downscale perception uses before its network.
@@ -156,6 +172,14 @@ mod tests {
         let img = RgbImage::new(2, 1, vec![1, 2, 3, 4, 5, 6]).unwrap();
         assert_eq!(img.pixel(1, 0), Some([4, 5, 6]));
         assert_eq!(img.pixel(2, 0), None);
+    }
+
+    #[test]
+    fn mirroring_reverses_each_row() {
+        let img = RgbImage::new(2, 2, (0..12).collect()).unwrap();
+        let m = img.mirrored();
+        assert_eq!(m.as_bytes(), &[3, 4, 5, 0, 1, 2, 9, 10, 11, 6, 7, 8]);
+        assert_eq!(m.mirrored(), img);
     }
 
     #[test]

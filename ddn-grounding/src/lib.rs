@@ -14,22 +14,27 @@
 //!
 //! The pieces:
 //! - [`Perception`], [`Proposal`], [`Percept`]: the interface; [`RgbImage`]: the input.
-//! - [`FrontEnd`] ([`front_end`]): the learned front end, a small CNN with CenterNet-style
-//!   heads and a per-cell embedding in the text space; [`decode`]: peaks and NMS.
-//! - [`loss`] and [`train`]: its targets, losses (focal, L1, symmetric InfoNCE against the
-//!   type phrases) and a resumable trainer; [`eval`] and [`matching`]: its scores.
+//! - [`FrontEnd`] ([`front_end`]): the learned front end, a small encoder–decoder CNN
+//!   with TTFNet-style box heads (an objectness heatmap and distances to the box's sides)
+//!   and an embedding head into the text space; [`decode`]: peaks and NMS;
+//!   [`FrontEnd::perceive_boxes`]: the segmentation-proposal upper bound (true boxes,
+//!   learned embeddings; privileged).
+//! - [`loss`] and [`train`]: its targets, losses (focal, GIoU, symmetric InfoNCE against the
+//!   type phrases), a resumable trainer and [`train::load_front_end_for`]; [`eval`] and
+//!   [`matching`]: box and type scores; [`transfer`]: does the attribute module, trained on
+//!   text, rank what the camera sees?
 //!
-//! **Status:** perception is built, trained by `ddn train perception` and scored; the
-//! segmentation-proposal upper bound, the language → vision transfer measurement and the
-//! visual-grounding selector are not built yet.
+//! **Status:** perception is built, trained by `ddn train perception` and scored (boxes,
+//! types, the segmentation upper bound and the language → vision transfer); the
+//! visual-grounding selector is not built yet.
 //!
 //! ```
 //! use ddn_grounding::decode::{HeadMaps, decode_peaks};
-//! // A 2 × 2 grid at stride 8 with one object centred in cell (0, 1), 6 × 4 pixels.
+//! // A 2 × 2 grid at stride 8 with one object peaking in cell (0, 1), whose centre is
+//! // (12, 4): its box reaches 3 pixels left and right of it and 2 up and down.
 //! let heat = [0.1, 0.9, 0.2, 0.3];
-//! let size = [0.0, 6.0, 0.0, 0.0, 0.0, 4.0, 0.0, 0.0];
-//! let offset = [0.0, 0.5, 0.0, 0.0, 0.0, 0.5, 0.0, 0.0];
-//! let maps = HeadMaps { w: 2, h: 2, stride: 8.0, heat: &heat, size: &size, offset: &offset };
+//! let ltrb = [0.0, 3.0, 0.0, 0.0, 0.0, 2.0, 0.0, 0.0, 0.0, 3.0, 0.0, 0.0, 0.0, 2.0, 0.0, 0.0];
+//! let maps = HeadMaps { w: 2, h: 2, stride: 8.0, heat: &heat, ltrb: &ltrb };
 //! let peaks = decode_peaks(&maps, 16, 0.5, 16.0, 16.0);
 //! assert_eq!(peaks.len(), 1);
 //! assert_eq!(peaks[0].bbox, ddn_metrics::BBox::new(9.0, 2.0, 15.0, 6.0));
@@ -46,6 +51,7 @@ pub mod loss;
 pub mod matching;
 mod perception;
 pub mod train;
+pub mod transfer;
 
 pub use error::{GroundingError, Result};
 pub use front_end::{FrontEnd, FrontEndConfig, Heads};

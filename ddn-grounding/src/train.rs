@@ -7,8 +7,8 @@ use std::path::Path;
 
 use candle_core::Tensor;
 use ddn_attribute::nn::{AdamW, AdamWConfig, Params, checkpoint, warmup_cosine};
-use rand::SeedableRng;
 use rand::seq::SliceRandom;
+use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
@@ -18,7 +18,7 @@ use crate::image::RgbImage;
 use crate::loss::{GridTargets, LossWeights, Target, grid_targets, losses};
 
 /// The checkpoint format of a perception run.
-pub const FORMAT: &str = "ddn-perception/1";
+pub const FORMAT: &str = "ddn-perception/2";
 
 /// How the front end is trained.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -38,9 +38,9 @@ pub struct PerceptionTrainConfig {
 impl Default for PerceptionTrainConfig {
     fn default() -> Self {
         PerceptionTrainConfig {
-            steps: 1500,
+            steps: 850,
             batch: 32,
-            lr: 2e-3,
+            lr: 4e-3,
             warmup: 50,
             seed: 2023,
         }
@@ -80,10 +80,8 @@ pub struct PerceptionLogEntry {
     pub total: f32,
     /// Focal heatmap loss.
     pub heat: f32,
-    /// Size L1.
-    pub size: f32,
-    /// Offset L1.
-    pub offset: f32,
+    /// GIoU box loss.
+    pub boxes: f32,
     /// Embedding InfoNCE.
     pub embedding: f32,
     /// Learning rate.
@@ -91,29 +89,20 @@ pub struct PerceptionLogEntry {
 }
 
 impl PerceptionLogEntry {
-    fn bits(&self) -> (usize, [u32; 6]) {
+    fn bits(&self) -> (usize, [u32; 5]) {
         (
             self.step,
-            [
-                self.total,
-                self.heat,
-                self.size,
-                self.offset,
-                self.embedding,
-                self.lr,
-            ]
-            .map(f32::to_bits),
+            [self.total, self.heat, self.boxes, self.embedding, self.lr].map(f32::to_bits),
         )
     }
 
-    fn from_bits((step, b): (usize, [u32; 6])) -> PerceptionLogEntry {
-        let [total, heat, size, offset, embedding, lr] = b.map(f32::from_bits);
+    fn from_bits((step, b): (usize, [u32; 5])) -> PerceptionLogEntry {
+        let [total, heat, boxes, embedding, lr] = b.map(f32::from_bits);
         PerceptionLogEntry {
             step,
             total,
             heat,
-            size,
-            offset,
+            boxes,
             embedding,
             lr,
         }
@@ -242,7 +231,8 @@ impl PerceptionTrainer {
         &self.log
     }
 
-    /// One step. Step s draws its batch from `ChaCha8Rng::seed_from_u64(seed)` on stream
+    /// One step. Step s draws its batch, and which of its frames are mirrored left to
+    /// right (half of them, on average), from `ChaCha8Rng::seed_from_u64(seed)` on stream
     /// s + 1, so a resumed run takes the same steps as one never stopped.
     pub fn step(&mut self) -> Result<PerceptionLogEntry> {
         let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed);
@@ -250,13 +240,19 @@ impl PerceptionTrainer {
         let mut order: Vec<usize> = (0..self.data.len()).collect();
         order.shuffle(&mut rng);
         order.truncate(self.cfg.batch.min(self.data.len()));
-        let images: Vec<RgbImage> = order.iter().map(|&i| self.data.images[i].clone()).collect();
-        let targets: Vec<GridTargets> = order
-            .iter()
-            .map(|&i| self.data.targets[i].clone())
-            .collect();
+        let mut images = Vec::with_capacity(order.len());
+        let mut targets = Vec::with_capacity(order.len());
+        for &i in &order {
+            if rng.random_bool(0.5) {
+                images.push(self.data.images[i].mirrored());
+                targets.push(self.data.targets[i].mirrored(self.fe.config()));
+            } else {
+                images.push(self.data.images[i].clone());
+                targets.push(self.data.targets[i].clone());
+            }
+        }
         let heads = self.fe.forward(&self.fe.input_tensor(&images)?)?;
-        let l = losses(&heads, &targets, &self.phrases, &self.weights)?;
+        let l = losses(&self.fe, &heads, &targets, &self.phrases, &self.weights)?;
         let lr = warmup_cosine(
             self.step,
             self.cfg.warmup,
@@ -271,8 +267,7 @@ impl PerceptionTrainer {
             step: self.step,
             total: l.total.to_scalar()?,
             heat: l.heat,
-            size: l.size,
-            offset: l.offset,
+            boxes: l.boxes,
             embedding: l.embedding,
             lr: lr as f32,
         };
@@ -327,7 +322,7 @@ impl PerceptionTrainer {
             .get("step")
             .and_then(|s| s.parse().ok())
             .ok_or_else(|| bad("step"))?;
-        let log: Vec<(usize, [u32; 6])> = ck
+        let log: Vec<(usize, [u32; 5])> = ck
             .metadata
             .get("log")
             .and_then(|s| serde_json::from_str(s).ok())
@@ -342,4 +337,46 @@ impl PerceptionTrainer {
 
 fn to_json<T: Serialize>(v: &T) -> Result<String> {
     serde_json::to_string(v).map_err(|e| GroundingError::Checkpoint(e.to_string()))
+}
+
+/// Loads the trained front end of a checkpoint written by
+/// [`PerceptionTrainer::save_checkpoint`]; a damaged file, another format or a missing
+/// model configuration is an error naming the file.
+pub fn load_front_end(path: &Path, device: &candle_core::Device) -> Result<FrontEnd> {
+    let ck = checkpoint::load(path, FORMAT)?;
+    let cfg: FrontEndConfig = ck
+        .metadata
+        .get("model_config")
+        .and_then(|s| serde_json::from_str(s).ok())
+        .ok_or_else(|| {
+            GroundingError::Checkpoint(format!(
+                "{}: no readable model_config metadata",
+                path.display()
+            ))
+        })?;
+    let (fe, params) = FrontEnd::init(&cfg, device, &mut ChaCha8Rng::seed_from_u64(0))?;
+    params.import("model.", &ck.tensors)?;
+    Ok(fe)
+}
+
+/// [`load_front_end`] for a consumer that needs embeddings of dimension `dim` (its text
+/// encoder's) and `k` proposals a frame: a checkpoint for another D or k is refused, naming
+/// the file, what it holds and what was expected.
+pub fn load_front_end_for(
+    path: &Path,
+    device: &candle_core::Device,
+    dim: usize,
+    k: usize,
+) -> Result<FrontEnd> {
+    let fe = load_front_end(path, device)?;
+    let c = fe.config();
+    if c.dim != dim || c.k != k {
+        return Err(GroundingError::Checkpoint(format!(
+            "{}: a front end of {}-d embeddings and k = {}, but {dim}-d embeddings and k = {k} are expected; train one for this text encoder (ddn train perception)",
+            path.display(),
+            c.dim,
+            c.k
+        )));
+    }
+    Ok(fe)
 }

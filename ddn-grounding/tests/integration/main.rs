@@ -39,10 +39,12 @@ fn frame(rng: &mut ChaCha8Rng) -> (RgbImage, Vec<Target>) {
 fn a_short_run_on_synthetic_frames_lowers_every_loss() {
     let cfg = FrontEndConfig {
         input: 64,
-        widths: vec![8, 16, 16, 16],
+        widths: [8, 16, 16],
+        neck: 8,
         dim: 8,
         k: 4,
         min_score: 0.05,
+        nms_iou: 0.7,
     };
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     let (fe, params) = FrontEnd::init(&cfg, &Device::Cpu, &mut rng).unwrap();
@@ -67,13 +69,13 @@ fn a_short_run_on_synthetic_frames_lowers_every_loss() {
     )
     .unwrap();
     let w = LossWeights::default();
-    let first = losses(&fe.forward(&x).unwrap(), &targets, &phrases, &w).unwrap();
-    for _ in 0..60 {
-        let l = losses(&fe.forward(&x).unwrap(), &targets, &phrases, &w).unwrap();
+    let first = losses(&fe, &fe.forward(&x).unwrap(), &targets, &phrases, &w).unwrap();
+    for _ in 0..120 {
+        let l = losses(&fe, &fe.forward(&x).unwrap(), &targets, &phrases, &w).unwrap();
         let grads = l.total.backward().unwrap();
         opt.step(&params, &grads, 3e-3).unwrap();
     }
-    let last = losses(&fe.forward(&x).unwrap(), &targets, &phrases, &w).unwrap();
+    let last = losses(&fe, &fe.forward(&x).unwrap(), &targets, &phrases, &w).unwrap();
     assert!(
         last.heat < first.heat * 0.7,
         "heat {} → {}",
@@ -81,10 +83,10 @@ fn a_short_run_on_synthetic_frames_lowers_every_loss() {
         last.heat
     );
     assert!(
-        last.size < first.size,
-        "size {} → {}",
-        first.size,
-        last.size
+        last.boxes < first.boxes * 0.8,
+        "boxes {} → {}",
+        first.boxes,
+        last.boxes
     );
     assert!(
         last.embedding < first.embedding * 0.8,
@@ -99,10 +101,12 @@ fn a_paused_run_resumes_to_the_same_bits_and_a_damaged_or_foreign_checkpoint_is_
     use ddn_grounding::train::{PerceptionTrainConfig, PerceptionTrainer, TrainingSet};
     let cfg = FrontEndConfig {
         input: 32,
-        widths: vec![4, 8, 8],
+        widths: [4, 8, 8],
+        neck: 4,
         dim: 8,
         k: 4,
         min_score: 0.05,
+        nms_iou: 0.7,
     };
     let mut rng = ChaCha8Rng::seed_from_u64(9);
     let table: Vec<f32> = (0..TYPES * 8)
@@ -149,6 +153,33 @@ fn a_paused_run_resumes_to_the_same_bits_and_a_damaged_or_foreign_checkpoint_is_
     let mut t = PerceptionTrainer::new(&cfg, other, data(), phrases.clone()).unwrap();
     let e = t.resume(&ck).unwrap_err().to_string();
     assert!(e.contains("train_config"), "{e}");
+    // The trained front end loads for inference, with its D and k checked.
+    use ddn_grounding::train::{load_front_end, load_front_end_for};
+    let fe = load_front_end_for(&ck, &Device::Cpu, 8, 4).unwrap();
+    assert_eq!(fe.config(), &cfg);
+    let e = load_front_end_for(&ck, &Device::Cpu, 384, 4)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("8-d embeddings and k = 4") && e.contains("384-d"),
+        "{e}"
+    );
+    assert!(load_front_end_for(&ck, &Device::Cpu, 8, 16).is_err());
+    let e = load_front_end(&dir.path().join("missing.safetensors"), &Device::Cpu)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("missing.safetensors"), "{e}");
+    // A model of another embedding dimension does not resume it.
+    let other_model = FrontEndConfig {
+        dim: 6,
+        ..cfg.clone()
+    };
+    let phrases6 =
+        l2_normalize(&Tensor::from_vec(vec![0.5f32; TYPES * 6], (TYPES, 6), &Device::Cpu).unwrap())
+            .unwrap();
+    let mut t = PerceptionTrainer::new(&other_model, tc.clone(), data(), phrases6).unwrap();
+    let e = t.resume(&ck).unwrap_err().to_string();
+    assert!(e.contains("model_config"), "{e}");
     // Six flipped bytes in the weights: the checksum catches them.
     let mut bytes = std::fs::read(&ck).unwrap();
     let n = bytes.len();
