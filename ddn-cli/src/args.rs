@@ -9,7 +9,7 @@ use ddn_dataset::{Dataset, Quirk};
 use indicatif::{ProgressBar, ProgressStyle};
 
 /// Which dataset the instructions come from.
-#[derive(Debug, Args)]
+#[derive(Clone, Debug, Args)]
 pub struct DatasetArg {
     /// A folder in the official DDN layout (e.g. ../shared/ddn-official-dataset); without it
     /// the bundled dataset compiled into ddn is used.

@@ -7,20 +7,26 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use clap::Args;
 use clap::builder::RangedU64ValueParser;
-use ddn_attribute::{BertTextEncoder, TextEncoder};
+use ddn_attribute::eval::EvalDemand;
+use ddn_attribute::{
+    AttributeData, AttributeModule, BEST_FILE, BertTextEncoder, CachedTextEncoder, EmbeddingCache,
+    TextEncoder, TextObjectEncoder,
+};
 use ddn_dataset::ObjectType;
 use ddn_dataset::hash::{FNV_OFFSET, fnv64_words};
 use ddn_dataset::io::{DirLock, check_identity};
 use ddn_grounding::eval::{GroundTruth, PerceptionScores, nearest_type, score};
 use ddn_grounding::loss::Target;
 use ddn_grounding::train::{PerceptionTrainConfig, PerceptionTrainer, TrainingSet};
+use ddn_grounding::transfer::{TransferScore, score_transfer, transfer_queries};
 use ddn_grounding::{FrontEndConfig, Perception, RgbImage};
 use ddn_policy::eval::HouseSet;
 use ddn_policy::frames::{FrameConfig, LabelledFrame, sample_frames};
 use ddn_sim_bridge::{CameraConfig, GeneratorConfig, HouseSplit};
+use rand::SeedableRng;
 use serde_json::json;
 
-use crate::args::{bar, holder, write_atomic};
+use crate::args::{DatasetArg, bar, holder, write_atomic};
 
 /// The checkpoint of a perception run folder.
 const CHECKPOINT: &str = "checkpoint.safetensors";
@@ -35,7 +41,7 @@ pub struct PerceptionArgs {
     #[arg(long, default_value_t = 3000, value_parser = RangedU64ValueParser::<usize>::new().range(1..=50_000))]
     frames: usize,
     /// Optimiser steps (1..=1000000).
-    #[arg(long, default_value_t = 1500, value_parser = RangedU64ValueParser::<usize>::new().range(1..=1_000_000))]
+    #[arg(long, default_value_t = 850, value_parser = RangedU64ValueParser::<usize>::new().range(1..=1_000_000))]
     steps: usize,
     /// Frames per batch (1..=1024).
     #[arg(long, default_value_t = 32, value_parser = RangedU64ValueParser::<usize>::new().range(1..=1024))]
@@ -43,6 +49,9 @@ pub struct PerceptionArgs {
     /// Seed of the frames, the weights and the batches.
     #[arg(long, default_value_t = 2023)]
     seed: u64,
+    /// Peak learning rate (AdamW, warm-up then cosine decay), a number in (0, 1].
+    #[arg(long, default_value_t = PerceptionTrainConfig::default().lr, value_parser = crate::train_cmd::parse_lr)]
+    lr: f64,
     /// Training houses to draw frames from (1..=5000).
     #[arg(long, default_value_t = 200, value_parser = RangedU64ValueParser::<u64>::new().range(1..=5000))]
     houses: u64,
@@ -63,6 +72,13 @@ pub struct PerceptionArgs {
     /// Pause after this many steps; the run resumes when the command is run again.
     #[arg(long, value_name = "STEP", value_parser = RangedU64ValueParser::<usize>::new().range(1..=1_000_000))]
     stop_at: Option<usize>,
+    /// The attribute run (from `ddn train attribute`, on the same dataset) whose module
+    /// ranks proposals for the language → vision transfer measurement; without it, one is
+    /// trained with the quick defaults into OUT/attribute and reused on a rerun.
+    #[arg(long, value_name = "DIR")]
+    attribute: Option<PathBuf>,
+    #[command(flatten)]
+    dataset: DatasetArg,
 }
 
 /// Which houses a perception run is scored on.
@@ -125,8 +141,8 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
         steps: args.steps,
         batch: args.batch,
         seed: args.seed,
+        lr: args.lr,
         warmup: PerceptionTrainConfig::default().warmup.min(args.steps / 10),
-        ..PerceptionTrainConfig::default()
     };
     train_cfg.validate()?;
     let camera = CameraConfig::with_size(args.size, args.size);
@@ -134,11 +150,17 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
     frame_cfg.camera = camera;
     frame_cfg.houses = args.houses;
     frame_cfg.seed = args.seed;
+    if let Some(d) = &args.attribute {
+        attribute_config(d, &args.dataset)?;
+    }
     let out = &args.out;
     let _lock = DirLock::acquire(out, &holder())?;
     let device = candle_core::Device::Cpu;
     let encoder =
         BertTextEncoder::load(&args.model, &device).context("cannot load the text encoder")?;
+    // The dataset and the attribute run only feed the transfer measurement, which a rerun
+    // of a finished run recomputes (eval.json names both): they are not part of the
+    // identity, so one trained front end can be measured against several attribute runs.
     check_identity(
         out,
         &json!({
@@ -243,22 +265,90 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
     }
     let truths = ground_truth(&test);
     let scores = score(&percepts, &truths, &table, fe.k());
-    write_atomic(
-        &out.join("eval.json"),
-        &serde_json::to_string_pretty(&scores)?,
-    )?;
-    print_scores(
-        &scores,
-        match args.eval_split {
-            EvalSplit::Val => "validation",
-            EvalSplit::Test => "test",
-        },
-    );
+    // The segmentation-proposal upper bound (privileged): the true boxes, embedded by the
+    // same head.
+    let mut seg = Vec::with_capacity(test.len());
+    for chunk in test.chunks(32) {
+        let images: Vec<RgbImage> = chunk.iter().map(|f| f.image.clone()).collect();
+        let boxes: Vec<Vec<ddn_metrics::BBox>> = chunk
+            .iter()
+            .map(|f| f.objects.iter().map(|o| o.bbox).collect())
+            .collect();
+        seg.extend(fe.perceive_boxes(&images, &boxes)?);
+    }
+    // Every true box is a proposal: k is the most objects a frame has.
+    let most = truths.iter().map(Vec::len).max().unwrap_or(0).max(1);
+    let seg_scores = score(&seg, &truths, &table, most);
+    let perceive_s = t_eval.elapsed().as_secs_f64();
+    print_scores(&scores, &seg_scores, split_name(args.eval_split));
+
+    // Language → vision: the attribute module ranks the proposals of frames in view of a
+    // satisfying object.
+    let t_transfer = Instant::now();
+    let attribute_dir = match &args.attribute {
+        Some(d) => d.clone(),
+        None => {
+            let d = out.join("attribute");
+            if !d.join("eval.json").exists() {
+                eprintln!(
+                    "training the attribute module for the transfer measurement into {}",
+                    d.display()
+                );
+                crate::train_cmd::attribute(crate::train_cmd::AttributeArgs::quick(
+                    args.dataset.clone(),
+                    d.clone(),
+                    args.model.clone(),
+                ))?;
+            }
+            d
+        }
+    };
+    let (module, demands) = attribute_run(&attribute_dir, &args.dataset, &encoder, &device)?;
+    // Validation houses pair with attribute-val demands (for choices); test houses with
+    // the attribute-test demands and the unseen instructions (for the reported figures).
+    let sets: Vec<(&str, &Vec<EvalDemand>)> = match args.eval_split {
+        EvalSplit::Val => vec![("attribute_val", &demands.validation)],
+        EvalSplit::Test => vec![
+            ("attribute_test", &demands.test),
+            ("unseen_instructions", &demands.unseen),
+        ],
+    };
+    let mut all = Vec::new();
+    let mut per_set = serde_json::Map::new();
+    for (i, (name, set)) in sets.iter().enumerate() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
+        rng.set_stream(1000 + i as u64);
+        let q = transfer_queries(&percepts, &truths, set, fe.k(), &mut rng);
+        let t = score_transfer(&module, encoder.dim(), &q, &device)?;
+        per_set.insert((*name).to_owned(), serde_json::to_value(&t)?);
+        all.extend(q);
+    }
+    let pooled = score_transfer(&module, encoder.dim(), &all, &device)?;
+    let transfer_s = t_transfer.elapsed().as_secs_f64();
+    print_transfer(&pooled, &per_set);
+    let mut transfer = serde_json::to_value(&pooled)?;
+    if let Some(m) = transfer.as_object_mut() {
+        m.extend(per_set);
+        m.insert(
+            "attribute_run".into(),
+            json!(attribute_dir.display().to_string()),
+        );
+    }
+    let mut doc = serde_json::to_value(&scores)?;
+    if let Some(m) = doc.as_object_mut() {
+        m.insert("split".into(), json!(split_name(args.eval_split)));
+        m.insert("dataset".into(), json!(args.dataset.describe()));
+        m.insert(
+            "segmentation_upper_bound*".into(),
+            serde_json::to_value(&seg_scores)?,
+        );
+        m.insert("transfer".into(), transfer);
+    }
+    write_atomic(&out.join("eval.json"), &serde_json::to_string_pretty(&doc)?)?;
     examples(&out.join("examples"), &test, &percepts, &table)?;
     eprintln!(
-        "scored {} frames in {:.1} s; whole command {:.1} s; wrote {}",
+        "perceived and scored {} frames in {perceive_s:.1} s, transfer in {transfer_s:.1} s; whole command {:.1} s; wrote {}",
         test.len(),
-        t_eval.elapsed().as_secs_f64(),
         t0.elapsed().as_secs_f64(),
         out.display()
     );
@@ -275,7 +365,14 @@ fn save(trainer: &PerceptionTrainer, out: &Path) -> Result<()> {
     write_atomic(&out.join("log.jsonl"), &text)
 }
 
-fn print_scores(s: &PerceptionScores, split: &str) {
+fn split_name(s: EvalSplit) -> &'static str {
+    match s {
+        EvalSplit::Val => "validation",
+        EvalSplit::Test => "test",
+    }
+}
+
+fn print_scores(s: &PerceptionScores, seg: &PerceptionScores, split: &str) {
     let pct = |v: Option<f64>| v.map_or("-".to_owned(), |v| format!("{:.3}", v));
     println!(
         "{} houses, {} frames, top {}: box precision {}",
@@ -285,20 +382,112 @@ fn print_scores(s: &PerceptionScores, split: &str) {
         pct(s.box_precision_at_k)
     );
     println!(
-        "| objects | n | box recall@{} | type top-1 | type top-5 |",
+        "| objects | n | box recall@{} | type top-1 | type top-5 | segmentation* top-1 | top-5 |",
         s.k
     );
-    println!("|---|---:|---:|---:|---:|");
-    for b in &s.bins {
+    println!("|---|---:|---:|---:|---:|---:|---:|");
+    for (b, g) in s.bins.iter().zip(&seg.bins) {
         println!(
-            "| {} | {} | {} | {} | {} |",
+            "| {} | {} | {} | {} | {} | {} | {} |",
             b.bin,
             b.objects,
             pct(b.box_recall_at_k),
             pct(b.type_top1),
-            pct(b.type_top5)
+            pct(b.type_top5),
+            pct(g.type_top1),
+            pct(g.type_top5)
         );
     }
+    println!("* privileged: the true boxes (instance ids), embedded by the same head");
+}
+
+/// The transfer table: one row per demand set, then the pooled figure.
+fn print_transfer(pooled: &TransferScore, per_set: &serde_json::Map<String, serde_json::Value>) {
+    let f = |v: Option<f64>| v.map_or("-".to_owned(), |v| format!("{v:.3}"));
+    println!(
+        "| demands (language → vision) | queries | frames | top-1 attribute | raw | chance | mAP attribute | raw | chance |"
+    );
+    println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|");
+    let row = |name: &str, t: &TransferScore| {
+        println!(
+            "| {name} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            t.queries,
+            t.frames,
+            f(t.attribute_top1),
+            f(t.raw_top1),
+            f(t.chance_top1),
+            f(t.attribute_map),
+            f(t.raw_map),
+            f(t.chance_map)
+        );
+    };
+    for (name, v) in per_set {
+        if let Ok(t) = serde_json::from_value::<TransferScore>(v.clone()) {
+            row(name, &t);
+        }
+    }
+    row("pooled", pooled);
+}
+
+/// The config.json of the attribute run in `dir`, refused if it is not one or was trained
+/// on another dataset.
+fn attribute_config(dir: &Path, dataset: &DatasetArg) -> Result<serde_json::Value> {
+    let config = dir.join("config.json");
+    let text = std::fs::read_to_string(&config).with_context(|| {
+        format!(
+            "cannot read {}; --attribute names a folder written by `ddn train attribute`",
+            config.display()
+        )
+    })?;
+    let v: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{}: not JSON", config.display()))?;
+    let theirs = v
+        .get("dataset")
+        .and_then(|d| d.as_str())
+        .unwrap_or("(missing)");
+    if theirs != dataset.describe() {
+        anyhow::bail!(
+            "{}: the attribute run was trained on dataset {theirs}, this run uses {}; pass the same --official (or none) or another --attribute",
+            config.display(),
+            dataset.describe()
+        );
+    }
+    Ok(v)
+}
+
+/// The attribute module of the run in `dir` and the demands it is scored on, built from
+/// the run's embedding cache; a run on another dataset is refused.
+fn attribute_run(
+    dir: &Path,
+    dataset: &DatasetArg,
+    encoder: &BertTextEncoder,
+    device: &candle_core::Device,
+) -> Result<(AttributeModule, AttributeData)> {
+    let v = attribute_config(dir, dataset)?;
+    let config = dir.join("config.json");
+    let module = AttributeModule::load(dir.join(BEST_FILE), device)
+        .with_context(|| format!("cannot load the attribute module of {}", dir.display()))?;
+    let ds = dataset.load()?;
+    let cache = EmbeddingCache::open(
+        dir.join("embeddings.safetensors"),
+        encoder.id(),
+        encoder.dim(),
+    )?;
+    let cached = CachedTextEncoder::new(encoder, cache);
+    let objects = TextObjectEncoder::new(&cached);
+    let data = AttributeData::build(&ds, &cached, &objects, encoder.id(), device)?;
+    let theirs = v
+        .get("fingerprint")
+        .and_then(|d| d.as_str())
+        .unwrap_or("(missing)");
+    if theirs != data.fingerprint {
+        anyhow::bail!(
+            "{}: the attribute run's data fingerprint is {theirs}, this dataset and encoder give {}; retrain it or name another --attribute",
+            config.display(),
+            data.fingerprint
+        );
+    }
+    Ok((module, data))
 }
 
 /// The first 12 test frames with their proposals drawn, each labelled by its nearest type

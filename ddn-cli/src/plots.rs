@@ -342,11 +342,10 @@ pub fn perception_curves(
         &'static str,
         fn(&ddn_grounding::train::PerceptionLogEntry) -> f32,
     );
-    let parts: [Part; 5] = [
+    let parts: [Part; 4] = [
         ("total", |e| e.total),
         ("heatmap (focal)", |e| e.heat),
-        ("size L1 (cells)", |e| e.size),
-        ("offset L1 (cells)", |e| e.offset),
+        ("boxes (1 - GIoU)", |e| e.boxes),
         ("embedding InfoNCE", |e| e.embedding),
     ];
     let lines: Vec<Line> = parts

@@ -30,9 +30,11 @@ pub enum TrainCommand {
     Attribute(AttributeArgs),
     /// Train the perception front end (boxes and text-space embeddings from one CNN pass)
     /// on labelled frames of training houses, then score it on test houses: box recall and
-    /// precision among the top 16 proposals, and type top-1/top-5 of matched proposals,
-    /// by object size. Writes run.json, checkpoint.safetensors, log.jsonl, loss.png,
-    /// eval.json and examples/ to --out; rerunning with the same --out resumes.
+    /// precision among the top 16 proposals, type top-1/top-5 of matched proposals by
+    /// object size, the segmentation upper bound (true boxes, learned embeddings), and how
+    /// well the attribute module ranks what the camera sees for a demand (--attribute).
+    /// Writes run.json, checkpoint.safetensors, log.jsonl, loss.png, eval.json and
+    /// examples/ to --out; rerunning with the same --out resumes.
     Perception(crate::perception_cmd::PerceptionArgs),
 }
 
@@ -79,7 +81,7 @@ pub struct AttributeArgs {
     stop_at: Option<usize>,
 }
 
-fn parse_lr(s: &str) -> Result<f64, String> {
+pub fn parse_lr(s: &str) -> Result<f64, String> {
     match s.parse::<f64>() {
         Ok(v) if v.is_finite() && v > 0.0 && v <= 1.0 => Ok(v),
         _ => Err(format!("{s:?} is not a learning rate in (0, 1]")),
@@ -114,7 +116,26 @@ pub fn run(cmd: TrainCommand) -> Result<()> {
     }
 }
 
-fn attribute(args: AttributeArgs) -> Result<()> {
+impl AttributeArgs {
+    /// The quick defaults (the README's main command) into `out`: what `train perception`
+    /// trains for its transfer measurement when no attribute run is named.
+    pub fn quick(dataset: DatasetArg, out: PathBuf, model: PathBuf) -> AttributeArgs {
+        AttributeArgs {
+            dataset,
+            out,
+            model,
+            preset: Preset::Paper,
+            steps: None,
+            batch: None,
+            lr: None,
+            seed: None,
+            cache: None,
+            stop_at: None,
+        }
+    }
+}
+
+pub fn attribute(args: AttributeArgs) -> Result<()> {
     // Every setting is checked before any work (the text encoding takes seconds).
     let mut cfg = TrainConfig::default();
     cfg.steps = match (args.steps, &args.dataset.official) {

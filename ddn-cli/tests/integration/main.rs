@@ -691,6 +691,21 @@ fn house_warnings_print_once_and_plain() {
 #[test]
 fn train_perception_pauses_resumes_and_scores() {
     let tmp = tempfile::tempdir().unwrap();
+    // One short attribute run serves every perception run's transfer measurement.
+    let attribute = tmp.path().join("attribute");
+    let m = model_dir();
+    let o = ddn(&[
+        "train",
+        "attribute",
+        "--steps",
+        "2",
+        "--model",
+        &m,
+        "--out",
+        attribute.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o).1);
+    let attribute_s = attribute.to_str().unwrap().to_owned();
     let run = |dir: &Path, extra: &[&str]| {
         let mut args = vec![
             "train",
@@ -709,9 +724,11 @@ fn train_perception_pauses_resumes_and_scores() {
             "64",
             "--model",
         ];
-        let m = model_dir();
         args.push(&m);
         args.extend(["--out", dir.to_str().unwrap()]);
+        if !extra.contains(&"--attribute") {
+            args.extend(["--attribute", &attribute_s]);
+        }
         args.extend_from_slice(extra);
         let o = ddn(&args);
         let (stdout, stderr) = text(&o);
@@ -736,6 +753,31 @@ fn train_perception_pauses_resumes_and_scores() {
             .unwrap();
     assert_eq!(eval["k"], 16);
     assert_eq!(eval["bins"][0]["bin"], "all");
+    assert_eq!(eval["split"], "test");
+    // The upper bound embeds every true box: recall 1 by construction.
+    assert_eq!(
+        eval["segmentation_upper_bound*"]["bins"][0]["box_recall_at_k"],
+        1.0
+    );
+    for key in [
+        "attribute_top1",
+        "raw_top1",
+        "chance_top1",
+        "attribute_map",
+        "raw_map",
+        "frames",
+    ] {
+        // A number, or null when no frame had anything to rank (6 steps find no boxes).
+        let v = &eval["transfer"][key];
+        assert!(v.is_number() || v.is_null(), "transfer.{key}: {eval}");
+        assert!(
+            eval["transfer"].get(key).is_some(),
+            "transfer.{key}: {eval}"
+        );
+    }
+    assert!(eval["transfer"]["frames"].is_number());
+    assert!(eval["transfer"]["unseen_instructions"]["queries"].is_number());
+    assert!(stdout.contains("| unseen_instructions |"), "{stdout}");
     assert!(straight.join("examples").read_dir().unwrap().count() == 8);
     let paused = tmp.path().join("paused");
     let (code, _, stderr) = run(&paused, &["--stop-at", "2"]);
@@ -762,4 +804,15 @@ fn train_perception_pauses_resumes_and_scores() {
         "{stdout}"
     );
     assert!(stdout.contains("box recall@16"));
+    // An attribute folder that is not one: refused after training, naming the file.
+    let bad = tmp.path().join("no-attribute");
+    let (code, _, stderr) = run(
+        &tmp.path().join("bad"),
+        &["--attribute", bad.to_str().unwrap()],
+    );
+    assert_eq!(code, Some(1), "{stderr}");
+    assert!(
+        stderr.contains("config.json") && stderr.contains("ddn train attribute"),
+        "{stderr}"
+    );
 }
