@@ -41,10 +41,16 @@ pub struct Peak {
 /// when no neighbour in its 3 × 3 window scores higher (CenterNet's max-pool test); on a
 /// plateau of equal scores only the first cell in raster order counts, so one object never
 /// yields two peaks. Inputs of the wrong length give no peaks.
+///
+/// With `vote = Some(v)`, a peak's box is the heat-weighted mean of the boxes read at the
+/// cells of its 3 × 3 window whose heat is at least `v` times the peak's (the peak
+/// included): neighbouring cells see the object from a little aside, and their mean is
+/// steadier than one cell's guess. `None` reads the peak's cell alone.
 pub fn decode_peaks(
     maps: &HeadMaps<'_>,
     k: usize,
     min_score: f32,
+    vote: Option<f32>,
     image_w: f32,
     image_h: f32,
 ) -> Vec<Peak> {
@@ -86,14 +92,41 @@ pub fn decode_peaks(
         .into_iter()
         .map(|(score, i)| {
             let (r, c) = (i / maps.w, i % maps.w);
-            let cx = (c as f32 + 0.5) * maps.stride;
-            let cy = (r as f32 + 0.5) * maps.stride;
-            let d = |plane: usize| maps.ltrb[plane * n + i].max(0.0);
+            // The box read at cell j: its centre minus and plus the distances.
+            let read = |j: usize| -> [f32; 4] {
+                let cx = ((j % maps.w) as f32 + 0.5) * maps.stride;
+                let cy = ((j / maps.w) as f32 + 0.5) * maps.stride;
+                let d = |plane: usize| maps.ltrb[plane * n + j].max(0.0);
+                [cx - d(0), cy - d(1), cx + d(2), cy + d(3)]
+            };
+            let b = match vote {
+                None => read(i),
+                Some(v) => {
+                    let (mut acc, mut weight) = ([0f32; 4], 0f32);
+                    for rr in r.saturating_sub(1)..=(r + 1).min(maps.h - 1) {
+                        for cc in c.saturating_sub(1)..=(c + 1).min(maps.w - 1) {
+                            let j = rr * maps.w + cc;
+                            let h = maps.heat[j];
+                            if j == i || h >= v * score {
+                                for (a, x) in acc.iter_mut().zip(read(j)) {
+                                    *a += h * x;
+                                }
+                                weight += h;
+                            }
+                        }
+                    }
+                    if weight > 0.0 {
+                        acc.map(|a| a / weight)
+                    } else {
+                        read(i)
+                    }
+                }
+            };
             let bbox = BBox::new(
-                (cx - d(0)).clamp(0.0, image_w),
-                (cy - d(1)).clamp(0.0, image_h),
-                (cx + d(2)).clamp(0.0, image_w),
-                (cy + d(3)).clamp(0.0, image_h),
+                b[0].clamp(0.0, image_w),
+                b[1].clamp(0.0, image_h),
+                b[2].clamp(0.0, image_w),
+                b[3].clamp(0.0, image_h),
             );
             Peak {
                 bbox,
@@ -156,17 +189,22 @@ mod tests {
         (heat, ltrb)
     }
 
-    #[test]
-    fn decodes_hand_made_heatmaps() {
-        let (heat, ltrb) = maps();
-        let m = HeadMaps {
+    /// The maps on the 8 × 6 grid at stride 4.
+    fn grid<'a>(heat: &'a [f32], ltrb: &'a [f32]) -> HeadMaps<'a> {
+        HeadMaps {
             w: 8,
             h: 6,
             stride: 4.0,
-            heat: &heat,
-            ltrb: &ltrb,
-        };
-        let p = decode_peaks(&m, 16, 0.1, 32.0, 24.0);
+            heat,
+            ltrb,
+        }
+    }
+
+    #[test]
+    fn decodes_hand_made_heatmaps() {
+        let (heat, ltrb) = maps();
+        let m = grid(&heat, &ltrb);
+        let p = decode_peaks(&m, 16, 0.1, None, 32.0, 24.0);
         let cells: Vec<usize> = p.iter().map(|p| p.cell).collect();
         assert_eq!(cells, vec![8 + 2, 4 * 8 + 6, 3 * 8], "{p:?}");
         // A: cell centre ((2 + 0.5) · 4, (1 + 0.5) · 4) = (10, 6).
@@ -175,19 +213,40 @@ mod tests {
         // B: centre (26, 18), 100 to each side: clipped to [0, 32]; bottom 0.
         assert_eq!(p[1].bbox, BBox::new(0.0, 17.0, 32.0, 18.0));
         // k and the threshold cut.
-        assert_eq!(decode_peaks(&m, 1, 0.1, 32.0, 24.0).len(), 1);
-        assert_eq!(decode_peaks(&m, 16, 0.8, 32.0, 24.0).len(), 1);
+        assert_eq!(decode_peaks(&m, 1, 0.1, None, 32.0, 24.0).len(), 1);
+        assert_eq!(decode_peaks(&m, 16, 0.8, None, 32.0, 24.0).len(), 1);
         // Wrong lengths: nothing.
         let bad = HeadMaps {
             heat: &heat[1..],
             ..m
         };
-        assert!(decode_peaks(&bad, 16, 0.0, 32.0, 24.0).is_empty());
+        assert!(decode_peaks(&bad, 16, 0.0, None, 32.0, 24.0).is_empty());
         let bad = HeadMaps {
             ltrb: &ltrb[4..],
             ..m
         };
-        assert!(decode_peaks(&bad, 16, 0.0, 32.0, 24.0).is_empty());
+        assert!(decode_peaks(&bad, 16, 0.0, None, 32.0, 24.0).is_empty());
+    }
+
+    #[test]
+    fn voting_averages_the_boxes_of_hot_neighbours() {
+        let (heat, mut ltrb) = maps();
+        let n = 48;
+        // A's right neighbour (0.5 of 0.9) reads a box 4 pixels further right: (11, 5) to
+        // (19, 8) from its centre (14, 6).
+        for (plane, v) in [3.0, 1.0, 5.0, 2.0].into_iter().enumerate() {
+            ltrb[plane * n + 8 + 3] = v;
+        }
+        let m = grid(&heat, &ltrb);
+        // Votes of cells at >= 0.5 of the peak: A's four 0.5-neighbours count; the others
+        // read all-zero distances, i.e. points at their centres.
+        let p = decode_peaks(&m, 1, 0.1, Some(0.5), 32.0, 24.0);
+        let w = 0.9 + 4.0 * 0.5;
+        let x0 = (0.9 * 7.0 + 0.5 * 11.0 + 0.5 * 6.0 + 0.5 * 10.0 + 0.5 * 10.0) / w;
+        assert!((p[0].bbox.x0 - x0).abs() < 1e-5, "{:?} vs {x0}", p[0].bbox);
+        // A threshold above every neighbour: the peak's own box.
+        let alone = decode_peaks(&m, 1, 0.1, Some(0.6), 32.0, 24.0);
+        assert_eq!(alone[0].bbox, BBox::new(7.0, 5.0, 15.0, 8.0));
     }
 
     #[test]

@@ -170,6 +170,12 @@ pub struct FrontEnd {
     device: Device,
 }
 
+/// A peak's box is the heat-weighted mean of the boxes read at the cells of its 3 × 3
+/// window that are at least this hot relative to it ([`decode_peaks`]'s vote). Chosen on
+/// validation houses over 0.3–0.95 and no vote: it raised box recall@16 from 0.509 to 0.556
+/// (0.635 to 0.690 for objects of ≥ 400 px) with the same network.
+pub const BOX_VOTE: f32 = 0.7;
+
 /// CenterNet's prior for the heatmap bias, so training starts from p ≈ 0.1 everywhere
 /// instead of 0.5 (Zhou et al. 2019, §4; Lin et al. 2017, focal loss §4.1).
 const HEAT_PRIOR_BIAS: f32 = -2.19;
@@ -307,7 +313,8 @@ impl FrontEnd {
     }
 
     /// Decodes the heads of image `i` of a batch into proposals in an image of
-    /// `width` × `height` pixels: the heatmap's peaks, best first, non-maximum suppressed at
+    /// `width` × `height` pixels: the heatmap's peaks (their boxes voted by hot neighbours,
+    /// [`BOX_VOTE`]), best first, non-maximum suppressed at
     /// `nms_iou`, at most k, each with the L2-normalised embedding of the coarse cell
     /// under its box's centre.
     pub fn proposals(
@@ -333,7 +340,7 @@ impl FrontEnd {
         };
         let s = self.cfg.input as f32;
         let k = self.cfg.k;
-        let mut peaks = decode_peaks(&maps, 4 * k, self.cfg.min_score, s, s);
+        let mut peaks = decode_peaks(&maps, 4 * k, self.cfg.min_score, Some(BOX_VOTE), s, s);
         if self.cfg.nms_iou < 1.0 {
             let boxes: Vec<BBox> = peaks.iter().map(|p| p.bbox).collect();
             let scores: Vec<f32> = peaks.iter().map(|p| p.score).collect();

@@ -35,7 +35,7 @@
 //! let heat = [0.1, 0.9, 0.2, 0.3];
 //! let ltrb = [0.0, 3.0, 0.0, 0.0, 0.0, 2.0, 0.0, 0.0, 0.0, 3.0, 0.0, 0.0, 0.0, 2.0, 0.0, 0.0];
 //! let maps = HeadMaps { w: 2, h: 2, stride: 8.0, heat: &heat, ltrb: &ltrb };
-//! let peaks = decode_peaks(&maps, 16, 0.5, 16.0, 16.0);
+//! let peaks = decode_peaks(&maps, 16, 0.5, None, 16.0, 16.0);
 //! assert_eq!(peaks.len(), 1);
 //! assert_eq!(peaks[0].bbox, ddn_metrics::BBox::new(9.0, 2.0, 15.0, 6.0));
 //! # Ok::<(), Box<dyn std::error::Error>>(())
