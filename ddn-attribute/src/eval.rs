@@ -138,28 +138,38 @@ pub fn ranking(
     finish(usable.len(), acc)
 }
 
-/// The expected score of a uniformly random ranking, in closed form. With `n` candidates of
-/// which `r` are relevant, the item at rank `k` is relevant with probability `r / n`, and given
-/// that, `1 + (r − 1)(k − 1)/(n − 1)` relevant items are expected among the first `k`; so
-/// `E[AP] = (1/n) Σₖ (1 + (r − 1)(k − 1)/(n − 1)) / k` and `E[recall@5] = min(5, n) / n`.
+/// The expected average precision of a uniformly random ranking of `n` candidates of which
+/// `r` are relevant, in closed form: the item at rank `k` is relevant with probability
+/// `r / n`, and given that, `1 + (r − 1)(k − 1)/(n − 1)` relevant items are expected among
+/// the first `k`; so `E[AP] = (1/n) Σₖ (1 + (r − 1)(k − 1)/(n − 1)) / k`. No candidates or
+/// no relevant one: 0.
+pub fn chance_average_precision(n: usize, r: usize) -> f64 {
+    if n == 0 || r == 0 {
+        return 0.0;
+    }
+    let (nf, r) = (n as f64, r as f64);
+    (1..=n)
+        .map(|k| {
+            let others = if n > 1 {
+                (r - 1.0) * (k - 1) as f64 / (nf - 1.0)
+            } else {
+                0.0
+            };
+            (1.0 + others) / k as f64
+        })
+        .sum::<f64>()
+        / nf
+}
+
+/// The expected score of a uniformly random ranking, in closed form: the mean of
+/// [`chance_average_precision`] over the queries, and `E[recall@5] = min(5, n) / n`.
 pub fn chance(demands: &[EvalDemand], n_types: usize) -> Result<RankingScore> {
     let usable: Vec<&EvalDemand> = demands.iter().filter(|d| d.types.len() >= 2).collect();
     let n = n_types.saturating_sub(1);
     let mut acc = (0usize, 0.0f64, 0.0f64);
     for d in &usable {
-        let r = (d.types.len() - 1) as f64;
         let nf = n.max(1) as f64;
-        let ap: f64 = (1..=n)
-            .map(|k| {
-                let others = if n > 1 {
-                    (r - 1.0) * (k - 1) as f64 / (nf - 1.0)
-                } else {
-                    0.0
-                };
-                (1.0 + others) / k as f64
-            })
-            .sum::<f64>()
-            / nf;
+        let ap = chance_average_precision(n, d.types.len() - 1);
         let r5 = 5.min(n) as f64 / nf;
         acc.0 += d.types.len();
         acc.1 += ap * d.types.len() as f64;

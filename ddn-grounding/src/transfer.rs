@@ -18,7 +18,7 @@
 
 use candle_core::Tensor;
 use ddn_attribute::AttributeModule;
-use ddn_attribute::eval::EvalDemand;
+use ddn_attribute::eval::{EvalDemand, average_precision, chance_average_precision};
 use ddn_attribute::nn::l2_normalize;
 use ddn_metrics::BBox;
 use rand::Rng;
@@ -69,32 +69,9 @@ pub struct TransferScore {
 fn rank_score(scores: &[f32], relevant: &[bool]) -> (f64, bool) {
     let mut order: Vec<usize> = (0..scores.len()).collect();
     order.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]).then(a.cmp(&b)));
-    let r = relevant.iter().filter(|&&x| x).count();
-    let (mut hits, mut ap) = (0usize, 0.0f64);
-    for (k, &i) in order.iter().enumerate() {
-        if relevant[i] {
-            hits += 1;
-            ap += hits as f64 / (k + 1) as f64;
-        }
-    }
+    let ids: Vec<usize> = (0..relevant.len()).filter(|&i| relevant[i]).collect();
     let first = order.first().is_some_and(|&i| relevant[i]);
-    (if r > 0 { ap / r as f64 } else { 0.0 }, first)
-}
-
-/// The expected average precision of a uniformly random order of `n` items of which `r`
-/// are relevant: `(1/n) Σₖ (1 + (r − 1)(k − 1)/(n − 1)) / k` (the item at rank k is
-/// relevant with probability r/n; given that, the first k hold that many relevant ones).
-pub fn chance_ap(n: usize, r: usize) -> f64 {
-    if n == 0 || r == 0 {
-        return 0.0;
-    }
-    if n == 1 {
-        return 1.0;
-    }
-    (1..=n)
-        .map(|k| (1.0 + (r - 1) as f64 * (k - 1) as f64 / (n - 1) as f64) / k as f64)
-        .sum::<f64>()
-        / n as f64
+    (average_precision(&order, &ids, 1).0, first)
 }
 
 /// Transfer queries of frames with their percepts and true objects: for each frame, up to
@@ -202,7 +179,7 @@ pub fn score_transfer(
         let (ap, first) = rank_score(&raw, &q.relevant);
         r_map += ap;
         r_top += f64::from(u8::from(first));
-        c_map += chance_ap(n, r);
+        c_map += chance_average_precision(n, r);
         c_top += r as f64 / n as f64;
     }
     let k = queries.len() as f64;
@@ -239,8 +216,8 @@ mod tests {
         assert!((ap - (0.5 + 2.0 / 3.0) / 2.0).abs() < 1e-12);
         assert!(!first);
         // Chance: one relevant of n has E[AP] = H(n) / n.
-        assert!((chance_ap(3, 1) - (1.0 + 0.5 + 1.0 / 3.0) / 3.0).abs() < 1e-12);
-        assert!((chance_ap(4, 4) - 1.0).abs() < 1e-12);
+        assert!((chance_average_precision(3, 1) - (1.0 + 0.5 + 1.0 / 3.0) / 3.0).abs() < 1e-12);
+        assert!((chance_average_precision(4, 4) - 1.0).abs() < 1e-12);
         // Against the mean over all orders of 3 items with 2 relevant.
         let perms = [
             [0, 1, 2],
@@ -261,7 +238,7 @@ mod tests {
             })
             .sum::<f64>()
             / 6.0;
-        assert!((chance_ap(3, 2) - mean).abs() < 1e-12);
+        assert!((chance_average_precision(3, 2) - mean).abs() < 1e-12);
     }
 
     #[test]
