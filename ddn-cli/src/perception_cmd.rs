@@ -258,15 +258,9 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
     let test_houses = houses(test_cfg.split, test_cfg.houses)?;
     let test = sample_frames(&test_houses, &test_cfg, args.eval_frames)?;
     let fe = trainer.front_end();
+    // One forward pass a chunk gives the learned proposals and the segmentation-proposal
+    // upper bound (privileged: the true boxes, embedded by the same head).
     let mut percepts = Vec::with_capacity(test.len());
-    for chunk in test.chunks(32) {
-        let images: Vec<RgbImage> = chunk.iter().map(|f| f.image.clone()).collect();
-        percepts.extend(fe.perceive_batch(&images)?);
-    }
-    let truths = ground_truth(&test);
-    let scores = score(&percepts, &truths, &table, fe.k());
-    // The segmentation-proposal upper bound (privileged): the true boxes, embedded by the
-    // same head.
     let mut seg = Vec::with_capacity(test.len());
     for chunk in test.chunks(32) {
         let images: Vec<RgbImage> = chunk.iter().map(|f| f.image.clone()).collect();
@@ -274,8 +268,12 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
             .iter()
             .map(|f| f.objects.iter().map(|o| o.bbox).collect())
             .collect();
-        seg.extend(fe.perceive_boxes(&images, &boxes)?);
+        let heads = fe.forward(&fe.input_tensor(&images)?)?;
+        percepts.extend(fe.percepts(&heads, &images)?);
+        seg.extend(fe.box_percepts(&heads, &images, &boxes)?);
     }
+    let truths = ground_truth(&test);
+    let scores = score(&percepts, &truths, &table, fe.k());
     // Every true box is a proposal: k is the most objects a frame has.
     let most = truths.iter().map(Vec::len).max().unwrap_or(0).max(1);
     let seg_scores = score(&seg, &truths, &table, most);

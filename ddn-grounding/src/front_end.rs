@@ -426,32 +426,77 @@ impl FrontEnd {
     /// proposals at the given boxes (from the simulator's instance ids) with objectness 1
     /// and the embeddings of the same learned head.
     pub fn perceive_boxes(&self, images: &[RgbImage], boxes: &[Vec<BBox>]) -> Result<Vec<Percept>> {
-        if images.len() != boxes.len() {
-            return Err(GroundingError::Image(format!(
-                "{} images but {} box lists",
-                images.len(),
-                boxes.len()
-            )));
-        }
+        check_box_lists(images, boxes)?;
         if images.is_empty() {
             return Ok(Vec::new());
         }
         let heads = self.forward(&self.input_tensor(images)?)?;
+        self.box_percepts(&heads, images, boxes)
+    }
+
+    /// The percepts of a batch whose heads are computed: the decoded proposals of each
+    /// image (what [`Perception::perceive_batch`] gives).
+    pub fn percepts(&self, heads: &Heads, images: &[RgbImage]) -> Result<Vec<Percept>> {
+        self.assemble(heads, images, |i, img| {
+            self.proposals(heads, i, img.width(), img.height())
+        })
+    }
+
+    /// The segmentation-upper-bound percepts of a batch whose heads are computed (what
+    /// [`FrontEnd::perceive_boxes`] gives), so one forward pass serves both kinds.
+    pub fn box_percepts(
+        &self,
+        heads: &Heads,
+        images: &[RgbImage],
+        boxes: &[Vec<BBox>],
+    ) -> Result<Vec<Percept>> {
+        check_box_lists(images, boxes)?;
+        self.assemble(heads, images, |i, img| {
+            let b: Vec<(BBox, f32)> = boxes[i].iter().map(|&b| (b, 1.0)).collect();
+            self.embed_boxes(heads, i, &b, img.width(), img.height())
+        })
+    }
+
+    /// One percept an image: its proposals from `proposals(i, image)` and its global
+    /// feature from `heads` (which must be the heads of exactly these images).
+    fn assemble(
+        &self,
+        heads: &Heads,
+        images: &[RgbImage],
+        proposals: impl Fn(usize, &RgbImage) -> Result<Vec<Proposal>>,
+    ) -> Result<Vec<Percept>> {
         let global = heads.global.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+        if global.len() != images.len() {
+            return Err(GroundingError::Image(format!(
+                "heads of {} images for {} images",
+                global.len(),
+                images.len()
+            )));
+        }
         images
             .iter()
-            .zip(boxes)
             .zip(global)
             .enumerate()
-            .map(|(i, ((img, b), global))| {
-                let b: Vec<(BBox, f32)> = b.iter().map(|&b| (b, 1.0)).collect();
+            .map(|(i, (img, global))| {
                 Ok(Percept {
-                    proposals: self.embed_boxes(&heads, i, &b, img.width(), img.height())?,
+                    proposals: proposals(i, img)?,
                     global,
                 })
             })
             .collect()
     }
+}
+
+/// One box list an image, or an error naming both counts.
+fn check_box_lists(images: &[RgbImage], boxes: &[Vec<BBox>]) -> Result<()> {
+    if images.len() != boxes.len() {
+        return Err(GroundingError::Image(format!(
+            "{} images but {} box lists",
+            images.len(),
+            boxes.len()
+        )));
+    }
+    Ok(())
 }
 
 fn sigmoid(x: &Tensor) -> Result<Tensor> {
@@ -483,18 +528,7 @@ impl Perception for FrontEnd {
             return Ok(Vec::new());
         }
         let heads = self.forward(&self.input_tensor(images)?)?;
-        let global = heads.global.to_dtype(DType::F32)?.to_vec2::<f32>()?;
-        images
-            .iter()
-            .zip(global)
-            .enumerate()
-            .map(|(i, (img, global))| {
-                Ok(Percept {
-                    proposals: self.proposals(&heads, i, img.width(), img.height())?,
-                    global,
-                })
-            })
-            .collect()
+        self.percepts(&heads, images)
     }
 }
 
@@ -582,9 +616,19 @@ mod tests {
             assert!((a - c / n).abs() < 1e-5);
         }
         assert_eq!((p[0].bbox, p[0].objectness), (b, 0.3));
-        let seg = fe.perceive_boxes(&[img], &[vec![b]]).unwrap();
+        let seg = fe
+            .perceive_boxes(std::slice::from_ref(&img), &[vec![b]])
+            .unwrap();
         assert_eq!(seg[0].proposals[0].embedding, p[0].embedding);
         assert!(fe.perceive_boxes(&[], &[vec![b]]).is_err());
+        // One forward pass serves the learned and the box percepts alike.
+        let one = std::slice::from_ref(&img);
+        assert_eq!(fe.box_percepts(&heads, one, &[vec![b]]).unwrap(), seg);
+        assert_eq!(
+            fe.percepts(&heads, one).unwrap(),
+            fe.perceive_batch(one).unwrap()
+        );
+        assert!(fe.percepts(&heads, &[img.clone(), img.clone()]).is_err());
         assert!(fe.embed_boxes(&heads, 0, &[(b, 1.0)], 0, 64).is_err());
     }
 
