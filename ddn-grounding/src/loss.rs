@@ -90,6 +90,8 @@ pub fn grid_targets(
         cfg.input as f32 / image_w / FINE_STRIDE as f32,
         cfg.input as f32 / image_h / FINE_STRIDE as f32,
     );
+    // Fine cells a coarse cell is wide (the embedding's cell under an object's centre).
+    let fine_per_coarse = (COARSE_STRIDE / FINE_STRIDE) as f32;
     let mut heat = vec![0f32; g * g];
     let mut order: Vec<&Target> = objects
         .iter()
@@ -132,12 +134,11 @@ pub fn grid_targets(
         }
         centres.insert(r * g + c);
         let (ccx, ccy) = (
-            ((cx / 2.0).floor().max(0.0) as usize).min(gc - 1),
-            ((cy / 2.0).floor().max(0.0) as usize).min(gc - 1),
+            ((cx / fine_per_coarse).floor().max(0.0) as usize).min(gc - 1),
+            ((cy / fine_per_coarse).floor().max(0.0) as usize).min(gc - 1),
         );
         embeds.insert(ccy * gc + ccx, t.type_index);
     }
-    debug_assert_eq!(FINE_STRIDE * 2, COARSE_STRIDE);
     let mut total = vec![0f32; order.len()];
     for &(o, _, v) in owner.values() {
         total[o] += v;
