@@ -2,6 +2,7 @@
 //! trajectories for imitation learning.
 
 use std::path::PathBuf;
+use std::sync::Arc;
 
 use anyhow::{Context, Result};
 use clap::builder::RangedU64ValueParser;
@@ -10,6 +11,7 @@ use ddn_dataset::hash::{dataset_fingerprint, keyed_seed};
 use ddn_dataset::io::{DirLock, check_identity};
 use ddn_metrics::{Judge, ResultsTable, Setting, Summary};
 use ddn_policy::eval::{EpisodeListConfig, EpisodeLists, HouseSet, RunFolder, evaluate};
+use ddn_policy::learned::{DdnAgent, DdnModels};
 use ddn_policy::trajectory::{
     CollectConfig, TRAJECTORIES_FILE, Trajectory, collect_trajectories, split_name,
     write_trajectories,
@@ -43,6 +45,9 @@ pub enum AgentArg {
     Oracle,
     /// Frontier-based exploration with an oracle recognizer (the paper's FBE*).
     Fbe,
+    /// The learned DDN agent of a `ddn train policy` run (--checkpoint DIR); no privileged
+    /// facts. It names at Done the proposal with the highest attribute score.
+    Ddn,
 }
 
 #[derive(Debug, Args)]
@@ -72,18 +77,117 @@ pub struct EvalArgs {
     /// Image size of the agent's camera (16..=1024).
     #[arg(long, default_value_t = 300, value_parser = RangedU64ValueParser::<u32>::new().range(SIZES))]
     size: u32,
+    /// The policy run folder of `--agent ddn` (from `ddn train policy`).
+    #[arg(long, value_name = "DIR")]
+    checkpoint: Option<PathBuf>,
+    /// Which weights of the `--checkpoint` run: `best` (the best closed-loop validation NSR
+    /// over all phases), `bc-best` (behaviour cloning alone) or `dagger-N-best`.
+    #[arg(long, default_value = "best", value_parser = parse_weights)]
+    weights: String,
+    /// How `--agent ddn` acts (default: as its training run validated it).
+    #[arg(long, value_enum)]
+    acting: Option<crate::policy_cmd::ActingArg>,
+    /// The text encoder's folder (for `--agent ddn`'s demand features).
+    #[arg(long, value_name = "DIR", default_value = ddn_attribute::DEFAULT_MODEL_DIR)]
+    model: PathBuf,
 }
 
 type BoxedAgent = Box<dyn Agent<Error = PolicyError> + Send>;
 
 /// The agent of one episode; `stream` seeds its randomness (`keyed_seed(eval seed,
 /// episode id)`, so every (seed, episode) pair has its own stream).
-fn make_agent(agent: AgentArg, camera: CameraConfig, stream: u64) -> BoxedAgent {
-    match agent {
-        AgentArg::Random => Box::new(RandomAgent::new(stream)),
-        AgentArg::Oracle => Box::new(OracleAgent::new()),
-        AgentArg::Fbe => Box::new(FbeAgent::new(camera, stream)),
+fn make_agent(
+    agent: AgentArg,
+    camera: CameraConfig,
+    stream: u64,
+    ddn: Option<&DdnRun>,
+) -> BoxedAgent {
+    match (agent, ddn) {
+        (AgentArg::Ddn, Some((name, models, acting))) => Box::new(DdnAgent::with_acting(
+            name.clone(),
+            models.clone(),
+            *acting,
+            stream,
+        )),
+        (AgentArg::Random, _) | (AgentArg::Ddn, None) => Box::new(RandomAgent::new(stream)),
+        (AgentArg::Oracle, _) => Box::new(OracleAgent::new()),
+        (AgentArg::Fbe, _) => Box::new(FbeAgent::new(camera, stream)),
     }
+}
+
+fn parse_weights(s: &str) -> std::result::Result<String, String> {
+    let ok = s == "best"
+        || s == "bc-best"
+        || s.strip_prefix("dagger-")
+            .and_then(|r| r.strip_suffix("-best"))
+            .is_some_and(|n| n.parse::<u32>().is_ok());
+    if ok {
+        Ok(s.to_owned())
+    } else {
+        Err(format!("{s:?} is not best, bc-best or dagger-N-best"))
+    }
+}
+
+/// The learned agent's name, models and how it acts.
+type DdnRun = (String, Arc<DdnModels>, ddn_policy::learned::Acting);
+
+/// The learned agent (`--agent ddn`) and its checkpoint's fingerprint.
+fn ddn_models(args: &EvalArgs, demands: &[&str]) -> Result<Option<(DdnRun, String)>> {
+    let Some(dir) = &args.checkpoint else {
+        if matches!(args.agent, AgentArg::Ddn) {
+            anyhow::bail!(
+                "--agent ddn needs --checkpoint DIR, a folder written by `ddn train policy`"
+            );
+        }
+        return Ok(None);
+    };
+    if !matches!(args.agent, AgentArg::Ddn) {
+        anyhow::bail!("--checkpoint is for --agent ddn only");
+    }
+    let device = candle_core::Device::Cpu;
+    let (spec, encoder, policy) = crate::policy_cmd::load_agent(dir, &args.weights, &device)?;
+    if spec.dataset != args.dataset.describe() {
+        anyhow::bail!(
+            "{}: the policy was trained on dataset {}, this evaluation uses {}",
+            dir.display(),
+            spec.dataset,
+            args.dataset.describe()
+        );
+    }
+    let text = ddn_attribute::BertTextEncoder::load(&args.model, &device)
+        .context("cannot load the text encoder")?;
+    if text.id() != spec.text_encoder {
+        anyhow::bail!(
+            "{}: the policy was trained with text encoder {}, --model gives {}",
+            dir.display(),
+            spec.text_encoder,
+            text.id()
+        );
+    }
+    let table = crate::policy_cmd::demand_table(&text, demands.iter().copied())?;
+    let models = Arc::new(DdnModels {
+        encoder,
+        policy,
+        demands: Arc::new(table),
+        device,
+    });
+    let acting = args.acting.unwrap_or(spec.acting);
+    let name = match args
+        .weights
+        .strip_prefix("dagger-")
+        .and_then(|r| r.strip_suffix("-best"))
+    {
+        Some(round) => format!(
+            "{} + DAgger ({round} round{})",
+            spec.name,
+            if round == "1" { "" } else { "s" }
+        ),
+        None => spec.name,
+    };
+    Ok(Some((
+        (name, models, acting.acting()),
+        crate::policy_cmd::checkpoint_fingerprint(dir, &args.weights)?,
+    )))
 }
 
 pub fn eval(args: EvalArgs) -> Result<()> {
@@ -94,12 +198,18 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     cfg.houses_per_split = args.houses;
     let camera = CameraConfig::with_size(args.size, args.size);
     let agent_arg = args.agent;
-    let name = make_agent(agent_arg, camera, 0).name().to_owned();
+    let demands: Vec<&str> = dataset.demands().iter().map(|d| d.text.as_str()).collect();
+    let ddn = ddn_models(&args, &demands)?;
+    let ddn_ref = ddn.as_ref().map(|(run, _)| run.clone());
+    let name = make_agent(agent_arg, camera, 0, ddn_ref.as_ref())
+        .name()
+        .to_owned();
     let identity = json!({
         "command": "eval",
         "ddn_version": env!("CARGO_PKG_VERSION"),
         "agent": name,
-        "agent_checkpoint": null,
+        "agent_checkpoint": ddn.as_ref().map(|d| d.1.clone()),
+        "acting": ddn.as_ref().map(|d| format!("{:?}", d.0.2)),
         "camera": {"width": camera.width, "height": camera.height},
         "dataset": args.dataset.describe(),
         "dataset_fingerprint": dataset_fingerprint(&dataset),
@@ -135,7 +245,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         &lists.episodes,
         &seeds,
         |h: &HouseRef| houses.simulator(h, sim_cfg),
-        |seed, e| make_agent(agent_arg, camera, keyed_seed(seed, &e.id)),
+        |seed, e| make_agent(agent_arg, camera, keyed_seed(seed, &e.id), ddn_ref.as_ref()),
         &mut log,
         &|done, _| pb.set_position(done as u64),
     )?;
@@ -154,7 +264,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         args.out.display()
     );
     if args.save_episodes > 0 {
-        save_episodes(&args, &run, &lists, &houses, camera)?;
+        save_episodes(&args, &run, &lists, &houses, camera, ddn_ref.as_ref())?;
     }
     Ok(())
 }
@@ -165,6 +275,7 @@ fn save_episodes(
     lists: &EpisodeLists,
     houses: &HouseSet,
     camera: CameraConfig,
+    ddn: Option<&DdnRun>,
 ) -> Result<()> {
     let dir = run.path("episodes");
     std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
@@ -180,11 +291,43 @@ fn save_episodes(
             .take(args.save_episodes)
         {
             let mut sim = houses.simulator(&e.house, cfg)?;
-            let mut agent = make_agent(args.agent, camera, keyed_seed(0, &e.id));
-            let r = rollout(&mut sim, e, &mut agent, 0, true)?;
             let stem = e.id.replace('/', "_");
             let gif = dir.join(format!("{stem}.gif"));
-            crate::images::write_gif(&gif, &r.frames)?;
+            let r = match ddn {
+                // The learned agent's frames carry its proposals and their attribute scores.
+                Some((name, models, acting)) => {
+                    let mut agent = Recorder {
+                        inner: DdnAgent::with_acting(
+                            name.clone(),
+                            models.clone(),
+                            *acting,
+                            keyed_seed(0, &e.id),
+                        ),
+                        seen: Vec::new(),
+                    };
+                    let r = rollout(&mut sim, e, &mut agent, 0, true)?;
+                    let frames = r
+                        .frames
+                        .iter()
+                        .zip(&agent.seen)
+                        .map(|(f, boxes)| {
+                            let rgb =
+                                crate::images::draw_boxes(f.rgb.clone(), f.width, f.height, boxes)?;
+                            let mut f = (**f).clone();
+                            f.rgb = rgb;
+                            Ok(Arc::new(f))
+                        })
+                        .collect::<Result<Vec<_>>>()?;
+                    crate::images::write_gif(&gif, &frames)?;
+                    r
+                }
+                None => {
+                    let mut agent = make_agent(args.agent, camera, keyed_seed(0, &e.id), None);
+                    let r = rollout(&mut sim, e, &mut agent, 0, true)?;
+                    crate::images::write_gif(&gif, &r.frames)?;
+                    r
+                }
+            };
             let map = dir.join(format!("{stem}_map.png"));
             let trail: Vec<[f32; 2]> = r.poses.iter().map(|p| [p.x(), p.z()]).collect();
             let last = r.poses.last().copied().unwrap_or(e.start);
@@ -193,6 +336,42 @@ fn save_episodes(
         }
     }
     Ok(())
+}
+
+/// The learned agent, keeping each step's five best-scored proposals for the pictures.
+struct Recorder {
+    inner: DdnAgent,
+    seen: Vec<Vec<(ddn_metrics::BBox, String)>>,
+}
+
+impl Agent for Recorder {
+    type Error = PolicyError;
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+    fn reset(&mut self, task: &ddn_policy::Task<'_>) -> Result<(), PolicyError> {
+        self.inner.reset(task)
+    }
+    fn act(&mut self, obs: &ddn_sim_bridge::Observation) -> Result<Action, PolicyError> {
+        let a = self.inner.act(obs)?;
+        let mut boxes: Vec<(ddn_metrics::BBox, String)> = Vec::new();
+        if let Some(f) = self.inner.last_features() {
+            let mut order: Vec<usize> = (0..f.scores.len()).collect();
+            order.sort_by(|&i, &j| f.scores[j].total_cmp(&f.scores[i]));
+            for &i in order.iter().take(5) {
+                boxes.push((f.percept.proposals[i].bbox, format!("{:.2}", f.scores[i])));
+            }
+        }
+        self.seen.push(boxes);
+        Ok(a)
+    }
+    fn select_box(
+        &mut self,
+        obs: &ddn_sim_bridge::Observation,
+        frame: &ddn_sim_bridge::Frame,
+    ) -> Result<Option<ddn_metrics::BBox>, PolicyError> {
+        self.inner.select_box(obs, frame)
+    }
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -228,6 +407,35 @@ pub struct CollectArgs {
     /// Image size of the agent's camera, for target boxes and frames (16..=1024).
     #[arg(long, default_value_t = 300, value_parser = RangedU64ValueParser::<u32>::new().range(SIZES))]
     size: u32,
+}
+
+impl CollectArgs {
+    /// A collection without frames (what `ddn train policy` runs when it is given no
+    /// trajectories): training houses when `train`, validation houses otherwise.
+    pub fn new(
+        train: bool,
+        episodes: usize,
+        houses: u64,
+        seed: u64,
+        dataset: DatasetArg,
+        out: PathBuf,
+        size: u32,
+    ) -> CollectArgs {
+        CollectArgs {
+            split: if train {
+                CollectSplit::Train
+            } else {
+                CollectSplit::Val
+            },
+            episodes,
+            houses,
+            seed,
+            dataset,
+            out,
+            frames: false,
+            size,
+        }
+    }
 }
 
 pub fn collect(args: CollectArgs) -> Result<()> {

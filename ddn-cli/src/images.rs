@@ -198,9 +198,28 @@ pub fn boxes_png(
     image: &ddn_grounding::RgbImage,
     boxes: &[(ddn_metrics::BBox, String)],
 ) -> Result<()> {
-    crate::plots::register_font();
     let (w, h) = (image.width(), image.height());
-    let mut buf = image.as_bytes().to_vec();
+    let buf = draw_boxes(image.as_bytes().to_vec(), w, h, boxes)?;
+    let img =
+        RgbImage::from_raw(w, h, buf).ok_or_else(|| anyhow!("frame buffer has the wrong size"))?;
+    let bytes = {
+        let mut out = std::io::Cursor::new(Vec::new());
+        img.write_to(&mut out, image::ImageFormat::Png)
+            .with_context(|| format!("cannot encode {}", path.display()))?;
+        out.into_inner()
+    };
+    ddn_dataset::io::write_atomic(path, &bytes)
+        .with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// `boxes` drawn, labelled, into an RGB buffer of `w` × `h` pixels.
+pub fn draw_boxes(
+    mut buf: Vec<u8>,
+    w: u32,
+    h: u32,
+    boxes: &[(ddn_metrics::BBox, String)],
+) -> Result<Vec<u8>> {
+    crate::plots::register_font();
     {
         let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
         for (i, (b, label)) in boxes.iter().enumerate() {
@@ -218,14 +237,5 @@ pub fn boxes_png(
         }
         root.present().map_err(|e| anyhow!("{e}"))?;
     }
-    let img =
-        RgbImage::from_raw(w, h, buf).ok_or_else(|| anyhow!("frame buffer has the wrong size"))?;
-    let bytes = {
-        let mut out = std::io::Cursor::new(Vec::new());
-        img.write_to(&mut out, image::ImageFormat::Png)
-            .with_context(|| format!("cannot encode {}", path.display()))?;
-        out.into_inner()
-    };
-    ddn_dataset::io::write_atomic(path, &bytes)
-        .with_context(|| format!("cannot write {}", path.display()))
+    Ok(buf)
 }

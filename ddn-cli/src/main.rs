@@ -9,6 +9,7 @@ mod eval_cmd;
 mod images;
 mod perception_cmd;
 mod plots;
+mod policy_cmd;
 mod sim_cmd;
 mod train_cmd;
 

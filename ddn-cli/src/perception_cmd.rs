@@ -81,6 +81,34 @@ pub struct PerceptionArgs {
     dataset: DatasetArg,
 }
 
+impl PerceptionArgs {
+    /// The command's defaults into `out` (what `ddn train policy` builds when it is given
+    /// no perception run).
+    pub fn defaults(
+        out: PathBuf,
+        dataset: DatasetArg,
+        model: PathBuf,
+        attribute: Option<PathBuf>,
+    ) -> PerceptionArgs {
+        PerceptionArgs {
+            out,
+            frames: 3000,
+            steps: PerceptionTrainConfig::default().steps,
+            batch: PerceptionTrainConfig::default().batch,
+            seed: 2023,
+            lr: PerceptionTrainConfig::default().lr,
+            houses: 200,
+            eval_split: EvalSplit::Test,
+            eval_frames: 500,
+            size: 300,
+            model,
+            stop_at: None,
+            attribute,
+            dataset,
+        }
+    }
+}
+
 /// Which houses a perception run is scored on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
 #[serde(rename_all = "lowercase")]

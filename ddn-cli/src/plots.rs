@@ -379,3 +379,76 @@ pub fn perception_curves(
         &lines,
     )
 }
+
+/// curves.png of a policy run: the training loss and action accuracy (20-step means), and
+/// after each validated epoch the offline validation accuracy and the closed-loop
+/// validation NSR, against the optimiser step.
+pub fn policy_curves(
+    path: &Path,
+    log: &[ddn_policy::learned::train::PolicyLogEntry],
+    validation: &[ddn_policy::learned::train::ValidationEntry],
+    steps_per_epoch: usize,
+) -> Result<()> {
+    if log.is_empty() {
+        return Ok(());
+    }
+    let series = |f: fn(&ddn_policy::learned::train::PolicyLogEntry) -> f32| -> Vec<(f64, f64)> {
+        let raw: Vec<(f64, f64)> = log
+            .iter()
+            .map(|e| (e.step as f64, f64::from(f(e))))
+            .collect();
+        trailing_mean(&raw)
+    };
+    let at = |epoch: usize| (epoch * steps_per_epoch) as f64;
+    let mut lines = vec![
+        Line {
+            label: Some("training loss (cross-entropy)".into()),
+            points: series(|e| e.loss),
+            color: PALETTE[0],
+            width: 2,
+            dots: false,
+        },
+        Line {
+            label: Some("training action accuracy".into()),
+            points: series(|e| e.accuracy),
+            color: PALETTE[1],
+            width: 2,
+            dots: false,
+        },
+        Line {
+            label: Some("validation action accuracy".into()),
+            points: validation
+                .iter()
+                .map(|v| (at(v.epoch), f64::from(v.accuracy)))
+                .collect(),
+            color: PALETTE[2],
+            width: 2,
+            dots: true,
+        },
+    ];
+    let nsr: Vec<(f64, f64)> = validation
+        .iter()
+        .filter_map(|v| v.nsr.map(|n| (at(v.epoch), f64::from(n))))
+        .collect();
+    if !nsr.is_empty() {
+        lines.push(Line {
+            label: Some("validation NSR (closed loop)".into()),
+            points: nsr,
+            color: PALETTE[3 % PALETTE.len()],
+            width: 2,
+            dots: true,
+        });
+    }
+    let ymax = lines
+        .iter()
+        .flat_map(|l| l.points.iter().map(|p| p.1))
+        .fold(1.0f64, f64::max)
+        * 1.05;
+    line_chart(
+        path,
+        "DDN policy: behaviour cloning",
+        "loss / share",
+        0.0..ymax,
+        &lines,
+    )
+}

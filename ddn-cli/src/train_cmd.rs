@@ -36,6 +36,14 @@ pub enum TrainCommand {
     /// Writes run.json, checkpoint.safetensors, log.jsonl, loss.png, eval.json and
     /// examples/ to --out; rerunning with the same --out resumes.
     Perception(crate::perception_cmd::PerceptionArgs),
+    /// Train the DDN policy by behaviour cloning on A* expert trajectories: frames
+    /// re-rendered at the stored poses go once through the perception front end and the
+    /// frozen attribute module into a feature store (OUT/features), then the policy
+    /// (proposal tokens, fusion transformer, demand query, LSTM, action head) is trained
+    /// with per-step cross-entropy, validated offline and closed-loop on validation houses
+    /// (the best closed-loop NSR is kept as best.safetensors). Earlier stages not given are
+    /// built with their defaults inside OUT. Rerunning with the same --out resumes.
+    Policy(crate::policy_cmd::PolicyArgs),
 }
 
 #[derive(Clone, Copy, Debug, clap::ValueEnum)]
@@ -113,6 +121,7 @@ pub fn run(cmd: TrainCommand) -> Result<()> {
     match cmd {
         TrainCommand::Attribute(args) => attribute(args),
         TrainCommand::Perception(args) => crate::perception_cmd::perception(args),
+        TrainCommand::Policy(args) => crate::policy_cmd::policy(args),
     }
 }
 
@@ -132,6 +141,12 @@ impl AttributeArgs {
             cache: None,
             stop_at: None,
         }
+    }
+
+    /// The same run with the `mlp` preset (the w/o-attr-transformer ablation).
+    pub fn mlp(mut self) -> AttributeArgs {
+        self.preset = Preset::Mlp;
+        self
     }
 }
 

@@ -88,5 +88,174 @@ fn frames(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(all, benches, frames);
+/// The learned agent on 300 × 300 frames at its real sizes (weights drawn at random, which
+/// gives the worst case of 16 proposals a frame): the step encoder (front end and the
+/// paper attribute module over 16 proposals), one policy step of each preset, the whole
+/// agent step, and a behaviour-cloning step of 16 trajectories of 15 steps.
+fn learned(c: &mut Criterion) {
+    use candle_core::Device;
+    use ddn_attribute::{AttributeConfig, AttributeModule};
+    use ddn_grounding::{FrontEnd, FrontEndConfig};
+    use ddn_policy::learned::agent::step_batch;
+    use ddn_policy::learned::store::{FeatureStore, StoreShape, StoredTrajectory, to_f16_bits};
+    use ddn_policy::learned::train::{PolicyTrainConfig, PolicyTrainer};
+    use ddn_policy::learned::{
+        DdnAgent, DdnModels, DdnPolicy, DemandTable, PolicyConfig, StepEncoder,
+    };
+    use ddn_policy::{Agent, Task};
+    use rand::{RngExt, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+    use std::sync::Arc;
+
+    let dev = Device::Cpu;
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let (fe, _) = FrontEnd::init(&FrontEndConfig::new(384), &dev, &mut rng).expect("front end");
+    let (module, _) =
+        AttributeModule::init(&AttributeConfig::paper(384, 384), &dev, &mut rng).expect("module");
+    let enc = StepEncoder::new(fe, Some(module), &dev).expect("encoder");
+    let houses = HouseSet::generate(
+        [ddn_sim_bridge::HouseSplit::Test.seed(0)],
+        &Default::default(),
+    )
+    .expect("house");
+    let house = ddn_sim_bridge::HouseRef::Seed(ddn_sim_bridge::HouseSplit::Test.seed(0));
+    let mut sim = houses
+        .simulator(
+            &house,
+            SimConfig {
+                camera: CameraConfig::default(),
+                render: false,
+            },
+        )
+        .expect("sim");
+    use ddn_sim_bridge::Simulator;
+    let nav = &houses.get(&house).expect("house").nav;
+    let (w, h, ox, oz) = nav.extent();
+    let (ix, iz) = (0..w as i32 * h as i32)
+        .map(|i| {
+            (
+                ox + w as i32 / 2 + i % w as i32 - w as i32 / 2,
+                oz + i / w as i32,
+            )
+        })
+        .find(|&(x, z)| nav.is_free(x, z))
+        .expect("a free node");
+    let pose = ddn_sim_bridge::Pose {
+        ix,
+        iz,
+        yaw: 0,
+        horizon: 0,
+    };
+    let mut obs = sim
+        .reset(&ddn_sim_bridge::EpisodeStart {
+            pose,
+            max_steps: 100,
+        })
+        .expect("reset");
+    obs.frame = Some(sim.current_frame().expect("frame"));
+    let image = ddn_policy::frames::rgb_image(obs.frame.as_ref().expect("frame")).expect("image");
+    let demand: Vec<f32> = (0..384)
+        .map(|i| ((i * 7) % 13) as f32 / 13.0 - 0.5)
+        .collect();
+
+    let mut g = c.benchmark_group("learned");
+    g.sample_size(20);
+    g.throughput(Throughput::Elements(1));
+    g.bench_function("step_encoder_300", |b| {
+        b.iter(|| {
+            black_box(
+                enc.encode(std::slice::from_ref(&image), &demand)
+                    .expect("features"),
+            )
+        })
+    });
+    let features = enc
+        .encode(std::slice::from_ref(&image), &demand)
+        .expect("features")
+        .remove(0);
+    for preset in ["quick", "paper"] {
+        let cfg = PolicyConfig::preset(preset, 512, 384, enc.global_dim(), 16).expect("preset");
+        let (policy, _) = DdnPolicy::init(&cfg, &dev, &mut rng).expect("policy");
+        let state = policy.start_state(1).expect("state");
+        g.bench_function(format!("policy_step_{preset}"), |b| {
+            b.iter(|| {
+                let batch = step_batch(&features, &demand, 0, 16, &dev).expect("batch");
+                black_box(policy.step(&batch, &state).expect("step"))
+            })
+        });
+    }
+    let cfg = PolicyConfig::quick(512, 384, enc.global_dim(), 16);
+    let (policy, _) = DdnPolicy::init(&cfg, &dev, &mut rng).expect("policy");
+    let mut table = DemandTable::default();
+    table.0.insert("I am thirsty.".into(), demand.clone());
+    let models = Arc::new(DdnModels {
+        encoder: enc,
+        policy,
+        demands: Arc::new(table),
+        device: dev.clone(),
+    });
+    let mut agent = DdnAgent::new("ddn", models);
+    agent
+        .reset(&Task {
+            demand: "I am thirsty.",
+            oracle: None,
+        })
+        .expect("reset");
+    g.bench_function("agent_step_quick_300", |b| {
+        b.iter(|| black_box(agent.act(&obs).expect("act")))
+    });
+    g.finish();
+
+    let shape = StoreShape {
+        k: 16,
+        slot_dim: 512,
+        global_dim: 64,
+        demand_dim: 384,
+    };
+    let trajectories = (0..16)
+        .map(|i| {
+            let n = 15;
+            let slots: Vec<f32> = (0..n * 16 * 512)
+                .map(|_| rng.random_range(-0.1f32..0.1))
+                .collect();
+            StoredTrajectory {
+                id: format!("t/{i}"),
+                demand: demand.clone(),
+                labels: (0..n).map(|j| (j % 6) as u8).collect(),
+                prev: (0..n).map(|j| ((j + 5) % 7) as u8).collect(),
+                slots: to_f16_bits(&slots),
+                boxes: (0..n * 16)
+                    .flat_map(|_| [0.1, 0.1, 0.4, 0.5, 0.3, 0.2])
+                    .collect(),
+                global: vec![0.1; n * 64],
+            }
+        })
+        .collect();
+    let store = FeatureStore {
+        shape,
+        trajectories,
+    };
+    let mut g = c.benchmark_group("learned_training");
+    g.sample_size(10);
+    g.throughput(Throughput::Elements(16 * 15));
+    for preset in ["quick", "paper"] {
+        let cfg = PolicyConfig::preset(preset, 512, 384, 64, 16).expect("preset");
+        let tc = PolicyTrainConfig {
+            epochs: 1_000_000,
+            batch: 16,
+            lr: 1e-3,
+            warmup: 0,
+            seed: 1,
+            inflection_weighting: true,
+        };
+        let mut trainer =
+            PolicyTrainer::new(&cfg, tc, store.clone(), "bench".into(), &dev).expect("trainer");
+        g.bench_function(format!("bc_step_16x15_{preset}"), |b| {
+            b.iter(|| black_box(trainer.step().expect("step")))
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(all, benches, frames, learned);
 criterion_main!(all);

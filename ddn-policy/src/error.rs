@@ -67,6 +67,10 @@ pub enum PolicyError {
     /// The episode lists could not be made or used.
     #[error("{0}")]
     Episodes(String),
+    /// A learned model (perception, attribute module, policy) failed or was given inputs
+    /// it cannot use.
+    #[error("{0}")]
+    Model(String),
     /// Aggregation failed.
     #[error(transparent)]
     Metrics(#[from] ddn_metrics::MetricsError),
@@ -74,3 +78,21 @@ pub enum PolicyError {
 
 /// The crate's result alias.
 pub type Result<T, E = PolicyError> = std::result::Result<T, E>;
+
+impl From<ddn_attribute::AttributeError> for PolicyError {
+    fn from(e: ddn_attribute::AttributeError) -> Self {
+        PolicyError::Model(e.to_string())
+    }
+}
+
+impl From<ddn_grounding::GroundingError> for PolicyError {
+    fn from(e: ddn_grounding::GroundingError) -> Self {
+        PolicyError::Model(e.to_string())
+    }
+}
+
+impl From<candle_core::Error> for PolicyError {
+    fn from(e: candle_core::Error) -> Self {
+        PolicyError::Model(e.to_string())
+    }
+}

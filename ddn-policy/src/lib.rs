@@ -9,14 +9,17 @@
 //! runner ([`eval`]): generic over the simulator (a factory makes one per episode's house),
 //! parallel (rayon), deterministic for a seed, and resumable, in a locked run folder that
 //! records what produced it ([`run`]), expert trajectories for imitation learning
-//! ([`trajectory`]), and labelled frames for training perception ([`frames`]).
+//! ([`trajectory`]), labelled frames for training perception ([`frames`]), and the learned
+//! DDN agent ([`learned`]): the policy network over attribute features of the perception
+//! front end's proposals, its feature store, behaviour cloning and DAgger, and the
+//! [`learned::DdnAgent`] that runs it with no privileged facts.
 //!
 //! Privileged facts are opt-in: only an agent whose [`Agent::privileged`] is true (the
 //! starred baselines) is given [`Task::oracle`].
 //!
-//! It depends on `ddn-sim-bridge` (the simulator, episodes, the A* expert) and `ddn-metrics`;
-//! the learned policy (attribute tokens, transformer, LSTM; imitation of the experts) comes
-//! with the attribute space and is not built yet.
+//! It depends on `ddn-sim-bridge` (the simulator, episodes, the A* expert), `ddn-metrics`,
+//! `ddn-attribute` (the attribute module and the neural-network toolkit) and
+//! `ddn-grounding` (perception).
 //!
 //! ```
 //! use std::sync::Arc;
@@ -49,6 +52,7 @@ pub mod episodes;
 mod error;
 pub mod eval;
 pub mod frames;
+pub mod learned;
 mod rollout;
 pub mod run;
 pub mod trajectory;

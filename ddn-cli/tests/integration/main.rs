@@ -816,3 +816,233 @@ fn train_perception_pauses_resumes_and_scores() {
         "{stderr}"
     );
 }
+
+/// `ddn train policy` on a handful of trajectories (behaviour cloning and one DAgger
+/// round): pause and resume give the log of a straight run; `ddn eval --agent ddn` runs
+/// the result; a mismatched or missing input is an error that names it.
+#[test]
+fn train_policy_resumes_and_its_agent_evaluates() {
+    let tmp = tempfile::tempdir().unwrap();
+    let m = model_dir();
+    let attribute = tmp.path().join("attribute");
+    let o = ddn(&[
+        "train",
+        "attribute",
+        "--steps",
+        "2",
+        "--model",
+        &m,
+        "--out",
+        attribute.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o).1);
+    let perception = tmp.path().join("perception");
+    let o = ddn(&[
+        "train",
+        "perception",
+        "--frames",
+        "8",
+        "--steps",
+        "2",
+        "--batch",
+        "4",
+        "--houses",
+        "2",
+        "--eval-frames",
+        "2",
+        "--size",
+        "64",
+        "--model",
+        &m,
+        "--attribute",
+        attribute.to_str().unwrap(),
+        "--out",
+        perception.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o).1);
+    let trajectories = tmp.path().join("trajectories");
+    let features = tmp.path().join("features");
+    let run = |dir: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "train",
+            "policy",
+            "--episodes",
+            "6",
+            "--houses",
+            "4",
+            "--val-trajectories",
+            "3",
+            "--val-episodes",
+            "2",
+            "--epochs",
+            "2",
+            "--eval-every",
+            "1",
+            "--batch",
+            "4",
+            "--size",
+            "64",
+            "--dagger",
+            "1",
+            "--dagger-episodes",
+            "2",
+            "--dagger-epochs",
+            "1",
+            "--model",
+        ];
+        args.push(&m);
+        let (a, p, t, f) = (
+            attribute.to_str().unwrap(),
+            perception.to_str().unwrap(),
+            trajectories.to_str().unwrap(),
+            features.to_str().unwrap(),
+        );
+        args.extend([
+            "--attribute",
+            a,
+            "--perception",
+            p,
+            "--trajectories",
+            t,
+            "--features",
+            f,
+        ]);
+        args.extend(["--out", dir.to_str().unwrap()]);
+        args.extend_from_slice(extra);
+        let o = ddn(&args);
+        let (stdout, stderr) = text(&o);
+        (o.status.code(), stdout, stderr)
+    };
+    let straight = tmp.path().join("straight");
+    let (code, stdout, stderr) = run(&straight, &[]);
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(
+        stdout.contains("best closed-loop validation NSR"),
+        "{stdout}"
+    );
+    for f in [
+        "run.json",
+        "agent.json",
+        "bc-checkpoint.safetensors",
+        "bc-best.safetensors",
+        "bc-log.jsonl",
+        "bc-validation.jsonl",
+        "bc-curves.png",
+        "dagger-1-best.safetensors",
+        "best.safetensors",
+        "eval.json",
+    ] {
+        assert!(straight.join(f).is_file(), "{f} missing");
+    }
+    assert!(trajectories.join("trajectories.jsonl").is_file());
+    assert!(
+        features
+            .join("train")
+            .join("shard-0000.safetensors")
+            .is_file()
+    );
+
+    let paused = tmp.path().join("paused");
+    let (code, _, stderr) = run(&paused, &["--stop-at", "1"]);
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(stderr.contains("paused at bc step 1 of 4"), "{stderr}");
+    let (code, _, stderr) = run(&paused, &[]);
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(stderr.contains("resuming at step 1"), "{stderr}");
+    let log = |d: &Path, f: &str| std::fs::read_to_string(d.join(f)).unwrap();
+    assert_eq!(log(&paused, "bc-log.jsonl"), log(&straight, "bc-log.jsonl"));
+    assert_eq!(
+        log(&paused, "dagger-1-log.jsonl"),
+        log(&straight, "dagger-1-log.jsonl")
+    );
+    let (code, _, stderr) = run(&paused, &["--lr", "0.5"]);
+    assert_eq!(code, Some(1), "{stderr}");
+    assert!(stderr.contains("training.lr"), "{stderr}");
+
+    // The agent on the fixed lists, twice the same.
+    let eval = |out: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "eval",
+            "--agent",
+            "ddn",
+            "--episodes",
+            "2",
+            "--seeds",
+            "1",
+            "--houses",
+            "4",
+            "--size",
+            "64",
+            "--model",
+        ];
+        args.push(&m);
+        args.extend(["--out", out.to_str().unwrap()]);
+        args.extend_from_slice(extra);
+        let o = ddn(&args);
+        let (stdout, stderr) = text(&o);
+        (o.status.code(), stdout, stderr)
+    };
+    let c = straight.to_str().unwrap();
+    let e1 = tmp.path().join("eval1");
+    let (code, stdout, stderr) = eval(&e1, &["--checkpoint", c, "--weights", "bc-best"]);
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(stdout.contains("| ddn |"), "{stdout}");
+    let e2 = tmp.path().join("eval2");
+    let (code, _, stderr) = eval(&e2, &["--checkpoint", c, "--weights", "bc-best"]);
+    assert_eq!(code, Some(0), "{stderr}");
+    assert_eq!(log(&e1, "records.jsonl"), log(&e2, "records.jsonl"));
+    let (code, stdout, stderr) = eval(
+        &tmp.path().join("e3"),
+        &["--checkpoint", c, "--weights", "dagger-1-best"],
+    );
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(stdout.contains("| ddn + DAgger (1 round) |"), "{stdout}");
+    // Missing pieces are named.
+    let (code, _, stderr) = eval(&tmp.path().join("e4"), &[]);
+    assert_eq!(code, Some(1), "{stderr}");
+    assert!(
+        stderr.contains("--agent ddn needs --checkpoint DIR"),
+        "{stderr}"
+    );
+    let (code, _, stderr) = eval(
+        &tmp.path().join("e5"),
+        &["--checkpoint", c, "--weights", "worst"],
+    );
+    assert_eq!(code, Some(2), "{stderr}");
+    let (code, _, stderr) = eval(
+        &tmp.path().join("e6"),
+        &["--checkpoint", tmp.path().to_str().unwrap()],
+    );
+    assert_eq!(code, Some(1), "{stderr}");
+    assert!(stderr.contains("agent.json"), "{stderr}");
+    // An empty trajectory file is refused by name.
+    let empty = tmp.path().join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    std::fs::write(empty.join("trajectories.jsonl"), "").unwrap();
+    let o = ddn(&[
+        "train",
+        "policy",
+        "--trajectories",
+        empty.to_str().unwrap(),
+        "--attribute",
+        attribute.to_str().unwrap(),
+        "--perception",
+        perception.to_str().unwrap(),
+        "--model",
+        &m,
+        "--val-trajectories",
+        "2",
+        "--houses",
+        "4",
+        "--size",
+        "64",
+        "--out",
+        tmp.path().join("bad").to_str().unwrap(),
+    ]);
+    let (_, stderr) = text(&o);
+    assert_eq!(o.status.code(), Some(1), "{stderr}");
+    assert!(
+        stderr.contains("empty/trajectories.jsonl") && stderr.contains("holds no trajectory"),
+        "{stderr}"
+    );
+}

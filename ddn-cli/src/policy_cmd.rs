@@ -1,0 +1,907 @@
+//! `ddn train policy`: the DDN agent's policy, trained by behaviour cloning on A* expert
+//! trajectories over features precomputed once (perception front end, then the frozen
+//! attribute module), validated offline and closed-loop on validation houses, resumable.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use clap::builder::RangedU64ValueParser;
+use ddn_attribute::{AttributeConfig, AttributeModule, BEST_FILE, BertTextEncoder, TextEncoder};
+use ddn_dataset::hash::{FNV_OFFSET, fnv64_words};
+use ddn_dataset::io::{DirLock, check_identity};
+use ddn_grounding::Perception;
+use ddn_policy::eval::HouseSet;
+use ddn_policy::learned::prepare::{
+    closed_loop, dagger_trajectories, featurize, validation_episodes,
+};
+use ddn_policy::learned::store::{FeatureStore, StoreShape, build_store};
+use ddn_policy::learned::train::{
+    PolicyTrainConfig, PolicyTrainer, ValidationEntry, offline_scores,
+};
+use ddn_policy::learned::{Acting, DdnAgent, DdnModels, DemandTable, PolicyConfig, StepEncoder};
+use ddn_policy::trajectory::{TRAJECTORIES_FILE, Trajectory, read_trajectories};
+use ddn_sim_bridge::{CameraConfig, GeneratorConfig, HouseRef, HouseSplit};
+use rand::SeedableRng;
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+use crate::args::{DatasetArg, bar, holder, write_atomic};
+
+/// The weights `ddn eval --agent ddn` loads: the best by closed-loop validation NSR.
+pub const POLICY_BEST: &str = "best.safetensors";
+/// What `ddn eval --agent ddn` needs besides the weights.
+pub const AGENT_FILE: &str = "agent.json";
+
+/// The policy's size.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PolicyPreset {
+    /// Tokens of 64, one fusion layer, LSTM of 128; 400 trajectories, 12 epochs.
+    Quick,
+    /// Tokens of 128, two fusion layers, LSTM of 256; 4000 trajectories, 15 epochs.
+    Paper,
+}
+
+/// Which part of the method is taken away.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Ablation {
+    /// The full method.
+    None,
+    /// The attribute module randomly initialised (seed of the run), not contrastively
+    /// pretrained.
+    NoAttrPretrain,
+    /// The `mlp` attribute preset (pretrained) instead of the transformer.
+    NoAttrTransformer,
+    /// No attribute module: the proposals' embeddings go straight into the policy.
+    NoAttributeModule,
+}
+
+impl Ablation {
+    /// The row name in tables.
+    pub fn agent_name(self) -> &'static str {
+        match self {
+            Ablation::None => "ddn",
+            Ablation::NoAttrPretrain => "ddn w/o attr pretrain",
+            Ablation::NoAttrTransformer => "ddn w/o attr transformer",
+            Ablation::NoAttributeModule => "no attribute module",
+        }
+    }
+}
+
+#[derive(Debug, Args)]
+pub struct PolicyArgs {
+    /// The run folder. Rerunning with the same settings resumes.
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// The policy's size and the training length.
+    #[arg(long, value_enum, default_value_t = PolicyPreset::Quick)]
+    preset: PolicyPreset,
+    /// A `ddn collect --split train` folder of expert trajectories; without it, the
+    /// preset's number (or --episodes) is collected into OUT/trajectories and reused.
+    #[arg(long, value_name = "DIR")]
+    trajectories: Option<PathBuf>,
+    /// Trajectories to collect when --trajectories is not given (1..=200000).
+    #[arg(long, value_parser = RangedU64ValueParser::<usize>::new().range(1..=200_000))]
+    episodes: Option<usize>,
+    /// Training houses the collected trajectories are spread over (1..=5000).
+    #[arg(long, default_value_t = 1000, value_parser = RangedU64ValueParser::<u64>::new().range(1..=5000))]
+    houses: u64,
+    /// The attribute run (`ddn train attribute`); without it, the quick one is trained into
+    /// OUT/attribute (OUT/attribute-mlp for no-attr-transformer) and reused.
+    #[arg(long, value_name = "DIR")]
+    attribute: Option<PathBuf>,
+    /// The perception run (`ddn train perception`); without it, one is trained with its
+    /// defaults into OUT/perception and reused.
+    #[arg(long, value_name = "DIR")]
+    perception: Option<PathBuf>,
+    /// The ablation.
+    #[arg(long, value_enum, default_value_t = Ablation::None)]
+    ablation: Ablation,
+    /// Epochs (1..=1000; default: the preset's).
+    #[arg(long, value_parser = RangedU64ValueParser::<usize>::new().range(1..=1000))]
+    epochs: Option<usize>,
+    /// Trajectories per batch (1..=512).
+    #[arg(long, default_value_t = 16, value_parser = RangedU64ValueParser::<usize>::new().range(1..=512))]
+    batch: usize,
+    /// Peak learning rate, a number in (0, 1].
+    #[arg(long, default_value_t = 1e-3, value_parser = crate::train_cmd::parse_lr)]
+    lr: f64,
+    /// Seed of the weights, the batches and the validation episodes.
+    #[arg(long, default_value_t = 2023)]
+    seed: u64,
+    /// Validation-house episodes for the closed-loop NSR that picks the best checkpoint
+    /// (1..=2000).
+    #[arg(long, default_value_t = 40, value_parser = RangedU64ValueParser::<usize>::new().range(1..=2000))]
+    val_episodes: usize,
+    /// Validation-house trajectories for the offline action accuracy (1..=20000).
+    #[arg(long, default_value_t = 100, value_parser = RangedU64ValueParser::<usize>::new().range(1..=20_000))]
+    val_trajectories: usize,
+    /// Closed-loop validation every N epochs (and after the last) (1..=1000).
+    #[arg(long, default_value_t = 3, value_parser = RangedU64ValueParser::<usize>::new().range(1..=1000))]
+    eval_every: usize,
+    /// DAgger rounds after behaviour cloning (0..=20): the policy drives fresh training
+    /// episodes, the expert labels each pose visited, training goes on over all the data.
+    #[arg(long, default_value_t = 0, value_parser = RangedU64ValueParser::<usize>::new().range(0..=20))]
+    dagger: usize,
+    /// Episodes a DAgger round (1..=100000).
+    #[arg(long, default_value_t = 400, value_parser = RangedU64ValueParser::<usize>::new().range(1..=100_000))]
+    dagger_episodes: usize,
+    /// Epochs of training after each DAgger round (1..=1000).
+    #[arg(long, default_value_t = 4, value_parser = RangedU64ValueParser::<usize>::new().range(1..=1000))]
+    dagger_epochs: usize,
+    /// Where the feature stores live (shared by runs with the same perception, attribute
+    /// module and trajectories; default OUT/features).
+    #[arg(long, value_name = "DIR")]
+    features: Option<PathBuf>,
+    /// How the agent acts in closed-loop validation and, by default, in `ddn eval`:
+    /// greedy, or drawing from the policy's distribution (seeded per episode).
+    #[arg(long, value_enum, default_value_t = ActingArg::Sample)]
+    acting: ActingArg,
+    /// Pause after this many optimiser steps; the run resumes when the command is run again.
+    #[arg(long, value_name = "STEP", value_parser = RangedU64ValueParser::<usize>::new().range(1..=10_000_000))]
+    stop_at: Option<usize>,
+    /// The text encoder's folder.
+    #[arg(long, value_name = "DIR", default_value = ddn_attribute::DEFAULT_MODEL_DIR)]
+    model: PathBuf,
+    /// Frame size of the camera, square (16..=1024).
+    #[arg(long, default_value_t = 300, value_parser = RangedU64ValueParser::<u32>::new().range(crate::eval_cmd::SIZES))]
+    size: u32,
+    #[command(flatten)]
+    dataset: DatasetArg,
+}
+
+/// How the learned agent picks actions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ActingArg {
+    /// The most likely action.
+    Greedy,
+    /// A draw from the policy's distribution, seeded per (seed, episode).
+    Sample,
+}
+
+impl ActingArg {
+    /// The library's enum.
+    pub fn acting(self) -> Acting {
+        match self {
+            ActingArg::Greedy => Acting::Greedy,
+            ActingArg::Sample => Acting::Sample,
+        }
+    }
+}
+
+/// What `ddn eval --agent ddn` reads from a policy run (agent.json).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct AgentSpec {
+    /// The table's row name.
+    pub name: String,
+    /// The ablation.
+    pub ablation: Ablation,
+    /// The perception checkpoint.
+    pub perception: PathBuf,
+    /// The attribute module's weights (None: untrained of `attribute_seed`, or no module).
+    pub attribute: Option<PathBuf>,
+    /// Seed of the untrained attribute module (no-attr-pretrain).
+    pub attribute_seed: Option<u64>,
+    /// Whether the slots are attribute features.
+    pub uses_attribute_module: bool,
+    /// The text encoder's id.
+    pub text_encoder: String,
+    /// The dataset the run was trained on.
+    pub dataset: String,
+    /// How it acts unless `ddn eval --acting` says otherwise.
+    pub acting: ActingArg,
+}
+
+fn fingerprint_file(path: &Path) -> Result<String> {
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    Ok(format!("{:016x}", fnv64_words(FNV_OFFSET, &bytes)))
+}
+
+/// The step encoder an agent spec describes.
+pub fn step_encoder(spec: &AgentSpec, device: &candle_core::Device) -> Result<StepEncoder> {
+    let fe = ddn_grounding::train::load_front_end_for(
+        &spec.perception,
+        device,
+        384,
+        ddn_grounding::DEFAULT_K,
+    )
+    .with_context(|| format!("cannot load the front end {}", spec.perception.display()))?;
+    let module = if !spec.uses_attribute_module {
+        None
+    } else if let Some(p) = &spec.attribute {
+        Some(
+            AttributeModule::load(p, device)
+                .with_context(|| format!("cannot load the attribute module {}", p.display()))?,
+        )
+    } else {
+        let seed = spec.attribute_seed.unwrap_or(0);
+        let (m, _) = AttributeModule::init(
+            &AttributeConfig::paper(384, fe.dim()),
+            device,
+            &mut rand_chacha::ChaCha8Rng::seed_from_u64(seed),
+        )?;
+        Some(m)
+    };
+    Ok(StepEncoder::new(fe, module, device)?)
+}
+
+/// Every distinct demand of `demands`, encoded once.
+pub fn demand_table<'a>(
+    encoder: &BertTextEncoder,
+    demands: impl IntoIterator<Item = &'a str>,
+) -> Result<DemandTable> {
+    let mut uniq: Vec<&str> = demands.into_iter().collect();
+    uniq.sort_unstable();
+    uniq.dedup();
+    let mut map = HashMap::with_capacity(uniq.len());
+    for chunk in uniq.chunks(64) {
+        for (d, v) in chunk.iter().zip(encoder.encode(chunk)?) {
+            map.insert((*d).to_owned(), v);
+        }
+    }
+    Ok(DemandTable(map))
+}
+
+fn houses_of(ts: &[Trajectory]) -> Result<HouseSet> {
+    let mut seeds: Vec<u64> = ts.iter().filter_map(|t| t.house.seed()).collect();
+    seeds.sort_unstable();
+    seeds.dedup();
+    if ts.iter().any(|t| !matches!(t.house, HouseRef::Seed(_))) {
+        bail!("the policy trains on generated houses (seed:N); a trajectory names another house");
+    }
+    HouseSet::generate(seeds, &GeneratorConfig::default()).context("cannot build the houses")
+}
+
+/// Trajectories from `dir`, or collected into it first.
+fn trajectories(
+    dir: &Path,
+    split: &str,
+    n: usize,
+    houses: u64,
+    seed: u64,
+    args: &PolicyArgs,
+) -> Result<Vec<Trajectory>> {
+    let file = dir.join(TRAJECTORIES_FILE);
+    if !file.exists() {
+        eprintln!("collecting {n} {split} trajectories into {}", dir.display());
+        crate::eval_cmd::collect(crate::eval_cmd::CollectArgs::new(
+            split == "train",
+            n,
+            houses,
+            seed,
+            args.dataset.clone(),
+            dir.to_owned(),
+            args.size,
+        ))?;
+    }
+    Ok(read_trajectories(&file)?)
+}
+
+pub fn policy(args: PolicyArgs) -> Result<()> {
+    let t0 = Instant::now();
+    let out = args.out.clone();
+    let device = candle_core::Device::Cpu;
+    let (episodes, epochs) = match args.preset {
+        PolicyPreset::Quick => (400, 12),
+        PolicyPreset::Paper => (4000, 15),
+    };
+    let episodes = args.episodes.unwrap_or(episodes);
+    let epochs = args.epochs.unwrap_or(epochs);
+    let camera = CameraConfig::with_size(args.size, args.size);
+    std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
+    let _lock = DirLock::acquire(&out, &holder())?;
+    let encoder =
+        BertTextEncoder::load(&args.model, &device).context("cannot load the text encoder")?;
+
+    // The earlier stages: given, or built with their quick defaults inside OUT.
+    let perception_dir = match &args.perception {
+        Some(d) => d.clone(),
+        None => {
+            let d = out.join("perception");
+            if !d.join("eval.json").exists() {
+                eprintln!("training the perception front end into {}", d.display());
+                crate::perception_cmd::perception(
+                    crate::perception_cmd::PerceptionArgs::defaults(
+                        d.clone(),
+                        args.dataset.clone(),
+                        args.model.clone(),
+                        args.attribute.clone(),
+                    ),
+                )?;
+            }
+            d
+        }
+    };
+    let perception_ckpt = perception_dir.join("checkpoint.safetensors");
+    let attribute_dir = match (&args.attribute, args.ablation) {
+        (_, Ablation::NoAttributeModule | Ablation::NoAttrPretrain) => None,
+        (Some(d), _) => Some(d.clone()),
+        (None, a) => {
+            let mlp = a == Ablation::NoAttrTransformer;
+            let d = out.join(if mlp { "attribute-mlp" } else { "attribute" });
+            if !d.join("eval.json").exists() {
+                eprintln!("training the attribute module into {}", d.display());
+                let mut a = crate::train_cmd::AttributeArgs::quick(
+                    args.dataset.clone(),
+                    d.clone(),
+                    args.model.clone(),
+                );
+                if mlp {
+                    a = a.mlp();
+                }
+                crate::train_cmd::attribute(a)?;
+            }
+            Some(d)
+        }
+    };
+    let spec = AgentSpec {
+        name: args.ablation.agent_name().to_owned(),
+        ablation: args.ablation,
+        perception: std::path::absolute(&perception_ckpt)?,
+        attribute: attribute_dir
+            .as_ref()
+            .map(|d| std::path::absolute(d.join(BEST_FILE)))
+            .transpose()?,
+        attribute_seed: (args.ablation == Ablation::NoAttrPretrain).then_some(args.seed),
+        uses_attribute_module: args.ablation != Ablation::NoAttributeModule,
+        text_encoder: encoder.id().to_owned(),
+        dataset: args.dataset.describe(),
+        acting: args.acting,
+    };
+    if let Some(p) = &spec.attribute {
+        let cfg = AttributeModule::load(p, &device)
+            .with_context(|| format!("cannot load {}", p.display()))?;
+        let is_mlp = matches!(cfg.config().backbone, ddn_attribute::Backbone::Mlp { .. });
+        if is_mlp != (args.ablation == Ablation::NoAttrTransformer) {
+            bail!(
+                "{}: an attribute module of the {} preset, but --ablation {} wants the {} preset",
+                p.display(),
+                if is_mlp { "mlp" } else { "paper" },
+                serde_json::to_value(args.ablation)?.as_str().unwrap_or("?"),
+                if is_mlp { "paper" } else { "mlp" }
+            );
+        }
+    }
+    let step_enc = step_encoder(&spec, &device)?;
+    let shape = StoreShape {
+        k: step_enc.k(),
+        slot_dim: step_enc.slot_dim(),
+        global_dim: step_enc.global_dim(),
+        demand_dim: encoder.dim(),
+    };
+
+    let train_dir = args
+        .trajectories
+        .clone()
+        .unwrap_or_else(|| out.join("trajectories"));
+    let train = trajectories(&train_dir, "train", episodes, args.houses, args.seed, &args)?;
+    let val_dir = out.join("val-trajectories");
+    let val = trajectories(
+        &val_dir,
+        "val",
+        args.val_trajectories,
+        200,
+        args.seed,
+        &args,
+    )?;
+    let train_fp = fingerprint_file(&train_dir.join(TRAJECTORIES_FILE))?;
+    let val_fp = fingerprint_file(&val_dir.join(TRAJECTORIES_FILE))?;
+    let perception_fp = fingerprint_file(&perception_ckpt)?;
+    let attribute_fp = match &spec.attribute {
+        Some(p) => fingerprint_file(p)?,
+        None if spec.uses_attribute_module => format!("untrained paper module, seed {}", args.seed),
+        None => "none".to_owned(),
+    };
+    let model = PolicyConfig::preset(
+        match args.preset {
+            PolicyPreset::Quick => "quick",
+            PolicyPreset::Paper => "paper",
+        },
+        shape.slot_dim,
+        shape.demand_dim,
+        shape.global_dim,
+        shape.k,
+    )?;
+    let train_cfg = PolicyTrainConfig {
+        epochs,
+        batch: args.batch,
+        lr: args.lr,
+        warmup: 20,
+        seed: args.seed,
+        inflection_weighting: true,
+    };
+    train_cfg.validate()?;
+    check_identity(
+        &out,
+        &json!({
+            "command": "train policy",
+            "ddn_version": env!("CARGO_PKG_VERSION"),
+            "preset": args.preset,
+            "ablation": args.ablation,
+            "model": model,
+            "training": train_cfg,
+            "trajectories": train_fp,
+            "val_trajectories": val_fp,
+            "perception": perception_fp,
+            "attribute": attribute_fp,
+            "text_encoder": encoder.id(),
+            "camera": args.size,
+            "val_episodes": args.val_episodes,
+            "eval_every": args.eval_every,
+            "acting": args.acting,
+            "dagger": [args.dagger, args.dagger_episodes, args.dagger_epochs],
+            "dataset": args.dataset.describe(),
+        }),
+    )?;
+    write_atomic(&out.join(AGENT_FILE), &serde_json::to_string_pretty(&spec)?)?;
+
+    // The feature stores (computed once, resumable shard by shard).
+    let t_feat = Instant::now();
+    let demands = demand_table(
+        &encoder,
+        train.iter().chain(&val).map(|t| t.demand.as_str()),
+    )?;
+    let store_id = |fp: &str| {
+        json!({"trajectories": fp, "perception": perception_fp, "attribute": attribute_fp,
+               "slots": step_enc.kind(), "text_encoder": encoder.id(), "camera": args.size})
+        .to_string()
+    };
+    let features_dir = args
+        .features
+        .clone()
+        .unwrap_or_else(|| out.join("features"));
+    let make_store = |name: &str, ts: &[Trajectory], fp: &str| -> Result<FeatureStore> {
+        let houses = houses_of(ts)?;
+        let pb = bar(ts.len() as u64, name);
+        let store = build_store(
+            &features_dir.join(name),
+            &store_id(fp),
+            shape,
+            ts.len(),
+            &|r| featurize(&ts[r], &houses, camera, &step_enc, &demands),
+            &|done| pb.set_position(done as u64),
+        )?;
+        pb.finish_and_clear();
+        Ok(store)
+    };
+    let train_store = make_store("train", &train, &train_fp)?;
+    let val_store = make_store("val", &val, &val_fp)?;
+    let feat_s = t_feat.elapsed().as_secs_f64();
+    eprintln!(
+        "features: {} training trajectories ({} steps), {} validation ({} steps) in {feat_s:.1} s",
+        train_store.trajectories.len(),
+        train_store.steps(),
+        val_store.trajectories.len(),
+        val_store.steps()
+    );
+
+    // Closed-loop validation episodes in validation houses.
+    let val_houses = HouseSet::generate(
+        (0..200).map(|i| HouseSplit::Val.seed(i)),
+        &GeneratorConfig::default(),
+    )?;
+    let dataset = args.dataset.load()?;
+    let val_eps = validation_episodes(
+        &dataset,
+        &val_houses,
+        HouseSplit::Val,
+        200,
+        args.val_episodes,
+        args.seed,
+    )?;
+    let mut all_demands = demands.0.clone();
+    all_demands.extend(demand_table(&encoder, val_eps.iter().map(|e| e.demand.as_str()))?.0);
+    let demand_feats: Arc<dyn ddn_policy::learned::DemandFeatures> =
+        Arc::new(DemandTable(all_demands));
+
+    let ctx = Phase {
+        out: &out,
+        device: &device,
+        val_store: &val_store,
+        val_eps: &val_eps,
+        val_houses: &val_houses,
+        camera,
+        step_enc: &step_enc,
+        demands: demand_feats.clone(),
+        name: &spec.name,
+        acting: args.acting.acting(),
+        eval_every: args.eval_every,
+        stop_at: args.stop_at,
+    };
+    let t_train = Instant::now();
+    let mut timings = Timings::default();
+    let mut trainer = PolicyTrainer::new(
+        &model,
+        train_cfg.clone(),
+        train_store.clone(),
+        store_id(&train_fp),
+        &device,
+    )?;
+    let Some(bc) = ctx.run(&mut trainer, "bc", None, &mut timings)? else {
+        return Ok(());
+    };
+    let mut phases = vec![
+        json!({"phase": "behaviour cloning", "trajectories": train_store.trajectories.len(), "best": bc}),
+    ];
+    let mut current = trainer;
+    let mut best_nsr = bc.nsr;
+    std::fs::copy(out.join("bc-best.safetensors"), out.join(POLICY_BEST))
+        .with_context(|| format!("cannot write {}", out.join(POLICY_BEST).display()))?;
+
+    // DAgger rounds: the current policy drives fresh training episodes, the expert labels
+    // every pose it visits, and training continues on everything gathered so far.
+    let mut aggregate = train_store;
+    if args.dagger > 0 {
+        let train_houses = HouseSet::generate(
+            (0..args.houses).map(|i| HouseSplit::Train.seed(i)),
+            &GeneratorConfig::default(),
+        )?;
+        for round in 1..=args.dagger {
+            let t_round = Instant::now();
+            let eps = validation_episodes(
+                &dataset,
+                &train_houses,
+                HouseSplit::Train,
+                args.houses,
+                args.dagger_episodes,
+                args.seed ^ (round as u64) << 32,
+            )?;
+            let mut table = demand_feats_map(&demand_feats, &encoder, &eps)?;
+            let models = Arc::new(DdnModels {
+                encoder: step_enc.clone(),
+                policy: current.policy().clone(),
+                demands: Arc::new(DemandTable(std::mem::take(&mut table))),
+                device: device.clone(),
+            });
+            let weights_fp = {
+                let tmp = out.join(format!("dagger-{round}-policy.safetensors"));
+                current.save_policy(&tmp)?;
+                fingerprint_file(&tmp)?
+            };
+            let id = json!({"dagger_round": round, "policy": weights_fp, "episodes": args.dagger_episodes,
+                            "perception": perception_fp, "attribute": attribute_fp, "slots": step_enc.kind()}).to_string();
+            let pb = bar(eps.len() as u64, "DAgger rollouts");
+            let gathered = {
+                let eps = &eps;
+                let houses = &train_houses;
+                let models = &models;
+                build_store(
+                    &features_dir.join(format!("dagger-{round}-{}", &weights_fp[..8])),
+                    &id,
+                    shape,
+                    eps.len(),
+                    &|r| Ok(dagger_trajectories(&eps[r], houses, camera, models)?.0),
+                    &|done| pb.set_position(done as u64),
+                )?
+            };
+            pb.finish_and_clear();
+            let steps = gathered.steps();
+            aggregate.trajectories.extend(gathered.trajectories);
+            let rollout_s = t_round.elapsed().as_secs_f64();
+            timings.dagger_rollouts_s += rollout_s;
+            eprintln!(
+                "DAgger round {round}: {} episodes, {steps} labelled steps in {rollout_s:.1} s; training on {} trajectories",
+                eps.len(),
+                aggregate.trajectories.len()
+            );
+            let cfg = PolicyTrainConfig {
+                epochs: args.dagger_epochs,
+                ..train_cfg.clone()
+            };
+            let mut next = PolicyTrainer::new(
+                &model,
+                cfg,
+                aggregate.clone(),
+                format!("{}+{id}", store_id(&train_fp)),
+                &device,
+            )?;
+            next.warm_start(current.params())?;
+            let Some(b) = ctx.run(
+                &mut next,
+                &format!("dagger-{round}"),
+                Some(current.policy()),
+                &mut timings,
+            )?
+            else {
+                return Ok(());
+            };
+            phases.push(json!({"phase": format!("DAgger round {round}"), "trajectories": aggregate.trajectories.len(), "rollout_s": rollout_s, "best": b}));
+            if b.nsr > best_nsr {
+                best_nsr = b.nsr;
+                std::fs::copy(
+                    out.join(format!("dagger-{round}-best.safetensors")),
+                    out.join(POLICY_BEST),
+                )?;
+            }
+            current = next;
+        }
+    }
+    let train_s =
+        t_train.elapsed().as_secs_f64() - timings.validation_s - timings.dagger_rollouts_s;
+    let doc = json!({
+        "agent": spec.name,
+        "best_validation_nsr": best_nsr,
+        "validation_episodes": val_eps.len(),
+        "training_trajectories": train.len(),
+        "dagger_rounds": args.dagger,
+        "phases": phases,
+        "features_s": feat_s,
+        "training_s": train_s,
+        "validation_s": timings.validation_s,
+        "dagger_rollouts_s": timings.dagger_rollouts_s,
+    });
+    write_atomic(&out.join("eval.json"), &serde_json::to_string_pretty(&doc)?)?;
+    println!(
+        "{}: best closed-loop validation NSR {best_nsr:.3} ({} episodes); features {feat_s:.1} s, training {train_s:.1} s, validation {:.1} s, DAgger rollouts {:.1} s; whole command {:.1} s; wrote {}",
+        spec.name,
+        val_eps.len(),
+        timings.validation_s,
+        timings.dagger_rollouts_s,
+        t0.elapsed().as_secs_f64(),
+        out.display()
+    );
+    Ok(())
+}
+
+/// Demand features for `eps` added to those already encoded.
+fn demand_feats_map(
+    known: &Arc<dyn ddn_policy::learned::DemandFeatures>,
+    encoder: &BertTextEncoder,
+    eps: &[ddn_sim_bridge::Episode],
+) -> Result<HashMap<String, Vec<f32>>> {
+    let mut map = HashMap::new();
+    let mut missing = Vec::new();
+    for e in eps {
+        match known.feature(&e.demand) {
+            Ok(v) => {
+                map.insert(e.demand.clone(), v);
+            }
+            Err(_) => missing.push(e.demand.as_str()),
+        }
+    }
+    map.extend(demand_table(encoder, missing)?.0);
+    Ok(map)
+}
+
+/// Seconds spent outside the optimiser.
+#[derive(Default)]
+struct Timings {
+    validation_s: f64,
+    dagger_rollouts_s: f64,
+}
+
+/// The best validated epoch of a phase.
+#[derive(Clone, Copy, Debug, Serialize)]
+struct PhaseBest {
+    epoch: usize,
+    nsr: f32,
+    accuracy: f32,
+}
+
+/// What a training phase (behaviour cloning, a DAgger round) validates against.
+struct Phase<'a> {
+    out: &'a Path,
+    device: &'a candle_core::Device,
+    val_store: &'a FeatureStore,
+    val_eps: &'a [ddn_sim_bridge::Episode],
+    val_houses: &'a HouseSet,
+    camera: CameraConfig,
+    step_enc: &'a StepEncoder,
+    demands: Arc<dyn ddn_policy::learned::DemandFeatures>,
+    name: &'a str,
+    acting: Acting,
+    eval_every: usize,
+    stop_at: Option<usize>,
+}
+
+impl Phase<'_> {
+    /// Trains `trainer` to its end (resuming from `{tag}-checkpoint.safetensors`), validating
+    /// after each epoch (closed loop every `eval_every` epochs and after the last), keeping
+    /// the best closed-loop weights as `{tag}-best.safetensors`, the logs as
+    /// `{tag}-log.jsonl` / `{tag}-validation.jsonl` and the curves as `{tag}-curves.png`.
+    /// None when paused by --stop-at.
+    fn run(
+        &self,
+        trainer: &mut PolicyTrainer,
+        tag: &str,
+        _from: Option<&ddn_policy::learned::DdnPolicy>,
+        timings: &mut Timings,
+    ) -> Result<Option<PhaseBest>> {
+        let out = self.out;
+        let ckpt = out.join(format!("{tag}-checkpoint.safetensors"));
+        if ckpt.exists() {
+            trainer.resume(&ckpt)?;
+            eprintln!("{tag}: resuming at step {}", trainer.steps_done());
+        }
+        let pb = bar(trainer.total_steps() as u64, tag);
+        pb.set_position(trainer.steps_done() as u64);
+        let first = trainer.steps_done();
+        let t = Instant::now();
+        let mut val_s = 0.0;
+        let per = trainer.steps_per_epoch();
+        while !trainer.finished() && self.stop_at.is_none_or(|s| trainer.steps_done() < s) {
+            let e = trainer.step()?;
+            pb.set_position(e.step as u64);
+            pb.set_message(format!("loss {:.3} acc {:.2}", e.loss, e.accuracy));
+            if !e.step.is_multiple_of(per) {
+                continue;
+            }
+            let epoch = e.step / per;
+            let tv = Instant::now();
+            let off = offline_scores(trainer.policy(), self.val_store, self.device)?;
+            let (loss, accuracy, done_recall) = (off.loss, off.accuracy, off.recall[5]);
+            let (nsr, nsr_other) = if epoch.is_multiple_of(self.eval_every) || trainer.finished() {
+                let models = Arc::new(DdnModels {
+                    encoder: self.step_enc.clone(),
+                    policy: trainer.policy().clone(),
+                    demands: self.demands.clone(),
+                    device: self.device.clone(),
+                });
+                let other = match self.acting {
+                    Acting::Greedy => Acting::Sample,
+                    Acting::Sample => Acting::Greedy,
+                };
+                let mut nsr = [0f32; 2];
+                for (n, acting) in nsr.iter_mut().zip([self.acting, other]) {
+                    let (v, records) =
+                        closed_loop(self.val_eps, self.val_houses, self.camera, |e| {
+                            DdnAgent::with_acting(
+                                self.name.to_owned(),
+                                models.clone(),
+                                acting,
+                                ddn_dataset::hash::keyed_seed(0, &e.id),
+                            )
+                        })?;
+                    *n = v;
+                    let done = records.iter().filter(|r| r.called_done).count();
+                    let steps: u32 = records.iter().map(|r| r.steps).sum();
+                    tracing::info!(
+                        "{tag} epoch {epoch}, {acting:?}: NSR {v:.3}, Done called in {done} of {} episodes, {:.1} steps on average",
+                        records.len(),
+                        f64::from(steps) / records.len().max(1) as f64
+                    );
+                }
+                (Some(nsr[0]), Some(nsr[1]))
+            } else {
+                (None, None)
+            };
+            val_s += tv.elapsed().as_secs_f64();
+            let best = best_of(trainer.validation());
+            trainer.push_validation(ValidationEntry {
+                epoch,
+                loss,
+                accuracy,
+                done_recall,
+                nsr,
+                nsr_other,
+            });
+            let closed = nsr.zip(nsr_other).map_or(String::new(), |(n, o)| {
+                format!(
+                    ", closed-loop NSR {n:.3} ({:?}; {o:.3} the other way; {} episodes)",
+                    self.acting,
+                    self.val_eps.len()
+                )
+            });
+            pb.suspend(|| {
+                eprintln!(
+                    "{tag} epoch {epoch}: train loss {:.3}, validation loss {loss:.3}, action accuracy {accuracy:.3}, Done recall {done_recall:.3}{closed}",
+                    e.loss
+                )
+            });
+            if let Some(n) = nsr
+                && best.is_none_or(|b| (n, accuracy) > (b.nsr, b.accuracy))
+            {
+                trainer.save_policy(&out.join(format!("{tag}-best.safetensors")))?;
+            }
+            save(trainer, out, tag)?;
+        }
+        save(trainer, out, tag)?;
+        pb.finish_and_clear();
+        timings.validation_s += val_s;
+        let trained = trainer.steps_done() - first;
+        if trained > 0 {
+            let s = t.elapsed().as_secs_f64() - val_s;
+            eprintln!(
+                "{tag}: trained {trained} steps in {s:.1} s ({:.2} steps/s) plus {val_s:.1} s of validation",
+                trained as f64 / s.max(1e-9)
+            );
+        }
+        if !trainer.finished() {
+            eprintln!(
+                "paused at {tag} step {} of {}; run the same command to resume",
+                trainer.steps_done(),
+                trainer.total_steps()
+            );
+            return Ok(None);
+        }
+        crate::plots::policy_curves(
+            &out.join(format!("{tag}-curves.png")),
+            trainer.log(),
+            trainer.validation(),
+            per,
+        )?;
+        Ok(best_of(trainer.validation()))
+    }
+}
+
+/// The best closed-loop validated epoch (ties: higher accuracy, then the earlier).
+fn best_of(v: &[ValidationEntry]) -> Option<PhaseBest> {
+    v.iter()
+        .filter_map(|e| {
+            e.nsr.map(|nsr| PhaseBest {
+                epoch: e.epoch,
+                nsr,
+                accuracy: e.accuracy,
+            })
+        })
+        .fold(None, |b: Option<PhaseBest>, x| match b {
+            Some(b) if (b.nsr, b.accuracy) >= (x.nsr, x.accuracy) => Some(b),
+            _ => Some(x),
+        })
+}
+
+fn save(trainer: &PolicyTrainer, out: &Path, tag: &str) -> Result<()> {
+    trainer.save_checkpoint(&out.join(format!("{tag}-checkpoint.safetensors")))?;
+    let mut text = String::new();
+    for e in trainer.log() {
+        text.push_str(&serde_json::to_string(e)?);
+        text.push('\n');
+    }
+    write_atomic(&out.join(format!("{tag}-log.jsonl")), &text)?;
+    let mut text = String::new();
+    for e in trainer.validation() {
+        text.push_str(&serde_json::to_string(e)?);
+        text.push('\n');
+    }
+    write_atomic(&out.join(format!("{tag}-validation.jsonl")), &text)
+}
+
+/// The models of a policy run folder, for evaluation.
+pub fn load_agent(
+    dir: &Path,
+    weights: &str,
+    device: &candle_core::Device,
+) -> Result<(AgentSpec, StepEncoder, ddn_policy::learned::DdnPolicy)> {
+    let spec_path = dir.join(AGENT_FILE);
+    let text = std::fs::read_to_string(&spec_path).with_context(|| {
+        format!(
+            "cannot read {}; --checkpoint names a folder written by `ddn train policy`",
+            spec_path.display()
+        )
+    })?;
+    let spec: AgentSpec = serde_json::from_str(&text)
+        .with_context(|| format!("{}: not an agent spec", spec_path.display()))?;
+    let best = dir.join(format!("{weights}.safetensors"));
+    let policy = ddn_policy::learned::train::load_policy(&best, device).with_context(|| {
+        format!(
+            "cannot load the policy {}; has the run finished a validated epoch?",
+            best.display()
+        )
+    })?;
+    let enc = step_encoder(&spec, device)?;
+    let c = policy.config();
+    if (c.k, c.slot_dim, c.global_dim) != (enc.k(), enc.slot_dim(), enc.global_dim()) {
+        bail!(
+            "{}: a policy for k {}, slots {}, global {}, but its front end and attribute module give {}, {}, {}",
+            best.display(),
+            c.k,
+            c.slot_dim,
+            c.global_dim,
+            enc.k(),
+            enc.slot_dim(),
+            enc.global_dim()
+        );
+    }
+    Ok((spec, enc, policy))
+}
+
+/// Its checkpoint's fingerprint, for the evaluation run's identity.
+pub fn checkpoint_fingerprint(dir: &Path, weights: &str) -> Result<String> {
+    fingerprint_file(&dir.join(format!("{weights}.safetensors")))
+}

@@ -1,0 +1,222 @@
+//! The DDN agent: the trained policy acting on what the camera sees, with no privileged
+//! facts. Each step the frame goes through the front end and the attribute module
+//! ([`StepEncoder`]), the policy picks an action, and at Done the agent names the proposal
+//! with the highest attribute score for the demand (until the visual-grounding selector of
+//! ddn-grounding takes that over).
+
+use std::collections::HashMap;
+use std::sync::Arc;
+
+use candle_core::{Device, Tensor};
+use ddn_attribute::nn::LstmState;
+use ddn_metrics::BBox;
+use ddn_sim_bridge::{Action, Frame, Observation};
+
+use crate::agent::{Agent, Task};
+use crate::error::{PolicyError, Result};
+use crate::frames::rgb_image;
+use crate::learned::features::{StepEncoder, StepFeatures};
+use crate::learned::model::{BOX_FEATURES, DdnPolicy, START_ACTION, StepBatch, greedy};
+
+/// Demand texts to demand features (the frozen text encoder's, computed once per demand).
+pub trait DemandFeatures: Send + Sync {
+    /// The feature of `demand`.
+    fn feature(&self, demand: &str) -> Result<Vec<f32>>;
+}
+
+/// Demand features encoded ahead of time (every demand of an episode list at once, which
+/// keeps the text encoder out of the evaluation threads).
+#[derive(Clone, Debug, Default)]
+pub struct DemandTable(pub HashMap<String, Vec<f32>>);
+
+impl DemandFeatures for DemandTable {
+    fn feature(&self, demand: &str) -> Result<Vec<f32>> {
+        self.0.get(demand).cloned().ok_or_else(|| {
+            PolicyError::Model(format!(
+                "no demand feature for {demand:?}; encode the episode list's demands first"
+            ))
+        })
+    }
+}
+
+/// What every DDN agent of a run shares.
+pub struct DdnModels {
+    /// Frames to step features.
+    pub encoder: StepEncoder,
+    /// The policy.
+    pub policy: DdnPolicy,
+    /// Demand features.
+    pub demands: Arc<dyn DemandFeatures>,
+    /// Where tensors live.
+    pub device: Device,
+}
+
+impl std::fmt::Debug for DdnModels {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("DdnModels")
+            .field("policy", self.policy.config())
+            .finish_non_exhaustive()
+    }
+}
+
+/// One step's policy input from its features.
+pub fn step_batch(
+    features: &StepFeatures,
+    demand: &[f32],
+    prev: usize,
+    k: usize,
+    device: &Device,
+) -> Result<StepBatch> {
+    let f = features.slots.len() / k.max(1);
+    let mask: Vec<f32> = features
+        .boxes
+        .chunks(BOX_FEATURES)
+        .map(|c| if c[4] > 0.0 { 1.0 } else { 0.0 })
+        .collect();
+    Ok(StepBatch {
+        slots: Tensor::from_slice(&features.slots, (1, k, f), device)?,
+        boxes: Tensor::from_slice(&features.boxes, (1, k, BOX_FEATURES), device)?,
+        mask: Tensor::from_vec(mask, (1, k), device)?,
+        global: Tensor::from_slice(&features.global, (1, features.global.len()), device)?,
+        demand: Tensor::from_slice(demand, (1, demand.len()), device)?,
+        prev_action: Tensor::from_vec(vec![prev as u32], 1, device)?,
+    })
+}
+
+/// How the agent turns the policy's logits into an action.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Acting {
+    /// The most likely action.
+    Greedy,
+    /// An action drawn from the policy's distribution, from a stream seeded per episode
+    /// (a greedy policy that meets a wall it did not expect sees the same frame again and
+    /// repeats itself; a draw breaks the loop).
+    Sample,
+}
+
+/// The learned DDN agent (see the [module docs](self)).
+#[derive(Debug)]
+pub struct DdnAgent {
+    name: String,
+    models: Arc<DdnModels>,
+    acting: Acting,
+    rng: rand_chacha::ChaCha8Rng,
+    demand: Vec<f32>,
+    state: Option<LstmState>,
+    prev: usize,
+    last: Option<StepFeatures>,
+}
+
+impl DdnAgent {
+    /// A greedy agent named `name` (for tables) on shared models.
+    pub fn new(name: impl Into<String>, models: Arc<DdnModels>) -> DdnAgent {
+        DdnAgent::with_acting(name, models, Acting::Greedy, 0)
+    }
+
+    /// An agent that acts as `acting` says, drawing (when it samples) from a stream seeded
+    /// by `seed` (the runner's per-episode stream).
+    pub fn with_acting(
+        name: impl Into<String>,
+        models: Arc<DdnModels>,
+        acting: Acting,
+        seed: u64,
+    ) -> DdnAgent {
+        DdnAgent {
+            name: name.into(),
+            models,
+            acting,
+            rng: rand::SeedableRng::seed_from_u64(seed),
+            demand: Vec::new(),
+            state: None,
+            prev: START_ACTION,
+            last: None,
+        }
+    }
+
+    /// The features of the last frame it acted on (proposals and their attribute scores).
+    pub fn last_features(&self) -> Option<&StepFeatures> {
+        self.last.as_ref()
+    }
+}
+
+impl Agent for DdnAgent {
+    type Error = PolicyError;
+
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn reset(&mut self, task: &Task<'_>) -> Result<()> {
+        self.demand = self.models.demands.feature(task.demand)?;
+        self.state = Some(self.models.policy.start_state(1)?);
+        self.prev = START_ACTION;
+        self.last = None;
+        Ok(())
+    }
+
+    fn act(&mut self, obs: &Observation) -> Result<Action> {
+        let frame = obs.frame.as_ref().ok_or_else(|| {
+            PolicyError::Model(
+                "the DDN agent needs a frame every step; the simulator rendered none".into(),
+            )
+        })?;
+        let m = &self.models;
+        let image = rgb_image(frame)?;
+        let features = m
+            .encoder
+            .encode(std::slice::from_ref(&image), &self.demand)?
+            .remove(0);
+        let batch = step_batch(&features, &self.demand, self.prev, m.encoder.k(), &m.device)?;
+        let state = match &self.state {
+            Some(s) => s,
+            None => return Err(PolicyError::Model("act before reset".into())),
+        };
+        let (logits, next) = m.policy.step(&batch, state)?;
+        let logits: Vec<f32> = logits.flatten_all()?.to_vec1()?;
+        let action = match self.acting {
+            Acting::Greedy => greedy(&logits),
+            Acting::Sample => sample(&logits, &mut self.rng),
+        };
+        self.state = Some(next);
+        self.prev = action.index();
+        self.last = Some(features);
+        Ok(action)
+    }
+
+    fn select_box(&mut self, _obs: &Observation, frame: &Frame) -> Result<Option<BBox>> {
+        let features = match &self.last {
+            Some(f) => f.clone(),
+            None => {
+                let image = rgb_image(frame)?;
+                self.models
+                    .encoder
+                    .encode(std::slice::from_ref(&image), &self.demand)?
+                    .remove(0)
+            }
+        };
+        let best = features
+            .scores
+            .iter()
+            .enumerate()
+            .max_by(|a, b| a.1.total_cmp(b.1).then(b.0.cmp(&a.0)))
+            .map(|(i, _)| features.percept.proposals[i].bbox);
+        Ok(best)
+    }
+}
+
+/// An action drawn from the softmax of `logits`.
+pub fn sample(logits: &[f32], rng: &mut impl rand::Rng) -> Action {
+    use rand::RngExt;
+    let max = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let p: Vec<f64> = logits.iter().map(|&v| f64::from(v - max).exp()).collect();
+    let total: f64 = p.iter().sum();
+    let mut u = rng.random_range(0.0..total);
+    for (i, &pi) in p.iter().enumerate() {
+        if u < pi {
+            return Action::from_index(i).unwrap_or(Action::Done);
+        }
+        u -= pi;
+    }
+    Action::from_index(p.len() - 1).unwrap_or(Action::Done)
+}

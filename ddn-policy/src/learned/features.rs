@@ -1,0 +1,217 @@
+//! What the policy reads each step, computed from a frame and the demand: the perception
+//! front end's k proposals, each read through the frozen attribute module under the demand
+//! (or, for the no-attribute-module ablation, its raw embedding), and the global feature.
+
+use candle_core::{DType, Device, Tensor};
+use ddn_attribute::AttributeModule;
+use ddn_attribute::nn::l2_normalize;
+use ddn_grounding::{FrontEnd, Percept, Perception, RgbImage};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{PolicyError, Result};
+use crate::learned::model::BOX_FEATURES;
+
+/// What a proposal's slot feature is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SlotKind {
+    /// The attribute feature of (demand, proposal embedding), L2-normalised (the method).
+    Attribute,
+    /// The proposal's embedding itself (the no-attribute-module ablation).
+    Embedding,
+}
+
+/// One step's policy inputs.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StepFeatures {
+    /// k × slot_dim, row-major; zeros for empty slots.
+    pub slots: Vec<f32>,
+    /// k × 6: box (x0, y0, x1, y1 over the frame's width and height), objectness and
+    /// score (below); zeros for empty slots (a real proposal's objectness is positive).
+    pub boxes: Vec<f32>,
+    /// The global image feature.
+    pub global: Vec<f32>,
+    /// Each real proposal's score for the demand: the cosine between its attribute feature
+    /// and that of the demand's own text in the object slot (or, for embeddings, between
+    /// the demand feature and the embedding). What the agent names at Done.
+    pub scores: Vec<f32>,
+    /// The proposals themselves (boxes in pixels), best objectness first.
+    pub percept: Percept,
+}
+
+/// Frames and a demand to [`StepFeatures`]: the front end, and the frozen attribute module
+/// when the slots are attribute features.
+#[derive(Clone, Debug)]
+pub struct StepEncoder {
+    front_end: FrontEnd,
+    module: Option<AttributeModule>,
+    device: Device,
+}
+
+impl StepEncoder {
+    /// Attribute slots when `module` is given, embedding slots when not. The module's
+    /// object slot must take the front end's embeddings.
+    pub fn new(
+        front_end: FrontEnd,
+        module: Option<AttributeModule>,
+        device: &Device,
+    ) -> Result<Self> {
+        if let Some(m) = &module
+            && m.config().object_dim != front_end.dim()
+        {
+            return Err(PolicyError::Model(format!(
+                "the attribute module takes {}-d objects but the front end embeds in {} dimensions",
+                m.config().object_dim,
+                front_end.dim()
+            )));
+        }
+        if let Some(m) = &module
+            && m.config().demand_dim != m.config().object_dim
+        {
+            return Err(PolicyError::Model(format!(
+                "the attribute score puts the demand's text in the object slot, so the module's demand_dim ({}) must equal its object_dim ({})",
+                m.config().demand_dim,
+                m.config().object_dim
+            )));
+        }
+        Ok(StepEncoder {
+            front_end,
+            module,
+            device: device.clone(),
+        })
+    }
+
+    /// The front end.
+    pub fn front_end(&self) -> &FrontEnd {
+        &self.front_end
+    }
+
+    /// Which slot features it makes.
+    pub fn kind(&self) -> SlotKind {
+        if self.module.is_some() {
+            SlotKind::Attribute
+        } else {
+            SlotKind::Embedding
+        }
+    }
+
+    /// Width of a slot feature.
+    pub fn slot_dim(&self) -> usize {
+        self.module
+            .as_ref()
+            .map_or(self.front_end.dim(), |m| m.config().out_dim)
+    }
+
+    /// Proposals a step.
+    pub fn k(&self) -> usize {
+        self.front_end.k()
+    }
+
+    /// Width of the global feature.
+    pub fn global_dim(&self) -> usize {
+        self.front_end.global_dim()
+    }
+
+    /// The features of `images` (one episode's or several, all under the same `demand`).
+    pub fn encode(&self, images: &[RgbImage], demand: &[f32]) -> Result<Vec<StepFeatures>> {
+        let mut out = Vec::with_capacity(images.len());
+        for chunk in images.chunks(32) {
+            let percepts = self.front_end.perceive_batch(chunk)?;
+            out.extend(self.read(chunk, percepts, demand)?);
+        }
+        Ok(out)
+    }
+
+    /// The features of percepts already computed for `images`.
+    pub fn read(
+        &self,
+        images: &[RgbImage],
+        percepts: Vec<Percept>,
+        demand: &[f32],
+    ) -> Result<Vec<StepFeatures>> {
+        let dd = demand.len();
+        let k = self.k();
+        let f = self.slot_dim();
+        let dim = self.front_end.dim();
+        let rows: Vec<f32> = percepts
+            .iter()
+            .flat_map(|p| p.proposals.iter().flat_map(|q| q.embedding.iter().copied()))
+            .collect();
+        let m = rows.len() / dim.max(1);
+        // (slot features of every proposal, each proposal's score)
+        let (slots, scores): (Vec<f32>, Vec<f32>) = match &self.module {
+            _ if m == 0 => (Vec::new(), Vec::new()),
+            Some(module) => {
+                if dd != module.config().demand_dim {
+                    return Err(PolicyError::Model(format!(
+                        "a {dd}-d demand feature for an attribute module of demand_dim {}",
+                        module.config().demand_dim
+                    )));
+                }
+                // The demand's own text in the object slot is the last row: the prototype
+                // the proposals are scored against.
+                let objects = Tensor::cat(
+                    &[
+                        Tensor::from_vec(rows, (m, dim), &self.device)?,
+                        Tensor::from_slice(demand, (1, dd), &self.device)?,
+                    ],
+                    0,
+                )?;
+                let demands = Tensor::from_slice(demand, (1, dd), &self.device)?
+                    .broadcast_as((m + 1, dd))?
+                    .contiguous()?;
+                let a = l2_normalize(&module.forward(&demands, &objects)?)?;
+                let proto = a.narrow(0, m, 1)?;
+                let a = a.narrow(0, 0, m)?;
+                let s = a.broadcast_mul(&proto)?.sum(1)?;
+                (
+                    a.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?,
+                    s.to_vec1()?,
+                )
+            }
+            None => {
+                if dd != dim {
+                    return Err(PolicyError::Model(format!(
+                        "a {dd}-d demand feature for {dim}-d proposal embeddings"
+                    )));
+                }
+                let norm = demand.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
+                let scores = rows
+                    .chunks(dim)
+                    .map(|e| e.iter().zip(demand).map(|(a, b)| a * b).sum::<f32>() / norm)
+                    .collect();
+                (rows, scores)
+            }
+        };
+        let mut at = 0;
+        let mut out = Vec::with_capacity(percepts.len());
+        for (img, p) in images.iter().zip(percepts) {
+            let n = p.proposals.len().min(k);
+            let mut step_slots = vec![0f32; k * f];
+            step_slots[..n * f].copy_from_slice(&slots[at * f..(at + n) * f]);
+            let mut boxes = vec![0f32; k * BOX_FEATURES];
+            let (w, h) = (img.width().max(1) as f32, img.height().max(1) as f32);
+            for (j, q) in p.proposals.iter().take(n).enumerate() {
+                let b = q.bbox;
+                boxes[j * BOX_FEATURES..(j + 1) * BOX_FEATURES].copy_from_slice(&[
+                    b.x0 / w,
+                    b.y0 / h,
+                    b.x1 / w,
+                    b.y1 / h,
+                    q.objectness.max(1e-6),
+                    scores[at + j],
+                ]);
+            }
+            let step_scores = scores[at..at + n].to_vec();
+            at += p.proposals.len();
+            out.push(StepFeatures {
+                slots: step_slots,
+                boxes,
+                global: p.global.clone(),
+                scores: step_scores,
+                percept: p,
+            });
+        }
+        Ok(out)
+    }
+}

@@ -1,0 +1,44 @@
+//! The learned DDN agent: the policy network ([`model`]), what it reads each step
+//! ([`features`]), the feature store its training reads ([`store`]), behaviour cloning
+//! ([`train`]), the data it learns from and the closed-loop checks ([`prepare`]: expert
+//! trajectories through the encoders, DAgger rollouts, validation episodes), and the agent
+//! that runs it in evaluation ([`agent`]).
+//!
+//! Each step, the frame goes through the perception front end (k = 16 proposals with
+//! 384-d text-space embeddings and a 64-d global feature); each proposal's embedding goes
+//! with the demand's MiniLM feature through the attribute module to a 512-d attribute
+//! feature (L2-normalised), and its attribute score (the cosine with the attribute feature
+//! of the demand's own text in the object slot) is computed. The policy turns each proposal
+//! into a token, fuses the tokens, reads them with a query made of the demand and the global
+//! feature, and feeds the result with the previous action to a 2-layer LSTM and a six-way
+//! head.
+//!
+//! **What is frozen.** The text encoder, the front end and the attribute module are frozen
+//! during policy training; only the policy learns. The paper fine-tunes everything, but on
+//! this CPU the encoders cost far more than the policy (the front end's backward pass alone
+//! is about 6× its forward), so their outputs are computed once per trajectory step into a
+//! [`store`] and every epoch reads them back. Consequences for the ablations: *w/o attr
+//! pretrain* is a randomly initialised attribute module that also stays frozen, so it
+//! measures what the contrastive pretraining puts into the features (not how well the
+//! policy could train the module from scratch); *w/o attr transformer* uses a frozen
+//! pretrained `mlp` module; *no attribute module* feeds the frozen embeddings themselves.
+//!
+//! **Sizes.** Preset `quick`: tokens of 64, one fusion layer, LSTM of 128 (0.36 M
+//! parameters); `paper`: tokens of 128, two fusion layers, LSTM of 256 (1.3 M). The paper's
+//! policy is wider, but a behaviour-cloning step of 16 trajectories costs about 0.2 s
+//! (quick) on this CPU and the data are a few thousand trajectories, so the narrow
+//! widths keep a run within minutes while keeping every stage of the architecture.
+
+pub mod agent;
+pub mod features;
+pub mod model;
+pub mod prepare;
+pub mod store;
+pub mod train;
+
+pub use agent::{Acting, DdnAgent, DdnModels, DemandFeatures, DemandTable};
+pub use features::{SlotKind, StepEncoder, StepFeatures};
+pub use model::{DdnPolicy, PolicyConfig, StepBatch};
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,281 @@
+//! The learned agent's data: stored trajectories from expert ones (frames re-rendered from
+//! the stored poses, then through the [`StepEncoder`]), fixed validation episodes, and the
+//! closed-loop NSR of an agent on them.
+
+use ddn_dataset::Dataset;
+use ddn_dataset::hash::keyed_seed;
+use ddn_metrics::{EpisodeRecord, Judge, Setting};
+use ddn_sim_bridge::{
+    CameraConfig, Episode, EpisodeStart, Expert, ExpertConfig, HouseSplit, MAX_STEPS, SimConfig,
+    Simulator,
+};
+use rayon::prelude::*;
+
+use crate::agent::Agent;
+use crate::episodes::{HousePool, HouseSet, draw_retrying};
+use crate::error::{PolicyError, Result};
+use crate::frames::rgb_image;
+use crate::learned::agent::DemandFeatures;
+use crate::learned::features::StepEncoder;
+use crate::learned::model::START_ACTION;
+use crate::learned::store::{StoredTrajectory, to_f16_bits};
+use crate::rollout::rollout;
+use crate::trajectory::Trajectory;
+
+/// Each trajectory's steps through `encoder`: its frames re-rendered at its poses in
+/// `houses`, its demand's feature from `demands`, the expert's actions as labels and the
+/// previous expert action as the policy's previous action (teacher forcing). In parallel,
+/// in order.
+pub fn featurize(
+    trajectories: &[Trajectory],
+    houses: &HouseSet,
+    camera: CameraConfig,
+    encoder: &StepEncoder,
+    demands: &dyn DemandFeatures,
+) -> Result<Vec<StoredTrajectory>> {
+    trajectories
+        .par_iter()
+        .map(|t| {
+            if t.poses.len() != t.actions.len() || t.actions.is_empty() {
+                return Err(PolicyError::Episodes(format!(
+                    "trajectory {}: {} poses for {} actions (one pose before each action expected)",
+                    t.id,
+                    t.poses.len(),
+                    t.actions.len()
+                )));
+            }
+            let mut sim = houses.simulator(
+                &t.house,
+                SimConfig {
+                    camera,
+                    render: false,
+                },
+            )?;
+            let mut images = Vec::with_capacity(t.poses.len());
+            for pose in &t.poses {
+                sim.reset(&EpisodeStart {
+                    pose: *pose,
+                    max_steps: MAX_STEPS,
+                })?;
+                let frame = sim.current_frame()?;
+                images.push(rgb_image(&frame)?);
+            }
+            let demand = demands.feature(&t.demand)?;
+            let feats = encoder.encode(&images, &demand)?;
+            let labels: Vec<u8> = t.actions.iter().map(|a| a.index() as u8).collect();
+            let prev: Vec<u8> = std::iter::once(START_ACTION as u8)
+                .chain(labels[..labels.len() - 1].iter().copied())
+                .collect();
+            let mut slots = Vec::new();
+            let mut boxes = Vec::new();
+            let mut global = Vec::new();
+            for f in &feats {
+                slots.extend(to_f16_bits(&f.slots));
+                boxes.extend_from_slice(&f.boxes);
+                global.extend_from_slice(&f.global);
+            }
+            Ok(StoredTrajectory {
+                id: t.id.clone(),
+                demand,
+                labels,
+                prev,
+                slots,
+                boxes,
+                global,
+            })
+        })
+        .collect()
+}
+
+/// `n` fixed episodes with seen instructions in the first `count` houses of `split`
+/// (validation houses for choosing checkpoints), drawn as `ddn collect` draws them.
+pub fn validation_episodes(
+    dataset: &Dataset,
+    houses: &HouseSet,
+    split: HouseSplit,
+    count: u64,
+    n: usize,
+    seed: u64,
+) -> Result<Vec<Episode>> {
+    let mut expert = Expert::new(ExpertConfig::default())?;
+    let mut out = Vec::with_capacity(n);
+    for k in 0..n {
+        let id = format!("val/{k:04}");
+        let (e, _) = draw_retrying(
+            &id,
+            Setting::SeenHouseSeenInstruction,
+            HousePool {
+                split,
+                count,
+                houses,
+            },
+            dataset,
+            &mut expert,
+            |attempt| keyed_seed(seed, &format!("policy-val/{k}/{attempt}")),
+        );
+        out.extend(e);
+    }
+    if out.is_empty() {
+        return Err(PolicyError::Episodes(
+            "no validation episode could be drawn".into(),
+        ));
+    }
+    Ok(out)
+}
+
+/// Runs a fresh agent from `make_agent` on each episode (in parallel) and returns the
+/// navigation success rate and the records.
+pub fn closed_loop<A, M>(
+    episodes: &[Episode],
+    houses: &HouseSet,
+    camera: CameraConfig,
+    make_agent: M,
+) -> Result<(f32, Vec<EpisodeRecord>)>
+where
+    A: Agent<Error = PolicyError>,
+    M: Fn(&Episode) -> A + Sync,
+{
+    let records = episodes
+        .par_iter()
+        .map(|e| {
+            let mut sim = houses.simulator(
+                &e.house,
+                SimConfig {
+                    camera,
+                    render: false,
+                },
+            )?;
+            let mut agent = make_agent(e);
+            let r =
+                rollout(&mut sim, e, &mut agent, 0, false).map_err(|err| PolicyError::Episode {
+                    episode: e.id.clone(),
+                    seed: 0,
+                    source: Box::new(err),
+                })?;
+            Ok(r.record)
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let ok = records
+        .iter()
+        .filter(|r| Judge::DDN.score(r).navigation)
+        .count();
+    Ok((ok as f32 / records.len().max(1) as f32, records))
+}
+
+/// DAgger's data (Ross et al. 2011): the current policy, as a [`DdnAgent`] on `models`,
+/// drives each episode; at every pose it visits the A* expert is asked for its next action,
+/// which becomes that step's label, while the policy's own action is executed (and is the
+/// next step's previous action). An episode ends at the policy's Done, at the step limit,
+/// or where the expert has no plan. Returns the labelled trajectories and the share of
+/// episodes the policy completed (NSR). In parallel, in order.
+///
+/// The embedded simulator can afford this because the expert plans from any pose in
+/// milliseconds; while the policy follows the expert's plan the rest of that plan is reused
+/// (the tail of a shortest path is a shortest path), so the expert replans only where the
+/// policy leaves it.
+pub fn dagger_trajectories(
+    episodes: &[Episode],
+    houses: &HouseSet,
+    camera: CameraConfig,
+    models: &std::sync::Arc<crate::learned::DdnModels>,
+) -> Result<(Vec<StoredTrajectory>, f32)> {
+    use crate::learned::DdnAgent;
+    use ddn_sim_bridge::Action;
+    let out = episodes
+        .par_iter()
+        .map(|e| -> Result<(StoredTrajectory, bool)> {
+            let prepared = houses.require(&e.house)?;
+            let mut sim = houses.simulator(
+                &e.house,
+                SimConfig {
+                    camera,
+                    render: false,
+                },
+            )?;
+            let mut expert = Expert::new(ExpertConfig::default())?;
+            let objects = &sim.house().objects;
+            let mut targets: Vec<usize> = e
+                .targets
+                .iter()
+                .filter_map(|id| objects.iter().position(|o| &o.id == id))
+                .collect();
+            targets.sort_unstable();
+            let mut agent = DdnAgent::new("dagger", models.clone());
+            agent.reset(&crate::agent::Task {
+                demand: &e.demand,
+                oracle: None,
+            })?;
+            let mut obs = sim.reset(&EpisodeStart {
+                pose: e.start,
+                max_steps: MAX_STEPS,
+            })?;
+            let (mut labels, mut prev) = (Vec::new(), Vec::new());
+            let (mut slots, mut boxes, mut global) = (Vec::new(), Vec::new(), Vec::new());
+            let mut plan: Option<(Vec<Action>, Vec<ddn_sim_bridge::Pose>)> = None;
+            let mut last = START_ACTION as u8;
+            let mut success = false;
+            while labels.len() < MAX_STEPS as usize {
+                let follows = plan
+                    .as_ref()
+                    .is_some_and(|(a, p)| !a.is_empty() && p.first() == Some(&obs.pose));
+                if !follows {
+                    plan = expert
+                        .plan(prepared, obs.pose, &targets)
+                        .ok()
+                        .map(|p| (p.actions, p.poses));
+                }
+                let Some((actions, poses)) = plan.as_mut() else {
+                    break;
+                };
+                let label = actions[0];
+                if obs.frame.is_none() {
+                    obs.frame = Some(sim.current_frame()?);
+                }
+                let action = agent.act(&obs)?;
+                let f = agent
+                    .last_features()
+                    .ok_or_else(|| PolicyError::Model("the agent kept no features".into()))?;
+                slots.extend(to_f16_bits(&f.slots));
+                boxes.extend_from_slice(&f.boxes);
+                global.extend_from_slice(&f.global);
+                labels.push(label.index() as u8);
+                prev.push(last);
+                last = action.index() as u8;
+                if action == Action::Done {
+                    success = label == Action::Done;
+                    break;
+                }
+                // Keep the rest of the plan when the policy took its step.
+                if action == label {
+                    actions.remove(0);
+                    poses.remove(0);
+                } else {
+                    plan = None;
+                }
+                obs = sim.step(action)?.observation;
+            }
+            let demand = models.demands.feature(&e.demand)?;
+            Ok((
+                StoredTrajectory {
+                    id: format!("dagger/{}", e.id),
+                    demand,
+                    labels,
+                    prev,
+                    slots,
+                    boxes,
+                    global,
+                },
+                success,
+            ))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let n = out.len().max(1) as f32;
+    let ok = out.iter().filter(|(_, s)| *s).count() as f32;
+    Ok((
+        out.into_iter()
+            .map(|(t, _)| t)
+            .filter(|t| !t.is_empty())
+            .collect(),
+        ok / n,
+    ))
+}

@@ -1,0 +1,334 @@
+//! The feature store: every step of a set of trajectories through the perception front end
+//! and the attribute module, computed once and kept in the run folder as safetensors shards
+//! (slot features in f16), so training epochs, later runs and ablations that share the
+//! same inputs never run the encoders again.
+//!
+//! A shard is written atomically and carries the store's identity (which trajectories,
+//! which front end, which attribute module, which slot kind); a shard of another identity is
+//! an error naming the file and both identities, and a missing shard is computed, so an
+//! interrupted precompute resumes where it stopped.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use half::f16;
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{PolicyError, Result};
+use crate::learned::model::BOX_FEATURES;
+
+/// Trajectories per shard.
+pub const SHARD_TRAJECTORIES: usize = 64;
+/// The shard format.
+pub const STORE_FORMAT: &str = "ddn-features/2";
+
+/// The per-step inputs of one trajectory, as stored.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StoredTrajectory {
+    /// The trajectory's id.
+    pub id: String,
+    /// The demand feature.
+    pub demand: Vec<f32>,
+    /// The action to imitate at each step (the expert's).
+    pub labels: Vec<u8>,
+    /// The action taken before each step ([`START_ACTION`](super::model::START_ACTION) first).
+    pub prev: Vec<u8>,
+    /// steps × k × slot_dim, f16 bits.
+    pub slots: Vec<u16>,
+    /// steps × k × [`BOX_FEATURES`].
+    pub boxes: Vec<f32>,
+    /// steps × global_dim.
+    pub global: Vec<f32>,
+}
+
+impl StoredTrajectory {
+    /// Its steps.
+    pub fn len(&self) -> usize {
+        self.labels.len()
+    }
+
+    /// Whether it has no step.
+    pub fn is_empty(&self) -> bool {
+        self.labels.is_empty()
+    }
+}
+
+/// The sizes every trajectory of a store shares.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct StoreShape {
+    /// Proposals a step.
+    pub k: usize,
+    /// Width of a slot feature.
+    pub slot_dim: usize,
+    /// Width of the global feature.
+    pub global_dim: usize,
+    /// Width of the demand feature.
+    pub demand_dim: usize,
+}
+
+/// A loaded store.
+#[derive(Clone, Debug)]
+pub struct FeatureStore {
+    /// The sizes.
+    pub shape: StoreShape,
+    /// The trajectories, in order.
+    pub trajectories: Vec<StoredTrajectory>,
+}
+
+impl FeatureStore {
+    /// Steps over all trajectories.
+    pub fn steps(&self) -> usize {
+        self.trajectories.iter().map(StoredTrajectory::len).sum()
+    }
+}
+
+/// The path of shard `i` in `dir`.
+pub fn shard_path(dir: &Path, i: usize) -> PathBuf {
+    dir.join(format!("shard-{i:04}.safetensors"))
+}
+
+fn bad(path: &Path, message: impl Into<String>) -> PolicyError {
+    PolicyError::Model(format!("{}: {}", path.display(), message.into()))
+}
+
+/// Writes one shard atomically.
+pub fn write_shard(
+    path: &Path,
+    identity: &str,
+    shape: StoreShape,
+    trajectories: &[StoredTrajectory],
+) -> Result<()> {
+    let steps: usize = trajectories.iter().map(StoredTrajectory::len).sum();
+    let n = trajectories.len();
+    let mut slots = Vec::with_capacity(steps * shape.k * shape.slot_dim * 2);
+    let mut boxes = Vec::with_capacity(steps * shape.k * BOX_FEATURES * 4);
+    let mut global = Vec::with_capacity(steps * shape.global_dim * 4);
+    let mut demand = Vec::with_capacity(n * shape.demand_dim * 4);
+    let (mut labels, mut prev, mut lengths) = (Vec::new(), Vec::new(), Vec::new());
+    for t in trajectories {
+        let s = t.len();
+        let ok = t.prev.len() == s
+            && t.slots.len() == s * shape.k * shape.slot_dim
+            && t.boxes.len() == s * shape.k * BOX_FEATURES
+            && t.global.len() == s * shape.global_dim
+            && t.demand.len() == shape.demand_dim;
+        if !ok {
+            return Err(bad(
+                path,
+                format!(
+                    "trajectory {} does not fit the store's sizes {shape:?}",
+                    t.id
+                ),
+            ));
+        }
+        slots.extend(t.slots.iter().flat_map(|v| v.to_le_bytes()));
+        boxes.extend(t.boxes.iter().flat_map(|v| v.to_le_bytes()));
+        global.extend(t.global.iter().flat_map(|v| v.to_le_bytes()));
+        demand.extend(t.demand.iter().flat_map(|v| v.to_le_bytes()));
+        labels.extend_from_slice(&t.labels);
+        prev.extend_from_slice(&t.prev);
+        lengths.extend((s as u32).to_le_bytes());
+    }
+    fn view<'a>(
+        path: &Path,
+        dtype: Dtype,
+        shape: Vec<usize>,
+        bytes: &'a [u8],
+    ) -> Result<TensorView<'a>> {
+        TensorView::new(dtype, shape, bytes).map_err(|e| bad(path, e.to_string()))
+    }
+    let k = shape.k;
+    let tensors = vec![
+        (
+            "slots",
+            view(path, Dtype::F16, vec![steps, k, shape.slot_dim], &slots)?,
+        ),
+        (
+            "boxes",
+            view(path, Dtype::F32, vec![steps, k, BOX_FEATURES], &boxes)?,
+        ),
+        (
+            "global",
+            view(path, Dtype::F32, vec![steps, shape.global_dim], &global)?,
+        ),
+        (
+            "demand",
+            view(path, Dtype::F32, vec![n, shape.demand_dim], &demand)?,
+        ),
+        ("labels", view(path, Dtype::U8, vec![steps], &labels)?),
+        ("prev", view(path, Dtype::U8, vec![steps], &prev)?),
+        ("lengths", view(path, Dtype::U32, vec![n], &lengths)?),
+    ];
+    let ids: Vec<&str> = trajectories.iter().map(|t| t.id.as_str()).collect();
+    let meta = HashMap::from([
+        ("format".to_owned(), STORE_FORMAT.to_owned()),
+        ("identity".to_owned(), identity.to_owned()),
+        (
+            "shape".to_owned(),
+            serde_json::to_string(&shape).map_err(|e| bad(path, e.to_string()))?,
+        ),
+        (
+            "ids".to_owned(),
+            serde_json::to_string(&ids).map_err(|e| bad(path, e.to_string()))?,
+        ),
+    ]);
+    let bytes =
+        safetensors::serialize(tensors, Some(meta)).map_err(|e| bad(path, e.to_string()))?;
+    Ok(ddn_dataset::io::write_atomic(path, &bytes)?)
+}
+
+/// Reads one shard, refusing one of another identity.
+pub fn read_shard(path: &Path, identity: &str) -> Result<(StoreShape, Vec<StoredTrajectory>)> {
+    let bytes = std::fs::read(path).map_err(|source| PolicyError::Io {
+        path: path.to_owned(),
+        source,
+    })?;
+    let st = SafeTensors::deserialize(&bytes)
+        .map_err(|e| bad(path, format!("not a feature shard: {e}")))?;
+    let (_, header) = SafeTensors::read_metadata(&bytes)
+        .map_err(|e| bad(path, format!("not a feature shard: {e}")))?;
+    let meta = header.metadata().clone().unwrap_or_default();
+    let get = |k: &str| {
+        meta.get(k)
+            .cloned()
+            .ok_or_else(|| bad(path, format!("no {k:?} in its metadata")))
+    };
+    let format = get("format")?;
+    if format != STORE_FORMAT {
+        return Err(bad(
+            path,
+            format!("format {format:?}, expected {STORE_FORMAT:?}"),
+        ));
+    }
+    let theirs = get("identity")?;
+    if theirs != identity {
+        return Err(bad(
+            path,
+            format!(
+                "made from other inputs: {theirs}\n  this run: {identity}\nuse another --out, or delete the features folder to recompute it"
+            ),
+        ));
+    }
+    let shape: StoreShape =
+        serde_json::from_str(&get("shape")?).map_err(|e| bad(path, format!("bad shape: {e}")))?;
+    let ids: Vec<String> =
+        serde_json::from_str(&get("ids")?).map_err(|e| bad(path, format!("bad ids: {e}")))?;
+    let tensor = |name: &str, dtype: Dtype| -> Result<Vec<u8>> {
+        let t = st
+            .tensor(name)
+            .map_err(|e| bad(path, format!("{name}: {e}")))?;
+        if t.dtype() != dtype {
+            return Err(bad(
+                path,
+                format!("{name} is {:?}, expected {dtype:?}", t.dtype()),
+            ));
+        }
+        Ok(t.data().to_vec())
+    };
+    let f32s = |b: Vec<u8>| -> Vec<f32> {
+        b.chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect()
+    };
+    let slots: Vec<u16> = tensor("slots", Dtype::F16)?
+        .chunks_exact(2)
+        .map(|c| u16::from_le_bytes([c[0], c[1]]))
+        .collect();
+    let boxes = f32s(tensor("boxes", Dtype::F32)?);
+    let global = f32s(tensor("global", Dtype::F32)?);
+    let demand = f32s(tensor("demand", Dtype::F32)?);
+    let labels = tensor("labels", Dtype::U8)?;
+    let prev = tensor("prev", Dtype::U8)?;
+    let lengths: Vec<usize> = tensor("lengths", Dtype::U32)?
+        .chunks_exact(4)
+        .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]) as usize)
+        .collect();
+    let steps: usize = lengths.iter().sum();
+    let (k, f, g, dd) = (shape.k, shape.slot_dim, shape.global_dim, shape.demand_dim);
+    if ids.len() != lengths.len()
+        || labels.len() != steps
+        || prev.len() != steps
+        || slots.len() != steps * k * f
+        || boxes.len() != steps * k * BOX_FEATURES
+        || global.len() != steps * g
+        || demand.len() != ids.len() * dd
+    {
+        return Err(bad(path, "its tensors do not agree with its lengths"));
+    }
+    let mut out = Vec::with_capacity(ids.len());
+    let mut at = 0;
+    for (i, (id, len)) in ids.into_iter().zip(lengths).enumerate() {
+        let r = at..at + len;
+        out.push(StoredTrajectory {
+            id,
+            demand: demand[i * dd..(i + 1) * dd].to_vec(),
+            labels: labels[r.clone()].to_vec(),
+            prev: prev[r.clone()].to_vec(),
+            slots: slots[r.start * k * f..r.end * k * f].to_vec(),
+            boxes: boxes[r.start * k * BOX_FEATURES..r.end * k * BOX_FEATURES].to_vec(),
+            global: global[r.start * g..r.end * g].to_vec(),
+        });
+        at += len;
+    }
+    Ok((shape, out))
+}
+
+/// f32 slot features to the stored f16 bits.
+pub fn to_f16_bits(values: &[f32]) -> Vec<u16> {
+    values.iter().map(|&v| f16::from_f32(v).to_bits()).collect()
+}
+
+/// Stored f16 bits back to f32, appended to `out`.
+pub fn extend_f32(out: &mut Vec<f32>, bits: &[u16]) {
+    out.extend(bits.iter().map(|&b| f16::from_bits(b).to_f32()));
+}
+
+/// Builds (or resumes) the store of `count` trajectories in `dir`: shard `i` holds
+/// trajectories `64 i ..`; shards already there (of this identity) are read, the others
+/// computed by `compute(range)` and written. `progress` gets the trajectories done.
+pub fn build_store(
+    dir: &Path,
+    identity: &str,
+    shape: StoreShape,
+    count: usize,
+    compute: &(dyn Fn(std::ops::Range<usize>) -> Result<Vec<StoredTrajectory>> + Sync),
+    progress: &(dyn Fn(usize) + Sync),
+) -> Result<FeatureStore> {
+    if count == 0 {
+        return Err(bad(dir, "a feature store of no trajectories"));
+    }
+    std::fs::create_dir_all(dir).map_err(|source| PolicyError::Io {
+        path: dir.to_owned(),
+        source,
+    })?;
+    let mut all = Vec::with_capacity(count);
+    for (i, start) in (0..count).step_by(SHARD_TRAJECTORIES).enumerate() {
+        let range = start..(start + SHARD_TRAJECTORIES).min(count);
+        let path = shard_path(dir, i);
+        let ts = if path.exists() {
+            let (theirs, ts) = read_shard(&path, identity)?;
+            if theirs != shape || ts.len() != range.len() {
+                return Err(bad(
+                    &path,
+                    format!(
+                        "holds {} trajectories of {theirs:?}, expected {} of {shape:?}; delete the folder to recompute it",
+                        ts.len(),
+                        range.len()
+                    ),
+                ));
+            }
+            ts
+        } else {
+            let ts = compute(range.clone())?;
+            write_shard(&path, identity, shape, &ts)?;
+            ts
+        };
+        all.extend(ts);
+        progress(range.end);
+    }
+    Ok(FeatureStore {
+        shape,
+        trajectories: all,
+    })
+}

@@ -1,0 +1,311 @@
+//! Tests of the learned agent's parts on tiny models.
+
+#![allow(clippy::unwrap_used)]
+
+use candle_core::{Device, Tensor};
+use ddn_attribute::nn::missing_gradients;
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::model::{ACTIONS, BOX_FEATURES, DdnPolicy, PolicyConfig, START_ACTION, StepBatch};
+use super::store::{
+    FeatureStore, SHARD_TRAJECTORIES, StoreShape, StoredTrajectory, build_store, read_shard,
+    shard_path, to_f16_bits, write_shard,
+};
+use super::train::{
+    PolicyTrainConfig, PolicyTrainer, batch_tensors, load_policy, offline_scores, save_policy,
+};
+
+fn tiny_cfg() -> PolicyConfig {
+    PolicyConfig {
+        slot_dim: 6,
+        demand_dim: 5,
+        global_dim: 3,
+        k: 4,
+        d_model: 8,
+        heads: 2,
+        fusion_layers: 1,
+        ffn_dim: 16,
+        action_dim: 4,
+        lstm_hidden: 8,
+        lstm_layers: 2,
+        dropout: 0.1,
+    }
+}
+
+fn shape() -> StoreShape {
+    StoreShape {
+        k: 4,
+        slot_dim: 6,
+        global_dim: 3,
+        demand_dim: 5,
+    }
+}
+
+/// A trajectory whose label depends on its slot features (so a policy can learn it): the
+/// expert turns left when the first slot's first feature is positive, else moves ahead,
+/// and ends with Done. Some steps have no proposals at all.
+fn trajectory(rng: &mut ChaCha8Rng, id: usize) -> StoredTrajectory {
+    let s = shape();
+    let len = rng.random_range(3..9);
+    let mut slots = Vec::new();
+    let mut boxes = Vec::new();
+    let mut labels = Vec::new();
+    for step in 0..len {
+        let real = if step % 4 == 3 {
+            0
+        } else {
+            rng.random_range(1..=s.k)
+        };
+        let mut f = vec![0f32; s.k * s.slot_dim];
+        let mut b = vec![0f32; s.k * BOX_FEATURES];
+        for j in 0..real {
+            for v in &mut f[j * s.slot_dim..(j + 1) * s.slot_dim] {
+                *v = rng.random_range(-1.0..1.0);
+            }
+            b[j * BOX_FEATURES..(j + 1) * BOX_FEATURES].copy_from_slice(&[
+                0.1,
+                0.1,
+                0.5,
+                0.6,
+                rng.random_range(0.05..1.0),
+                0.3,
+            ]);
+        }
+        labels.push(if step + 1 == len {
+            5
+        } else if real > 0 && f[0] > 0.0 {
+            1
+        } else {
+            0
+        });
+        slots.extend(to_f16_bits(&f));
+        boxes.extend(b);
+    }
+    let prev = std::iter::once(START_ACTION as u8)
+        .chain(labels[..len - 1].iter().copied())
+        .collect();
+    StoredTrajectory {
+        id: format!("t/{id}"),
+        demand: (0..s.demand_dim)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect(),
+        labels,
+        prev,
+        slots,
+        boxes,
+        global: (0..len * s.global_dim)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect(),
+    }
+}
+
+fn store(n: usize, seed: u64) -> FeatureStore {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    FeatureStore {
+        shape: shape(),
+        trajectories: (0..n).map(|i| trajectory(&mut rng, i)).collect(),
+    }
+}
+
+#[test]
+fn every_variable_gets_a_gradient_through_the_sequence_and_the_lstm() {
+    let dev = Device::Cpu;
+    let data = store(5, 1);
+    let (policy, params) =
+        DdnPolicy::init(&tiny_cfg(), &dev, &mut ChaCha8Rng::seed_from_u64(0)).unwrap();
+    let idx: Vec<usize> = (0..5).collect();
+    let batch = batch_tensors(&data, &idx, 2.0, &dev).unwrap();
+    let (b, t) = (batch.b, batch.t);
+    let logits = policy
+        .forward_sequences(
+            &batch.steps,
+            &batch.layout,
+            b,
+            t,
+            Some(&mut ChaCha8Rng::seed_from_u64(3)),
+        )
+        .unwrap();
+    assert_eq!(logits.dims(), [b, t, ACTIONS]);
+    let logp = candle_nn::ops::log_softmax(&logits.reshape((b * t, ACTIONS)).unwrap(), 1).unwrap();
+    let loss = (logp * batch.targets)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .neg()
+        .unwrap();
+    let grads = loss.backward().unwrap();
+    assert_eq!(
+        missing_gradients(&params, &grads).unwrap(),
+        Vec::<String>::new()
+    );
+}
+
+#[test]
+fn stepping_matches_the_sequence_forward_and_empty_frames_are_finite() {
+    let dev = Device::Cpu;
+    let data = store(1, 2);
+    let (policy, _) =
+        DdnPolicy::init(&tiny_cfg(), &dev, &mut ChaCha8Rng::seed_from_u64(0)).unwrap();
+    let batch = batch_tensors(&data, &[0], 1.0, &dev).unwrap();
+    let steps = batch.steps.clone();
+    let seq: Vec<Vec<f32>> = policy
+        .forward_sequences::<ChaCha8Rng>(&batch.steps, &batch.layout, batch.b, batch.t, None)
+        .unwrap()
+        .squeeze(0)
+        .unwrap()
+        .to_vec2()
+        .unwrap();
+    let mut state = policy.start_state(1).unwrap();
+    for (i, row) in seq.iter().enumerate() {
+        let one = |x: &Tensor| x.narrow(0, i, 1).unwrap();
+        let batch = StepBatch {
+            slots: one(&steps.slots),
+            boxes: one(&steps.boxes),
+            mask: one(&steps.mask),
+            global: one(&steps.global),
+            demand: one(&steps.demand),
+            prev_action: one(&steps.prev_action),
+        };
+        let (logits, next) = policy.step(&batch, &state).unwrap();
+        state = next;
+        let got: Vec<f32> = logits.flatten_all().unwrap().to_vec1().unwrap();
+        for (a, b) in got.iter().zip(row) {
+            assert!(a.is_finite());
+            assert!((a - b).abs() < 1e-5, "step {i}: {got:?} vs {row:?}");
+        }
+    }
+    // Step 3 of every trajectory has no proposal: the "nothing" token keeps it finite.
+    assert!(seq.len() > 3);
+}
+
+#[test]
+fn shards_round_trip_and_refuse_other_inputs() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = store(3, 4);
+    let path = shard_path(dir.path(), 0);
+    write_shard(&path, "id-a", shape(), &data.trajectories).unwrap();
+    let (s, back) = read_shard(&path, "id-a").unwrap();
+    assert_eq!(s, shape());
+    assert_eq!(back, data.trajectories);
+    let e = read_shard(&path, "id-b").unwrap_err().to_string();
+    assert!(
+        e.contains("shard-0000.safetensors") && e.contains("id-a") && e.contains("id-b"),
+        "{e}"
+    );
+    // A damaged file names itself.
+    std::fs::write(&path, b"not a shard").unwrap();
+    let e = read_shard(&path, "id-a").unwrap_err().to_string();
+    assert!(
+        e.contains("shard-0000") && e.contains("not a feature shard"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_store_is_built_once_and_resumed_shard_by_shard() {
+    let dir = tempfile::tempdir().unwrap();
+    let n = SHARD_TRAJECTORIES + 5;
+    let data = store(n, 5);
+    let calls = std::sync::atomic::AtomicUsize::new(0);
+    let compute = |r: std::ops::Range<usize>| {
+        calls.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        Ok(data.trajectories[r].to_vec())
+    };
+    let a = build_store(dir.path(), "x", shape(), n, &compute, &|_| {}).unwrap();
+    assert_eq!(calls.load(std::sync::atomic::Ordering::SeqCst), 2);
+    // Lose the second shard (an interrupted precompute): only it is computed again.
+    std::fs::remove_file(shard_path(dir.path(), 1)).unwrap();
+    let b = build_store(dir.path(), "x", shape(), n, &compute, &|_| {}).unwrap();
+    assert_eq!(calls.load(std::sync::atomic::Ordering::SeqCst), 3);
+    assert_eq!(a.trajectories, b.trajectories);
+    assert_eq!(a.trajectories, data.trajectories);
+    let e = build_store(dir.path(), "y", shape(), n, &compute, &|_| {})
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("made from other inputs"), "{e}");
+}
+
+fn train_cfg() -> PolicyTrainConfig {
+    PolicyTrainConfig {
+        epochs: 30,
+        batch: 8,
+        lr: 1e-2,
+        warmup: 2,
+        seed: 9,
+        inflection_weighting: true,
+    }
+}
+
+#[test]
+fn training_lowers_the_loss_and_resumes_bit_for_bit() {
+    let dev = Device::Cpu;
+    let data = store(24, 6);
+    let mut a =
+        PolicyTrainer::new(&tiny_cfg(), train_cfg(), data.clone(), "fp".into(), &dev).unwrap();
+    let before = offline_scores(a.policy(), &data, &dev).unwrap().loss;
+    while !a.finished() {
+        a.step().unwrap();
+    }
+    let scores = offline_scores(a.policy(), &data, &dev).unwrap();
+    let (after, acc) = (scores.loss, scores.accuracy);
+    assert!(scores.recall[5] > 0.5, "{scores:?}");
+    assert!(after < before * 0.8, "loss {before} -> {after}");
+    assert!(acc > 0.5, "accuracy {acc}");
+
+    // Pause half way, save, resume in a new trainer: the same bits at the end.
+    let dir = tempfile::tempdir().unwrap();
+    let ck = dir.path().join("checkpoint.safetensors");
+    let mut b =
+        PolicyTrainer::new(&tiny_cfg(), train_cfg(), data.clone(), "fp".into(), &dev).unwrap();
+    let half = b.total_steps() / 2;
+    while b.steps_done() < half {
+        b.step().unwrap();
+    }
+    b.save_checkpoint(&ck).unwrap();
+    let mut c =
+        PolicyTrainer::new(&tiny_cfg(), train_cfg(), data.clone(), "fp".into(), &dev).unwrap();
+    c.resume(&ck).unwrap();
+    while !c.finished() {
+        c.step().unwrap();
+    }
+    assert_eq!(a.params().export().unwrap(), c.params().export().unwrap());
+    assert_eq!(a.log(), c.log());
+
+    // Another data fingerprint or config is refused, naming the file.
+    let mut d =
+        PolicyTrainer::new(&tiny_cfg(), train_cfg(), data.clone(), "other".into(), &dev).unwrap();
+    let e = d.resume(&ck).unwrap_err().to_string();
+    assert!(
+        e.contains("checkpoint.safetensors") && e.contains("fingerprint"),
+        "{e}"
+    );
+
+    // The weights alone load back to the same outputs.
+    let w = dir.path().join("best.safetensors");
+    save_policy(&w, a.policy().config(), a.params()).unwrap();
+    let loaded = load_policy(&w, &dev).unwrap();
+    assert_eq!(offline_scores(&loaded, &data, &dev).unwrap().loss, after);
+    let e = load_policy(&ck, &dev).unwrap_err().to_string();
+    assert!(e.contains("checkpoint.safetensors"), "{e}");
+}
+
+#[test]
+fn a_store_of_other_sizes_and_bad_configs_are_refused() {
+    let dev = Device::Cpu;
+    let mut cfg = tiny_cfg();
+    cfg.slot_dim = 7;
+    let e = PolicyTrainer::new(&cfg, train_cfg(), store(2, 1), "fp".into(), &dev)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("slots 6") && e.contains("7"), "{e}");
+    let mut cfg = tiny_cfg();
+    cfg.heads = 3;
+    let e = DdnPolicy::init(&cfg, &dev, &mut ChaCha8Rng::seed_from_u64(0))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("heads 3"), "{e}");
+    assert!(PolicyConfig::preset("huge", 1, 1, 1, 1).is_err());
+}

@@ -1,0 +1,567 @@
+//! Behaviour cloning: per-step cross-entropy against the expert over whole trajectories,
+//! AdamW with warm-up and cosine decay, batches of trajectories drawn from a seeded stream
+//! per epoch, atomic checkpoints with the optimiser's moments and the log, bit-exact resume.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+
+use candle_core::{Device, Tensor};
+use ddn_attribute::nn::{AdamW, AdamWConfig, Params, checkpoint, warmup_cosine};
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{PolicyError, Result};
+use crate::learned::model::{ACTIONS, BOX_FEATURES, DdnPolicy, PolicyConfig, StepBatch};
+use crate::learned::store::{FeatureStore, StoredTrajectory, extend_f32};
+
+/// The checkpoint format of a policy run.
+pub const POLICY_FORMAT: &str = "ddn-policy/1";
+
+/// How a policy is trained.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PolicyTrainConfig {
+    /// Passes over the training trajectories.
+    pub epochs: usize,
+    /// Trajectories per batch.
+    pub batch: usize,
+    /// Peak learning rate.
+    pub lr: f64,
+    /// Warm-up steps.
+    pub warmup: usize,
+    /// Seed of the weights, batches and dropout.
+    pub seed: u64,
+    /// Weigh each step where the expert changes action by steps / such steps.
+    pub inflection_weighting: bool,
+}
+
+impl PolicyTrainConfig {
+    /// Checks the values.
+    pub fn validate(&self) -> Result<()> {
+        if self.epochs == 0 || self.batch == 0 {
+            return Err(PolicyError::Model(format!(
+                "policy training needs epochs >= 1 and batch >= 1, got {} and {}",
+                self.epochs, self.batch
+            )));
+        }
+        if !(self.lr.is_finite() && self.lr > 0.0 && self.lr <= 1.0) {
+            return Err(PolicyError::Model(format!(
+                "learning rate {} is outside (0, 1]",
+                self.lr
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// One optimiser step's figures.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PolicyLogEntry {
+    /// Steps done after it.
+    pub step: usize,
+    /// The epoch it belongs to (1-based).
+    pub epoch: usize,
+    /// Mean cross-entropy per trajectory step.
+    pub loss: f32,
+    /// Share of its trajectory steps where the argmax is the expert's action.
+    pub accuracy: f32,
+    /// The learning rate.
+    pub lr: f32,
+}
+
+/// Validation figures after an epoch.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ValidationEntry {
+    /// The epoch (1-based).
+    pub epoch: usize,
+    /// Offline cross-entropy on validation trajectories.
+    pub loss: f32,
+    /// Offline action accuracy on validation trajectories.
+    pub accuracy: f32,
+    /// Offline recall of Done (the expert's last step).
+    pub done_recall: f32,
+    /// Closed-loop NSR on the validation episodes, acting as the run acts (None when not
+    /// run that epoch).
+    pub nsr: Option<f32>,
+    /// The same episodes acting the other way (greedy when the run samples, and the
+    /// reverse), for comparison.
+    pub nsr_other: Option<f32>,
+}
+
+/// A batch of stored trajectories as tensors: the real steps (trajectory after
+/// trajectory), the (sequence, time) layout over them for
+/// [`DdnPolicy::forward_sequences`], and per (sequence, time) slot the one-hot label scaled
+/// by the step's loss weight (zeros on padding).
+#[derive(Clone, Debug)]
+pub struct Batch {
+    /// The real steps.
+    pub steps: StepBatch,
+    /// (b·t,) rows of `steps` (its row count for padding).
+    pub layout: Tensor,
+    /// (b·t, 6) weighted one-hot labels.
+    pub targets: Tensor,
+    /// (b·t, 6) unweighted one-hot labels.
+    pub onehot: Tensor,
+    /// Sequences.
+    pub b: usize,
+    /// Longest sequence.
+    pub t: usize,
+    /// Real steps.
+    pub valid: usize,
+    /// Sum of the real steps' loss weights.
+    pub weight: f32,
+}
+
+/// The weight of a step in the loss: `inflection` where the expert's action differs from
+/// its previous one (and at the first step), 1 elsewhere (inflection weighting, Wijmans et
+/// al. 2019: long runs of MoveAhead would otherwise drown the turns and the Done).
+pub fn step_weight(labels: &[u8], j: usize, inflection: f32) -> f32 {
+    if j == 0 || labels[j] != labels[j - 1] {
+        inflection
+    } else {
+        1.0
+    }
+}
+
+/// The inflection weight that gives inflections as much total weight as the other steps:
+/// steps / inflection steps (Wijmans et al. 2019), over a store.
+pub fn inflection_weight(store: &FeatureStore) -> f32 {
+    let (mut all, mut infl) = (0usize, 0usize);
+    for t in &store.trajectories {
+        all += t.len();
+        infl += (0..t.len())
+            .filter(|&j| step_weight(&t.labels, j, 2.0) > 1.0)
+            .count();
+    }
+    all as f32 / infl.max(1) as f32
+}
+
+/// The tensors of trajectories `idx` of `store`, steps weighted by [`step_weight`].
+pub fn batch_tensors(
+    store: &FeatureStore,
+    idx: &[usize],
+    inflection: f32,
+    device: &Device,
+) -> Result<Batch> {
+    let s = store.shape;
+    let t = idx
+        .iter()
+        .map(|&i| store.trajectories[i].len())
+        .max()
+        .unwrap_or(0);
+    let b = idx.len();
+    let valid: usize = idx.iter().map(|&i| store.trajectories[i].len()).sum();
+    let (k, f, g, dd) = (s.k, s.slot_dim, s.global_dim, s.demand_dim);
+    let mut slots = Vec::with_capacity(valid * k * f);
+    let mut boxes = Vec::with_capacity(valid * k * BOX_FEATURES);
+    let mut global = Vec::with_capacity(valid * g);
+    let mut demand = Vec::with_capacity(valid * dd);
+    let mut prev = Vec::with_capacity(valid);
+    let mut layout = vec![valid as u32; b * t];
+    let mut targets = vec![0f32; b * t * ACTIONS];
+    let mut onehot = vec![0f32; b * t * ACTIONS];
+    let mut row = 0u32;
+    let mut weight = 0f32;
+    for (bi, &i) in idx.iter().enumerate() {
+        let tr: &StoredTrajectory = &store.trajectories[i];
+        extend_f32(&mut slots, &tr.slots);
+        boxes.extend_from_slice(&tr.boxes);
+        global.extend_from_slice(&tr.global);
+        for _ in 0..tr.len() {
+            demand.extend_from_slice(&tr.demand);
+        }
+        prev.extend(tr.prev.iter().map(|&a| u32::from(a)));
+        for (j, &a) in tr.labels.iter().enumerate() {
+            let slot = bi * t + j;
+            layout[slot] = row;
+            row += 1;
+            let w = step_weight(&tr.labels, j, inflection);
+            targets[slot * ACTIONS + a as usize] = w;
+            onehot[slot * ACTIONS + a as usize] = 1.0;
+            weight += w;
+        }
+    }
+    let mask: Vec<f32> = boxes
+        .chunks(BOX_FEATURES)
+        .map(|c| if c[4] > 0.0 { 1.0 } else { 0.0 })
+        .collect();
+    let steps = StepBatch {
+        slots: Tensor::from_vec(slots, (valid, k, f), device)?,
+        boxes: Tensor::from_vec(boxes, (valid, k, BOX_FEATURES), device)?,
+        mask: Tensor::from_vec(mask, (valid, k), device)?,
+        global: Tensor::from_vec(global, (valid, g), device)?,
+        demand: Tensor::from_vec(demand, (valid, dd), device)?,
+        prev_action: Tensor::from_vec(prev, valid, device)?,
+    };
+    Ok(Batch {
+        steps,
+        layout: Tensor::from_vec(layout, b * t, device)?,
+        targets: Tensor::from_vec(targets, (b * t, ACTIONS), device)?,
+        onehot: Tensor::from_vec(onehot, (b * t, ACTIONS), device)?,
+        b,
+        t,
+        valid,
+        weight,
+    })
+}
+
+/// The weighted mean cross-entropy of a batch's logits, and how many real steps the
+/// argmax gets right.
+fn loss_and_hits(logits: &Tensor, batch: &Batch) -> Result<(Tensor, usize)> {
+    let logits = logits.reshape((batch.b * batch.t, ACTIONS))?;
+    let logp = candle_nn::ops::log_softmax(&logits, 1)?;
+    let loss = ((logp * &batch.targets)?.sum_all()? / -(f64::from(batch.weight).max(1e-9)))?;
+    let pred = logits.argmax(1)?.to_vec1::<u32>()?;
+    let labels = batch.onehot.argmax(1)?.to_vec1::<u32>()?;
+    let has = batch.onehot.sum(1)?.to_vec1::<f32>()?;
+    let hits = pred
+        .iter()
+        .zip(&labels)
+        .zip(&has)
+        .filter(|((p, l), h)| **h > 0.0 && p == l)
+        .count();
+    Ok((loss, hits))
+}
+
+/// Trains a [`DdnPolicy`] on a feature store.
+pub struct PolicyTrainer {
+    policy: DdnPolicy,
+    params: Params,
+    opt: AdamW,
+    cfg: PolicyTrainConfig,
+    data: FeatureStore,
+    fingerprint: String,
+    inflection: f32,
+    step: usize,
+    log: Vec<PolicyLogEntry>,
+    validation: Vec<ValidationEntry>,
+}
+
+impl PolicyTrainer {
+    /// A trainer of a policy of `model` on `data` (whose identity is `fingerprint`).
+    pub fn new(
+        model: &PolicyConfig,
+        cfg: PolicyTrainConfig,
+        data: FeatureStore,
+        fingerprint: String,
+        device: &Device,
+    ) -> Result<Self> {
+        cfg.validate()?;
+        if data.trajectories.is_empty() {
+            return Err(PolicyError::Model("no training trajectories".into()));
+        }
+        let s = data.shape;
+        if (s.k, s.slot_dim, s.global_dim, s.demand_dim)
+            != (model.k, model.slot_dim, model.global_dim, model.demand_dim)
+        {
+            return Err(PolicyError::Model(format!(
+                "the feature store has k {}, slots {}, global {}, demand {}; the policy wants {}, {}, {}, {}",
+                s.k,
+                s.slot_dim,
+                s.global_dim,
+                s.demand_dim,
+                model.k,
+                model.slot_dim,
+                model.global_dim,
+                model.demand_dim
+            )));
+        }
+        let (policy, params) =
+            DdnPolicy::init(model, device, &mut ChaCha8Rng::seed_from_u64(cfg.seed))?;
+        let opt = AdamW::new(
+            AdamWConfig {
+                lr: cfg.lr,
+                ..AdamWConfig::default()
+            },
+            &params,
+        )?;
+        let inflection = if cfg.inflection_weighting {
+            inflection_weight(&data)
+        } else {
+            1.0
+        };
+        Ok(PolicyTrainer {
+            policy,
+            params,
+            opt,
+            cfg,
+            data,
+            fingerprint,
+            inflection,
+            step: 0,
+            log: Vec::new(),
+            validation: Vec::new(),
+        })
+    }
+
+    /// Starts from the weights in `from` (a policy of the same config) instead of the
+    /// seeded initialisation; the optimiser starts fresh. Before the first step only.
+    pub fn warm_start(&mut self, from: &Params) -> Result<()> {
+        if self.step > 0 {
+            return Err(PolicyError::Model("warm start after training began".into()));
+        }
+        self.params.import("", &from.export()?)?;
+        Ok(())
+    }
+
+    /// The loss weight of an inflection step (1 without inflection weighting).
+    pub fn inflection(&self) -> f32 {
+        self.inflection
+    }
+
+    /// Optimiser steps an epoch.
+    pub fn steps_per_epoch(&self) -> usize {
+        self.data.trajectories.len().div_ceil(self.cfg.batch)
+    }
+
+    /// All optimiser steps.
+    pub fn total_steps(&self) -> usize {
+        self.steps_per_epoch() * self.cfg.epochs
+    }
+
+    /// Steps done.
+    pub fn steps_done(&self) -> usize {
+        self.step
+    }
+
+    /// Epochs done.
+    pub fn epochs_done(&self) -> usize {
+        self.step / self.steps_per_epoch()
+    }
+
+    /// Whether every step is done.
+    pub fn finished(&self) -> bool {
+        self.step >= self.total_steps()
+    }
+
+    /// The policy.
+    pub fn policy(&self) -> &DdnPolicy {
+        &self.policy
+    }
+
+    /// Its parameters.
+    pub fn params(&self) -> &Params {
+        &self.params
+    }
+
+    /// The training log.
+    pub fn log(&self) -> &[PolicyLogEntry] {
+        &self.log
+    }
+
+    /// The validation log.
+    pub fn validation(&self) -> &[ValidationEntry] {
+        &self.validation
+    }
+
+    /// Records a validation entry (kept in the checkpoint).
+    pub fn push_validation(&mut self, v: ValidationEntry) {
+        self.validation.push(v);
+    }
+
+    /// One optimiser step.
+    pub fn step(&mut self) -> Result<PolicyLogEntry> {
+        let per = self.steps_per_epoch();
+        let epoch = self.step / per;
+        let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed);
+        rng.set_stream(epoch as u64 + 1);
+        let mut order: Vec<usize> = (0..self.data.trajectories.len()).collect();
+        order.shuffle(&mut rng);
+        let at = (self.step % per) * self.cfg.batch;
+        let idx = &order[at..(at + self.cfg.batch).min(order.len())];
+        let device = self.params.device().clone();
+        let batch = batch_tensors(&self.data, idx, self.inflection, &device)?;
+        let valid = batch.valid;
+        let mut drop_rng = ChaCha8Rng::seed_from_u64(self.cfg.seed ^ 0x5eed);
+        drop_rng.set_stream(self.step as u64 + 1);
+        let logits = self.policy.forward_sequences(
+            &batch.steps,
+            &batch.layout,
+            batch.b,
+            batch.t,
+            Some(&mut drop_rng),
+        )?;
+        let (loss, hits) = loss_and_hits(&logits, &batch)?;
+        let lr = warmup_cosine(
+            self.step,
+            self.cfg.warmup,
+            self.total_steps(),
+            self.cfg.lr,
+            0.05,
+        );
+        let grads = loss.backward()?;
+        self.opt.step(&self.params, &grads, lr)?;
+        self.step += 1;
+        let e = PolicyLogEntry {
+            step: self.step,
+            epoch: epoch + 1,
+            loss: loss.to_scalar()?,
+            accuracy: hits as f32 / valid.max(1) as f32,
+            lr: lr as f32,
+        };
+        self.log.push(e);
+        Ok(e)
+    }
+
+    fn metadata(&self) -> Result<HashMap<String, String>> {
+        Ok(HashMap::from([
+            ("model_config".to_owned(), json(self.policy.config())?),
+            ("train_config".to_owned(), json(&self.cfg)?),
+            ("fingerprint".to_owned(), self.fingerprint.clone()),
+        ]))
+    }
+
+    /// Writes the checkpoint (weights, moments, logs) atomically.
+    pub fn save_checkpoint(&self, path: &Path) -> Result<()> {
+        let mut tensors = BTreeMap::new();
+        for (k, v) in self.params.export()? {
+            tensors.insert(format!("model.{k}"), v);
+        }
+        for (k, v) in self.opt.export()? {
+            tensors.insert(format!("opt.{k}"), v);
+        }
+        let mut meta = self.metadata()?;
+        meta.insert("step".into(), self.step.to_string());
+        meta.insert("log".into(), json(&self.log)?);
+        meta.insert("validation".into(), json(&self.validation)?);
+        Ok(checkpoint::save(path, POLICY_FORMAT, &tensors, meta)?)
+    }
+
+    /// Resumes from a checkpoint of the same model, training and data.
+    pub fn resume(&mut self, path: &Path) -> Result<()> {
+        let ck = checkpoint::load(path, POLICY_FORMAT)?;
+        let ours = self.metadata()?;
+        for key in ["fingerprint", "model_config", "train_config"] {
+            let theirs = ck.metadata.get(key).map_or("(missing)", String::as_str);
+            if theirs != ours[key] {
+                return Err(PolicyError::Model(format!(
+                    "{}: made with another {key}: {theirs} (now {}); resume with the same settings or use a new --out folder",
+                    path.display(),
+                    ours[key]
+                )));
+            }
+        }
+        let bad =
+            |what: &str| PolicyError::Model(format!("{}: bad {what} metadata", path.display()));
+        let step: usize = ck
+            .metadata
+            .get("step")
+            .and_then(|s| s.parse().ok())
+            .ok_or_else(|| bad("step"))?;
+        let log = ck
+            .metadata
+            .get("log")
+            .and_then(|s| serde_json::from_str(s).ok())
+            .ok_or_else(|| bad("log"))?;
+        let validation = ck
+            .metadata
+            .get("validation")
+            .and_then(|s| serde_json::from_str(s).ok())
+            .ok_or_else(|| bad("validation"))?;
+        self.params.import("model.", &ck.tensors)?;
+        self.opt.import("opt.", &ck.tensors, step)?;
+        self.step = step;
+        self.log = log;
+        self.validation = validation;
+        Ok(())
+    }
+
+    /// Writes the policy's weights alone (what `ddn eval --agent ddn` loads).
+    pub fn save_policy(&self, path: &Path) -> Result<()> {
+        save_policy(path, self.policy.config(), &self.params)
+    }
+}
+
+/// Offline scores of a policy on stored trajectories (teacher-forced: each step sees the
+/// expert's previous action).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct OfflineScores {
+    /// Mean cross-entropy per step (unweighted).
+    pub loss: f32,
+    /// Share of steps whose argmax is the expert's action.
+    pub accuracy: f32,
+    /// Per action (in `Action::index` order): the share of the expert's steps with that
+    /// action that the policy predicts (NaN where the expert never takes it).
+    pub recall: [f32; ACTIONS],
+}
+
+/// [`OfflineScores`] of `policy` on every step of `store`.
+pub fn offline_scores(
+    policy: &DdnPolicy,
+    store: &FeatureStore,
+    device: &Device,
+) -> Result<OfflineScores> {
+    let (mut loss, mut hits, mut total) = (0f64, 0usize, 0usize);
+    let (mut seen, mut right) = ([0usize; ACTIONS], [0usize; ACTIONS]);
+    let idx: Vec<usize> = (0..store.trajectories.len()).collect();
+    for chunk in idx.chunks(32) {
+        let batch = batch_tensors(store, chunk, 1.0, device)?;
+        let logits = policy.forward_sequences::<ChaCha8Rng>(
+            &batch.steps,
+            &batch.layout,
+            batch.b,
+            batch.t,
+            None,
+        )?;
+        let (l, h) = loss_and_hits(&logits, &batch)?;
+        loss += f64::from(l.to_scalar::<f32>()?) * batch.valid as f64;
+        hits += h;
+        total += batch.valid;
+        let pred = logits
+            .reshape((batch.b * batch.t, ACTIONS))?
+            .argmax(1)?
+            .to_vec1::<u32>()?;
+        let labels = batch.onehot.argmax(1)?.to_vec1::<u32>()?;
+        let has = batch.onehot.sum(1)?.to_vec1::<f32>()?;
+        for ((p, l), h) in pred.iter().zip(&labels).zip(&has) {
+            if *h > 0.0 {
+                seen[*l as usize] += 1;
+                right[*l as usize] += usize::from(p == l);
+            }
+        }
+    }
+    let mut recall = [f32::NAN; ACTIONS];
+    for a in 0..ACTIONS {
+        if seen[a] > 0 {
+            recall[a] = right[a] as f32 / seen[a] as f32;
+        }
+    }
+    Ok(OfflineScores {
+        loss: (loss / total.max(1) as f64) as f32,
+        accuracy: hits as f32 / total.max(1) as f32,
+        recall,
+    })
+}
+
+/// The file format of a policy's weights alone.
+pub const WEIGHTS_FORMAT: &str = "ddn-policy-weights/1";
+
+/// Writes a policy's weights and config atomically.
+pub fn save_policy(path: &Path, cfg: &PolicyConfig, params: &Params) -> Result<()> {
+    let mut tensors = BTreeMap::new();
+    for (k, v) in params.export()? {
+        tensors.insert(k, v);
+    }
+    let meta = HashMap::from([("model_config".to_owned(), json(cfg)?)]);
+    Ok(checkpoint::save(path, WEIGHTS_FORMAT, &tensors, meta)?)
+}
+
+/// Loads a policy written by [`save_policy`].
+pub fn load_policy(path: &Path, device: &Device) -> Result<DdnPolicy> {
+    let ck = checkpoint::load(path, WEIGHTS_FORMAT)?;
+    let cfg: PolicyConfig = ck
+        .metadata
+        .get("model_config")
+        .and_then(|s| serde_json::from_str(s).ok())
+        .ok_or_else(|| {
+            PolicyError::Model(format!("{}: no model_config metadata", path.display()))
+        })?;
+    let (policy, params) = DdnPolicy::init(&cfg, device, &mut ChaCha8Rng::seed_from_u64(0))?;
+    params.import("", &ck.tensors)?;
+    Ok(policy)
+}
+
+fn json<T: Serialize + ?Sized>(v: &T) -> Result<String> {
+    serde_json::to_string(v).map_err(|e| PolicyError::Model(e.to_string()))
+}

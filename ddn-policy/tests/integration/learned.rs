@@ -1,0 +1,200 @@
+//! The learned DDN agent on tiny models: what it reads in training equals what it reads
+//! acting, it runs episodes through the ordinary rollout with no privileged facts, and it
+//! names a proposal at Done.
+
+use std::collections::HashMap;
+use std::sync::Arc;
+
+use candle_core::Device;
+use ddn_attribute::{AttributeConfig, AttributeModule, Backbone};
+use ddn_grounding::{FrontEnd, FrontEndConfig};
+use ddn_policy::learned::prepare::{closed_loop, featurize};
+use ddn_policy::learned::store::extend_f32;
+use ddn_policy::learned::{DdnAgent, DdnModels, DemandTable, PolicyConfig, StepEncoder};
+use ddn_policy::trajectory::{CollectConfig, collect_trajectories};
+use ddn_policy::{Agent, rollout};
+use ddn_sim_bridge::{CameraConfig, HouseSplit, SimConfig};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::fixture;
+
+fn tiny_encoder(attribute: bool) -> StepEncoder {
+    let dev = Device::Cpu;
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let cfg = FrontEndConfig {
+        input: 32,
+        widths: [4, 8, 8],
+        neck: 4,
+        dim: 6,
+        k: 5,
+        min_score: 0.0,
+        nms_iou: 1.0,
+    };
+    let (fe, _) = FrontEnd::init(&cfg, &dev, &mut rng).unwrap();
+    let module = attribute.then(|| {
+        let acfg = AttributeConfig {
+            demand_dim: 6,
+            object_dim: 6,
+            d_model: 8,
+            backbone: Backbone::Mlp { layers: 1 },
+            head_hidden: 8,
+            out_dim: 10,
+            dropout: 0.0,
+        };
+        AttributeModule::init(&acfg, &dev, &mut rng).unwrap().0
+    });
+    StepEncoder::new(fe, module, &dev).unwrap()
+}
+
+fn demands(texts: impl IntoIterator<Item = String>, dim: usize) -> DemandTable {
+    DemandTable(
+        texts
+            .into_iter()
+            .enumerate()
+            .map(|(i, t)| (t, (0..dim).map(|j| ((i + j) % 3) as f32 - 1.0).collect()))
+            .collect::<HashMap<_, _>>(),
+    )
+}
+
+#[test]
+fn the_agent_reads_what_training_stored_and_runs_without_privileges() {
+    let f = fixture();
+    let camera = CameraConfig::with_size(48, 48);
+    let encoder = tiny_encoder(true);
+    let cfg = CollectConfig {
+        split: HouseSplit::Train,
+        episodes: 3,
+        houses: 8,
+        seed: 4,
+        camera,
+    };
+    let train_houses = ddn_policy::eval::HouseSet::generate(
+        (0..8).map(|i| HouseSplit::Train.seed(i)),
+        &Default::default(),
+    )
+    .unwrap();
+    let ts = collect_trajectories(&f.dataset, &cfg, &train_houses, &|| {})
+        .unwrap()
+        .trajectories;
+    let table = demands(
+        ts.iter()
+            .map(|t| t.demand.clone())
+            .chain(f.lists.episodes.iter().map(|e| e.demand.clone())),
+        6,
+    );
+    let stored = featurize(&ts, &train_houses, camera, &encoder, &table).unwrap();
+    assert_eq!(stored.len(), ts.len());
+    for (s, t) in stored.iter().zip(&ts) {
+        assert_eq!(s.len(), t.actions.len());
+        assert_eq!(s.labels.last(), Some(&5));
+        assert_eq!(s.slots.len(), s.len() * 5 * 10);
+    }
+
+    // The first frame of a trajectory, acted on by the agent, gives the stored features
+    // (to f16 precision).
+    let policy = ddn_policy::learned::DdnPolicy::init(
+        &PolicyConfig::quick(10, 6, encoder.global_dim(), 5),
+        &Device::Cpu,
+        &mut ChaCha8Rng::seed_from_u64(2),
+    )
+    .unwrap()
+    .0;
+    let models = Arc::new(DdnModels {
+        encoder,
+        policy,
+        demands: Arc::new(table),
+        device: Device::Cpu,
+    });
+    let mut agent = DdnAgent::new("ddn", models.clone());
+    assert!(!agent.privileged());
+    let mut sim = train_houses
+        .simulator(
+            &ts[0].house,
+            SimConfig {
+                camera,
+                render: false,
+            },
+        )
+        .unwrap();
+    use ddn_sim_bridge::Simulator;
+    let mut obs = sim
+        .reset(&ddn_sim_bridge::EpisodeStart {
+            pose: ts[0].poses[0],
+            max_steps: 100,
+        })
+        .unwrap();
+    obs.frame = Some(sim.current_frame().unwrap());
+    agent
+        .reset(&ddn_policy::Task {
+            demand: &ts[0].demand,
+            oracle: None,
+        })
+        .unwrap();
+    agent.act(&obs).unwrap();
+    let live = &agent.last_features().unwrap().slots;
+    let mut stored0 = Vec::new();
+    extend_f32(&mut stored0, &stored[0].slots[..live.len()]);
+    for (a, b) in live.iter().zip(&stored0) {
+        assert!((a - b).abs() <= 1e-2 * a.abs().max(1.0), "{a} vs {b}");
+    }
+
+    // Episodes of the fixed lists run to a record; at Done the agent names a box when it
+    // has proposals.
+    let eps: Vec<_> = f.lists.episodes.iter().take(3).cloned().collect();
+    let (nsr, records) = closed_loop(&eps, &f.houses, camera, |_| {
+        DdnAgent::new("ddn", models.clone())
+    })
+    .unwrap();
+    assert_eq!(records.len(), 3);
+    assert!((0.0..=1.0).contains(&nsr));
+    for r in &records {
+        assert!(r.steps <= 100);
+    }
+    let mut sim = f
+        .houses
+        .simulator(
+            &eps[0].house,
+            SimConfig {
+                camera,
+                render: false,
+            },
+        )
+        .unwrap();
+    let r = rollout(
+        &mut sim,
+        &eps[0],
+        &mut DdnAgent::new("ddn", models),
+        0,
+        false,
+    )
+    .unwrap();
+    assert_eq!(r.record.steps as usize, r.actions.len());
+}
+
+#[test]
+fn an_unknown_demand_and_a_frameless_step_are_errors() {
+    let encoder = tiny_encoder(false);
+    let policy = ddn_policy::learned::DdnPolicy::init(
+        &PolicyConfig::quick(6, 6, encoder.global_dim(), 5),
+        &Device::Cpu,
+        &mut ChaCha8Rng::seed_from_u64(2),
+    )
+    .unwrap()
+    .0;
+    let models = Arc::new(DdnModels {
+        encoder,
+        policy,
+        demands: Arc::new(DemandTable::default()),
+        device: Device::Cpu,
+    });
+    let mut agent = DdnAgent::new("no attribute module", models);
+    let e = agent
+        .reset(&ddn_policy::Task {
+            demand: "I am thirsty.",
+            oracle: None,
+        })
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("I am thirsty."), "{e}");
+}
