@@ -115,7 +115,7 @@ fn make_agent(
     }
 }
 
-fn parse_weights(s: &str) -> std::result::Result<String, String> {
+pub fn parse_weights(s: &str) -> std::result::Result<String, String> {
     let ok = s == "best"
         || s == "bc-best"
         || s.strip_prefix("dagger-")

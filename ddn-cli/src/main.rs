@@ -44,6 +44,9 @@ enum Command {
     Eval(eval_cmd::EvalArgs),
     /// Collect A* expert trajectories for imitation learning.
     Collect(eval_cmd::CollectArgs),
+    /// The closed-loop NSR of a trained policy on validation-house episodes, for each way of
+    /// acting (greedy, sampled, sampled moves): for choosing how the agent acts.
+    Validate(policy_cmd::ValidateArgs),
     /// Train a stage of DDN (the attribute module) in a resumable run folder.
     #[command(subcommand)]
     Train(train_cmd::TrainCommand),
@@ -72,6 +75,7 @@ fn main() -> ExitCode {
         Command::Sim(cmd) => sim_cmd::run(cmd),
         Command::Eval(args) => eval_cmd::eval(args),
         Command::Collect(args) => eval_cmd::collect(args),
+        Command::Validate(args) => policy_cmd::validate(args),
         Command::Train(cmd) => train_cmd::run(cmd),
     };
     match result {

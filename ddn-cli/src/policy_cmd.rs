@@ -42,7 +42,8 @@ pub const AGENT_FILE: &str = "agent.json";
 pub enum PolicyPreset {
     /// Tokens of 64, one fusion layer, LSTM of 128; 400 trajectories, 12 epochs.
     Quick,
-    /// Tokens of 128, two fusion layers, LSTM of 256; 4000 trajectories, 15 epochs.
+    /// Tokens of 128, two fusion layers, LSTM of 256; 4000 trajectories, 5 epochs (sized
+    /// from the bench's 0.5 s per behaviour-cloning step to train in under 20 minutes).
     Paper,
 }
 
@@ -163,6 +164,8 @@ pub enum ActingArg {
     Greedy,
     /// A draw from the policy's distribution, seeded per (seed, episode).
     Sample,
+    /// Done when it is the most likely action, else a draw among the five moves.
+    SampleMoves,
 }
 
 impl ActingArg {
@@ -171,6 +174,7 @@ impl ActingArg {
         match self {
             ActingArg::Greedy => Acting::Greedy,
             ActingArg::Sample => Acting::Sample,
+            ActingArg::SampleMoves => Acting::SampleMoves,
         }
     }
 }
@@ -289,7 +293,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
     let device = candle_core::Device::Cpu;
     let (episodes, epochs) = match args.preset {
         PolicyPreset::Quick => (400, 12),
-        PolicyPreset::Paper => (4000, 15),
+        PolicyPreset::Paper => (4000, 5),
     };
     let episodes = args.episodes.unwrap_or(episodes);
     let epochs = args.epochs.unwrap_or(epochs);
@@ -459,9 +463,13 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
     let make_store = |name: &str, ts: &[Trajectory], fp: &str| -> Result<FeatureStore> {
         let houses = houses_of(ts)?;
         let pb = bar(ts.len() as u64, name);
+        // Named by its inputs, so runs that share a --features folder share the stores
+        // they have in common and keep apart the ones they do not.
+        let id = store_id(fp);
+        let key = format!("{:016x}", fnv64_words(FNV_OFFSET, id.as_bytes()));
         let store = build_store(
-            &features_dir.join(name),
-            &store_id(fp),
+            &features_dir.join(format!("{name}-{}", &key[..12])),
+            &id,
             shape,
             ts.len(),
             &|r| featurize(&ts[r], &houses, camera, &step_enc, &demands),
@@ -745,7 +753,7 @@ impl Phase<'_> {
                 });
                 let other = match self.acting {
                     Acting::Greedy => Acting::Sample,
-                    Acting::Sample => Acting::Greedy,
+                    Acting::Sample | Acting::SampleMoves => Acting::Greedy,
                 };
                 let mut nsr = [0f32; 2];
                 for (n, acting) in nsr.iter_mut().zip([self.acting, other]) {
@@ -904,4 +912,88 @@ pub fn load_agent(
 /// Its checkpoint's fingerprint, for the evaluation run's identity.
 pub fn checkpoint_fingerprint(dir: &Path, weights: &str) -> Result<String> {
     fingerprint_file(&dir.join(format!("{weights}.safetensors")))
+}
+
+/// `ddn validate`: the closed-loop NSR of a policy run's weights on the validation-house
+/// episodes its training validated on, for each way of acting (for choosing one; test
+/// houses are never used for that).
+#[derive(Debug, Args)]
+pub struct ValidateArgs {
+    /// The policy run folder.
+    #[arg(long, value_name = "DIR")]
+    checkpoint: PathBuf,
+    /// Which weights (best, bc-best, dagger-N-best).
+    #[arg(long, default_value = "best", value_parser = crate::eval_cmd::parse_weights)]
+    weights: String,
+    /// Validation-house episodes (1..=2000).
+    #[arg(long, default_value_t = 40, value_parser = RangedU64ValueParser::<usize>::new().range(1..=2000))]
+    episodes: usize,
+    /// Seed of the episode draw (the training run's --seed draws the same episodes).
+    #[arg(long, default_value_t = 2023)]
+    seed: u64,
+    /// Frame size of the camera, square (16..=1024).
+    #[arg(long, default_value_t = 300, value_parser = RangedU64ValueParser::<u32>::new().range(crate::eval_cmd::SIZES))]
+    size: u32,
+    /// The text encoder's folder.
+    #[arg(long, value_name = "DIR", default_value = ddn_attribute::DEFAULT_MODEL_DIR)]
+    model: PathBuf,
+    #[command(flatten)]
+    dataset: DatasetArg,
+}
+
+pub fn validate(args: ValidateArgs) -> Result<()> {
+    let t0 = Instant::now();
+    let device = candle_core::Device::Cpu;
+    let (spec, enc, policy) = load_agent(&args.checkpoint, &args.weights, &device)?;
+    let dataset = args.dataset.load()?;
+    let houses = HouseSet::generate(
+        (0..200).map(|i| HouseSplit::Val.seed(i)),
+        &GeneratorConfig::default(),
+    )?;
+    let eps = validation_episodes(
+        &dataset,
+        &houses,
+        HouseSplit::Val,
+        200,
+        args.episodes,
+        args.seed,
+    )?;
+    let text =
+        BertTextEncoder::load(&args.model, &device).context("cannot load the text encoder")?;
+    let table = demand_table(&text, eps.iter().map(|e| e.demand.as_str()))?;
+    let models = Arc::new(DdnModels {
+        encoder: enc,
+        policy,
+        demands: Arc::new(table),
+        device,
+    });
+    let camera = CameraConfig::with_size(args.size, args.size);
+    println!(
+        "| {} ({}) acting | validation NSR | Done called | mean steps |",
+        spec.name, args.weights
+    );
+    println!("|---|---:|---:|---:|");
+    for acting in [ActingArg::Greedy, ActingArg::Sample, ActingArg::SampleMoves] {
+        let (nsr, records) = closed_loop(&eps, &houses, camera, |e| {
+            DdnAgent::with_acting(
+                spec.name.clone(),
+                models.clone(),
+                acting.acting(),
+                ddn_dataset::hash::keyed_seed(0, &e.id),
+            )
+        })?;
+        let done = records.iter().filter(|r| r.called_done).count();
+        let steps: u32 = records.iter().map(|r| r.steps).sum();
+        println!(
+            "| {acting:?} | {nsr:.3} | {done}/{} | {:.1} |",
+            records.len(),
+            f64::from(steps) / records.len().max(1) as f64
+        );
+    }
+    eprintln!(
+        "{} validation episodes in {:.1} s",
+        eps.len(),
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(())
 }

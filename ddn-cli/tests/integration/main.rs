@@ -935,12 +935,11 @@ fn train_policy_resumes_and_its_agent_evaluates() {
         assert!(straight.join(f).is_file(), "{f} missing");
     }
     assert!(trajectories.join("trajectories.jsonl").is_file());
-    assert!(
-        features
-            .join("train")
-            .join("shard-0000.safetensors")
-            .is_file()
-    );
+    let stores: Vec<String> = std::fs::read_dir(&features)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert!(stores.iter().any(|n| n.starts_with("train-")), "{stores:?}");
 
     let paused = tmp.path().join("paused");
     let (code, _, stderr) = run(&paused, &["--stop-at", "1"]);
@@ -997,6 +996,25 @@ fn train_policy_resumes_and_its_agent_evaluates() {
     );
     assert_eq!(code, Some(0), "{stderr}");
     assert!(stdout.contains("| ddn + DAgger (1 round) |"), "{stdout}");
+    // The ways of acting, compared on validation houses.
+    let o = ddn(&[
+        "validate",
+        "--checkpoint",
+        c,
+        "--weights",
+        "bc-best",
+        "--episodes",
+        "2",
+        "--size",
+        "64",
+        "--model",
+        &m,
+    ]);
+    let (stdout, stderr) = text(&o);
+    assert!(o.status.success(), "{stderr}");
+    for mode in ["| Greedy |", "| Sample |", "| SampleMoves |"] {
+        assert!(stdout.contains(mode), "{stdout}");
+    }
     // Missing pieces are named.
     let (code, _, stderr) = eval(&tmp.path().join("e4"), &[]);
     assert_eq!(code, Some(1), "{stderr}");

@@ -93,6 +93,10 @@ pub enum Acting {
     /// (a greedy policy that meets a wall it did not expect sees the same frame again and
     /// repeats itself; a draw breaks the loop).
     Sample,
+    /// Done only when it is the most likely action; otherwise a draw among the five moves
+    /// (sampling keeps the agent from repeating itself, and the small Done probability of
+    /// every step no longer adds up to an early stop).
+    SampleMoves,
 }
 
 /// The learned DDN agent (see the [module docs](self)).
@@ -177,6 +181,10 @@ impl Agent for DdnAgent {
         let action = match self.acting {
             Acting::Greedy => greedy(&logits),
             Acting::Sample => sample(&logits, &mut self.rng),
+            Acting::SampleMoves => match greedy(&logits) {
+                Action::Done => Action::Done,
+                _ => sample(&logits[..Action::Done.index()], &mut self.rng),
+            },
         };
         self.state = Some(next);
         self.prev = action.index();

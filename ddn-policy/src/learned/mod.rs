@@ -23,8 +23,8 @@
 //! policy could train the module from scratch); *w/o attr transformer* uses a frozen
 //! pretrained `mlp` module; *no attribute module* feeds the frozen embeddings themselves.
 //!
-//! **Sizes.** Preset `quick`: tokens of 64, one fusion layer, LSTM of 128 (0.36 M
-//! parameters); `paper`: tokens of 128, two fusion layers, LSTM of 256 (1.3 M). The paper's
+//! **Sizes.** Preset `quick`: tokens of 64, one fusion layer, LSTM of 128 (0.39 M
+//! parameters); `paper`: tokens of 128, two fusion layers, LSTM of 256 (1.54 M). The paper's
 //! policy is wider, but a behaviour-cloning step of 16 trajectories costs about 0.2 s
 //! (quick) on this CPU and the data are a few thousand trajectories, so the narrow
 //! widths keep a run within minutes while keeping every stage of the architecture.

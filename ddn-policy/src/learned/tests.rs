@@ -94,8 +94,16 @@ fn trajectory(rng: &mut ChaCha8Rng, id: usize) -> StoredTrajectory {
         prev,
         slots,
         boxes,
+        // The last step's scene says "here" (its first global feature is 3), so Done is
+        // learnable.
         global: (0..len * s.global_dim)
-            .map(|_| rng.random_range(-1.0..1.0))
+            .map(|i| {
+                if i == (len - 1) * s.global_dim {
+                    3.0
+                } else {
+                    rng.random_range(-1.0..1.0)
+                }
+            })
             .collect(),
     }
 }
