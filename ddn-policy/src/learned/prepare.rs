@@ -162,7 +162,7 @@ where
     Ok((ok as f32 / records.len().max(1) as f32, records))
 }
 
-/// DAgger's data (Ross et al. 2011): the current policy, as a [`DdnAgent`] on `models`,
+/// DAgger's data (Ross et al. 2011): the current policy, as a [`DdnAgent`](crate::learned::DdnAgent) on `models`,
 /// drives each episode; at every pose it visits the A* expert is asked for its next action,
 /// which becomes that step's label, while the policy's own action is executed (and is the
 /// next step's previous action). An episode ends at the policy's Done, at the step limit,
