@@ -139,9 +139,10 @@ pub struct PolicyArgs {
     /// module and trajectories; default OUT/features).
     #[arg(long, value_name = "DIR")]
     features: Option<PathBuf>,
-    /// How the agent acts in closed-loop validation and, by default, in `ddn eval`:
-    /// greedy, or drawing from the policy's distribution (seeded per episode).
-    #[arg(long, value_enum, default_value_t = ActingArg::Sample)]
+    /// How the agent acts in closed-loop validation and, by default, in `ddn eval`
+    /// (greedy: chosen with `ddn validate` on validation houses for the reported run,
+    /// where it tied sampled moves and beat sampling).
+    #[arg(long, value_enum, default_value_t = ActingArg::Greedy)]
     acting: ActingArg,
     /// Pause after this many optimiser steps; the run resumes when the command is run again.
     #[arg(long, value_name = "STEP", value_parser = RangedU64ValueParser::<usize>::new().range(1..=10_000_000))]
