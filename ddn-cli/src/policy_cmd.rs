@@ -532,7 +532,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         store_id(&train_fp),
         &device,
     )?;
-    let Some(bc) = ctx.run(&mut trainer, "bc", None, &mut timings)? else {
+    let Some(bc) = ctx.run(&mut trainer, "bc", &mut timings)? else {
         return Ok(());
     };
     let mut phases = vec![
@@ -561,11 +561,11 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
                 args.dagger_episodes,
                 args.seed ^ (round as u64) << 32,
             )?;
-            let mut table = demand_feats_map(&demand_feats, &encoder, &eps)?;
+            let table = demand_feats_map(&demand_feats, &encoder, &eps)?;
             let models = Arc::new(DdnModels {
                 encoder: step_enc.clone(),
                 policy: current.policy().clone(),
-                demands: Arc::new(DemandTable(std::mem::take(&mut table))),
+                demands: Arc::new(DemandTable(table)),
                 device: device.clone(),
             });
             let weights_fp = {
@@ -611,13 +611,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
                 &device,
             )?;
             next.warm_start(current.params())?;
-            let Some(b) = ctx.run(
-                &mut next,
-                &format!("dagger-{round}"),
-                Some(current.policy()),
-                &mut timings,
-            )?
-            else {
+            let Some(b) = ctx.run(&mut next, &format!("dagger-{round}"), &mut timings)? else {
                 return Ok(());
             };
             phases.push(json!({"phase": format!("DAgger round {round}"), "trajectories": aggregate.trajectories.len(), "rollout_s": rollout_s, "best": b}));
@@ -719,7 +713,6 @@ impl Phase<'_> {
         &self,
         trainer: &mut PolicyTrainer,
         tag: &str,
-        _from: Option<&ddn_policy::learned::DdnPolicy>,
         timings: &mut Timings,
     ) -> Result<Option<PhaseBest>> {
         let out = self.out;

@@ -16,7 +16,7 @@ use crate::agent::{Agent, Task};
 use crate::error::{PolicyError, Result};
 use crate::frames::rgb_image;
 use crate::learned::features::{StepEncoder, StepFeatures};
-use crate::learned::model::{BOX_FEATURES, DdnPolicy, START_ACTION, StepBatch, greedy};
+use crate::learned::model::{BOX_FEATURES, DdnPolicy, START_ACTION, StepBatch, greedy, slot_mask};
 
 /// Demand texts to demand features (the frozen text encoder's, computed once per demand).
 pub trait DemandFeatures: Send + Sync {
@@ -68,11 +68,7 @@ pub fn step_batch(
     device: &Device,
 ) -> Result<StepBatch> {
     let f = features.slots.len() / k.max(1);
-    let mask: Vec<f32> = features
-        .boxes
-        .chunks(BOX_FEATURES)
-        .map(|c| if c[4] > 0.0 { 1.0 } else { 0.0 })
-        .collect();
+    let mask = slot_mask(&features.boxes);
     Ok(StepBatch {
         slots: Tensor::from_slice(&features.slots, (1, k, f), device)?,
         boxes: Tensor::from_slice(&features.boxes, (1, k, BOX_FEATURES), device)?,

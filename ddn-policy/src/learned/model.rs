@@ -161,6 +161,15 @@ pub struct StepBatch {
     pub prev_action: Tensor,
 }
 
+/// The (n·k) keep-mask of slots whose box features (k × [`BOX_FEATURES`] a step) are a
+/// real proposal's: 1 where the objectness is positive, 0 for an empty slot.
+pub fn slot_mask(boxes: &[f32]) -> Vec<f32> {
+    boxes
+        .chunks(BOX_FEATURES)
+        .map(|c| if c[4] > 0.0 { 1.0 } else { 0.0 })
+        .collect()
+}
+
 /// The DDN policy (see the [module docs](self)).
 #[derive(Clone, Debug)]
 pub struct DdnPolicy {

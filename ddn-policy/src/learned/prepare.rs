@@ -7,7 +7,7 @@ use ddn_dataset::hash::keyed_seed;
 use ddn_metrics::{EpisodeRecord, Judge, Setting};
 use ddn_sim_bridge::{
     CameraConfig, Episode, EpisodeStart, Expert, ExpertConfig, HouseSplit, MAX_STEPS, SimConfig,
-    Simulator,
+    Simulator, targets_of,
 };
 use rayon::prelude::*;
 
@@ -193,13 +193,7 @@ pub fn dagger_trajectories(
                 },
             )?;
             let mut expert = Expert::new(ExpertConfig::default())?;
-            let objects = &sim.house().objects;
-            let mut targets: Vec<usize> = e
-                .targets
-                .iter()
-                .filter_map(|id| objects.iter().position(|o| &o.id == id))
-                .collect();
-            targets.sort_unstable();
+            let targets = targets_of(sim.house(), &e.satisfying_types);
             let mut agent = DdnAgent::new("dagger", models.clone());
             agent.reset(&crate::agent::Task {
                 demand: &e.demand,

@@ -13,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{PolicyError, Result};
-use crate::learned::model::{ACTIONS, BOX_FEATURES, DdnPolicy, PolicyConfig, StepBatch};
+use crate::learned::model::{ACTIONS, BOX_FEATURES, DdnPolicy, PolicyConfig, StepBatch, slot_mask};
 use crate::learned::store::{FeatureStore, StoredTrajectory, extend_f32};
 
 /// The checkpoint format of a policy run.
@@ -182,10 +182,7 @@ pub fn batch_tensors(
             weight += w;
         }
     }
-    let mask: Vec<f32> = boxes
-        .chunks(BOX_FEATURES)
-        .map(|c| if c[4] > 0.0 { 1.0 } else { 0.0 })
-        .collect();
+    let mask = slot_mask(&boxes);
     let steps = StepBatch {
         slots: Tensor::from_vec(slots, (valid, k, f), device)?,
         boxes: Tensor::from_vec(boxes, (valid, k, BOX_FEATURES), device)?,
@@ -206,22 +203,23 @@ pub fn batch_tensors(
     })
 }
 
-/// The weighted mean cross-entropy of a batch's logits, and how many real steps the
-/// argmax gets right.
-fn loss_and_hits(logits: &Tensor, batch: &Batch) -> Result<(Tensor, usize)> {
+/// The weighted mean cross-entropy of a batch's logits, and (argmax, expert action) of
+/// each real step.
+fn loss_and_predictions(logits: &Tensor, batch: &Batch) -> Result<(Tensor, Vec<(u32, u32)>)> {
     let logits = logits.reshape((batch.b * batch.t, ACTIONS))?;
     let logp = candle_nn::ops::log_softmax(&logits, 1)?;
     let loss = ((logp * &batch.targets)?.sum_all()? / -(f64::from(batch.weight).max(1e-9)))?;
     let pred = logits.argmax(1)?.to_vec1::<u32>()?;
     let labels = batch.onehot.argmax(1)?.to_vec1::<u32>()?;
     let has = batch.onehot.sum(1)?.to_vec1::<f32>()?;
-    let hits = pred
-        .iter()
-        .zip(&labels)
-        .zip(&has)
-        .filter(|((p, l), h)| **h > 0.0 && p == l)
-        .count();
-    Ok((loss, hits))
+    let steps = pred
+        .into_iter()
+        .zip(labels)
+        .zip(has)
+        .filter(|(_, h)| *h > 0.0)
+        .map(|(pl, _)| pl)
+        .collect();
+    Ok((loss, steps))
 }
 
 /// Trains a [`DdnPolicy`] on a feature store.
@@ -382,7 +380,8 @@ impl PolicyTrainer {
             batch.t,
             Some(&mut drop_rng),
         )?;
-        let (loss, hits) = loss_and_hits(&logits, &batch)?;
+        let (loss, steps) = loss_and_predictions(&logits, &batch)?;
+        let hits = steps.iter().filter(|(p, l)| p == l).count();
         let lr = warmup_cosine(
             self.step,
             self.cfg.warmup,
@@ -492,7 +491,7 @@ pub fn offline_scores(
     store: &FeatureStore,
     device: &Device,
 ) -> Result<OfflineScores> {
-    let (mut loss, mut hits, mut total) = (0f64, 0usize, 0usize);
+    let (mut loss, mut total) = (0f64, 0usize);
     let (mut seen, mut right) = ([0usize; ACTIONS], [0usize; ACTIONS]);
     let idx: Vec<usize> = (0..store.trajectories.len()).collect();
     for chunk in idx.chunks(32) {
@@ -504,21 +503,12 @@ pub fn offline_scores(
             batch.t,
             None,
         )?;
-        let (l, h) = loss_and_hits(&logits, &batch)?;
+        let (l, steps) = loss_and_predictions(&logits, &batch)?;
         loss += f64::from(l.to_scalar::<f32>()?) * batch.valid as f64;
-        hits += h;
         total += batch.valid;
-        let pred = logits
-            .reshape((batch.b * batch.t, ACTIONS))?
-            .argmax(1)?
-            .to_vec1::<u32>()?;
-        let labels = batch.onehot.argmax(1)?.to_vec1::<u32>()?;
-        let has = batch.onehot.sum(1)?.to_vec1::<f32>()?;
-        for ((p, l), h) in pred.iter().zip(&labels).zip(&has) {
-            if *h > 0.0 {
-                seen[*l as usize] += 1;
-                right[*l as usize] += usize::from(p == l);
-            }
+        for (p, l) in steps {
+            seen[l as usize] += 1;
+            right[l as usize] += usize::from(p == l);
         }
     }
     let mut recall = [f32::NAN; ACTIONS];
@@ -529,7 +519,7 @@ pub fn offline_scores(
     }
     Ok(OfflineScores {
         loss: (loss / total.max(1) as f64) as f32,
-        accuracy: hits as f32 / total.max(1) as f32,
+        accuracy: right.iter().sum::<usize>() as f32 / total.max(1) as f32,
         recall,
     })
 }
