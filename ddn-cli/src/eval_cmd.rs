@@ -11,7 +11,7 @@ use ddn_dataset::hash::{dataset_fingerprint, keyed_seed};
 use ddn_dataset::io::{DirLock, check_identity};
 use ddn_metrics::{Judge, ResultsTable, Setting, Summary};
 use ddn_policy::eval::{EpisodeListConfig, EpisodeLists, HouseSet, RunFolder, evaluate};
-use ddn_policy::learned::{DdnAgent, DdnModels};
+use ddn_policy::learned::{DdnAgent, DdnModels, Grounded, Grounder};
 use ddn_policy::trajectory::{
     CollectConfig, TRAJECTORIES_FILE, Trajectory, collect_trajectories, split_name,
     write_trajectories,
@@ -87,6 +87,12 @@ pub struct EvalArgs {
     /// How `--agent ddn` acts (default: as its training run validated it).
     #[arg(long, value_enum)]
     acting: Option<crate::policy_cmd::ActingArg>,
+    /// A selector run (`ddn train grounding`): every agent names its box at Done with its
+    /// trained selector in the Done frame (the paper evaluates every method so). Without
+    /// it, each agent uses its own rule: the attribute argmax for ddn, the true box for the
+    /// oracle and FBE*, a random visible object's box for random.
+    #[arg(long, value_name = "DIR")]
+    grounding: Option<PathBuf>,
     /// The text encoder's folder (for `--agent ddn`'s demand features).
     #[arg(long, value_name = "DIR", default_value = ddn_attribute::DEFAULT_MODEL_DIR)]
     model: PathBuf,
@@ -97,6 +103,21 @@ type BoxedAgent = Box<dyn Agent<Error = PolicyError> + Send>;
 /// The agent of one episode; `stream` seeds its randomness (`keyed_seed(eval seed,
 /// episode id)`, so every (seed, episode) pair has its own stream).
 fn make_agent(
+    agent: AgentArg,
+    camera: CameraConfig,
+    stream: u64,
+    ddn: Option<&DdnRun>,
+    grounder: Option<&Arc<Grounder>>,
+) -> BoxedAgent {
+    let inner = own_agent(agent, camera, stream, ddn);
+    match grounder {
+        Some(g) => Box::new(Grounded::new(inner, g.clone())),
+        None => inner,
+    }
+}
+
+/// The agent with its own way of naming the box.
+fn own_agent(
     agent: AgentArg,
     camera: CameraConfig,
     stream: u64,
@@ -201,15 +222,57 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     let demands: Vec<&str> = dataset.demands().iter().map(|d| d.text.as_str()).collect();
     let ddn = ddn_models(&args, &demands)?;
     let ddn_ref = ddn.as_ref().map(|(run, _)| run.clone());
-    let name = make_agent(agent_arg, camera, 0, ddn_ref.as_ref())
+    let grounding = match &args.grounding {
+        Some(dir) => {
+            let device = candle_core::Device::Cpu;
+            let text = ddn_attribute::BertTextEncoder::load(&args.model, &device)
+                .context("cannot load the text encoder")?;
+            let (g, spec, fp) = crate::grounding_cmd::load_grounder(dir, &text, &demands, &device)?;
+            if spec.dataset != args.dataset.describe() || spec.camera != args.size {
+                anyhow::bail!(
+                    "{}: the selector was trained on dataset {} with {} px frames, this evaluation uses {} with {} px",
+                    dir.display(),
+                    spec.dataset,
+                    spec.camera,
+                    args.dataset.describe(),
+                    args.size
+                );
+            }
+            Some((g, fp))
+        }
+        None => None,
+    };
+    let grounder = grounding.as_ref().map(|(g, _)| g.clone());
+    let name = make_agent(agent_arg, camera, 0, ddn_ref.as_ref(), None)
         .name()
         .to_owned();
+    let caption = match (&grounding, &args.grounding) {
+        (Some((g, fp)), Some(dir)) => format!(
+            "Selector at Done: {} on {} ({}, weights {fp}).",
+            g.name(),
+            match g.proposals() {
+                ddn_policy::learned::Proposals::Learned => "the learned proposals",
+                ddn_policy::learned::Proposals::Segmentation =>
+                    "segmentation proposals* (the true boxes: privileged)",
+            },
+            dir.display()
+        ),
+        _ => format!(
+            "Selector at Done: the agent's own ({}).",
+            match agent_arg {
+                AgentArg::Ddn => "the attribute argmax",
+                AgentArg::Oracle | AgentArg::Fbe => "the true box, privileged",
+                AgentArg::Random => "a random visible object's box, privileged",
+            }
+        ),
+    };
     let identity = json!({
         "command": "eval",
         "ddn_version": env!("CARGO_PKG_VERSION"),
         "agent": name,
         "agent_checkpoint": ddn.as_ref().map(|d| d.1.clone()),
         "acting": ddn.as_ref().map(|d| format!("{:?}", d.0.2)),
+        "selector": grounding.as_ref().map(|(_, fp)| fp.clone()),
         "camera": {"width": camera.width, "height": camera.height},
         "dataset": args.dataset.describe(),
         "dataset_fingerprint": dataset_fingerprint(&dataset),
@@ -245,7 +308,15 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         &lists.episodes,
         &seeds,
         |h: &HouseRef| houses.simulator(h, sim_cfg),
-        |seed, e| make_agent(agent_arg, camera, keyed_seed(seed, &e.id), ddn_ref.as_ref()),
+        |seed, e| {
+            make_agent(
+                agent_arg,
+                camera,
+                keyed_seed(seed, &e.id),
+                ddn_ref.as_ref(),
+                grounder.as_ref(),
+            )
+        },
         &mut log,
         &|done, _| pb.set_position(done as u64),
     )?;
@@ -253,8 +324,8 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     let summary = Summary::from_records(&records, Judge::DDN)?;
     let mut table = ResultsTable::default();
     table.push(name.clone(), summary);
-    print!("{}", table.to_markdown());
-    run.write_results(&table)?;
+    print!("{caption}\n\n{}", table.to_markdown());
+    run.write_results(&table, &caption)?;
     let steps: u64 = records.iter().map(|r| r.steps as u64).sum();
     eprintln!(
         "{name}: {} episodes, {steps} steps; evaluation {:.1} s, whole command {:.1} s; wrote {}",
@@ -264,7 +335,15 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         args.out.display()
     );
     if args.save_episodes > 0 {
-        save_episodes(&args, &run, &lists, &houses, camera, ddn_ref.as_ref())?;
+        save_episodes(
+            &args,
+            &run,
+            &lists,
+            &houses,
+            camera,
+            ddn_ref.as_ref(),
+            grounder.as_ref(),
+        )?;
     }
     Ok(())
 }
@@ -276,6 +355,7 @@ fn save_episodes(
     houses: &HouseSet,
     camera: CameraConfig,
     ddn: Option<&DdnRun>,
+    grounder: Option<&Arc<Grounder>>,
 ) -> Result<()> {
     let dir = run.path("episodes");
     std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
@@ -305,7 +385,13 @@ fn save_episodes(
                         ),
                         seen: Vec::new(),
                     };
-                    let r = rollout(&mut sim, e, &mut agent, 0, true)?;
+                    let r = match grounder {
+                        Some(g) => {
+                            let mut grounded = Grounded::new(&mut agent, g.clone());
+                            rollout(&mut sim, e, &mut grounded, 0, true)?
+                        }
+                        None => rollout(&mut sim, e, &mut agent, 0, true)?,
+                    };
                     let frames = r
                         .frames
                         .iter()
@@ -322,7 +408,8 @@ fn save_episodes(
                     r
                 }
                 None => {
-                    let mut agent = make_agent(args.agent, camera, keyed_seed(0, &e.id), None);
+                    let mut agent =
+                        make_agent(args.agent, camera, keyed_seed(0, &e.id), None, grounder);
                     let r = rollout(&mut sim, e, &mut agent, 0, true)?;
                     crate::images::write_gif(&gif, &r.frames)?;
                     r

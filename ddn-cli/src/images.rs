@@ -212,18 +212,37 @@ pub fn boxes_png(
         .with_context(|| format!("cannot write {}", path.display()))
 }
 
-/// `boxes` drawn, labelled, into an RGB buffer of `w` × `h` pixels.
+/// `boxes` drawn, labelled, into an RGB buffer of `w` × `h` pixels, coloured by their order.
 pub fn draw_boxes(
-    mut buf: Vec<u8>,
+    buf: Vec<u8>,
     w: u32,
     h: u32,
     boxes: &[(ddn_metrics::BBox, String)],
 ) -> Result<Vec<u8>> {
+    let coloured: Vec<_> = boxes
+        .iter()
+        .enumerate()
+        .map(|(i, (b, l))| {
+            let c = [RED, BLUE, GREEN, MAGENTA, CYAN, YELLOW, BLACK, WHITE][i % 8];
+            (*b, l.clone(), c)
+        })
+        .collect();
+    draw_coloured_boxes(buf, w, h, &coloured, None)
+}
+
+/// `boxes` drawn in their colours, labelled, into an RGB buffer of `w` × `h` pixels, and
+/// `caption` (if any) written on a white band along the bottom.
+pub fn draw_coloured_boxes(
+    mut buf: Vec<u8>,
+    w: u32,
+    h: u32,
+    boxes: &[(ddn_metrics::BBox, String, RGBColor)],
+    caption: Option<&str>,
+) -> Result<Vec<u8>> {
     crate::plots::register_font();
     {
         let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
-        for (i, (b, label)) in boxes.iter().enumerate() {
-            let c = [RED, BLUE, GREEN, MAGENTA, CYAN, YELLOW, BLACK, WHITE][i % 8];
+        for (b, label, c) in boxes {
             let (x0, y0) = (b.x0 as i32, b.y0 as i32);
             let (x1, y1) = ((b.x1 as i32 - 1).max(x0), (b.y1 as i32 - 1).max(y0));
             root.draw(&Rectangle::new([(x0, y0), (x1, y1)], c.stroke_width(2)))
@@ -231,11 +250,44 @@ pub fn draw_boxes(
             root.draw(&Text::new(
                 label.clone(),
                 (x0 + 2, (y0 - 12).max(0)),
-                ("sans-serif", 11).into_font().color(&c),
+                ("sans-serif", 11).into_font().color(c),
             ))
             .map_err(|e| anyhow!("{e}"))?;
+        }
+        if let Some(text) = caption {
+            let band = 16 * text.lines().count() as i32 + 4;
+            let (w, h) = (w as i32, h as i32);
+            root.draw(&Rectangle::new([(0, h - band), (w, h)], WHITE.filled()))
+                .map_err(|e| anyhow!("{e}"))?;
+            for (i, line) in text.lines().enumerate() {
+                root.draw(&Text::new(
+                    line.to_owned(),
+                    (3, h - band + 2 + 16 * i as i32),
+                    ("sans-serif", 13).into_font().color(&BLACK),
+                ))
+                .map_err(|e| anyhow!("{e}"))?;
+            }
         }
         root.present().map_err(|e| anyhow!("{e}"))?;
     }
     Ok(buf)
+}
+
+/// Writes RGB tiles of `w` × `h` pixels as one PNG, `cols` to a row, atomically.
+pub fn sheet_png(path: &Path, tiles: &[Vec<u8>], w: u32, h: u32, cols: u32) -> Result<()> {
+    let cols = cols.max(1);
+    let rows = (tiles.len() as u32).div_ceil(cols).max(1);
+    let mut sheet = RgbImage::new(w * cols, h * rows);
+    for (i, t) in tiles.iter().enumerate() {
+        let tile = RgbImage::from_raw(w, h, t.clone())
+            .ok_or_else(|| anyhow!("a sheet tile has the wrong size"))?;
+        let (cx, cy) = ((i as u32 % cols) * w, (i as u32 / cols) * h);
+        image::imageops::replace(&mut sheet, &tile, i64::from(cx), i64::from(cy));
+    }
+    let mut out = std::io::Cursor::new(Vec::new());
+    sheet
+        .write_to(&mut out, image::ImageFormat::Png)
+        .with_context(|| format!("cannot encode {}", path.display()))?;
+    ddn_dataset::io::write_atomic(path, &out.into_inner())
+        .with_context(|| format!("cannot write {}", path.display()))
 }

@@ -6,6 +6,7 @@
 mod args;
 mod dataset_cmd;
 mod eval_cmd;
+mod grounding_cmd;
 mod images;
 mod perception_cmd;
 mod plots;
@@ -47,7 +48,8 @@ enum Command {
     /// The closed-loop NSR of a trained policy on validation-house episodes, for each way of
     /// acting (greedy, sampled, sampled moves): for choosing how the agent acts.
     Validate(policy_cmd::ValidateArgs),
-    /// Train a stage of DDN (the attribute module) in a resumable run folder.
+    /// Train a stage of DDN (attribute module, perception, policy, grounding selector) in a
+    /// resumable run folder.
     #[command(subcommand)]
     Train(train_cmd::TrainCommand),
 }

@@ -452,3 +452,58 @@ pub fn policy_curves(
         &lines,
     )
 }
+
+/// curves.png of a selector run: the training loss and selection accuracy (20-step means),
+/// and after each epoch the validation loss and selection accuracy, against the step.
+pub fn grounding_curves(
+    path: &Path,
+    log: &[ddn_grounding::vg::VgLogEntry],
+    validation: &[ddn_grounding::vg::VgValidation],
+    steps_per_epoch: usize,
+) -> Result<()> {
+    if log.is_empty() {
+        return Ok(());
+    }
+    let series = |f: fn(&ddn_grounding::vg::VgLogEntry) -> f32| -> Vec<(f64, f64)> {
+        let raw: Vec<(f64, f64)> = log
+            .iter()
+            .map(|e| (e.step as f64, f64::from(f(e))))
+            .collect();
+        trailing_mean(&raw)
+    };
+    let at = |epoch: usize| (epoch * steps_per_epoch) as f64;
+    let val = |f: fn(&ddn_grounding::vg::VgValidation) -> f32| -> Vec<(f64, f64)> {
+        validation
+            .iter()
+            .map(|v| (at(v.epoch), f64::from(f(v))))
+            .collect()
+    };
+    let lines = [
+        ("training loss", series(|e| e.loss), false),
+        ("training selection accuracy", series(|e| e.accuracy), false),
+        ("validation loss", val(|v| v.loss), true),
+        ("validation selection accuracy", val(|v| v.accuracy), true),
+    ]
+    .into_iter()
+    .enumerate()
+    .map(|(i, (label, points, dots))| Line {
+        label: Some(label.into()),
+        points,
+        color: PALETTE[i % PALETTE.len()],
+        width: 2,
+        dots,
+    })
+    .collect::<Vec<_>>();
+    let ymax = lines
+        .iter()
+        .flat_map(|l| l.points.iter().map(|p| p.1))
+        .fold(1.0f64, f64::max)
+        * 1.05;
+    line_chart(
+        path,
+        "DDN visual-grounding selector",
+        "loss / share",
+        0.0..ymax,
+        &lines,
+    )
+}

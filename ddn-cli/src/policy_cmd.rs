@@ -157,6 +157,45 @@ pub struct PolicyArgs {
     dataset: DatasetArg,
 }
 
+impl PolicyArgs {
+    /// The quick preset's defaults into `out` on the given earlier stages (what
+    /// `ddn train grounding --policy DIR` trains when DIR holds no policy run).
+    pub fn defaults(
+        out: PathBuf,
+        dataset: DatasetArg,
+        model: PathBuf,
+        perception: PathBuf,
+        attribute: PathBuf,
+    ) -> PolicyArgs {
+        PolicyArgs {
+            out,
+            preset: PolicyPreset::Quick,
+            trajectories: None,
+            episodes: None,
+            houses: 1000,
+            attribute: Some(attribute),
+            perception: Some(perception),
+            ablation: Ablation::None,
+            epochs: None,
+            batch: 16,
+            lr: 1e-3,
+            seed: 2023,
+            val_episodes: 40,
+            val_trajectories: 100,
+            eval_every: 3,
+            dagger: 0,
+            dagger_episodes: 400,
+            dagger_epochs: 4,
+            features: None,
+            acting: ActingArg::Greedy,
+            stop_at: None,
+            model,
+            size: 300,
+            dataset,
+        }
+    }
+}
+
 /// How the learned agent picks actions.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -203,37 +242,97 @@ pub struct AgentSpec {
     pub acting: ActingArg,
 }
 
-fn fingerprint_file(path: &Path) -> Result<String> {
+/// The perception run `given`, or one trained with its defaults into OUT/perception (once;
+/// reused after) when none is given.
+pub fn ensure_perception(
+    out: &Path,
+    given: Option<&Path>,
+    dataset: &DatasetArg,
+    model: &Path,
+    attribute: Option<&Path>,
+) -> Result<PathBuf> {
+    if let Some(d) = given {
+        return Ok(d.to_owned());
+    }
+    let d = out.join("perception");
+    if !d.join("eval.json").exists() {
+        eprintln!("training the perception front end into {}", d.display());
+        crate::perception_cmd::perception(crate::perception_cmd::PerceptionArgs::defaults(
+            d.clone(),
+            dataset.clone(),
+            model.to_owned(),
+            attribute.map(Path::to_owned),
+        ))?;
+    }
+    Ok(d)
+}
+
+/// The attribute run `given`, or the quick one (the `mlp` preset when `mlp`) trained into
+/// OUT/attribute (OUT/attribute-mlp) once and reused after.
+pub fn ensure_attribute(
+    out: &Path,
+    given: Option<&Path>,
+    mlp: bool,
+    dataset: &DatasetArg,
+    model: &Path,
+) -> Result<PathBuf> {
+    if let Some(d) = given {
+        return Ok(d.to_owned());
+    }
+    let d = out.join(if mlp { "attribute-mlp" } else { "attribute" });
+    if !d.join("eval.json").exists() {
+        eprintln!("training the attribute module into {}", d.display());
+        let mut a =
+            crate::train_cmd::AttributeArgs::quick(dataset.clone(), d.clone(), model.to_owned());
+        if mlp {
+            a = a.mlp();
+        }
+        crate::train_cmd::attribute(a)?;
+    }
+    Ok(d)
+}
+
+/// The step encoder of a perception checkpoint and, when given, an attribute module's
+/// weights (attribute slots) — what the selector and the agent read.
+pub fn load_step_encoder(
+    perception: &Path,
+    attribute: Option<&Path>,
+    device: &candle_core::Device,
+) -> Result<StepEncoder> {
+    let fe =
+        ddn_grounding::train::load_front_end_for(perception, device, 384, ddn_grounding::DEFAULT_K)
+            .with_context(|| format!("cannot load the front end {}", perception.display()))?;
+    let module = attribute
+        .map(|p| {
+            AttributeModule::load(p, device)
+                .with_context(|| format!("cannot load the attribute module {}", p.display()))
+        })
+        .transpose()?;
+    Ok(StepEncoder::new(fe, module, device)?)
+}
+
+/// FNV-64 of a file's bytes, in hex (run identities name their inputs by it).
+pub fn fingerprint_file(path: &Path) -> Result<String> {
     let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
     Ok(format!("{:016x}", fnv64_words(FNV_OFFSET, &bytes)))
 }
 
 /// The step encoder an agent spec describes.
 pub fn step_encoder(spec: &AgentSpec, device: &candle_core::Device) -> Result<StepEncoder> {
-    let fe = ddn_grounding::train::load_front_end_for(
-        &spec.perception,
-        device,
-        384,
-        ddn_grounding::DEFAULT_K,
-    )
-    .with_context(|| format!("cannot load the front end {}", spec.perception.display()))?;
-    let module = if !spec.uses_attribute_module {
-        None
-    } else if let Some(p) = &spec.attribute {
-        Some(
-            AttributeModule::load(p, device)
-                .with_context(|| format!("cannot load the attribute module {}", p.display()))?,
-        )
-    } else {
-        let seed = spec.attribute_seed.unwrap_or(0);
-        let (m, _) = AttributeModule::init(
-            &AttributeConfig::paper(384, fe.dim()),
-            device,
-            &mut rand_chacha::ChaCha8Rng::seed_from_u64(seed),
-        )?;
-        Some(m)
-    };
-    Ok(StepEncoder::new(fe, module, device)?)
+    match (&spec.attribute, spec.uses_attribute_module) {
+        (Some(p), true) => load_step_encoder(&spec.perception, Some(p), device),
+        (_, false) => load_step_encoder(&spec.perception, None, device),
+        (None, true) => {
+            let enc = load_step_encoder(&spec.perception, None, device)?;
+            let seed = spec.attribute_seed.unwrap_or(0);
+            let (m, _) = AttributeModule::init(
+                &AttributeConfig::paper(384, enc.front_end().dim()),
+                device,
+                &mut rand_chacha::ChaCha8Rng::seed_from_u64(seed),
+            )?;
+            Ok(StepEncoder::new(enc.front_end().clone(), Some(m), device)?)
+        }
+    }
 }
 
 /// Every distinct demand of `demands`, encoded once.
@@ -305,45 +404,23 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         BertTextEncoder::load(&args.model, &device).context("cannot load the text encoder")?;
 
     // The earlier stages: given, or built with their quick defaults inside OUT.
-    let perception_dir = match &args.perception {
-        Some(d) => d.clone(),
-        None => {
-            let d = out.join("perception");
-            if !d.join("eval.json").exists() {
-                eprintln!("training the perception front end into {}", d.display());
-                crate::perception_cmd::perception(
-                    crate::perception_cmd::PerceptionArgs::defaults(
-                        d.clone(),
-                        args.dataset.clone(),
-                        args.model.clone(),
-                        args.attribute.clone(),
-                    ),
-                )?;
-            }
-            d
-        }
-    };
+    let perception_dir = ensure_perception(
+        &out,
+        args.perception.as_deref(),
+        &args.dataset,
+        &args.model,
+        args.attribute.as_deref(),
+    )?;
     let perception_ckpt = perception_dir.join("checkpoint.safetensors");
     let attribute_dir = match (&args.attribute, args.ablation) {
         (_, Ablation::NoAttributeModule | Ablation::NoAttrPretrain) => None,
-        (Some(d), _) => Some(d.clone()),
-        (None, a) => {
-            let mlp = a == Ablation::NoAttrTransformer;
-            let d = out.join(if mlp { "attribute-mlp" } else { "attribute" });
-            if !d.join("eval.json").exists() {
-                eprintln!("training the attribute module into {}", d.display());
-                let mut a = crate::train_cmd::AttributeArgs::quick(
-                    args.dataset.clone(),
-                    d.clone(),
-                    args.model.clone(),
-                );
-                if mlp {
-                    a = a.mlp();
-                }
-                crate::train_cmd::attribute(a)?;
-            }
-            Some(d)
-        }
+        (given, a) => Some(ensure_attribute(
+            &out,
+            given.as_deref(),
+            a == Ablation::NoAttrTransformer,
+            &args.dataset,
+            &args.model,
+        )?),
     };
     let spec = AgentSpec {
         name: args.ablation.agent_name().to_owned(),

@@ -44,6 +44,18 @@ pub enum TrainCommand {
     /// (the best closed-loop NSR is kept as best.safetensors). Earlier stages not given are
     /// built with their defaults inside OUT. Rerunning with the same --out resumes.
     Policy(crate::policy_cmd::PolicyArgs),
+    /// Train the visual-grounding selector that names the box at Done: frames where Done
+    /// succeeds (the expert's final frames in training houses, poses jittered around them,
+    /// and with --policy the policy's own Done poses) go through the front end and the
+    /// attribute module; a transformer over CLS, demand, global and proposal tokens learns
+    /// to point at a proposal matching a satisfying object (IoU > 0.5). Validated on
+    /// validation houses (the best is kept as best.safetensors), scored on the test
+    /// houses' episode lists against the attribute argmax, a random proposal and the
+    /// oracle. Writes run.json, grounding.json, examples/, checkpoint.safetensors,
+    /// log.jsonl, validation.jsonl, curves.png, examples.png and eval.json / eval.md.
+    /// Earlier stages not given are built with their defaults inside OUT. Rerunning with
+    /// the same --out resumes.
+    Grounding(crate::grounding_cmd::GroundingArgs),
 }
 
 #[derive(Clone, Copy, Debug, clap::ValueEnum)]
@@ -122,6 +134,7 @@ pub fn run(cmd: TrainCommand) -> Result<()> {
         TrainCommand::Attribute(args) => attribute(args),
         TrainCommand::Perception(args) => crate::perception_cmd::perception(args),
         TrainCommand::Policy(args) => crate::policy_cmd::policy(args),
+        TrainCommand::Grounding(args) => crate::grounding_cmd::grounding(args),
     }
 }
 

@@ -1,8 +1,11 @@
 //! Criterion benches of ddn-grounding: the learned front end on 300 × 300 frames, one at a
 //! time (latency: resize, forward, decoding) and in batches of 32 (throughput), plus one
-//! training step of a batch of 32 (forward, loss, backward, AdamW).
+//! training step of a batch of 32 (forward, loss, backward, AdamW); the selectors at Done
+//! (the trained classifier's `quick` size and the attribute argmax over 16 proposals) and
+//! one selector training step of 64 frames.
 //!
-//! One core: `RAYON_NUM_THREADS=1 cargo bench -p ddn-grounding -- front_end/one`.
+//! One core: `RAYON_NUM_THREADS=1 cargo bench -p ddn-grounding -- front_end/one` (or
+//! `-- selector`).
 
 use std::hint::black_box;
 
@@ -10,7 +13,11 @@ use candle_core::{Device, Tensor};
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use ddn_attribute::nn::{AdamW, AdamWConfig, l2_normalize};
 use ddn_grounding::loss::{LossWeights, Target, grid_targets, losses};
-use ddn_grounding::{FrontEnd, FrontEndConfig, Perception, RgbImage};
+use ddn_grounding::vg::{ExampleSet, ExampleShape, GroundingExample, selection_loss};
+use ddn_grounding::{
+    AttributeArgmax, Candidates, FrontEnd, FrontEndConfig, Percept, Perception, Proposal, RgbImage,
+    Selector, VgConfig, VgModel,
+};
 use ddn_metrics::BBox;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -83,6 +90,82 @@ fn benches(c: &mut Criterion) {
             let l =
                 losses(&fe, &fe.forward(&x).expect("heads"), &targets, &phrases, &w).expect("loss");
             let grads = l.total.backward().expect("backward");
+            opt.step(&params, &grads, 1e-4).expect("step");
+        })
+    });
+    g.finish();
+    selector_benches(c, &mut rng);
+}
+
+/// 16 proposals with 384-d embeddings and 512-d attribute features.
+fn candidates_of(rng: &mut ChaCha8Rng) -> (Percept, Vec<f32>, Vec<f32>, Vec<f32>) {
+    let mut v = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect() };
+    let percept = Percept {
+        proposals: (0..16)
+            .map(|i| Proposal {
+                bbox: BBox::new(i as f32 * 10.0, 20.0, i as f32 * 10.0 + 40.0, 90.0),
+                objectness: 0.5,
+                embedding: v(384),
+            })
+            .collect(),
+        global: v(64),
+    };
+    (percept, v(16 * 512), v(16), v(384))
+}
+
+fn selector_benches(c: &mut Criterion, rng: &mut ChaCha8Rng) {
+    let cfg = VgConfig::quick(384, 512, 384, 64, 16);
+    let (vg, params) = VgModel::init(&cfg, &Device::Cpu, rng).expect("selector");
+    let (percept, attributes, scores, demand) = candidates_of(rng);
+    let cand = Candidates {
+        demand: &demand,
+        percept: &percept,
+        attributes: &attributes,
+        scores: &scores,
+        width: 300,
+        height: 300,
+    };
+    let mut g = c.benchmark_group("selector");
+    g.throughput(Throughput::Elements(1));
+    g.bench_function("vg_quick_16_proposals", |b| {
+        b.iter(|| black_box(vg.select(&cand).expect("select")))
+    });
+    g.bench_function("attribute_argmax_16_proposals", |b| {
+        b.iter(|| black_box(AttributeArgmax.select(&cand).expect("select")))
+    });
+    let (tokens, _) = cand.token_inputs(16).expect("tokens");
+    let shape = ExampleShape {
+        k: 16,
+        token_dim: cfg.token_dim(),
+        demand_dim: 384,
+        global_dim: 64,
+    };
+    let examples = (0..64)
+        .map(|i| GroundingExample {
+            id: format!("b/{i}"),
+            demand: demand.clone(),
+            tokens: tokens.clone(),
+            n: 16,
+            global: percept.global.clone(),
+            positives: (0..16).map(|j| f32::from(u8::from(j == i % 16))).collect(),
+        })
+        .collect();
+    let set = ExampleSet::new(shape, examples).expect("set");
+    let idx: Vec<usize> = (0..64).collect();
+    let mut opt = AdamW::new(AdamWConfig::default(), &params).expect("adamw");
+    g.throughput(Throughput::Elements(64));
+    g.sample_size(20);
+    g.bench_function("training_step_64_frames", |b| {
+        b.iter(|| {
+            let (batch, positives) = set.batch(&idx, &Device::Cpu).expect("batch");
+            let logits = vg
+                .logits(&batch, Some(&mut ChaCha8Rng::seed_from_u64(3)))
+                .expect("logits");
+            let loss = selection_loss(&logits, &positives)
+                .expect("loss")
+                .mean_all()
+                .expect("mean");
+            let grads = loss.backward().expect("backward");
             opt.step(&params, &grads, 1e-4).expect("step");
         })
     });

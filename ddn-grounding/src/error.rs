@@ -13,6 +13,9 @@ pub enum GroundingError {
     /// A tensor operation failed.
     #[error(transparent)]
     Tensor(#[from] candle_core::Error),
+    /// Selector inputs whose parts disagree (proposals, scores, attribute features).
+    #[error("selector input: {0}")]
+    Input(String),
     /// A checkpoint that cannot be used (another run's, damaged, unreadable).
     #[error("checkpoint: {0}")]
     Checkpoint(String),

@@ -4,7 +4,7 @@
 //! the pipeline: **perception now** — an RGB frame becomes up to k object proposals (a box,
 //! an objectness score and an embedding in the text encoder's space, so that the attribute
 //! module trained on language applies to what the camera sees) plus a global image feature;
-//! **the visual-grounding selector next** — at Done, a classifier over the final frame's
+//! **the visual-grounding selector** — at Done, a classifier over the final frame's
 //! proposals picks the box that satisfies the demand, which `ddn-metrics` judges (IoU > 0.5
 //! with a satisfying object in range).
 //!
@@ -23,10 +23,14 @@
 //!   type phrases), a resumable trainer and [`train::load_front_end_for`]; [`eval`] and
 //!   [`matching`]: box and type scores; [`transfer`]: does the attribute module, trained on
 //!   text, rank what the camera sees?
+//! - [`Selector`], [`Candidates`], [`Selection`] ([`selector`]): the selector interface;
+//!   [`AttributeArgmax`]: training-free; [`VgModel`] ([`vg`]): the trained classifier, its
+//!   examples, loss, resumable trainer and [`vg::selection_scores`].
 //!
 //! **Status:** perception is built, trained by `ddn train perception` and scored (boxes,
-//! types, the segmentation upper bound and the language → vision transfer); the
-//! visual-grounding selector is not built yet.
+//! types, the segmentation upper bound and the language → vision transfer); the selector
+//! is built, trained by `ddn train grounding` and scored (selection accuracy given a
+//! navigation success, SSR).
 //!
 //! ```
 //! use ddn_grounding::decode::{HeadMaps, decode_peaks};
@@ -50,10 +54,14 @@ mod image;
 pub mod loss;
 pub mod matching;
 mod perception;
+pub mod selector;
 pub mod train;
 pub mod transfer;
+pub mod vg;
 
 pub use error::{GroundingError, Result};
 pub use front_end::{FrontEnd, FrontEndConfig, Heads};
 pub use image::RgbImage;
 pub use perception::{DEFAULT_K, Percept, Perception, Proposal};
+pub use selector::{AttributeArgmax, Candidates, Selection, Selector};
+pub use vg::{VgConfig, VgModel};

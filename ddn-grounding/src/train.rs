@@ -285,50 +285,30 @@ impl PerceptionTrainer {
 
     /// Writes weights, moments, settings and the log to `path`, atomically.
     pub fn save_checkpoint(&self, path: &Path) -> Result<()> {
-        let mut tensors = std::collections::BTreeMap::new();
-        for (k, v) in self.params.export()? {
-            tensors.insert(format!("model.{k}"), v);
-        }
-        for (k, v) in self.opt.export()? {
-            tensors.insert(format!("opt.{k}"), v);
-        }
         let mut meta = self.metadata()?;
-        meta.insert("step".into(), self.step.to_string());
         let log: Vec<_> = self.log.iter().map(PerceptionLogEntry::bits).collect();
         meta.insert("log".into(), to_json(&log)?);
-        Ok(checkpoint::save(path, FORMAT, &tensors, meta)?)
+        Ok(checkpoint::save_training(
+            path,
+            FORMAT,
+            &self.params,
+            &self.opt,
+            self.step,
+            meta,
+        )?)
     }
 
     /// Resumes from a checkpoint written by [`PerceptionTrainer::save_checkpoint`] with the
     /// same settings and data; anything else is refused naming what differs.
     pub fn resume(&mut self, path: &Path) -> Result<()> {
-        let ck = checkpoint::load(path, FORMAT)?;
-        let ours = self.metadata()?;
-        for key in ["fingerprint", "model_config", "train_config"] {
-            let theirs = ck.metadata.get(key).map_or("(missing)", String::as_str);
-            if theirs != ours[key] {
-                return Err(GroundingError::Checkpoint(format!(
-                    "{}: made with another {key}: {theirs} (now {}); resume with the same settings or use a new --out folder",
-                    path.display(),
-                    ours[key]
-                )));
-            }
-        }
-        let bad = |what: &str| {
-            GroundingError::Checkpoint(format!("{}: bad {what} metadata", path.display()))
-        };
-        let step: usize = ck
-            .metadata
-            .get("step")
-            .and_then(|s| s.parse().ok())
-            .ok_or_else(|| bad("step"))?;
-        let log: Vec<(usize, [u32; 5])> = ck
-            .metadata
-            .get("log")
-            .and_then(|s| serde_json::from_str(s).ok())
-            .ok_or_else(|| bad("log"))?;
-        self.params.import("model.", &ck.tensors)?;
-        self.opt.import("opt.", &ck.tensors, step)?;
+        let (step, meta) = checkpoint::resume_training(
+            path,
+            FORMAT,
+            &self.metadata()?,
+            &self.params,
+            &mut self.opt,
+        )?;
+        let log: Vec<(usize, [u32; 5])> = checkpoint::metadata_value(path, &meta, "log")?;
         self.step = step;
         self.log = log.into_iter().map(PerceptionLogEntry::from_bits).collect();
         Ok(())

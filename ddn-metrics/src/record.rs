@@ -172,14 +172,21 @@ impl Judge {
         type_match: TypeMatch::Exact,
     };
 
+    /// Whether `o` makes a Done succeed for a demand satisfied by `satisfying_types`: it has
+    /// pixels in the frame, its centre is within `max_distance_m` and its type matches.
+    /// The objects whose boxes count for selection success are exactly these.
+    pub fn is_target(&self, o: &ObjectFact, satisfying_types: &[String]) -> bool {
+        o.in_frame
+            && o.distance_m <= self.max_distance_m
+            && satisfying_types
+                .iter()
+                .any(|t| self.type_match.matches(&o.object_type, t))
+    }
+
     fn targets<'a>(&'a self, r: &'a EpisodeRecord) -> impl Iterator<Item = &'a ObjectFact> + 'a {
-        r.objects.iter().filter(move |o| {
-            o.in_frame
-                && o.distance_m <= self.max_distance_m
-                && r.satisfying_types
-                    .iter()
-                    .any(|t| self.type_match.matches(&o.object_type, t))
-        })
+        r.objects
+            .iter()
+            .filter(move |o| self.is_target(o, &r.satisfying_types))
     }
 
     /// Navigation success: Done was called, and some satisfying object has at least one

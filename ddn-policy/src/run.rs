@@ -104,9 +104,10 @@ impl RunFolder {
         RecordLog::open(&self.path(RECORDS_FILE))
     }
 
-    /// Writes the table as `results.md`, `results.csv` and `results.json`.
-    pub fn write_results(&self, table: &ResultsTable) -> Result<()> {
-        self.write("results.md", table.to_markdown().as_bytes())?;
+    /// Writes the table as `results.md` (under `caption`), `results.csv` and `results.json`.
+    pub fn write_results(&self, table: &ResultsTable, caption: &str) -> Result<()> {
+        let md = format!("{caption}\n\n{}", table.to_markdown());
+        self.write("results.md", md.as_bytes())?;
         self.write("results.csv", table.to_csv().as_bytes())?;
         self.write("results.json", table.to_json()?.as_bytes())
     }

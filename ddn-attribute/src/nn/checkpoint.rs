@@ -172,6 +172,76 @@ pub fn load(path: &Path, format: &str) -> Result<Checkpoint> {
     Ok(Checkpoint { tensors, metadata })
 }
 
+/// The metadata key of a training checkpoint's optimiser step.
+pub const STEP_KEY: &str = "step";
+
+/// Writes a resumable trainer's checkpoint atomically: the model's variables under
+/// `model.`, the optimiser's moments under `opt.`, `step` and `metadata` (the run's identity
+/// entries, its logs). What [`resume_training`] reads back.
+pub fn save_training(
+    path: &Path,
+    format: &str,
+    params: &super::Params,
+    opt: &super::AdamW,
+    step: usize,
+    mut metadata: HashMap<String, String>,
+) -> Result<()> {
+    let mut tensors = BTreeMap::new();
+    for (k, v) in params.export()? {
+        tensors.insert(format!("model.{k}"), v);
+    }
+    for (k, v) in opt.export()? {
+        tensors.insert(format!("opt.{k}"), v);
+    }
+    metadata.insert(STEP_KEY.to_owned(), step.to_string());
+    save(path, format, &tensors, metadata)
+}
+
+/// Reads a checkpoint written by [`save_training`] into `params` and `opt` and returns its
+/// step and metadata. Each entry of `identity` (a run's fingerprint, model and training
+/// configs) must be in the file with the same value; a file of another run is refused
+/// naming the key and both values, before anything is imported.
+pub fn resume_training(
+    path: &Path,
+    format: &str,
+    identity: &HashMap<String, String>,
+    params: &super::Params,
+    opt: &mut super::AdamW,
+) -> Result<(usize, HashMap<String, String>)> {
+    let ck = load(path, format)?;
+    let mut keys: Vec<&String> = identity.keys().collect();
+    keys.sort();
+    for key in keys {
+        let theirs = ck.metadata.get(key).map_or("(missing)", String::as_str);
+        if theirs != identity[key] {
+            return Err(bad(
+                path,
+                format!(
+                    "made with another {key}: {theirs} (now {}); resume with the same settings or use a new --out folder",
+                    identity[key]
+                ),
+            ));
+        }
+    }
+    let step: usize = metadata_value(path, &ck.metadata, STEP_KEY)?;
+    params.import("model.", &ck.tensors)?;
+    opt.import("opt.", &ck.tensors, step)?;
+    Ok((step, ck.metadata))
+}
+
+/// The JSON value of metadata entry `key` of the checkpoint at `path`, or an error naming
+/// the file and the key.
+pub fn metadata_value<T: serde::de::DeserializeOwned>(
+    path: &Path,
+    metadata: &HashMap<String, String>,
+    key: &str,
+) -> Result<T> {
+    let text = metadata
+        .get(key)
+        .ok_or_else(|| bad(path, format!("no {key:?} metadata")))?;
+    serde_json::from_str(text).map_err(|e| bad(path, format!("bad {key:?} metadata: {e}")))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -1015,6 +1015,118 @@ fn train_policy_resumes_and_its_agent_evaluates() {
     for mode in ["| Greedy |", "| Sample |", "| SampleMoves |"] {
         assert!(stdout.contains(mode), "{stdout}");
     }
+    // The selector, trained on the same stages with the policy's own Done poses added
+    // (segmentation proposals: a 2-step front end boxes nothing), paused and resumed to the
+    // same bits, then naming every agent's box.
+    let grounding = |dir: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "train",
+            "grounding",
+            "--proposals",
+            "segmentation",
+            "--episodes",
+            "8",
+            "--houses",
+            "4",
+            "--jitter",
+            "1",
+            "--policy-episodes",
+            "2",
+            "--val-episodes",
+            "3",
+            "--test-episodes",
+            "2",
+            "--epochs",
+            "3",
+            "--batch",
+            "4",
+            "--size",
+            "64",
+            "--model",
+        ];
+        args.push(&m);
+        let (a, p) = (attribute.to_str().unwrap(), perception.to_str().unwrap());
+        args.extend(["--attribute", a, "--perception", p, "--policy", c]);
+        args.extend(["--out", dir.to_str().unwrap()]);
+        args.extend_from_slice(extra);
+        let o = ddn(&args);
+        let (stdout, stderr) = text(&o);
+        (o.status.code(), stdout, stderr)
+    };
+    let g = tmp.path().join("grounding");
+    let (code, stdout, stderr) = grounding(&g, &[]);
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(stdout.contains("| test-UU |"), "{stdout}");
+    assert!(stderr.contains("the policy called Done in"), "{stderr}");
+    for f in [
+        "run.json",
+        "grounding.json",
+        "examples/train.safetensors",
+        "checkpoint.safetensors",
+        "best.safetensors",
+        "log.jsonl",
+        "validation.jsonl",
+        "curves.png",
+        "examples.png",
+        "eval.json",
+        "eval.md",
+    ] {
+        assert!(g.join(f).is_file(), "{f} missing");
+    }
+    let g2 = tmp.path().join("grounding-paused");
+    let (code, _, stderr) = grounding(&g2, &["--stop-at", "2"]);
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(stderr.contains("paused at step 2"), "{stderr}");
+    let (code, _, stderr) = grounding(&g2, &[]);
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(stderr.contains("resuming at step 2"), "{stderr}");
+    assert_eq!(log(&g2, "log.jsonl"), log(&g, "log.jsonl"));
+    assert_eq!(log(&g2, "eval.md"), log(&g, "eval.md"));
+    let (code, _, stderr) = grounding(&g2, &["--lr", "0.5"]);
+    assert_eq!(code, Some(1), "{stderr}");
+    assert!(stderr.contains("training.lr"), "{stderr}");
+    let gs = g.to_str().unwrap();
+    let (code, stdout, stderr) = eval(
+        &tmp.path().join("eg-ddn"),
+        &["--checkpoint", c, "--weights", "bc-best", "--grounding", gs],
+    );
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(
+        stdout.contains("Selector at Done: vg on segmentation proposals*")
+            && stdout.contains("| ddn |"),
+        "{stdout}"
+    );
+    let o = ddn(&[
+        "eval",
+        "--agent",
+        "random",
+        "--episodes",
+        "2",
+        "--seeds",
+        "1",
+        "--houses",
+        "4",
+        "--size",
+        "64",
+        "--model",
+        &m,
+        "--grounding",
+        gs,
+        "--out",
+        tmp.path().join("eg-random").to_str().unwrap(),
+    ]);
+    let (stdout, stderr) = text(&o);
+    assert!(o.status.success(), "{stderr}");
+    assert!(
+        stdout.contains("| random |") && stdout.contains("Selector at Done: vg"),
+        "{stdout}"
+    );
+    let (code, _, stderr) = eval(
+        &tmp.path().join("eg-bad"),
+        &["--checkpoint", c, "--grounding", c],
+    );
+    assert_eq!(code, Some(1), "{stderr}");
+    assert!(stderr.contains("grounding.json"), "{stderr}");
     // Missing pieces are named.
     let (code, _, stderr) = eval(&tmp.path().join("e4"), &[]);
     assert_eq!(code, Some(1), "{stderr}");

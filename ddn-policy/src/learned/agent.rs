@@ -1,14 +1,16 @@
 //! The DDN agent: the trained policy acting on what the camera sees, with no privileged
 //! facts. Each step the frame goes through the front end and the attribute module
 //! ([`StepEncoder`]), the policy picks an action, and at Done the agent names the proposal
-//! with the highest attribute score for the demand (until the visual-grounding selector of
-//! ddn-grounding takes that over).
+//! with the highest attribute score for the demand ([`AttributeArgmax`]); wrapped in
+//! [`Grounded`](crate::learned::grounding::Grounded) it names the one a trained selector
+//! picks.
 
 use std::collections::HashMap;
 use std::sync::Arc;
 
 use candle_core::{Device, Tensor};
 use ddn_attribute::nn::LstmState;
+use ddn_grounding::{AttributeArgmax, Selector};
 use ddn_metrics::BBox;
 use ddn_sim_bridge::{Action, Frame, Observation};
 
@@ -16,6 +18,7 @@ use crate::agent::{Agent, Task};
 use crate::error::{PolicyError, Result};
 use crate::frames::rgb_image;
 use crate::learned::features::{StepEncoder, StepFeatures};
+use crate::learned::grounding::candidates;
 use crate::learned::model::{BOX_FEATURES, DdnPolicy, START_ACTION, StepBatch, greedy, slot_mask};
 
 /// Demand texts to demand features (the frozen text encoder's, computed once per demand).
@@ -199,13 +202,14 @@ impl Agent for DdnAgent {
                     .remove(0)
             }
         };
-        let best = features
-            .scores
-            .iter()
-            .enumerate()
-            .max_by(|a, b| a.1.total_cmp(b.1).then(b.0.cmp(&a.0)))
-            .map(|(i, _)| features.percept.proposals[i].bbox);
-        Ok(best)
+        let c = candidates(
+            &features,
+            &self.demand,
+            self.models.encoder.k(),
+            frame.width,
+            frame.height,
+        );
+        Ok(AttributeArgmax.select(&c)?.map(|s| s.bbox))
     }
 }
 

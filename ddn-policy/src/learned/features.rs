@@ -122,6 +122,24 @@ impl StepEncoder {
         Ok(out)
     }
 
+    /// The features of `images` with segmentation proposals (privileged, * in tables): the
+    /// given boxes of each image (its largest `k`, by the order given) embedded by the
+    /// front end's head, objectness 1.
+    pub fn encode_boxes(
+        &self,
+        images: &[RgbImage],
+        boxes: &[Vec<ddn_metrics::BBox>],
+        demand: &[f32],
+    ) -> Result<Vec<StepFeatures>> {
+        let k = self.k();
+        let boxes: Vec<Vec<ddn_metrics::BBox>> = boxes
+            .iter()
+            .map(|b| b.iter().take(k).copied().collect())
+            .collect();
+        let percepts = self.front_end.perceive_boxes(images, &boxes)?;
+        self.read(images, percepts, demand)
+    }
+
     /// The features of percepts already computed for `images`.
     pub fn read(
         &self,

@@ -1,8 +1,9 @@
 //! The learned DDN agent: the policy network ([`model`]), what it reads each step
 //! ([`features`]), the feature store its training reads ([`store`]), behaviour cloning
 //! ([`train`]), the data it learns from and the closed-loop checks ([`prepare`]: expert
-//! trajectories through the encoders, DAgger rollouts, validation episodes), and the agent
-//! that runs it in evaluation ([`agent`]).
+//! trajectories through the encoders, DAgger rollouts, validation episodes), the agent
+//! that runs it in evaluation ([`agent`]) and the visual-grounding selector's frames and
+//! wrapper ([`grounding`]).
 //!
 //! Each step, the frame goes through the perception front end (k = 16 proposals with
 //! 384-d text-space embeddings and a 64-d global feature); each proposal's embedding goes
@@ -31,6 +32,7 @@
 
 pub mod agent;
 pub mod features;
+pub mod grounding;
 pub mod model;
 pub mod prepare;
 pub mod store;
@@ -38,6 +40,7 @@ pub mod train;
 
 pub use agent::{Acting, DdnAgent, DdnModels, DemandFeatures, DemandTable};
 pub use features::{SlotKind, StepEncoder, StepFeatures};
+pub use grounding::{Grounded, Grounder, Proposals};
 pub use model::{DdnPolicy, PolicyConfig, StepBatch};
 
 #[cfg(test)]

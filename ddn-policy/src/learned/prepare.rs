@@ -97,10 +97,26 @@ pub fn validation_episodes(
     n: usize,
     seed: u64,
 ) -> Result<Vec<Episode>> {
+    draw_episodes(dataset, houses, split, count, n, seed, "val", "policy-val")
+}
+
+/// `n` episodes with seen instructions in the first `count` houses of `split`, with ids
+/// `<prefix>/<k>`; episode `k`'s attempt `a` draws from `keyed_seed(seed, "<key>/<k>/<a>")`.
+#[allow(clippy::too_many_arguments)]
+pub fn draw_episodes(
+    dataset: &Dataset,
+    houses: &HouseSet,
+    split: HouseSplit,
+    count: u64,
+    n: usize,
+    seed: u64,
+    prefix: &str,
+    key: &str,
+) -> Result<Vec<Episode>> {
     let mut expert = Expert::new(ExpertConfig::default())?;
     let mut out = Vec::with_capacity(n);
     for k in 0..n {
-        let id = format!("val/{k:04}");
+        let id = format!("{prefix}/{k:04}");
         let (e, _) = draw_retrying(
             &id,
             Setting::SeenHouseSeenInstruction,
@@ -111,14 +127,14 @@ pub fn validation_episodes(
             },
             dataset,
             &mut expert,
-            |attempt| keyed_seed(seed, &format!("policy-val/{k}/{attempt}")),
+            |attempt| keyed_seed(seed, &format!("{key}/{k}/{attempt}")),
         );
         out.extend(e);
     }
     if out.is_empty() {
-        return Err(PolicyError::Episodes(
-            "no validation episode could be drawn".into(),
-        ));
+        return Err(PolicyError::Episodes(format!(
+            "no {prefix} episode could be drawn"
+        )));
     }
     Ok(out)
 }

@@ -413,56 +413,31 @@ impl PolicyTrainer {
 
     /// Writes the checkpoint (weights, moments, logs) atomically.
     pub fn save_checkpoint(&self, path: &Path) -> Result<()> {
-        let mut tensors = BTreeMap::new();
-        for (k, v) in self.params.export()? {
-            tensors.insert(format!("model.{k}"), v);
-        }
-        for (k, v) in self.opt.export()? {
-            tensors.insert(format!("opt.{k}"), v);
-        }
         let mut meta = self.metadata()?;
-        meta.insert("step".into(), self.step.to_string());
         meta.insert("log".into(), json(&self.log)?);
         meta.insert("validation".into(), json(&self.validation)?);
-        Ok(checkpoint::save(path, POLICY_FORMAT, &tensors, meta)?)
+        Ok(checkpoint::save_training(
+            path,
+            POLICY_FORMAT,
+            &self.params,
+            &self.opt,
+            self.step,
+            meta,
+        )?)
     }
 
     /// Resumes from a checkpoint of the same model, training and data.
     pub fn resume(&mut self, path: &Path) -> Result<()> {
-        let ck = checkpoint::load(path, POLICY_FORMAT)?;
-        let ours = self.metadata()?;
-        for key in ["fingerprint", "model_config", "train_config"] {
-            let theirs = ck.metadata.get(key).map_or("(missing)", String::as_str);
-            if theirs != ours[key] {
-                return Err(PolicyError::Model(format!(
-                    "{}: made with another {key}: {theirs} (now {}); resume with the same settings or use a new --out folder",
-                    path.display(),
-                    ours[key]
-                )));
-            }
-        }
-        let bad =
-            |what: &str| PolicyError::Model(format!("{}: bad {what} metadata", path.display()));
-        let step: usize = ck
-            .metadata
-            .get("step")
-            .and_then(|s| s.parse().ok())
-            .ok_or_else(|| bad("step"))?;
-        let log = ck
-            .metadata
-            .get("log")
-            .and_then(|s| serde_json::from_str(s).ok())
-            .ok_or_else(|| bad("log"))?;
-        let validation = ck
-            .metadata
-            .get("validation")
-            .and_then(|s| serde_json::from_str(s).ok())
-            .ok_or_else(|| bad("validation"))?;
-        self.params.import("model.", &ck.tensors)?;
-        self.opt.import("opt.", &ck.tensors, step)?;
+        let (step, meta) = checkpoint::resume_training(
+            path,
+            POLICY_FORMAT,
+            &self.metadata()?,
+            &self.params,
+            &mut self.opt,
+        )?;
+        self.log = checkpoint::metadata_value(path, &meta, "log")?;
+        self.validation = checkpoint::metadata_value(path, &meta, "validation")?;
         self.step = step;
-        self.log = log;
-        self.validation = validation;
         Ok(())
     }
 

@@ -20,6 +20,11 @@ use rand_chacha::ChaCha8Rng;
 use crate::fixture;
 
 fn tiny_encoder(attribute: bool) -> StepEncoder {
+    tiny_encoder_scored(attribute, 0.0)
+}
+
+/// A tiny random encoder whose front end keeps peaks above `min_score`.
+fn tiny_encoder_scored(attribute: bool, min_score: f32) -> StepEncoder {
     let dev = Device::Cpu;
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let cfg = FrontEndConfig {
@@ -28,7 +33,7 @@ fn tiny_encoder(attribute: bool) -> StepEncoder {
         neck: 4,
         dim: 6,
         k: 5,
-        min_score: 0.0,
+        min_score,
         nms_iou: 1.0,
     };
     let (fe, _) = FrontEnd::init(&cfg, &dev, &mut rng).unwrap();
@@ -197,4 +202,84 @@ fn an_unknown_demand_and_a_frameless_step_are_errors() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("I am thirsty."), "{e}");
+}
+
+#[test]
+fn selector_frames_are_labelled_by_the_judge_and_no_proposal_names_no_box() {
+    use ddn_grounding::AttributeArgmax;
+    use ddn_grounding::vg::ExampleSet;
+    use ddn_metrics::Judge;
+    use ddn_policy::learned::grounding::{done_points, example_shape, grounding_examples};
+    use ddn_policy::learned::{Grounded, Grounder, Proposals};
+
+    let f = fixture();
+    let camera = CameraConfig::with_size(48, 48);
+    let encoder = tiny_encoder(true);
+    let eps: Vec<_> = f.lists.episodes.iter().take(4).cloned().collect();
+    let table = demands(eps.iter().map(|e| e.demand.clone()), 6);
+    let points = done_points(&eps, &f.houses, 1, 7).unwrap();
+    assert_eq!(points.len(), 8);
+    assert_eq!(points, done_points(&eps, &f.houses, 1, 7).unwrap());
+    assert!(points[0].id.ends_with("/final") && points[1].id.ends_with("/jitter-0"));
+
+    // Segmentation proposals hold the true boxes, so the expert's final frames (where Done
+    // succeeds) have right proposals; the labels are the judge's IoU rule.
+    let frames = grounding_examples(
+        &points,
+        &f.houses,
+        camera,
+        &encoder,
+        Proposals::Segmentation,
+        &table,
+        &Judge::DDN,
+    )
+    .unwrap();
+    assert!(
+        frames
+            .iter()
+            .filter(|g| g.point.id.ends_with("/final"))
+            .count()
+            >= 3
+    );
+    for g in &frames {
+        assert!(!g.targets.is_empty());
+        assert_eq!(g.example.n, g.proposals.len());
+        for (i, b) in g.proposals.iter().enumerate() {
+            let right = g.targets.iter().any(|t| b.iou(t) > 0.5);
+            assert_eq!(g.example.positives[i] > 0.0, right, "{}", g.point.id);
+        }
+    }
+    assert!(frames.iter().any(|g| g.example.has_positive()));
+    let shape = example_shape(&encoder, 6);
+    ExampleSet::new(shape, frames.iter().map(|g| g.example.clone()).collect()).unwrap();
+
+    // A front end that proposes nothing: the grounded agent still calls Done, with no box;
+    // navigation is judged, selection fails, nothing panics.
+    let blind = tiny_encoder_scored(true, 0.999_999);
+    let grounder = Arc::new(
+        Grounder::new(
+            blind,
+            Proposals::Learned,
+            Arc::new(AttributeArgmax),
+            Arc::new(table),
+        )
+        .unwrap(),
+    );
+    let mut sim = f
+        .houses
+        .simulator(
+            &eps[0].house,
+            SimConfig {
+                camera,
+                render: false,
+            },
+        )
+        .unwrap();
+    let mut agent = Grounded::new(ddn_policy::OracleAgent::new(), grounder);
+    assert!(agent.privileged());
+    let r = rollout(&mut sim, &eps[0], &mut agent, 0, false).unwrap();
+    assert!(r.record.called_done);
+    assert_eq!(r.record.predicted_box, None);
+    let score = Judge::DDN.score(&r.record);
+    assert!(score.navigation && !score.selection);
 }

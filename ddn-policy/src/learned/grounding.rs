@@ -1,0 +1,429 @@
+//! The visual-grounding selector in the agent: the frames it learns from and is scored on,
+//! and the wrapper that lets any agent name its box with it.
+//!
+//! **Frames.** A selector is used where an agent calls Done, so it learns from frames where
+//! Done succeeds: the expert's final frame of each training episode ([`done_points`]),
+//! frames from poses jittered around it by one or two random moves (an agent stops near a
+//! target, not where the expert would), and the learned policy's own successful Done poses
+//! ([`policy_done_points`], DAgger-style: the distribution the selector meets). A point is
+//! kept only where the judge would count the Done as a navigation success (a satisfying
+//! object in the frame within 1.5 m); its label is every proposal with IoU > 0.5 with such
+//! an object's box ([`grounding_examples`]), the rule SSR applies.
+//!
+//! **Using it.** [`Grounder`] is a selector with the step encoder whose features it reads
+//! (front end and attribute module, which must be the ones it was trained on); [`Grounded`]
+//! wraps any agent so that at Done the grounder names the box in the Done frame, which is
+//! how every row of a table is evaluated with one selector, as in the paper.
+
+use std::sync::Arc;
+
+use ddn_dataset::hash::keyed_seed;
+use ddn_grounding::vg::{ExampleShape, GroundingExample};
+use ddn_grounding::{Candidates, Perception, Selection, Selector};
+use ddn_metrics::{BBox, Judge};
+use ddn_sim_bridge::{
+    Action, CameraConfig, Episode, EpisodeStart, Frame, HouseRef, MAX_STEPS, Observation, Pose,
+    SimConfig, Simulator,
+};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+use crate::agent::{Agent, Task};
+use crate::episodes::HouseSet;
+use crate::error::{PolicyError, Result};
+use crate::frames::rgb_image;
+use crate::learned::agent::{DdnAgent, DdnModels, DemandFeatures};
+use crate::learned::features::{SlotKind, StepEncoder, StepFeatures};
+use crate::rollout::rollout;
+
+/// The selector's candidates in one step's features (`k` slots a step) of a
+/// `width` × `height` frame.
+pub fn candidates<'a>(
+    f: &'a StepFeatures,
+    demand: &'a [f32],
+    k: usize,
+    width: u32,
+    height: u32,
+) -> Candidates<'a> {
+    let n = f.scores.len();
+    let slot = f.slots.len() / k.max(1);
+    Candidates {
+        demand,
+        percept: &f.percept,
+        attributes: &f.slots[..(n * slot).min(f.slots.len())],
+        scores: &f.scores,
+        width,
+        height,
+    }
+}
+
+/// Where a selector's proposals come from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Proposals {
+    /// The front end's learned boxes (the method).
+    Learned,
+    /// The true boxes of the objects in view, from the simulator's instance ids, embedded
+    /// by the front end's head (privileged, * in tables: the bound with perfect boxes).
+    Segmentation,
+}
+
+/// The boxes of the segmentation proposals of `frame`: every object with a pixel in it,
+/// largest first.
+pub fn segmentation_boxes(frame: &Frame) -> Vec<BBox> {
+    let mut d = frame.detections();
+    d.sort_by(|a, b| b.pixels.cmp(&a.pixels).then(a.object.cmp(&b.object)));
+    d.into_iter().map(|d| d.bbox).collect()
+}
+
+/// The features of `frame` under `demand` with `proposals`.
+pub fn frame_features(
+    encoder: &StepEncoder,
+    proposals: Proposals,
+    frame: &Frame,
+    demand: &[f32],
+) -> Result<StepFeatures> {
+    let image = vec![rgb_image(frame)?];
+    let mut f = match proposals {
+        Proposals::Learned => encoder.encode(&image, demand)?,
+        Proposals::Segmentation => {
+            encoder.encode_boxes(&image, &[segmentation_boxes(frame)], demand)?
+        }
+    };
+    Ok(f.remove(0))
+}
+
+/// A selector with the step encoder whose features it reads.
+pub struct Grounder {
+    encoder: StepEncoder,
+    proposals: Proposals,
+    selector: Arc<dyn Selector>,
+    demands: Arc<dyn DemandFeatures>,
+}
+
+impl std::fmt::Debug for Grounder {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Grounder")
+            .field("selector", &self.selector.name())
+            .finish_non_exhaustive()
+    }
+}
+
+impl Grounder {
+    /// A grounder; the encoder must make attribute features (the selector reads them).
+    pub fn new(
+        encoder: StepEncoder,
+        proposals: Proposals,
+        selector: Arc<dyn Selector>,
+        demands: Arc<dyn DemandFeatures>,
+    ) -> Result<Grounder> {
+        if encoder.kind() != SlotKind::Attribute {
+            return Err(PolicyError::Model(
+                "a selector reads attribute features: its step encoder needs an attribute module"
+                    .into(),
+            ));
+        }
+        Ok(Grounder {
+            encoder,
+            proposals,
+            selector,
+            demands,
+        })
+    }
+
+    /// The selector's name.
+    pub fn name(&self) -> &str {
+        self.selector.name()
+    }
+
+    /// Where its proposals come from.
+    pub fn proposals(&self) -> Proposals {
+        self.proposals
+    }
+
+    /// Its encoder.
+    pub fn encoder(&self) -> &StepEncoder {
+        &self.encoder
+    }
+
+    /// The demand feature of `demand`.
+    pub fn demand(&self, demand: &str) -> Result<Vec<f32>> {
+        self.demands.feature(demand)
+    }
+
+    /// The choice in `frame` for a demand of feature `demand`, and the frame's features.
+    pub fn select(
+        &self,
+        frame: &Frame,
+        demand: &[f32],
+    ) -> Result<(Option<Selection>, StepFeatures)> {
+        let f = frame_features(&self.encoder, self.proposals, frame, demand)?;
+        let c = candidates(&f, demand, self.encoder.k(), frame.width, frame.height);
+        let s = self.selector.select(&c)?;
+        Ok((s, f))
+    }
+}
+
+/// Any agent, naming its box at Done with a [`Grounder`] instead of its own rule.
+#[derive(Debug)]
+pub struct Grounded<A> {
+    inner: A,
+    grounder: Arc<Grounder>,
+    demand: Vec<f32>,
+}
+
+impl<A> Grounded<A> {
+    /// `inner`, grounded by `grounder`.
+    pub fn new(inner: A, grounder: Arc<Grounder>) -> Grounded<A> {
+        Grounded {
+            inner,
+            grounder,
+            demand: Vec::new(),
+        }
+    }
+}
+
+impl<A: Agent<Error = PolicyError>> Agent for Grounded<A> {
+    type Error = PolicyError;
+
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+
+    fn reset(&mut self, task: &Task<'_>) -> Result<()> {
+        self.demand = self.grounder.demand(task.demand)?;
+        self.inner.reset(task)
+    }
+
+    fn act(&mut self, obs: &Observation) -> Result<Action> {
+        self.inner.act(obs)
+    }
+
+    fn select_box(&mut self, _obs: &Observation, frame: &Frame) -> Result<Option<BBox>> {
+        Ok(self.grounder.select(frame, &self.demand)?.0.map(|s| s.bbox))
+    }
+
+    fn uses_frames(&self) -> bool {
+        self.inner.uses_frames()
+    }
+
+    fn privileged(&self) -> bool {
+        self.inner.privileged()
+    }
+}
+
+/// Where a selector frame is taken.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FramePoint {
+    /// `<episode id>/final`, `<episode id>/jitter-<j>` or `<episode id>/policy`.
+    pub id: String,
+    /// The house.
+    pub house: HouseRef,
+    /// The pose.
+    pub pose: Pose,
+    /// The demand.
+    pub demand: String,
+    /// The object types that satisfy it.
+    pub satisfying: Vec<String>,
+}
+
+fn point(e: &Episode, tag: &str, pose: Pose) -> FramePoint {
+    FramePoint {
+        id: format!("{}/{tag}", e.id),
+        house: e.house.clone(),
+        pose,
+        demand: e.demand.clone(),
+        satisfying: e
+            .satisfying_types
+            .iter()
+            .map(|t| t.as_str().to_owned())
+            .collect(),
+    }
+}
+
+/// The moves a jitter draws from (no Done).
+const MOVES: [Action; 5] = [
+    Action::MoveAhead,
+    Action::RotateLeft,
+    Action::RotateRight,
+    Action::LookUp,
+    Action::LookDown,
+];
+
+/// For each episode, the pose where its expert calls Done, and `jitter` poses one or two
+/// random moves from it (each drawn from its own stream, `keyed_seed(seed, point id)`). In
+/// parallel, in order.
+pub fn done_points(
+    episodes: &[Episode],
+    houses: &HouseSet,
+    jitter: usize,
+    seed: u64,
+) -> Result<Vec<FramePoint>> {
+    let cfg = SimConfig {
+        camera: CameraConfig::with_size(16, 16),
+        render: false,
+    };
+    let per = episodes
+        .par_iter()
+        .map(|e| -> Result<Vec<FramePoint>> {
+            let mut sim = houses.simulator(&e.house, cfg)?;
+            let mut pose = sim
+                .reset(&EpisodeStart {
+                    pose: e.start,
+                    max_steps: MAX_STEPS,
+                })?
+                .pose;
+            for a in e.expert_actions.iter().filter(|a| **a != Action::Done) {
+                pose = sim.step(*a)?.observation.pose;
+            }
+            let mut out = vec![point(e, "final", pose)];
+            for j in 0..jitter {
+                let tag = format!("jitter-{j}");
+                let mut rng =
+                    ChaCha8Rng::seed_from_u64(keyed_seed(seed, &format!("{}/{tag}", e.id)));
+                let mut p = sim
+                    .reset(&EpisodeStart {
+                        pose,
+                        max_steps: MAX_STEPS,
+                    })?
+                    .pose;
+                for _ in 0..rng.random_range(1..=2) {
+                    p = sim
+                        .step(MOVES[rng.random_range(0..MOVES.len())])?
+                        .observation
+                        .pose;
+                }
+                out.push(point(e, &tag, p));
+            }
+            Ok(out)
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Ok(per.into_iter().flatten().collect())
+}
+
+/// The poses where the policy of `models`, acting greedily, calls Done on `episodes` (one a
+/// Done; episodes that run out of steps give none). In parallel, in order.
+pub fn policy_done_points(
+    episodes: &[Episode],
+    houses: &HouseSet,
+    camera: CameraConfig,
+    models: &Arc<DdnModels>,
+) -> Result<Vec<FramePoint>> {
+    let cfg = SimConfig {
+        camera,
+        render: false,
+    };
+    let per = episodes
+        .par_iter()
+        .map(|e| -> Result<Option<FramePoint>> {
+            let mut sim = houses.simulator(&e.house, cfg)?;
+            let mut agent = DdnAgent::new("policy", models.clone());
+            let r =
+                rollout(&mut sim, e, &mut agent, 0, false).map_err(|err| PolicyError::Episode {
+                    episode: e.id.clone(),
+                    seed: 0,
+                    source: Box::new(err),
+                })?;
+            Ok(r.record
+                .called_done
+                .then(|| point(e, "policy", *r.poses.last().unwrap_or(&e.start))))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Ok(per.into_iter().flatten().collect())
+}
+
+/// A selector example with what made it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct GroundingFrame {
+    /// Where it was taken.
+    pub point: FramePoint,
+    /// The selector's inputs and labels.
+    pub example: GroundingExample,
+    /// The proposals' boxes, in pixels.
+    pub proposals: Vec<BBox>,
+    /// The boxes of the objects that make Done succeed there.
+    pub targets: Vec<BBox>,
+}
+
+/// The shape of the examples `encoder` makes under `demand_dim`-d demand features.
+pub fn example_shape(encoder: &StepEncoder, demand_dim: usize) -> ExampleShape {
+    ExampleShape {
+        k: encoder.k(),
+        token_dim: encoder.front_end().dim()
+            + encoder.slot_dim()
+            + ddn_grounding::selector::BOX_INPUTS,
+        demand_dim,
+        global_dim: encoder.global_dim(),
+    }
+}
+
+/// The frame at each point through `encoder` with `proposals`, labelled by `judge`: the proposals with IoU
+/// above its threshold with the box of an object that makes Done succeed. Points where
+/// Done would not succeed are left out. In parallel, in order.
+pub fn grounding_examples(
+    points: &[FramePoint],
+    houses: &HouseSet,
+    camera: CameraConfig,
+    encoder: &StepEncoder,
+    proposals: Proposals,
+    demands: &dyn DemandFeatures,
+    judge: &Judge,
+) -> Result<Vec<GroundingFrame>> {
+    if encoder.kind() != SlotKind::Attribute {
+        return Err(PolicyError::Model(
+            "selector examples need attribute features: the encoder has no attribute module".into(),
+        ));
+    }
+    let cfg = SimConfig {
+        camera,
+        render: false,
+    };
+    let k = encoder.k();
+    let out = points
+        .par_iter()
+        .map(|p| -> Result<Option<GroundingFrame>> {
+            let mut sim = houses.simulator(&p.house, cfg)?;
+            sim.reset(&EpisodeStart {
+                pose: p.pose,
+                max_steps: MAX_STEPS,
+            })?;
+            let targets: Vec<BBox> = sim
+                .object_views()?
+                .iter()
+                .map(|v| v.fact())
+                .filter(|o| judge.is_target(o, &p.satisfying))
+                .filter_map(|o| o.bbox)
+                .collect();
+            if targets.is_empty() {
+                return Ok(None);
+            }
+            let frame = sim.current_frame()?;
+            let demand = demands.feature(&p.demand)?;
+            let f = frame_features(encoder, proposals, &frame, &demand)?;
+            let c = candidates(&f, &demand, k, frame.width, frame.height);
+            let (tokens, _) = c.token_inputs(k)?;
+            let proposals: Vec<BBox> = f.percept.proposals.iter().take(k).map(|q| q.bbox).collect();
+            let mut positives = vec![0f32; k];
+            for (i, b) in proposals.iter().enumerate() {
+                if targets.iter().any(|t| b.iou(t) > judge.iou_threshold) {
+                    positives[i] = 1.0;
+                }
+            }
+            Ok(Some(GroundingFrame {
+                point: p.clone(),
+                example: GroundingExample {
+                    id: p.id.clone(),
+                    demand,
+                    tokens,
+                    n: proposals.len(),
+                    global: f.global.clone(),
+                    positives,
+                },
+                proposals,
+                targets,
+            }))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Ok(out.into_iter().flatten().collect())
+}
