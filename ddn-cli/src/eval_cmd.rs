@@ -88,9 +88,10 @@ pub struct EvalArgs {
     #[arg(long, value_enum)]
     acting: Option<crate::policy_cmd::ActingArg>,
     /// A selector run (`ddn train grounding`): every agent names its box at Done with its
-    /// trained selector in the Done frame (the paper evaluates every method so). Without
-    /// it, each agent uses its own rule: the attribute argmax for ddn, the true box for the
-    /// oracle and FBE*, a random visible object's box for random.
+    /// trained selector in the Done frame (the paper evaluates every method so). Default:
+    /// CHECKPOINT/grounding when the --checkpoint folder holds one. Without one, each agent
+    /// uses its own rule: the attribute argmax for ddn, the true box for the oracle and
+    /// FBE*, a random visible object's box for random.
     #[arg(long, value_name = "DIR")]
     grounding: Option<PathBuf>,
     /// The text encoder's folder (for `--agent ddn`'s demand features).
@@ -222,7 +223,14 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     let demands: Vec<&str> = dataset.demands().iter().map(|d| d.text.as_str()).collect();
     let ddn = ddn_models(&args, &demands)?;
     let ddn_ref = ddn.as_ref().map(|(run, _)| run.clone());
-    let grounding = match &args.grounding {
+    // A policy run folder that holds a selector run in grounding/ uses it by default.
+    let grounding_dir = args.grounding.clone().or_else(|| {
+        args.checkpoint
+            .as_ref()
+            .map(|c| c.join("grounding"))
+            .filter(|d| d.join(crate::grounding_cmd::GROUNDING_FILE).is_file())
+    });
+    let grounding = match &grounding_dir {
         Some(dir) => {
             let device = candle_core::Device::Cpu;
             let text = ddn_attribute::BertTextEncoder::load(&args.model, &device)
@@ -246,7 +254,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     let name = make_agent(agent_arg, camera, 0, ddn_ref.as_ref(), None)
         .name()
         .to_owned();
-    let caption = match (&grounding, &args.grounding) {
+    let caption = match (&grounding, &grounding_dir) {
         (Some((g, fp)), Some(dir)) => format!(
             "Selector at Done: {} on {} ({}, weights {fp}).",
             g.name(),
@@ -266,18 +274,21 @@ pub fn eval(args: EvalArgs) -> Result<()> {
             }
         ),
     };
-    let identity = json!({
+    let mut identity = json!({
         "command": "eval",
         "ddn_version": env!("CARGO_PKG_VERSION"),
         "agent": name,
         "agent_checkpoint": ddn.as_ref().map(|d| d.1.clone()),
         "acting": ddn.as_ref().map(|d| format!("{:?}", d.0.2)),
-        "selector": grounding.as_ref().map(|(_, fp)| fp.clone()),
         "camera": {"width": camera.width, "height": camera.height},
         "dataset": args.dataset.describe(),
         "dataset_fingerprint": dataset_fingerprint(&dataset),
         "episodes": cfg,
     });
+    // Only runs with a selector name one, so folders written before selectors resume.
+    if let Some((_, fp)) = &grounding {
+        identity["selector"] = json!(fp);
+    }
     let run = RunFolder::open(&args.out, &holder(), &identity)?;
     let houses =
         HouseSet::generate(cfg.house_seeds(), &cfg.generator).context("cannot build the houses")?;
