@@ -64,8 +64,10 @@ pub struct GroundingArgs {
     /// with perfect boxes; an evaluation with such a selector is starred).
     #[arg(long, value_enum, default_value_t = ProposalsArg::Learned)]
     proposals: ProposalsArg,
-    /// Training episodes in training houses (1..=100000): the expert's final frame of each.
-    #[arg(long, default_value_t = 1500, value_parser = RangedU64ValueParser::<usize>::new().range(1..=100_000))]
+    /// Training episodes in training houses (1..=100000): the expert's final frame of each
+    /// (4,500 chosen on validation houses: 0.381 validation accuracy against 0.348 with
+    /// 1,500).
+    #[arg(long, default_value_t = 4500, value_parser = RangedU64ValueParser::<usize>::new().range(1..=100_000))]
     episodes: usize,
     /// Training houses the episodes are drawn from (1..=5000).
     #[arg(long, default_value_t = 1000, value_parser = RangedU64ValueParser::<u64>::new().range(1..=5000))]
@@ -84,6 +86,12 @@ pub struct GroundingArgs {
     /// scored (1..=20000; the lists `ddn eval --episodes N` draws).
     #[arg(long, default_value_t = 200, value_parser = RangedU64ValueParser::<usize>::new().range(1..=20_000))]
     test_episodes: usize,
+    /// Token width of the selector (8..=512; heads 4).
+    #[arg(long, default_value_t = 64, value_parser = RangedU64ValueParser::<usize>::new().range(8..=512))]
+    width: usize,
+    /// Dropout in training, a number in [0, 0.9].
+    #[arg(long, default_value_t = 0.1, value_parser = parse_dropout)]
+    dropout: f32,
     /// Epochs (1..=10000).
     #[arg(long, default_value_t = VgTrainConfig::default().epochs, value_parser = RangedU64ValueParser::<usize>::new().range(1..=10_000))]
     epochs: usize,
@@ -220,6 +228,13 @@ struct PointSet<'a> {
     houses: &'a HouseSet,
 }
 
+fn parse_dropout(s: &str) -> std::result::Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(v) if (0.0..=0.9).contains(&v) => Ok(v),
+        _ => Err(format!("{s:?} is not a dropout probability in [0, 0.9]")),
+    }
+}
+
 /// SS, SU, US, UU: seen/unseen house, then seen/unseen instructions.
 fn short(s: Setting) -> &'static str {
     match s {
@@ -232,6 +247,101 @@ fn short(s: Setting) -> &'static str {
 
 fn hash_hex(text: &str) -> String {
     format!("{:016x}", fnv64_words(FNV_OFFSET, text.as_bytes()))
+}
+
+/// The frame points of a run, cached in OUT/examples/points.json: per set, its name, which
+/// houses (0 training, 1 validation, 2 test) and its points.
+#[derive(Serialize, Deserialize)]
+struct PointsFile {
+    identity: String,
+    sets: Vec<(String, usize, Vec<FramePoint>)>,
+}
+
+/// Draws the episodes of every set and the points where Done succeeds in them: training
+/// (expert final poses, jitters, the policy's Done poses), validation (final poses and one
+/// jitter each) and each setting of the test lists (final poses).
+fn draw_points(
+    args: &GroundingArgs,
+    dataset: &ddn_dataset::Dataset,
+    text: &BertTextEncoder,
+    list_cfg: &EpisodeListConfig,
+    [train_houses, val_houses, test_houses]: [&HouseSet; 3],
+    camera: CameraConfig,
+    device: &candle_core::Device,
+) -> Result<Vec<(String, usize, Vec<FramePoint>)>> {
+    let train_eps = draw_episodes(
+        dataset,
+        train_houses,
+        HouseSplit::Train,
+        args.houses,
+        args.episodes,
+        args.seed,
+        "train",
+        "grounding-train",
+    )?;
+    let val_eps = draw_episodes(
+        dataset,
+        val_houses,
+        HouseSplit::Val,
+        200,
+        args.val_episodes,
+        args.seed,
+        "val",
+        "grounding-val",
+    )?;
+    let lists = make_episode_lists(dataset, list_cfg, test_houses)?;
+    let mut train_points = done_points(&train_eps, train_houses, args.jitter, args.seed)?;
+    if let Some(dir) = &args.policy {
+        let policy_eps = draw_episodes(
+            dataset,
+            train_houses,
+            HouseSplit::Train,
+            args.houses,
+            args.policy_episodes,
+            args.seed,
+            "policy",
+            "grounding-policy",
+        )?;
+        let (_, penc, policy) = load_agent(dir, "best", device)?;
+        let table = demand_table(text, policy_eps.iter().map(|e| e.demand.as_str()))?;
+        let models = Arc::new(DdnModels {
+            encoder: penc,
+            policy,
+            demands: Arc::new(table),
+            device: device.clone(),
+        });
+        let t = Instant::now();
+        let own = policy_done_points(&policy_eps, train_houses, camera, &models)?;
+        eprintln!(
+            "the policy called Done in {} of {} training episodes ({:.1} s)",
+            own.len(),
+            policy_eps.len(),
+            t.elapsed().as_secs_f64()
+        );
+        train_points.extend(own);
+    }
+    let mut sets = vec![
+        ("train".to_owned(), 0, train_points),
+        (
+            "val".to_owned(),
+            1,
+            done_points(&val_eps, val_houses, 1, args.seed)?,
+        ),
+    ];
+    for setting in Setting::ALL {
+        let eps: Vec<Episode> = lists
+            .episodes
+            .iter()
+            .filter(|e| e.setting == setting)
+            .cloned()
+            .collect();
+        sets.push((
+            format!("test-{}", short(setting)),
+            2,
+            done_points(&eps, test_houses, 0, args.seed)?,
+        ));
+    }
+    Ok(sets)
 }
 
 pub fn grounding(args: GroundingArgs) -> Result<()> {
@@ -289,13 +399,18 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
         .as_ref()
         .map(|d| crate::policy_cmd::checkpoint_fingerprint(d, "best"))
         .transpose()?;
-    let model = VgConfig::quick(
-        encoder.front_end().dim(),
-        encoder.slot_dim(),
-        text.dim(),
-        encoder.global_dim(),
-        encoder.k(),
-    );
+    let model = VgConfig {
+        d_model: args.width,
+        ffn_dim: 2 * args.width,
+        dropout: args.dropout,
+        ..VgConfig::quick(
+            encoder.front_end().dim(),
+            encoder.slot_dim(),
+            text.dim(),
+            encoder.global_dim(),
+            encoder.k(),
+        )
+    };
     let train_cfg = VgTrainConfig {
         epochs: args.epochs,
         batch: args.batch,
@@ -348,89 +463,49 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
     let mut list_cfg = EpisodeListConfig::new(&dataset);
     list_cfg.per_setting = args.test_episodes;
     let test_houses = HouseSet::generate(list_cfg.house_seeds(), &list_cfg.generator)?;
-    let train_eps = draw_episodes(
-        &dataset,
-        &train_houses,
-        HouseSplit::Train,
-        args.houses,
-        args.episodes,
-        args.seed,
-        "train",
-        "grounding-train",
-    )?;
-    let val_eps = draw_episodes(
-        &dataset,
-        &val_houses,
-        HouseSplit::Val,
-        200,
-        args.val_episodes,
-        args.seed,
-        "val",
-        "grounding-val",
-    )?;
-    let lists = make_episode_lists(&dataset, &list_cfg, &test_houses)?;
-    let all_demands: Vec<&str> = train_eps
-        .iter()
-        .chain(&val_eps)
-        .chain(&lists.episodes)
-        .map(|e| e.demand.as_str())
-        .collect();
-    let demands = demand_table(&text, all_demands.iter().copied())?;
-    let mut train_points = done_points(&train_eps, &train_houses, args.jitter, args.seed)?;
-    if let Some(dir) = &args.policy {
-        let policy_eps = draw_episodes(
-            &dataset,
-            &train_houses,
-            HouseSplit::Train,
-            args.houses,
-            args.policy_episodes,
-            args.seed,
-            "policy",
-            "grounding-policy",
-        )?;
-        let (_, penc, policy) = load_agent(dir, "best", &device)?;
-        let table = demand_table(&text, policy_eps.iter().map(|e| e.demand.as_str()))?;
-        let models = Arc::new(DdnModels {
-            encoder: penc,
-            policy,
-            demands: Arc::new(table),
-            device: device.clone(),
-        });
-        let t = Instant::now();
-        let own = policy_done_points(&policy_eps, &train_houses, camera, &models)?;
-        eprintln!(
-            "the policy called Done in {} of {} training episodes ({:.1} s)",
-            own.len(),
-            policy_eps.len(),
-            t.elapsed().as_secs_f64()
-        );
-        train_points.extend(own);
-    }
-    let mut sets = vec![
-        PointSet {
-            name: "train".into(),
-            points: train_points,
-            houses: &train_houses,
-        },
-        PointSet {
-            name: "val".into(),
-            points: done_points(&val_eps, &val_houses, 1, args.seed)?,
-            houses: &val_houses,
-        },
-    ];
-    for setting in Setting::ALL {
-        let eps: Vec<Episode> = lists
-            .episodes
+    let houses = [&train_houses, &val_houses, &test_houses];
+    // The points are cached: drawing the episodes and the policy's rollouts are most of
+    // this stage's time, and a resumed run needs the same points.
+    let points_id = json!({
+        "inputs": inputs,
+        "policy": policy_fp,
+        "episodes": [args.episodes, args.houses, args.jitter, args.policy_episodes],
+        "val_episodes": args.val_episodes,
+        "test_episodes": args.test_episodes,
+    })
+    .to_string();
+    let points_file = out.join("examples").join("points.json");
+    let cached: Option<PointsFile> = std::fs::read_to_string(&points_file)
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .filter(|p: &PointsFile| p.identity == points_id);
+    let named = match cached {
+        Some(p) => p.sets,
+        None => {
+            let sets = draw_points(&args, &dataset, &text, &list_cfg, houses, camera, &device)?;
+            std::fs::create_dir_all(out.join("examples"))?;
+            let file = PointsFile {
+                identity: points_id,
+                sets,
+            };
+            write_atomic(&points_file, &serde_json::to_string(&file)?)?;
+            file.sets
+        }
+    };
+    let demands = demand_table(
+        &text,
+        named
             .iter()
-            .filter(|e| e.setting == setting)
-            .cloned()
-            .collect();
-        sets.push(PointSet {
-            name: format!("test-{}", short(setting)),
-            points: done_points(&eps, &test_houses, 0, args.seed)?,
-            houses: &test_houses,
-        });
-    }
+            .flat_map(|(_, _, ps)| ps.iter().map(|p| p.demand.as_str())),
+    )?;
+    let sets: Vec<PointSet<'_>> = named
+        .into_iter()
+        .map(|(name, h, points)| PointSet {
+            name,
+            points,
+            houses: houses[h],
+        })
+        .collect();
     let points_s = t_points.elapsed().as_secs_f64();
 
     // The frames through the front end and the attribute module, labelled (cached).

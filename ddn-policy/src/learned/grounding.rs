@@ -214,7 +214,7 @@ impl<A: Agent<Error = PolicyError>> Agent for Grounded<A> {
 }
 
 /// Where a selector frame is taken.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct FramePoint {
     /// `<episode id>/final`, `<episode id>/jitter-<j>` or `<episode id>/policy`.
     pub id: String,
