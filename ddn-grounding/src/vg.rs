@@ -23,9 +23,8 @@ use std::path::Path;
 use candle_core::{D, DType, Device, Tensor};
 use ddn_attribute::nn::{
     AdamW, AdamWConfig, Init, LayerNorm, Linear, Params, Scope, TransformerBlock, checkpoint,
-    warmup_cosine,
+    epoch_batch, step_rng, warmup_cosine,
 };
-use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -791,18 +790,15 @@ impl VgTrainer {
 
     /// One optimiser step.
     pub fn step(&mut self) -> Result<VgLogEntry> {
-        let per = self.steps_per_epoch();
-        let epoch = self.step / per;
-        let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed);
-        rng.set_stream(epoch as u64 + 1);
-        let mut order: Vec<usize> = (0..self.data.examples.len()).collect();
-        order.shuffle(&mut rng);
-        let at = (self.step % per) * self.cfg.batch;
-        let idx = &order[at..(at + self.cfg.batch).min(order.len())];
+        let (epoch, idx) = epoch_batch(
+            self.cfg.seed,
+            self.data.examples.len(),
+            self.cfg.batch,
+            self.step,
+        );
         let device = self.params.device().clone();
-        let (batch, positives) = self.data.batch(idx, &device)?;
-        let mut drop_rng = ChaCha8Rng::seed_from_u64(self.cfg.seed ^ 0x5eed);
-        drop_rng.set_stream(self.step as u64 + 1);
+        let (batch, positives) = self.data.batch(&idx, &device)?;
+        let mut drop_rng = step_rng(self.cfg.seed, self.step);
         let logits = self.model.logits(&batch, Some(&mut drop_rng))?;
         let loss = selection_loss(&logits, &positives)?.mean_all()?;
         let pick = logits.argmax(1)?.to_vec1::<u32>()?;

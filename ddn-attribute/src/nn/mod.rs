@@ -66,5 +66,5 @@ pub use conv::Conv2d;
 pub use layers::{Dropout, LayerNorm, Linear, Mlp};
 pub use lstm::{Lstm, LstmState};
 pub use ops::{l2_normalize, rows_tensor};
-pub use optim::{AdamW, AdamWConfig, warmup_cosine};
+pub use optim::{AdamW, AdamWConfig, epoch_batch, step_rng, warmup_cosine};
 pub use params::{FlatTensors, Init, Params, Scope, flatten, missing_gradients, restore};

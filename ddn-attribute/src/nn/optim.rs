@@ -54,6 +54,32 @@ pub fn warmup_cosine(step: usize, warmup: usize, total: usize, peak: f64, min_ra
     floor + (peak - floor) * 0.5 * (1.0 + (std::f64::consts::PI * t).cos())
 }
 
+/// The items of optimiser step `step` (0-based) when `n` items are passed over once an
+/// epoch in batches of `batch` (the last batch of an epoch may be short), each epoch in its
+/// own order: a shuffle from ChaCha8 of `seed`, stream `epoch + 1`. Returns the 0-based
+/// epoch and the item indices. Same seed, same batches, whatever ran before.
+pub fn epoch_batch(seed: u64, n: usize, batch: usize, step: usize) -> (usize, Vec<usize>) {
+    use rand::SeedableRng;
+    use rand::seq::SliceRandom;
+    let per = n.div_ceil(batch.max(1)).max(1);
+    let epoch = step / per;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(epoch as u64 + 1);
+    let mut order: Vec<usize> = (0..n).collect();
+    order.shuffle(&mut rng);
+    let at = ((step % per) * batch).min(n);
+    (epoch, order[at..(at + batch).min(n)].to_vec())
+}
+
+/// The dropout stream of optimiser step `step`: ChaCha8 of `seed ^ 0x5eed`, stream
+/// `step + 1` (so a resumed run draws the masks an unbroken one would).
+pub fn step_rng(seed: u64, step: usize) -> rand_chacha::ChaCha8Rng {
+    use rand::SeedableRng;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
+    rng.set_stream(step as u64 + 1);
+    rng
+}
+
 /// The optimiser and its state. Weight decay applies to the variables their layers created
 /// as decayed ([`Params::decays`]: weight matrices, not biases, norms or embeddings).
 #[derive(Debug)]

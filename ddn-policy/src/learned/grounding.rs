@@ -35,7 +35,7 @@ use crate::error::{PolicyError, Result};
 use crate::frames::rgb_image;
 use crate::learned::agent::{DdnAgent, DdnModels, DemandFeatures};
 use crate::learned::features::{SlotKind, StepEncoder, StepFeatures};
-use crate::rollout::rollout;
+use crate::learned::prepare::run_episode;
 
 /// The selector's candidates in one step's features (`k` slots a step) of a
 /// `width` × `height` frame.
@@ -319,12 +319,7 @@ pub fn policy_done_points(
         .map(|e| -> Result<Option<FramePoint>> {
             let mut sim = houses.simulator(&e.house, cfg)?;
             let mut agent = DdnAgent::new("policy", models.clone());
-            let r =
-                rollout(&mut sim, e, &mut agent, 0, false).map_err(|err| PolicyError::Episode {
-                    episode: e.id.clone(),
-                    seed: 0,
-                    source: Box::new(err),
-                })?;
+            let r = run_episode(&mut sim, e, &mut agent)?;
             Ok(r.record
                 .called_done
                 .then(|| point(e, "policy", *r.poses.last().unwrap_or(&e.start))))

@@ -139,6 +139,21 @@ pub fn draw_episodes(
     Ok(out)
 }
 
+/// One episode of `agent` (evaluation seed 0, no frames kept), its failure as a
+/// [`PolicyError::Episode`] naming the episode.
+pub fn run_episode<S, A>(sim: &mut S, e: &Episode, agent: &mut A) -> Result<crate::Rollout>
+where
+    S: Simulator,
+    S::Error: std::error::Error + Send + Sync + 'static,
+    A: Agent<Error = PolicyError>,
+{
+    rollout(sim, e, agent, 0, false).map_err(|err| PolicyError::Episode {
+        episode: e.id.clone(),
+        seed: 0,
+        source: Box::new(err),
+    })
+}
+
 /// Runs a fresh agent from `make_agent` on each episode (in parallel) and returns the
 /// navigation success rate and the records.
 pub fn closed_loop<A, M>(
@@ -162,13 +177,7 @@ where
                 },
             )?;
             let mut agent = make_agent(e);
-            let r =
-                rollout(&mut sim, e, &mut agent, 0, false).map_err(|err| PolicyError::Episode {
-                    episode: e.id.clone(),
-                    seed: 0,
-                    source: Box::new(err),
-                })?;
-            Ok(r.record)
+            Ok(run_episode(&mut sim, e, &mut agent)?.record)
         })
         .collect::<Result<Vec<_>>>()?;
     let ok = records

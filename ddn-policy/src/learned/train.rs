@@ -6,9 +6,10 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
 use candle_core::{Device, Tensor};
-use ddn_attribute::nn::{AdamW, AdamWConfig, Params, checkpoint, warmup_cosine};
+use ddn_attribute::nn::{
+    AdamW, AdamWConfig, Params, checkpoint, epoch_batch, step_rng, warmup_cosine,
+};
 use rand::SeedableRng;
-use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
@@ -360,19 +361,16 @@ impl PolicyTrainer {
 
     /// One optimiser step.
     pub fn step(&mut self) -> Result<PolicyLogEntry> {
-        let per = self.steps_per_epoch();
-        let epoch = self.step / per;
-        let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed);
-        rng.set_stream(epoch as u64 + 1);
-        let mut order: Vec<usize> = (0..self.data.trajectories.len()).collect();
-        order.shuffle(&mut rng);
-        let at = (self.step % per) * self.cfg.batch;
-        let idx = &order[at..(at + self.cfg.batch).min(order.len())];
+        let (epoch, idx) = epoch_batch(
+            self.cfg.seed,
+            self.data.trajectories.len(),
+            self.cfg.batch,
+            self.step,
+        );
         let device = self.params.device().clone();
-        let batch = batch_tensors(&self.data, idx, self.inflection, &device)?;
+        let batch = batch_tensors(&self.data, &idx, self.inflection, &device)?;
         let valid = batch.valid;
-        let mut drop_rng = ChaCha8Rng::seed_from_u64(self.cfg.seed ^ 0x5eed);
-        drop_rng.set_stream(self.step as u64 + 1);
+        let mut drop_rng = step_rng(self.cfg.seed, self.step);
         let logits = self.policy.forward_sequences(
             &batch.steps,
             &batch.layout,
