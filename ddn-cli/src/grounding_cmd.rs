@@ -516,8 +516,7 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
         .with_context(|| format!("cannot create {}", examples_dir.display()))?;
     let mut built = Vec::with_capacity(sets.len());
     for set in &sets {
-        let ids: Vec<&str> = set.points.iter().map(|p| p.id.as_str()).collect();
-        let identity = json!({"set": set.name, "inputs": inputs, "points": hash_hex(&format!("{:?}", set.points)), "count": ids.len()}).to_string();
+        let identity = json!({"set": set.name, "inputs": inputs, "points": hash_hex(&format!("{:?}", set.points)), "count": set.points.len()}).to_string();
         let path = examples_dir.join(format!("{}.safetensors", set.name));
         let examples = if path.exists() {
             ExampleSet::load(&path, &identity)?
@@ -541,7 +540,7 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
             set.name,
             set.points.len(),
             examples.examples.len(),
-            examples.with_positives().examples.len()
+            examples.positive_frames()
         );
         built.push((identity, examples));
     }
@@ -662,7 +661,7 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
     let doc = json!({
         "selection_given_navigation_success": rows.iter().map(|(n, s)| json!({"set": n, "scores": s})).collect::<Vec<_>>(),
         "training_frames": trainer.frames(),
-        "frames": built.iter().zip(&sets).map(|((_, e), s)| json!({"set": s.name, "points": s.points.len(), "done_succeeds": e.examples.len(), "with_matching_proposal": e.with_positives().examples.len()})).collect::<Vec<_>>(),
+        "frames": built.iter().zip(&sets).map(|((_, e), s)| json!({"set": s.name, "points": s.points.len(), "done_succeeds": e.examples.len(), "with_matching_proposal": e.positive_frames()})).collect::<Vec<_>>(),
         "points_s": points_s,
         "examples_s": examples_s,
         "training_s": train_s,
@@ -757,9 +756,8 @@ fn example_sheet(
             frame.height,
         );
         let argmax = AttributeArgmax.select(&c)?;
-        let right = |s: &Option<ddn_grounding::Selection>| {
-            s.is_some_and(|s| l.example.positives.get(s.index).is_some_and(|&p| p > 0.0))
-        };
+        let right =
+            |s: &Option<ddn_grounding::Selection>| s.is_some_and(|s| l.example.is_right(s.index));
         let mark = |b: bool| if b { "right" } else { "wrong" };
         let mut boxes: Vec<_> = l
             .targets

@@ -178,6 +178,15 @@ fn trailing_mean(points: &[(f64, f64)]) -> Vec<(f64, f64)> {
         .collect()
 }
 
+/// The top of a chart's y axis: 5% above the largest value, and at least 1.05.
+fn y_top(lines: &[Line]) -> f64 {
+    lines
+        .iter()
+        .flat_map(|l| l.points.iter().map(|p| p.1))
+        .fold(1.0f64, f64::max)
+        * 1.05
+}
+
 /// A chart of `lines` against the step, with a legend, written atomically to `path`.
 fn line_chart(
     path: &Path,
@@ -439,11 +448,7 @@ pub fn policy_curves(
             dots: true,
         });
     }
-    let ymax = lines
-        .iter()
-        .flat_map(|l| l.points.iter().map(|p| p.1))
-        .fold(1.0f64, f64::max)
-        * 1.05;
+    let ymax = y_top(&lines);
     line_chart(
         path,
         "DDN policy: behaviour cloning",
@@ -494,11 +499,7 @@ pub fn grounding_curves(
         dots,
     })
     .collect::<Vec<_>>();
-    let ymax = lines
-        .iter()
-        .flat_map(|l| l.points.iter().map(|p| p.1))
-        .fold(1.0f64, f64::max)
-        * 1.05;
+    let ymax = y_top(&lines);
     line_chart(
         path,
         "DDN visual-grounding selector",

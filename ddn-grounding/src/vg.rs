@@ -325,6 +325,11 @@ impl GroundingExample {
         self.positives.iter().any(|&p| p > 0.0)
     }
 
+    /// Whether choosing proposal `i` is right (a real proposal that matches).
+    pub fn is_right(&self, i: usize) -> bool {
+        i < self.n && self.positives.get(i).is_some_and(|&p| p > 0.0)
+    }
+
     /// The real proposals' attribute scores (the last input of each token).
     pub fn scores(&self, token_dim: usize) -> Vec<f32> {
         (0..self.n)
@@ -377,6 +382,11 @@ impl ExampleSet {
             }
         }
         Ok(ExampleSet { shape, examples })
+    }
+
+    /// How many examples have a right proposal.
+    pub fn positive_frames(&self) -> usize {
+        self.examples.iter().filter(|e| e.has_positive()).count()
     }
 
     /// The examples where some proposal is right (what training uses).
@@ -614,6 +624,16 @@ fn choices(
     Ok(out)
 }
 
+/// The share of `set`'s examples whose choice in `choices` is right.
+fn hit_rate(choices: &[(usize, Option<f32>)], set: &ExampleSet) -> f32 {
+    let hits = choices
+        .iter()
+        .zip(&set.examples)
+        .filter(|((p, _), e)| e.is_right(*p))
+        .count();
+    hits as f32 / set.examples.len().max(1) as f32
+}
+
 /// [`SelectionScores`] of `model` (if any) and the training-free selectors on `set`.
 pub fn selection_scores(
     model: Option<&VgModel>,
@@ -621,11 +641,10 @@ pub fn selection_scores(
     device: &Device,
 ) -> Result<SelectionScores> {
     let n = set.examples.len().max(1) as f32;
-    let right = |e: &GroundingExample, i: usize| e.positives.get(i).is_some_and(|&p| p > 0.0);
     let argmax_hits = set
         .examples
         .iter()
-        .filter(|e| argmax(&e.scores(set.shape.token_dim)).is_some_and(|i| right(e, i)))
+        .filter(|e| argmax(&e.scores(set.shape.token_dim)).is_some_and(|i| e.is_right(i)))
         .count();
     let random: f32 = set
         .examples
@@ -633,17 +652,8 @@ pub fn selection_scores(
         .filter(|e| e.n > 0)
         .map(|e| e.positives.iter().sum::<f32>() / e.n as f32)
         .sum();
-    let oracle = set.examples.iter().filter(|e| e.has_positive()).count();
     let vg = match model {
-        Some(m) => {
-            let c = choices(m, set, device)?;
-            let hits = c
-                .iter()
-                .zip(&set.examples)
-                .filter(|((p, _), e)| *p < e.n && right(e, *p))
-                .count();
-            Some(hits as f32 / n)
-        }
+        Some(m) => Some(hit_rate(&choices(m, set, device)?, set)),
         None => None,
     };
     Ok(SelectionScores {
@@ -651,7 +661,7 @@ pub fn selection_scores(
         vg,
         argmax: argmax_hits as f32 / n,
         random: random / n,
-        oracle_proposal: oracle as f32 / n,
+        oracle_proposal: set.positive_frames() as f32 / n,
         oracle_box: 1.0,
     })
 }
@@ -774,15 +784,10 @@ impl VgTrainer {
         let device = self.params.device().clone();
         let c = choices(&self.model, set, &device)?;
         let losses: Vec<f32> = c.iter().filter_map(|(_, l)| *l).collect();
-        let hits = c
-            .iter()
-            .zip(&set.examples)
-            .filter(|((p, _), e)| *p < e.n && e.positives[*p] > 0.0)
-            .count();
         let v = VgValidation {
             epoch: self.step / self.steps_per_epoch().max(1),
             loss: losses.iter().sum::<f32>() / losses.len().max(1) as f32,
-            accuracy: hits as f32 / set.examples.len().max(1) as f32,
+            accuracy: hit_rate(&c, set),
         };
         self.validation.push(v);
         Ok(v)
@@ -805,7 +810,7 @@ impl VgTrainer {
         let hits = idx
             .iter()
             .zip(pick)
-            .filter(|(i, p)| self.data.examples[**i].positives[*p as usize] > 0.0)
+            .filter(|(i, p)| self.data.examples[**i].is_right(*p as usize))
             .count();
         let lr = warmup_cosine(
             self.step,

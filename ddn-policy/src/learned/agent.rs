@@ -192,18 +192,21 @@ impl Agent for DdnAgent {
     }
 
     fn select_box(&mut self, _obs: &Observation, frame: &Frame) -> Result<Option<BBox>> {
+        let encoded;
         let features = match &self.last {
-            Some(f) => f.clone(),
+            Some(f) => f,
             None => {
                 let image = rgb_image(frame)?;
-                self.models
+                encoded = self
+                    .models
                     .encoder
                     .encode(std::slice::from_ref(&image), &self.demand)?
-                    .remove(0)
+                    .remove(0);
+                &encoded
             }
         };
         let c = candidates(
-            &features,
+            features,
             &self.demand,
             self.models.encoder.k(),
             frame.width,
