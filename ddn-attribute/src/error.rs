@@ -7,7 +7,7 @@ use std::path::PathBuf;
 #[non_exhaustive]
 pub enum AttributeError {
     /// Model files are missing.
-    #[error("{}: {what} not found; run scripts/fetch-models.sh to fetch all-MiniLM-L6-v2 (or point at a folder with config.json, tokenizer.json and model.safetensors)", dir.display())]
+    #[error("{}: {what} not found; run `ddn models fetch` (or scripts/fetch-models.sh in a checkout) to fetch all-MiniLM-L6-v2 (or point at a folder with config.json, tokenizer.json and model.safetensors)", dir.display())]
     MissingModel {
         /// The folder looked in.
         dir: PathBuf,

@@ -9,7 +9,7 @@ use tokenizers::{PaddingParams, PaddingStrategy, Tokenizer, TruncationParams};
 
 use crate::error::{AttributeError, Result};
 
-/// Where `scripts/fetch-models.sh` puts the default model, relative to the repository root.
+/// Where `ddn models fetch` (and `scripts/fetch-models.sh`) put the default model, relative to the repository root.
 pub const DEFAULT_MODEL_DIR: &str = "models/all-MiniLM-L6-v2";
 
 /// A batch of strings to L2-normalised embeddings of one dimension.

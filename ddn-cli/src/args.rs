@@ -2,11 +2,12 @@
 //! bundled dataset), progress bars, atomic writes and the run-folder holder string.
 
 use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
 
 use anyhow::{Context, Result};
 use clap::Args;
 use ddn_dataset::{Dataset, Quirk};
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 
 /// Which dataset the instructions come from.
 #[derive(Clone, Debug, Args)]
@@ -66,9 +67,33 @@ impl DatasetArg {
     }
 }
 
+/// How progress is shown (set once, by `ddn run`; every other command draws bars).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Display {
+    /// Progress bars under one display (the run's bar on top).
+    Bars,
+    /// No bars: the run prints one line per stage event.
+    Plain,
+    /// No bars and no stage lines.
+    Quiet,
+}
+
+static DISPLAY: OnceLock<(Display, MultiProgress)> = OnceLock::new();
+
+/// Sets how progress is shown for the rest of the process; returns the display every bar
+/// joins (`None` when bars are off). The first call wins.
+pub fn set_display(d: Display) -> Option<&'static MultiProgress> {
+    let (d, m) = DISPLAY.get_or_init(|| (d, MultiProgress::new()));
+    (*d == Display::Bars).then_some(m)
+}
+
 /// A progress bar of `len` steps labelled `what`.
 pub fn bar(len: u64, what: &str) -> ProgressBar {
-    let pb = ProgressBar::new(len);
+    let pb = match DISPLAY.get() {
+        None => ProgressBar::new(len),
+        Some((Display::Bars, m)) => m.add(ProgressBar::new(len)),
+        Some(_) => ProgressBar::hidden(),
+    };
     pb.set_style(
         ProgressStyle::with_template("{msg:>12} [{bar:40}] {pos}/{len} ({elapsed}, eta {eta})")
             .map(|s| s.progress_chars("=> "))

@@ -12,9 +12,9 @@ use ddn_dataset::io::{DirLock, check_identity};
 use ddn_metrics::{Judge, ResultsTable, Setting, Summary};
 use ddn_policy::eval::{EpisodeListConfig, EpisodeLists, HouseSet, RunFolder, evaluate};
 use ddn_policy::learned::{DdnAgent, DdnModels, Grounded, Grounder};
+use ddn_policy::shard::Shard;
 use ddn_policy::trajectory::{
-    CollectConfig, TRAJECTORIES_FILE, Trajectory, collect_trajectories, split_name,
-    write_trajectories,
+    CollectConfig, TRAJECTORIES_FILE, Trajectory, collect_shard, split_name, write_trajectories,
 };
 use ddn_policy::{Agent, FbeAgent, OracleAgent, PolicyError, RandomAgent, rollout};
 use ddn_sim_bridge::{
@@ -23,7 +23,7 @@ use ddn_sim_bridge::{
 use rayon::prelude::*;
 use serde_json::json;
 
-use crate::args::{DatasetArg, bar, holder};
+use crate::args::{DatasetArg, bar, holder, write_atomic};
 
 /// Most evaluation seeds (the table is mean(std) over them).
 pub const MAX_SEEDS: u64 = 100;
@@ -97,7 +97,15 @@ pub struct EvalArgs {
     /// The text encoder's folder (for `--agent ddn`'s demand features).
     #[arg(long, value_name = "DIR", default_value = ddn_attribute::DEFAULT_MODEL_DIR)]
     model: PathBuf,
+    /// Run only shard I of N (0 <= I < N): the episodes whose index is I modulo N, every
+    /// seed, into OUT/shards/shard-I-of-N; `ddn merge OUT` joins the finished shards into
+    /// the records and table one unsharded run writes.
+    #[arg(long, value_name = "I/N")]
+    shard: Option<Shard>,
 }
+
+/// What a finished shard writes (`done.json`), for `ddn merge`.
+pub const SHARD_DONE: &str = "done.json";
 
 type BoxedAgent = Box<dyn Agent<Error = PolicyError> + Send>;
 
@@ -289,7 +297,15 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     if let Some((_, fp)) = &grounding {
         identity["selector"] = json!(fp);
     }
-    let run = RunFolder::open(&args.out, &holder(), &identity)?;
+    let shard = args.shard.filter(|s| !s.is_whole());
+    let out = match shard {
+        Some(s) => {
+            identity["shard"] = json!(s.to_string());
+            args.out.join("shards").join(s.dir_name())
+        }
+        None => args.out.clone(),
+    };
+    let run = RunFolder::open(&out, &holder(), &identity)?;
     let houses =
         HouseSet::generate(cfg.house_seeds(), &cfg.generator).context("cannot build the houses")?;
     let t0 = std::time::Instant::now();
@@ -313,10 +329,20 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         render: false,
     };
     let mut log = run.records()?;
-    let pb = bar((seeds.len() * lists.episodes.len()) as u64, "episodes");
+    let mine: Vec<ddn_sim_bridge::Episode> = match shard {
+        Some(s) => lists
+            .episodes
+            .iter()
+            .enumerate()
+            .filter(|(k, _)| s.contains(*k))
+            .map(|(_, e)| e.clone())
+            .collect(),
+        None => lists.episodes.clone(),
+    };
+    let pb = bar((seeds.len() * mine.len()) as u64, "episodes");
     let t_eval = std::time::Instant::now();
     let records = evaluate(
-        &lists.episodes,
+        &mine,
         &seeds,
         |h: &HouseRef| houses.simulator(h, sim_cfg),
         |seed, e| {
@@ -332,6 +358,21 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         &|done, _| pb.set_position(done as u64),
     )?;
     pb.finish_and_clear();
+    if let Some(s) = shard {
+        let done = json!({"agent": name, "caption": caption, "seeds": seeds,
+                          "episodes": mine.len(), "records": records.len()});
+        run.write(SHARD_DONE, serde_json::to_string_pretty(&done)?.as_bytes())?;
+        eprintln!(
+            "shard {s}: {} episodes x {} seeds in {:.1} s into {}; `ddn merge {}` joins the shards once all {} are done",
+            mine.len(),
+            seeds.len(),
+            t_eval.elapsed().as_secs_f64(),
+            out.display(),
+            args.out.display(),
+            s.count
+        );
+        return Ok(());
+    }
     let summary = Summary::from_records(&records, Judge::DDN)?;
     let mut table = ResultsTable::default();
     table.push(name.clone(), summary);
@@ -505,6 +546,10 @@ pub struct CollectArgs {
     /// Image size of the agent's camera, for target boxes and frames (16..=1024).
     #[arg(long, default_value_t = 300, value_parser = RangedU64ValueParser::<u32>::new().range(SIZES))]
     size: u32,
+    /// Collect only shard I of N (0 <= I < N): the trajectories whose index is I modulo N,
+    /// into OUT/shards/shard-I-of-N; `ddn merge OUT` joins the finished shards.
+    #[arg(long, value_name = "I/N")]
+    shard: Option<Shard>,
 }
 
 impl CollectArgs {
@@ -532,6 +577,7 @@ impl CollectArgs {
             out,
             frames: false,
             size,
+            shard: None,
         }
     }
 }
@@ -550,31 +596,40 @@ pub fn collect(args: CollectArgs) -> Result<()> {
         seed: args.seed,
         camera: CameraConfig::with_size(args.size, args.size),
     };
-    let _lock = DirLock::acquire(&args.out, &holder())?;
-    check_identity(
-        &args.out,
-        &json!({
-            "command": "collect",
-            "ddn_version": env!("CARGO_PKG_VERSION"),
-            "collect": cfg,
-            "frames": args.frames,
-            "dataset": args.dataset.describe(),
-            "dataset_fingerprint": dataset_fingerprint(&dataset),
-        }),
-    )?;
+    let mut identity = json!({
+        "command": "collect",
+        "ddn_version": env!("CARGO_PKG_VERSION"),
+        "collect": cfg,
+        "frames": args.frames,
+        "dataset": args.dataset.describe(),
+        "dataset_fingerprint": dataset_fingerprint(&dataset),
+    });
+    let shard = args.shard.unwrap_or(Shard::WHOLE);
+    let out = if shard.is_whole() {
+        args.out.clone()
+    } else {
+        identity["shard"] = json!(shard.to_string());
+        args.out.join("shards").join(shard.dir_name())
+    };
+    let _lock = DirLock::acquire(&out, &holder())?;
+    check_identity(&out, &identity)?;
     let seeds: Vec<u64> = (0..args.houses).map(|i| split.seed(i)).collect();
     let pb = bar(seeds.len() as u64, "houses");
     let houses = HouseSet::generate(seeds, &ddn_sim_bridge::GeneratorConfig::default())?;
     pb.finish_and_clear();
     let t_houses = t0.elapsed().as_secs_f64();
     let pb = bar(args.episodes as u64, "trajectories");
-    let collected = collect_trajectories(&dataset, &cfg, &houses, &|| pb.inc(1))?;
+    let collected = collect_shard(&dataset, &cfg, &houses, shard, &|| pb.inc(1))?;
     pb.finish_and_clear();
     let trajectories = &collected.trajectories;
-    let path = args.out.join(TRAJECTORIES_FILE);
+    let path = out.join(TRAJECTORIES_FILE);
     write_trajectories(&path, trajectories)?;
     if args.frames {
-        save_frames(&args, &houses, cfg.camera, trajectories)?;
+        save_frames(&out, &houses, cfg.camera, trajectories)?;
+    }
+    if !shard.is_whole() {
+        let done = json!({"trajectories": trajectories.len(), "skipped": collected.skipped.0});
+        write_atomic(&out.join(SHARD_DONE), &serde_json::to_string_pretty(&done)?)?;
     }
     let n = trajectories.len();
     let no_box = trajectories
@@ -599,7 +654,7 @@ pub fn collect(args: CollectArgs) -> Result<()> {
 }
 
 fn save_frames(
-    args: &CollectArgs,
+    out: &std::path::Path,
     houses: &HouseSet,
     camera: CameraConfig,
     ts: &[Trajectory],
@@ -611,7 +666,7 @@ fn save_frames(
     };
     ts.par_iter().try_for_each(|t| -> Result<()> {
         let mut sim = houses.simulator(&t.house, cfg)?;
-        let dir = args.out.join("frames").join(t.id.replace('/', "_"));
+        let dir = out.join("frames").join(t.id.replace('/', "_"));
         std::fs::create_dir_all(&dir)?;
         sim.reset(&EpisodeStart {
             pose: t.poses[0],

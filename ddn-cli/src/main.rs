@@ -8,9 +8,12 @@ mod dataset_cmd;
 mod eval_cmd;
 mod grounding_cmd;
 mod images;
+mod merge_cmd;
+mod models_cmd;
 mod perception_cmd;
 mod plots;
 mod policy_cmd;
+mod run_cmd;
 mod sim_cmd;
 mod train_cmd;
 
@@ -24,16 +27,22 @@ use clap::{Parser, Subcommand};
 /// `ddn dataset validate --official DIR` to check a copy of the official DDN files.
 #[derive(Debug, Parser)]
 #[command(name = "ddn", version, propagate_version = true, max_term_width = 100)]
-struct Cli {
+pub(crate) struct Cli {
     /// Log more (-v: debug, -vv: trace); `RUST_LOG` overrides.
     #[arg(short, long, action = clap::ArgAction::Count, global = true)]
     verbose: u8,
     #[command(subcommand)]
-    command: Command,
+    pub(crate) command: Command,
 }
 
 #[derive(Debug, Subcommand)]
-enum Command {
+pub(crate) enum Command {
+    /// The whole experiment in one resumable command: collect, attribute, perception,
+    /// features, the policy rows, grounding, the evaluation of every row and a report
+    /// (DIR/report.md). Settings: a preset, a TOML file (--config) and --set TABLE.KEY=VALUE;
+    /// each stage has its own folder and is skipped when its settings and inputs are
+    /// unchanged.
+    Run(run_cmd::RunArgs),
     /// Inspect, validate and export demand datasets (bundled or official).
     #[command(subcommand)]
     Dataset(dataset_cmd::DatasetCommand),
@@ -45,6 +54,12 @@ enum Command {
     Eval(eval_cmd::EvalArgs),
     /// Collect A* expert trajectories for imitation learning.
     Collect(eval_cmd::CollectArgs),
+    /// Fetch the pretrained weights ddn uses (the text encoder), checksums verified.
+    #[command(subcommand)]
+    Models(models_cmd::ModelsCommand),
+    /// Join the finished shards of `ddn eval|collect --shard I/N --out DIR` into DIR: the
+    /// records, table or trajectories one unsharded run writes, byte for byte.
+    Merge(merge_cmd::MergeArgs),
     /// The closed-loop NSR of a trained policy on validation-house episodes, for each way of
     /// acting (greedy, sampled, sampled moves): for choosing how the agent acts.
     Validate(policy_cmd::ValidateArgs),
@@ -72,15 +87,7 @@ fn main() -> ExitCode {
     // clap exits with 2 on usage errors and 0 for --help / --version.
     let cli = Cli::parse();
     init_logging(cli.verbose);
-    let result = match cli.command {
-        Command::Dataset(cmd) => dataset_cmd::run(cmd),
-        Command::Sim(cmd) => sim_cmd::run(cmd),
-        Command::Eval(args) => eval_cmd::eval(args),
-        Command::Collect(args) => eval_cmd::collect(args),
-        Command::Validate(args) => policy_cmd::validate(args),
-        Command::Train(cmd) => train_cmd::run(cmd),
-    };
-    match result {
+    match dispatch(cli.command) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {}", shorten_line(&e.to_string()));
@@ -89,6 +96,21 @@ fn main() -> ExitCode {
             }
             ExitCode::FAILURE
         }
+    }
+}
+
+/// Runs one command (`ddn run` runs its stages through this too).
+pub(crate) fn dispatch(command: Command) -> anyhow::Result<()> {
+    match command {
+        Command::Run(args) => run_cmd::run(args),
+        Command::Dataset(cmd) => dataset_cmd::run(cmd),
+        Command::Sim(cmd) => sim_cmd::run(cmd),
+        Command::Eval(args) => eval_cmd::eval(args),
+        Command::Collect(args) => eval_cmd::collect(args),
+        Command::Merge(args) => merge_cmd::merge(args),
+        Command::Models(cmd) => models_cmd::run(cmd),
+        Command::Validate(args) => policy_cmd::validate(args),
+        Command::Train(cmd) => train_cmd::run(cmd),
     }
 }
 

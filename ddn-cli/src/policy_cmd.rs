@@ -153,6 +153,10 @@ pub struct PolicyArgs {
     /// Frame size of the camera, square (16..=1024).
     #[arg(long, default_value_t = 300, value_parser = RangedU64ValueParser::<u32>::new().range(crate::eval_cmd::SIZES))]
     size: u32,
+    /// Compute the feature stores (training and validation trajectories) into --features
+    /// and stop: the `features` stage of `ddn run`, shared by every policy row.
+    #[arg(long)]
+    features_only: bool,
     #[command(flatten)]
     dataset: DatasetArg,
 }
@@ -191,6 +195,7 @@ impl PolicyArgs {
             stop_at: None,
             model,
             size: 300,
+            features_only: false,
             dataset,
         }
     }
@@ -499,29 +504,32 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         inflection_weighting: true,
     };
     train_cfg.validate()?;
-    check_identity(
-        &out,
-        &json!({
-            "command": "train policy",
-            "ddn_version": env!("CARGO_PKG_VERSION"),
-            "preset": args.preset,
-            "ablation": args.ablation,
-            "model": model,
-            "training": train_cfg,
-            "trajectories": train_fp,
-            "val_trajectories": val_fp,
-            "perception": perception_fp,
-            "attribute": attribute_fp,
-            "text_encoder": encoder.id(),
-            "camera": args.size,
-            "val_episodes": args.val_episodes,
-            "eval_every": args.eval_every,
-            "acting": args.acting,
-            "dagger": [args.dagger, args.dagger_episodes, args.dagger_epochs],
-            "dataset": args.dataset.describe(),
-        }),
-    )?;
-    write_atomic(&out.join(AGENT_FILE), &serde_json::to_string_pretty(&spec)?)?;
+    // The feature stores carry their own identity; a features-only run has no other state.
+    if !args.features_only {
+        check_identity(
+            &out,
+            &json!({
+                "command": "train policy",
+                "ddn_version": env!("CARGO_PKG_VERSION"),
+                "preset": args.preset,
+                "ablation": args.ablation,
+                "model": model,
+                "training": train_cfg,
+                "trajectories": train_fp,
+                "val_trajectories": val_fp,
+                "perception": perception_fp,
+                "attribute": attribute_fp,
+                "text_encoder": encoder.id(),
+                "camera": args.size,
+                "val_episodes": args.val_episodes,
+                "eval_every": args.eval_every,
+                "acting": args.acting,
+                "dagger": [args.dagger, args.dagger_episodes, args.dagger_epochs],
+                "dataset": args.dataset.describe(),
+            }),
+        )?;
+        write_atomic(&out.join(AGENT_FILE), &serde_json::to_string_pretty(&spec)?)?;
+    }
 
     // The feature stores (computed once, resumable shard by shard).
     let t_feat = Instant::now();
@@ -566,6 +574,21 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         val_store.trajectories.len(),
         val_store.steps()
     );
+    if args.features_only {
+        let doc = json!({
+            "training_trajectories": train_store.trajectories.len(),
+            "training_steps": train_store.steps(),
+            "validation_trajectories": val_store.trajectories.len(),
+            "validation_steps": val_store.steps(),
+            "features_s": feat_s,
+            "store": features_dir,
+        });
+        write_atomic(
+            &out.join("features.json"),
+            &serde_json::to_string_pretty(&doc)?,
+        )?;
+        return Ok(());
+    }
 
     // Closed-loop validation episodes in validation houses.
     let val_houses = HouseSet::generate(

@@ -55,6 +55,7 @@ pub mod frames;
 pub mod learned;
 mod rollout;
 pub mod run;
+pub mod shard;
 pub mod trajectory;
 
 pub use agent::{Agent, Oracle, Task};

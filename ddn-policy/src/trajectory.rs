@@ -16,6 +16,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::episodes::{HousePool, HouseSet, draw_retrying};
 use crate::error::{PolicyError, Result};
+use crate::shard::Shard;
 
 /// The file a collection writes.
 pub const TRAJECTORIES_FILE: &str = "trajectories.jsonl";
@@ -84,12 +85,26 @@ pub fn collect_trajectories(
     houses: &HouseSet,
     progress: &(dyn Fn() + Sync),
 ) -> Result<Collected> {
+    collect_shard(dataset, cfg, houses, Shard::WHOLE, progress)
+}
+
+/// [`collect_trajectories`] for the indices `k` of `shard` only: each trajectory is drawn
+/// from its own keyed stream, so the shards' trajectories, merged in index order, are those
+/// of the unsharded collection.
+pub fn collect_shard(
+    dataset: &Dataset,
+    cfg: &CollectConfig,
+    houses: &HouseSet,
+    shard: Shard,
+    progress: &(dyn Fn() + Sync),
+) -> Result<Collected> {
     let name = split_name(cfg.split);
     let sim_cfg = SimConfig {
         camera: cfg.camera,
         render: false,
     };
-    let out: Vec<Result<(Option<Trajectory>, Vec<ddn_sim_bridge::Skip>)>> = (0..cfg.episodes)
+    let indices: Vec<usize> = (0..cfg.episodes).filter(|&k| shard.contains(k)).collect();
+    let out: Vec<Result<(Option<Trajectory>, Vec<ddn_sim_bridge::Skip>)>> = indices
         .into_par_iter()
         .map_init(
             || Expert::new(ExpertConfig::default()),

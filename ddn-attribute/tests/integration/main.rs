@@ -64,5 +64,5 @@ fn a_missing_model_says_how_to_fetch_it() {
     let dir = std::env::temp_dir().join("ddn-no-model-here");
     let e = BertTextEncoder::load(&dir, &Device::Cpu).unwrap_err();
     assert!(matches!(e, AttributeError::MissingModel { .. }));
-    assert!(e.to_string().contains("scripts/fetch-models.sh"), "{e}");
+    assert!(e.to_string().contains("ddn models fetch"), "{e}");
 }

@@ -650,7 +650,7 @@ fn train_attribute_errors_name_the_fix() {
         text(&o).1
     };
     let err = fails(&["--model", missing.to_str().unwrap()], 1);
-    assert!(err.contains("scripts/fetch-models.sh"), "{err}");
+    assert!(err.contains("ddn models fetch"), "{err}");
     let err = fails(&["--official", missing.to_str().unwrap()], 1);
     assert!(
         err.contains("cannot load the official dataset") && err.contains("no-model"),
@@ -1174,5 +1174,229 @@ fn train_policy_resumes_and_its_agent_evaluates() {
     assert!(
         stderr.contains("empty/trajectories.jsonl") && stderr.contains("holds no trajectory"),
         "{stderr}"
+    );
+}
+
+fn same_bytes(a: &Path, b: &Path, files: &[&str]) {
+    for f in files {
+        let (x, y) = (
+            std::fs::read(a.join(f)).unwrap(),
+            std::fs::read(b.join(f)).unwrap(),
+        );
+        assert!(
+            x == y,
+            "{f} differs between {} and {}",
+            a.display(),
+            b.display()
+        );
+    }
+}
+
+#[test]
+fn sharded_eval_and_collect_merge_to_the_unsharded_bytes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let eval = |out: &Path, shard: Option<&str>| {
+        let mut args = vec![
+            "eval",
+            "--agent",
+            "fbe",
+            "--seeds",
+            "2",
+            "--episodes",
+            "3",
+            "--houses",
+            "5",
+            "--size",
+            "64",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        if let Some(s) = shard {
+            args.extend(["--shard", s]);
+        }
+        let o = ddn(&args);
+        assert_eq!(o.status.code(), Some(0), "{}", text(&o).1);
+        o
+    };
+    let whole = tmp.path().join("whole");
+    eval(&whole, None);
+    let sharded = tmp.path().join("sharded");
+    eval(&sharded, Some("0/3"));
+    // Merging before every shard is done is refused, naming what is missing.
+    let o = ddn(&["merge", sharded.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        text(&o).1.contains("shards 1/3, 2/3 of 3 are missing"),
+        "{}",
+        text(&o).1
+    );
+    eval(&sharded, Some("2/3"));
+    eval(&sharded, Some("1/3"));
+    let o = ddn(&["merge", sharded.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o).1);
+    assert!(text(&o).0.contains("| fbe* |"), "{}", text(&o).0);
+    same_bytes(
+        &whole,
+        &sharded,
+        &[
+            "run.json",
+            "episodes.json",
+            "records.jsonl",
+            "results.json",
+            "results.md",
+            "results.csv",
+        ],
+    );
+    let bad = ddn(&[
+        "eval",
+        "--agent",
+        "random",
+        "--episodes",
+        "2",
+        "--shard",
+        "3/3",
+        "--out",
+        "x",
+    ]);
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(text(&bad).1.contains("I/N"), "{}", text(&bad).1);
+
+    let collect = |out: &Path, shard: Option<&str>| {
+        let mut args = vec![
+            "collect",
+            "--split",
+            "train",
+            "--episodes",
+            "10",
+            "--houses",
+            "4",
+            "--size",
+            "64",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        if let Some(s) = shard {
+            args.extend(["--shard", s]);
+        }
+        let o = ddn(&args);
+        assert_eq!(o.status.code(), Some(0), "{}", text(&o).1);
+    };
+    let whole = tmp.path().join("traj-whole");
+    collect(&whole, None);
+    let sharded = tmp.path().join("traj-sharded");
+    for s in ["1/4", "0/4", "3/4", "2/4"] {
+        collect(&sharded, Some(s));
+    }
+    let o = ddn(&["merge", sharded.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o).1);
+    same_bytes(&whole, &sharded, &["run.json", "trajectories.jsonl"]);
+}
+
+#[test]
+fn run_builds_every_stage_skips_what_is_done_and_reruns_what_changed() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("run");
+    let model = model_dir();
+    let set = [
+        "collect.episodes=16",
+        "collect.houses=4",
+        "attribute.steps=4",
+        "perception.frames=24",
+        "perception.steps=2",
+        "perception.houses=4",
+        "perception.eval_frames=6",
+        "features.val_trajectories=4",
+        "policy.epochs=1",
+        "policy.val_episodes=2",
+        "grounding.episodes=12",
+        "grounding.houses=4",
+        "grounding.policy_episodes=2",
+        "grounding.val_episodes=4",
+        "grounding.test_episodes=2",
+        "grounding.epochs=1",
+        "grounding.proposals=segmentation",
+        "eval.episodes=2",
+        "eval.houses=4",
+        "eval.save_episodes=1",
+        "eval.baselines=[\"random\"]",
+        "run.size=64",
+    ];
+    let run = |extra: &[&str]| -> (String, String) {
+        let mut args = vec!["run", "--plain", "--out", dir.to_str().unwrap()];
+        let model_set = format!("run.model={model}");
+        args.extend(["--set", &model_set]);
+        for s in &set {
+            args.extend(["--set", s]);
+        }
+        args.extend_from_slice(extra);
+        let o = ddn(&args);
+        assert_eq!(o.status.code(), Some(0), "{}", text(&o).1);
+        text(&o)
+    };
+    let (stdout, stderr) = run(&[]);
+    assert!(
+        stdout.contains("| random |") && stdout.contains("| ddn |"),
+        "{stdout}"
+    );
+    assert!(stderr.contains("[8/8] eval/ddn: done"), "{stderr}");
+    for f in [
+        "config.toml",
+        "report.md",
+        "results.json",
+        "collect/stage.json",
+        "eval/ddn/stage.json",
+    ] {
+        assert!(dir.join(f).is_file(), "{f}");
+    }
+    let report = std::fs::read_to_string(dir.join("report.md")).unwrap();
+    for part in [
+        "## Results",
+        "| ddn |",
+        "## Stages",
+        "attribute/loss.png",
+        "grounding/curves.png",
+        "_map.png",
+    ] {
+        assert!(report.contains(part), "{part} not in the report:\n{report}");
+    }
+    // Nothing changed: every stage is skipped.
+    let (_, stderr) = run(&[]);
+    assert_eq!(
+        stderr
+            .matches("done before with these settings, skipped")
+            .count(),
+        8,
+        "{stderr}"
+    );
+    // One evaluation setting changed: only the evaluation stages run again.
+    let (stdout, stderr) = run(&["--set", "eval.seeds=2"]);
+    assert_eq!(
+        stderr
+            .matches("done before with these settings, skipped")
+            .count(),
+        6,
+        "{stderr}"
+    );
+    assert!(
+        stderr.contains("eval/random: its settings or inputs changed"),
+        "{stderr}"
+    );
+    let row = stdout.lines().rfind(|l| l.starts_with("| random |")).unwrap();
+    assert!(!row.contains("(-)"), "two seeds give a std: {row}");
+    let config = std::fs::read_to_string(dir.join("config.toml")).unwrap();
+    assert!(config.contains("seeds = 2"), "{config}");
+    // A bad value is refused before anything runs, naming the key.
+    let o = ddn(&[
+        "run",
+        "--out",
+        dir.to_str().unwrap(),
+        "--set",
+        "perception.steps=0",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        text(&o).1.contains("perception.steps = 0"),
+        "{}",
+        text(&o).1
     );
 }
