@@ -18,7 +18,7 @@ use ddn_policy::eval::HouseSet;
 use ddn_policy::learned::prepare::{
     closed_loop, dagger_trajectories, featurize, validation_episodes,
 };
-use ddn_policy::learned::store::{FeatureStore, StoreShape, build_store};
+use ddn_policy::learned::store::{FeatureStore, StoreShape, build_store, build_store_shard};
 use ddn_policy::learned::train::{
     PolicyTrainConfig, PolicyTrainer, ValidationEntry, offline_scores,
 };
@@ -157,6 +157,11 @@ pub struct PolicyArgs {
     /// and stop: the `features` stage of `ddn run`, shared by every policy row.
     #[arg(long)]
     features_only: bool,
+    /// With --features-only: compute only shard I of N of the stores' files (file i when
+    /// i is I modulo N) into the shared --features folder, from OUT/shards/shard-I-of-N;
+    /// a run without --shard then finds every file there and computes nothing.
+    #[arg(long, value_name = "I/N", requires = "features_only")]
+    shard: Option<ddn_policy::shard::Shard>,
     #[command(flatten)]
     dataset: DatasetArg,
 }
@@ -196,6 +201,7 @@ impl PolicyArgs {
             model,
             size: 300,
             features_only: false,
+            shard: None,
             dataset,
         }
     }
@@ -394,7 +400,13 @@ fn trajectories(
 
 pub fn policy(args: PolicyArgs) -> Result<()> {
     let t0 = Instant::now();
-    let out = args.out.clone();
+    // A shard of the feature stores works (and takes its lock) in its own folder; the
+    // stores themselves are shared.
+    let shard = args.shard.filter(|s| !s.is_whole());
+    let out = match shard {
+        Some(s) => args.out.join("shards").join(s.dir_name()),
+        None => args.out.clone(),
+    };
     let device = candle_core::Device::Cpu;
     let (episodes, epochs) = match args.preset {
         PolicyPreset::Quick => (400, 12),
@@ -545,16 +557,55 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
     let features_dir = args
         .features
         .clone()
-        .unwrap_or_else(|| out.join("features"));
+        .unwrap_or_else(|| args.out.join("features"));
+    // Named by its inputs, so runs that share a --features folder share the stores they have
+    // in common and keep apart the ones they do not.
+    let store_dir = |name: &str, id: &str| {
+        let key = format!("{:016x}", fnv64_words(FNV_OFFSET, id.as_bytes()));
+        features_dir.join(format!("{name}-{}", &key[..12]))
+    };
+    if let Some(s) = shard {
+        let mut held = Vec::new();
+        for (name, ts, fp) in [("train", &train, &train_fp), ("val", &val, &val_fp)] {
+            let houses = houses_of(ts)?;
+            let pb = bar(ts.len().div_ceil(s.count) as u64, name);
+            let id = store_id(fp);
+            let n = build_store_shard(
+                &store_dir(name, &id),
+                &id,
+                shape,
+                ts.len(),
+                s,
+                &|r| featurize(&ts[r], &houses, camera, &step_enc, &demands),
+                &|done| pb.set_position(done as u64),
+            )?;
+            pb.finish_and_clear();
+            held.push(json!({"store": name, "trajectories": n, "of": ts.len()}));
+        }
+        let doc = json!({"shard": s.to_string(), "stores": held, "features_s": t_feat.elapsed().as_secs_f64()});
+        write_atomic(&out.join("done.json"), &serde_json::to_string_pretty(&doc)?)?;
+        eprintln!(
+            "features shard {s}: {} in {:.1} s into {}; a run without --shard reads every shard's files",
+            held.iter()
+                .map(|h| format!(
+                    "{} {}/{}",
+                    h["store"].as_str().unwrap_or("?"),
+                    h["trajectories"],
+                    h["of"]
+                ))
+                .collect::<Vec<_>>()
+                .join(", "),
+            t_feat.elapsed().as_secs_f64(),
+            features_dir.display()
+        );
+        return Ok(());
+    }
     let make_store = |name: &str, ts: &[Trajectory], fp: &str| -> Result<FeatureStore> {
         let houses = houses_of(ts)?;
         let pb = bar(ts.len() as u64, name);
-        // Named by its inputs, so runs that share a --features folder share the stores
-        // they have in common and keep apart the ones they do not.
         let id = store_id(fp);
-        let key = format!("{:016x}", fnv64_words(FNV_OFFSET, id.as_bytes()));
         let store = build_store(
-            &features_dir.join(format!("{name}-{}", &key[..12])),
+            &store_dir(name, &id),
             &id,
             shape,
             ts.len(),

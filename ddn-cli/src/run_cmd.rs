@@ -674,7 +674,8 @@ pub fn run(args: RunArgs) -> Result<()> {
     check_stages(&cfg, &plan)?;
     let display = if args.quiet {
         Display::Quiet
-    } else if args.plain {
+    } else if args.plain || !std::io::IsTerminal::is_terminal(&std::io::stderr()) {
+        // Bars drawn to no terminal are hidden, and their lines with them: a log instead.
         Display::Plain
     } else {
         Display::Bars

@@ -1359,6 +1359,43 @@ fn run_builds_every_stage_skips_what_is_done_and_reruns_what_changed() {
     ] {
         assert!(report.contains(part), "{part} not in the report:\n{report}");
     }
+    // The features stage in two shards into another store folder: the same files.
+    let stage: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("features/stage.json")).unwrap())
+            .unwrap();
+    let command: Vec<String> = stage["command"]
+        .as_str()
+        .unwrap()
+        .split(' ')
+        .skip(1)
+        .map(str::to_owned)
+        .collect();
+    let store = dir.join("features/store");
+    let other = tmp.path().join("store-in-shards");
+    for s in ["1/2", "0/2"] {
+        let mut args: Vec<String> = command.clone();
+        let at = args.iter().position(|a| a == "--features").unwrap();
+        args[at + 1] = other.display().to_string();
+        let at = args.iter().position(|a| a == "--out").unwrap();
+        args[at + 1] = tmp.path().join("features-shards").display().to_string();
+        args.extend(["--shard".to_owned(), s.to_owned()]);
+        let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+        let o = ddn(&refs);
+        assert_eq!(o.status.code(), Some(0), "{}", text(&o).1);
+    }
+    for e in std::fs::read_dir(&store).unwrap() {
+        let sub = e.unwrap().path();
+        let name = sub.file_name().unwrap().to_owned();
+        for f in std::fs::read_dir(&sub).unwrap() {
+            let f = f.unwrap().path();
+            let twin = other.join(&name).join(f.file_name().unwrap());
+            assert!(
+                std::fs::read(&f).unwrap() == std::fs::read(&twin).unwrap(),
+                "{}",
+                twin.display()
+            );
+        }
+    }
     // Nothing changed: every stage is skipped.
     let (_, stderr) = run(&[]);
     assert_eq!(
@@ -1381,7 +1418,10 @@ fn run_builds_every_stage_skips_what_is_done_and_reruns_what_changed() {
         stderr.contains("eval/random: its settings or inputs changed"),
         "{stderr}"
     );
-    let row = stdout.lines().rfind(|l| l.starts_with("| random |")).unwrap();
+    let row = stdout
+        .lines()
+        .rfind(|l| l.starts_with("| random |"))
+        .unwrap();
     assert!(!row.contains("(-)"), "two seeds give a std: {row}");
     let config = std::fs::read_to_string(dir.join("config.toml")).unwrap();
     assert!(config.contains("seeds = 2"), "{config}");

@@ -173,9 +173,45 @@ pub fn write_shard(
             serde_json::to_string(&ids).map_err(|e| bad(path, e.to_string()))?,
         ),
     ]);
-    let bytes =
+    let mut bytes =
         safetensors::serialize(tensors, Some(meta)).map_err(|e| bad(path, e.to_string()))?;
+    canonical_metadata(&mut bytes);
     Ok(ddn_dataset::io::write_atomic(path, &bytes)?)
+}
+
+/// Rewrites a safetensors header with its metadata keys sorted, in place (same length: the
+/// same entries in another order). `safetensors` writes the metadata map in hash order, which
+/// differs from one map to the next, so the same store would not be the same bytes twice.
+fn canonical_metadata(bytes: &mut [u8]) {
+    let Some(n) = bytes
+        .get(..8)
+        .and_then(|b| <[u8; 8]>::try_from(b).ok())
+        .map(|b| u64::from_le_bytes(b) as usize)
+    else {
+        return;
+    };
+    let Some(header) = bytes.get(8..8 + n) else {
+        return;
+    };
+    let Ok(mut value) = serde_json::from_slice::<serde_json::Value>(header) else {
+        return;
+    };
+    if let Some(meta) = value
+        .get_mut("__metadata__")
+        .and_then(serde_json::Value::as_object_mut)
+    {
+        let mut entries: Vec<(String, serde_json::Value)> =
+            std::mem::take(meta).into_iter().collect();
+        entries.sort_by(|a, b| a.0.cmp(&b.0));
+        meta.extend(entries);
+    }
+    let Ok(text) = serde_json::to_vec(&value) else {
+        return;
+    };
+    if text.len() <= n {
+        bytes[8..8 + text.len()].copy_from_slice(&text);
+        bytes[8 + text.len()..8 + n].fill(b' ');
+    }
 }
 
 /// Reads one shard, refusing one of another identity.
@@ -282,6 +318,56 @@ pub fn to_f16_bits(values: &[f32]) -> Vec<u16> {
 /// Stored f16 bits back to f32, appended to `out`.
 pub fn extend_f32(out: &mut Vec<f32>, bits: &[u16]) {
     out.extend(bits.iter().map(|&b| f16::from_bits(b).to_f32()));
+}
+
+/// Computes only the store files of `shard` (file `i` is its when `shard.contains(i)`) of
+/// the store [`build_store`] would build in `dir`, skipping those already there; returns how
+/// many trajectories this shard holds. Shards run on other machines write the other files
+/// into the same folder, and [`build_store`] then reads them all: the files, and so the
+/// store, are those of one unsharded build.
+pub fn build_store_shard(
+    dir: &Path,
+    identity: &str,
+    shape: StoreShape,
+    count: usize,
+    shard: crate::shard::Shard,
+    compute: &(dyn Fn(std::ops::Range<usize>) -> Result<Vec<StoredTrajectory>> + Sync),
+    progress: &(dyn Fn(usize) + Sync),
+) -> Result<usize> {
+    if count == 0 {
+        return Err(bad(dir, "a feature store of no trajectories"));
+    }
+    std::fs::create_dir_all(dir).map_err(|source| PolicyError::Io {
+        path: dir.to_owned(),
+        source,
+    })?;
+    let mut mine = 0;
+    for (i, start) in (0..count).step_by(SHARD_TRAJECTORIES).enumerate() {
+        if !shard.contains(i) {
+            continue;
+        }
+        let range = start..(start + SHARD_TRAJECTORIES).min(count);
+        let path = shard_path(dir, i);
+        if path.exists() {
+            let (theirs, ts) = read_shard(&path, identity)?;
+            if theirs != shape || ts.len() != range.len() {
+                return Err(bad(
+                    &path,
+                    format!(
+                        "holds {} trajectories of {theirs:?}, expected {} of {shape:?}; delete the folder to recompute it",
+                        ts.len(),
+                        range.len()
+                    ),
+                ));
+            }
+        } else {
+            let ts = compute(range.clone())?;
+            write_shard(&path, identity, shape, &ts)?;
+        }
+        mine += range.len();
+        progress(mine);
+    }
+    Ok(mine)
 }
 
 /// Builds (or resumes) the store of `count` trajectories in `dir`: shard `i` holds

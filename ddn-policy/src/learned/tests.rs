@@ -9,8 +9,8 @@ use rand_chacha::ChaCha8Rng;
 
 use super::model::{ACTIONS, BOX_FEATURES, DdnPolicy, PolicyConfig, START_ACTION, StepBatch};
 use super::store::{
-    FeatureStore, SHARD_TRAJECTORIES, StoreShape, StoredTrajectory, build_store, read_shard,
-    shard_path, to_f16_bits, write_shard,
+    FeatureStore, SHARD_TRAJECTORIES, StoreShape, StoredTrajectory, build_store, build_store_shard,
+    read_shard, shard_path, to_f16_bits, write_shard,
 };
 use super::train::{
     PolicyTrainConfig, PolicyTrainer, batch_tensors, load_policy, offline_scores, save_policy,
@@ -232,6 +232,34 @@ fn a_store_is_built_once_and_resumed_shard_by_shard() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("made from other inputs"), "{e}");
+}
+
+#[test]
+fn a_store_built_in_shards_is_the_unsharded_store_file_for_file() {
+    let (whole, parts) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let n = 3 * SHARD_TRAJECTORIES + 5;
+    let data = store(n, 5);
+    let compute = |r: std::ops::Range<usize>| Ok(data.trajectories[r].to_vec());
+    let a = build_store(whole.path(), "x", shape(), n, &compute, &|_| {}).unwrap();
+    let mut held = 0;
+    for s in crate::shard::Shard::all(3) {
+        held += build_store_shard(parts.path(), "x", shape(), n, s, &compute, &|_| {}).unwrap();
+    }
+    assert_eq!(held, n);
+    for i in 0..4 {
+        let (x, y) = (shard_path(whole.path(), i), shard_path(parts.path(), i));
+        assert_eq!(
+            std::fs::read(x).unwrap(),
+            std::fs::read(y).unwrap(),
+            "file {i}"
+        );
+    }
+    // Reading the sharded folder computes nothing.
+    let never = |_: std::ops::Range<usize>| -> crate::error::Result<Vec<StoredTrajectory>> {
+        panic!("every file is there")
+    };
+    let b = build_store(parts.path(), "x", shape(), n, &never, &|_| {}).unwrap();
+    assert_eq!(a.trajectories, b.trajectories);
 }
 
 fn train_cfg() -> PolicyTrainConfig {
