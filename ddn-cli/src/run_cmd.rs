@@ -42,6 +42,8 @@ pub const PAPER: &str = include_str!("../presets/paper.toml");
 pub const STAGE_FILE: &str = "stage.json";
 /// The resolved config, in the run folder.
 pub const CONFIG_FILE: &str = "config.toml";
+/// What stands for the run folder in the command lines that are fingerprinted.
+const RUN_PLACEHOLDER: &str = "$RUN";
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum PresetArg {
@@ -684,13 +686,16 @@ pub fn run(args: RunArgs) -> Result<()> {
     // Fingerprints in order (a stage's inputs are the stages before it).
     let mut fps: BTreeMap<String, String> = BTreeMap::new();
     let mut todo = Vec::new();
-    for st in &plan {
+    // Fingerprinted with the run folder as a placeholder, so a moved or copied run folder
+    // keeps its finished stages.
+    let placeholder = stages(&cfg, Path::new(RUN_PLACEHOLDER))?;
+    for (st, anon) in plan.iter().zip(&placeholder) {
         let inputs: BTreeMap<String, String> = st
             .after
             .iter()
             .map(|a| (a.clone(), fps.get(a).cloned().unwrap_or_default()))
             .collect();
-        let fp = fingerprint(st, &inputs);
+        let fp = fingerprint(anon, &inputs);
         fps.insert(st.name.clone(), fp.clone());
         let last = read_record(&dir.join(&st.name));
         todo.push((st, inputs, fp, last));
@@ -776,10 +781,16 @@ pub fn run(args: RunArgs) -> Result<()> {
             ));
             clear(&dir, &sdir)?;
         }
+        let resumes = last.as_ref().is_some_and(|r| r.fingerprint == *fp);
         say(format!(
-            "[{}/{n}] {}: ddn {} (run {} so far, ~{} to go)",
+            "[{}/{n}] {}: {}ddn {} (run {} so far, ~{} to go)",
             k + 1,
             st.name,
+            if resumes {
+                "started before with these settings, resuming: "
+            } else {
+                ""
+            },
             st.argv.join(" "),
             hms(t0.elapsed().as_secs_f64()),
             hms(remaining)
