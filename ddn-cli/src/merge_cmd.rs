@@ -123,6 +123,18 @@ fn shards(dir: &Path) -> Result<(Vec<Found>, Value)> {
     Ok((found, identity))
 }
 
+/// A shard holds as many `what` as its done.json says it finished.
+fn check_count(f: &Found, what: &str, got: usize) -> Result<()> {
+    let want = f.done.get(what).and_then(Value::as_u64).unwrap_or(0) as usize;
+    if got != want {
+        bail!(
+            "{}: {got} {what}, its done.json says {want}; rerun the shard",
+            f.dir.display()
+        );
+    }
+    Ok(())
+}
+
 pub fn merge(args: MergeArgs) -> Result<()> {
     let (found, identity) = shards(&args.dir)?;
     let command = identity
@@ -169,14 +181,7 @@ fn merge_eval(dir: &Path, found: &[Found], identity: &Value) -> Result<()> {
     let mut records: Vec<EpisodeRecord> = Vec::new();
     for f in found {
         let rs = read_records(&f.dir.join(RECORDS_FILE))?;
-        let want = f.done.get("records").and_then(Value::as_u64).unwrap_or(0) as usize;
-        if rs.len() != want {
-            bail!(
-                "{}: {} records, its done.json says {want}",
-                f.dir.display(),
-                rs.len()
-            );
-        }
+        check_count(f, "records", rs.len())?;
         records.extend(rs);
     }
     if records.len() != seeds.len() * lists.episodes.len() {
@@ -235,18 +240,7 @@ fn merge_collect(dir: &Path, found: &[Found], identity: &Value) -> Result<()> {
     let mut all = Vec::new();
     for f in found {
         let ts = read_trajectories(&f.dir.join(TRAJECTORIES_FILE))?;
-        let want = f
-            .done
-            .get("trajectories")
-            .and_then(Value::as_u64)
-            .unwrap_or(0) as usize;
-        if ts.len() != want {
-            bail!(
-                "{}: {} trajectories, its done.json says {want}",
-                f.dir.display(),
-                ts.len()
-            );
-        }
+        check_count(f, "trajectories", ts.len())?;
         all.extend(ts);
     }
     // Ids end in the trajectory's index (`train/000042`): the unsharded order.

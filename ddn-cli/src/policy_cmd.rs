@@ -564,56 +564,74 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         let key = format!("{:016x}", fnv64_words(FNV_OFFSET, id.as_bytes()));
         features_dir.join(format!("{name}-{}", &key[..12]))
     };
-    if let Some(s) = shard {
-        let mut held = Vec::new();
-        for (name, ts, fp) in [("train", &train, &train_fp), ("val", &val, &val_fp)] {
-            let houses = houses_of(ts)?;
-            let pb = bar(ts.len().div_ceil(s.count) as u64, name);
-            let id = store_id(fp);
-            let n = build_store_shard(
-                &store_dir(name, &id),
+    // A store of `ts`: built whole, or only `part`'s files (how many trajectories they hold).
+    enum Built {
+        Whole(FeatureStore),
+        Part(usize),
+    }
+    let make = |name: &str,
+                ts: &[Trajectory],
+                fp: &str,
+                part: Option<ddn_policy::shard::Shard>|
+     -> Result<Built> {
+        let houses = houses_of(ts)?;
+        let pb = bar(
+            part.map_or(ts.len(), |s| ts.len().div_ceil(s.count)) as u64,
+            name,
+        );
+        let id = store_id(fp);
+        let dir = store_dir(name, &id);
+        let compute =
+            |r: std::ops::Range<usize>| featurize(&ts[r], &houses, camera, &step_enc, &demands);
+        let progress = |done: usize| pb.set_position(done as u64);
+        let built = match part {
+            Some(s) => Built::Part(build_store_shard(
+                &dir,
                 &id,
                 shape,
                 ts.len(),
                 s,
-                &|r| featurize(&ts[r], &houses, camera, &step_enc, &demands),
-                &|done| pb.set_position(done as u64),
-            )?;
-            pb.finish_and_clear();
-            held.push(json!({"store": name, "trajectories": n, "of": ts.len()}));
+                &compute,
+                &progress,
+            )?),
+            None => Built::Whole(build_store(
+                &dir,
+                &id,
+                shape,
+                ts.len(),
+                &compute,
+                &progress,
+            )?),
+        };
+        pb.finish_and_clear();
+        Ok(built)
+    };
+    if let Some(s) = shard {
+        let mut held = Vec::new();
+        for (name, ts, fp) in [("train", &train, &train_fp), ("val", &val, &val_fp)] {
+            let n = match make(name, ts, fp, Some(s))? {
+                Built::Part(n) => n,
+                Built::Whole(store) => store.trajectories.len(),
+            };
+            held.push(format!("{name} {n}/{}", ts.len()));
         }
         let doc = json!({"shard": s.to_string(), "stores": held, "features_s": t_feat.elapsed().as_secs_f64()});
         write_atomic(&out.join("done.json"), &serde_json::to_string_pretty(&doc)?)?;
         eprintln!(
-            "features shard {s}: {} in {:.1} s into {}; a run without --shard reads every shard's files",
-            held.iter()
-                .map(|h| format!(
-                    "{} {}/{}",
-                    h["store"].as_str().unwrap_or("?"),
-                    h["trajectories"],
-                    h["of"]
-                ))
-                .collect::<Vec<_>>()
-                .join(", "),
+            "features shard {s}: trajectories {} in {:.1} s into {}; a run without --shard reads every shard's files",
+            held.join(", "),
             t_feat.elapsed().as_secs_f64(),
             features_dir.display()
         );
         return Ok(());
     }
     let make_store = |name: &str, ts: &[Trajectory], fp: &str| -> Result<FeatureStore> {
-        let houses = houses_of(ts)?;
-        let pb = bar(ts.len() as u64, name);
-        let id = store_id(fp);
-        let store = build_store(
-            &store_dir(name, &id),
-            &id,
-            shape,
-            ts.len(),
-            &|r| featurize(&ts[r], &houses, camera, &step_enc, &demands),
-            &|done| pb.set_position(done as u64),
-        )?;
-        pb.finish_and_clear();
-        Ok(store)
+        match make(name, ts, fp, None)? {
+            Built::Whole(store) => Ok(store),
+            Built::Part(_) => {
+                bail!("{name}: part of a store was built where the whole was asked for")
+            }
+        }
     };
     let train_store = make_store("train", &train, &train_fp)?;
     let val_store = make_store("val", &val, &val_fp)?;

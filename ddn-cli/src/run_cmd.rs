@@ -329,197 +329,197 @@ struct StageRecord {
 fn stages(cfg: &Config, dir: &Path) -> Result<Vec<Stage>> {
     let p = |name: &str| dir.join(name).display().to_string();
     let dataset = cfg.str_of("run", "dataset")?;
-    let common = |with_model: bool, with_seed: bool| -> Result<Vec<String>> {
-        let mut v = vec!["--size".to_owned(), cfg.int("run", "size")?.to_string()];
-        if with_model {
+    let int = |t: &str, k: &str| -> Result<String> { Ok(cfg.int(t, k)?.to_string()) };
+    // The run-wide flags a command takes.
+    let common = |model: bool, seed: bool, size: bool| -> Result<Vec<String>> {
+        let mut v = Vec::new();
+        if size {
+            v.extend(["--size".to_owned(), int("run", "size")?]);
+        }
+        if model {
             v.extend(["--model".to_owned(), cfg.str_of("run", "model")?]);
         }
-        if with_seed {
-            v.extend(["--seed".to_owned(), cfg.int("run", "seed")?.to_string()]);
+        if seed {
+            v.extend(["--seed".to_owned(), int("run", "seed")?]);
         }
         if !dataset.is_empty() {
             v.extend(["--official".to_owned(), dataset.clone()]);
         }
         Ok(v)
     };
-    let s = |x: &str| x.to_owned();
+    // `head --out DIR/name`, the stages it reads as `--flag DIR/stage`, then `rest`.
+    let line = |head: &[&str], name: &str, reads: &[(&str, &str)], rest: Vec<String>| {
+        let mut v: Vec<String> = head.iter().map(|a| (*a).to_owned()).collect();
+        v.extend(["--out".to_owned(), p(name)]);
+        for (flag, stage) in reads {
+            v.extend([(*flag).to_owned(), p(stage)]);
+        }
+        v.extend(rest);
+        v
+    };
+    let stage =
+        |name: &str, table: &'static str, argv: Vec<String>, after: &[&str], clear: bool| Stage {
+            name: name.to_owned(),
+            table,
+            argv,
+            after: after.iter().map(|a| (*a).to_owned()).collect(),
+            clear_on_change: clear,
+        };
+    let join = |a: Vec<String>, b: Vec<String>| a.into_iter().chain(b).collect::<Vec<_>>();
     let mut out = Vec::new();
 
-    let mut argv = vec![
-        s("collect"),
-        s("--split"),
-        s("train"),
-        s("--out"),
-        p("collect"),
-    ];
-    argv.extend(cfg.flags("collect", &[])?);
-    argv.extend(common(false, true)?);
-    out.push(Stage {
-        name: s("collect"),
-        table: "collect",
-        argv,
-        after: vec![],
-        clear_on_change: true,
-    });
-
-    let mut argv = vec![s("train"), s("attribute"), s("--out"), p("attribute")];
-    argv.extend(cfg.flags("attribute", &[])?);
-    argv.extend(["--model".to_owned(), cfg.str_of("run", "model")?]);
-    argv.extend(["--seed".to_owned(), cfg.int("run", "seed")?.to_string()]);
-    if !dataset.is_empty() {
-        argv.extend(["--official".to_owned(), dataset.clone()]);
-    }
-    out.push(Stage {
-        name: s("attribute"),
-        table: "attribute",
-        argv,
-        after: vec![],
-        clear_on_change: true,
-    });
-
+    out.push(stage(
+        "collect",
+        "collect",
+        line(
+            &["collect", "--split", "train"],
+            "collect",
+            &[],
+            join(cfg.flags("collect", &[])?, common(false, true, true)?),
+        ),
+        &[],
+        true,
+    ));
+    out.push(stage(
+        "attribute",
+        "attribute",
+        line(
+            &["train", "attribute"],
+            "attribute",
+            &[],
+            join(cfg.flags("attribute", &[])?, common(true, true, false)?),
+        ),
+        &[],
+        true,
+    ));
     // The attribute run only feeds the transfer measurement: the command reuses its trained
     // front end when only that changed.
-    let mut argv = vec![s("train"), s("perception"), s("--out"), p("perception")];
-    argv.extend(cfg.flags("perception", &[])?);
-    argv.extend([s("--attribute"), p("attribute")]);
-    argv.extend(common(true, true)?);
-    out.push(Stage {
-        name: s("perception"),
-        table: "perception",
-        argv,
-        after: vec![s("attribute")],
-        clear_on_change: false,
-    });
-
-    let inputs = |v: &mut Vec<String>| {
-        v.extend([
-            s("--trajectories"),
-            p("collect"),
-            s("--attribute"),
-            p("attribute"),
-            s("--perception"),
-            p("perception"),
-            s("--features"),
-            p("features/store"),
-        ]);
-    };
-    let val_trajectories = cfg.int("features", "val_trajectories")?.to_string();
-    let mut argv = vec![
-        s("train"),
-        s("policy"),
-        s("--features-only"),
-        s("--out"),
-        p("features"),
+    out.push(stage(
+        "perception",
+        "perception",
+        line(
+            &["train", "perception"],
+            "perception",
+            &[("--attribute", "attribute")],
+            join(cfg.flags("perception", &[])?, common(true, true, true)?),
+        ),
+        &["attribute"],
+        false,
+    ));
+    let inputs = [
+        ("--trajectories", "collect"),
+        ("--attribute", "attribute"),
+        ("--perception", "perception"),
+        ("--features", "features/store"),
     ];
-    inputs(&mut argv);
-    argv.extend(cfg.flags("features", &[])?);
-    argv.extend(common(true, true)?);
+    let reads_inputs = ["collect", "attribute", "perception", "features"];
     // The feature stores are named by their inputs: a changed input adds a store.
-    out.push(Stage {
-        name: s("features"),
-        table: "features",
-        argv,
-        after: vec![s("collect"), s("attribute"), s("perception")],
-        clear_on_change: false,
-    });
+    out.push(stage(
+        "features",
+        "features",
+        line(
+            &["train", "policy", "--features-only"],
+            "features",
+            &inputs,
+            join(cfg.flags("features", &[])?, common(true, true, true)?),
+        ),
+        &reads_inputs[..3],
+        false,
+    ));
 
-    let policy_after = vec![s("collect"), s("attribute"), s("perception"), s("features")];
-    let mut rows: Vec<(String, Vec<String>)> = vec![(s("ddn"), vec![])];
+    let mut rows: Vec<(String, &'static str, Vec<String>)> =
+        vec![("ddn".to_owned(), "policy", vec![])];
     for a in cfg.list("policy", "ablations")? {
-        rows.push((a.clone(), vec![s("--ablation"), a]));
+        rows.push((a.clone(), "policy", vec!["--ablation".to_owned(), a]));
     }
     let rounds = cfg.int("dagger", "rounds")?;
     if rounds > 0 {
-        let mut extra = vec![s("--dagger"), rounds.to_string()];
-        extra.extend([
-            s("--dagger-episodes"),
-            cfg.int("dagger", "episodes")?.to_string(),
-        ]);
-        extra.extend([
-            s("--dagger-epochs"),
-            cfg.int("dagger", "epochs")?.to_string(),
-        ]);
-        rows.push((s("ddn-dagger"), extra));
+        let extra = vec![
+            "--dagger".to_owned(),
+            rounds.to_string(),
+            "--dagger-episodes".to_owned(),
+            int("dagger", "episodes")?,
+            "--dagger-epochs".to_owned(),
+            int("dagger", "epochs")?,
+        ];
+        rows.push(("ddn-dagger".to_owned(), "dagger", extra));
     }
-    for (row, extra) in &rows {
+    for (row, table, extra) in &rows {
         let name = format!("policy/{row}");
-        let mut argv = vec![s("train"), s("policy"), s("--out"), p(&name)];
-        inputs(&mut argv);
-        argv.extend(cfg.flags("policy", &["ablations"])?);
-        argv.extend([s("--val-trajectories"), val_trajectories.clone()]);
-        argv.extend(extra.iter().cloned());
-        argv.extend(common(true, true)?);
-        out.push(Stage {
-            name,
-            table: if row == "ddn-dagger" {
-                "dagger"
-            } else {
-                "policy"
-            },
-            argv,
-            after: policy_after.clone(),
-            clear_on_change: false,
-        });
+        let mut rest = cfg.flags("policy", &["ablations"])?;
+        rest.extend([
+            "--val-trajectories".to_owned(),
+            int("features", "val_trajectories")?,
+        ]);
+        rest.extend(extra.iter().cloned());
+        rest.extend(common(true, true, true)?);
+        out.push(stage(
+            &name,
+            table,
+            line(&["train", "policy"], &name, &inputs, rest),
+            &reads_inputs,
+            false,
+        ));
     }
 
-    let mut argv = vec![s("train"), s("grounding"), s("--out"), p("grounding")];
-    argv.extend([
-        s("--attribute"),
-        p("attribute"),
-        s("--perception"),
-        p("perception"),
-        s("--policy"),
-        p("policy/ddn"),
-    ]);
-    argv.extend(cfg.flags("grounding", &[])?);
-    argv.extend(common(true, true)?);
-    out.push(Stage {
-        name: s("grounding"),
-        table: "grounding",
-        argv,
-        after: vec![s("attribute"), s("perception"), s("policy/ddn")],
-        clear_on_change: false,
-    });
+    out.push(stage(
+        "grounding",
+        "grounding",
+        line(
+            &["train", "grounding"],
+            "grounding",
+            &[
+                ("--attribute", "attribute"),
+                ("--perception", "perception"),
+                ("--policy", "policy/ddn"),
+            ],
+            join(cfg.flags("grounding", &[])?, common(true, true, true)?),
+        ),
+        &["attribute", "perception", "policy/ddn"],
+        false,
+    ));
 
     // Rows in the paper's order: random, the learned rows, the privileged baselines.
     let baselines = cfg.list("eval", "baselines")?;
-    let mut eval_rows: Vec<(String, Vec<String>, Vec<String>)> = Vec::new();
+    let mut eval_rows: Vec<(String, Vec<String>, Option<String>)> = Vec::new();
     if baselines.iter().any(|b| b == "random") {
-        eval_rows.push((s("random"), vec![s("--agent"), s("random")], vec![]));
+        eval_rows.push((
+            "random".to_owned(),
+            vec!["--agent".to_owned(), "random".to_owned()],
+            None,
+        ));
     }
-    for (row, _) in &rows {
+    for (row, _, _) in &rows {
+        let policy = format!("policy/{row}");
         let mut a = vec![
-            s("--agent"),
-            s("ddn"),
-            s("--checkpoint"),
-            p(&format!("policy/{row}")),
+            "--agent".to_owned(),
+            "ddn".to_owned(),
+            "--checkpoint".to_owned(),
+            p(&policy),
         ];
         if row == "ddn" {
-            a.extend([
-                s("--save-episodes"),
-                cfg.int("eval", "save_episodes")?.to_string(),
-            ]);
+            a.extend(["--save-episodes".to_owned(), int("eval", "save_episodes")?]);
         }
-        eval_rows.push((row.clone(), a, vec![format!("policy/{row}")]));
+        eval_rows.push((row.clone(), a, Some(policy)));
     }
     for b in baselines.iter().filter(|b| *b != "random") {
-        eval_rows.push((b.clone(), vec![s("--agent"), b.clone()], vec![]));
+        eval_rows.push((b.clone(), vec!["--agent".to_owned(), b.clone()], None));
     }
-    for (row, agent, mut after) in eval_rows {
+    for (row, agent, policy) in eval_rows {
         let name = format!("eval/{row}");
-        let mut argv = vec![s("eval"), s("--out"), p(&name)];
-        argv.extend(agent);
-        argv.extend([s("--grounding"), p("grounding")]);
-        argv.extend(cfg.flags("eval", &["baselines", "save_episodes"])?);
-        argv.extend(common(true, false)?);
-        after.push(s("grounding"));
-        out.push(Stage {
-            name,
-            table: "eval",
-            argv,
-            after,
-            clear_on_change: true,
-        });
+        let mut rest = agent;
+        rest.extend(["--grounding".to_owned(), p("grounding")]);
+        rest.extend(cfg.flags("eval", &["baselines", "save_episodes"])?);
+        rest.extend(common(true, false, true)?);
+        let mut after = vec!["grounding"];
+        after.extend(policy.as_deref());
+        out.push(stage(
+            &name,
+            "eval",
+            line(&["eval"], &name, &[], rest),
+            &after,
+            true,
+        ));
     }
     Ok(out)
 }

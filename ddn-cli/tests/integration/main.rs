@@ -1192,36 +1192,37 @@ fn same_bytes(a: &Path, b: &Path, files: &[&str]) {
     }
 }
 
+/// `ddn ARGS --out OUT [--shard S]`, which must succeed.
+fn ddn_into(args: &[&str], out: &Path, shard: Option<&str>) {
+    let mut all = args.to_vec();
+    all.extend(["--out", out.to_str().unwrap()]);
+    if let Some(s) = shard {
+        all.extend(["--shard", s]);
+    }
+    let o = ddn(&all);
+    assert_eq!(o.status.code(), Some(0), "{args:?}: {}", text(&o).1);
+}
+
 #[test]
 fn sharded_eval_and_collect_merge_to_the_unsharded_bytes() {
     let tmp = tempfile::tempdir().unwrap();
-    let eval = |out: &Path, shard: Option<&str>| {
-        let mut args = vec![
-            "eval",
-            "--agent",
-            "fbe",
-            "--seeds",
-            "2",
-            "--episodes",
-            "3",
-            "--houses",
-            "5",
-            "--size",
-            "64",
-            "--out",
-            out.to_str().unwrap(),
-        ];
-        if let Some(s) = shard {
-            args.extend(["--shard", s]);
-        }
-        let o = ddn(&args);
-        assert_eq!(o.status.code(), Some(0), "{}", text(&o).1);
-        o
-    };
+    let eval = [
+        "eval",
+        "--agent",
+        "fbe",
+        "--seeds",
+        "2",
+        "--episodes",
+        "3",
+        "--houses",
+        "5",
+        "--size",
+        "64",
+    ];
     let whole = tmp.path().join("whole");
-    eval(&whole, None);
+    ddn_into(&eval, &whole, None);
     let sharded = tmp.path().join("sharded");
-    eval(&sharded, Some("0/3"));
+    ddn_into(&eval, &sharded, Some("0/3"));
     // Merging before every shard is done is refused, naming what is missing.
     let o = ddn(&["merge", sharded.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(1));
@@ -1230,8 +1231,8 @@ fn sharded_eval_and_collect_merge_to_the_unsharded_bytes() {
         "{}",
         text(&o).1
     );
-    eval(&sharded, Some("2/3"));
-    eval(&sharded, Some("1/3"));
+    ddn_into(&eval, &sharded, Some("2/3"));
+    ddn_into(&eval, &sharded, Some("1/3"));
     let o = ddn(&["merge", sharded.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(0), "{}", text(&o).1);
     assert!(text(&o).0.contains("| fbe* |"), "{}", text(&o).0);
@@ -1261,31 +1262,22 @@ fn sharded_eval_and_collect_merge_to_the_unsharded_bytes() {
     assert_eq!(bad.status.code(), Some(2));
     assert!(text(&bad).1.contains("I/N"), "{}", text(&bad).1);
 
-    let collect = |out: &Path, shard: Option<&str>| {
-        let mut args = vec![
-            "collect",
-            "--split",
-            "train",
-            "--episodes",
-            "10",
-            "--houses",
-            "4",
-            "--size",
-            "64",
-            "--out",
-            out.to_str().unwrap(),
-        ];
-        if let Some(s) = shard {
-            args.extend(["--shard", s]);
-        }
-        let o = ddn(&args);
-        assert_eq!(o.status.code(), Some(0), "{}", text(&o).1);
-    };
+    let collect = [
+        "collect",
+        "--split",
+        "train",
+        "--episodes",
+        "10",
+        "--houses",
+        "4",
+        "--size",
+        "64",
+    ];
     let whole = tmp.path().join("traj-whole");
-    collect(&whole, None);
+    ddn_into(&collect, &whole, None);
     let sharded = tmp.path().join("traj-sharded");
     for s in ["1/4", "0/4", "3/4", "2/4"] {
-        collect(&sharded, Some(s));
+        ddn_into(&collect, &sharded, Some(s));
     }
     let o = ddn(&["merge", sharded.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(0), "{}", text(&o).1);

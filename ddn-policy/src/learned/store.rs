@@ -320,6 +320,54 @@ pub fn extend_f32(out: &mut Vec<f32>, bits: &[u16]) {
     out.extend(bits.iter().map(|&b| f16::from_bits(b).to_f32()));
 }
 
+/// Store file `i` (trajectories `range`) of `dir`: read back when it is there (and of this
+/// identity and shape), else computed by `compute` and written.
+fn store_file(
+    dir: &Path,
+    i: usize,
+    range: std::ops::Range<usize>,
+    identity: &str,
+    shape: StoreShape,
+    compute: &(dyn Fn(std::ops::Range<usize>) -> Result<Vec<StoredTrajectory>> + Sync),
+) -> Result<Vec<StoredTrajectory>> {
+    let path = shard_path(dir, i);
+    if !path.exists() {
+        let ts = compute(range)?;
+        write_shard(&path, identity, shape, &ts)?;
+        return Ok(ts);
+    }
+    let (theirs, ts) = read_shard(&path, identity)?;
+    if theirs != shape || ts.len() != range.len() {
+        return Err(bad(
+            &path,
+            format!(
+                "holds {} trajectories of {theirs:?}, expected {} of {shape:?}; delete the folder to recompute it",
+                ts.len(),
+                range.len()
+            ),
+        ));
+    }
+    Ok(ts)
+}
+
+/// The store files of `count` trajectories in `dir`: file `i` holds trajectories `64 i ..`.
+fn store_files(
+    dir: &Path,
+    count: usize,
+) -> Result<impl Iterator<Item = (usize, std::ops::Range<usize>)>> {
+    if count == 0 {
+        return Err(bad(dir, "a feature store of no trajectories"));
+    }
+    std::fs::create_dir_all(dir).map_err(|source| PolicyError::Io {
+        path: dir.to_owned(),
+        source,
+    })?;
+    Ok((0..count)
+        .step_by(SHARD_TRAJECTORIES)
+        .enumerate()
+        .map(move |(i, start)| (i, start..(start + SHARD_TRAJECTORIES).min(count))))
+}
+
 /// Computes only the store files of `shard` (file `i` is its when `shard.contains(i)`) of
 /// the store [`build_store`] would build in `dir`, skipping those already there; returns how
 /// many trajectories this shard holds. Shards run on other machines write the other files
@@ -334,37 +382,9 @@ pub fn build_store_shard(
     compute: &(dyn Fn(std::ops::Range<usize>) -> Result<Vec<StoredTrajectory>> + Sync),
     progress: &(dyn Fn(usize) + Sync),
 ) -> Result<usize> {
-    if count == 0 {
-        return Err(bad(dir, "a feature store of no trajectories"));
-    }
-    std::fs::create_dir_all(dir).map_err(|source| PolicyError::Io {
-        path: dir.to_owned(),
-        source,
-    })?;
     let mut mine = 0;
-    for (i, start) in (0..count).step_by(SHARD_TRAJECTORIES).enumerate() {
-        if !shard.contains(i) {
-            continue;
-        }
-        let range = start..(start + SHARD_TRAJECTORIES).min(count);
-        let path = shard_path(dir, i);
-        if path.exists() {
-            let (theirs, ts) = read_shard(&path, identity)?;
-            if theirs != shape || ts.len() != range.len() {
-                return Err(bad(
-                    &path,
-                    format!(
-                        "holds {} trajectories of {theirs:?}, expected {} of {shape:?}; delete the folder to recompute it",
-                        ts.len(),
-                        range.len()
-                    ),
-                ));
-            }
-        } else {
-            let ts = compute(range.clone())?;
-            write_shard(&path, identity, shape, &ts)?;
-        }
-        mine += range.len();
+    for (i, range) in store_files(dir, count)?.filter(|(i, _)| shard.contains(*i)) {
+        mine += store_file(dir, i, range, identity, shape, compute)?.len();
         progress(mine);
     }
     Ok(mine)
@@ -381,37 +401,11 @@ pub fn build_store(
     compute: &(dyn Fn(std::ops::Range<usize>) -> Result<Vec<StoredTrajectory>> + Sync),
     progress: &(dyn Fn(usize) + Sync),
 ) -> Result<FeatureStore> {
-    if count == 0 {
-        return Err(bad(dir, "a feature store of no trajectories"));
-    }
-    std::fs::create_dir_all(dir).map_err(|source| PolicyError::Io {
-        path: dir.to_owned(),
-        source,
-    })?;
     let mut all = Vec::with_capacity(count);
-    for (i, start) in (0..count).step_by(SHARD_TRAJECTORIES).enumerate() {
-        let range = start..(start + SHARD_TRAJECTORIES).min(count);
-        let path = shard_path(dir, i);
-        let ts = if path.exists() {
-            let (theirs, ts) = read_shard(&path, identity)?;
-            if theirs != shape || ts.len() != range.len() {
-                return Err(bad(
-                    &path,
-                    format!(
-                        "holds {} trajectories of {theirs:?}, expected {} of {shape:?}; delete the folder to recompute it",
-                        ts.len(),
-                        range.len()
-                    ),
-                ));
-            }
-            ts
-        } else {
-            let ts = compute(range.clone())?;
-            write_shard(&path, identity, shape, &ts)?;
-            ts
-        };
-        all.extend(ts);
-        progress(range.end);
+    for (i, range) in store_files(dir, count)? {
+        let end = range.end;
+        all.extend(store_file(dir, i, range, identity, shape, compute)?);
+        progress(end);
     }
     Ok(FeatureStore {
         shape,
