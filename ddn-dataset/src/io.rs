@@ -60,8 +60,19 @@ impl DirLock {
         match file.try_lock() {
             Ok(()) => {}
             Err(std::fs::TryLockError::WouldBlock) => {
+                // The holder writes its line right after it takes the lock: a reader that
+                // comes in between finds the file empty (or half written), so it waits a
+                // little for the whole line before naming the holder.
                 let mut text = String::new();
-                let _ = file.read_to_string(&mut text);
+                for _ in 0..50 {
+                    text.clear();
+                    let _ = file.rewind();
+                    let _ = file.read_to_string(&mut text);
+                    if is_holder_line(&text) {
+                        break;
+                    }
+                    std::thread::sleep(std::time::Duration::from_millis(10));
+                }
                 let holder = text.trim();
                 return Err(DatasetError::Locked {
                     dir: dir.to_owned(),
@@ -96,6 +107,14 @@ impl DirLock {
     pub fn dir(&self) -> &Path {
         &self.dir
     }
+}
+
+/// Whether a lock file holds a whole holder line (`pid N, `...`, since unix time T`).
+fn is_holder_line(text: &str) -> bool {
+    text.starts_with("pid ")
+        && text
+            .rsplit_once("since unix time ")
+            .is_some_and(|(_, t)| !t.is_empty() && t.bytes().all(|b| b.is_ascii_digit()))
 }
 
 /// Records what produced a run folder, or checks it: the first run writes `identity` as JSON
@@ -185,6 +204,21 @@ pub fn shorten(text: &str, max: usize) -> String {
 #[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_holder_line_is_whole_only_with_its_time() {
+        assert!(is_holder_line(
+            "pid 7, `ddn eval --out x`, since unix time 1797493096"
+        ));
+        for partial in [
+            "",
+            "pid 7, `ddn eval",
+            "pid 7, `ddn eval`, since unix time ",
+            "x",
+        ] {
+            assert!(!is_holder_line(partial), "{partial:?}");
+        }
+    }
 
     #[test]
     fn a_second_lock_is_refused_naming_the_holder() {
