@@ -87,6 +87,32 @@ pub fn set_display(d: Display) -> Option<&'static MultiProgress> {
     (*d == Display::Bars).then_some(m)
 }
 
+/// Writes `text` to stderr (else stdout), with a newline when `newline`. While `ddn run`
+/// draws its bars, they are cleared first and drawn again after, so a line printed by a
+/// stage neither tears them nor leaves a stale copy behind. Use it through the `note!`,
+/// `out!` and `out_raw!` macros.
+pub fn emit(stderr: bool, text: std::fmt::Arguments<'_>, newline: bool) {
+    let write = || match (stderr, newline) {
+        (true, true) => eprintln!("{text}"),
+        (true, false) => eprint!("{text}"),
+        (false, true) => println!("{text}"),
+        (false, false) => print!("{text}"),
+    };
+    match DISPLAY.get() {
+        Some((Display::Bars, m)) => m.suspend(write),
+        _ => write(),
+    }
+}
+
+/// A line to stderr above the bar `pb` of a command's own: through the run's display while
+/// `ddn run` draws one (which holds `pb`), else with `pb` alone cleared and redrawn.
+pub fn note_above(pb: &ProgressBar, text: std::fmt::Arguments<'_>) {
+    match DISPLAY.get() {
+        Some((Display::Bars, m)) => m.suspend(|| eprintln!("{text}")),
+        _ => pb.suspend(|| eprintln!("{text}")),
+    }
+}
+
 /// A progress bar of `len` steps labelled `what`.
 pub fn bar(len: u64, what: &str) -> ProgressBar {
     let pb = match DISPLAY.get() {

@@ -44,10 +44,10 @@ pub enum DatasetCommand {
 
 fn print_quirks(quirks: &[Quirk]) {
     if quirks.is_empty() {
-        println!("no warnings");
+        out!("no warnings");
         return;
     }
-    println!("{} warnings:", quirks.len());
+    out!("{} warnings:", quirks.len());
     // Overlaps come by the hundred in the official data; show a sample of each kind.
     let mut shown_per_kind = std::collections::HashMap::<&str, usize>::new();
     for q in quirks {
@@ -65,13 +65,13 @@ fn print_quirks(quirks: &[Quirk]) {
         let n = shown_per_kind.entry(kind).or_insert(0);
         *n += 1;
         if *n <= 5 {
-            println!("  warning: {q}");
+            out!("  warning: {q}");
         } else if *n == 6 {
             let total = quirks
                 .iter()
                 .filter(|x| std::mem::discriminant(*x) == std::mem::discriminant(q))
                 .count();
-            println!("  warning: … {} more of kind \"{kind}\"", total - 5);
+            out!("  warning: … {} more of kind \"{kind}\"", total - 5);
         }
     }
 }
@@ -85,9 +85,9 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
         } => {
             let loaded = source.load_report()?;
             let stats = DatasetStats::of(&loaded.dataset);
-            print!("{stats}");
+            out_raw!("{stats}");
             if let Some(listed) = loaded.listed_pairs {
-                println!(
+                out!(
                     "  pairs as listed:         {listed} ({} repeated within a list)",
                     listed - stats.pairs
                 );
@@ -96,20 +96,20 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
             if let Some(dir) = plots {
                 let written = write_plots(&stats, &dir)?;
                 for p in written {
-                    println!("wrote {}", p.display());
+                    out!("wrote {}", p.display());
                 }
             }
             if let Some(path) = json {
                 let text = serde_json::to_string_pretty(&stats)?;
                 ddn_dataset::io::write_atomic(&path, text.as_bytes())?;
-                println!("wrote {}", path.display());
+                out!("wrote {}", path.display());
             }
             Ok(())
         }
         DatasetCommand::Validate { source } => {
             let loaded = source.load_report()?;
             let d = &loaded.dataset;
-            println!(
+            out!(
                 "{}: valid ({} instructions, {} pairs)",
                 d.name(),
                 d.demands().len(),
@@ -133,7 +133,7 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
             let loaded = source.load_report()?;
             let files = ddn_dataset::official::export(&loaded.dataset, &out)
                 .with_context(|| format!("cannot export to {}", out.display()))?;
-            println!(
+            out!(
                 "exported {} ({} instructions) to {} in {} files",
                 loaded.dataset.name(),
                 loaded.dataset.demands().len(),

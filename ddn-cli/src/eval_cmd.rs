@@ -311,7 +311,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     let t0 = std::time::Instant::now();
     let (lists, drawn) = run.episode_lists(&dataset, &cfg, &houses)?;
     if drawn {
-        eprintln!(
+        note!(
             "drew {} episodes in {:.1} s",
             lists.episodes.len(),
             t0.elapsed().as_secs_f64()
@@ -320,7 +320,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     for (s, c) in &lists.skipped {
         if c.total() > 0 {
             let reasons: Vec<String> = c.0.iter().map(|(k, v)| format!("{k}: {v}")).collect();
-            eprintln!("{s}: skipped {} draws ({})", c.total(), reasons.join("; "));
+            note!("{s}: skipped {} draws ({})", c.total(), reasons.join("; "));
         }
     }
     let seeds: Vec<u64> = (0..args.seeds).collect();
@@ -362,7 +362,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         let done = json!({"agent": name, "caption": caption, "seeds": seeds,
                           "episodes": mine.len(), "records": records.len()});
         run.write(SHARD_DONE, serde_json::to_string_pretty(&done)?.as_bytes())?;
-        eprintln!(
+        note!(
             "shard {s}: {} episodes x {} seeds in {:.1} s into {}; `ddn merge {}` joins the shards once all {} are done",
             mine.len(),
             seeds.len(),
@@ -376,10 +376,10 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     let summary = Summary::from_records(&records, Judge::DDN)?;
     let mut table = ResultsTable::default();
     table.push(name.clone(), summary);
-    print!("{caption}\n\n{}", table.to_markdown());
+    out_raw!("{caption}\n\n{}", table.to_markdown());
     run.write_results(&table, &caption)?;
     let steps: u64 = records.iter().map(|r| r.steps as u64).sum();
-    eprintln!(
+    note!(
         "{name}: {} episodes, {steps} steps; evaluation {:.1} s, whole command {:.1} s; wrote {}",
         records.len(),
         t_eval.elapsed().as_secs_f64(),
@@ -471,7 +471,7 @@ fn save_episodes(
             let trail: Vec<[f32; 2]> = r.poses.iter().map(|p| [p.x(), p.z()]).collect();
             let last = r.poses.last().copied().unwrap_or(e.start);
             crate::images::top_down(&map, sim.house(), &[e.start, last], &trail)?;
-            println!("wrote {} and {}", gif.display(), map.display());
+            out!("wrote {} and {}", gif.display(), map.display());
         }
     }
     Ok(())
@@ -637,7 +637,7 @@ pub fn collect(args: CollectArgs) -> Result<()> {
         .filter(|t| t.target_box.is_none())
         .count();
     let steps: usize = trajectories.iter().map(|t| t.actions.len()).sum();
-    println!(
+    out!(
         "{n} {} trajectories ({steps} steps, {:.1} per trajectory; {no_box} without a box at {} px) in {:.1} s ({t_houses:.1} s for {} houses); skipped draws: {}; wrote {}",
         split_name(split),
         steps as f64 / n.max(1) as f64,
@@ -648,7 +648,7 @@ pub fn collect(args: CollectArgs) -> Result<()> {
         path.display()
     );
     for (k, v) in &collected.skipped.0 {
-        println!("  skipped ({k}): {v}");
+        out!("  skipped ({k}): {v}");
     }
     Ok(())
 }

@@ -312,7 +312,7 @@ fn draw_points(
         });
         let t = Instant::now();
         let own = policy_done_points(&policy_eps, train_houses, camera, &models)?;
-        eprintln!(
+        note!(
             "the policy called Done in {} of {} training episodes ({:.1} s)",
             own.len(),
             policy_eps.len(),
@@ -381,7 +381,7 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
     if let Some(dir) = &args.policy
         && !dir.join(AGENT_FILE).exists()
     {
-        eprintln!("training the quick policy into {}", dir.display());
+        note!("training the quick policy into {}", dir.display());
         crate::policy_cmd::policy(crate::policy_cmd::PolicyArgs::defaults(
             dir.clone(),
             args.dataset.clone(),
@@ -535,7 +535,7 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
             s.save(&path, &identity)?;
             s
         };
-        eprintln!(
+        note!(
             "{}: {} points, {} frames where Done succeeds, {} with a proposal that matches",
             set.name,
             set.points.len(),
@@ -559,7 +559,7 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
     let ckpt = out.join("checkpoint.safetensors");
     if ckpt.exists() {
         trainer.resume(&ckpt)?;
-        eprintln!("resuming at step {}", trainer.steps_done());
+        note!("resuming at step {}", trainer.steps_done());
     }
     let t_train = Instant::now();
     let first = trainer.steps_done();
@@ -585,12 +585,13 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
             trainer.save_model(&out.join(VG_BEST))?;
         }
         val_s += tv.elapsed().as_secs_f64();
-        pb.suspend(|| {
-            eprintln!(
+        crate::args::note_above(
+            &pb,
+            format_args!(
                 "epoch {}: train loss {:.3}, validation loss {:.3}, validation selection accuracy {:.3}",
                 v.epoch, e.loss, v.loss, v.accuracy
-            )
-        });
+            ),
+        );
         save(&trainer, &out)?;
     }
     save(&trainer, &out)?;
@@ -598,14 +599,14 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
     let trained = trainer.steps_done() - first;
     let train_s = t_train.elapsed().as_secs_f64() - val_s;
     if trained > 0 {
-        eprintln!(
+        note!(
             "trained {trained} steps on {} frames in {train_s:.1} s ({:.1} steps/s) plus {val_s:.1} s of validation",
             trainer.frames(),
             trained as f64 / train_s.max(1e-9)
         );
     }
     if !trainer.finished() {
-        eprintln!(
+        note!(
             "paused at step {} of {}; run the same command to resume",
             trainer.steps_done(),
             trainer.total_steps()
@@ -629,7 +630,7 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
         ));
     }
     let md = scores_markdown(&rows);
-    print!("{md}");
+    out_raw!("{md}");
     let uu = sets
         .iter()
         .position(|s| s.name == "test-UU")
@@ -670,7 +671,7 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
     });
     write_atomic(&out.join("eval.json"), &serde_json::to_string_pretty(&doc)?)?;
     write_atomic(&out.join("eval.md"), &md)?;
-    println!(
+    out!(
         "selector: frames {points_s:.1} s (poses) + {examples_s:.1} s (rendered and encoded), training {train_s:.1} s, validation {val_s:.1} s; whole command {:.1} s; wrote {}",
         t0.elapsed().as_secs_f64(),
         out.display()

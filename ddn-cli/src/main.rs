@@ -3,6 +3,19 @@
 //! Exit codes: 0 on success, 1 when the command fails (the error and its causes are printed
 //! as one sentence each), 2 on a usage error.
 
+/// `eprintln!` that keeps `ddn run`'s progress display whole ([`args::emit`]).
+macro_rules! note {
+    ($($t:tt)*) => { $crate::args::emit(true, format_args!($($t)*), true) };
+}
+/// `println!` that keeps `ddn run`'s progress display whole ([`args::emit`]).
+macro_rules! out {
+    ($($t:tt)*) => { $crate::args::emit(false, format_args!($($t)*), true) };
+}
+/// `print!` that keeps `ddn run`'s progress display whole ([`args::emit`]).
+macro_rules! out_raw {
+    ($($t:tt)*) => { $crate::args::emit(false, format_args!($($t)*), false) };
+}
+
 mod args;
 mod dataset_cmd;
 mod eval_cmd;

@@ -225,8 +225,8 @@ fn merge_eval(dir: &Path, found: &[Found], identity: &Value) -> Result<()> {
     let mut table = ResultsTable::default();
     table.push(name, Summary::from_records(&records, Judge::DDN)?);
     run.write_results(&table, &caption)?;
-    print!("{caption}\n\n{}", table.to_markdown());
-    eprintln!(
+    out_raw!("{caption}\n\n{}", table.to_markdown());
+    note!(
         "merged {} shards ({} records) into {}",
         found.len(),
         records.len(),
@@ -253,7 +253,7 @@ fn merge_collect(dir: &Path, found: &[Found], identity: &Value) -> Result<()> {
     all.sort_by_key(|t| index(&t.id));
     check_identity(dir, identity)?;
     write_trajectories(&dir.join(TRAJECTORIES_FILE), &all)?;
-    println!(
+    out!(
         "merged {} shards ({} trajectories) into {}",
         found.len(),
         all.len(),

@@ -227,7 +227,7 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
     drop(frames);
     let data = TrainingSet::new(&model, &train, fingerprint)?;
     drop(train);
-    eprintln!(
+    note!(
         "{} training frames ({objects} objects of >= {} px) ready in {:.1} s",
         data.len(),
         frame_cfg.min_pixels,
@@ -237,7 +237,7 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
     let ckpt = out.join(CHECKPOINT);
     if ckpt.exists() {
         trainer.resume(&ckpt)?;
-        eprintln!(
+        note!(
             "resuming {} at step {}",
             out.display(),
             trainer.steps_done()
@@ -260,13 +260,13 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
     let trained = trainer.steps_done() - first;
     if trained > 0 {
         let s = t_train.elapsed().as_secs_f64();
-        eprintln!(
+        note!(
             "trained {trained} steps in {s:.1} s ({:.1} frames/s)",
             (trained * train_cfg.batch) as f64 / s
         );
     }
     if !trainer.finished() {
-        eprintln!(
+        note!(
             "paused at step {} of {}; run the same command to resume",
             trainer.steps_done(),
             train_cfg.steps
@@ -316,7 +316,7 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
         None => {
             let d = out.join("attribute");
             if !d.join("eval.json").exists() {
-                eprintln!(
+                note!(
                     "training the attribute module for the transfer measurement into {}",
                     d.display()
                 );
@@ -372,7 +372,7 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
     }
     write_atomic(&out.join("eval.json"), &serde_json::to_string_pretty(&doc)?)?;
     examples(&out.join("examples"), &test, &percepts, &table)?;
-    eprintln!(
+    note!(
         "perceived and scored {} frames in {perceive_s:.1} s, transfer in {transfer_s:.1} s; whole command {:.1} s; wrote {}",
         test.len(),
         t0.elapsed().as_secs_f64(),
@@ -400,20 +400,20 @@ fn split_name(s: EvalSplit) -> &'static str {
 
 fn print_scores(s: &PerceptionScores, seg: &PerceptionScores, split: &str) {
     let pct = |v: Option<f64>| v.map_or("-".to_owned(), |v| format!("{:.3}", v));
-    println!(
+    out!(
         "{} houses, {} frames, top {}: box precision {}",
         split,
         s.frames,
         s.k,
         pct(s.box_precision_at_k)
     );
-    println!(
+    out!(
         "| objects | n | box recall@{} | type top-1 | type top-5 | segmentation* top-1 | top-5 |",
         s.k
     );
-    println!("|---|---:|---:|---:|---:|---:|---:|");
+    out!("|---|---:|---:|---:|---:|---:|---:|");
     for (b, g) in s.bins.iter().zip(&seg.bins) {
-        println!(
+        out!(
             "| {} | {} | {} | {} | {} | {} | {} |",
             b.bin,
             b.objects,
@@ -424,18 +424,18 @@ fn print_scores(s: &PerceptionScores, seg: &PerceptionScores, split: &str) {
             pct(g.type_top5)
         );
     }
-    println!("* privileged: the true boxes (instance ids), embedded by the same head");
+    out!("* privileged: the true boxes (instance ids), embedded by the same head");
 }
 
 /// The transfer table: one row per demand set, then the pooled figure.
 fn print_transfer(pooled: &TransferScore, per_set: &serde_json::Map<String, serde_json::Value>) {
     let f = |v: Option<f64>| v.map_or("-".to_owned(), |v| format!("{v:.3}"));
-    println!(
+    out!(
         "| demands (language → vision) | queries | frames | top-1 attribute | raw | chance | mAP attribute | raw | chance |"
     );
-    println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|");
+    out!("|---|---:|---:|---:|---:|---:|---:|---:|---:|");
     let row = |name: &str, t: &TransferScore| {
-        println!(
+        out!(
             "| {name} | {} | {} | {} | {} | {} | {} | {} | {} |",
             t.queries,
             t.frames,

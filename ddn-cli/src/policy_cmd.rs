@@ -267,7 +267,7 @@ pub fn ensure_perception(
     }
     let d = out.join("perception");
     if !d.join("eval.json").exists() {
-        eprintln!("training the perception front end into {}", d.display());
+        note!("training the perception front end into {}", d.display());
         crate::perception_cmd::perception(crate::perception_cmd::PerceptionArgs::defaults(
             d.clone(),
             dataset.clone(),
@@ -292,7 +292,7 @@ pub fn ensure_attribute(
     }
     let d = out.join(if mlp { "attribute-mlp" } else { "attribute" });
     if !d.join("eval.json").exists() {
-        eprintln!("training the attribute module into {}", d.display());
+        note!("training the attribute module into {}", d.display());
         let mut a =
             crate::train_cmd::AttributeArgs::quick(dataset.clone(), d.clone(), model.to_owned());
         if mlp {
@@ -384,7 +384,7 @@ fn trajectories(
 ) -> Result<Vec<Trajectory>> {
     let file = dir.join(TRAJECTORIES_FILE);
     if !file.exists() {
-        eprintln!("collecting {n} {split} trajectories into {}", dir.display());
+        note!("collecting {n} {split} trajectories into {}", dir.display());
         crate::eval_cmd::collect(crate::eval_cmd::CollectArgs::new(
             split == "train",
             n,
@@ -617,7 +617,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         }
         let doc = json!({"shard": s.to_string(), "stores": held, "features_s": t_feat.elapsed().as_secs_f64()});
         write_atomic(&out.join("done.json"), &serde_json::to_string_pretty(&doc)?)?;
-        eprintln!(
+        note!(
             "features shard {s}: trajectories {} in {:.1} s into {}; a run without --shard reads every shard's files",
             held.join(", "),
             t_feat.elapsed().as_secs_f64(),
@@ -636,7 +636,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
     let train_store = make_store("train", &train, &train_fp)?;
     let val_store = make_store("val", &val, &val_fp)?;
     let feat_s = t_feat.elapsed().as_secs_f64();
-    eprintln!(
+    note!(
         "features: {} training trajectories ({} steps), {} validation ({} steps) in {feat_s:.1} s",
         train_store.trajectories.len(),
         train_store.steps(),
@@ -763,7 +763,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
             aggregate.trajectories.extend(gathered.trajectories);
             let rollout_s = t_round.elapsed().as_secs_f64();
             timings.dagger_rollouts_s += rollout_s;
-            eprintln!(
+            note!(
                 "DAgger round {round}: {} episodes, {steps} labelled steps in {rollout_s:.1} s; training on {} trajectories",
                 eps.len(),
                 aggregate.trajectories.len()
@@ -809,7 +809,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         "dagger_rollouts_s": timings.dagger_rollouts_s,
     });
     write_atomic(&out.join("eval.json"), &serde_json::to_string_pretty(&doc)?)?;
-    println!(
+    out!(
         "{}: best closed-loop validation NSR {best_nsr:.3} ({} episodes); features {feat_s:.1} s, training {train_s:.1} s, validation {:.1} s, DAgger rollouts {:.1} s; whole command {:.1} s; wrote {}",
         spec.name,
         val_eps.len(),
@@ -888,7 +888,7 @@ impl Phase<'_> {
         let ckpt = out.join(format!("{tag}-checkpoint.safetensors"));
         if ckpt.exists() {
             trainer.resume(&ckpt)?;
-            eprintln!("{tag}: resuming at step {}", trainer.steps_done());
+            note!("{tag}: resuming at step {}", trainer.steps_done());
         }
         let pb = bar(trainer.total_steps() as u64, tag);
         pb.set_position(trainer.steps_done() as u64);
@@ -959,12 +959,13 @@ impl Phase<'_> {
                     self.val_eps.len()
                 )
             });
-            pb.suspend(|| {
-                eprintln!(
+            crate::args::note_above(
+                &pb,
+                format_args!(
                     "{tag} epoch {epoch}: train loss {:.3}, validation loss {loss:.3}, action accuracy {accuracy:.3}, Done recall {done_recall:.3}{closed}",
                     e.loss
-                )
-            });
+                ),
+            );
             if let Some(n) = nsr
                 && best.is_none_or(|b| (n, accuracy) > (b.nsr, b.accuracy))
             {
@@ -978,13 +979,13 @@ impl Phase<'_> {
         let trained = trainer.steps_done() - first;
         if trained > 0 {
             let s = t.elapsed().as_secs_f64() - val_s;
-            eprintln!(
+            note!(
                 "{tag}: trained {trained} steps in {s:.1} s ({:.2} steps/s) plus {val_s:.1} s of validation",
                 trained as f64 / s.max(1e-9)
             );
         }
         if !trainer.finished() {
-            eprintln!(
+            note!(
                 "paused at {tag} step {} of {}; run the same command to resume",
                 trainer.steps_done(),
                 trainer.total_steps()
@@ -1131,11 +1132,12 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
         device,
     });
     let camera = CameraConfig::with_size(args.size, args.size);
-    println!(
+    out!(
         "| {} ({}) acting | validation NSR | Done called | mean steps |",
-        spec.name, args.weights
+        spec.name,
+        args.weights
     );
-    println!("|---|---:|---:|---:|");
+    out!("|---|---:|---:|---:|");
     for acting in [ActingArg::Greedy, ActingArg::Sample, ActingArg::SampleMoves] {
         let (nsr, records) = closed_loop(&eps, &houses, camera, |e| {
             DdnAgent::with_acting(
@@ -1147,13 +1149,13 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
         })?;
         let done = records.iter().filter(|r| r.called_done).count();
         let steps: u32 = records.iter().map(|r| r.steps).sum();
-        println!(
+        out!(
             "| {acting:?} | {nsr:.3} | {done}/{} | {:.1} |",
             records.len(),
             f64::from(steps) / records.len().max(1) as f64
         );
     }
-    eprintln!(
+    note!(
         "{} validation episodes in {:.1} s",
         eps.len(),
         t0.elapsed().as_secs_f64()

@@ -737,7 +737,7 @@ pub fn run(args: RunArgs) -> Result<()> {
             let pb = m.add(ProgressBar::new(todo.len() as u64));
             pb.set_style(
                 ProgressStyle::with_template(
-                    "{prefix:>12} [{bar:40}] {pos}/{len} stages ({elapsed} of ~{msg})",
+                    "{prefix:>12} [{bar:40}] {pos}/{len} stages ({elapsed_precise} of ~{msg})",
                 )
                 .map(|s| s.progress_chars("#> "))
                 .unwrap_or_else(|_| ProgressStyle::default_bar()),

@@ -116,7 +116,7 @@ impl HouseArg {
                     .with_context(|| format!("cannot load house {}", path.display()))?;
                 // Once, plain: warnings go to stderr as text, not through the log.
                 for w in &loaded.warnings {
-                    eprintln!("warning: {}", crate::shorten_line(&w.to_string()));
+                    note!("warning: {}", crate::shorten_line(&w.to_string()));
                 }
                 Ok((loaded.house, loaded.agent))
             }
@@ -190,7 +190,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             let prepared =
                 PreparedHouse::new(Arc::new(house)).context("the house cannot be simulated")?;
             let h = &prepared.house;
-            println!(
+            out!(
                 "house {}: {} rooms, {} walls, {} objects, {} distinct types",
                 h.name,
                 h.rooms.len(),
@@ -201,7 +201,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             for (i, r) in h.rooms.iter().enumerate() {
                 let area = ddn_sim_bridge::geometry::polygon_area(&r.polygon).abs();
                 let n = h.objects.iter().filter(|o| o.room == Some(i)).count();
-                println!(
+                out!(
                     "  {:<10} {:<10} {:>6.2} m²  {:>3} objects",
                     r.id,
                     r.room_type.name(),
@@ -209,16 +209,16 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                     n
                 );
             }
-            println!(
+            out!(
                 "  free lattice nodes: {} ({:.1} m² at 0.05 m)",
                 prepared.nav.free_count(),
                 prepared.nav.free_count() as f32 * 0.0025
             );
             if let Some(p) = agent.or_else(|| default_pose(h, &prepared.nav)) {
                 let d = prepared.nav.distances_from(p.ix, p.iz);
-                println!("  reachable from {p}: {} nodes", d.count());
+                out!("  reachable from {p}: {} nodes", d.count());
             }
-            println!(
+            out!(
                 "  types: {}",
                 h.object_types()
                     .iter()
@@ -269,7 +269,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             let mean = |v: &[usize]| v.iter().sum::<usize>() as f64 / v.len().max(1) as f64;
             let mut sorted = types.clone();
             sorted.sort();
-            println!(
+            out!(
                 "{houses} {split:?} houses in {secs:.2} s ({:.0} houses/s): rooms mean {:.2}; objects mean {:.1}; distinct types per house (all 109) mean {:.2}; of the 92 ProcTHOR-10K's index lists: mean {:.2}, median {}, min {}, max {}",
                 houses as f64 / secs,
                 mean(&rooms),
@@ -280,7 +280,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 sorted.first().copied().unwrap_or(0),
                 sorted.last().copied().unwrap_or(0)
             );
-            println!(
+            out!(
                 "ProcTHOR-10K (house_idx_obj_val.json, 1,000 houses): mean 35.75, median 38, min 4, max 70"
             );
             Ok(())
@@ -331,7 +331,7 @@ fn render(args: RenderArgs) -> Result<()> {
     crate::images::top_down(&map, &prepared.house, &[pose], &[])?;
     written.push(map);
     for p in written {
-        println!("wrote {}", p.display());
+        out!("wrote {}", p.display());
     }
     Ok(())
 }

@@ -217,7 +217,7 @@ pub fn attribute(args: AttributeArgs) -> Result<()> {
     let encode_s = t0.elapsed().as_secs_f64();
     let objects = TextObjectEncoder::new(&cached);
     let data = AttributeData::build(&ds, &cached, &objects, &model_name, &device)?;
-    eprintln!(
+    note!(
         "{}: {} train demands ({} pairs), {} val demands, {} distinct object names; texts ready in {encode_s:.1} s",
         ds.name(),
         data.train.len(),
@@ -242,7 +242,7 @@ pub fn attribute(args: AttributeArgs) -> Result<()> {
     let ckpt = out.join(CHECKPOINT_FILE);
     if ckpt.exists() {
         trainer.resume(&ckpt)?;
-        eprintln!(
+        note!(
             "resuming {} at step {}",
             out.display(),
             trainer.state().step
@@ -289,13 +289,13 @@ pub fn attribute(args: AttributeArgs) -> Result<()> {
                 cfg.neg_same_object,
             );
         let pairs = (steps_now * per_step) as f64;
-        eprintln!(
+        note!(
             "trained {steps_now} steps in {session_s:.1} s ({:.0} pairs/s)",
             pairs / session_s
         );
     }
     if !trainer.finished() {
-        eprintln!(
+        note!(
             "paused at step {} of {}; run the same command again to resume",
             trainer.state().step,
             cfg.steps
@@ -303,7 +303,7 @@ pub fn attribute(args: AttributeArgs) -> Result<()> {
         return Ok(());
     }
     let (best_step, best_val, best_s) = trainer.state().best.unwrap_or((0, f32::NAN, 0.0));
-    eprintln!(
+    note!(
         "best validation loss {best_val:.4} at step {best_step} after {best_s:.1} s of training ({:.1} s in all)",
         trainer.state().elapsed_s
     );
@@ -360,7 +360,7 @@ pub fn attribute(args: AttributeArgs) -> Result<()> {
         );
     }
     write_atomic(&out.join("eval.md"), &md)?;
-    print!("{md}");
+    out_raw!("{md}");
 
     projection(out, &ds, &objects, &data, &best)?;
     Ok(())
