@@ -301,7 +301,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     let out = match shard {
         Some(s) => {
             identity["shard"] = json!(s.to_string());
-            args.out.join("shards").join(s.dir_name())
+            s.folder(&args.out)
         }
         None => args.out.clone(),
     };
@@ -329,7 +329,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         render: false,
     };
     let mut log = run.records()?;
-    let mine: Vec<ddn_sim_bridge::Episode> = match shard {
+    let mine: std::borrow::Cow<'_, [ddn_sim_bridge::Episode]> = match shard {
         Some(s) => lists
             .episodes
             .iter()
@@ -337,7 +337,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
             .filter(|(k, _)| s.contains(*k))
             .map(|(_, e)| e.clone())
             .collect(),
-        None => lists.episodes.clone(),
+        None => std::borrow::Cow::Borrowed(&lists.episodes),
     };
     let pb = bar((seeds.len() * mine.len()) as u64, "episodes");
     let t_eval = std::time::Instant::now();
@@ -609,7 +609,7 @@ pub fn collect(args: CollectArgs) -> Result<()> {
         args.out.clone()
     } else {
         identity["shard"] = json!(shard.to_string());
-        args.out.join("shards").join(shard.dir_name())
+        shard.folder(&args.out)
     };
     let _lock = DirLock::acquire(&out, &holder())?;
     check_identity(&out, &identity)?;

@@ -42,7 +42,7 @@ fn read_json(path: &Path) -> Result<Value> {
 
 /// Every shard folder of DIR, checked: one count N, all N present and finished, one identity.
 fn shards(dir: &Path) -> Result<(Vec<Found>, Value)> {
-    let root = dir.join("shards");
+    let root = dir.join(ddn_policy::shard::SHARDS_DIR);
     let entries = std::fs::read_dir(&root).with_context(|| {
         format!(
             "{} has no shards/ folder: run `ddn eval|collect --out {} --shard I/N` first",
@@ -57,11 +57,7 @@ fn shards(dir: &Path) -> Result<(Vec<Found>, Value)> {
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_default();
-        let Some(spec) = name
-            .strip_prefix("shard-")
-            .and_then(|r| r.split_once("-of-"))
-            .and_then(|(i, n)| format!("{i}/{n}").parse::<Shard>().ok())
-        else {
+        let Some(spec) = Shard::from_dir_name(&name) else {
             bail!("{}: not a shard folder (shard-I-of-N)", path.display());
         };
         let identity = read_json(&path.join(ddn_dataset::io::IDENTITY_FILE))?;

@@ -404,7 +404,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
     // stores themselves are shared.
     let shard = args.shard.filter(|s| !s.is_whole());
     let out = match shard {
-        Some(s) => args.out.join("shards").join(s.dir_name()),
+        Some(s) => s.folder(&args.out),
         None => args.out.clone(),
     };
     let device = candle_core::Device::Cpu;

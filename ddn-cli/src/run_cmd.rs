@@ -575,6 +575,24 @@ fn fingerprint(st: &Stage, inputs: &BTreeMap<String, String>) -> String {
     format!("{:016x}", fnv64_words(FNV_OFFSET, id.as_bytes()))
 }
 
+/// Each stage's inputs (the fingerprints of the stages it reads) and its own fingerprint,
+/// in order: a stage reads only stages before it.
+fn fingerprints(plan: &[Stage]) -> Vec<(BTreeMap<String, String>, String)> {
+    let mut fps: BTreeMap<String, String> = BTreeMap::new();
+    plan.iter()
+        .map(|st| {
+            let inputs: BTreeMap<String, String> = st
+                .after
+                .iter()
+                .map(|a| (a.clone(), fps.get(a).cloned().unwrap_or_default()))
+                .collect();
+            let fp = fingerprint(st, &inputs);
+            fps.insert(st.name.clone(), fp.clone());
+            (inputs, fp)
+        })
+        .collect()
+}
+
 fn read_record(dir: &Path) -> Option<StageRecord> {
     let text = std::fs::read_to_string(dir.join(STAGE_FILE)).ok()?;
     serde_json::from_str(&text).ok()
@@ -683,20 +701,11 @@ pub fn run(args: RunArgs) -> Result<()> {
         Display::Bars
     };
 
-    // Fingerprints in order (a stage's inputs are the stages before it).
-    let mut fps: BTreeMap<String, String> = BTreeMap::new();
     let mut todo = Vec::new();
     // Fingerprinted with the run folder as a placeholder, so a moved or copied run folder
     // keeps its finished stages.
     let placeholder = stages(&cfg, Path::new(RUN_PLACEHOLDER))?;
-    for (st, anon) in plan.iter().zip(&placeholder) {
-        let inputs: BTreeMap<String, String> = st
-            .after
-            .iter()
-            .map(|a| (a.clone(), fps.get(a).cloned().unwrap_or_default()))
-            .collect();
-        let fp = fingerprint(anon, &inputs);
-        fps.insert(st.name.clone(), fp.clone());
+    for (st, (inputs, fp)) in plan.iter().zip(fingerprints(&placeholder)) {
         let last = read_record(&dir.join(&st.name));
         todo.push((st, inputs, fp, last));
     }
@@ -1176,16 +1185,11 @@ mod tests {
     #[test]
     fn a_changed_setting_changes_exactly_the_fingerprints_downstream_of_it() {
         let fps = |cfg: &Config| -> BTreeMap<String, String> {
-            let mut fps = BTreeMap::new();
-            for st in stages(cfg, Path::new("D")).unwrap() {
-                let inputs = st
-                    .after
-                    .iter()
-                    .map(|a| (a.clone(), fps.get(a).cloned().unwrap_or_default()))
-                    .collect();
-                fps.insert(st.name.clone(), fingerprint(&st, &inputs));
-            }
-            fps
+            let plan = stages(cfg, Path::new("D")).unwrap();
+            let names = plan.iter().map(|st| st.name.clone());
+            names
+                .zip(fingerprints(&plan).into_iter().map(|(_, fp)| fp))
+                .collect()
         };
         let base = Config::preset(PresetArg::Quick).unwrap();
         let a = fps(&base);

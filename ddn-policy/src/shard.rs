@@ -3,9 +3,13 @@
 //! their outputs merge, in index order, into what one unsharded run writes.
 
 use std::fmt;
+use std::path::{Path, PathBuf};
 use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
+
+/// The folder of a run folder that holds its shards' folders.
+pub const SHARDS_DIR: &str = "shards";
 
 /// Shard `index` of `count` (`0 <= index < count`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -38,6 +42,17 @@ impl Shard {
     /// The folder a shard writes into, beside its siblings: `shard-I-of-N`.
     pub fn dir_name(&self) -> String {
         format!("shard-{}-of-{}", self.index, self.count)
+    }
+
+    /// Where this shard of a run folder `out` works: `OUT/shards/shard-I-of-N`.
+    pub fn folder(&self, out: &Path) -> PathBuf {
+        out.join(SHARDS_DIR).join(self.dir_name())
+    }
+
+    /// The shard a folder name of [`Shard::dir_name`] stands for.
+    pub fn from_dir_name(name: &str) -> Option<Shard> {
+        let (i, n) = name.strip_prefix("shard-")?.split_once("-of-")?;
+        format!("{i}/{n}").parse().ok()
     }
 
     /// Every shard of `count`.
@@ -85,6 +100,13 @@ mod tests {
     fn parses_and_refuses() {
         assert_eq!("1/4".parse::<Shard>(), Ok(Shard { index: 1, count: 4 }));
         assert_eq!(Shard { index: 1, count: 4 }.to_string(), "1/4");
+        let s = Shard { index: 2, count: 5 };
+        assert_eq!(Shard::from_dir_name(&s.dir_name()), Some(s));
+        assert_eq!(
+            s.folder(Path::new("run")),
+            Path::new("run/shards/shard-2-of-5")
+        );
+        assert_eq!(Shard::from_dir_name("shard-5-of-5"), None);
         for bad in ["4/4", "1", "a/3", "0/0", "-1/3", "0/100001"] {
             let e = bad.parse::<Shard>().unwrap_err();
             assert!(e.contains("I/N"), "{bad}: {e}");
