@@ -48,26 +48,41 @@ impl From<SplitArg> for HouseSplit {
     }
 }
 
-/// A generated house (a seed) or a ProcTHOR house JSON file.
+/// A generated house (a seed), a ProcTHOR house JSON file or one house of a JSON-lines
+/// dataset file.
 #[derive(Debug, Args)]
 pub struct HouseArg {
     /// A house seed (generated; train seeds are 0-999999, val 1000000-1999999, test
-    /// 2000000-2999999) or a ProcTHOR house JSON file.
-    #[arg(long, value_name = "SEED|FILE", value_parser = parse_house)]
-    house: HouseRef,
+    /// 2000000-2999999), a ProcTHOR house JSON file, or FILE#N: house N (0-based line) of a
+    /// JSON-lines dataset file such as ProcTHOR-10K's train.jsonl.gz.
+    #[arg(long, value_name = "SEED|FILE|FILE#N", value_parser = parse_house)]
+    house: HouseSource,
 }
 
-/// `--house`: a whole number is a generator seed, anything else must be an existing file.
-fn parse_house(s: &str) -> Result<HouseRef, String> {
+/// Where `--house` comes from.
+#[derive(Debug, Clone)]
+enum HouseSource {
+    Ref(HouseRef),
+    Line(PathBuf, usize),
+}
+
+/// `--house`: a whole number is a generator seed, anything else must be an existing file,
+/// optionally with `#N`.
+fn parse_house(s: &str) -> Result<HouseSource, String> {
     if let Ok(seed) = s.parse::<u64>() {
-        return Ok(HouseRef::Seed(seed));
+        return Ok(HouseSource::Ref(HouseRef::Seed(seed)));
     }
     let path = Path::new(s);
     if path.is_file() {
-        return Ok(HouseRef::File(path.to_owned()));
+        return Ok(HouseSource::Ref(HouseRef::File(path.to_owned())));
+    }
+    if let Some((file, n)) = s.rsplit_once('#') {
+        if let (true, Ok(n)) = (Path::new(file).is_file(), n.parse::<usize>()) {
+            return Ok(HouseSource::Line(file.into(), n));
+        }
     }
     Err(format!(
-        "{:?} is neither a seed (a whole number) nor an existing ProcTHOR JSON file",
+        "{:?} is neither a seed (a whole number), an existing ProcTHOR JSON file nor FILE#N (house N of an existing JSON-lines file)",
         ddn_dataset::io::shorten(s, 200)
     ))
 }
@@ -105,7 +120,19 @@ pub struct RenderArgs {
 
 impl HouseArg {
     pub fn load(&self) -> Result<(House, Option<Pose>)> {
-        match &self.house {
+        let house = match &self.house {
+            HouseSource::Ref(r) => r,
+            HouseSource::Line(path, index) => {
+                let mut lines = ddn_sim_bridge::load_house_lines(path, &[*index])
+                    .with_context(|| format!("cannot load house {index} of {}", path.display()))?;
+                let loaded = lines.remove(0).house;
+                for w in &loaded.warnings {
+                    note!("warning: {}", crate::shorten_line(&w.to_string()));
+                }
+                return Ok((loaded.house, loaded.agent));
+            }
+        };
+        match house {
             HouseRef::Seed(seed) => {
                 let h = generate_house(*seed, &GeneratorConfig::default())
                     .with_context(|| format!("cannot generate house {seed}"))?;
@@ -120,8 +147,10 @@ impl HouseArg {
                 }
                 Ok((loaded.house, loaded.agent))
             }
-            HouseRef::Scene(s) => {
-                bail!("scene {s:?}: the embedded simulator renders seeds and files")
+            other => {
+                bail!(
+                    "{other}: the embedded simulator renders seeds and files (FILE#N for a house of a dataset file)"
+                )
             }
         }
     }

@@ -106,7 +106,7 @@ pub use frame::{Detection, Frame};
 pub use generator::{GeneratorConfig, HouseSplit, generate_house};
 pub use house::{House, Object, Room, RoomType, Support, Wall};
 pub use nav::NavGrid;
-pub use procthor::{LoadedHouse, load_house, parse_house};
+pub use procthor::{HouseLine, LoadedHouse, load_house, load_house_lines, parse_house};
 pub use render::{CameraConfig, Renderer, Scene};
 pub use sim::{
     BadHouseRef, EpisodeStart, HouseRef, MAX_STEPS, ObjectView, Observation, Simulator,

@@ -1,15 +1,25 @@
-//! A loader for ProcTHOR house JSON (schema 1.0.0), the format AI2-THOR's `Controller(scene=
-//! house)` takes: rooms with `floorPolygon` and `roomType`; walls with their `polygon` (and
-//! `empty` for open-plan boundaries); doors and windows that cut `holePolygon`s into the walls
-//! they name; objects with `assetId`, `position` (the centre of the bounding box), `rotation`
-//! and nested `children` in world coordinates.
+//! A loader for ProcTHOR house JSON, the format AI2-THOR's `Controller(scene=house)` takes:
+//! rooms with `floorPolygon` and `roomType`; walls with their `polygon` (and `empty` for
+//! open-plan boundaries); doors and windows that cut openings into the walls they name;
+//! objects with `assetId`, `position` (the centre of the bounding box), `rotation` and nested
+//! `children` in world coordinates.
+//!
+//! Two schemas ([`SCHEMAS`]): 1.0.0 (ProcTHOR's current houses: openings as `holePolygon`
+//! with `assetPosition`, object ids `Type|room|n`) and 0.0.1 (the first ProcTHOR-10K release:
+//! openings as `boundingBox {min, max}` with `assetOffset`, object ids of room numbers only,
+//! so every type comes from the asset database). A file is read by its fields, whatever its
+//! `metadata.schema` says; an opening with neither form is an error naming both.
+//!
+//! Datasets of many houses (ProcTHOR-10K's `train.jsonl.gz`, `val`, `test`: one house per
+//! line, gzip-compressed or not) are read by index with [`load_house_lines`], streaming, so
+//! a 10,000-house file is never held in memory.
 //!
 //! Geometry comes from the asset extents compiled into [`crate::tables`]: an unknown `assetId`
 //! falls back to the median extents of its type, with a warning. An object whose type is not
 //! one of DDN's 109 is skipped, with a warning.
 
-use std::collections::HashMap;
-use std::io::Read;
+use std::collections::{BTreeSet, HashMap};
+use std::io::{BufRead, BufReader, Read};
 use std::path::Path;
 
 use ddn_dataset::ObjectType;
@@ -53,6 +63,12 @@ struct JWall {
 }
 
 #[derive(Deserialize)]
+struct JBox {
+    min: Xyz,
+    max: Xyz,
+}
+
+#[derive(Deserialize)]
 #[serde(rename_all = "camelCase")]
 struct JHole {
     id: String,
@@ -61,9 +77,69 @@ struct JHole {
     wall0: String,
     #[serde(default)]
     wall1: Option<String>,
-    hole_polygon: Vec<Xyz>,
+    /// Schema 1.0.0: the opening's two corners in wall coordinates.
+    #[serde(default)]
+    hole_polygon: Option<Vec<Xyz>>,
+    /// Schema 1.0.0: the asset's centre in wall coordinates.
     #[serde(default)]
     asset_position: Option<Xyz>,
+    /// Schema 0.0.1: the opening as a box in wall coordinates.
+    #[serde(default)]
+    bounding_box: Option<JBox>,
+    /// Schema 0.0.1: the asset's offset in wall coordinates.
+    #[serde(default)]
+    asset_offset: Option<Xyz>,
+}
+
+impl JHole {
+    /// The opening's corners in wall coordinates, whichever schema names them.
+    fn corners(&self) -> Option<Vec<&Xyz>> {
+        match (&self.hole_polygon, &self.bounding_box) {
+            (Some(p), _) => Some(p.iter().collect()),
+            (None, Some(b)) => Some(vec![&b.min, &b.max]),
+            (None, None) => None,
+        }
+    }
+}
+
+/// An object's rotation: `{x, y, z}` degrees (ProcTHOR), or `{axis, degrees}` (AI2-THOR's
+/// older procedural houses).
+#[derive(Deserialize)]
+#[serde(untagged)]
+enum JRotation {
+    Euler(Xyz),
+    AxisAngle { axis: Xyz, degrees: f32 },
+}
+
+impl JRotation {
+    /// The rotation about the vertical axis, degrees, and the three angles for the limits.
+    fn yaw_deg(&self) -> f32 {
+        match self {
+            JRotation::Euler(r) => r.y,
+            JRotation::AxisAngle { axis, degrees } => {
+                if axis.y < 0.0 {
+                    -degrees
+                } else {
+                    *degrees
+                }
+            }
+        }
+    }
+
+    fn angles(&self) -> Xyz {
+        match self {
+            JRotation::Euler(r) => Xyz {
+                x: r.x,
+                y: r.y,
+                z: r.z,
+            },
+            JRotation::AxisAngle { degrees, .. } => Xyz {
+                x: 0.0,
+                y: *degrees,
+                z: 0.0,
+            },
+        }
+    }
 }
 
 #[derive(Deserialize)]
@@ -74,7 +150,7 @@ struct JObject {
     asset_id: Option<String>,
     position: Xyz,
     #[serde(default)]
-    rotation: Option<Xyz>,
+    rotation: Option<JRotation>,
     #[serde(default)]
     children: Vec<JObject>,
 }
@@ -151,9 +227,20 @@ fn check_limits(j: &JHouse) -> std::result::Result<(), Violation> {
     for (list, name) in [(&j.doors, "doors"), (&j.windows, "windows")] {
         for (i, d) in list.iter().enumerate() {
             let element = || format!("{name}[{i}] ({})", d.id);
-            points(&d.hole_polygon, &|| format!("{}.holePolygon", element()))?;
-            if let Some(p) = &d.asset_position {
-                coords(p, &|| format!("{}.assetPosition", element()))?;
+            if let Some(p) = &d.hole_polygon {
+                points(p, &|| format!("{}.holePolygon", element()))?;
+            }
+            if let Some(b) = &d.bounding_box {
+                coords(&b.min, &|| format!("{}.boundingBox.min", element()))?;
+                coords(&b.max, &|| format!("{}.boundingBox.max", element()))?;
+            }
+            for (p, field) in [
+                (&d.asset_position, "assetPosition"),
+                (&d.asset_offset, "assetOffset"),
+            ] {
+                if let Some(p) = p {
+                    coords(p, &|| format!("{}.{field}", element()))?;
+                }
             }
         }
     }
@@ -161,7 +248,7 @@ fn check_limits(j: &JHouse) -> std::result::Result<(), Violation> {
         let element = || format!("{path} ({})", o.id);
         coords(&o.position, &|| format!("{}.position", element()))?;
         if let Some(r) = &o.rotation {
-            angles(r, &|| format!("{}.rotation", element()))?;
+            angles(&r.angles(), &|| format!("{}.rotation", element()))?;
         }
         o.children
             .iter()
@@ -200,6 +287,9 @@ fn angles(p: &Xyz, element: &dyn Fn() -> String) -> std::result::Result<(), Viol
                 .map_err(|m| (format!("{}.{axis}", element()), m))
         })
 }
+
+/// The house schemas the loader reads (`metadata.schema`).
+pub const SCHEMAS: [&str; 2] = ["1.0.0", "0.0.1"];
 
 /// A loaded ProcTHOR house.
 #[derive(Clone, Debug)]
@@ -274,9 +364,11 @@ pub fn parse_house(text: &str, origin: &str) -> Result<LoadedHouse> {
         .metadata
         .as_ref()
         .and_then(|m| m.schema.as_deref())
-        .filter(|s| *s != "1.0.0")
+        .filter(|s| !SCHEMAS.contains(s))
     {
-        warnings.push(format!("schema {s:?} is not 1.0.0; reading it as 1.0.0"));
+        warnings.push(format!(
+            "schema {s:?} is neither of {SCHEMAS:?}; reading it by its fields"
+        ));
     }
     if j.rooms.is_empty() {
         return Err(invalid(
@@ -377,13 +469,19 @@ pub fn parse_house(text: &str, origin: &str) -> Result<LoadedHouse> {
                 ));
                 continue;
             };
-            if d.hole_polygon.len() < 2 {
+            let Some(corners) = d.corners() else {
+                return Err(invalid(
+                    format!("{name}[{i}] ({})", d.id),
+                    "has neither holePolygon (schema 1.0.0) nor boundingBox {min, max} with assetOffset (schema 0.0.1)".into(),
+                ));
+            };
+            if corners.len() < 2 {
                 return Err(invalid(
                     format!("{name}[{i}] ({}).holePolygon", d.id),
                     "needs 2 corners".into(),
                 ));
             }
-            let (p, q) = (&d.hole_polygon[0], &d.hole_polygon[1]);
+            let (p, q) = (corners[0], corners[1]);
             // The hole is measured from the first point of the wall it names; when the kept
             // segment runs the other way, mirror it.
             let (wa, wb, len) = (walls[wi].a, walls[wi].b, walls[wi].length());
@@ -492,7 +590,7 @@ pub fn parse_house(text: &str, origin: &str) -> Result<LoadedHouse> {
             asset_id: o.asset_id.clone(),
             center: [o.position.x, o.position.y, o.position.z],
             size,
-            yaw_deg: o.rotation.as_ref().map_or(0.0, |r| r.y),
+            yaw_deg: o.rotation.as_ref().map_or(0.0, JRotation::yaw_deg),
             room: None,
             parent,
             support,
@@ -543,4 +641,114 @@ pub fn parse_house(text: &str, origin: &str) -> Result<LoadedHouse> {
         agent,
         warnings,
     })
+}
+
+/// One house of a JSON-lines dataset file.
+#[derive(Clone, Debug)]
+pub struct HouseLine {
+    /// Its index: the 0-based line number (ProcTHOR-10K's house index).
+    pub index: usize,
+    /// The house.
+    pub house: LoadedHouse,
+    /// The line's text, the JSON AI2-THOR takes as `scene`.
+    pub json: String,
+}
+
+/// Reads the houses `indices` of a JSON-lines dataset file (one ProcTHOR house per line,
+/// ProcTHOR-10K's `train.jsonl.gz`, `val.jsonl.gz`, `test.jsonl.gz`), gzip-compressed
+/// (detected by its magic bytes, whatever the file is called) or plain, in index order.
+///
+/// The file is streamed up to the last index asked for; each line is held to
+/// [`MAX_HOUSE_FILE_BYTES`]. An index past the end is an error that says how many houses the
+/// file has; a house that does not parse names the file and its line (index + 1).
+pub fn load_house_lines(path: impl AsRef<Path>, indices: &[usize]) -> Result<Vec<HouseLine>> {
+    let path = path.as_ref();
+    let io = |source| SimError::Io {
+        path: path.to_owned(),
+        source,
+    };
+    let wanted: BTreeSet<usize> = indices.iter().copied().collect();
+    let Some(&last) = wanted.last() else {
+        return Ok(Vec::new());
+    };
+    let mut file = std::fs::File::open(path).map_err(io)?;
+    let mut magic = Vec::with_capacity(2);
+    (&mut file).take(2).read_to_end(&mut magic).map_err(io)?;
+    let head = std::io::Cursor::new(magic.clone()).chain(file);
+    let mut reader: Box<dyn BufRead> = if magic == [0x1f, 0x8b] {
+        Box::new(BufReader::new(flate2::read::MultiGzDecoder::new(head)))
+    } else {
+        Box::new(BufReader::new(head))
+    };
+    let mut out = Vec::with_capacity(wanted.len());
+    let mut buf = Vec::new();
+    for index in 0..=last {
+        buf.clear();
+        let got = (&mut reader)
+            .take(MAX_HOUSE_FILE_BYTES + 2)
+            .read_until(b'\n', &mut buf)
+            .map_err(io)?;
+        let line = index + 1;
+        if got == 0 || (buf.iter().all(u8::is_ascii_whitespace) && at_end(&mut reader)) {
+            let missing: Vec<String> = wanted.range(index..).map(|i| i.to_string()).collect();
+            return Err(SimError::InvalidHouse {
+                origin: path.display().to_string(),
+                element: format!("house {}", missing.join(", ")),
+                message: format!(
+                    "the file has {index} houses (one per line), so valid indices are 0..{index}"
+                ),
+            });
+        }
+        if buf.len() as u64 > MAX_HOUSE_FILE_BYTES + 1 {
+            return Err(SimError::FileTooLarge {
+                path: format!("{} line {line}", path.display()).into(),
+                bytes: buf.len() as u64,
+                limit: MAX_HOUSE_FILE_BYTES,
+            });
+        }
+        if !wanted.contains(&index) {
+            continue;
+        }
+        let text = std::str::from_utf8(&buf).map_err(|e| SimError::Json {
+            path: path.to_owned(),
+            line,
+            column: e.valid_up_to() + 1,
+            message: "not UTF-8 text".into(),
+        })?;
+        let text = text.trim_end();
+        let origin = format!("{} line {line} (house {index})", path.display());
+        let house = parse_house(text, &origin).map_err(|e| match e {
+            SimError::Json {
+                column, message, ..
+            } => SimError::Json {
+                path: path.to_owned(),
+                line,
+                column,
+                message: format!("house {index}: {message}"),
+            },
+            other => other,
+        })?;
+        out.push(HouseLine {
+            index,
+            house,
+            json: text.to_owned(),
+        });
+    }
+    Ok(out)
+}
+
+/// Whether nothing but whitespace is left.
+fn at_end(reader: &mut dyn BufRead) -> bool {
+    loop {
+        match reader.fill_buf() {
+            Ok([]) | Err(_) => return true,
+            Ok(b) => {
+                let n = b.len();
+                if !b.iter().all(u8::is_ascii_whitespace) {
+                    return false;
+                }
+                reader.consume(n);
+            }
+        }
+    }
 }

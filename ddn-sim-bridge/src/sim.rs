@@ -28,14 +28,25 @@ pub const VISIBILITY_M: f32 = 1.5;
 /// Which house an episode happens in.
 ///
 /// Written as one string in episode lists and on the command line: `seed:42` (a house of the
-/// embedded generator), `file:houses/train_4.json` (a ProcTHOR house JSON file) or
-/// `scene:procthor-10k/train/12` (a scene that an external simulator knows by name).
+/// embedded generator), `file:houses/train_4.json` (a ProcTHOR house JSON file),
+/// `procthor:train/12` (house 12 of a ProcTHOR dataset split, the paper's way of naming its
+/// houses; the split's file is given when the list is used, see
+/// [`crate::load_house_lines`]) or `scene:FloorPlan1` (a scene that an external simulator
+/// knows by name).
 #[derive(Clone, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub enum HouseRef {
     /// A house of the embedded generator, by seed (see [`crate::HouseSplit`]).
     Seed(u64),
     /// A ProcTHOR house JSON file.
     File(PathBuf),
+    /// House `index` (0-based line) of the ProcTHOR dataset split `split` (`train`, `val`,
+    /// `test`, or the stem of any JSON-lines house file).
+    Procthor {
+        /// The split's name.
+        split: String,
+        /// The house's index in it.
+        index: usize,
+    },
     /// A scene id for an external simulator.
     Scene(String),
 }
@@ -55,6 +66,7 @@ impl fmt::Display for HouseRef {
         match self {
             HouseRef::Seed(s) => write!(f, "seed:{s}"),
             HouseRef::File(p) => write!(f, "file:{}", p.display()),
+            HouseRef::Procthor { split, index } => write!(f, "procthor:{split}/{index}"),
             HouseRef::Scene(s) => write!(f, "scene:{s}"),
         }
     }
@@ -63,7 +75,7 @@ impl fmt::Display for HouseRef {
 /// A string that is not a [`HouseRef`].
 #[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
 #[error(
-    "{0:?} is not a house reference: expected seed:N (N a whole number), file:PATH or scene:ID"
+    "{0:?} is not a house reference: expected seed:N (N a whole number), file:PATH, procthor:SPLIT/INDEX or scene:ID"
 )]
 pub struct BadHouseRef(pub String);
 
@@ -75,6 +87,16 @@ impl FromStr for HouseRef {
         match kind {
             "seed" => rest.parse().map(HouseRef::Seed).map_err(|_| bad()),
             "file" if !rest.is_empty() => Ok(HouseRef::File(rest.into())),
+            "procthor" => {
+                let (split, index) = rest.rsplit_once('/').ok_or_else(bad)?;
+                if split.is_empty() || split.contains(':') {
+                    return Err(bad());
+                }
+                Ok(HouseRef::Procthor {
+                    split: split.to_owned(),
+                    index: index.parse().map_err(|_| bad())?,
+                })
+            }
             "scene" if !rest.is_empty() => Ok(HouseRef::Scene(rest.to_owned())),
             _ => Err(bad()),
         }
@@ -270,6 +292,10 @@ mod tests {
         for r in [
             HouseRef::Seed(2_000_004),
             HouseRef::File("a/b c.json".into()),
+            HouseRef::Procthor {
+                split: "train".into(),
+                index: 12,
+            },
             HouseRef::Scene("procthor-10k/train/12".into()),
         ] {
             let s = r.to_string();
@@ -277,7 +303,16 @@ mod tests {
             let json = serde_json::to_string(&r).unwrap_or_default();
             assert_eq!(serde_json::from_str::<HouseRef>(&json).ok(), Some(r));
         }
-        for bad in ["42", "seed:x", "seed:-1", "file:", "room:3"] {
+        for bad in [
+            "42",
+            "seed:x",
+            "seed:-1",
+            "file:",
+            "room:3",
+            "procthor:train",
+            "procthor:/3",
+            "procthor:train/-1",
+        ] {
             assert!(bad.parse::<HouseRef>().is_err(), "{bad}");
         }
     }

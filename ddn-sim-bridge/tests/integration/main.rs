@@ -8,6 +8,7 @@ mod expert;
 mod limits;
 mod malformed;
 mod procthor;
+mod procthor_10k;
 mod properties;
 mod simulator;
 
