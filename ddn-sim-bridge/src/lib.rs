@@ -96,6 +96,7 @@ pub mod render;
 pub mod shapes;
 mod sim;
 pub mod tables;
+pub mod thor;
 
 pub use action::{Action, Pose};
 pub use embedded::{EmbeddedSim, PreparedHouse, SimConfig};
@@ -112,3 +113,4 @@ pub use sim::{
     BadHouseRef, EpisodeStart, HouseRef, MAX_STEPS, ObjectView, Observation, Simulator,
     StepOutcome, VISIBILITY_M,
 };
+pub use thor::{ThorConfig, ThorError, ThorSim};

@@ -11,6 +11,7 @@ mod procthor;
 mod procthor_10k;
 mod properties;
 mod simulator;
+mod thor;
 
 use std::path::PathBuf;
 

@@ -1,0 +1,708 @@
+//! The AI2-THOR bridge: [`ThorSim`] implements [`Simulator`] by driving `ai2thor`'s
+//! `Controller` in a Python sidecar ([`SIDECAR`], `python/ddn_thor.py` in the repository),
+//! so `ddn eval --sim thor` runs any agent in the paper's own simulator.
+//!
+//! The sidecar speaks protocol `ddn-thor` version [`PROTOCOL_VERSION`] over its stdin and
+//! stdout (a handshake, then one request and one response per call: a JSON header line, then
+//! the raw frame bytes it announces; the script's docstring is the specification). Nothing
+//! listens on a port. The sidecar sets DDN's AI2-THOR settings: gridSize 0.05 with
+//! snapToGrid, MoveAhead 0.25 m, rotations and looks of 30°, visibilityDistance 1.5, a 90°
+//! field of view, 300×300, depth and instance segmentation rendered.
+//!
+//! The house is ddn's own load of the same ProcTHOR JSON the sidecar gives AI2-THOR
+//! ([`crate::procthor`]), so object ids are the file's ids on both sides: AI2-THOR's
+//! `objectId` of a ProcTHOR house is the id in its JSON. [`Simulator::object_views`] asks
+//! AI2-THOR for the objects' centres, pixel counts (instance masks) and boxes
+//! (`instance_detections2D`, inclusive pixel ends) and computes DDN's distances from them as
+//! the embedded simulator does; objects AI2-THOR adds that are not among DDN's 109 types are
+//! left out, and house objects AI2-THOR does not report count as unseen.
+//!
+//! Frames carry RGB and depth; their instance-id image is empty (`objects == 0`): instance
+//! facts come through [`Simulator::object_views`]. The official environment asks for the
+//! segmentation at Done only; the sidecar renders it every step (the same masks, more render
+//! time in Unity).
+//!
+//! Every way the sidecar can fail is a [`ThorError`] that says what happened and what to do:
+//! Python or the script missing, ai2thor not installed, another protocol version, a sidecar
+//! that dies (its exit status and the end of its stderr), hangs (the timeout), or answers
+//! something that is not the protocol. After a failure every call fails with the same error;
+//! a new `ThorSim` starts a new sidecar.
+
+use std::collections::{HashMap, VecDeque};
+use std::io::{BufRead, BufReader, Read, Write};
+use std::path::PathBuf;
+use std::process::{Child, ChildStdin, Command, Stdio};
+use std::sync::mpsc::{Receiver, RecvTimeoutError, channel};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use ddn_metrics::BBox;
+use serde_json::{Value, json};
+
+use crate::action::{Action, Pose};
+use crate::frame::Frame;
+use crate::house::House;
+use crate::sim::{EpisodeStart, ObjectView, Observation, Simulator, StepOutcome};
+
+/// The protocol's name, in the handshake.
+pub const PROTOCOL: &str = "ddn-thor";
+/// The protocol version this crate speaks.
+pub const PROTOCOL_VERSION: u64 = 1;
+/// The sidecar script, compiled in: [`ThorConfig::script`] `None` runs it with `python -c`,
+/// so an installed crate needs no repository files.
+pub const SIDECAR: &str = include_str!("../python/ddn_thor.py");
+
+/// Longest header line the bridge reads (a house's object list is well under this).
+const MAX_HEADER_BYTES: u64 = 16 << 20;
+/// AI2-THOR's camera height above the floor, when an answer does not say.
+const CAMERA_HEIGHT_M: f32 = 1.576;
+/// Bytes of the sidecar's stderr kept for error messages.
+const STDERR_TAIL: usize = 4096;
+
+/// How to start the sidecar.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ThorConfig {
+    /// The Python interpreter that has `ai2thor==5.0.0` (default `python3`).
+    pub python: PathBuf,
+    /// The sidecar script; `None` runs the compiled-in [`SIDECAR`].
+    pub script: Option<PathBuf>,
+    /// Extra environment for the sidecar (`DISPLAY`, `PYTHONPATH`, ...).
+    pub env: Vec<(String, String)>,
+    /// Frame width and height in pixels (DDN: 300).
+    pub width: u32,
+    /// Frame height.
+    pub height: u32,
+    /// AI2-THOR's `platform` (`CloudRendering` for a headless machine), or its default.
+    pub platform: Option<String>,
+    /// Longest wait for the handshake and for starting the house (Unity's start-up).
+    pub start_timeout: Duration,
+    /// Longest wait for any other answer.
+    pub step_timeout: Duration,
+}
+
+impl Default for ThorConfig {
+    fn default() -> Self {
+        ThorConfig {
+            python: "python3".into(),
+            script: None,
+            env: Vec::new(),
+            width: 300,
+            height: 300,
+            platform: None,
+            start_timeout: Duration::from_secs(300),
+            step_timeout: Duration::from_secs(60),
+        }
+    }
+}
+
+/// What went wrong with AI2-THOR or its sidecar.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ThorError {
+    /// The interpreter could not be started.
+    #[error(
+        "cannot start the AI2-THOR sidecar with {}: {source} (is Python 3 installed? name the interpreter that has ai2thor==5.0.0 with --thor-python)",
+        python.display()
+    )]
+    Spawn {
+        /// The interpreter.
+        python: PathBuf,
+        /// Why.
+        #[source]
+        source: std::io::Error,
+    },
+    /// ai2thor is not importable in the sidecar's Python.
+    #[error("AI2-THOR sidecar: {0}")]
+    NotInstalled(String),
+    /// The sidecar speaks another protocol or version.
+    #[error(
+        "the AI2-THOR sidecar speaks {got}, this ddn speaks {PROTOCOL} version {PROTOCOL_VERSION}: use the sidecar of this ddn version (the compiled-in one, without --thor-script)"
+    )]
+    Protocol {
+        /// What the handshake said.
+        got: String,
+    },
+    /// The sidecar exited.
+    #[error("the AI2-THOR sidecar exited ({status}) during {during}; its last stderr:\n{stderr}")]
+    Died {
+        /// The request it was answering.
+        during: String,
+        /// Its exit status.
+        status: String,
+        /// The end of its stderr.
+        stderr: String,
+    },
+    /// The sidecar did not answer in time.
+    #[error(
+        "the AI2-THOR sidecar did not answer {during} within {seconds:.0} s and was stopped; its last stderr:\n{stderr}"
+    )]
+    Timeout {
+        /// The request.
+        during: String,
+        /// The timeout.
+        seconds: f64,
+        /// The end of its stderr.
+        stderr: String,
+    },
+    /// The sidecar answered something that is not the protocol.
+    #[error("the AI2-THOR sidecar answered {during} with something that is not {PROTOCOL}: {what}")]
+    Garbage {
+        /// The request.
+        during: String,
+        /// What was wrong, with the start of the answer.
+        what: String,
+    },
+    /// AI2-THOR refused a request.
+    #[error("AI2-THOR refused {during}: {message}")]
+    Refused {
+        /// The request.
+        during: String,
+        /// AI2-THOR's message.
+        message: String,
+    },
+    /// A step before a reset or after the episode ended.
+    #[error("{0}")]
+    Lifecycle(&'static str),
+    /// An earlier failure: the sidecar is gone.
+    #[error("the AI2-THOR sidecar failed earlier: {0}")]
+    Failed(String),
+}
+
+/// A message from the sidecar: its header and the frame bytes it announced.
+struct Message {
+    header: Value,
+    rgb: Vec<u8>,
+    depth: Vec<u8>,
+}
+
+/// Why the reader stopped.
+enum ReadFault {
+    Eof,
+    Io(std::io::Error),
+    Garbage(String),
+}
+
+/// Reads messages from the sidecar's stdout until it ends or answers garbage.
+fn read_messages(stdout: impl Read, tx: std::sync::mpsc::Sender<Result<Message, ReadFault>>) {
+    let mut r = BufReader::new(stdout);
+    loop {
+        let mut line = Vec::new();
+        match (&mut r).take(MAX_HEADER_BYTES).read_until(b'\n', &mut line) {
+            Ok(0) => {
+                let _ = tx.send(Err(ReadFault::Eof));
+                return;
+            }
+            Err(e) => {
+                let _ = tx.send(Err(ReadFault::Io(e)));
+                return;
+            }
+            Ok(_) => {}
+        }
+        let start = String::from_utf8_lossy(&line[..line.len().min(200)]).into_owned();
+        let header: Value = match serde_json::from_slice(&line) {
+            Ok(v @ Value::Object(_)) => v,
+            _ => {
+                let _ = tx.send(Err(ReadFault::Garbage(format!(
+                    "a header line must be a JSON object, got {start:?}"
+                ))));
+                return;
+            }
+        };
+        let mut payload = |key: &str| -> Result<Vec<u8>, ReadFault> {
+            let n = header.get(key).and_then(Value::as_u64).unwrap_or(0);
+            if n > 256 << 20 {
+                return Err(ReadFault::Garbage(format!("{key} announces {n} bytes")));
+            }
+            let mut b = vec![0; n as usize];
+            r.read_exact(&mut b).map_err(ReadFault::Io)?;
+            Ok(b)
+        };
+        let msg = payload("rgb").and_then(|rgb| {
+            Ok(Message {
+                depth: payload("depth")?,
+                rgb,
+                header: header.clone(),
+            })
+        });
+        let stop = msg.is_err();
+        if tx.send(msg).is_err() || stop {
+            return;
+        }
+    }
+}
+
+/// An episode in progress.
+#[derive(Clone, Copy, Debug)]
+struct Running {
+    steps: u32,
+    max_steps: u32,
+    ended: bool,
+}
+
+/// The agent as AI2-THOR reports it.
+#[derive(Clone, Copy, Debug)]
+struct AgentState {
+    pose: Pose,
+    x: f32,
+    z: f32,
+    camera_y: f32,
+}
+
+/// AI2-THOR behind the [`Simulator`] trait, through the Python sidecar (see the module docs).
+pub struct ThorSim {
+    cfg: ThorConfig,
+    house: Arc<House>,
+    ids: HashMap<String, usize>,
+    child: Child,
+    stdin: Option<ChildStdin>,
+    rx: Receiver<Result<Message, ReadFault>>,
+    stderr: Arc<Mutex<VecDeque<u8>>>,
+    failed: Option<String>,
+    run: Option<Running>,
+    agent: Option<AgentState>,
+    frame: Option<Arc<Frame>>,
+    /// AI2-THOR's version, from the handshake.
+    pub ai2thor_version: String,
+}
+
+impl std::fmt::Debug for ThorSim {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ThorSim")
+            .field("house", &self.house.name)
+            .field("ai2thor", &self.ai2thor_version)
+            .field("failed", &self.failed)
+            .finish_non_exhaustive()
+    }
+}
+
+impl ThorSim {
+    /// Starts a sidecar and opens `house_json` (ProcTHOR house JSON, the text `house` was
+    /// loaded from) in AI2-THOR.
+    pub fn start(
+        cfg: ThorConfig,
+        house: Arc<House>,
+        house_json: &str,
+    ) -> Result<ThorSim, ThorError> {
+        let scene: Value = serde_json::from_str(house_json).map_err(|e| ThorError::Refused {
+            during: "start".into(),
+            message: format!("the house JSON of {} does not parse: {e}", house.name),
+        })?;
+        let mut cmd = Command::new(&cfg.python);
+        cmd.arg("-u");
+        match &cfg.script {
+            Some(s) => cmd.arg(s),
+            None => cmd.arg("-c").arg(SIDECAR),
+        };
+        cmd.envs(cfg.env.iter().map(|(k, v)| (k, v)))
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped());
+        let mut child = cmd.spawn().map_err(|source| ThorError::Spawn {
+            python: cfg.python.clone(),
+            source,
+        })?;
+        let (Some(stdin), Some(stdout), Some(mut err)) =
+            (child.stdin.take(), child.stdout.take(), child.stderr.take())
+        else {
+            let _ = child.kill();
+            return Err(ThorError::Failed(
+                "the sidecar's pipes were not opened".into(),
+            ));
+        };
+        let (tx, rx) = channel();
+        std::thread::spawn(move || read_messages(stdout, tx));
+        let stderr = Arc::new(Mutex::new(VecDeque::new()));
+        let tail = stderr.clone();
+        std::thread::spawn(move || {
+            let mut buf = [0u8; 1024];
+            while let Ok(n @ 1..) = err.read(&mut buf) {
+                if let Ok(mut t) = tail.lock() {
+                    t.extend(&buf[..n]);
+                    let extra = t.len().saturating_sub(STDERR_TAIL);
+                    t.drain(..extra);
+                }
+            }
+        });
+        let ids = house
+            .objects
+            .iter()
+            .enumerate()
+            .map(|(i, o)| (o.id.clone(), i))
+            .collect();
+        let mut sim = ThorSim {
+            cfg,
+            house,
+            ids,
+            child,
+            stdin: Some(stdin),
+            rx,
+            stderr,
+            failed: None,
+            run: None,
+            agent: None,
+            frame: None,
+            ai2thor_version: String::new(),
+        };
+        let hello = sim.receive("the handshake", sim.cfg.start_timeout)?;
+        let h = &hello.header;
+        let protocol = h.get("protocol").and_then(Value::as_str);
+        let version = h.get("version").and_then(Value::as_u64);
+        if protocol != Some(PROTOCOL) || version != Some(PROTOCOL_VERSION) {
+            let got = format!(
+                "{} version {}",
+                protocol.unwrap_or("an unnamed protocol"),
+                version.map_or("?".into(), |v| v.to_string())
+            );
+            return Err(sim.fail(ThorError::Protocol { got }));
+        }
+        if let Some(e) = h.get("error").and_then(Value::as_str) {
+            return Err(sim.fail(ThorError::NotInstalled(e.to_owned())));
+        }
+        sim.ai2thor_version = h
+            .get("ai2thor")
+            .and_then(Value::as_str)
+            .unwrap_or("unknown")
+            .to_owned();
+        let (w, hgt) = (sim.cfg.width, sim.cfg.height);
+        let platform = sim.cfg.platform.clone();
+        let req =
+            json!({"op": "start", "house": scene, "width": w, "height": hgt, "platform": platform});
+        let timeout = sim.cfg.start_timeout;
+        sim.call("start", &req, timeout)?;
+        Ok(sim)
+    }
+
+    /// The end of the sidecar's stderr.
+    fn stderr_tail(&self) -> String {
+        self.stderr
+            .lock()
+            .map(|t| {
+                let (a, b) = t.as_slices();
+                String::from_utf8_lossy(&[a, b].concat())
+                    .trim_end()
+                    .to_owned()
+            })
+            .unwrap_or_default()
+    }
+
+    /// Records a failure (the sidecar is stopped) and returns it.
+    fn fail(&mut self, e: ThorError) -> ThorError {
+        if self.failed.is_none() {
+            self.failed = Some(e.to_string());
+        }
+        self.stdin = None;
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+        e
+    }
+
+    /// Waits for the next message.
+    fn receive(&mut self, during: &str, timeout: Duration) -> Result<Message, ThorError> {
+        if let Some(f) = &self.failed {
+            return Err(ThorError::Failed(f.clone()));
+        }
+        match self.rx.recv_timeout(timeout) {
+            Ok(Ok(m)) => Ok(m),
+            Ok(Err(ReadFault::Garbage(what))) => {
+                let e = ThorError::Garbage {
+                    during: during.to_owned(),
+                    what,
+                };
+                Err(self.fail(e))
+            }
+            Err(RecvTimeoutError::Timeout) => {
+                let _ = self.child.kill();
+                let _ = self.child.wait();
+                let e = ThorError::Timeout {
+                    during: during.to_owned(),
+                    seconds: timeout.as_secs_f64(),
+                    stderr: self.stderr_tail(),
+                };
+                Err(self.fail(e))
+            }
+            Ok(Err(ReadFault::Io(e))) => Err(self.died(&format!("{during} (reading: {e})"))),
+            Ok(Err(ReadFault::Eof)) | Err(RecvTimeoutError::Disconnected) => Err(self.died(during)),
+        }
+    }
+
+    /// The sidecar exited: its status and stderr.
+    fn died(&mut self, during: &str) -> ThorError {
+        let status = self
+            .child
+            .wait()
+            .map_or_else(|e| format!("status unknown: {e}"), |s| s.to_string());
+        // The stderr reader may still be draining the pipe.
+        std::thread::sleep(Duration::from_millis(50));
+        let e = ThorError::Died {
+            during: during.to_owned(),
+            status,
+            stderr: self.stderr_tail(),
+        };
+        self.fail(e)
+    }
+
+    /// Sends a request and waits for its answer, which must be `ok`.
+    fn call(&mut self, during: &str, req: &Value, timeout: Duration) -> Result<Message, ThorError> {
+        if let Some(f) = &self.failed {
+            return Err(ThorError::Failed(f.clone()));
+        }
+        let mut line = serde_json::to_vec(req).unwrap_or_default();
+        line.push(b'\n');
+        let sent = match self.stdin.as_mut() {
+            Some(s) => s.write_all(&line).and_then(|()| s.flush()),
+            None => Err(std::io::ErrorKind::BrokenPipe.into()),
+        };
+        if sent.is_err() {
+            // The sidecar is gone: its exit is what to report.
+            return self.receive(during, Duration::from_secs(5)).and_then(|_| {
+                Err(ThorError::Failed(format!(
+                    "cannot write {during} to the sidecar"
+                )))
+            });
+        }
+        let m = self.receive(during, timeout)?;
+        match m.header.get("ok").and_then(Value::as_bool) {
+            Some(true) => Ok(m),
+            Some(false) => Err(ThorError::Refused {
+                during: during.to_owned(),
+                message: m
+                    .header
+                    .get("error")
+                    .and_then(Value::as_str)
+                    .unwrap_or("no reason given")
+                    .to_owned(),
+            }),
+            None => {
+                let e = ThorError::Garbage {
+                    during: during.to_owned(),
+                    what: format!("the answer has no \"ok\": {}", shorten(&m.header)),
+                };
+                Err(self.fail(e))
+            }
+        }
+    }
+
+    /// The agent and frame of a reset or step answer.
+    fn read_event(
+        &mut self,
+        during: &str,
+        m: Message,
+    ) -> Result<(bool, AgentState, Frame), ThorError> {
+        let garbage = |what: String| ThorError::Garbage {
+            during: during.to_owned(),
+            what,
+        };
+        let h = &m.header;
+        let num = |v: &Value, k: &str| v.get(k).and_then(Value::as_f64).map(|x| x as f32);
+        let agent = h.get("agent").cloned().unwrap_or(Value::Null);
+        let (Some(x), Some(z), Some(yaw), Some(horizon)) = (
+            num(&agent, "x"),
+            num(&agent, "z"),
+            num(&agent, "yaw"),
+            num(&agent, "horizon"),
+        ) else {
+            let e = garbage(format!("no agent x, z, yaw, horizon in {}", shorten(h)));
+            return Err(self.fail(e));
+        };
+        let camera_y = num(&agent, "camera_y").unwrap_or(CAMERA_HEIGHT_M);
+        let width = h.get("width").and_then(Value::as_u64).unwrap_or(0) as u32;
+        let height = h.get("height").and_then(Value::as_u64).unwrap_or(0) as u32;
+        let n = width as usize * height as usize;
+        if n == 0 || m.rgb.len() != 3 * n || !(m.depth.is_empty() || m.depth.len() == 4 * n) {
+            let e = garbage(format!(
+                "a {width}×{height} frame with {} RGB and {} depth bytes",
+                m.rgb.len(),
+                m.depth.len()
+            ));
+            return Err(self.fail(e));
+        }
+        let depth = if m.depth.is_empty() {
+            vec![f32::INFINITY; n]
+        } else {
+            m.depth
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect()
+        };
+        let frame = Frame {
+            width,
+            height,
+            rgb: m.rgb,
+            depth,
+            ids: vec![0; n],
+            objects: 0,
+        };
+        let success = h.get("success").and_then(Value::as_bool).unwrap_or(false);
+        let state = AgentState {
+            pose: Pose::from_metres(x, z, yaw, horizon),
+            x,
+            z,
+            camera_y,
+        };
+        Ok((success, state, frame))
+    }
+}
+
+fn shorten(v: &Value) -> String {
+    let s = v.to_string();
+    match s.char_indices().nth(200) {
+        Some((i, _)) => format!("{}…", &s[..i]),
+        None => s,
+    }
+}
+
+impl Drop for ThorSim {
+    fn drop(&mut self) {
+        if self.failed.is_none() {
+            if let Some(s) = self.stdin.as_mut() {
+                let _ = s
+                    .write_all(b"{\"op\":\"close\"}\n")
+                    .and_then(|()| s.flush());
+            }
+            self.stdin = None;
+            let _ = self.rx.recv_timeout(Duration::from_secs(2));
+        }
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+impl Simulator for ThorSim {
+    type Error = ThorError;
+
+    fn reset(&mut self, start: &EpisodeStart) -> Result<Observation, ThorError> {
+        let p = start.pose;
+        let req = json!({"op": "reset", "x": p.x(), "z": p.z(), "yaw": p.yaw_deg(), "horizon": p.horizon_deg()});
+        let timeout = self.cfg.step_timeout;
+        let m = self.call("reset", &req, timeout)?;
+        let (success, agent, frame) = self.read_event("reset", m)?;
+        if !success {
+            return Err(ThorError::Refused {
+                during: format!("reset to {p}"),
+                message: "TeleportFull failed (the pose is not reachable in AI2-THOR)".into(),
+            });
+        }
+        self.run = Some(Running {
+            steps: 0,
+            max_steps: start.max_steps,
+            ended: false,
+        });
+        self.agent = Some(agent);
+        let frame = Arc::new(frame);
+        self.frame = Some(frame.clone());
+        Ok(Observation {
+            pose: agent.pose,
+            steps: 0,
+            frame: Some(frame),
+            last_action_success: true,
+        })
+    }
+
+    fn step(&mut self, action: Action) -> Result<StepOutcome, ThorError> {
+        let mut run = match self.run {
+            None => return Err(ThorError::Lifecycle("step before reset")),
+            Some(r) if r.ended => return Err(ThorError::Lifecycle("step after the episode ended")),
+            Some(r) => r,
+        };
+        let during = format!("step {} (step {})", action.name(), run.steps + 1);
+        let req = json!({"op": "step", "action": action.name()});
+        let timeout = self.cfg.step_timeout;
+        let m = self.call(&during, &req, timeout)?;
+        let (success, agent, frame) = self.read_event(&during, m)?;
+        run.steps += 1;
+        let done = action == Action::Done;
+        let truncated = !done && run.steps >= run.max_steps;
+        run.ended = done || truncated;
+        self.run = Some(run);
+        self.agent = Some(agent);
+        let frame = Arc::new(frame);
+        self.frame = Some(frame.clone());
+        Ok(StepOutcome {
+            observation: Observation {
+                pose: agent.pose,
+                steps: run.steps,
+                frame: Some(frame),
+                last_action_success: success,
+            },
+            action,
+            done,
+            truncated,
+        })
+    }
+
+    fn pose(&self) -> Option<Pose> {
+        self.agent.map(|a| a.pose)
+    }
+
+    fn object_views(&mut self) -> Result<Vec<ObjectView>, ThorError> {
+        let Some(agent) = self.agent else {
+            return Err(ThorError::Lifecycle("object views before reset"));
+        };
+        let timeout = self.cfg.step_timeout;
+        let m = self.call("objects", &json!({"op": "objects"}), timeout)?;
+        let Some(list) = m.header.get("objects").and_then(Value::as_array) else {
+            let e = ThorError::Garbage {
+                during: "objects".into(),
+                what: format!("no object list in {}", shorten(&m.header)),
+            };
+            return Err(self.fail(e));
+        };
+        // (centre, pixels, box) by house index.
+        let mut seen: HashMap<usize, ([f32; 3], u32, Option<BBox>)> = HashMap::new();
+        for o in list {
+            let Some(&i) = o
+                .get("id")
+                .and_then(Value::as_str)
+                .and_then(|id| self.ids.get(id))
+            else {
+                continue;
+            };
+            let c = o.get("center").and_then(Value::as_array);
+            let centre = match c.map(|c| c.iter().filter_map(Value::as_f64).collect::<Vec<_>>()) {
+                Some(c) if c.len() == 3 => [c[0] as f32, c[1] as f32, c[2] as f32],
+                _ => self.house.objects[i].center,
+            };
+            let pixels = o.get("pixels").and_then(Value::as_u64).unwrap_or(0) as u32;
+            let bbox = o.get("bbox").and_then(Value::as_array).and_then(|b| {
+                let v: Vec<u32> = b
+                    .iter()
+                    .filter_map(Value::as_u64)
+                    .map(|x| x as u32)
+                    .collect();
+                (v.len() == 4 && v[2] >= v[0] && v[3] >= v[1])
+                    .then(|| BBox::from_inclusive(v[0], v[1], v[2], v[3]))
+            });
+            seen.insert(i, (centre, pixels, bbox));
+        }
+        Ok(self
+            .house
+            .objects
+            .iter()
+            .enumerate()
+            .map(|(i, o)| {
+                let (c, pixels, bbox) = seen.get(&i).copied().unwrap_or((o.center, 0, None));
+                let (dx, dz) = (c[0] - agent.x, c[2] - agent.z);
+                let dy = c[1] - agent.camera_y;
+                ObjectView {
+                    object: i,
+                    object_id: o.id.clone(),
+                    object_type: o.object_type,
+                    planar_distance_m: (dx * dx + dz * dz).sqrt(),
+                    camera_distance_m: (dx * dx + dy * dy + dz * dz).sqrt(),
+                    pixels,
+                    bbox: if pixels > 0 { bbox } else { None },
+                }
+            })
+            .collect())
+    }
+
+    fn house(&self) -> &Arc<House> {
+        &self.house
+    }
+
+    fn current_frame(&mut self) -> Result<Arc<Frame>, ThorError> {
+        self.frame
+            .clone()
+            .ok_or(ThorError::Lifecycle("no frame before reset"))
+    }
+}

@@ -1,0 +1,5 @@
+"""ai2thor.platform's names, for the sidecar's --platform."""
+
+
+class CloudRendering:
+    pass
