@@ -1,6 +1,7 @@
 //! `ddn eval` and `ddn collect`: fixed-episode evaluation of the baselines, and expert
 //! trajectories for imitation learning.
 
+use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -9,8 +10,10 @@ use clap::builder::RangedU64ValueParser;
 use clap::{Args, ValueEnum};
 use ddn_dataset::hash::{dataset_fingerprint, keyed_seed};
 use ddn_dataset::io::{DirLock, check_identity};
-use ddn_metrics::{Judge, ResultsTable, Setting, Summary};
-use ddn_policy::eval::{EpisodeListConfig, EpisodeLists, HouseSet, RunFolder, evaluate};
+use ddn_metrics::{EpisodeRecord, Judge, ResultsTable, Setting, Summary};
+use ddn_policy::eval::{
+    EpisodeListConfig, EpisodeLists, Faults, HouseSet, RunFolder, evaluate, evaluate_with,
+};
 use ddn_policy::learned::{DdnAgent, DdnModels, Grounded, Grounder};
 use ddn_policy::shard::Shard;
 use ddn_policy::trajectory::{
@@ -102,6 +105,115 @@ pub struct EvalArgs {
     /// the records and table one unsharded run writes.
     #[arg(long, value_name = "I/N")]
     shard: Option<Shard>,
+    /// The simulator: ddn's embedded one, or AI2-THOR through the Python sidecar
+    /// (`ai2thor==5.0.0`; needs --houses-seen and --houses-unseen, the houses AI2-THOR opens).
+    #[arg(long, value_enum, default_value_t = SimArg::Embedded)]
+    sim: SimArg,
+    /// The seen-house settings' houses: a ProcTHOR JSON-lines file (ProcTHOR-10K's
+    /// train.jsonl.gz), houses 0..--houses of it, named procthor:STEM/INDEX in the episode
+    /// lists. Instead of the generator's training houses.
+    #[arg(long, value_name = "FILE", requires = "houses_unseen")]
+    houses_seen: Option<PathBuf>,
+    /// The unseen-house settings' houses (ProcTHOR-10K's val.jsonl.gz or test.jsonl.gz).
+    #[arg(long, value_name = "FILE", requires = "houses_seen")]
+    houses_unseen: Option<PathBuf>,
+    #[command(flatten)]
+    thor: ThorArgs,
+    /// Run again the episodes an earlier run recorded as failed by the simulator.
+    #[arg(long)]
+    retry_failed: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum SimArg {
+    /// ddn's embedded simulator.
+    Embedded,
+    /// AI2-THOR 5.0.0 through ddn's Python sidecar.
+    Thor,
+}
+
+/// How `--sim thor` starts AI2-THOR.
+#[derive(Debug, Clone, Args)]
+pub struct ThorArgs {
+    /// The Python interpreter that has ai2thor==5.0.0.
+    #[arg(long, value_name = "PYTHON", default_value = "python3")]
+    thor_python: PathBuf,
+    /// A sidecar script instead of the one compiled into ddn (ddn-sim-bridge/python/ddn_thor.py).
+    #[arg(long, value_name = "FILE")]
+    thor_script: Option<PathBuf>,
+    /// AI2-THOR's platform, e.g. CloudRendering on a machine without a display.
+    #[arg(long, value_name = "NAME")]
+    thor_platform: Option<String>,
+    /// Seconds to wait for one answer of AI2-THOR (1..=3600; starting a house gets 5 times as long).
+    #[arg(long, value_name = "SECONDS", default_value_t = 60, value_parser = RangedU64ValueParser::<u64>::new().range(1..=3600))]
+    thor_timeout: u64,
+}
+
+impl ThorArgs {
+    fn config(&self, size: u32) -> ddn_sim_bridge::ThorConfig {
+        ddn_sim_bridge::ThorConfig {
+            python: self.thor_python.clone(),
+            script: self.thor_script.clone(),
+            env: Vec::new(),
+            width: size,
+            height: size,
+            platform: self.thor_platform.clone(),
+            start_timeout: std::time::Duration::from_secs(5 * self.thor_timeout),
+            step_timeout: std::time::Duration::from_secs(self.thor_timeout),
+        }
+    }
+}
+
+/// The split name of a ProcTHOR JSON-lines file: its name before `.jsonl` (`train` for
+/// `train.jsonl.gz`).
+fn split_of(path: &std::path::Path) -> String {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    name.split('.').next().unwrap_or(&name).to_owned()
+}
+
+/// The houses of the episode lists: the generator's, or ProcTHOR files' (with their JSON,
+/// for AI2-THOR), and a fingerprint of the files' houses.
+fn list_houses(
+    cfg: &EpisodeListConfig,
+    files: Option<(&PathBuf, &PathBuf)>,
+) -> Result<(HouseSet, HashMap<HouseRef, String>, Option<String>)> {
+    let Some((seen, unseen)) = files else {
+        let houses = HouseSet::generate(cfg.house_seeds(), &cfg.generator)
+            .context("cannot build the houses")?;
+        return Ok((houses, HashMap::new(), None));
+    };
+    let indices: Vec<usize> = (0..cfg.houses_per_split as usize).collect();
+    let mut houses = HouseSet::default();
+    let mut json = HashMap::new();
+    let mut hasher = <sha2::Sha256 as sha2::Digest>::new();
+    for file in [seen, unseen] {
+        let split = split_of(file);
+        let lines = ddn_sim_bridge::load_house_lines(file, &indices)
+            .with_context(|| format!("cannot read the houses of {}", file.display()))?;
+        let prepared: Vec<_> = lines
+            .into_par_iter()
+            .map(|l| {
+                let r = HouseRef::Procthor {
+                    split: split.clone(),
+                    index: l.index,
+                };
+                let p = ddn_sim_bridge::PreparedHouse::new(Arc::new(l.house.house))
+                    .with_context(|| format!("{r} ({})", file.display()))?;
+                Ok((r, p, l.json))
+            })
+            .collect::<Result<_>>()?;
+        for (r, p, text) in prepared {
+            sha2::Digest::update(&mut hasher, text.as_bytes());
+            houses.insert(r.clone(), p);
+            json.insert(r, text);
+        }
+    }
+    let digest = sha2::Digest::finalize(hasher);
+    let fp: String = digest.iter().take(8).map(|b| format!("{b:02x}")).collect();
+    Ok((houses, json, Some(fp)))
 }
 
 /// What a finished shard writes (`done.json`), for `ddn merge`.
@@ -226,6 +338,23 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     let mut cfg = EpisodeListConfig::new(&dataset);
     cfg.per_setting = args.episodes;
     cfg.houses_per_split = args.houses;
+    let files = args.houses_seen.as_ref().zip(args.houses_unseen.as_ref());
+    if let Some((seen, unseen)) = files {
+        cfg.procthor = Some(ddn_policy::eval::ProcthorSplits {
+            seen: split_of(seen),
+            unseen: split_of(unseen),
+        });
+    }
+    if args.sim == SimArg::Thor && files.is_none() {
+        anyhow::bail!(
+            "--sim thor needs --houses-seen FILE and --houses-unseen FILE (ProcTHOR JSON lines, e.g. ProcTHOR-10K's train.jsonl.gz and val.jsonl.gz): AI2-THOR opens those houses, not the embedded generator's"
+        );
+    }
+    if args.sim == SimArg::Thor && args.save_episodes > 0 {
+        anyhow::bail!(
+            "--save-episodes draws the embedded simulator's frames; use it with --sim embedded"
+        );
+    }
     let camera = CameraConfig::with_size(args.size, args.size);
     let agent_arg = args.agent;
     let demands: Vec<&str> = dataset.demands().iter().map(|d| d.text.as_str()).collect();
@@ -293,6 +422,15 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         "dataset_fingerprint": dataset_fingerprint(&dataset),
         "episodes": cfg,
     });
+    let (houses, house_json, houses_fp) = list_houses(&cfg, files)?;
+    // Only runs that use them name the simulator and the house files, so folders written
+    // before resume.
+    if args.sim == SimArg::Thor {
+        identity["sim"] = json!("thor");
+    }
+    if let Some(fp) = &houses_fp {
+        identity["house_files"] = json!(fp);
+    }
     // Only runs with a selector name one, so folders written before selectors resume.
     if let Some((_, fp)) = &grounding {
         identity["selector"] = json!(fp);
@@ -306,8 +444,6 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         None => args.out.clone(),
     };
     let run = RunFolder::open(&out, &holder(), &identity)?;
-    let houses =
-        HouseSet::generate(cfg.house_seeds(), &cfg.generator).context("cannot build the houses")?;
     let t0 = std::time::Instant::now();
     let (lists, drawn) = run.episode_lists(&dataset, &cfg, &houses)?;
     if drawn {
@@ -329,6 +465,10 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         render: false,
     };
     let mut log = run.records()?;
+    if args.retry_failed {
+        let n = log.drop_failed()?;
+        note!("running again {n} episodes the simulator failed before");
+    }
     let mine: std::borrow::Cow<'_, [ddn_sim_bridge::Episode]> = match shard {
         Some(s) => lists
             .episodes
@@ -341,23 +481,57 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     };
     let pb = bar((seeds.len() * mine.len()) as u64, "episodes");
     let t_eval = std::time::Instant::now();
-    let records = evaluate(
-        &mine,
-        &seeds,
-        |h: &HouseRef| houses.simulator(h, sim_cfg),
-        |seed, e| {
-            make_agent(
-                agent_arg,
-                camera,
-                keyed_seed(seed, &e.id),
-                ddn_ref.as_ref(),
-                grounder.as_ref(),
-            )
-        },
-        &mut log,
-        &|done, _| pb.set_position(done as u64),
-    )?;
+    let agent_of = |seed: u64, e: &ddn_sim_bridge::Episode| {
+        make_agent(
+            agent_arg,
+            camera,
+            keyed_seed(seed, &e.id),
+            ddn_ref.as_ref(),
+            grounder.as_ref(),
+        )
+    };
+    let progress = |done: usize, _: usize| pb.set_position(done as u64);
+    let records = match args.sim {
+        SimArg::Embedded => evaluate(
+            &mine,
+            &seeds,
+            |h: &HouseRef| houses.simulator(h, sim_cfg),
+            agent_of,
+            &mut log,
+            &progress,
+        )?,
+        SimArg::Thor => {
+            let thor = args.thor.config(args.size);
+            evaluate_with(
+                &mine,
+                &seeds,
+                |h: &HouseRef| {
+                    let (Some(p), Some(text)) = (houses.get(h), house_json.get(h)) else {
+                        return Err(ddn_sim_bridge::ThorError::Failed(format!(
+                            "house {h} is not among the loaded houses"
+                        )));
+                    };
+                    ddn_sim_bridge::ThorSim::start(thor.clone(), p.house.clone(), text)
+                },
+                agent_of,
+                &mut log,
+                &progress,
+                Faults::Record,
+            )?
+        }
+    };
     pb.finish_and_clear();
+    let failed: Vec<&EpisodeRecord> = records.iter().filter(|r| r.failure.is_some()).collect();
+    if let Some(first) = failed.first() {
+        note!(
+            "{} of {} episodes failed in the simulator and count as failures (first: {} seed {}: {}); `--retry-failed` runs them again",
+            failed.len(),
+            records.len(),
+            first.episode_id,
+            first.seed,
+            crate::shorten_line(first.failure.as_deref().unwrap_or(""))
+        );
+    }
     if let Some(s) = shard {
         let done = json!({"agent": name, "caption": caption, "seeds": seeds,
                           "episodes": mine.len(), "records": records.len()});

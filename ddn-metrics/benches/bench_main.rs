@@ -30,6 +30,7 @@ fn record(i: u64) -> EpisodeRecord {
             .map(|s| [0.25 * (s / 2) as f32, 0.25 * (s / 3) as f32])
             .collect(),
         shortest_path_m: 3.0,
+        failure: None,
     }
 }
 

@@ -23,6 +23,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         predicted_box: Some(BBox::new(102.0, 118.0, 141.0, 168.0)),
         path: vec![[0.0, 0.0], [0.0, 0.25], [0.0, 0.5], [0.0, 0.75]],
         shortest_path_m: 0.5,
+        failure: None,
     };
     let score = Judge::DDN.score(&record);
     println!(

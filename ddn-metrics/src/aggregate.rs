@@ -294,6 +294,7 @@ mod tests {
             predicted_box: Some(BBox::new(0.0, 0.0, 4.0, 4.0)),
             path: vec![[0.0, 0.0], [0.0, 1.0]],
             shortest_path_m: 0.5,
+            failure: None,
         }
     }
 

@@ -101,6 +101,11 @@ pub struct EpisodeRecord {
     pub path: Vec<[f32; 2]>,
     /// Shortest planar path length from the start to a success pose, in metres.
     pub shortest_path_m: f32,
+    /// Why the episode could not be run to its end, when the simulator failed (an external
+    /// simulator that died or hung): it counts as a failure of the agent, and a rerun with
+    /// `--retry-failed` runs it again. Absent for every episode that ran.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub failure: Option<String>,
 }
 
 impl EpisodeRecord {
@@ -246,6 +251,7 @@ mod tests {
             predicted_box: Some(BBox::new(10.0, 10.0, 20.0, 20.0)),
             path: vec![[0.0, 0.0], [0.0, 0.25], [0.0, 0.5], [0.25, 0.5]],
             shortest_path_m: 0.5,
+            failure: None,
         }
     }
 

@@ -93,7 +93,8 @@ impl HouseSet {
 /// Draw attempts per episode before giving up (each attempt a new house, start and demand).
 pub const DRAW_ATTEMPTS: u64 = 64;
 
-/// The houses a draw picks from: the first `count` seeds of `split`, prepared in `houses`.
+/// The houses a draw picks from: the first `count` seeds of `split`, or the `listed` houses
+/// when given (ProcTHOR houses), prepared in `houses`.
 #[derive(Clone, Copy, Debug)]
 pub struct HousePool<'a> {
     /// The house split.
@@ -102,6 +103,8 @@ pub struct HousePool<'a> {
     pub count: u64,
     /// Where they are prepared.
     pub houses: &'a HouseSet,
+    /// The houses to draw from instead of the split's seeds.
+    pub listed: Option<&'a [HouseRef]>,
 }
 
 /// Draws one episode of `setting`, retrying up to [`DRAW_ATTEMPTS`] times. Attempt `a` draws
@@ -117,12 +120,17 @@ pub fn draw_retrying(
     key: impl Fn(u64) -> u64,
 ) -> (Option<Episode>, Vec<Skip>) {
     let mut skips = Vec::new();
-    if pool.count == 0 {
+    let count = pool.listed.map_or(pool.count, |l| l.len() as u64);
+    if count == 0 {
         return (None, skips);
     }
     for attempt in 0..DRAW_ATTEMPTS {
         let mut rng = ChaCha8Rng::seed_from_u64(key(attempt));
-        let house = HouseRef::Seed(pool.split.seed(rng.random_range(0..pool.count)));
+        let k = rng.random_range(0..count);
+        let house = match pool.listed {
+            Some(l) => l[k as usize].clone(),
+            None => HouseRef::Seed(pool.split.seed(k)),
+        };
         let Some(prepared) = pool.houses.get(&house) else {
             continue;
         };
@@ -157,6 +165,20 @@ pub struct EpisodeListConfig {
     pub generator: GeneratorConfig,
     /// The dataset's name (so a list is not reused with another dataset).
     pub dataset: String,
+    /// ProcTHOR dataset splits to draw the houses from instead of the generator: houses
+    /// `0..houses_per_split` of each (`procthor:SPLIT/INDEX`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub procthor: Option<ProcthorSplits>,
+}
+
+/// The ProcTHOR splits of the seen and unseen houses (the names of their JSON-lines files,
+/// e.g. `train` and `val` for ProcTHOR-10K's `train.jsonl.gz` and `val.jsonl.gz`).
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ProcthorSplits {
+    /// The split of the seen-house settings.
+    pub seen: String,
+    /// The split of the unseen-house settings.
+    pub unseen: String,
 }
 
 impl EpisodeListConfig {
@@ -169,7 +191,26 @@ impl EpisodeListConfig {
             expert: ExpertConfig::default(),
             generator: GeneratorConfig::default(),
             dataset: dataset.name().to_owned(),
+            procthor: None,
         }
+    }
+
+    /// The listed houses of a house split, for ProcTHOR lists (`None` for the generator's).
+    pub fn listed_houses(&self, split: HouseSplit) -> Option<Vec<HouseRef>> {
+        let p = self.procthor.as_ref()?;
+        let name = if split == HouseSplit::Train {
+            &p.seen
+        } else {
+            &p.unseen
+        };
+        Some(
+            (0..self.houses_per_split as usize)
+                .map(|index| HouseRef::Procthor {
+                    split: name.clone(),
+                    index,
+                })
+                .collect(),
+        )
     }
 
     /// The house seeds the lists draw from.
@@ -204,6 +245,7 @@ pub fn make_episode_lists(
     let mut skipped = BTreeMap::new();
     for (si, setting) in Setting::ALL.into_iter().enumerate() {
         let (house_split, _) = setting_splits(setting);
+        let listed = cfg.listed_houses(house_split);
         let drawn: Vec<(Option<Episode>, Vec<Skip>)> = (0..cfg.per_setting)
             .into_par_iter()
             .map_init(
@@ -220,6 +262,7 @@ pub fn make_episode_lists(
                             split: house_split,
                             count: cfg.houses_per_split,
                             houses,
+                            listed: listed.as_deref(),
                         },
                         dataset,
                         expert,

@@ -9,16 +9,28 @@ use rayon::prelude::*;
 
 use crate::agent::Agent;
 use crate::error::{PolicyError, Result};
-use crate::rollout::rollout;
+use crate::rollout::{RolloutError, rollout};
 use crate::run::RecordLog;
 
 pub use crate::episodes::{
-    EpisodeListConfig, EpisodeLists, HousePool, HouseSet, draw_retrying, make_episode_lists,
+    EpisodeListConfig, EpisodeLists, HousePool, HouseSet, ProcthorSplits, draw_retrying,
+    make_episode_lists,
 };
 pub use crate::run::{RunFolder, read_records};
 
 /// Episodes run between two appends to the log (a kill loses at most one batch).
 const BATCH: usize = 64;
+
+/// What the runner does when the simulator fails in an episode.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Faults {
+    /// Stop the run, naming the episode and seed (the embedded simulator: a failure is a bug).
+    #[default]
+    Stop,
+    /// Record the episode as failed, with the reason in [`EpisodeRecord::failure`], and go on
+    /// (an external simulator that can die or hang). Agent errors still stop the run.
+    Record,
+}
 
 /// Runs the agents made by `make_agent` on every (seed, episode) pair not yet in `log`, each
 /// in a simulator that `make_sim` makes for the episode's house, appending one record per
@@ -28,6 +40,7 @@ const BATCH: usize = 64;
 ///
 /// An agent gets the oracle facts only if it is [`Agent::privileged`]. A failing episode
 /// stops the run with the episode and seed named; the batches before it stay in the log.
+/// [`evaluate_with`] with [`Faults::Record`] records simulator failures instead.
 pub fn evaluate<S, F, A, M>(
     episodes: &[Episode],
     seeds: &[u64],
@@ -35,6 +48,57 @@ pub fn evaluate<S, F, A, M>(
     make_agent: M,
     log: &mut RecordLog,
     progress: &(dyn Fn(usize, usize) + Sync),
+) -> Result<Vec<EpisodeRecord>>
+where
+    S: Simulator,
+    F: Fn(&HouseRef) -> std::result::Result<S, S::Error> + Sync,
+    A: Agent,
+    M: Fn(u64, &Episode) -> A + Sync,
+{
+    evaluate_with(
+        episodes,
+        seeds,
+        make_sim,
+        make_agent,
+        log,
+        progress,
+        Faults::Stop,
+    )
+}
+
+/// The record of an episode the simulator could not run: a failure of the agent, with the
+/// reason.
+#[must_use]
+pub fn failed_record(episode: &Episode, seed: u64, reason: String) -> EpisodeRecord {
+    EpisodeRecord {
+        episode_id: episode.id.clone(),
+        setting: episode.setting,
+        seed,
+        demand: episode.demand.clone(),
+        satisfying_types: episode
+            .satisfying_types
+            .iter()
+            .map(|t| t.as_str().to_owned())
+            .collect(),
+        called_done: false,
+        steps: 0,
+        objects: Vec::new(),
+        predicted_box: None,
+        path: vec![[episode.start.x(), episode.start.z()]],
+        shortest_path_m: episode.shortest_path_m,
+        failure: Some(reason),
+    }
+}
+
+/// [`evaluate`], with a choice of what a simulator failure does.
+pub fn evaluate_with<S, F, A, M>(
+    episodes: &[Episode],
+    seeds: &[u64],
+    make_sim: F,
+    make_agent: M,
+    log: &mut RecordLog,
+    progress: &(dyn Fn(usize, usize) + Sync),
+    faults: Faults,
 ) -> Result<Vec<EpisodeRecord>>
 where
     S: Simulator,
@@ -56,11 +120,22 @@ where
             seed,
             source,
         };
-        let mut sim = make_sim(&episode.house).map_err(|e| failed(Box::new(e)))?;
+        let record_fault = |what: &str, e: &dyn std::error::Error| {
+            Ok(failed_record(episode, seed, format!("{what}: {e}")))
+        };
+        let mut sim = match make_sim(&episode.house) {
+            Ok(s) => s,
+            Err(e) if faults == Faults::Record => {
+                return record_fault("the simulator did not start", &e);
+            }
+            Err(e) => return Err(failed(Box::new(e))),
+        };
         let mut agent = make_agent(seed, episode);
-        let r =
-            rollout(&mut sim, episode, &mut agent, seed, false).map_err(|e| failed(Box::new(e)))?;
-        Ok(r.record)
+        match rollout(&mut sim, episode, &mut agent, seed, false) {
+            Ok(r) => Ok(r.record),
+            Err(RolloutError::Sim(e)) if faults == Faults::Record => record_fault("simulator", &e),
+            Err(e) => Err(failed(Box::new(e))),
+        }
     };
     for batch in jobs.chunks(BATCH) {
         let results: Vec<Result<EpisodeRecord>> = batch.par_iter().map(run_one).collect();

@@ -162,6 +162,7 @@ where
         predicted_box,
         path: poses.iter().map(|p| [p.x(), p.z()]).collect(),
         shortest_path_m: episode.shortest_path_m,
+        failure: None,
     };
     Ok(Rollout {
         record,

@@ -210,6 +210,29 @@ impl RecordLog {
         self.lines.contains_key(&(seed, episode.to_owned()))
     }
 
+    /// Removes the records of episodes the simulator failed ([`EpisodeRecord::failure`]), so
+    /// the next evaluation runs them again; the file is rewritten atomically. Returns how many
+    /// were removed.
+    pub fn drop_failed(&mut self) -> Result<usize> {
+        let n = self.records.iter().filter(|r| r.failure.is_some()).count();
+        if n == 0 {
+            return Ok(0);
+        }
+        let mut text = String::new();
+        for r in self.records.iter().filter(|r| r.failure.is_none()) {
+            text.push_str(&serde_json::to_string(r).map_err(|e| PolicyError::Json {
+                path: self.path.clone(),
+                line: 0,
+                message: e.to_string(),
+            })?);
+            text.push('\n');
+        }
+        ddn_dataset::io::write_atomic(&self.path, text.as_bytes())
+            .map_err(|e| PolicyError::Episodes(e.to_string()))?;
+        *self = RecordLog::open(&self.path)?;
+        Ok(n)
+    }
+
     /// Every record, in file order.
     pub fn records(&self) -> &[EpisodeRecord] {
         &self.records

@@ -120,6 +120,7 @@ pub fn collect_shard(
                         split: cfg.split,
                         count: cfg.houses,
                         houses,
+                        listed: None,
                     },
                     dataset,
                     expert,

@@ -19,7 +19,9 @@ stderr, which ddn keeps for its error messages.
      segmentation of the current frame, and its 2-D box;
    - {"op": "close"} stops the Controller and ends the sidecar.
    reset and step answer {"ok": true, "success": BOOL, "message": TEXT, "agent": {x, y, z,
-   yaw, horizon, camera_y}, "width": W, "height": H, "rgb": N, "depth": M} and the N + M bytes.
+   yaw, horizon, camera_y}, "width": W, "height": H, "rgb": N, "depth": M, "seg": S,
+   "colors": [[R, G, B, OBJECT_ID], ...]} and the N + M + S bytes: RGB, depth, then the
+   instance segmentation frame (H x W x 3 colours; "colors" names the object of each colour).
 
 DDN's AI2-THOR settings (the official environment's): gridSize 0.05 with snapToGrid,
 MoveAhead 0.25 m, rotations and looks of 30 degrees, visibilityDistance 1.5, a 90-degree
@@ -88,8 +90,18 @@ def frame_bytes(event):
     return width, height, rgb.tobytes(), depth_b
 
 
+def segmentation(event):
+    seg = getattr(event, "instance_segmentation_frame", None)
+    if seg is None:
+        return b"", []
+    colors = getattr(event, "color_to_object_id", None) or {}
+    table = [[int(c[0]), int(c[1]), int(c[2]), oid] for c, oid in colors.items() if isinstance(oid, str)]
+    return seg.tobytes(), table
+
+
 def event_reply(channel, event):
     width, height, rgb, depth = frame_bytes(event)
+    seg, colors = segmentation(event)
     m = event.metadata
     channel.send(
         {
@@ -101,8 +113,10 @@ def event_reply(channel, event):
             "height": height,
             "rgb": len(rgb),
             "depth": len(depth),
+            "seg": len(seg),
+            "colors": colors,
         },
-        [rgb, depth],
+        [rgb, depth, seg],
     )
 
 

@@ -17,10 +17,12 @@
 //! the embedded simulator does; objects AI2-THOR adds that are not among DDN's 109 types are
 //! left out, and house objects AI2-THOR does not report count as unseen.
 //!
-//! Frames carry RGB and depth; their instance-id image is empty (`objects == 0`): instance
-//! facts come through [`Simulator::object_views`]. The official environment asks for the
-//! segmentation at Done only; the sidecar renders it every step (the same masks, more render
-//! time in Unity).
+//! Frames carry RGB, depth and instance ids (AI2-THOR's instance segmentation frame, its
+//! colours mapped to house objects through `color_to_object_id`: id `i + 1` is
+//! `house.objects[i]`, as in the embedded simulator; other objects are 0), so the starred
+//! agents name their boxes in AI2-THOR as they do here. The official environment asks for
+//! the segmentation at Done only; the sidecar renders it every step (the same masks, more
+//! render time in Unity).
 //!
 //! Every way the sidecar can fail is a [`ThorError`] that says what happened and what to do:
 //! Python or the script missing, ai2thor not installed, another protocol version, a sidecar
@@ -173,6 +175,7 @@ struct Message {
     header: Value,
     rgb: Vec<u8>,
     depth: Vec<u8>,
+    seg: Vec<u8>,
 }
 
 /// Why the reader stopped.
@@ -220,6 +223,7 @@ fn read_messages(stdout: impl Read, tx: std::sync::mpsc::Sender<Result<Message, 
         let msg = payload("rgb").and_then(|rgb| {
             Ok(Message {
                 depth: payload("depth")?,
+                seg: payload("seg")?,
                 rgb,
                 header: header.clone(),
             })
@@ -508,13 +512,45 @@ impl ThorSim {
         let width = h.get("width").and_then(Value::as_u64).unwrap_or(0) as u32;
         let height = h.get("height").and_then(Value::as_u64).unwrap_or(0) as u32;
         let n = width as usize * height as usize;
-        if n == 0 || m.rgb.len() != 3 * n || !(m.depth.is_empty() || m.depth.len() == 4 * n) {
+        if n == 0
+            || m.rgb.len() != 3 * n
+            || !(m.depth.is_empty() || m.depth.len() == 4 * n)
+            || !(m.seg.is_empty() || m.seg.len() == 3 * n)
+        {
             let e = garbage(format!(
-                "a {width}×{height} frame with {} RGB and {} depth bytes",
+                "a {width}×{height} frame with {} RGB, {} depth and {} segmentation bytes",
                 m.rgb.len(),
-                m.depth.len()
+                m.depth.len(),
+                m.seg.len()
             ));
             return Err(self.fail(e));
+        }
+        // The segmentation's colours as instance ids: house object i is id i + 1.
+        let mut ids = vec![0u16; n];
+        if !m.seg.is_empty() {
+            let mut by_colour: HashMap<[u8; 3], u16> = HashMap::new();
+            for c in h
+                .get("colors")
+                .and_then(Value::as_array)
+                .into_iter()
+                .flatten()
+            {
+                let entry = c.as_array().map(Vec::as_slice).unwrap_or_default();
+                let (Some(r), Some(g), Some(b), Some(id)) = (
+                    entry.first().and_then(Value::as_u64),
+                    entry.get(1).and_then(Value::as_u64),
+                    entry.get(2).and_then(Value::as_u64),
+                    entry.get(3).and_then(Value::as_str),
+                ) else {
+                    continue;
+                };
+                if let Some(&i) = self.ids.get(id) {
+                    by_colour.insert([r as u8, g as u8, b as u8], (i + 1) as u16);
+                }
+            }
+            for (id, px) in ids.iter_mut().zip(m.seg.chunks_exact(3)) {
+                *id = by_colour.get(&[px[0], px[1], px[2]]).copied().unwrap_or(0);
+            }
         }
         let depth = if m.depth.is_empty() {
             vec![f32::INFINITY; n]
@@ -529,8 +565,12 @@ impl ThorSim {
             height,
             rgb: m.rgb,
             depth,
-            ids: vec![0; n],
-            objects: 0,
+            ids,
+            objects: if m.seg.is_empty() {
+                0
+            } else {
+                self.house.objects.len() as u16
+            },
         };
         let success = h.get("success").and_then(Value::as_bool).unwrap_or(false);
         let state = AgentState {

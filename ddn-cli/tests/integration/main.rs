@@ -1432,3 +1432,141 @@ fn run_builds_every_stage_skips_what_is_done_and_reruns_what_changed() {
         text(&o).1
     );
 }
+
+/// Two sample ProcTHOR houses as JSON-lines files: a gzip one for the seen houses and a
+/// plain one (the other order) for the unseen houses.
+fn procthor_files(dir: &Path) -> Option<(PathBuf, PathBuf)> {
+    let base =
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/procthor-sample-houses");
+    let read = |n: &str| -> Option<String> {
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(base.join(n)).ok()?).ok()?;
+        Some(v.to_string())
+    };
+    let (Some(a), Some(b)) = (read("train_4.json"), read("house_3703.json")) else {
+        eprintln!("skipped: the sample ProcTHOR houses are not there");
+        return None;
+    };
+    let seen = dir.join("train.jsonl.gz");
+    let f = std::fs::File::create(&seen).unwrap();
+    let mut z = flate2::write::GzEncoder::new(f, flate2::Compression::fast());
+    std::io::Write::write_all(&mut z, format!("{a}\n{b}\n").as_bytes()).unwrap();
+    z.finish().unwrap();
+    let unseen = dir.join("val.jsonl");
+    std::fs::write(&unseen, format!("{b}\n{a}\n")).unwrap();
+    Some((seen, unseen))
+}
+
+#[test]
+fn thor_eval_records_simulator_failures_keeps_finished_episodes_and_retries() {
+    if !Command::new("python3")
+        .arg("--version")
+        .output()
+        .is_ok_and(|o| o.status.success())
+    {
+        eprintln!("skipped: python3 is not installed");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let Some((seen, unseen)) = procthor_files(dir.path()) else {
+        return;
+    };
+    let fake =
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../ddn-sim-bridge/tests/fake_ai2thor");
+    let run = |out: &Path, extra: &[&str], env: &[(&str, &str)]| {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_ddn"));
+        c.args([
+            "eval",
+            "--agent",
+            "oracle",
+            "--houses",
+            "2",
+            "--episodes",
+            "3",
+            "--seeds",
+            "1",
+            "--houses-seen",
+            seen.to_str().unwrap(),
+            "--houses-unseen",
+            unseen.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .args(extra)
+        .env("PYTHONPATH", &fake);
+        for (k, v) in env {
+            c.env(k, v);
+        }
+        let o = c.output().unwrap();
+        let (stdout, stderr) = text(&o);
+        assert_eq!(o.status.code(), Some(0), "{stderr}");
+        (stdout, stderr)
+    };
+    // The paper's houses named by index, in the embedded simulator and in AI2-THOR.
+    let embedded = dir.path().join("embedded");
+    run(&embedded, &[], &[]);
+    let lists = std::fs::read_to_string(embedded.join("episodes.json")).unwrap();
+    assert!(
+        lists.contains("\"house\":\"procthor:train/")
+            && lists.contains("\"house\":\"procthor:val/")
+    );
+    let clean = dir.path().join("thor");
+    let (stdout, _) = run(&clean, &["--sim", "thor"], &[]);
+    assert!(stdout.contains("| oracle |"), "{stdout}");
+    // The episode lists do not depend on the simulator.
+    assert_eq!(
+        std::fs::read_to_string(clean.join("episodes.json")).unwrap(),
+        lists
+    );
+
+    // The sidecar dies at its fourth request of every episode: each is recorded as failed,
+    // with the reason, and the run finishes.
+    let faulty = dir.path().join("faulty");
+    let (_, stderr) = run(&faulty, &["--sim", "thor"], &[("FAKE_THOR_DIE_AT", "4")]);
+    assert!(
+        stderr.contains("failed in the simulator") && stderr.contains("--retry-failed"),
+        "{stderr}"
+    );
+    let records = std::fs::read_to_string(faulty.join("records.jsonl")).unwrap();
+    let failed = records
+        .lines()
+        .filter(|l| l.contains("\"failure\""))
+        .count();
+    assert!(failed > 0, "{records}");
+    assert!(records.contains("exited (exit status: 7)") && records.contains("dying as asked"));
+    // A rerun keeps them; --retry-failed runs them again, to the records of a clean run.
+    run(&faulty, &["--sim", "thor"], &[]);
+    assert_eq!(
+        std::fs::read_to_string(faulty.join("records.jsonl")).unwrap(),
+        records
+    );
+    run(&faulty, &["--sim", "thor", "--retry-failed"], &[]);
+    let sorted = |p: &Path| {
+        let mut v: Vec<String> = std::fs::read_to_string(p)
+            .unwrap()
+            .lines()
+            .map(str::to_owned)
+            .collect();
+        v.sort();
+        v
+    };
+    assert_eq!(
+        sorted(&faulty.join("records.jsonl")),
+        sorted(&clean.join("records.jsonl"))
+    );
+
+    // Without ProcTHOR houses, or with a sidecar that cannot start: clear errors.
+    let o = ddn(&[
+        "eval",
+        "--agent",
+        "random",
+        "--sim",
+        "thor",
+        "--episodes",
+        "2",
+        "--out",
+        dir.path().join("x").to_str().unwrap(),
+    ]);
+    assert_ne!(o.status.code(), Some(0));
+    assert!(text(&o).1.contains("--houses-seen"), "{}", text(&o).1);
+}

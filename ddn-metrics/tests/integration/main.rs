@@ -52,6 +52,7 @@ fn arb_record() -> impl Strategy<Value = EpisodeRecord> {
                 predicted_box,
                 path: path.into_iter().map(|(x, z)| [x, z]).collect(),
                 shortest_path_m: shortest,
+                failure: None,
             },
         )
 }

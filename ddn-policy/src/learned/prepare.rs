@@ -124,6 +124,7 @@ pub fn draw_episodes(
                 split,
                 count,
                 houses,
+                listed: None,
             },
             dataset,
             &mut expert,

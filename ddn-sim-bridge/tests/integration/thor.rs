@@ -130,6 +130,12 @@ fn thor_sidecar_sets_ddn_settings_and_reports_frames_and_objects() {
     assert!(apple.in_success_range());
     let sofa = views.iter().find(|v| v.object_id == "Sofa|2|0").unwrap();
     assert_eq!((sofa.pixels, sofa.bbox), (0, None));
+    // The instance ids of the frame come from AI2-THOR's segmentation: the same box.
+    let frame = out.observation.frame.unwrap();
+    let seen = frame.detections();
+    let d = seen.iter().find(|d| d.object == apple.object).unwrap();
+    assert_eq!(Some(d.bbox), apple.bbox);
+    assert_eq!(d.pixels, apple.pixels);
     // Looks stop at the horizon limits, as in AI2-THOR.
     assert!(sim.step(Action::LookUp).unwrap().success());
     let up = sim.step(Action::LookUp).unwrap();

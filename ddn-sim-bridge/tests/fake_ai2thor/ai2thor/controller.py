@@ -3,8 +3,8 @@
 Kinematics: the agent stands on the floor polygons of the house's rooms; MoveAhead goes
 moveMagnitude along the heading, the move snapped to gridSize (ties away from zero), and fails
 when the end is off the floor; rotations and looks change the heading and the horizon (-30..60). Frames
-are a pattern made from the pose; an object gets pixels when it is within 4 m and 45 degrees of
-the heading. Faults for the tests, by environment variable: FAKE_THOR_DIE_AT=N exits at the
+are a pattern made from the pose; an object within 4 m and 45 degrees of the heading is a
+box in the instance segmentation (later objects painted over earlier ones). Faults for the tests, by environment variable: FAKE_THOR_DIE_AT=N exits at the
 N-th step call, FAKE_THOR_HANG_AT=N sleeps there; FAKE_THOR_RECORD=PATH writes the
 constructor's arguments (the house replaced by its room count) to PATH as JSON.
 """
@@ -34,12 +34,14 @@ class Array:
 
 
 class Event:
-    def __init__(self, metadata, frame, depth, masks, boxes):
+    def __init__(self, metadata, frame, depth, masks, boxes, seg, colors):
         self.metadata = metadata
         self.frame = frame
         self.depth_frame = depth
         self.instance_masks = masks
         self.instance_detections2D = boxes
+        self.instance_segmentation_frame = seg
+        self.color_to_object_id = colors
 
 
 def inside(polygon, x, z):
@@ -133,17 +135,24 @@ class Controller:
         row = bytes((base + i) % 251 for i in range(3 * w))
         frame = Array(row * h, (h, w, 3), "uint8")
         depth = Array(struct.pack("<f", 1.5) * (w * h), (h, w), "float32")
-        masks, boxes = {}, {}
-        for o in self.objects:
+        masks, boxes, colors = {}, {}, {}
+        seg = bytearray(3 * w * h)
+        for k, o in enumerate(self.objects):
             p = o["position"]
             dx, dz = p["x"] - self.x, p["z"] - self.z
             d = math.hypot(dx, dz)
             off = (math.degrees(math.atan2(dx, dz)) - self.yaw + 180) % 360 - 180
             if d < 4 and abs(off) < 45:
-                n = max(1, int(2000 / (1 + d * d)))
                 col = int((off + 45) / 90 * (w - 1))
+                box = (max(0, col - 5), h // 3, min(w - 1, col + 5), h // 2)
+                boxes[o["objectId"]] = box
+                color = (k + 1, 7, 9)
+                colors[color] = o["objectId"]
+                # Painted in object order; the mask's count is the whole box's area.
+                for y in range(box[1], box[3] + 1):
+                    seg[3 * (y * w + box[0]) : 3 * (y * w + box[2] + 1)] = bytes(color) * (box[2] - box[0] + 1)
+                n = (box[2] - box[0] + 1) * (box[3] - box[1] + 1)
                 masks[o["objectId"]] = Array(b"", (h, w), "bool", n)
-                boxes[o["objectId"]] = (max(0, col - 5), h // 3, min(w - 1, col + 5), h // 2)
         metadata = {
             "lastActionSuccess": success,
             "errorMessage": message,
@@ -155,7 +164,9 @@ class Controller:
             "cameraPosition": {"x": self.x, "y": 1.576, "z": self.z},
             "objects": [dict(o) for o in self.objects],
         }
-        self.last_event = Event(metadata, frame, depth, masks, boxes)
+        colors[(0, 0, 0)] = "background"
+        seg_frame = Array(bytes(seg), (h, w, 3), "uint8")
+        self.last_event = Event(metadata, frame, depth, masks, boxes, seg_frame, colors)
         return self.last_event
 
     def step(self, action=None, **kwargs):
