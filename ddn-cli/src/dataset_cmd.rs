@@ -40,6 +40,184 @@ pub enum DatasetCommand {
         #[arg(long)]
         force: bool,
     },
+    /// Grow a new dataset with a language model, as the paper did: demand instructions, their
+    /// satisfying types among the 109 (WG) and free-form objects (LG), asked of an
+    /// OpenAI-compatible chat-completions endpoint (vLLM, llama.cpp's server, Ollama, hosted
+    /// services). Every answer is validated and cached in OUT/llm-cache.jsonl (a rerun
+    /// resumes and asks nothing twice); the official layout is written at the end, each file
+    /// atomically, and only when every answer was good. The API key, if the server wants one,
+    /// comes from the environment variable --api-key-env names.
+    Generate(GenerateArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct GenerateArgs {
+    /// The endpoint: its base URL (http://localhost:8000/v1) or the full
+    /// .../chat/completions URL.
+    #[arg(long, value_name = "URL")]
+    endpoint: String,
+    /// The model name the server knows.
+    #[arg(long, value_name = "NAME")]
+    model: String,
+    /// The dataset folder to write.
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// Demand instructions to generate (20..=100000).
+    #[arg(long, default_value_t = 200, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(ddn_dataset::generate::MIN_DEMANDS as u64..=ddn_dataset::generate::MAX_DEMANDS as u64))]
+    demands: usize,
+    /// Instructions asked for in one request (1..=50).
+    #[arg(long, default_value_t = 10, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=50))]
+    per_request: usize,
+    /// Attempts per request before a bad answer or a failed request is reported (1..=20).
+    #[arg(long, default_value_t = 4, value_parser = clap::builder::RangedU64ValueParser::<u32>::new().range(1..=20))]
+    attempts: u32,
+    /// Seconds to wait for one answer (1..=3600).
+    #[arg(long, default_value_t = 120, value_parser = clap::builder::RangedU64ValueParser::<u64>::new().range(1..=3600))]
+    timeout: u64,
+    /// The seed of the splits.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// The environment variable that holds the API key (sent as a Bearer token when set).
+    #[arg(long, value_name = "VAR", default_value = "OPENAI_API_KEY")]
+    api_key_env: String,
+}
+
+/// An OpenAI-compatible chat-completions endpoint.
+struct HttpChat {
+    url: String,
+    model: String,
+    key: Option<String>,
+    timeout: u64,
+    agent: ureq::Agent,
+}
+
+impl HttpChat {
+    fn new(args: &GenerateArgs) -> HttpChat {
+        let base = args.endpoint.trim_end_matches('/');
+        let url = if base.ends_with("/chat/completions") {
+            base.to_owned()
+        } else {
+            format!("{base}/chat/completions")
+        };
+        HttpChat {
+            url,
+            model: args.model.clone(),
+            key: std::env::var(&args.api_key_env)
+                .ok()
+                .filter(|k| !k.is_empty()),
+            timeout: args.timeout,
+            agent: ureq::AgentBuilder::new()
+                .timeout(std::time::Duration::from_secs(args.timeout))
+                .build(),
+        }
+    }
+}
+
+impl ddn_dataset::generate::ChatModel for HttpChat {
+    fn name(&self) -> &str {
+        &self.model
+    }
+
+    fn complete(
+        &self,
+        messages: &[ddn_dataset::generate::ChatMessage],
+    ) -> std::result::Result<String, ddn_dataset::generate::ChatError> {
+        use ddn_dataset::generate::ChatError;
+        let body = serde_json::json!({
+            "model": self.model,
+            "messages": messages,
+            "temperature": 0.7,
+        });
+        let mut req = self.agent.post(&self.url);
+        if let Some(k) = &self.key {
+            req = req.set("Authorization", &format!("Bearer {k}"));
+        }
+        let resp = match req.send_json(body) {
+            Ok(r) => r,
+            Err(ureq::Error::Status(status, r)) => {
+                let body = r.into_string().unwrap_or_default();
+                return Err(ChatError::Http {
+                    status,
+                    body: ddn_dataset::io::shorten(&body, 300),
+                });
+            }
+            Err(ureq::Error::Transport(t)) => {
+                let timed_out = std::error::Error::source(&t)
+                    .and_then(|s| s.downcast_ref::<std::io::Error>())
+                    .is_some_and(|e| {
+                        matches!(
+                            e.kind(),
+                            std::io::ErrorKind::TimedOut | std::io::ErrorKind::WouldBlock
+                        )
+                    });
+                return Err(if timed_out {
+                    ChatError::Timeout(self.timeout)
+                } else {
+                    ChatError::Connection(t.to_string())
+                });
+            }
+        };
+        let text = resp
+            .into_string()
+            .map_err(|e| ChatError::Connection(e.to_string()))?;
+        let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| {
+            ChatError::Malformed(format!("{e}: {}", ddn_dataset::io::shorten(&text, 200)))
+        })?;
+        v.pointer("/choices/0/message/content")
+            .and_then(serde_json::Value::as_str)
+            .map(str::to_owned)
+            .ok_or_else(|| {
+                ChatError::Malformed(format!(
+                    "no choices[0].message.content in {}",
+                    ddn_dataset::io::shorten(&text, 200)
+                ))
+            })
+    }
+}
+
+/// The cache of `ddn dataset generate`, inside its --out folder.
+pub const LLM_CACHE: &str = "llm-cache.jsonl";
+
+fn generate(args: GenerateArgs) -> Result<()> {
+    let t0 = std::time::Instant::now();
+    let chat = HttpChat::new(&args);
+    let mut cache = ddn_dataset::generate::ResponseCache::open(&args.out.join(LLM_CACHE))?;
+    let cfg = ddn_dataset::generate::GenerateConfig {
+        demands: args.demands,
+        per_request: args.per_request,
+        attempts: args.attempts,
+        seed: args.seed,
+        ..Default::default()
+    };
+    let pb = crate::args::bar(args.demands as u64, "instructions");
+    let name = args.out.display().to_string();
+    let (dataset, report) =
+        ddn_dataset::generate::generate(&chat, &cfg, &name, &mut cache, &mut |done, _| {
+            pb.set_position(done as u64)
+        })
+        .with_context(|| format!("generating with {} at {}", args.model, chat.url))?;
+    pb.finish_and_clear();
+    let written = ddn_dataset::official::export(&dataset, &args.out)?;
+    let (back, load) = ddn_dataset::official::load(&args.out).with_context(|| {
+        format!(
+            "the generated folder {} does not load back",
+            args.out.display()
+        )
+    })?;
+    out!(
+        "{}: {} instructions, {} pairs, {} files; {} requests asked, {} answers from the cache, {} retried, {} duplicate instructions dropped; {:.1} s",
+        args.out.display(),
+        back.demands().len(),
+        back.num_pairs(),
+        written.len(),
+        report.asked,
+        report.cached,
+        report.retried,
+        report.duplicates,
+        t0.elapsed().as_secs_f64()
+    );
+    print_quirks(&load.quirks);
+    Ok(())
 }
 
 fn print_quirks(quirks: &[Quirk]) {
@@ -78,6 +256,7 @@ fn print_quirks(quirks: &[Quirk]) {
 
 pub fn run(cmd: DatasetCommand) -> Result<()> {
     match cmd {
+        DatasetCommand::Generate(args) => generate(args),
         DatasetCommand::Stats {
             source,
             plots,

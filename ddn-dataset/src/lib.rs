@@ -38,6 +38,7 @@
 pub mod bundled;
 mod dataset;
 mod error;
+pub mod generate;
 pub mod hash;
 pub mod io;
 mod json;

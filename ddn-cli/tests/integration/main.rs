@@ -1570,3 +1570,238 @@ fn thor_eval_records_simulator_failures_keeps_finished_episodes_and_retries() {
     assert_ne!(o.status.code(), Some(0));
     assert!(text(&o).1.contains("--houses-seen"), "{}", text(&o).1);
 }
+
+/// What the test chat server does with request `n` (0-based) whose user prompt is `prompt`.
+enum Reply {
+    /// A chat completion whose content is this text.
+    Content(String),
+    /// An HTTP error.
+    Status(u16),
+    /// Close the connection without answering.
+    Close,
+    /// Wait this long, then answer with this text.
+    Slow(std::time::Duration, String),
+}
+
+/// A local OpenAI-compatible chat server: requests are counted and their Authorization
+/// headers kept.
+struct ChatServer {
+    url: String,
+    requests: std::sync::Arc<std::sync::atomic::AtomicUsize>,
+    auth: std::sync::Arc<std::sync::Mutex<Vec<String>>>,
+}
+
+fn chat_server(reply: impl Fn(usize, &str) -> Reply + Send + Sync + 'static) -> ChatServer {
+    use std::io::{BufRead, BufReader, Read, Write};
+    use std::sync::atomic::Ordering;
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let url = format!("http://{}/v1", listener.local_addr().unwrap());
+    let requests = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let auth = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let reply = std::sync::Arc::new(reply);
+    let (count, keys) = (requests.clone(), auth.clone());
+    std::thread::spawn(move || {
+        for stream in listener.incoming() {
+            let Ok(mut stream) = stream else { continue };
+            let (reply, count, keys) = (reply.clone(), count.clone(), keys.clone());
+            std::thread::spawn(move || {
+                let mut r = BufReader::new(stream.try_clone().unwrap());
+                let mut len = 0usize;
+                let mut line = String::new();
+                loop {
+                    line.clear();
+                    if r.read_line(&mut line).unwrap_or(0) == 0 {
+                        return;
+                    }
+                    let l = line.trim_end();
+                    if l.is_empty() {
+                        break;
+                    }
+                    let lower = l.to_ascii_lowercase();
+                    if let Some(v) = lower.strip_prefix("content-length:") {
+                        len = v.trim().parse().unwrap();
+                    }
+                    if lower.starts_with("authorization:") {
+                        keys.lock()
+                            .unwrap()
+                            .push(l["authorization:".len()..].trim().to_owned());
+                    }
+                }
+                let mut body = vec![0; len];
+                r.read_exact(&mut body).unwrap();
+                let req: serde_json::Value = serde_json::from_slice(&body).unwrap();
+                let prompt = req["messages"][1]["content"]
+                    .as_str()
+                    .unwrap_or("")
+                    .to_owned();
+                let n = count.fetch_add(1, Ordering::SeqCst);
+                let respond = |stream: &mut std::net::TcpStream, status: u16, text: String| {
+                    let head = format!(
+                        "HTTP/1.1 {status} X\r\nContent-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n",
+                        text.len()
+                    );
+                    let _ = stream.write_all(head.as_bytes());
+                    let _ = stream.write_all(text.as_bytes());
+                };
+                let completion = |content: &str| {
+                    serde_json::json!({"choices": [{"message": {"role": "assistant", "content": content}}]}).to_string()
+                };
+                match reply(n, &prompt) {
+                    Reply::Content(c) => respond(&mut stream, 200, completion(&c)),
+                    Reply::Status(s) => {
+                        respond(&mut stream, s, "{\"error\": \"overloaded\"}".into())
+                    }
+                    Reply::Close => {}
+                    Reply::Slow(d, c) => {
+                        std::thread::sleep(d);
+                        respond(&mut stream, 200, completion(&c));
+                    }
+                }
+            });
+        }
+    });
+    ChatServer {
+        url,
+        requests,
+        auth,
+    }
+}
+
+/// A good answer to a generation prompt: as many instructions as it asks for, satisfied by
+/// its focus types, named by its batch.
+fn good_answer(prompt: &str) -> String {
+    let batch: String = prompt["Batch ".len()..]
+        .chars()
+        .take_while(char::is_ascii_digit)
+        .collect();
+    let n: usize = prompt
+        .split("Write ")
+        .nth(1)
+        .unwrap()
+        .split(' ')
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap();
+    let focus: Vec<&str> = prompt
+        .split("such as ")
+        .nth(1)
+        .unwrap()
+        .split(" can meet")
+        .next()
+        .unwrap()
+        .split(", ")
+        .collect();
+    let items: Vec<serde_json::Value> = (0..n)
+        .map(|i| {
+            serde_json::json!({
+                "instruction": format!("I have need number {i} of batch {batch}."),
+                // Spelled as a model might: spaces and lower case are forgiven.
+                "objects": focus.iter().map(|t| t.to_lowercase()).collect::<Vec<_>>(),
+                "language_objects": ["a thing", "another thing"],
+            })
+        })
+        .collect();
+    format!("```json\n{}\n```", serde_json::json!({"demands": items}))
+}
+
+#[test]
+fn dataset_generate_asks_a_chat_server_retries_bad_answers_caches_and_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("generated");
+    // Request 0 is answered badly five ways before a good answer.
+    let server = chat_server(|n, prompt| {
+        match n {
+        0 => Reply::Content("Sure! Here are some demands.".into()),
+        1 => Reply::Content(
+            r#"{"demands": [{"instruction": "I am bored.", "objects": ["Spaceship"], "language_objects": ["rocket"]}]}"#.into(),
+        ),
+        2 => Reply::Status(500),
+        3 => Reply::Close,
+        4 => Reply::Slow(std::time::Duration::from_secs(4), good_answer(prompt)),
+        _ => Reply::Content(good_answer(prompt)),
+    }
+    });
+    let generate = |url: &str, out: &Path, attempts: &str| {
+        Command::new(env!("CARGO_BIN_EXE_ddn"))
+            .args([
+                "dataset",
+                "generate",
+                "--endpoint",
+                url,
+                "--model",
+                "test-model",
+                "--out",
+                out.to_str().unwrap(),
+                "--demands",
+                "25",
+                "--per-request",
+                "10",
+                "--attempts",
+                attempts,
+                "--timeout",
+                "2",
+                "--api-key-env",
+                "DDN_TEST_API_KEY",
+            ])
+            .env("DDN_TEST_API_KEY", "sekret-key")
+            .output()
+            .unwrap()
+    };
+    let o = generate(&server.url, &out, "6");
+    let (stdout, stderr) = text(&o);
+    assert_eq!(o.status.code(), Some(0), "{stderr}");
+    assert!(
+        stdout.contains("25 instructions") && stdout.contains("5 retried"),
+        "{stdout}"
+    );
+    // 5 bad answers and the good one for request 0, then two more requests.
+    assert_eq!(server.requests.load(std::sync::atomic::Ordering::SeqCst), 8);
+    assert!(
+        server
+            .auth
+            .lock()
+            .unwrap()
+            .iter()
+            .all(|a| a == "Bearer sekret-key")
+    );
+    let o = ddn(&["dataset", "validate", "--official", out.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o).1);
+    assert!(
+        text(&o).0.contains("valid (25 instructions"),
+        "{}",
+        text(&o).0
+    );
+    let instructions = std::fs::read_to_string(out.join("instruction.json")).unwrap();
+    assert!(
+        instructions.contains("\"ArmChair\""),
+        "the focus types of batch 0: {instructions}"
+    );
+    // The key never lands in the folder.
+    for f in std::fs::read_dir(&out).unwrap() {
+        let bytes = std::fs::read(f.unwrap().path()).unwrap();
+        assert!(!String::from_utf8_lossy(&bytes).contains("sekret"));
+    }
+
+    // A rerun asks nothing: every answer comes from the cache, and the files are the same.
+    let quiet = chat_server(|_, prompt| Reply::Content(good_answer(prompt)));
+    let o = generate(&quiet.url, &out, "6");
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o).1);
+    assert_eq!(quiet.requests.load(std::sync::atomic::Ordering::SeqCst), 0);
+    assert_eq!(
+        std::fs::read_to_string(out.join("instruction.json")).unwrap(),
+        instructions
+    );
+
+    // A server that only answers nonsense: the error quotes the answer, nothing is written.
+    let bad = chat_server(|_, _| Reply::Content("I cannot help with that.".into()));
+    let out2 = dir.path().join("never");
+    let o = generate(&bad.url, &out2, "2");
+    let (_, stderr) = text(&o);
+    assert_ne!(o.status.code(), Some(0));
+    assert!(
+        stderr.contains("2 attempts") && stderr.contains("I cannot help with that."),
+        "{stderr}"
+    );
+    assert!(!out2.join("instruction.json").exists());
+}
