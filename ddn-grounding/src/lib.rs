@@ -46,6 +46,7 @@
 //! ```
 #![warn(missing_docs)]
 
+pub mod clip;
 pub mod decode;
 mod error;
 pub mod eval;

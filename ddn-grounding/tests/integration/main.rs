@@ -3,6 +3,8 @@
 
 #![allow(clippy::unwrap_used)]
 
+mod clip;
+
 use candle_core::{Device, Tensor};
 use ddn_attribute::nn::{AdamW, AdamWConfig, l2_normalize};
 use ddn_grounding::loss::{LossWeights, Target, grid_targets, losses};

@@ -1,0 +1,268 @@
+//! The CLIP encoders on small random weights written here in the published checkpoint's
+//! layout (openai/clip-vit-base-patch32's tensor names and shapes, smaller widths), with a
+//! word-level tokenizer.json: loading, both encoders, crops in perception, and the errors for
+//! a missing, misnamed or misshapen tensor.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use candle_core::{Device, Tensor};
+use ddn_attribute::{ObjectEncoder, TextEncoder};
+use ddn_grounding::clip::{ClipCrops, ClipEncoder, crop};
+use ddn_grounding::{FrontEnd, FrontEndConfig, Perception, RgbImage};
+use ddn_metrics::BBox;
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+const WORDS: [&str; 6] = ["a", "red", "cup", "soft", "bed", "chair"];
+const TEXT: usize = 32;
+const VISION: usize = 48;
+const PROJ: usize = 24;
+const IMAGE: usize = 32;
+const PATCH: usize = 16;
+
+/// The tensors of openai/clip-vit-base-patch32, at the widths above, written out by name.
+fn layout() -> Vec<(String, Vec<usize>)> {
+    let vocab = WORDS.len() + 3;
+    let mut v: Vec<(String, Vec<usize>)> = vec![
+        (
+            "text_model.embeddings.token_embedding.weight".into(),
+            vec![vocab, TEXT],
+        ),
+        (
+            "text_model.embeddings.position_embedding.weight".into(),
+            vec![77, TEXT],
+        ),
+        ("text_model.final_layer_norm.weight".into(), vec![TEXT]),
+        ("text_model.final_layer_norm.bias".into(), vec![TEXT]),
+        (
+            "vision_model.embeddings.class_embedding".into(),
+            vec![VISION],
+        ),
+        (
+            "vision_model.embeddings.patch_embedding.weight".into(),
+            vec![VISION, 3, PATCH, PATCH],
+        ),
+        (
+            "vision_model.embeddings.position_embedding.weight".into(),
+            vec![(IMAGE / PATCH).pow(2) + 1, VISION],
+        ),
+        ("vision_model.pre_layrnorm.weight".into(), vec![VISION]),
+        ("vision_model.pre_layrnorm.bias".into(), vec![VISION]),
+        ("vision_model.post_layernorm.weight".into(), vec![VISION]),
+        ("vision_model.post_layernorm.bias".into(), vec![VISION]),
+        ("visual_projection.weight".into(), vec![PROJ, VISION]),
+        ("text_projection.weight".into(), vec![PROJ, TEXT]),
+        ("logit_scale".into(), vec![]),
+    ];
+    for (tower, d) in [("text_model", TEXT), ("vision_model", VISION)] {
+        for i in 0..2 {
+            let p = format!("{tower}.encoder.layers.{i}");
+            for proj in ["q_proj", "k_proj", "v_proj", "out_proj"] {
+                v.push((format!("{p}.self_attn.{proj}.weight"), vec![d, d]));
+                v.push((format!("{p}.self_attn.{proj}.bias"), vec![d]));
+            }
+            for ln in ["layer_norm1", "layer_norm2"] {
+                v.push((format!("{p}.{ln}.weight"), vec![d]));
+                v.push((format!("{p}.{ln}.bias"), vec![d]));
+            }
+            v.push((format!("{p}.mlp.fc1.weight"), vec![2 * d, d]));
+            v.push((format!("{p}.mlp.fc1.bias"), vec![2 * d]));
+            v.push((format!("{p}.mlp.fc2.weight"), vec![d, 2 * d]));
+            v.push((format!("{p}.mlp.fc2.bias"), vec![d]));
+        }
+    }
+    // A buffer some checkpoints carry.
+    v.push(("text_model.embeddings.position_ids".into(), vec![1, 77]));
+    v
+}
+
+/// Writes a CLIP folder; `edit` may change the tensor list first.
+fn write_clip(dir: &Path, edit: impl FnOnce(&mut Vec<(String, Vec<usize>)>)) {
+    std::fs::create_dir_all(dir).unwrap();
+    let config = serde_json::json!({
+        "projection_dim": PROJ,
+        "text_config": {"hidden_size": TEXT, "intermediate_size": 2 * TEXT, "num_attention_heads": 4,
+                        "num_hidden_layers": 2, "max_position_embeddings": 77, "vocab_size": WORDS.len() + 3,
+                        "hidden_act": "quick_gelu"},
+        "vision_config": {"hidden_size": VISION, "intermediate_size": 2 * VISION, "num_attention_heads": 4,
+                          "num_hidden_layers": 2, "image_size": IMAGE, "patch_size": PATCH,
+                          "hidden_act": "quick_gelu"}
+    });
+    std::fs::write(dir.join("config.json"), config.to_string()).unwrap();
+    let mut tensors = layout();
+    edit(&mut tensors);
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let dev = Device::Cpu;
+    let map: HashMap<String, Tensor> = tensors
+        .into_iter()
+        .map(|(name, shape)| {
+            let n: usize = shape.iter().product();
+            let t = if name.ends_with("position_ids") {
+                Tensor::arange(0i64, n as i64, &dev)
+                    .unwrap()
+                    .reshape(shape)
+                    .unwrap()
+            } else {
+                let ones = name.contains("norm") && name.ends_with(".weight");
+                let data: Vec<f32> = (0..n)
+                    .map(|_| {
+                        if ones {
+                            1.0
+                        } else {
+                            rng.random_range(-0.2f32..0.2)
+                        }
+                    })
+                    .collect();
+                Tensor::from_vec(data, shape, &dev).unwrap()
+            };
+            (name, t)
+        })
+        .collect();
+    candle_core::safetensors::save(&map, dir.join("model.safetensors")).unwrap();
+    // Word-level tokenizer; the end token has the highest id, as in CLIP's vocabulary.
+    let mut vocab: HashMap<String, u32> = HashMap::new();
+    vocab.insert("[UNK]".into(), 0);
+    vocab.insert("<|startoftext|>".into(), 1);
+    for (i, w) in WORDS.iter().enumerate() {
+        vocab.insert((*w).into(), i as u32 + 2);
+    }
+    let eot = WORDS.len() as u32 + 2;
+    vocab.insert("<|endoftext|>".into(), eot);
+    let model = tokenizers::models::wordlevel::WordLevel::builder()
+        .vocab(vocab.into_iter().collect())
+        .unk_token("[UNK]".into())
+        .build()
+        .unwrap();
+    let mut tok = tokenizers::Tokenizer::new(model);
+    tok.with_pre_tokenizer(Some(tokenizers::pre_tokenizers::whitespace::Whitespace {}));
+    tok.with_post_processor(Some(
+        tokenizers::processors::template::TemplateProcessing::builder()
+            .try_single("<|startoftext|> $A <|endoftext|>")
+            .unwrap()
+            .special_tokens(vec![("<|startoftext|>", 1), ("<|endoftext|>", eot)])
+            .build()
+            .unwrap(),
+    ));
+    tok.save(dir.join("tokenizer.json"), false).unwrap();
+}
+
+fn picture(seed: u8, w: u32, h: u32) -> RgbImage {
+    let data = (0..3 * w * h)
+        .map(|i| (i as u8).wrapping_mul(seed).wrapping_add(seed))
+        .collect();
+    RgbImage::new(w, h, data).unwrap()
+}
+
+/// A small front end that proposes every box (no score floor, no suppression).
+fn small_front_end() -> FrontEndConfig {
+    FrontEndConfig {
+        input: 32,
+        widths: [4, 8, 8],
+        neck: 4,
+        dim: 6,
+        k: 5,
+        min_score: 0.0,
+        nms_iou: 1.0,
+    }
+}
+
+#[test]
+fn clip_loads_the_published_layout_and_embeds_texts_and_crops() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("clip-vit-b32-small");
+    write_clip(&path, |_| {});
+    let clip = ClipEncoder::load(&path, &Device::Cpu).unwrap();
+    assert!(clip.id().starts_with("clip-vit-b32-small@"));
+    assert_eq!(TextEncoder::dim(&clip), PROJ);
+    assert_eq!(ObjectEncoder::dim(&clip), PROJ);
+    let t = clip
+        .encode(&["a red cup", "a soft bed", "a red cup"])
+        .unwrap();
+    assert_eq!(t.len(), 3);
+    for v in &t {
+        assert_eq!(v.len(), PROJ);
+        assert!((v.iter().map(|x| x * x).sum::<f32>() - 1.0).abs() < 1e-4);
+    }
+    assert_eq!(t[0], t[2]);
+    assert_ne!(t[0], t[1]);
+    // Images of any size and aspect: the centre square at the model's size.
+    let (a, b) = (picture(3, 40, 20), picture(7, 17, 31));
+    let e = clip.encode_objects(&[&a, &b, &a]).unwrap();
+    assert_eq!(e.len(), 3);
+    assert_eq!(e[0], e[2]);
+    assert_ne!(e[0], e[1]);
+    assert!((e[1].iter().map(|x| x * x).sum::<f32>() - 1.0).abs() < 1e-4);
+    let c = crop(&a, &BBox::new(5.0, 2.0, 9.0, 30.0)).unwrap();
+    assert_eq!((c.width(), c.height()), (4, 18));
+    // In perception: the learned front end's boxes, CLIP's crop embeddings.
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let (fe, _) = FrontEnd::init(&small_front_end(), &Device::Cpu, &mut rng).unwrap();
+    let frame = picture(11, 64, 64);
+    let plain = fe.perceive(&frame).unwrap();
+    let crops = ClipCrops::new(fe, clip);
+    assert_eq!(crops.dim(), PROJ);
+    let p = crops.perceive(&frame).unwrap();
+    assert_eq!(p.global, plain.global);
+    assert_eq!(p.proposals.len(), plain.proposals.len());
+    for (q, r) in p.proposals.iter().zip(&plain.proposals) {
+        assert_eq!((q.bbox, q.objectness), (r.bbox, r.objectness));
+        let want = crops
+            .clip()
+            .encode_images(&[&crop(&frame, &q.bbox).unwrap()])
+            .unwrap();
+        // The same up to float rounding (a batch of crops, or one).
+        let d = q
+            .embedding
+            .iter()
+            .zip(&want[0])
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(d < 1e-5, "{d}");
+    }
+}
+
+#[test]
+fn clip_names_a_missing_misnamed_or_misshapen_tensor() {
+    let dir = tempfile::tempdir().unwrap();
+    let load = |name: &str, edit: &dyn Fn(&mut Vec<(String, Vec<usize>)>)| {
+        let p = dir.path().join(name);
+        write_clip(&p, |t| edit(t));
+        ClipEncoder::load(&p, &Device::Cpu).unwrap_err().to_string()
+    };
+    let e = load("missing", &|t| {
+        t.retain(|(n, _)| n != "visual_projection.weight")
+    });
+    assert!(
+        e.contains("model.safetensors") && e.contains("missing tensor visual_projection.weight"),
+        "{e}"
+    );
+    let e = load("misnamed", &|t| {
+        for (n, _) in t.iter_mut() {
+            *n = n.replace("pre_layrnorm", "pre_layernorm");
+        }
+    });
+    assert!(
+        e.contains("missing tensor vision_model.pre_layrnorm")
+            && e.contains("unexpected")
+            && e.contains("vision_model.pre_layernorm.bias"),
+        "{e}"
+    );
+    let e = load("misshapen", &|t| {
+        for (n, s) in t.iter_mut() {
+            if n == "text_projection.weight" {
+                *s = vec![PROJ + 1, TEXT];
+            }
+        }
+    });
+    assert!(
+        e.contains("text_projection.weight has shape [25, 32], config.json implies [24, 32]"),
+        "{e}"
+    );
+    let empty = dir.path().join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let e = ClipEncoder::load(&empty, &Device::Cpu)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("config.json") && e.contains("not found"), "{e}");
+}
