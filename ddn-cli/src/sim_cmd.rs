@@ -76,10 +76,10 @@ fn parse_house(s: &str) -> Result<HouseSource, String> {
     if path.is_file() {
         return Ok(HouseSource::Ref(HouseRef::File(path.to_owned())));
     }
-    if let Some((file, n)) = s.rsplit_once('#') {
-        if let (true, Ok(n)) = (Path::new(file).is_file(), n.parse::<usize>()) {
-            return Ok(HouseSource::Line(file.into(), n));
-        }
+    if let Some((file, n)) = s.rsplit_once('#')
+        && let (true, Ok(n)) = (Path::new(file).is_file(), n.parse::<usize>())
+    {
+        return Ok(HouseSource::Line(file.into(), n));
     }
     Err(format!(
         "{:?} is neither a seed (a whole number), an existing ProcTHOR JSON file nor FILE#N (house N of an existing JSON-lines file)",

@@ -160,15 +160,15 @@ impl ClipShape {
         };
         let checks = [
             (
-                s.text_dim % s.text_heads.max(1) == 0 && s.text_heads > 0,
+                s.text_dim.is_multiple_of(s.text_heads.max(1)) && s.text_heads > 0,
                 "text hidden_size must be a multiple of num_attention_heads",
             ),
             (
-                s.vision_dim % s.vision_heads.max(1) == 0 && s.vision_heads > 0,
+                s.vision_dim.is_multiple_of(s.vision_heads.max(1)) && s.vision_heads > 0,
                 "vision hidden_size must be a multiple of num_attention_heads",
             ),
             (
-                s.patch_size > 0 && s.image_size % s.patch_size.max(1) == 0,
+                s.patch_size > 0 && s.image_size.is_multiple_of(s.patch_size.max(1)),
                 "image_size must be a multiple of patch_size",
             ),
             (
@@ -312,9 +312,7 @@ fn need(dir: &Path, name: &'static str) -> Result<PathBuf> {
     } else {
         Err(bad(
             &p,
-            format!(
-                "not found: a CLIP folder holds config.json, model.safetensors and tokenizer.json (Hugging Face's openai/clip-vit-base-patch32 layout)"
-            ),
+            "not found: a CLIP folder holds config.json, model.safetensors and tokenizer.json (Hugging Face's openai/clip-vit-base-patch32 layout)".to_owned(),
         ))
     }
 }

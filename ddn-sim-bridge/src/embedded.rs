@@ -246,18 +246,7 @@ impl Simulator for EmbeddedSim {
                 }
                 _ => (0, None),
             };
-            let dx = o.center[0] - eye[0];
-            let dz = o.center[2] - eye[2];
-            let dy = o.center[1] - eye[1];
-            out.push(ObjectView {
-                object: i,
-                object_id: o.id.clone(),
-                object_type: o.object_type,
-                planar_distance_m: (dx * dx + dz * dz).sqrt(),
-                camera_distance_m: (dx * dx + dy * dy + dz * dz).sqrt(),
-                pixels,
-                bbox,
-            });
+            out.push(ObjectView::seen_from(i, o, o.center, eye, pixels, bbox));
         }
         Ok(out)
     }

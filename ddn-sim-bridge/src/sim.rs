@@ -181,6 +181,28 @@ pub struct ObjectView {
 }
 
 impl ObjectView {
+    /// The view of `house.objects[object]` (`o`), its centre at `centre`, seen from a camera
+    /// at `eye` (x, height, z): its distances, and the pixels and box the frame gives it.
+    pub fn seen_from(
+        object: usize,
+        o: &crate::house::Object,
+        centre: [f32; 3],
+        eye: [f32; 3],
+        pixels: u32,
+        bbox: Option<BBox>,
+    ) -> ObjectView {
+        let (dx, dy, dz) = (centre[0] - eye[0], centre[1] - eye[1], centre[2] - eye[2]);
+        ObjectView {
+            object,
+            object_id: o.id.clone(),
+            object_type: o.object_type,
+            planar_distance_m: (dx * dx + dz * dz).sqrt(),
+            camera_distance_m: (dx * dx + dy * dy + dz * dz).sqrt(),
+            pixels,
+            bbox,
+        }
+    }
+
     /// AI2-THOR's metadata `visible` flag: in the frame and its centre within
     /// `visibilityDistance` (1.5 m) of the camera.
     pub fn visible(&self) -> bool {

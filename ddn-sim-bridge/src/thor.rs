@@ -721,17 +721,9 @@ impl Simulator for ThorSim {
             .enumerate()
             .map(|(i, o)| {
                 let (c, pixels, bbox) = seen.get(&i).copied().unwrap_or((o.center, 0, None));
-                let (dx, dz) = (c[0] - agent.x, c[2] - agent.z);
-                let dy = c[1] - agent.camera_y;
-                ObjectView {
-                    object: i,
-                    object_id: o.id.clone(),
-                    object_type: o.object_type,
-                    planar_distance_m: (dx * dx + dz * dz).sqrt(),
-                    camera_distance_m: (dx * dx + dy * dy + dz * dz).sqrt(),
-                    pixels,
-                    bbox: if pixels > 0 { bbox } else { None },
-                }
+                let eye = [agent.x, agent.camera_y, agent.z];
+                let bbox = if pixels > 0 { bbox } else { None };
+                ObjectView::seen_from(i, o, c, eye, pixels, bbox)
             })
             .collect())
     }

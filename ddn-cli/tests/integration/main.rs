@@ -682,7 +682,7 @@ fn house_warnings_print_once_and_plain() {
     let o = ddn(&["sim", "info", "--house", odd.to_str().unwrap()]);
     let (_, stderr) = text(&o);
     assert_eq!(o.status.code(), Some(0), "{stderr}");
-    assert_eq!(stderr.matches("is not 1.0.0").count(), 1, "{stderr}");
+    assert_eq!(stderr.matches("is neither of").count(), 1, "{stderr}");
     assert!(!stderr.contains('\u{1b}'), "colour codes in {stderr:?}");
 }
 

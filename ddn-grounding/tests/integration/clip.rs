@@ -21,10 +21,13 @@ const PROJ: usize = 24;
 const IMAGE: usize = 32;
 const PATCH: usize = 16;
 
+/// Tensor names and shapes.
+type Layout = Vec<(String, Vec<usize>)>;
+
 /// The tensors of openai/clip-vit-base-patch32, at the widths above, written out by name.
-fn layout() -> Vec<(String, Vec<usize>)> {
+fn layout() -> Layout {
     let vocab = WORDS.len() + 3;
-    let mut v: Vec<(String, Vec<usize>)> = vec![
+    let mut v: Layout = vec![
         (
             "text_model.embeddings.token_embedding.weight".into(),
             vec![vocab, TEXT],
@@ -78,7 +81,7 @@ fn layout() -> Vec<(String, Vec<usize>)> {
 }
 
 /// Writes a CLIP folder; `edit` may change the tensor list first.
-fn write_clip(dir: &Path, edit: impl FnOnce(&mut Vec<(String, Vec<usize>)>)) {
+fn write_clip(dir: &Path, edit: impl FnOnce(&mut Layout)) {
     std::fs::create_dir_all(dir).unwrap();
     let config = serde_json::json!({
         "projection_dim": PROJ,
@@ -225,7 +228,7 @@ fn clip_loads_the_published_layout_and_embeds_texts_and_crops() {
 #[test]
 fn clip_names_a_missing_misnamed_or_misshapen_tensor() {
     let dir = tempfile::tempdir().unwrap();
-    let load = |name: &str, edit: &dyn Fn(&mut Vec<(String, Vec<usize>)>)| {
+    let load = |name: &str, edit: &dyn Fn(&mut Layout)| {
         let p = dir.path().join(name);
         write_clip(&p, |t| edit(t));
         ClipEncoder::load(&p, &Device::Cpu).unwrap_err().to_string()
