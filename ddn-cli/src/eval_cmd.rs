@@ -98,6 +98,8 @@ pub struct EvalArgs {
     #[arg(long, value_name = "DIR")]
     grounding: Option<PathBuf>,
     /// The text encoder's folder (for `--agent ddn`'s demand features).
+    /// A sentence-transformers BERT folder (the default all-MiniLM-L6-v2) or a Hugging
+    /// Face CLIP folder (config.json with text_config, model.safetensors, tokenizer.json).
     #[arg(long, value_name = "DIR", default_value = ddn_attribute::DEFAULT_MODEL_DIR)]
     model: PathBuf,
     /// Run only shard I of N (0 <= I < N): the episodes whose index is I modulo N, every
@@ -287,7 +289,10 @@ fn ddn_models(args: &EvalArgs, demands: &[&str]) -> Result<Option<(DdnRun, Strin
         anyhow::bail!("--checkpoint is for --agent ddn only");
     }
     let device = candle_core::Device::Cpu;
-    let (spec, encoder, policy) = crate::policy_cmd::load_agent(dir, &args.weights, &device)?;
+    let text = crate::text_model::TextModel::load(&args.model, &device)
+        .context("cannot load the text encoder")?;
+    let (spec, encoder, policy) =
+        crate::policy_cmd::load_agent(dir, &args.weights, &text, &device)?;
     if spec.dataset != args.dataset.describe() {
         anyhow::bail!(
             "{}: the policy was trained on dataset {}, this evaluation uses {}",
@@ -296,8 +301,6 @@ fn ddn_models(args: &EvalArgs, demands: &[&str]) -> Result<Option<(DdnRun, Strin
             args.dataset.describe()
         );
     }
-    let text = ddn_attribute::BertTextEncoder::load(&args.model, &device)
-        .context("cannot load the text encoder")?;
     if text.id() != spec.text_encoder {
         anyhow::bail!(
             "{}: the policy was trained with text encoder {}, --model gives {}",
@@ -370,7 +373,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     let grounding = match &grounding_dir {
         Some(dir) => {
             let device = candle_core::Device::Cpu;
-            let text = ddn_attribute::BertTextEncoder::load(&args.model, &device)
+            let text = crate::text_model::TextModel::load(&args.model, &device)
                 .context("cannot load the text encoder")?;
             let (g, spec, fp) = crate::grounding_cmd::load_grounder(dir, &text, &demands, &device)?;
             if spec.dataset != args.dataset.describe() || spec.camera != args.size {

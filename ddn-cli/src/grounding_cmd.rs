@@ -9,7 +9,7 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use clap::builder::RangedU64ValueParser;
-use ddn_attribute::{BEST_FILE, BertTextEncoder, TextEncoder};
+use ddn_attribute::{BEST_FILE, TextEncoder};
 use ddn_dataset::hash::{FNV_OFFSET, fnv64_words};
 use ddn_dataset::io::{DirLock, check_identity};
 use ddn_grounding::vg::{
@@ -108,6 +108,8 @@ pub struct GroundingArgs {
     #[arg(long, value_name = "STEP", value_parser = RangedU64ValueParser::<usize>::new().range(1..=10_000_000))]
     stop_at: Option<usize>,
     /// The text encoder's folder.
+    /// A sentence-transformers BERT folder (the default all-MiniLM-L6-v2) or a Hugging
+    /// Face CLIP folder (config.json with text_config, model.safetensors, tokenizer.json).
     #[arg(long, value_name = "DIR", default_value = ddn_attribute::DEFAULT_MODEL_DIR)]
     model: PathBuf,
     /// Frame size of the camera, square (16..=1024).
@@ -157,7 +159,7 @@ pub struct GroundingSpec {
 /// A selector run's grounder for `demands`, with its spec and its weights' fingerprint.
 pub fn load_grounder(
     dir: &Path,
-    text: &BertTextEncoder,
+    text: &crate::text_model::TextModel,
     demands: &[&str],
     device: &candle_core::Device,
 ) -> Result<(Arc<Grounder>, GroundingSpec, String)> {
@@ -185,7 +187,7 @@ pub fn load_grounder(
             weights.display()
         )
     })?;
-    let encoder = load_step_encoder(&spec.perception, Some(&spec.attribute), device)?;
+    let encoder = load_step_encoder(&spec.perception, Some(&spec.attribute), text.dim(), device)?;
     check_fits(&vg, &encoder, text.dim(), &weights)?;
     let table = demand_table(text, demands.iter().copied())?;
     let grounder = Grounder::new(
@@ -263,7 +265,7 @@ struct PointsFile {
 fn draw_points(
     args: &GroundingArgs,
     dataset: &ddn_dataset::Dataset,
-    text: &BertTextEncoder,
+    text: &crate::text_model::TextModel,
     list_cfg: &EpisodeListConfig,
     [train_houses, val_houses, test_houses]: [&HouseSet; 3],
     camera: CameraConfig,
@@ -302,7 +304,7 @@ fn draw_points(
             "policy",
             "grounding-policy",
         )?;
-        let (_, penc, policy) = load_agent(dir, "best", device)?;
+        let (_, penc, policy) = load_agent(dir, "best", text, device)?;
         let table = demand_table(text, policy_eps.iter().map(|e| e.demand.as_str()))?;
         let models = Arc::new(DdnModels {
             encoder: penc,
@@ -351,8 +353,8 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
     let camera = CameraConfig::with_size(args.size, args.size);
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
     let _lock = DirLock::acquire(&out, &holder())?;
-    let text =
-        BertTextEncoder::load(&args.model, &device).context("cannot load the text encoder")?;
+    let text = crate::text_model::TextModel::load(&args.model, &device)
+        .context("cannot load the text encoder")?;
 
     // The earlier stages: given, or built with their quick defaults inside OUT.
     let perception_dir = ensure_perception(
@@ -390,7 +392,7 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
             attribute_dir.clone(),
         ))?;
     }
-    let encoder = load_step_encoder(&spec.perception, Some(&spec.attribute), &device)?;
+    let encoder = load_step_encoder(&spec.perception, Some(&spec.attribute), text.dim(), &device)?;
     let shape = example_shape(&encoder, text.dim());
     let perception_fp = fingerprint_file(&spec.perception)?;
     let attribute_fp = fingerprint_file(&spec.attribute)?;

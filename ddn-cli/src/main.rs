@@ -28,6 +28,7 @@ mod plots;
 mod policy_cmd;
 mod run_cmd;
 mod sim_cmd;
+mod text_model;
 mod train_cmd;
 
 use std::process::ExitCode;

@@ -9,8 +9,8 @@ use clap::Args;
 use clap::builder::RangedU64ValueParser;
 use ddn_attribute::eval::EvalDemand;
 use ddn_attribute::{
-    AttributeData, AttributeModule, BEST_FILE, BertTextEncoder, CachedTextEncoder, EmbeddingCache,
-    TextEncoder, TextObjectEncoder,
+    AttributeData, AttributeModule, BEST_FILE, CachedTextEncoder, EmbeddingCache, TextEncoder,
+    TextObjectEncoder,
 };
 use ddn_dataset::ObjectType;
 use ddn_dataset::hash::{FNV_OFFSET, fnv64_words};
@@ -67,6 +67,8 @@ pub struct PerceptionArgs {
     #[arg(long, default_value_t = 300, value_parser = RangedU64ValueParser::<u32>::new().range(crate::eval_cmd::SIZES))]
     size: u32,
     /// The text encoder's folder, for the type phrases the embeddings are trained against.
+    /// A sentence-transformers BERT folder (the default all-MiniLM-L6-v2) or a Hugging
+    /// Face CLIP folder (config.json with text_config, model.safetensors, tokenizer.json).
     #[arg(long, value_name = "DIR", default_value = ddn_attribute::DEFAULT_MODEL_DIR)]
     model: PathBuf,
     /// Pause after this many steps; the run resumes when the command is run again.
@@ -164,7 +166,11 @@ fn houses(split: HouseSplit, n: u64) -> Result<HouseSet> {
 
 pub fn perception(args: PerceptionArgs) -> Result<()> {
     let t0 = Instant::now();
-    let model = FrontEndConfig::new(384);
+    let device = candle_core::Device::Cpu;
+    let encoder = crate::text_model::TextModel::load(&args.model, &device)
+        .context("cannot load the text encoder")?;
+    // The crop head embeds in the text encoder's space (384 for MiniLM, 512 for CLIP).
+    let model = FrontEndConfig::new(ddn_attribute::TextEncoder::dim(&encoder));
     let train_cfg = PerceptionTrainConfig {
         steps: args.steps,
         batch: args.batch,
@@ -183,9 +189,6 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
     }
     let out = &args.out;
     let _lock = DirLock::acquire(out, &holder())?;
-    let device = candle_core::Device::Cpu;
-    let encoder =
-        BertTextEncoder::load(&args.model, &device).context("cannot load the text encoder")?;
     // The dataset and the attribute run only feed the transfer measurement, which a rerun
     // of a finished run recomputes (eval.json names both): they are not part of the
     // identity, so one trained front end can be measured against several attribute runs.
@@ -486,7 +489,7 @@ fn attribute_config(dir: &Path, dataset: &DatasetArg) -> Result<serde_json::Valu
 fn attribute_run(
     dir: &Path,
     dataset: &DatasetArg,
-    encoder: &BertTextEncoder,
+    encoder: &crate::text_model::TextModel,
     device: &candle_core::Device,
 ) -> Result<(AttributeModule, AttributeData)> {
     let v = attribute_config(dir, dataset)?;

@@ -10,10 +10,11 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use clap::builder::RangedU64ValueParser;
-use ddn_attribute::{AttributeConfig, AttributeModule, BEST_FILE, BertTextEncoder, TextEncoder};
+use ddn_attribute::{AttributeConfig, AttributeModule, BEST_FILE, TextEncoder};
 use ddn_dataset::hash::{FNV_OFFSET, fnv64_words};
 use ddn_dataset::io::{DirLock, check_identity};
 use ddn_grounding::Perception;
+use ddn_grounding::clip::ClipEncoder;
 use ddn_policy::eval::HouseSet;
 use ddn_policy::learned::prepare::{
     closed_loop, dagger_trajectories, featurize, validation_episodes,
@@ -103,6 +104,11 @@ pub struct PolicyArgs {
     /// The ablation.
     #[arg(long, value_enum, default_value_t = Ablation::None)]
     ablation: Ablation,
+    /// What embeds the proposals: the perception run's learned crop head, or CLIP's image
+    /// tower on their crops (`clip`: --model must be a CLIP folder, which then also gives
+    /// every text feature; the attribute and perception runs must use the same --model).
+    #[arg(long, value_enum, default_value_t = CropsArg::Learned)]
+    crops: CropsArg,
     /// Epochs (1..=1000; default: the preset's).
     #[arg(long, value_parser = RangedU64ValueParser::<usize>::new().range(1..=1000))]
     epochs: Option<usize>,
@@ -148,6 +154,8 @@ pub struct PolicyArgs {
     #[arg(long, value_name = "STEP", value_parser = RangedU64ValueParser::<usize>::new().range(1..=10_000_000))]
     stop_at: Option<usize>,
     /// The text encoder's folder.
+    /// A sentence-transformers BERT folder (the default all-MiniLM-L6-v2) or a Hugging
+    /// Face CLIP folder (config.json with text_config, model.safetensors, tokenizer.json).
     #[arg(long, value_name = "DIR", default_value = ddn_attribute::DEFAULT_MODEL_DIR)]
     model: PathBuf,
     /// Frame size of the camera, square (16..=1024).
@@ -185,6 +193,7 @@ impl PolicyArgs {
             attribute: Some(attribute),
             perception: Some(perception),
             ablation: Ablation::None,
+            crops: CropsArg::Learned,
             epochs: None,
             batch: 16,
             lr: 1e-3,
@@ -230,6 +239,15 @@ impl ActingArg {
     }
 }
 
+/// What embeds the proposals of `ddn train policy`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum CropsArg {
+    /// The perception run's crop head (trained against the text encoder).
+    Learned,
+    /// CLIP's image tower on each proposal's crop (the paper's CLIP features).
+    Clip,
+}
+
 /// What `ddn eval --agent ddn` reads from a policy run (agent.json).
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct AgentSpec {
@@ -247,10 +265,21 @@ pub struct AgentSpec {
     pub uses_attribute_module: bool,
     /// The text encoder's id.
     pub text_encoder: String,
+    /// The text encoder's dimension (runs written before it was recorded used MiniLM's 384).
+    #[serde(default = "minilm_dim")]
+    pub text_dim: usize,
+    /// Whether the proposals' embeddings are CLIP's of their crops (`--crops clip`; the text
+    /// encoder is then that CLIP model) rather than the front end's crop head.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub clip_crops: bool,
     /// The dataset the run was trained on.
     pub dataset: String,
     /// How it acts unless `ddn eval --acting` says otherwise.
     pub acting: ActingArg,
+}
+
+fn minilm_dim() -> usize {
+    384
 }
 
 /// The perception run `given`, or one trained with its defaults into OUT/perception (once;
@@ -308,11 +337,16 @@ pub fn ensure_attribute(
 pub fn load_step_encoder(
     perception: &Path,
     attribute: Option<&Path>,
+    text_dim: usize,
     device: &candle_core::Device,
 ) -> Result<StepEncoder> {
-    let fe =
-        ddn_grounding::train::load_front_end_for(perception, device, 384, ddn_grounding::DEFAULT_K)
-            .with_context(|| format!("cannot load the front end {}", perception.display()))?;
+    let fe = ddn_grounding::train::load_front_end_for(
+        perception,
+        device,
+        text_dim,
+        ddn_grounding::DEFAULT_K,
+    )
+    .with_context(|| format!("cannot load the front end {}", perception.display()))?;
     let module = attribute
         .map(|p| {
             AttributeModule::load(p, device)
@@ -328,27 +362,48 @@ pub fn fingerprint_file(path: &Path) -> Result<String> {
     Ok(format!("{:016x}", fnv64_words(FNV_OFFSET, &bytes)))
 }
 
-/// The step encoder an agent spec describes.
-pub fn step_encoder(spec: &AgentSpec, device: &candle_core::Device) -> Result<StepEncoder> {
-    match (&spec.attribute, spec.uses_attribute_module) {
-        (Some(p), true) => load_step_encoder(&spec.perception, Some(p), device),
-        (_, false) => load_step_encoder(&spec.perception, None, device),
+/// The step encoder an agent spec describes; `clip` is the CLIP model of a `--crops clip`
+/// run (its text encoder), which the spec's `text_encoder` id must name.
+pub fn step_encoder(
+    spec: &AgentSpec,
+    clip: Option<&Arc<ClipEncoder>>,
+    device: &candle_core::Device,
+) -> Result<StepEncoder> {
+    let d = spec.text_dim;
+    let enc = match (&spec.attribute, spec.uses_attribute_module) {
+        (Some(p), true) => load_step_encoder(&spec.perception, Some(p), d, device)?,
+        (_, false) => load_step_encoder(&spec.perception, None, d, device)?,
         (None, true) => {
-            let enc = load_step_encoder(&spec.perception, None, device)?;
+            let enc = load_step_encoder(&spec.perception, None, d, device)?;
             let seed = spec.attribute_seed.unwrap_or(0);
             let (m, _) = AttributeModule::init(
-                &AttributeConfig::paper(384, enc.front_end().dim()),
+                &AttributeConfig::paper(d, enc.front_end().dim()),
                 device,
                 &mut rand_chacha::ChaCha8Rng::seed_from_u64(seed),
             )?;
-            Ok(StepEncoder::new(enc.front_end().clone(), Some(m), device)?)
+            StepEncoder::new(enc.front_end().clone(), Some(m), device)?
         }
+    };
+    if !spec.clip_crops {
+        return Ok(enc);
+    }
+    match clip {
+        Some(c) if c.id() == spec.text_encoder => Ok(enc.with_clip_crops(c.clone())?),
+        Some(c) => bail!(
+            "the run embeds crops with CLIP {}, --model gives {}",
+            spec.text_encoder,
+            c.id()
+        ),
+        None => bail!(
+            "the run embeds crops with CLIP {}: name that CLIP folder with --model",
+            spec.text_encoder
+        ),
     }
 }
 
 /// Every distinct demand of `demands`, encoded once.
 pub fn demand_table<'a>(
-    encoder: &BertTextEncoder,
+    encoder: &crate::text_model::TextModel,
     demands: impl IntoIterator<Item = &'a str>,
 ) -> Result<DemandTable> {
     let mut uniq: Vec<&str> = demands.into_iter().collect();
@@ -417,8 +472,8 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
     let camera = CameraConfig::with_size(args.size, args.size);
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
     let _lock = DirLock::acquire(&out, &holder())?;
-    let encoder =
-        BertTextEncoder::load(&args.model, &device).context("cannot load the text encoder")?;
+    let encoder = crate::text_model::TextModel::load(&args.model, &device)
+        .context("cannot load the text encoder")?;
 
     // The earlier stages: given, or built with their quick defaults inside OUT.
     let perception_dir = ensure_perception(
@@ -450,9 +505,17 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         attribute_seed: (args.ablation == Ablation::NoAttrPretrain).then_some(args.seed),
         uses_attribute_module: args.ablation != Ablation::NoAttributeModule,
         text_encoder: encoder.id().to_owned(),
+        text_dim: encoder.dim(),
+        clip_crops: args.crops == CropsArg::Clip,
         dataset: args.dataset.describe(),
         acting: args.acting,
     };
+    if spec.clip_crops && encoder.clip().is_none() {
+        bail!(
+            "--crops clip embeds the proposals with CLIP's image tower: --model must name a CLIP folder (config.json with text_config, model.safetensors, tokenizer.json), not {}",
+            encoder.id()
+        );
+    }
     if let Some(p) = &spec.attribute {
         let cfg = AttributeModule::load(p, &device)
             .with_context(|| format!("cannot load {}", p.display()))?;
@@ -467,7 +530,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
             );
         }
     }
-    let step_enc = step_encoder(&spec, &device)?;
+    let step_enc = step_encoder(&spec, encoder.clip(), &device)?;
     let shape = StoreShape {
         k: step_enc.k(),
         slot_dim: step_enc.slot_dim(),
@@ -532,6 +595,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
                 "perception": perception_fp,
                 "attribute": attribute_fp,
                 "text_encoder": encoder.id(),
+                "crops": spec.clip_crops.then_some("clip"),
                 "camera": args.size,
                 "val_episodes": args.val_episodes,
                 "eval_every": args.eval_every,
@@ -550,9 +614,13 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         train.iter().chain(&val).map(|t| t.demand.as_str()),
     )?;
     let store_id = |fp: &str| {
-        json!({"trajectories": fp, "perception": perception_fp, "attribute": attribute_fp,
-               "slots": step_enc.kind(), "text_encoder": encoder.id(), "camera": args.size})
-        .to_string()
+        let mut id = json!({"trajectories": fp, "perception": perception_fp, "attribute": attribute_fp,
+               "slots": step_enc.kind(), "text_encoder": encoder.id(), "camera": args.size});
+        // Only CLIP-crop stores say so, so the stores of earlier runs keep their names.
+        if spec.clip_crops {
+            id["crops"] = json!("clip");
+        }
+        id.to_string()
     };
     let features_dir = args
         .features
@@ -824,7 +892,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
 /// Demand features for `eps` added to those already encoded.
 fn demand_feats_map(
     known: &Arc<dyn ddn_policy::learned::DemandFeatures>,
-    encoder: &BertTextEncoder,
+    encoder: &crate::text_model::TextModel,
     eps: &[ddn_sim_bridge::Episode],
 ) -> Result<HashMap<String, Vec<f32>>> {
     let mut map = HashMap::new();
@@ -1034,10 +1102,12 @@ fn save(trainer: &PolicyTrainer, out: &Path, tag: &str) -> Result<()> {
     write_atomic(&out.join(format!("{tag}-validation.jsonl")), &text)
 }
 
-/// The models of a policy run folder, for evaluation.
+/// The models of a policy run folder, for evaluation; `text` is the text encoder the caller
+/// loaded (its CLIP model embeds the crops of a `--crops clip` run).
 pub fn load_agent(
     dir: &Path,
     weights: &str,
+    text_model: &crate::text_model::TextModel,
     device: &candle_core::Device,
 ) -> Result<(AgentSpec, StepEncoder, ddn_policy::learned::DdnPolicy)> {
     let spec_path = dir.join(AGENT_FILE);
@@ -1056,7 +1126,7 @@ pub fn load_agent(
             best.display()
         )
     })?;
-    let enc = step_encoder(&spec, device)?;
+    let enc = step_encoder(&spec, text_model.clip(), device)?;
     let c = policy.config();
     if (c.k, c.slot_dim, c.global_dim) != (enc.k(), enc.slot_dim(), enc.global_dim()) {
         bail!(
@@ -1099,6 +1169,8 @@ pub struct ValidateArgs {
     #[arg(long, default_value_t = 300, value_parser = RangedU64ValueParser::<u32>::new().range(crate::eval_cmd::SIZES))]
     size: u32,
     /// The text encoder's folder.
+    /// A sentence-transformers BERT folder (the default all-MiniLM-L6-v2) or a Hugging
+    /// Face CLIP folder (config.json with text_config, model.safetensors, tokenizer.json).
     #[arg(long, value_name = "DIR", default_value = ddn_attribute::DEFAULT_MODEL_DIR)]
     model: PathBuf,
     #[command(flatten)]
@@ -1108,7 +1180,9 @@ pub struct ValidateArgs {
 pub fn validate(args: ValidateArgs) -> Result<()> {
     let t0 = Instant::now();
     let device = candle_core::Device::Cpu;
-    let (spec, enc, policy) = load_agent(&args.checkpoint, &args.weights, &device)?;
+    let text = crate::text_model::TextModel::load(&args.model, &device)
+        .context("cannot load the text encoder")?;
+    let (spec, enc, policy) = load_agent(&args.checkpoint, &args.weights, &text, &device)?;
     let dataset = args.dataset.load()?;
     let houses = HouseSet::generate(
         (0..200).map(|i| HouseSplit::Val.seed(i)),
@@ -1122,8 +1196,6 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
         args.episodes,
         args.seed,
     )?;
-    let text =
-        BertTextEncoder::load(&args.model, &device).context("cannot load the text encoder")?;
     let table = demand_table(&text, eps.iter().map(|e| e.demand.as_str()))?;
     let models = Arc::new(DdnModels {
         encoder: enc,

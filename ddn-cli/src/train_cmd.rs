@@ -9,9 +9,9 @@ use clap::builder::RangedU64ValueParser;
 use clap::{Args, Subcommand};
 use ddn_attribute::eval::{self, RankingScore, Space};
 use ddn_attribute::{
-    AttributeConfig, AttributeData, AttributeModule, BEST_FILE, BertTextEncoder, CHECKPOINT_FILE,
-    CachedTextEncoder, EmbeddingCache, LogEntry, ObjectEncoder, TextEncoder, TextObjectEncoder,
-    TrainConfig, Trainer, contrastive::object_key, rows_tensor,
+    AttributeConfig, AttributeData, AttributeModule, BEST_FILE, CHECKPOINT_FILE, CachedTextEncoder,
+    EmbeddingCache, LogEntry, ObjectEncoder, TextEncoder, TextObjectEncoder, TrainConfig, Trainer,
+    contrastive::object_key, rows_tensor,
 };
 use ddn_dataset::io::DirLock;
 use ddn_dataset::{Dataset, Split};
@@ -75,6 +75,8 @@ pub struct AttributeArgs {
     #[arg(long, value_name = "DIR")]
     out: PathBuf,
     /// The text encoder's folder (config.json, tokenizer.json, model.safetensors).
+    /// A sentence-transformers BERT folder (the default all-MiniLM-L6-v2) or a Hugging
+    /// Face CLIP folder (config.json with text_config, model.safetensors, tokenizer.json).
     #[arg(long, value_name = "DIR", default_value = ddn_attribute::DEFAULT_MODEL_DIR)]
     model: PathBuf,
     /// Architecture.
@@ -187,8 +189,8 @@ pub fn attribute(args: AttributeArgs) -> Result<()> {
     let out = &args.out;
     let _lock = DirLock::acquire(out, &holder())?;
     let device = candle_core::Device::Cpu;
-    let encoder =
-        BertTextEncoder::load(&args.model, &device).context("cannot load the text encoder")?;
+    let encoder = crate::text_model::TextModel::load(&args.model, &device)
+        .context("cannot load the text encoder")?;
     // Keyed by content, not folder name: another model in a folder of the same name gets
     // neither this cache nor this run.
     let model_name = encoder.id().to_owned();

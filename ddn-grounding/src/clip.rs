@@ -280,6 +280,84 @@ pub fn expected_tensors(shape: &ClipShape) -> BTreeMap<String, Vec<usize>> {
     m
 }
 
+/// Writes a CLIP folder of random weights in the published layout at the widths of `shape`
+/// (its vocabulary becomes `words` plus `[UNK]`, `<|startoftext|>` and `<|endoftext|>`,
+/// the end token last as in CLIP's), with a word-level `tokenizer.json`: a stand-in that the
+/// real loading code reads as it reads a downloaded checkpoint, for testing pipelines that
+/// take CLIP without the weights. Seeded: the same seed writes the same files.
+pub fn write_random_checkpoint(
+    dir: &Path,
+    shape: &ClipShape,
+    words: &[&str],
+    seed: u64,
+) -> Result<()> {
+    use rand::{RngExt, SeedableRng};
+    let shape = ClipShape {
+        vocab: words.len() + 3,
+        ..shape.clone()
+    };
+    std::fs::create_dir_all(dir).map_err(|e| bad(dir, e.to_string()))?;
+    let config = serde_json::json!({
+        "projection_dim": shape.projection_dim,
+        "text_config": {"hidden_size": shape.text_dim, "intermediate_size": shape.text_mlp,
+            "num_attention_heads": shape.text_heads, "num_hidden_layers": shape.text_layers,
+            "max_position_embeddings": shape.text_positions, "vocab_size": shape.vocab,
+            "hidden_act": "quick_gelu"},
+        "vision_config": {"hidden_size": shape.vision_dim, "intermediate_size": shape.vision_mlp,
+            "num_attention_heads": shape.vision_heads, "num_hidden_layers": shape.vision_layers,
+            "image_size": shape.image_size, "patch_size": shape.patch_size,
+            "num_channels": shape.channels, "hidden_act": "quick_gelu"}
+    });
+    let config_path = dir.join("config.json");
+    std::fs::write(&config_path, config.to_string())
+        .map_err(|e| bad(&config_path, e.to_string()))?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let device = Device::Cpu;
+    let mut tensors = std::collections::HashMap::new();
+    for (name, dims) in expected_tensors(&shape) {
+        let n: usize = dims.iter().product();
+        let ones = name.contains("norm") && name.ends_with(".weight");
+        let data: Vec<f32> = (0..n)
+            .map(|_| {
+                if ones {
+                    1.0
+                } else {
+                    rng.random_range(-0.2f32..0.2)
+                }
+            })
+            .collect();
+        tensors.insert(name, Tensor::from_vec(data, dims, &device)?);
+    }
+    let weights = dir.join("model.safetensors");
+    candle_core::safetensors::save(&tensors, &weights)?;
+    let mut vocab: std::collections::HashMap<String, u32> = std::collections::HashMap::new();
+    vocab.insert("[UNK]".into(), 0);
+    vocab.insert("<|startoftext|>".into(), 1);
+    for (i, w) in words.iter().enumerate() {
+        vocab.insert((*w).to_owned(), i as u32 + 2);
+    }
+    let eot = words.len() as u32 + 2;
+    vocab.insert("<|endoftext|>".into(), eot);
+    let tokenizer_path = dir.join("tokenizer.json");
+    let tb = |e: &dyn std::fmt::Display| bad(&tokenizer_path, e.to_string());
+    let model = tokenizers::models::wordlevel::WordLevel::builder()
+        .vocab(vocab.into_iter().collect())
+        .unk_token("[UNK]".into())
+        .build()
+        .map_err(|e| tb(&e))?;
+    let mut tok = Tokenizer::new(model);
+    tok.with_pre_tokenizer(Some(tokenizers::pre_tokenizers::whitespace::Whitespace {}));
+    let post = tokenizers::processors::template::TemplateProcessing::builder()
+        .try_single("<|startoftext|> $A <|endoftext|>")
+        .map_err(|e| tb(&e))?
+        .special_tokens(vec![("<|startoftext|>", 1), ("<|endoftext|>", eot)])
+        .build()
+        .map_err(|e| tb(&e))?;
+    tok.with_post_processor(Some(post));
+    tok.save(&tokenizer_path, false).map_err(|e| tb(&e))?;
+    Ok(())
+}
+
 fn bad(path: &Path, message: String) -> GroundingError {
     GroundingError::Model(AttributeError::BadModel {
         path: path.to_owned(),
@@ -547,6 +625,34 @@ pub fn crop(image: &RgbImage, bbox: &BBox) -> Result<RgbImage> {
     RgbImage::new(x1 - x0, y1 - y0, out)
 }
 
+/// Replaces the embedding of every proposal of `percepts` (one per image of `images`) by
+/// CLIP's embedding of its crop.
+pub fn embed_crops(
+    clip: &ClipEncoder,
+    images: &[RgbImage],
+    percepts: &mut [Percept],
+) -> Result<()> {
+    if images.len() != percepts.len() {
+        return Err(GroundingError::Input(format!(
+            "{} images for {} percepts",
+            images.len(),
+            percepts.len()
+        )));
+    }
+    for (p, image) in percepts.iter_mut().zip(images) {
+        let crops = p
+            .proposals
+            .iter()
+            .map(|q| crop(image, &q.bbox))
+            .collect::<Result<Vec<_>>>()?;
+        let refs: Vec<&RgbImage> = crops.iter().collect();
+        for (q, e) in p.proposals.iter_mut().zip(clip.encode_images(&refs)?) {
+            q.embedding = e;
+        }
+    }
+    Ok(())
+}
+
 /// A [`Perception`] whose proposal embeddings are CLIP's embeddings of their crops: the
 /// boxes, objectness and global feature of `inner`, CLIP instead of the learned crop head.
 #[derive(Debug)]
@@ -588,17 +694,7 @@ impl<P: Perception<Error = GroundingError>> Perception for ClipCrops<P> {
 
     fn perceive_batch(&self, images: &[RgbImage]) -> Result<Vec<Percept>> {
         let mut percepts = self.inner.perceive_batch(images)?;
-        for (p, image) in percepts.iter_mut().zip(images) {
-            let crops = p
-                .proposals
-                .iter()
-                .map(|q| crop(image, &q.bbox))
-                .collect::<Result<Vec<_>>>()?;
-            let refs: Vec<&RgbImage> = crops.iter().collect();
-            for (q, e) in p.proposals.iter_mut().zip(self.clip.encode_images(&refs)?) {
-                q.embedding = e;
-            }
-        }
+        embed_crops(&self.clip, images, &mut percepts)?;
         Ok(percepts)
     }
 }

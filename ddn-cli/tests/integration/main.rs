@@ -1805,3 +1805,189 @@ fn dataset_generate_asks_a_chat_server_retries_bad_answers_caches_and_resumes() 
     );
     assert!(!out2.join("instruction.json").exists());
 }
+
+/// A small random CLIP folder in the published layout: the stand-in for real weights.
+fn small_clip(dir: &Path) -> PathBuf {
+    let shape = ddn_grounding::clip::ClipShape {
+        text_dim: 32,
+        text_mlp: 64,
+        text_heads: 4,
+        text_layers: 1,
+        text_positions: 77,
+        vocab: 0,
+        vision_dim: 32,
+        vision_mlp: 64,
+        vision_heads: 4,
+        vision_layers: 1,
+        image_size: 32,
+        patch_size: 16,
+        channels: 3,
+        projection_dim: 24,
+    };
+    let words = [
+        "i",
+        "need",
+        "want",
+        "a",
+        "to",
+        "something",
+        "am",
+        "my",
+        "some",
+        "the",
+    ];
+    let path = dir.join("clip-small");
+    ddn_grounding::clip::write_random_checkpoint(&path, &shape, &words, 3).unwrap();
+    path
+}
+
+#[test]
+fn clip_as_the_text_encoder_and_the_crop_embedder_trains_and_evaluates_the_agent() {
+    let tmp = tempfile::tempdir().unwrap();
+    let clip = small_clip(tmp.path());
+    let c = clip.to_str().unwrap();
+    let attribute = tmp.path().join("attribute");
+    let perception = tmp.path().join("perception");
+    let policy = tmp.path().join("policy");
+    let ok = |args: &[&str]| {
+        let o = ddn(args);
+        let (stdout, stderr) = text(&o);
+        assert_eq!(o.status.code(), Some(0), "{args:?}: {stderr}");
+        stdout
+    };
+    ok(&[
+        "train",
+        "attribute",
+        "--steps",
+        "2",
+        "--model",
+        c,
+        "--out",
+        attribute.to_str().unwrap(),
+    ]);
+    ok(&[
+        "train",
+        "perception",
+        "--frames",
+        "8",
+        "--steps",
+        "2",
+        "--batch",
+        "4",
+        "--houses",
+        "2",
+        "--eval-frames",
+        "2",
+        "--size",
+        "64",
+        "--model",
+        c,
+        "--attribute",
+        attribute.to_str().unwrap(),
+        "--out",
+        perception.to_str().unwrap(),
+    ]);
+    let policy_args = |model: &str, out: &Path| -> Vec<String> {
+        [
+            "train",
+            "policy",
+            "--episodes",
+            "4",
+            "--houses",
+            "4",
+            "--val-trajectories",
+            "2",
+            "--val-episodes",
+            "2",
+            "--epochs",
+            "1",
+            "--eval-every",
+            "1",
+            "--batch",
+            "4",
+            "--size",
+            "64",
+            "--crops",
+            "clip",
+            "--model",
+            model,
+            "--attribute",
+            attribute.to_str().unwrap(),
+            "--perception",
+            perception.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect()
+    };
+    let args = policy_args(c, &policy);
+    ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    let spec: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(policy.join("agent.json")).unwrap()).unwrap();
+    assert_eq!(spec["clip_crops"], serde_json::json!(true), "{spec}");
+    assert_eq!(spec["text_dim"], serde_json::json!(24), "{spec}");
+    assert!(
+        spec["text_encoder"]
+            .as_str()
+            .unwrap()
+            .starts_with("clip-small@")
+    );
+    let eval = tmp.path().join("eval");
+    let stdout = ok(&[
+        "eval",
+        "--agent",
+        "ddn",
+        "--checkpoint",
+        policy.to_str().unwrap(),
+        "--model",
+        c,
+        "--episodes",
+        "2",
+        "--seeds",
+        "1",
+        "--houses",
+        "2",
+        "--size",
+        "64",
+        "--out",
+        eval.to_str().unwrap(),
+    ]);
+    assert!(stdout.contains("| ddn |"), "{stdout}");
+
+    // CLIP crops need a CLIP model, and an evaluation needs the run's own.
+    let m = model_dir();
+    if !Path::new(&m).join("model.safetensors").is_file() {
+        return;
+    }
+    let args = policy_args(&m, &tmp.path().join("not-clip"));
+    let o = ddn(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    assert_ne!(o.status.code(), Some(0));
+    assert!(
+        text(&o).1.contains("--model must name a CLIP folder"),
+        "{}",
+        text(&o).1
+    );
+    let o = ddn(&[
+        "eval",
+        "--agent",
+        "ddn",
+        "--checkpoint",
+        policy.to_str().unwrap(),
+        "--model",
+        &m,
+        "--episodes",
+        "2",
+        "--seeds",
+        "1",
+        "--out",
+        tmp.path().join("e2").to_str().unwrap(),
+    ]);
+    assert_ne!(o.status.code(), Some(0));
+    assert!(
+        text(&o).1.contains("embeds crops with CLIP"),
+        "{}",
+        text(&o).1
+    );
+}

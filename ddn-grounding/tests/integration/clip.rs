@@ -269,3 +269,38 @@ fn clip_names_a_missing_misnamed_or_misshapen_tensor() {
         .to_string();
     assert!(e.contains("config.json") && e.contains("not found"), "{e}");
 }
+
+#[test]
+fn clip_random_checkpoints_load_and_are_seeded() {
+    let dir = tempfile::tempdir().unwrap();
+    let shape = ddn_grounding::clip::ClipShape {
+        text_dim: 16,
+        text_mlp: 32,
+        text_heads: 2,
+        text_layers: 1,
+        text_positions: 77,
+        vocab: 0,
+        vision_dim: 16,
+        vision_mlp: 32,
+        vision_heads: 2,
+        vision_layers: 1,
+        image_size: 32,
+        patch_size: 16,
+        channels: 3,
+        projection_dim: 8,
+    };
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    for p in [&a, &b] {
+        ddn_grounding::clip::write_random_checkpoint(p, &shape, &["red", "cup"], 9).unwrap();
+    }
+    for f in ["config.json", "model.safetensors", "tokenizer.json"] {
+        assert_eq!(
+            std::fs::read(a.join(f)).unwrap(),
+            std::fs::read(b.join(f)).unwrap(),
+            "{f}"
+        );
+    }
+    let clip = ClipEncoder::load(&a, &Device::Cpu).unwrap();
+    assert_eq!(clip.shape().vocab, 5);
+    assert_eq!(clip.encode(&["red cup", "a blue cup"]).unwrap()[1].len(), 8);
+}

@@ -5,6 +5,9 @@
 use candle_core::{DType, Device, Tensor};
 use ddn_attribute::AttributeModule;
 use ddn_attribute::nn::l2_normalize;
+use std::sync::Arc;
+
+use ddn_grounding::clip::ClipEncoder;
 use ddn_grounding::{FrontEnd, Percept, Perception, RgbImage};
 use serde::{Deserialize, Serialize};
 
@@ -45,6 +48,8 @@ pub struct StepFeatures {
 pub struct StepEncoder {
     front_end: FrontEnd,
     module: Option<AttributeModule>,
+    /// CLIP instead of the front end's crop head, for the proposals' embeddings.
+    clip: Option<Arc<ClipEncoder>>,
     device: Device,
 }
 
@@ -77,8 +82,48 @@ impl StepEncoder {
         Ok(StepEncoder {
             front_end,
             module,
+            clip: None,
             device: device.clone(),
         })
+    }
+
+    /// The same encoder with CLIP's embeddings of the proposals' crops instead of the
+    /// front end's crop head (the paper's detector boxes with CLIP features); the attribute
+    /// module must take CLIP's dimension.
+    pub fn with_clip_crops(mut self, clip: Arc<ClipEncoder>) -> Result<Self> {
+        let dim = clip.shape().projection_dim;
+        if let Some(m) = &self.module
+            && m.config().object_dim != dim
+        {
+            return Err(PolicyError::Model(format!(
+                "the attribute module takes {}-d objects but CLIP ({}) embeds crops in {dim} dimensions: train the attribute module with --model naming the same CLIP folder",
+                m.config().object_dim,
+                clip.id()
+            )));
+        }
+        self.clip = Some(clip);
+        Ok(self)
+    }
+
+    /// The CLIP model of the crops, when it replaces the crop head.
+    pub fn clip(&self) -> Option<&Arc<ClipEncoder>> {
+        self.clip.as_ref()
+    }
+
+    /// The dimension of the proposals' embeddings.
+    pub fn embedding_dim(&self) -> usize {
+        self.clip
+            .as_ref()
+            .map_or(self.front_end.dim(), |c| c.shape().projection_dim)
+    }
+
+    /// The front end's percepts of `images`, with CLIP crop embeddings when set.
+    fn perceive(&self, images: &[RgbImage]) -> Result<Vec<Percept>> {
+        let mut percepts = self.front_end.perceive_batch(images)?;
+        if let Some(c) = &self.clip {
+            ddn_grounding::clip::embed_crops(c, images, &mut percepts)?;
+        }
+        Ok(percepts)
     }
 
     /// The front end.
@@ -99,7 +144,7 @@ impl StepEncoder {
     pub fn slot_dim(&self) -> usize {
         self.module
             .as_ref()
-            .map_or(self.front_end.dim(), |m| m.config().out_dim)
+            .map_or(self.embedding_dim(), |m| m.config().out_dim)
     }
 
     /// Proposals a step.
@@ -116,7 +161,7 @@ impl StepEncoder {
     pub fn encode(&self, images: &[RgbImage], demand: &[f32]) -> Result<Vec<StepFeatures>> {
         let mut out = Vec::with_capacity(images.len());
         for chunk in images.chunks(32) {
-            let percepts = self.front_end.perceive_batch(chunk)?;
+            let percepts = self.perceive(chunk)?;
             out.extend(self.read(chunk, percepts, demand)?);
         }
         Ok(out)
@@ -136,7 +181,10 @@ impl StepEncoder {
             .iter()
             .map(|b| b.iter().take(k).copied().collect())
             .collect();
-        let percepts = self.front_end.perceive_boxes(images, &boxes)?;
+        let mut percepts = self.front_end.perceive_boxes(images, &boxes)?;
+        if let Some(c) = &self.clip {
+            ddn_grounding::clip::embed_crops(c, images, &mut percepts)?;
+        }
         self.read(images, percepts, demand)
     }
 
@@ -150,7 +198,7 @@ impl StepEncoder {
         let dd = demand.len();
         let k = self.k();
         let f = self.slot_dim();
-        let dim = self.front_end.dim();
+        let dim = self.embedding_dim();
         let rows: Vec<f32> = percepts
             .iter()
             .flat_map(|p| p.proposals.iter().flat_map(|q| q.embedding.iter().copied()))
