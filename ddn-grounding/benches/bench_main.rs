@@ -2,7 +2,9 @@
 //! time (latency: resize, forward, decoding) and in batches of 32 (throughput), plus one
 //! training step of a batch of 32 (forward, loss, backward, AdamW); the selectors at Done
 //! (the trained classifier's `quick` size and the attribute argmax over 16 proposals) and
-//! one selector training step of 64 frames.
+//! one selector training step of 64 frames; CLIP ViT-B/32 at its real widths (random weights
+//! in the published layout, written at start-up: a few seconds and 600 MB of temporary disk)
+//! on one crop, 16 crops and one text.
 //!
 //! One core: `RAYON_NUM_THREADS=1 cargo bench -p ddn-grounding -- front_end/one` (or
 //! `-- selector`).
@@ -172,5 +174,57 @@ fn selector_benches(c: &mut Criterion, rng: &mut ChaCha8Rng) {
     g.finish();
 }
 
-criterion_group!(benches_group, benches);
+/// CLIP ViT-B/32 at its real widths (random weights in the published layout, written to a
+/// temporary folder): one 224 × 224 crop, a frame's 16 crops in one batch, one short text.
+fn clip_benches(c: &mut Criterion) {
+    use ddn_attribute::TextEncoder;
+    use ddn_grounding::clip::{ClipEncoder, ClipShape, write_random_checkpoint};
+    let dir = std::env::temp_dir().join(format!("ddn-bench-clip-{}", std::process::id()));
+    let shape = ClipShape {
+        text_dim: 512,
+        text_mlp: 2048,
+        text_heads: 8,
+        text_layers: 12,
+        text_positions: 77,
+        vocab: 0,
+        vision_dim: 768,
+        vision_mlp: 3072,
+        vision_heads: 12,
+        vision_layers: 12,
+        image_size: 224,
+        patch_size: 32,
+        channels: 3,
+        projection_dim: 512,
+    };
+    let words = ["i", "am", "thirsty", "need", "a", "cup"];
+    write_random_checkpoint(&dir, &shape, &words, 1).expect("write the checkpoint");
+    let clip = ClipEncoder::load(&dir, &Device::Cpu).expect("load");
+    let _ = std::fs::remove_dir_all(&dir);
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let (image, targets) = frame(&mut rng);
+    let crops: Vec<RgbImage> = (0..16)
+        .map(|i| {
+            let b = targets[i % targets.len()].bbox;
+            ddn_grounding::clip::crop(&image, &b).expect("crop")
+        })
+        .collect();
+    let refs: Vec<&RgbImage> = crops.iter().collect();
+    let mut g = c.benchmark_group("clip_vit_b32");
+    g.sample_size(10);
+    g.throughput(Throughput::Elements(1));
+    g.bench_function("one_crop", |b| {
+        b.iter(|| black_box(clip.encode_images(&refs[..1]).expect("encode")))
+    });
+    g.throughput(Throughput::Elements(16));
+    g.bench_function("16_crops", |b| {
+        b.iter(|| black_box(clip.encode_images(&refs).expect("encode")))
+    });
+    g.throughput(Throughput::Elements(1));
+    g.bench_function("one_text", |b| {
+        b.iter(|| black_box(clip.encode(&["i am thirsty"]).expect("encode")))
+    });
+    g.finish();
+}
+
+criterion_group!(benches_group, benches, clip_benches);
 criterion_main!(benches_group);
