@@ -505,6 +505,8 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         )?,
         SimArg::Thor => {
             let thor = args.thor.config(args.size);
+            // One Unity process per worker thread: each episode resets it to its house.
+            let pool = ddn_sim_bridge::ThorPool::new();
             evaluate_with(
                 &mine,
                 &seeds,
@@ -514,7 +516,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
                             "house {h} is not among the loaded houses"
                         )));
                     };
-                    ddn_sim_bridge::ThorSim::start(thor.clone(), p.house.clone(), text)
+                    pool.start(thor.clone(), p.house.clone(), text)
                 },
                 agent_of,
                 &mut log,

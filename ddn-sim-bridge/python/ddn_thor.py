@@ -12,7 +12,8 @@ stderr, which ddn keeps for its error messages.
    "ai2thor": VERSION}, or the same with "error" when ai2thor cannot be imported.
 2. Then one response per request, {"ok": true, ...} or {"ok": false, "error": TEXT}:
    - {"op": "start", "house": HOUSE_JSON, "width": W, "height": H, "platform": null|NAME}
-     makes the Controller (DDN's settings below) in the house;
+     makes the Controller (DDN's settings below) in the house, or, when it exists, resets
+     it to the new house (Controller.reset(scene=...), no Unity restart);
    - {"op": "reset", "x": X, "z": Z, "yaw": DEG, "horizon": DEG} teleports the agent;
    - {"op": "step", "action": "MoveAhead"|"RotateLeft"|"RotateRight"|"LookUp"|"LookDown"|"Done"};
    - {"op": "objects"} lists every object: id, type, centre, pixels in the instance
@@ -179,9 +180,12 @@ def serve(channel, controller_class):
                 channel.send({"ok": True})
                 return 0
             if op == "start":
-                if controller is not None:
-                    controller.stop()
-                controller = make_controller(controller_class, req)
+                if controller is None:
+                    controller = make_controller(controller_class, req)
+                else:
+                    # The next house in the same Unity process (ddn reuses a sidecar only
+                    # with the same settings).
+                    controller.reset(scene=req["house"])
                 channel.send({"ok": True, "agent": agent_state(controller.last_event)})
                 continue
             if controller is None:

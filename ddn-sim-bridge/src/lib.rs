@@ -113,4 +113,4 @@ pub use sim::{
     BadHouseRef, EpisodeStart, HouseRef, MAX_STEPS, ObjectView, Observation, Simulator,
     StepOutcome, VISIBILITY_M,
 };
-pub use thor::{ThorConfig, ThorError, ThorSim};
+pub use thor::{ThorConfig, ThorError, ThorPool, ThorSim};

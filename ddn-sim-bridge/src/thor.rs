@@ -24,6 +24,10 @@
 //! the segmentation at Done only; the sidecar renders it every step (the same masks, more
 //! render time in Unity).
 //!
+//! A [`ThorPool`] keeps idle sidecars: the next house opens in the same Unity process
+//! (`Controller.reset(scene=house)`), which `ddn eval --sim thor` uses so that each worker
+//! thread starts AI2-THOR once, not once per episode.
+//!
 //! Every way the sidecar can fail is a [`ThorError`] that says what happened and what to do:
 //! Python or the script missing, ai2thor not installed, another protocol version, a sidecar
 //! that dies (its exit status and the end of its stderr), hangs (the timeout), or answers
@@ -252,45 +256,36 @@ struct AgentState {
     camera_y: f32,
 }
 
-/// AI2-THOR behind the [`Simulator`] trait, through the Python sidecar (see the module docs).
-pub struct ThorSim {
+/// A running sidecar: the process, its pipes and what it said.
+struct Sidecar {
     cfg: ThorConfig,
-    house: Arc<House>,
-    ids: HashMap<String, usize>,
     child: Child,
     stdin: Option<ChildStdin>,
     rx: Receiver<Result<Message, ReadFault>>,
     stderr: Arc<Mutex<VecDeque<u8>>>,
     failed: Option<String>,
-    run: Option<Running>,
-    agent: Option<AgentState>,
-    frame: Option<Arc<Frame>>,
-    /// AI2-THOR's version, from the handshake.
-    pub ai2thor_version: String,
+    ai2thor_version: String,
 }
 
-impl std::fmt::Debug for ThorSim {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("ThorSim")
-            .field("house", &self.house.name)
-            .field("ai2thor", &self.ai2thor_version)
-            .field("failed", &self.failed)
-            .finish_non_exhaustive()
+impl Drop for Sidecar {
+    fn drop(&mut self) {
+        if self.failed.is_none() {
+            if let Some(s) = self.stdin.as_mut() {
+                let _ = s
+                    .write_all(b"{\"op\":\"close\"}\n")
+                    .and_then(|()| s.flush());
+            }
+            self.stdin = None;
+            let _ = self.rx.recv_timeout(Duration::from_secs(2));
+        }
+        let _ = self.child.kill();
+        let _ = self.child.wait();
     }
 }
 
-impl ThorSim {
-    /// Starts a sidecar and opens `house_json` (ProcTHOR house JSON, the text `house` was
-    /// loaded from) in AI2-THOR.
-    pub fn start(
-        cfg: ThorConfig,
-        house: Arc<House>,
-        house_json: &str,
-    ) -> Result<ThorSim, ThorError> {
-        let scene: Value = serde_json::from_str(house_json).map_err(|e| ThorError::Refused {
-            during: "start".into(),
-            message: format!("the house JSON of {} does not parse: {e}", house.name),
-        })?;
+impl Sidecar {
+    /// Starts the sidecar and checks its handshake.
+    fn spawn(cfg: ThorConfig) -> Result<Sidecar, ThorError> {
         let mut cmd = Command::new(&cfg.python);
         cmd.arg("-u");
         match &cfg.script {
@@ -327,27 +322,17 @@ impl ThorSim {
                 }
             }
         });
-        let ids = house
-            .objects
-            .iter()
-            .enumerate()
-            .map(|(i, o)| (o.id.clone(), i))
-            .collect();
-        let mut sim = ThorSim {
+        let mut sc = Sidecar {
             cfg,
-            house,
-            ids,
             child,
             stdin: Some(stdin),
             rx,
             stderr,
             failed: None,
-            run: None,
-            agent: None,
-            frame: None,
             ai2thor_version: String::new(),
         };
-        let hello = sim.receive("the handshake", sim.cfg.start_timeout)?;
+        let timeout = sc.cfg.start_timeout;
+        let hello = sc.receive("the handshake", timeout)?;
         let h = &hello.header;
         let protocol = h.get("protocol").and_then(Value::as_str);
         let version = h.get("version").and_then(Value::as_u64);
@@ -357,23 +342,28 @@ impl ThorSim {
                 protocol.unwrap_or("an unnamed protocol"),
                 version.map_or("?".into(), |v| v.to_string())
             );
-            return Err(sim.fail(ThorError::Protocol { got }));
+            return Err(sc.fail(ThorError::Protocol { got }));
         }
         if let Some(e) = h.get("error").and_then(Value::as_str) {
-            return Err(sim.fail(ThorError::NotInstalled(e.to_owned())));
+            return Err(sc.fail(ThorError::NotInstalled(e.to_owned())));
         }
-        sim.ai2thor_version = h
+        sc.ai2thor_version = h
             .get("ai2thor")
             .and_then(Value::as_str)
             .unwrap_or("unknown")
             .to_owned();
-        let (w, hgt) = (sim.cfg.width, sim.cfg.height);
-        let platform = sim.cfg.platform.clone();
+        Ok(sc)
+    }
+
+    /// Opens `scene` (house JSON) in AI2-THOR: a new Controller the first time, a reset of
+    /// the same one (no Unity restart) after.
+    fn open(&mut self, scene: Value) -> Result<(), ThorError> {
+        let (w, h) = (self.cfg.width, self.cfg.height);
+        let platform = self.cfg.platform.clone();
         let req =
-            json!({"op": "start", "house": scene, "width": w, "height": hgt, "platform": platform});
-        let timeout = sim.cfg.start_timeout;
-        sim.call("start", &req, timeout)?;
-        Ok(sim)
+            json!({"op": "start", "house": scene, "width": w, "height": h, "platform": platform});
+        let timeout = self.cfg.start_timeout;
+        self.call("start", &req, timeout).map(|_| ())
     }
 
     /// The end of the sidecar's stderr.
@@ -485,6 +475,145 @@ impl ThorSim {
             }
         }
     }
+}
+
+/// Idle sidecars to reuse: a [`ThorSim`] started from a pool takes an idle sidecar of the
+/// same [`ThorConfig`] (AI2-THOR resets its Controller to the new house instead of starting
+/// Unity again) and gives it back when it is dropped, unless it failed. Clones share the
+/// pool; `ddn eval --sim thor` keeps one per run, so each worker thread starts Unity once.
+#[derive(Clone, Default)]
+pub struct ThorPool {
+    idle: Arc<Mutex<Vec<Sidecar>>>,
+}
+
+impl std::fmt::Debug for ThorPool {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ThorPool")
+            .field("idle", &self.idle())
+            .finish()
+    }
+}
+
+impl ThorPool {
+    /// An empty pool.
+    pub fn new() -> ThorPool {
+        ThorPool::default()
+    }
+
+    /// Sidecars waiting for a house.
+    pub fn idle(&self) -> usize {
+        self.idle.lock().map_or(0, |v| v.len())
+    }
+
+    /// A simulator in `house` on an idle sidecar of `cfg` when there is one, else on a new
+    /// one; it returns to this pool when dropped.
+    pub fn start(
+        &self,
+        cfg: ThorConfig,
+        house: Arc<House>,
+        house_json: &str,
+    ) -> Result<ThorSim, ThorError> {
+        let reused = self.idle.lock().ok().and_then(|mut v| {
+            let k = v.iter().position(|s| s.cfg == cfg)?;
+            Some(v.swap_remove(k))
+        });
+        ThorSim::open_in(reused, Some(self.clone()), cfg, house, house_json)
+    }
+}
+
+/// AI2-THOR behind the [`Simulator`] trait, through the Python sidecar (see the module docs).
+pub struct ThorSim {
+    sc: Option<Sidecar>,
+    pool: Option<ThorPool>,
+    house: Arc<House>,
+    ids: HashMap<String, usize>,
+    run: Option<Running>,
+    agent: Option<AgentState>,
+    frame: Option<Arc<Frame>>,
+}
+
+impl std::fmt::Debug for ThorSim {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ThorSim")
+            .field("house", &self.house.name)
+            .field("ai2thor", &self.ai2thor_version())
+            .finish_non_exhaustive()
+    }
+}
+
+impl ThorSim {
+    /// Starts a sidecar and opens `house_json` (ProcTHOR house JSON, the text `house` was
+    /// loaded from) in AI2-THOR; the sidecar stops when the simulator is dropped (see
+    /// [`ThorPool`] to reuse it).
+    pub fn start(
+        cfg: ThorConfig,
+        house: Arc<House>,
+        house_json: &str,
+    ) -> Result<ThorSim, ThorError> {
+        ThorSim::open_in(None, None, cfg, house, house_json)
+    }
+
+    fn open_in(
+        reused: Option<Sidecar>,
+        pool: Option<ThorPool>,
+        cfg: ThorConfig,
+        house: Arc<House>,
+        house_json: &str,
+    ) -> Result<ThorSim, ThorError> {
+        let scene: Value = serde_json::from_str(house_json).map_err(|e| ThorError::Refused {
+            during: "start".into(),
+            message: format!("the house JSON of {} does not parse: {e}", house.name),
+        })?;
+        let mut sc = match reused {
+            Some(sc) => sc,
+            None => Sidecar::spawn(cfg)?,
+        };
+        sc.open(scene)?;
+        let ids = house
+            .objects
+            .iter()
+            .enumerate()
+            .map(|(i, o)| (o.id.clone(), i))
+            .collect();
+        Ok(ThorSim {
+            sc: Some(sc),
+            pool,
+            house,
+            ids,
+            run: None,
+            agent: None,
+            frame: None,
+        })
+    }
+
+    /// AI2-THOR's version, from the sidecar's handshake.
+    pub fn ai2thor_version(&self) -> &str {
+        self.sc.as_ref().map_or("", |s| s.ai2thor_version.as_str())
+    }
+
+    /// The sidecar's process id (the same for simulators that reused one from a pool).
+    pub fn sidecar_pid(&self) -> Option<u32> {
+        self.sc.as_ref().map(|s| s.child.id())
+    }
+
+    fn sc(&mut self) -> Result<&mut Sidecar, ThorError> {
+        self.sc
+            .as_mut()
+            .ok_or_else(|| ThorError::Failed("the sidecar is gone".into()))
+    }
+
+    fn fail(&mut self, e: ThorError) -> ThorError {
+        match self.sc.as_mut() {
+            Some(sc) => sc.fail(e),
+            None => e,
+        }
+    }
+
+    fn call(&mut self, during: &str, req: &Value) -> Result<Message, ThorError> {
+        let sc = self.sc()?;
+        let timeout = sc.cfg.step_timeout;
+        sc.call(during, req, timeout)
+    }
 
     /// The agent and frame of a reset or step answer.
     fn read_event(
@@ -593,17 +722,12 @@ fn shorten(v: &Value) -> String {
 
 impl Drop for ThorSim {
     fn drop(&mut self) {
-        if self.failed.is_none() {
-            if let Some(s) = self.stdin.as_mut() {
-                let _ = s
-                    .write_all(b"{\"op\":\"close\"}\n")
-                    .and_then(|()| s.flush());
-            }
-            self.stdin = None;
-            let _ = self.rx.recv_timeout(Duration::from_secs(2));
+        if let (Some(sc), Some(pool)) = (self.sc.take(), &self.pool)
+            && sc.failed.is_none()
+            && let Ok(mut idle) = pool.idle.lock()
+        {
+            idle.push(sc);
         }
-        let _ = self.child.kill();
-        let _ = self.child.wait();
     }
 }
 
@@ -613,8 +737,7 @@ impl Simulator for ThorSim {
     fn reset(&mut self, start: &EpisodeStart) -> Result<Observation, ThorError> {
         let p = start.pose;
         let req = json!({"op": "reset", "x": p.x(), "z": p.z(), "yaw": p.yaw_deg(), "horizon": p.horizon_deg()});
-        let timeout = self.cfg.step_timeout;
-        let m = self.call("reset", &req, timeout)?;
+        let m = self.call("reset", &req)?;
         let (success, agent, frame) = self.read_event("reset", m)?;
         if !success {
             return Err(ThorError::Refused {
@@ -646,8 +769,7 @@ impl Simulator for ThorSim {
         };
         let during = format!("step {} (step {})", action.name(), run.steps + 1);
         let req = json!({"op": "step", "action": action.name()});
-        let timeout = self.cfg.step_timeout;
-        let m = self.call(&during, &req, timeout)?;
+        let m = self.call(&during, &req)?;
         let (success, agent, frame) = self.read_event(&during, m)?;
         run.steps += 1;
         let done = action == Action::Done;
@@ -678,8 +800,7 @@ impl Simulator for ThorSim {
         let Some(agent) = self.agent else {
             return Err(ThorError::Lifecycle("object views before reset"));
         };
-        let timeout = self.cfg.step_timeout;
-        let m = self.call("objects", &json!({"op": "objects"}), timeout)?;
+        let m = self.call("objects", &json!({"op": "objects"}))?;
         let Some(list) = m.header.get("objects").and_then(Value::as_array) else {
             let e = ThorError::Garbage {
                 during: "objects".into(),

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
-use ddn_sim_bridge::thor::SIDECAR;
+use ddn_sim_bridge::thor::{SIDECAR, ThorPool};
 use ddn_sim_bridge::{
     Action, EpisodeStart, House, Simulator, ThorConfig, ThorError, ThorSim, conformance,
     parse_house,
@@ -90,7 +90,7 @@ fn thor_sidecar_sets_ddn_settings_and_reports_frames_and_objects() {
         ..fake(&[("FAKE_THOR_RECORD", &record.display().to_string())])
     };
     let mut sim = ThorSim::start(cfg, house.clone(), HOUSE).unwrap();
-    assert_eq!(sim.ai2thor_version, "5.0.0+fake");
+    assert_eq!(sim.ai2thor_version(), "5.0.0+fake");
     let args: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&record).unwrap()).unwrap();
     for (k, v) in [
@@ -252,4 +252,73 @@ fn thor_faults_give_clear_errors() {
     let e = sim.reset(&off).unwrap_err();
     assert!(matches!(e, ThorError::Refused { .. }), "{e}");
     sim.reset(&start).unwrap();
+}
+
+#[test]
+fn thor_pool_reuses_a_sidecar_for_the_next_house_and_drops_a_failed_one() {
+    if !python() {
+        return;
+    }
+    let pool = ThorPool::new();
+    let first = house();
+    // Another house: the same rooms, one object.
+    let other_json = r#"{"rooms": [{"id": "room|1", "roomType": "Kitchen", "floorPolygon": [{"x": 0, "y": 0, "z": 0}, {"x": 4, "y": 0, "z": 0}, {"x": 4, "y": 0, "z": 4}, {"x": 0, "y": 0, "z": 4}]}],
+        "objects": [{"id": "Bed|1|0", "assetId": "Bed_1", "position": {"x": 2, "y": 0.3, "z": 3.2}}]}"#;
+    let other = Arc::new(parse_house(other_json, "other.json").unwrap().house);
+    let start = EpisodeStart {
+        pose: ddn_sim_bridge::Pose::from_metres(2.0, 2.0, 0.0, 0.0),
+        max_steps: 100,
+    };
+    let mut a = pool.start(fake(&[]), first.clone(), HOUSE).unwrap();
+    a.reset(&start).unwrap();
+    let pid = a.sidecar_pid();
+    drop(a);
+    assert_eq!(pool.idle(), 1);
+    // The next house on the same process: AI2-THOR's Controller reset, its objects.
+    let mut b = pool.start(fake(&[]), other.clone(), other_json).unwrap();
+    assert_eq!(pool.idle(), 0);
+    assert_eq!(b.sidecar_pid(), pid);
+    b.reset(&start).unwrap();
+    let views = b.object_views().unwrap();
+    assert_eq!(views.len(), 1);
+    assert!(
+        views[0].object_id == "Bed|1|0" && views[0].pixels > 0,
+        "{views:?}"
+    );
+    // Another configuration gets its own sidecar.
+    let c = pool
+        .start(
+            ThorConfig {
+                width: 64,
+                height: 64,
+                ..fake(&[])
+            },
+            first.clone(),
+            HOUSE,
+        )
+        .unwrap();
+    assert_ne!(c.sidecar_pid(), pid);
+    drop((b, c));
+    assert_eq!(pool.idle(), 2);
+    // A sidecar that failed does not go back.
+    let mut d = pool
+        .start(
+            ThorConfig {
+                width: 64,
+                height: 64,
+                ..fake(&[("FAKE_THOR_DIE_AT", "2")])
+            },
+            first.clone(),
+            HOUSE,
+        )
+        .unwrap();
+    assert_eq!(
+        pool.idle(),
+        2,
+        "the 64 px sidecar was idle but its configuration differs (env)"
+    );
+    d.reset(&start).unwrap();
+    assert!(d.step(Action::MoveAhead).is_err());
+    drop(d);
+    assert_eq!(pool.idle(), 2);
 }

@@ -108,6 +108,18 @@ class Controller:
         print("fake ai2thor: starting", file=sys.stdout)  # must not reach the protocol stream
         self.grid = gridSize
         self.width, self.height = width, height
+        self.resets = 0
+        self._load(scene)
+
+    def reset(self, scene=None, **kwargs):
+        """A new house in the same controller, as ai2thor's Controller.reset(scene=house)."""
+        if not isinstance(scene, dict):
+            raise ValueError("the fake Controller takes a ProcTHOR house dict as scene")
+        self.resets += 1
+        self._load(scene)
+        return self.last_event
+
+    def _load(self, scene):
         self.rooms = [r["floorPolygon"] for r in scene["rooms"]]
         self.objects = []
         for o in flatten(scene.get("objects", [])):
