@@ -229,46 +229,67 @@ struct Cached {
 }
 
 /// Every answer of a generation, in a JSON-lines file synced after each one, so a killed run
-/// resumes without asking again. A torn last line is dropped.
+/// resumes without asking again. A torn last line is cut off the file when it is opened.
 #[derive(Debug)]
 pub struct ResponseCache {
     path: PathBuf,
     entries: HashMap<(String, u32), std::result::Result<String, String>>,
+    /// The file ends in a torn line (a killed run): the next answer starts a line of its own.
+    needs_newline: bool,
 }
 
 impl ResponseCache {
     /// Opens (or starts) the cache at `path`.
     pub fn open(path: &Path) -> Result<ResponseCache> {
         let mut entries = HashMap::new();
+        let mut needs_newline = false;
         if path.exists() {
             let text = std::fs::read_to_string(path).map_err(|source| DatasetError::Io {
                 path: path.to_owned(),
                 source,
             })?;
-            let lines: Vec<&str> = text.lines().collect();
-            for (i, line) in lines.iter().enumerate() {
-                if line.trim().is_empty() {
-                    continue;
-                }
-                match serde_json::from_str::<Cached>(line) {
-                    Ok(c) => {
-                        entries.insert((c.key, c.attempt), c.answer);
+            // A complete last line without its newline (edited by hand) needs one before
+            // the next answer; a torn last line (a killed run) is cut off the file.
+            let io = |source| DatasetError::Io {
+                path: path.to_owned(),
+                source,
+            };
+            let raw: Vec<&str> = text.split_inclusive('\n').collect();
+            let mut start = 0usize;
+            for (i, r) in raw.iter().enumerate() {
+                let line = r.trim_end_matches('\n');
+                let last_torn = i + 1 == raw.len() && !r.ends_with('\n');
+                needs_newline = last_torn;
+                if !line.trim().is_empty() {
+                    match serde_json::from_str::<Cached>(line) {
+                        Ok(c) => {
+                            entries.insert((c.key, c.attempt), c.answer);
+                        }
+                        Err(_) if last_torn => {
+                            let f = std::fs::OpenOptions::new()
+                                .write(true)
+                                .open(path)
+                                .map_err(io)?;
+                            f.set_len(start as u64).map_err(io)?;
+                            needs_newline = false;
+                        }
+                        Err(e) => {
+                            return Err(DatasetError::Json {
+                                path: path.to_owned(),
+                                line: i + 1,
+                                column: e.column(),
+                                message: format!("not a cached answer: {e}"),
+                            });
+                        }
                     }
-                    Err(_) if i + 1 == lines.len() && !text.ends_with('\n') => {}
-                    Err(e) => {
-                        return Err(DatasetError::Json {
-                            path: path.to_owned(),
-                            line: i + 1,
-                            column: e.column(),
-                            message: format!("not a cached answer: {e}"),
-                        });
-                    }
                 }
+                start += r.len();
             }
         }
         Ok(ResponseCache {
             path: path.to_owned(),
             entries,
+            needs_newline,
         })
     }
 
@@ -305,19 +326,16 @@ impl ResponseCache {
         if let Some(dir) = self.path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(io)?;
         }
-        // A torn last line of a killed run ends here: start on a line of its own.
-        let torn = std::fs::read(&self.path)
-            .ok()
-            .is_some_and(|b| !b.is_empty() && !b.ends_with(b"\n"));
         let mut f = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
             .open(&self.path)
             .map_err(io)?;
-        let text = format!("{}{line}\n", if torn { "\n" } else { "" });
+        let text = format!("{}{line}\n", if self.needs_newline { "\n" } else { "" });
         f.write_all(text.as_bytes())
             .and_then(|()| f.sync_data())
             .map_err(io)?;
+        self.needs_newline = false;
         self.entries.insert((key.to_owned(), attempt), answer);
         Ok(())
     }
@@ -501,6 +519,31 @@ mod tests {
             let e = parse_answer(bad).err().unwrap_or_default();
             assert!(e.contains(why), "{bad}: {e}");
         }
+    }
+
+    #[test]
+    fn a_torn_cache_line_is_dropped_and_the_next_answer_starts_its_own_line() {
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let path = dir.path().join("cache.jsonl");
+        let mut cache = ResponseCache::open(&path).unwrap_or_else(|e| panic!("{e}"));
+        cache
+            .put("k", 0, Ok("one".into()))
+            .unwrap_or_else(|e| panic!("{e}"));
+        // A run killed mid-write leaves half a line.
+        let mut text = std::fs::read_to_string(&path).unwrap_or_default();
+        text.push_str("{\"key\": \"k\", \"att");
+        std::fs::write(&path, text).unwrap_or_else(|e| panic!("{e}"));
+        let mut cache = ResponseCache::open(&path).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(cache.len(), 1);
+        cache
+            .put("k", 1, Err("timeout".into()))
+            .unwrap_or_else(|e| panic!("{e}"));
+        cache
+            .put("k", 2, Ok("three".into()))
+            .unwrap_or_else(|e| panic!("{e}"));
+        let cache = ResponseCache::open(&path).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(cache.len(), 3);
+        assert_eq!(cache.get("k", 2), Some(&Ok("three".to_owned())));
     }
 
     #[test]
