@@ -80,19 +80,27 @@ fn layout() -> Layout {
     v
 }
 
-/// Writes a CLIP folder; `edit` may change the tensor list first.
+/// Writes a CLIP folder: config.json and tokenizer.json by the library's stand-in writer,
+/// then the weights again from this file's own tensor list (names written out here, so the
+/// loader's layout is checked against an independent one); `edit` may change that list.
 fn write_clip(dir: &Path, edit: impl FnOnce(&mut Layout)) {
-    std::fs::create_dir_all(dir).unwrap();
-    let config = serde_json::json!({
-        "projection_dim": PROJ,
-        "text_config": {"hidden_size": TEXT, "intermediate_size": 2 * TEXT, "num_attention_heads": 4,
-                        "num_hidden_layers": 2, "max_position_embeddings": 77, "vocab_size": WORDS.len() + 3,
-                        "hidden_act": "quick_gelu"},
-        "vision_config": {"hidden_size": VISION, "intermediate_size": 2 * VISION, "num_attention_heads": 4,
-                          "num_hidden_layers": 2, "image_size": IMAGE, "patch_size": PATCH,
-                          "hidden_act": "quick_gelu"}
-    });
-    std::fs::write(dir.join("config.json"), config.to_string()).unwrap();
+    let shape = ddn_grounding::clip::ClipShape {
+        text_dim: TEXT,
+        text_mlp: 2 * TEXT,
+        text_heads: 4,
+        text_layers: 2,
+        text_positions: 77,
+        vocab: 0,
+        vision_dim: VISION,
+        vision_mlp: 2 * VISION,
+        vision_heads: 4,
+        vision_layers: 2,
+        image_size: IMAGE,
+        patch_size: PATCH,
+        channels: 3,
+        projection_dim: PROJ,
+    };
+    ddn_grounding::clip::write_random_checkpoint(dir, &shape, &WORDS, 5).unwrap();
     let mut tensors = layout();
     edit(&mut tensors);
     let mut rng = ChaCha8Rng::seed_from_u64(5);
@@ -123,31 +131,6 @@ fn write_clip(dir: &Path, edit: impl FnOnce(&mut Layout)) {
         })
         .collect();
     candle_core::safetensors::save(&map, dir.join("model.safetensors")).unwrap();
-    // Word-level tokenizer; the end token has the highest id, as in CLIP's vocabulary.
-    let mut vocab: HashMap<String, u32> = HashMap::new();
-    vocab.insert("[UNK]".into(), 0);
-    vocab.insert("<|startoftext|>".into(), 1);
-    for (i, w) in WORDS.iter().enumerate() {
-        vocab.insert((*w).into(), i as u32 + 2);
-    }
-    let eot = WORDS.len() as u32 + 2;
-    vocab.insert("<|endoftext|>".into(), eot);
-    let model = tokenizers::models::wordlevel::WordLevel::builder()
-        .vocab(vocab.into_iter().collect())
-        .unk_token("[UNK]".into())
-        .build()
-        .unwrap();
-    let mut tok = tokenizers::Tokenizer::new(model);
-    tok.with_pre_tokenizer(Some(tokenizers::pre_tokenizers::whitespace::Whitespace {}));
-    tok.with_post_processor(Some(
-        tokenizers::processors::template::TemplateProcessing::builder()
-            .try_single("<|startoftext|> $A <|endoftext|>")
-            .unwrap()
-            .special_tokens(vec![("<|startoftext|>", 1), ("<|endoftext|>", eot)])
-            .build()
-            .unwrap(),
-    ));
-    tok.save(dir.join("tokenizer.json"), false).unwrap();
 }
 
 fn picture(seed: u8, w: u32, h: u32) -> RgbImage {
