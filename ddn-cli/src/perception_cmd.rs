@@ -15,11 +15,12 @@ use ddn_attribute::{
 use ddn_dataset::ObjectType;
 use ddn_dataset::hash::{FNV_OFFSET, fnv64_words};
 use ddn_dataset::io::{DirLock, check_identity};
+use ddn_grounding::depth::depth_scores;
 use ddn_grounding::eval::{GroundTruth, PerceptionScores, nearest_type, score};
 use ddn_grounding::loss::Target;
 use ddn_grounding::train::{PerceptionTrainConfig, PerceptionTrainer, TrainingSet};
 use ddn_grounding::transfer::{TransferScore, score_transfer, transfer_queries};
-use ddn_grounding::{FrontEndConfig, Perception, RgbImage};
+use ddn_grounding::{DepthGrid, FrontEndConfig, Perception, RgbImage};
 use ddn_policy::eval::HouseSet;
 use ddn_policy::frames::{FrameConfig, LabelledFrame, sample_frames};
 use ddn_sim_bridge::{CameraConfig, GeneratorConfig, HouseSplit};
@@ -227,8 +228,10 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
         }
         format!("{h:016x}/{}", encoder.id())
     };
+    let depth: Vec<DepthGrid> = frames.iter().map(|f| f.depth.clone()).collect();
     drop(frames);
-    let data = TrainingSet::new(&model, &train, fingerprint)?;
+    let data = TrainingSet::new(&model, &train, fingerprint)?.with_depth(&model, &depth)?;
+    drop(depth);
     drop(train);
     note!(
         "{} training frames ({objects} objects of >= {} px) ready in {:.1} s",
@@ -293,6 +296,7 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
     // upper bound (privileged: the true boxes, embedded by the same head).
     let mut percepts = Vec::with_capacity(test.len());
     let mut seg = Vec::with_capacity(test.len());
+    let mut depth_pred = Vec::with_capacity(test.len());
     for chunk in test.chunks(32) {
         let images: Vec<RgbImage> = chunk.iter().map(|f| f.image.clone()).collect();
         let boxes: Vec<Vec<ddn_metrics::BBox>> = chunk
@@ -302,7 +306,18 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
         let heads = fe.forward(&fe.input_tensor(&images)?)?;
         percepts.extend(fe.percepts(&heads, &images)?);
         seg.extend(fe.box_percepts(&heads, &images, &boxes)?);
+        depth_pred.extend(fe.depth_grids(&heads)?.unwrap_or_default());
     }
+    // The depth head against the renderer's depth on the same grid.
+    let depth_truth = test
+        .iter()
+        .map(|f| f.depth.pooled(model.coarse_grid()))
+        .collect::<std::result::Result<Vec<_>, _>>()?;
+    let depth = if depth_pred.is_empty() {
+        None
+    } else {
+        Some(depth_scores(&depth_pred, &depth_truth)?)
+    };
     let truths = ground_truth(&test);
     let scores = score(&percepts, &truths, &table, fe.k());
     // Every true box is a proposal: k is the most objects a frame has.
@@ -310,6 +325,16 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
     let seg_scores = score(&seg, &truths, &table, most);
     let perceive_s = t_eval.elapsed().as_secs_f64();
     print_scores(&scores, &seg_scores, split_name(args.eval_split));
+    if let Some(d) = &depth {
+        out!(
+            "depth on the {0} × {0} grid: mean |log error| {1:.3} (a factor {2:.2}), within 25% in {3:.1}% of {4} cells",
+            model.coarse_grid(),
+            d.log_l1,
+            d.log_l1.exp(),
+            100.0 * d.delta1,
+            d.cells
+        );
+    }
 
     // Language → vision: the attribute module ranks the proposals of frames in view of a
     // satisfying object.
@@ -372,6 +397,9 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
             serde_json::to_value(&seg_scores)?,
         );
         m.insert("transfer".into(), transfer);
+        if let Some(d) = &depth {
+            m.insert("depth".into(), serde_json::to_value(d)?);
+        }
     }
     write_atomic(&out.join("eval.json"), &serde_json::to_string_pretty(&doc)?)?;
     examples(&out.join("examples"), &test, &percepts, &table)?;

@@ -351,14 +351,18 @@ pub fn perception_curves(
         &'static str,
         fn(&ddn_grounding::train::PerceptionLogEntry) -> f32,
     );
-    let parts: [Part; 4] = [
+    let parts: [Part; 5] = [
         ("total", |e| e.total),
         ("heatmap (focal)", |e| e.heat),
         ("boxes (1 - GIoU)", |e| e.boxes),
         ("embedding InfoNCE", |e| e.embedding),
+        ("depth (|log error|)", |e| e.depth),
     ];
+    // The depth line only for a front end with the depth head.
+    let has_depth = log.iter().any(|e| e.depth > 0.0);
     let lines: Vec<Line> = parts
         .iter()
+        .filter(|(name, _)| has_depth || !name.starts_with("depth"))
         .enumerate()
         .map(|(i, (name, f))| {
             let raw: Vec<(f64, f64)> = log

@@ -33,6 +33,7 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::decode::{HeadMaps, decode_peaks, nms};
+use crate::depth::{DEPTH_POOL, DepthGrid};
 use crate::error::{GroundingError, Result};
 use crate::image::RgbImage;
 use crate::perception::{DEFAULT_K, Percept, Perception, Proposal};
@@ -63,6 +64,11 @@ pub struct FrontEndConfig {
     pub min_score: f32,
     /// Proposals overlapping a better one by more than this IoU are dropped (1 keeps all).
     pub nms_iou: f32,
+    /// A depth head: log-depth predicted on the stride-8 grid, trained against the
+    /// renderer's depth, pooled to 4 × 4 into the global feature ([`crate::depth`]).
+    /// Checkpoints written before it existed have none.
+    #[serde(default)]
+    pub depth: bool,
 }
 
 impl FrontEndConfig {
@@ -78,11 +84,12 @@ impl FrontEndConfig {
             k: 5,
             min_score: 0.0,
             nms_iou: 1.0,
+            depth: true,
         }
     }
 
     /// The default: 128 × 128 input, widths 16-32-64, a 32-channel neck, k = 16,
-    /// embeddings of `dim`.
+    /// embeddings of `dim`, the depth head.
     pub fn new(dim: usize) -> FrontEndConfig {
         FrontEndConfig {
             input: 128,
@@ -92,6 +99,7 @@ impl FrontEndConfig {
             k: DEFAULT_K,
             min_score: 0.05,
             nms_iou: 0.7,
+            depth: true,
         }
     }
 
@@ -120,6 +128,13 @@ impl FrontEndConfig {
                 "input",
                 self.input.to_string(),
                 "16..=1024 pixels, a multiple of 16",
+            );
+        }
+        if self.depth && !self.coarse_grid().is_multiple_of(DEPTH_POOL) {
+            return bad(
+                "input",
+                self.input.to_string(),
+                "a multiple of 32 pixels with the depth head (its stride-8 grid is pooled to 4 × 4)",
             );
         }
         if self.dim == 0 {
@@ -152,8 +167,12 @@ pub struct Heads {
     pub ltrb: Tensor,
     /// Coarse features, (n, coarse width, h / 2, w / 2): the embedding head's input.
     pub coarse: Tensor,
-    /// The global feature: coarse features averaged over the grid, (n, coarse width).
+    /// The global feature: coarse features averaged over the grid, (n, coarse width), and
+    /// with the depth head the predicted log-depth pooled to 4 × 4 after them,
+    /// (n, coarse width + 16).
     pub global: Tensor,
+    /// With the depth head: predicted log-depth on the coarse grid, (n, 1, h / 2, w / 2).
+    pub depth: Option<Tensor>,
 }
 
 /// The learned front end (see the [module docs](self)).
@@ -167,6 +186,7 @@ pub struct FrontEnd {
     heat: Conv2d,
     boxes: Conv2d,
     embed: Linear,
+    depth: Option<Conv2d>,
     device: Device,
 }
 
@@ -179,6 +199,9 @@ pub const BOX_VOTE: f32 = 0.7;
 /// CenterNet's prior for the heatmap bias, so training starts from p ≈ 0.1 everywhere
 /// instead of 0.5 (Zhou et al. 2019, §4; Lin et al. 2017, focal loss §4.1).
 const HEAT_PRIOR_BIAS: f32 = -2.19;
+
+/// The depth head's starting bias: log-depth 1 (2.7 m), about a room's mean.
+const DEPTH_PRIOR_BIAS: f32 = 1.0;
 
 /// `x` (n, c, h, w) to (n, c, 2h, 2w), nearest neighbour, through a broadcast (candle's
 /// `upsample_nearest2d` backward overwrites, instead of adding to, a gradient its input
@@ -228,6 +251,20 @@ impl FrontEnd {
         let heat = Conv2d::with_bias(s.pp("heat"), cfg.neck, 1, 1, 1, Some(HEAT_PRIOR_BIAS), rng)?;
         let boxes = Conv2d::new(s.pp("boxes"), cfg.neck, 4, 1, 1, rng)?;
         let embed = Linear::new(s.pp("embed"), wc, cfg.dim, rng)?;
+        // Drawn last, so the other weights of a seed are those of a front end without it.
+        let depth = if cfg.depth {
+            Some(Conv2d::with_bias(
+                s.pp("depth"),
+                wc,
+                1,
+                1,
+                1,
+                Some(DEPTH_PRIOR_BIAS),
+                rng,
+            )?)
+        } else {
+            None
+        };
         Ok(FrontEnd {
             cfg: cfg.clone(),
             backbone,
@@ -237,6 +274,7 @@ impl FrontEnd {
             heat,
             boxes,
             embed,
+            depth,
             device,
         })
     }
@@ -304,11 +342,28 @@ impl FrontEnd {
         let neck = self.neck.forward(&fused)?.relu()?;
         let neck = self.hidden.forward(&neck)?.relu()?;
         let raw = self.boxes.forward(&neck)?;
+        let pooled = coarse.mean((2, 3))?;
+        let (depth, global) = match &self.depth {
+            Some(head) => {
+                let d = head.forward(&coarse)?;
+                let (n, _, h, w) = d.dims4()?;
+                let p = DEPTH_POOL;
+                let grid = d
+                    .reshape((n, p, h / p, p, w / p))?
+                    .mean(4)?
+                    .mean(2)?
+                    .reshape((n, p * p))?;
+                let global = Tensor::cat(&[&pooled, &grid], 1)?;
+                (Some(d), global)
+            }
+            None => (None, pooled),
+        };
         Ok(Heads {
             heat_logits: self.heat.forward(&neck)?,
             ltrb: raw.clamp(-6f32, 6f32)?.exp()?,
-            global: coarse.mean((2, 3))?,
+            global,
             coarse,
+            depth,
         })
     }
 
@@ -408,6 +463,20 @@ impl FrontEnd {
                 }
             })
             .collect())
+    }
+
+    /// The predicted log-depth grids of a batch's heads (none without the depth head).
+    pub fn depth_grids(&self, heads: &Heads) -> Result<Option<Vec<DepthGrid>>> {
+        let Some(d) = &heads.depth else {
+            return Ok(None);
+        };
+        let (n, _, h, _) = d.dims4()?;
+        let v: Vec<Vec<f32>> = d.to_dtype(DType::F32)?.reshape((n, h * h))?.to_vec2()?;
+        Ok(Some(
+            v.into_iter()
+                .map(|log_depth| DepthGrid { side: h, log_depth })
+                .collect(),
+        ))
     }
 
     /// The embeddings (not normalised), (m, dim), of the coarse cells `rows` of a batch:
@@ -517,6 +586,11 @@ impl Perception for FrontEnd {
 
     fn global_dim(&self) -> usize {
         self.cfg.widths[2]
+            + if self.cfg.depth {
+                DEPTH_POOL * DEPTH_POOL
+            } else {
+                0
+            }
     }
 
     fn perceive(&self, image: &RgbImage) -> Result<Percept> {
@@ -567,10 +641,21 @@ mod tests {
         assert_eq!(heads.heat_logits.dims(), &[2, 1, 8, 8]);
         assert_eq!(heads.ltrb.dims(), &[2, 4, 8, 8]);
         assert_eq!(heads.coarse.dims(), &[2, 8, 4, 4]);
-        assert_eq!(heads.global.dims(), &[2, 8]);
+        // The coarse width and the 4 × 4 pooled depth.
+        assert_eq!(heads.global.dims(), &[2, 8 + 16]);
+        assert_eq!(heads.depth.as_ref().unwrap().dims(), &[2, 1, 4, 4]);
+        assert_eq!(fe.global_dim(), 24);
+        let b: Vec<f32> = params.get("depth.bias").unwrap().to_vec1().unwrap();
+        assert_eq!(b, vec![DEPTH_PRIOR_BIAS]);
+        // The pooled depth in the global feature is the depth grid (4 × 4 here).
+        let grids = fe.depth_grids(&heads).unwrap().unwrap();
+        let g: Vec<f32> = heads.global.get(1).unwrap().to_vec1().unwrap();
+        for (a, b) in g[8..].iter().zip(&grids[1].log_depth) {
+            assert!((a - b).abs() < 1e-6);
+        }
         let p = fe.perceive(&image(3, 64, 48)).unwrap();
         assert!(!p.proposals.is_empty() && p.proposals.len() <= 5);
-        assert_eq!(p.global.len(), 8);
+        assert_eq!(p.global.len(), 24);
         for q in &p.proposals {
             assert_eq!(q.embedding.len(), 6);
             let n: f32 = q.embedding.iter().map(|x| x * x).sum();
@@ -646,7 +731,8 @@ mod tests {
         let emb = fe.embed_rows(&heads, &rows).unwrap();
         let loss = (heads.heat_logits.sum_all().unwrap()
             + heads.ltrb.sqr().unwrap().sum_all().unwrap()
-            + emb.sqr().unwrap().sum_all().unwrap())
+            + emb.sqr().unwrap().sum_all().unwrap()
+            + heads.depth.as_ref().unwrap().sum_all().unwrap())
         .unwrap();
         let grads = loss.backward().unwrap();
         let missing = ddn_attribute::nn::missing_gradients(&params, &grads).unwrap();
@@ -668,10 +754,40 @@ mod tests {
     }
 
     #[test]
+    fn a_config_written_before_the_depth_head_has_none() {
+        let old =
+            r#"{"input":32,"widths":[4,8,8],"neck":4,"dim":6,"k":5,"min_score":0.0,"nms_iou":1.0}"#;
+        let cfg: FrontEndConfig = serde_json::from_str(old).unwrap();
+        assert!(!cfg.depth);
+        let (fe, params) =
+            FrontEnd::init(&cfg, &Device::Cpu, &mut ChaCha8Rng::seed_from_u64(1)).unwrap();
+        assert!(params.get("depth.weight").is_none());
+        assert_eq!(fe.global_dim(), 8);
+        let heads = fe
+            .forward(&fe.input_tensor(&[image(3, 32, 32)]).unwrap())
+            .unwrap();
+        assert!(heads.depth.is_none() && fe.depth_grids(&heads).unwrap().is_none());
+        assert_eq!(heads.global.dims(), &[1, 8]);
+        // The other weights of a seed do not depend on the depth head.
+        let (_, with) =
+            FrontEnd::init(&small(), &Device::Cpu, &mut ChaCha8Rng::seed_from_u64(1)).unwrap();
+        let embed = |p: &Params| -> Vec<f32> {
+            let w = p.get("embed.weight").unwrap();
+            w.flatten_all().unwrap().to_vec1().unwrap()
+        };
+        assert_eq!(embed(&params), embed(&with));
+    }
+
+    #[test]
     fn bad_configs_name_their_field() {
         let mut c = small();
         c.input = 40;
         assert!(c.validate().unwrap_err().to_string().contains("input"));
+        let mut c = small();
+        c.input = 48;
+        assert!(c.validate().unwrap_err().to_string().contains("depth head"));
+        c.depth = false;
+        c.validate().unwrap();
         let mut c = small();
         c.k = 0;
         assert!(c.validate().unwrap_err().to_string().contains("k = 0"));

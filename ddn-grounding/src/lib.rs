@@ -18,7 +18,8 @@
 //!   with TTFNet-style box heads (an objectness heatmap and distances to the box's sides)
 //!   and an embedding head into the text space; [`decode`]: peaks and NMS;
 //!   [`FrontEnd::perceive_boxes`]: the segmentation-proposal upper bound (true boxes,
-//!   learned embeddings; privileged).
+//!   learned embeddings; privileged); [`depth`]: the coarse depth it learns from RGB, so
+//!   its global feature says where there is room to move.
 //! - [`loss`] and [`train`]: its targets, losses (focal, GIoU, symmetric InfoNCE against the
 //!   type phrases), a resumable trainer and [`train::load_front_end_for`]; [`eval`] and
 //!   [`matching`]: box and type scores; [`transfer`]: does the attribute module, trained on
@@ -48,6 +49,7 @@
 
 pub mod clip;
 pub mod decode;
+pub mod depth;
 mod error;
 pub mod eval;
 pub mod front_end;
@@ -60,6 +62,7 @@ pub mod train;
 pub mod transfer;
 pub mod vg;
 
+pub use depth::DepthGrid;
 pub use error::{GroundingError, Result};
 pub use front_end::{FrontEnd, FrontEndConfig, Heads};
 pub use image::RgbImage;

@@ -42,6 +42,9 @@ pub struct GridTargets {
     pub objects: usize,
     /// Positive (centre) cells of the heatmap (the focal loss's denominator).
     pub centres: usize,
+    /// True log-depth on the coarse grid, row-major, when the frame has depth (the depth
+    /// head's target).
+    pub depth: Option<Vec<f32>>,
 }
 
 /// Gaussian values below this are outside an object's box-sample region (about the central
@@ -68,6 +71,13 @@ impl GridTargets {
             embeds: self.embeds.iter().map(|&(c, t)| (flip(c, gc), t)).collect(),
             objects: self.objects,
             centres: self.centres,
+            depth: self.depth.as_ref().map(|d| {
+                let mut m = d.clone();
+                for row in m.chunks_mut(gc) {
+                    row.reverse();
+                }
+                m
+            }),
         }
     }
 }
@@ -152,6 +162,7 @@ pub fn grid_targets(
         embeds: embeds.into_iter().collect(),
         objects: total.iter().filter(|&&t| t > 0.0).count(),
         centres: centres.len(),
+        depth: None,
     }
 }
 
@@ -166,6 +177,9 @@ pub struct Losses {
     pub boxes: f32,
     /// Symmetric InfoNCE of embeddings against type phrases.
     pub embedding: f32,
+    /// Mean absolute log-depth error of the depth head over the cells of the frames with
+    /// depth (0 without the head or without depth).
+    pub depth: f32,
 }
 
 /// Weights and the InfoNCE temperature.
@@ -175,6 +189,8 @@ pub struct LossWeights {
     pub boxes: f64,
     /// Embedding loss weight.
     pub embedding: f64,
+    /// Depth loss weight.
+    pub depth: f64,
     /// InfoNCE temperature.
     pub temperature: f64,
 }
@@ -184,6 +200,7 @@ impl Default for LossWeights {
         LossWeights {
             boxes: 5.0,
             embedding: 1.0,
+            depth: 1.0,
             temperature: 0.07,
         }
     }
@@ -314,11 +331,35 @@ pub fn losses(
         emb_v = emb.to_scalar()?;
         total = (total + (emb * w.embedding)?)?;
     }
+    // Depth: the mean over cells of a smooth |predicted − true| log-depth (sqrt(d² + ε²),
+    // whose gradient is defined at 0), over the frames that have depth.
+    let mut depth_v = 0f32;
+    if let Some(d) = &heads.depth {
+        let (_, _, dh, dw) = d.dims4()?;
+        let (mut idx, mut truth) = (Vec::new(), Vec::new());
+        for (b, t) in targets.iter().enumerate() {
+            if let Some(v) = &t.depth {
+                idx.push(b as u32);
+                truth.extend_from_slice(v);
+            }
+        }
+        if !idx.is_empty() {
+            let m = idx.len();
+            let pred = d
+                .reshape((n, dh * dw))?
+                .index_select(&Tensor::from_vec(idx, m, dev)?, 0)?;
+            let diff = (pred - Tensor::from_vec(truth, (m, dh * dw), dev)?)?;
+            let l = ((diff.sqr()? + 1e-4)?.sqrt()? - 1e-2)?.mean_all()?;
+            depth_v = l.to_scalar()?;
+            total = (total + (l * w.depth)?)?;
+        }
+    }
     Ok(Losses {
         heat: heat.to_scalar()?,
         total,
         boxes: boxes_v,
         embedding: emb_v,
+        depth: depth_v,
     })
 }
 
@@ -414,6 +455,12 @@ mod tests {
             }
             assert!((x.2 - y.2).abs() < 1e-5);
         }
+        // Depth mirrors with the frame: the tiny config's coarse grid is 4 × 4.
+        let mut d = grid_targets(&cfg(), 64.0, 64.0, &objects);
+        d.depth = Some((0..16).map(|i| i as f32).collect());
+        let m = d.mirrored(&cfg()).depth.unwrap();
+        assert_eq!(&m[..4], &[3.0, 2.0, 1.0, 0.0]);
+        assert_eq!(d.mirrored(&cfg()).mirrored(&cfg()), d);
     }
 
     #[test]

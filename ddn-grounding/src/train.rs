@@ -12,6 +12,7 @@ use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::depth::DepthGrid;
 use crate::error::{GroundingError, Result};
 use crate::front_end::{FrontEnd, FrontEndConfig};
 use crate::image::RgbImage;
@@ -86,25 +87,40 @@ pub struct PerceptionLogEntry {
     pub embedding: f32,
     /// Learning rate.
     pub lr: f32,
+    /// Depth loss (0 without the depth head; absent from older logs).
+    #[serde(default)]
+    pub depth: f32,
 }
 
 impl PerceptionLogEntry {
-    fn bits(&self) -> (usize, [u32; 5]) {
+    fn bits(&self) -> (usize, Vec<u32>) {
         (
             self.step,
-            [self.total, self.heat, self.boxes, self.embedding, self.lr].map(f32::to_bits),
+            [
+                self.total,
+                self.heat,
+                self.boxes,
+                self.embedding,
+                self.lr,
+                self.depth,
+            ]
+            .map(f32::to_bits)
+            .to_vec(),
         )
     }
 
-    fn from_bits((step, b): (usize, [u32; 5])) -> PerceptionLogEntry {
-        let [total, heat, boxes, embedding, lr] = b.map(f32::from_bits);
+    /// From [`PerceptionLogEntry::bits`]: five values in logs written before the depth
+    /// head, six since.
+    fn from_bits((step, b): (usize, Vec<u32>)) -> PerceptionLogEntry {
+        let v = |i: usize| b.get(i).copied().map_or(0.0, f32::from_bits);
         PerceptionLogEntry {
             step,
-            total,
-            heat,
-            boxes,
-            embedding,
-            lr,
+            total: v(0),
+            heat: v(1),
+            boxes: v(2),
+            embedding: v(3),
+            lr: v(4),
+            depth: v(5),
         }
     }
 }
@@ -147,6 +163,25 @@ impl TrainingSet {
             targets,
             fingerprint,
         })
+    }
+
+    /// The same set with each frame's depth (in frame order) as the depth head's target,
+    /// pooled to the coarse grid of `cfg`; the fingerprint notes it. A count or a grid that
+    /// does not fit is an error naming it.
+    pub fn with_depth(mut self, cfg: &FrontEndConfig, depth: &[DepthGrid]) -> Result<Self> {
+        if depth.len() != self.images.len() {
+            return Err(GroundingError::Image(format!(
+                "{} depth grids for {} training frames",
+                depth.len(),
+                self.images.len()
+            )));
+        }
+        let g = cfg.coarse_grid();
+        for (t, d) in self.targets.iter_mut().zip(depth) {
+            t.depth = Some(d.pooled(g)?.log_depth);
+        }
+        self.fingerprint.push_str("+depth");
+        Ok(self)
     }
 
     /// Frames in the set.
@@ -270,6 +305,7 @@ impl PerceptionTrainer {
             boxes: l.boxes,
             embedding: l.embedding,
             lr: lr as f32,
+            depth: l.depth,
         };
         self.log.push(e);
         Ok(e)
@@ -308,7 +344,7 @@ impl PerceptionTrainer {
             &self.params,
             &mut self.opt,
         )?;
-        let log: Vec<(usize, [u32; 5])> = checkpoint::metadata_value(path, &meta, "log")?;
+        let log: Vec<(usize, Vec<u32>)> = checkpoint::metadata_value(path, &meta, "log")?;
         self.step = step;
         self.log = log.into_iter().map(PerceptionLogEntry::from_bits).collect();
         Ok(())

@@ -5,7 +5,7 @@
 
 use ddn_dataset::ObjectType;
 use ddn_dataset::hash::splitmix;
-use ddn_grounding::RgbImage;
+use ddn_grounding::{DepthGrid, RgbImage};
 use ddn_metrics::BBox;
 use ddn_sim_bridge::action::{HORIZON_MAX_DEG, HORIZON_MIN_DEG, LOOK_DEG, YAWS};
 use ddn_sim_bridge::{
@@ -49,6 +49,24 @@ pub struct LabelledFrame {
     pub image: RgbImage,
     /// The objects with at least [`FrameConfig::min_pixels`] pixels, in object order.
     pub objects: Vec<LabelledBox>,
+    /// The renderer's depth as mean log-depth on a [`DEPTH_GRID`]² grid (the front end's
+    /// depth target).
+    pub depth: DepthGrid,
+}
+
+/// Cells a side of a labelled frame's depth grid: a multiple of the front end's stride-8
+/// grid at its 128-pixel input (16) and of the 4 × 4 pooling.
+pub const DEPTH_GRID: usize = 32;
+
+/// A frame's depth as a [`DEPTH_GRID`]² grid.
+pub fn depth_grid(frame: &Frame) -> Result<DepthGrid> {
+    DepthGrid::from_depth(
+        &frame.depth,
+        frame.width as usize,
+        frame.height as usize,
+        DEPTH_GRID.min(frame.width.min(frame.height) as usize),
+    )
+    .map_err(|e| PolicyError::Episodes(format!("frame depth: {e}")))
 }
 
 /// How frames are sampled.
@@ -143,6 +161,7 @@ pub fn sample_frames(houses: &HouseSet, cfg: &FrameConfig, n: usize) -> Result<V
                 pose,
                 image: rgb_image(&frame)?,
                 objects,
+                depth: depth_grid(&frame)?,
             })
         })
         .collect()

@@ -150,6 +150,7 @@ fn small_front_end() -> FrontEndConfig {
         k: 5,
         min_score: 0.0,
         nms_iou: 1.0,
+        depth: true,
     }
 }
 

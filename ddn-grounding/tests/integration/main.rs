@@ -8,7 +8,7 @@ mod clip;
 use candle_core::{Device, Tensor};
 use ddn_attribute::nn::{AdamW, AdamWConfig, l2_normalize};
 use ddn_grounding::loss::{LossWeights, Target, grid_targets, losses};
-use ddn_grounding::{FrontEnd, FrontEndConfig, RgbImage};
+use ddn_grounding::{DepthGrid, FrontEnd, FrontEndConfig, RgbImage};
 use ddn_metrics::BBox;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -37,6 +37,19 @@ fn frame(rng: &mut ChaCha8Rng) -> (RgbImage, Vec<Target>) {
     (RgbImage::new(64, 64, px).unwrap(), targets)
 }
 
+/// The frame's depth: 4 m of background, 1 m on its rectangles.
+fn depth_of(targets: &[Target]) -> DepthGrid {
+    let mut d = vec![4f32; 64 * 64];
+    for t in targets {
+        for y in t.bbox.y0 as usize..t.bbox.y1 as usize {
+            for x in t.bbox.x0 as usize..t.bbox.x1 as usize {
+                d[y * 64 + x] = 1.0;
+            }
+        }
+    }
+    DepthGrid::from_depth(&d, 64, 64, 32).unwrap()
+}
+
 #[test]
 fn a_short_run_on_synthetic_frames_lowers_every_loss() {
     let cfg = FrontEndConfig {
@@ -47,6 +60,7 @@ fn a_short_run_on_synthetic_frames_lowers_every_loss() {
         k: 4,
         min_score: 0.05,
         nms_iou: 0.7,
+        depth: true,
     };
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     let (fe, params) = FrontEnd::init(&cfg, &Device::Cpu, &mut rng).unwrap();
@@ -59,7 +73,11 @@ fn a_short_run_on_synthetic_frames_lowers_every_loss() {
     let images: Vec<RgbImage> = data.iter().map(|d| d.0.clone()).collect();
     let targets: Vec<_> = data
         .iter()
-        .map(|d| grid_targets(&cfg, 64.0, 64.0, &d.1))
+        .map(|d| {
+            let mut t = grid_targets(&cfg, 64.0, 64.0, &d.1);
+            t.depth = Some(depth_of(&d.1).pooled(cfg.coarse_grid()).unwrap().log_depth);
+            t
+        })
         .collect();
     let x = fe.input_tensor(&images).unwrap();
     let mut opt = AdamW::new(
@@ -96,6 +114,12 @@ fn a_short_run_on_synthetic_frames_lowers_every_loss() {
         first.embedding,
         last.embedding
     );
+    assert!(
+        last.depth < first.depth * 0.7,
+        "depth {} → {}",
+        first.depth,
+        last.depth
+    );
 }
 
 #[test]
@@ -109,6 +133,7 @@ fn a_paused_run_resumes_to_the_same_bits_and_a_damaged_or_foreign_checkpoint_is_
         k: 4,
         min_score: 0.05,
         nms_iou: 0.7,
+        depth: true,
     };
     let mut rng = ChaCha8Rng::seed_from_u64(9);
     let table: Vec<f32> = (0..TYPES * 8)
@@ -117,7 +142,21 @@ fn a_paused_run_resumes_to_the_same_bits_and_a_damaged_or_foreign_checkpoint_is_
     let phrases =
         l2_normalize(&Tensor::from_vec(table, (TYPES, 8), &Device::Cpu).unwrap()).unwrap();
     let frames: Vec<_> = (0..12).map(|_| frame(&mut rng)).collect();
-    let data = || TrainingSet::new(&cfg, &frames, "synthetic-12".into()).unwrap();
+    let depth: Vec<DepthGrid> = frames.iter().map(|f| depth_of(&f.1)).collect();
+    let data = || {
+        TrainingSet::new(&cfg, &frames, "synthetic-12".into())
+            .unwrap()
+            .with_depth(&cfg, &depth)
+            .unwrap()
+    };
+    assert!(
+        TrainingSet::new(&cfg, &frames, "x".into())
+            .unwrap()
+            .with_depth(&cfg, &depth[..3])
+            .unwrap_err()
+            .to_string()
+            .contains("3 depth grids for 12 training frames")
+    );
     let tc = PerceptionTrainConfig {
         steps: 8,
         batch: 4,
@@ -143,6 +182,7 @@ fn a_paused_run_resumes_to_the_same_bits_and_a_damaged_or_foreign_checkpoint_is_
         resumed.step().unwrap();
     }
     assert_eq!(resumed.log(), straight.log());
+    assert!(resumed.log().iter().all(|e| e.depth > 0.0));
     assert_eq!(
         resumed.params().export().unwrap(),
         straight.params().export().unwrap()

@@ -35,6 +35,7 @@ fn tiny_encoder_scored(attribute: bool, min_score: f32) -> StepEncoder {
         k: 5,
         min_score,
         nms_iou: 1.0,
+        depth: true,
     };
     let (fe, _) = FrontEnd::init(&cfg, &dev, &mut rng).unwrap();
     let module = attribute.then(|| {
