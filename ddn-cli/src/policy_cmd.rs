@@ -17,7 +17,8 @@ use ddn_grounding::Perception;
 use ddn_grounding::clip::ClipEncoder;
 use ddn_policy::eval::HouseSet;
 use ddn_policy::learned::prepare::{
-    closed_loop, dagger_trajectories, featurize, validation_episodes,
+    Behaviour, closed_loop, closed_loop_rollouts, dagger_trajectories, featurize,
+    validation_episodes,
 };
 use ddn_policy::learned::store::{FeatureStore, StoreShape, build_store, build_store_shard};
 use ddn_policy::learned::train::{
@@ -133,6 +134,7 @@ pub struct PolicyArgs {
     eval_every: usize,
     /// DAgger rounds after behaviour cloning (0..=20): the policy drives fresh training
     /// episodes, the expert labels each pose visited, training goes on over all the data.
+    /// Rerunning a run with more rounds continues it from its last round.
     #[arg(long, default_value_t = 0, value_parser = RangedU64ValueParser::<usize>::new().range(0..=20))]
     dagger: usize,
     /// Episodes a DAgger round (1..=100000).
@@ -357,6 +359,25 @@ pub fn load_step_encoder(
 }
 
 /// FNV-64 of a file's bytes, in hex (run identities name their inputs by it).
+/// A fingerprint of variables by their names, shapes and values (the same in every
+/// process, unlike the bytes of a safetensors file written from them).
+pub fn fingerprint_params(params: &ddn_attribute::nn::Params) -> Result<String> {
+    let mut h = FNV_OFFSET;
+    for (name, (shape, values)) in params.export()? {
+        h = fnv64_words(h, name.as_bytes());
+        for d in shape {
+            h = fnv64_words(h, &(d as u64).to_le_bytes());
+        }
+        let bytes: Vec<u8> = values
+            .iter()
+            .flat_map(|v| v.to_bits().to_le_bytes())
+            .collect();
+        h = fnv64_words(h, &bytes);
+    }
+    Ok(format!("{h:016x}"))
+}
+
+/// A fingerprint of a file's bytes.
 pub fn fingerprint_file(path: &Path) -> Result<String> {
     let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
     Ok(format!("{:016x}", fnv64_words(FNV_OFFSET, &bytes)))
@@ -600,7 +621,9 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
                 "val_episodes": args.val_episodes,
                 "eval_every": args.eval_every,
                 "acting": args.acting,
-                "dagger": [args.dagger, args.dagger_episodes, args.dagger_epochs],
+                // Not the number of rounds: a rerun with more rounds continues the run
+                // (rounds are sequential and each is checkpointed).
+                "dagger": {"episodes": args.dagger_episodes, "epochs": args.dagger_epochs},
                 "dataset": args.dataset.describe(),
             }),
         )?;
@@ -805,11 +828,11 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
                 demands: Arc::new(DemandTable(table)),
                 device: device.clone(),
             });
-            let weights_fp = {
-                let tmp = out.join(format!("dagger-{round}-policy.safetensors"));
-                current.save_policy(&tmp)?;
-                fingerprint_file(&tmp)?
-            };
+            // The policy's weights by content: the file's bytes are not a fingerprint, as
+            // safetensors writes its metadata in a hash map's order, which changes from one
+            // process to the next (a resumed run would not find its own rounds).
+            current.save_policy(&out.join(format!("dagger-{round}-policy.safetensors")))?;
+            let weights_fp = fingerprint_params(current.params())?;
             let id = json!({"dagger_round": round, "policy": weights_fp, "episodes": args.dagger_episodes,
                             "perception": perception_fp, "attribute": attribute_fp, "slots": step_enc.kind()}).to_string();
             let pb = bar(eps.len() as u64, "DAgger rollouts");
@@ -1205,13 +1228,13 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
     });
     let camera = CameraConfig::with_size(args.size, args.size);
     out!(
-        "| {} ({}) acting | validation NSR | Done called | mean steps |",
+        "| {} ({}) acting | validation NSR | Done called | mean steps | MoveAhead | turns | looks | blocked moves | repeated blocks | positions | longest stay |",
         spec.name,
         args.weights
     );
-    out!("|---|---:|---:|---:|");
+    out!("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     for acting in [ActingArg::Greedy, ActingArg::Sample, ActingArg::SampleMoves] {
-        let (nsr, records) = closed_loop(&eps, &houses, camera, |e| {
+        let (nsr, rollouts) = closed_loop_rollouts(&eps, &houses, camera, |e| {
             DdnAgent::with_acting(
                 spec.name.clone(),
                 models.clone(),
@@ -1219,12 +1242,21 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
                 ddn_dataset::hash::keyed_seed(0, &e.id),
             )
         })?;
-        let done = records.iter().filter(|r| r.called_done).count();
-        let steps: u32 = records.iter().map(|r| r.steps).sum();
+        let b = Behaviour::of(&rollouts);
+        let done = rollouts.iter().filter(|r| r.record.called_done).count();
+        let steps: u32 = rollouts.iter().map(|r| r.record.steps).sum();
+        let s = b.action_share;
         out!(
-            "| {acting:?} | {nsr:.3} | {done}/{} | {:.1} |",
-            records.len(),
-            f64::from(steps) / records.len().max(1) as f64
+            "| {acting:?} | {nsr:.3} | {done}/{} | {:.1} | {:.2} | {:.2} | {:.2} | {:.2} | {} | {:.1} | {:.1} |",
+            rollouts.len(),
+            f64::from(steps) / rollouts.len().max(1) as f64,
+            s[0],
+            s[1] + s[2],
+            s[3] + s[4],
+            b.blocked_moves,
+            b.repeated_blocked,
+            b.distinct_positions,
+            b.longest_stay
         );
     }
     note!(
@@ -1233,4 +1265,30 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
         t0.elapsed().as_secs_f64()
     );
     Ok(())
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+    use ddn_attribute::nn::{Init, Params};
+    use rand::SeedableRng;
+
+    #[test]
+    fn a_params_fingerprint_follows_the_values_not_the_file() {
+        let dev = candle_core::Device::Cpu;
+        let make = |seed: u64| {
+            let mut p = Params::new(&dev);
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            p.root()
+                .var("w", &[2, 3], Init::Uniform(0.5), &mut rng)
+                .unwrap();
+            p
+        };
+        let (a, b, c) = (make(1), make(1), make(2));
+        let fa = fingerprint_params(&a).unwrap();
+        assert_eq!(fa, fingerprint_params(&b).unwrap());
+        assert_ne!(fa, fingerprint_params(&c).unwrap());
+        assert_eq!(fa.len(), 16);
+    }
 }

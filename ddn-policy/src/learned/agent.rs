@@ -170,7 +170,15 @@ impl Agent for DdnAgent {
             .encoder
             .encode(std::slice::from_ref(&image), &self.demand)?
             .remove(0);
-        let batch = step_batch(&features, &self.demand, self.prev, m.encoder.k(), &m.device)?;
+        // The previous action as the policy reads it: a blocked move is its own value.
+        let prev = match Action::from_index(self.prev) {
+            Some(a) => m
+                .policy
+                .config()
+                .previous_action(a, obs.last_action_success),
+            None => self.prev,
+        };
+        let batch = step_batch(&features, &self.demand, prev, m.encoder.k(), &m.device)?;
         let state = match &self.state {
             Some(s) => s,
             None => return Err(PolicyError::Model("act before reset".into())),

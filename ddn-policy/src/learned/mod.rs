@@ -6,13 +6,17 @@
 //! wrapper ([`grounding`]).
 //!
 //! Each step, the frame goes through the perception front end (k = 16 proposals with
-//! 384-d text-space embeddings and a 64-d global feature); each proposal's embedding goes
+//! 384-d text-space embeddings and a global feature: 64 pooled features and, with the
+//! depth head, 16 values of predicted log-depth); each proposal's embedding goes
 //! with the demand's MiniLM feature through the attribute module to a 512-d attribute
 //! feature (L2-normalised), and its attribute score (the cosine with the attribute feature
 //! of the demand's own text in the object slot) is computed. The policy turns each proposal
 //! into a token, fuses the tokens, reads them with a query made of the demand and the global
 //! feature, and feeds the result with the previous action to a 2-layer LSTM and a six-way
-//! head.
+//! head. The previous action tells a blocked MoveAhead from one that moved
+//! ([`PolicyConfig::blocked_move`]), and [`prepare::Behaviour`] summarises how an agent
+//! moves (blocked moves, positions visited), which is how the policy that walked into
+//! walls was found.
 //!
 //! **What is frozen.** The text encoder, the front end and the attribute module are frozen
 //! during policy training; only the policy learns. The paper fine-tunes everything, but on

@@ -24,6 +24,9 @@ use crate::error::{PolicyError, Result};
 pub const ACTIONS: usize = 6;
 /// The "previous action" of an episode's first step.
 pub const START_ACTION: usize = ACTIONS;
+/// The "previous action" after a MoveAhead that did not move (blocked: AI2-THOR's
+/// `lastActionSuccess` false), for a policy with [`PolicyConfig::blocked_move`].
+pub const BLOCKED_MOVE: usize = ACTIONS + 1;
 /// Per-proposal scalars a token reads besides its slot feature: the box (x0, y0, x1, y1 as
 /// fractions of the frame), the objectness, and the proposal's attribute score for the
 /// demand (see [`StepFeatures::scores`](super::StepFeatures::scores)).
@@ -57,6 +60,13 @@ pub struct PolicyConfig {
     pub lstm_layers: usize,
     /// Dropout in training, in [0, 1).
     pub dropout: f32,
+    /// Whether the previous-action input tells a blocked MoveAhead ([`BLOCKED_MOVE`]) from
+    /// one that moved: the collision bit every simulator reports (AI2-THOR's
+    /// `lastActionSuccess`), which the paper's agent did not read. Without it a policy that
+    /// meets a wall sees the same frame and the same previous action again, and repeats
+    /// itself. Configurations written before it existed have none.
+    #[serde(default)]
+    pub blocked_move: bool,
 }
 
 impl PolicyConfig {
@@ -76,6 +86,7 @@ impl PolicyConfig {
             lstm_hidden: 256,
             lstm_layers: 2,
             dropout: 0.1,
+            blocked_move: true,
         }
     }
 
@@ -105,6 +116,22 @@ impl PolicyConfig {
             other => Err(PolicyError::Model(format!(
                 "unknown policy preset {other:?}; expected quick or paper"
             ))),
+        }
+    }
+
+    /// Values the previous-action input takes: the six actions, [`START_ACTION`] and, with
+    /// [`PolicyConfig::blocked_move`], [`BLOCKED_MOVE`].
+    pub fn previous_actions(&self) -> usize {
+        ACTIONS + 1 + usize::from(self.blocked_move)
+    }
+
+    /// The previous-action input after `action`, which `moved` says did what it says: a
+    /// blocked MoveAhead is [`BLOCKED_MOVE`] when the policy reads it.
+    pub fn previous_action(&self, action: Action, moved: bool) -> usize {
+        if self.blocked_move && action == Action::MoveAhead && !moved {
+            BLOCKED_MOVE
+        } else {
+            action.index()
         }
     }
 
@@ -225,7 +252,7 @@ impl DdnPolicy {
         let out_ln = LayerNorm::new(s.pp("out_ln"), d)?;
         let action_emb = s.var(
             "action_embedding",
-            &[ACTIONS + 1, cfg.action_dim],
+            &[cfg.previous_actions(), cfg.action_dim],
             Init::Uniform(0.035),
             rng,
         )?;

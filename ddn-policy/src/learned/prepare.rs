@@ -10,6 +10,7 @@ use ddn_sim_bridge::{
     Simulator, targets_of,
 };
 use rayon::prelude::*;
+use serde::Serialize;
 
 use crate::agent::Agent;
 use crate::episodes::{HousePool, HouseSet, draw_retrying};
@@ -167,7 +168,23 @@ where
     A: Agent<Error = PolicyError>,
     M: Fn(&Episode) -> A + Sync,
 {
-    let records = episodes
+    let (nsr, rollouts) = closed_loop_rollouts(episodes, houses, camera, make_agent)?;
+    Ok((nsr, rollouts.into_iter().map(|r| r.record).collect()))
+}
+
+/// [`closed_loop`], keeping each episode's whole rollout (poses and actions) instead of its
+/// record alone.
+pub fn closed_loop_rollouts<A, M>(
+    episodes: &[Episode],
+    houses: &HouseSet,
+    camera: CameraConfig,
+    make_agent: M,
+) -> Result<(f32, Vec<crate::Rollout>)>
+where
+    A: Agent<Error = PolicyError>,
+    M: Fn(&Episode) -> A + Sync,
+{
+    let rollouts = episodes
         .par_iter()
         .map(|e| {
             let mut sim = houses.simulator(
@@ -178,14 +195,92 @@ where
                 },
             )?;
             let mut agent = make_agent(e);
-            Ok(run_episode(&mut sim, e, &mut agent)?.record)
+            run_episode(&mut sim, e, &mut agent)
         })
         .collect::<Result<Vec<_>>>()?;
-    let ok = records
+    let ok = rollouts
         .iter()
-        .filter(|r| Judge::DDN.score(r).navigation)
+        .filter(|r| Judge::DDN.score(&r.record).navigation)
         .count();
-    Ok((ok as f32 / records.len().max(1) as f32, records))
+    Ok((ok as f32 / rollouts.len().max(1) as f32, rollouts))
+}
+
+/// How an agent behaved over some rollouts: what it did, not whether it succeeded. For
+/// telling the ways a closed-loop policy fails apart (stopping too early, walking into
+/// walls, turning in place).
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct Behaviour {
+    /// Episodes summarised.
+    pub episodes: usize,
+    /// Share of all actions that were each action, in `Action::index` order.
+    pub action_share: [f64; 6],
+    /// Share of MoveAhead actions that left the agent where it was (blocked).
+    pub blocked_moves: f64,
+    /// Episodes in which the agent repeated a blocked MoveAhead right after a blocked one.
+    pub repeated_blocked: usize,
+    /// Mean number of distinct positions visited an episode (the start included).
+    pub distinct_positions: f64,
+    /// Mean over episodes of the longest run of consecutive steps at one position.
+    pub longest_stay: f64,
+}
+
+impl Behaviour {
+    /// The summary of `rollouts`.
+    pub fn of(rollouts: &[crate::Rollout]) -> Behaviour {
+        use ddn_sim_bridge::Action;
+        let mut counts = [0usize; 6];
+        let (mut moves, mut blocked) = (0usize, 0usize);
+        let mut b = Behaviour {
+            episodes: rollouts.len(),
+            ..Behaviour::default()
+        };
+        let (mut positions, mut stays) = (0usize, 0usize);
+        for r in rollouts {
+            let mut last_blocked = false;
+            let mut repeated = false;
+            for (i, a) in r.actions.iter().enumerate() {
+                counts[a.index()] += 1;
+                if *a == Action::MoveAhead {
+                    moves += 1;
+                    let stuck = match (r.poses.get(i), r.poses.get(i + 1)) {
+                        (Some(p), Some(q)) => p.ix == q.ix && p.iz == q.iz,
+                        _ => false,
+                    };
+                    if stuck {
+                        blocked += 1;
+                        repeated |= last_blocked;
+                    }
+                    last_blocked = stuck;
+                } else {
+                    last_blocked = false;
+                }
+            }
+            b.repeated_blocked += usize::from(repeated);
+            let mut seen: Vec<(i32, i32)> = r.poses.iter().map(|p| (p.ix, p.iz)).collect();
+            seen.sort_unstable();
+            seen.dedup();
+            positions += seen.len();
+            let (mut best, mut run) = (1usize, 1usize);
+            for w in r.poses.windows(2) {
+                run = if (w[0].ix, w[0].iz) == (w[1].ix, w[1].iz) {
+                    run + 1
+                } else {
+                    1
+                };
+                best = best.max(run);
+            }
+            stays += best;
+        }
+        let total: usize = counts.iter().sum();
+        for (s, c) in b.action_share.iter_mut().zip(counts) {
+            *s = c as f64 / total.max(1) as f64;
+        }
+        b.blocked_moves = blocked as f64 / moves.max(1) as f64;
+        let n = rollouts.len().max(1) as f64;
+        b.distinct_positions = positions as f64 / n;
+        b.longest_stay = stays as f64 / n;
+        b
+    }
 }
 
 /// DAgger's data (Ross et al. 2011): the current policy, as a [`DdnAgent`](crate::learned::DdnAgent) on `models`,
@@ -197,8 +292,9 @@ where
 ///
 /// The embedded simulator can afford this because the expert plans from any pose in
 /// milliseconds; while the policy follows the expert's plan the rest of that plan is reused
-/// (the tail of a shortest path is a shortest path), so the expert replans only where the
-/// policy leaves it.
+/// (the tail of a shortest path is a shortest path), and a step that leaves the pose where
+/// it was (a blocked move) keeps it too, so the expert replans only where the policy moves
+/// off it.
 pub fn dagger_trajectories(
     episodes: &[Episode],
     houses: &HouseSet,
@@ -260,19 +356,25 @@ pub fn dagger_trajectories(
                 global.extend_from_slice(&f.global);
                 labels.push(label.index() as u8);
                 prev.push(last);
-                last = action.index() as u8;
                 if action == Action::Done {
                     success = label == Action::Done;
                     break;
                 }
-                // Keep the rest of the plan when the policy took its step.
+                // Keep the rest of the plan when the policy took its step. When it did
+                // not, the plan still holds if the pose did not change (a blocked move, a
+                // look past the limit): the next step's check replans only where the pose
+                // left the plan.
                 if action == label {
                     actions.remove(0);
                     poses.remove(0);
-                } else {
-                    plan = None;
                 }
                 obs = sim.step(action)?.observation;
+                // What the policy reads next (a blocked move is its own value, as the
+                // agent sees it).
+                last = models
+                    .policy
+                    .config()
+                    .previous_action(action, obs.last_action_success) as u8;
             }
             let demand = models.demands.feature(&e.demand)?;
             Ok((
@@ -298,4 +400,77 @@ pub fn dagger_trajectories(
             .collect(),
         ok / n,
     ))
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+    use ddn_sim_bridge::{Action, Pose};
+
+    fn rollout(poses: &[(i32, i32, u8)], actions: &[Action]) -> crate::Rollout {
+        crate::Rollout {
+            record: EpisodeRecord {
+                episode_id: "e".into(),
+                setting: Setting::SeenHouseSeenInstruction,
+                seed: 0,
+                demand: "d".into(),
+                satisfying_types: Vec::new(),
+                called_done: actions.last() == Some(&Action::Done),
+                steps: actions.len() as u32,
+                objects: Vec::new(),
+                predicted_box: None,
+                path: Vec::new(),
+                shortest_path_m: 1.0,
+                failure: None,
+            },
+            poses: poses
+                .iter()
+                .map(|&(ix, iz, yaw)| Pose {
+                    ix,
+                    iz,
+                    yaw,
+                    horizon: 0,
+                })
+                .collect(),
+            actions: actions.to_vec(),
+            frames: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn behaviour_counts_blocked_moves_positions_and_stays() {
+        use Action::*;
+        // Moves, is blocked twice in a row, turns, moves, stops.
+        let a = rollout(
+            &[
+                (0, 0, 0),
+                (0, 1, 0),
+                (0, 1, 0),
+                (0, 1, 0),
+                (0, 1, 3),
+                (1, 1, 3),
+            ],
+            &[
+                MoveAhead,
+                MoveAhead,
+                MoveAhead,
+                RotateRight,
+                MoveAhead,
+                Done,
+            ],
+        );
+        // Turns in place and stops.
+        let b = rollout(&[(5, 5, 0), (5, 5, 1)], &[RotateRight, Done]);
+        let s = Behaviour::of(&[a, b]);
+        assert_eq!(s.episodes, 2);
+        assert!((s.action_share[0] - 4.0 / 8.0).abs() < 1e-12);
+        assert!((s.action_share[2] - 2.0 / 8.0).abs() < 1e-12);
+        assert!((s.blocked_moves - 2.0 / 4.0).abs() < 1e-12);
+        assert_eq!(s.repeated_blocked, 1);
+        assert!((s.distinct_positions - (3.0 + 1.0) / 2.0).abs() < 1e-12);
+        // Four steps at (0, 1) in a; two at (5, 5) in b.
+        assert!((s.longest_stay - (4.0 + 2.0) / 2.0).abs() < 1e-12);
+        assert_eq!(Behaviour::of(&[]), Behaviour::default());
+    }
 }

@@ -30,7 +30,45 @@ fn tiny_cfg() -> PolicyConfig {
         lstm_hidden: 8,
         lstm_layers: 2,
         dropout: 0.1,
+        blocked_move: false,
     }
+}
+
+/// [`tiny_cfg`] reading blocked moves.
+fn tiny_blocked_cfg() -> PolicyConfig {
+    PolicyConfig {
+        blocked_move: true,
+        ..tiny_cfg()
+    }
+}
+
+#[test]
+fn a_blocked_move_is_its_own_previous_action() {
+    use super::model::BLOCKED_MOVE;
+    use ddn_sim_bridge::Action;
+    let cfg = tiny_blocked_cfg();
+    assert_eq!(cfg.previous_actions(), ACTIONS + 2);
+    assert_eq!(cfg.previous_action(Action::MoveAhead, false), BLOCKED_MOVE);
+    assert_eq!(cfg.previous_action(Action::MoveAhead, true), 0);
+    // A look past the limit fails too, but only a blocked move is told apart.
+    assert_eq!(
+        cfg.previous_action(Action::LookUp, false),
+        Action::LookUp.index()
+    );
+    let old = tiny_cfg();
+    assert_eq!(old.previous_actions(), ACTIONS + 1);
+    assert_eq!(old.previous_action(Action::MoveAhead, false), 0);
+    // A configuration written before the field existed reads as without it.
+    let mut json = serde_json::to_value(&old).unwrap();
+    json.as_object_mut().unwrap().remove("blocked_move");
+    let back: PolicyConfig = serde_json::from_value(json).unwrap();
+    assert_eq!(back, old);
+    let (_, params) =
+        DdnPolicy::init(&cfg, &Device::Cpu, &mut ChaCha8Rng::seed_from_u64(3)).unwrap();
+    assert_eq!(
+        params.get("action_embedding").unwrap().dims(),
+        &[ACTIONS + 2, cfg.action_dim]
+    );
 }
 
 fn shape() -> StoreShape {
@@ -119,9 +157,11 @@ fn store(n: usize, seed: u64) -> FeatureStore {
 #[test]
 fn every_variable_gets_a_gradient_through_the_sequence_and_the_lstm() {
     let dev = Device::Cpu;
-    let data = store(5, 1);
+    let mut data = store(5, 1);
+    // A blocked move among the previous actions, as DAgger's rollouts record them.
+    data.trajectories[0].prev[1] = super::model::BLOCKED_MOVE as u8;
     let (policy, params) =
-        DdnPolicy::init(&tiny_cfg(), &dev, &mut ChaCha8Rng::seed_from_u64(0)).unwrap();
+        DdnPolicy::init(&tiny_blocked_cfg(), &dev, &mut ChaCha8Rng::seed_from_u64(0)).unwrap();
     let idx: Vec<usize> = (0..5).collect();
     let batch = batch_tensors(&data, &idx, 2.0, &dev).unwrap();
     let (b, t) = (batch.b, batch.t);
