@@ -309,14 +309,14 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
         depth_pred.extend(fe.depth_grids(&heads)?.unwrap_or_default());
     }
     // The depth head against the renderer's depth on the same grid.
-    let depth_truth = test
-        .iter()
-        .map(|f| f.depth.pooled(model.coarse_grid()))
-        .collect::<std::result::Result<Vec<_>, _>>()?;
     let depth = if depth_pred.is_empty() {
         None
     } else {
-        Some(depth_scores(&depth_pred, &depth_truth)?)
+        let truth = test
+            .iter()
+            .map(|f| f.depth.pooled(model.coarse_grid()))
+            .collect::<std::result::Result<Vec<_>, _>>()?;
+        Some(depth_scores(&depth_pred, &truth)?)
     };
     let truths = ground_truth(&test);
     let scores = score(&percepts, &truths, &table, fe.k());

@@ -358,7 +358,6 @@ pub fn load_step_encoder(
     Ok(StepEncoder::new(fe, module, device)?)
 }
 
-/// FNV-64 of a file's bytes, in hex (run identities name their inputs by it).
 /// A fingerprint of variables by their names, shapes and values (the same in every
 /// process, unlike the bytes of a safetensors file written from them).
 pub fn fingerprint_params(params: &ddn_attribute::nn::Params) -> Result<String> {
@@ -377,7 +376,7 @@ pub fn fingerprint_params(params: &ddn_attribute::nn::Params) -> Result<String> 
     Ok(format!("{h:016x}"))
 }
 
-/// A fingerprint of a file's bytes.
+/// FNV-64 of a file's bytes, in hex (run identities name their inputs by it).
 pub fn fingerprint_file(path: &Path) -> Result<String> {
     let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
     Ok(format!("{:016x}", fnv64_words(FNV_OFFSET, &bytes)))

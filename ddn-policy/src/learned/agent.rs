@@ -109,6 +109,8 @@ pub struct DdnAgent {
     state: Option<LstmState>,
     prev: usize,
     last: Option<StepFeatures>,
+    /// The previous-action input the policy read at the last step.
+    last_prev: usize,
 }
 
 impl DdnAgent {
@@ -134,12 +136,19 @@ impl DdnAgent {
             state: None,
             prev: START_ACTION,
             last: None,
+            last_prev: START_ACTION,
         }
     }
 
     /// The features of the last frame it acted on (proposals and their attribute scores).
     pub fn last_features(&self) -> Option<&StepFeatures> {
         self.last.as_ref()
+    }
+
+    /// The previous-action input the policy read at the last step ([`START_ACTION`] at an
+    /// episode's first, a blocked move's own value after one).
+    pub fn last_previous_action(&self) -> usize {
+        self.last_prev
     }
 }
 
@@ -155,6 +164,7 @@ impl Agent for DdnAgent {
         self.state = Some(self.models.policy.start_state(1)?);
         self.prev = START_ACTION;
         self.last = None;
+        self.last_prev = START_ACTION;
         Ok(())
     }
 
@@ -196,6 +206,7 @@ impl Agent for DdnAgent {
         self.state = Some(next);
         self.prev = action.index();
         self.last = Some(features);
+        self.last_prev = prev;
         Ok(action)
     }
 

@@ -18,7 +18,7 @@ use crate::error::{PolicyError, Result};
 use crate::frames::rgb_image;
 use crate::learned::agent::DemandFeatures;
 use crate::learned::features::StepEncoder;
-use crate::learned::model::START_ACTION;
+use crate::learned::model::{ACTIONS, START_ACTION};
 use crate::learned::store::{StoredTrajectory, to_f16_bits};
 use crate::rollout::rollout;
 use crate::trajectory::Trajectory;
@@ -213,7 +213,7 @@ pub struct Behaviour {
     /// Episodes summarised.
     pub episodes: usize,
     /// Share of all actions that were each action, in `Action::index` order.
-    pub action_share: [f64; 6],
+    pub action_share: [f64; ACTIONS],
     /// Share of MoveAhead actions that left the agent where it was (blocked).
     pub blocked_moves: f64,
     /// Episodes in which the agent repeated a blocked MoveAhead right after a blocked one.
@@ -228,7 +228,7 @@ impl Behaviour {
     /// The summary of `rollouts`.
     pub fn of(rollouts: &[crate::Rollout]) -> Behaviour {
         use ddn_sim_bridge::Action;
-        let mut counts = [0usize; 6];
+        let mut counts = [0usize; ACTIONS];
         let (mut moves, mut blocked) = (0usize, 0usize);
         let mut b = Behaviour {
             episodes: rollouts.len(),
@@ -328,7 +328,6 @@ pub fn dagger_trajectories(
             let (mut labels, mut prev) = (Vec::new(), Vec::new());
             let (mut slots, mut boxes, mut global) = (Vec::new(), Vec::new(), Vec::new());
             let mut plan: Option<(Vec<Action>, Vec<ddn_sim_bridge::Pose>)> = None;
-            let mut last = START_ACTION as u8;
             let mut success = false;
             while labels.len() < MAX_STEPS as usize {
                 let follows = plan
@@ -355,7 +354,8 @@ pub fn dagger_trajectories(
                 boxes.extend_from_slice(&f.boxes);
                 global.extend_from_slice(&f.global);
                 labels.push(label.index() as u8);
-                prev.push(last);
+                // What the policy read (a blocked move is its own value).
+                prev.push(agent.last_previous_action() as u8);
                 if action == Action::Done {
                     success = label == Action::Done;
                     break;
@@ -369,12 +369,6 @@ pub fn dagger_trajectories(
                     poses.remove(0);
                 }
                 obs = sim.step(action)?.observation;
-                // What the policy reads next (a blocked move is its own value, as the
-                // agent sees it).
-                last = models
-                    .policy
-                    .config()
-                    .previous_action(action, obs.last_action_success) as u8;
             }
             let demand = models.demands.feature(&e.demand)?;
             Ok((
