@@ -580,16 +580,21 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         None if spec.uses_attribute_module => format!("untrained paper module, seed {}", args.seed),
         None => "none".to_owned(),
     };
-    let model = PolicyConfig::preset(
-        match args.preset {
-            PolicyPreset::Quick => "quick",
-            PolicyPreset::Paper => "paper",
-        },
-        shape.slot_dim,
-        shape.demand_dim,
-        shape.global_dim,
-        shape.k,
-    )?;
+    // The proposals' depth is an input only when the front end predicts it.
+    let front_end_depth = step_enc.front_end().config().depth;
+    let model = PolicyConfig {
+        proposal_depth: front_end_depth,
+        ..PolicyConfig::preset(
+            match args.preset {
+                PolicyPreset::Quick => "quick",
+                PolicyPreset::Paper => "paper",
+            },
+            shape.slot_dim,
+            shape.demand_dim,
+            shape.global_dim,
+            shape.k,
+        )?
+    };
     let train_cfg = PolicyTrainConfig {
         epochs,
         batch: args.batch,
@@ -641,6 +646,11 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         // Only CLIP-crop stores say so, so the stores of earlier runs keep their names.
         if spec.clip_crops {
             id["crops"] = json!("clip");
+        }
+        // Stores of a depth-headed front end hold the proposals' depth since
+        // ddn-features/3; named apart from the older ones, which hold none.
+        if front_end_depth {
+            id["proposal_depth"] = json!(true);
         }
         id.to_string()
     };

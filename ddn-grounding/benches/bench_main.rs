@@ -108,6 +108,7 @@ fn candidates_of(rng: &mut ChaCha8Rng) -> (Percept, Vec<f32>, Vec<f32>, Vec<f32>
                 bbox: BBox::new(i as f32 * 10.0, 20.0, i as f32 * 10.0 + 40.0, 90.0),
                 objectness: 0.5,
                 embedding: v(384),
+                log_depth: None,
             })
             .collect(),
         global: v(64),

@@ -5,6 +5,7 @@
 //! trained against the renderer's depth, and a 4 × 4 pooling of that prediction joins the
 //! global feature. Depth is a training target only: at test time the agent reads RGB.
 
+use ddn_metrics::BBox;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{GroundingError, Result};
@@ -102,6 +103,47 @@ impl DepthGrid {
     }
 }
 
+/// The log-depth of what `bbox` (pixels of a `width` × `height` frame that `grid` covers)
+/// holds: the median of the cells whose centres fall in the box's central half (half its
+/// width and half its height, so the background around an object's outline counts little),
+/// or, for a box too small to hold a cell centre there, the cell under its centre. This is
+/// how far the policy sees each proposal: whether a satisfying object is within the 1.5 m
+/// of a success is a fact about its distance, which the box alone says poorly.
+pub fn box_log_depth(grid: &DepthGrid, bbox: BBox, width: u32, height: u32) -> f32 {
+    let side = grid.side.max(1);
+    let (w, h) = (width.max(1) as f32, height.max(1) as f32);
+    let (qw, qh) = ((bbox.x1 - bbox.x0) / 4.0, (bbox.y1 - bbox.y0) / 4.0);
+    let (x0, x1, y0, y1) = (bbox.x0 + qw, bbox.x1 - qw, bbox.y0 + qh, bbox.y1 - qh);
+    let centre = |i: usize, extent: f32| (i as f32 + 0.5) / side as f32 * extent;
+    let mut cells: Vec<f32> = Vec::new();
+    for r in 0..side {
+        let cy = centre(r, h);
+        if cy < y0 || cy > y1 {
+            continue;
+        }
+        for c in 0..side {
+            let cx = centre(c, w);
+            if cx >= x0 && cx <= x1 {
+                cells.push(grid.log_depth[r * side + c]);
+            }
+        }
+    }
+    if cells.is_empty() {
+        let cell = |v: f32, extent: f32| {
+            ((v / extent * side as f32).floor().max(0.0) as usize).min(side - 1)
+        };
+        let (r, c) = (cell((y0 + y1) / 2.0, h), cell((x0 + x1) / 2.0, w));
+        return grid.log_depth.get(r * side + c).copied().unwrap_or(0.0);
+    }
+    cells.sort_by(f32::total_cmp);
+    let m = cells.len() / 2;
+    if cells.len() % 2 == 1 {
+        cells[m]
+    } else {
+        (cells[m - 1] + cells[m]) / 2.0
+    }
+}
+
 /// How well predicted grids match true ones: the mean absolute error of log-depth, and the
 /// share of cells within a factor 1.25 of the truth (the δ < 1.25 accuracy of monocular
 /// depth estimation, Eigen et al. 2014).
@@ -170,6 +212,29 @@ mod tests {
         // Near depths clamp at 0.1 m.
         let near = DepthGrid::from_depth(&[0.0; 4], 2, 2, 1).unwrap();
         assert!((near.log_depth[0] - 0.1f32.ln()).abs() < 1e-6);
+    }
+
+    #[test]
+    fn a_box_reads_the_median_of_its_central_cells() {
+        // A 4 × 4 grid over 40 × 40 pixels: log-depth r·4 + c.
+        let grid = DepthGrid {
+            side: 4,
+            log_depth: (0..16).map(|v| v as f32).collect(),
+        };
+        // The whole frame: its central half holds the cells of centres 15 and 25 px, i.e.
+        // rows and columns 1 and 2: values 5, 6, 9, 10, median 7.5.
+        let all = box_log_depth(&grid, BBox::new(0.0, 0.0, 40.0, 40.0), 40, 40);
+        assert!((all - 7.5).abs() < 1e-6, "{all}");
+        // A box over the last column: central half x 32.5..37.5, y 10..30: the cells
+        // (1, 3) and (2, 3), values 7 and 11.
+        let col = box_log_depth(&grid, BBox::new(30.0, 0.0, 40.0, 40.0), 40, 40);
+        assert!((col - 9.0).abs() < 1e-6, "{col}");
+        // Too small for a cell centre: the cell under its centre (row 2, column 1).
+        let tiny = box_log_depth(&grid, BBox::new(11.0, 21.0, 13.0, 23.0), 40, 40);
+        assert_eq!(tiny, 9.0);
+        // Frames of another size than the grid's cells scale with it.
+        let wide = box_log_depth(&grid, BBox::new(22.0, 21.0, 26.0, 23.0), 80, 40);
+        assert_eq!(wide, 9.0);
     }
 
     #[test]

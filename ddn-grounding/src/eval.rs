@@ -176,6 +176,7 @@ mod tests {
             bbox: b,
             objectness: 0.9,
             embedding: e,
+            log_depth: None,
         };
         let percepts = vec![Percept {
             proposals: vec![

@@ -33,7 +33,7 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::decode::{HeadMaps, decode_peaks, nms};
-use crate::depth::{DEPTH_POOL, DepthGrid};
+use crate::depth::{DEPTH_POOL, DepthGrid, box_log_depth};
 use crate::error::{GroundingError, Result};
 use crate::image::RgbImage;
 use crate::perception::{DEFAULT_K, Percept, Perception, Proposal};
@@ -451,6 +451,17 @@ impl FrontEnd {
         let n = rows.len();
         let emb = self.embed_rows(heads, &Tensor::from_vec(rows, n, &self.device)?)?;
         let emb: Vec<Vec<f32>> = emb.to_dtype(DType::F32)?.to_vec2()?;
+        let depth = match &heads.depth {
+            Some(d) => {
+                let d = d.get(i)?;
+                let side = d.dim(1)?;
+                Some(DepthGrid {
+                    side,
+                    log_depth: d.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?,
+                })
+            }
+            None => None,
+        };
         Ok(boxes
             .iter()
             .zip(emb)
@@ -460,6 +471,9 @@ impl FrontEnd {
                     bbox,
                     objectness,
                     embedding: e.iter().map(|x| x / norm).collect(),
+                    log_depth: depth
+                        .as_ref()
+                        .map(|g| box_log_depth(g, bbox, width, height)),
                 }
             })
             .collect())
@@ -662,6 +676,15 @@ mod tests {
             assert!((n - 1.0).abs() < 1e-4);
             assert!(q.bbox.x1 <= 64.0 && q.bbox.y1 <= 48.0);
         }
+        // Each proposal carries the depth of its box on its own frame's grid.
+        let alone = fe
+            .forward(&fe.input_tensor(&[image(3, 64, 48)]).unwrap())
+            .unwrap();
+        let grid = &fe.depth_grids(&alone).unwrap().unwrap()[0];
+        for q in &p.proposals {
+            let want = box_log_depth(grid, q.bbox, 64, 48);
+            assert!((q.log_depth.unwrap() - want).abs() < 1e-6);
+        }
         // Another decoding of the same network: at most 2 proposals, same best ones.
         let two = fe.clone().with_decoding(FrontEndConfig {
             k: 2,
@@ -768,6 +791,8 @@ mod tests {
             .unwrap();
         assert!(heads.depth.is_none() && fe.depth_grids(&heads).unwrap().is_none());
         assert_eq!(heads.global.dims(), &[1, 8]);
+        let p = fe.perceive(&image(3, 32, 32)).unwrap();
+        assert!(p.proposals.iter().all(|q| q.log_depth.is_none()));
         // The other weights of a seed do not depend on the depth head.
         let (_, with) =
             FrontEnd::init(&small(), &Device::Cpu, &mut ChaCha8Rng::seed_from_u64(1)).unwrap();

@@ -18,6 +18,10 @@ pub struct Proposal {
     /// An embedding in the text encoder's space (dimension [`Perception::dim`]), so it can
     /// stand where the attribute module expects an object name's feature.
     pub embedding: Vec<f32>,
+    /// The front end's predicted log-depth (natural log of metres) of what the box holds:
+    /// the median of its depth head's cells under the box's central half
+    /// ([`crate::depth::box_log_depth`]). `None` from a front end without a depth head.
+    pub log_depth: Option<f32>,
 }
 
 /// What perception makes of one frame.

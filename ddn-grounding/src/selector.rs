@@ -186,6 +186,7 @@ mod tests {
                     bbox: BBox::new(i as f32, 0.0, i as f32 + 10.0, 20.0),
                     objectness: 0.5,
                     embedding: vec![i as f32; 3],
+                    log_depth: None,
                 })
                 .collect(),
             global: vec![0.0; 2],

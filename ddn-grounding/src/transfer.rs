@@ -249,6 +249,7 @@ mod tests {
             bbox: b(x),
             objectness: 0.9,
             embedding: vec![e, 0.0],
+            log_depth: None,
         };
         let percept = Percept {
             proposals: vec![prop(0.0, 1.0), prop(20.0, -1.0), prop(50.0, 0.5)],

@@ -1129,6 +1129,7 @@ mod tests {
                     bbox: BBox::new(0.0, 0.0, 10.0 + i as f32, 10.0),
                     objectness: 0.4,
                     embedding: vec![0.1 * i as f32; 3],
+                    log_depth: None,
                 })
                 .collect(),
             global: vec![0.0, 1.0],

@@ -29,8 +29,9 @@ pub enum SlotKind {
 pub struct StepFeatures {
     /// k × slot_dim, row-major; zeros for empty slots.
     pub slots: Vec<f32>,
-    /// k × 6: box (x0, y0, x1, y1 over the frame's width and height), objectness and
-    /// score (below); zeros for empty slots (a real proposal's objectness is positive).
+    /// k × [`BOX_FEATURES`]: box (x0, y0, x1, y1 over the frame's width and height),
+    /// objectness, score (below) and predicted log-depth (0 without a depth head); zeros for
+    /// empty slots (a real proposal's objectness is positive).
     pub boxes: Vec<f32>,
     /// The global image feature.
     pub global: Vec<f32>,
@@ -266,6 +267,7 @@ impl StepEncoder {
                     b.y1 / h,
                     q.objectness.max(1e-6),
                     scores[at + j],
+                    q.log_depth.unwrap_or(0.0),
                 ]);
             }
             let step_scores = scores[at..at + n].to_vec();

@@ -27,10 +27,14 @@ pub const START_ACTION: usize = ACTIONS;
 /// The "previous action" after a MoveAhead that did not move (blocked: AI2-THOR's
 /// `lastActionSuccess` false), for a policy with [`PolicyConfig::blocked_move`].
 pub const BLOCKED_MOVE: usize = ACTIONS + 1;
-/// Per-proposal scalars a token reads besides its slot feature: the box (x0, y0, x1, y1 as
-/// fractions of the frame), the objectness, and the proposal's attribute score for the
-/// demand (see [`StepFeatures::scores`](super::StepFeatures::scores)).
-pub const BOX_FEATURES: usize = 6;
+/// Per-proposal scalars of a step's features besides its slot feature: the box (x0, y0, x1,
+/// y1 as fractions of the frame), the objectness, the proposal's attribute score for the
+/// demand (see [`StepFeatures::scores`](super::StepFeatures::scores)) and its predicted
+/// log-depth (0 from a front end without a depth head). A token reads the first
+/// [`PolicyConfig::box_inputs`] of them.
+pub const BOX_FEATURES: usize = 7;
+/// The per-proposal scalars of a policy without [`PolicyConfig::proposal_depth`].
+const BOX_FEATURES_WITHOUT_DEPTH: usize = 6;
 
 /// Sizes of a [`DdnPolicy`].
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -67,6 +71,12 @@ pub struct PolicyConfig {
     /// itself. Configurations written before it existed have none.
     #[serde(default)]
     pub blocked_move: bool,
+    /// Whether each proposal's token also reads the front end's predicted log-depth of its
+    /// box ([`ddn_grounding::Proposal::log_depth`]): how far the object is, which decides a
+    /// success (within 1.5 m) and which the box's size tells only through the object's
+    /// unknown real size. Configurations written before it existed have none.
+    #[serde(default)]
+    pub proposal_depth: bool,
 }
 
 impl PolicyConfig {
@@ -87,6 +97,7 @@ impl PolicyConfig {
             lstm_layers: 2,
             dropout: 0.1,
             blocked_move: true,
+            proposal_depth: true,
         }
     }
 
@@ -116,6 +127,16 @@ impl PolicyConfig {
             other => Err(PolicyError::Model(format!(
                 "unknown policy preset {other:?}; expected quick or paper"
             ))),
+        }
+    }
+
+    /// The per-proposal scalars a token reads: [`BOX_FEATURES`], less the depth without
+    /// [`PolicyConfig::proposal_depth`].
+    pub fn box_inputs(&self) -> usize {
+        if self.proposal_depth {
+            BOX_FEATURES
+        } else {
+            BOX_FEATURES_WITHOUT_DEPTH
         }
     }
 
@@ -175,8 +196,8 @@ impl PolicyConfig {
 pub struct StepBatch {
     /// (n, k, slot_dim): each proposal's slot feature (zeros for empty slots).
     pub slots: Tensor,
-    /// (n, k, 6): box as fractions of the frame, objectness and attribute score (zeros for
-    /// empty slots).
+    /// (n, k, [`BOX_FEATURES`]): box as fractions of the frame, objectness, attribute score
+    /// and log-depth (zeros for empty slots).
     pub boxes: Tensor,
     /// (n, k): 1 for a real proposal, 0 for an empty slot.
     pub mask: Tensor,
@@ -223,7 +244,7 @@ impl DdnPolicy {
     ) -> Result<Self> {
         cfg.validate()?;
         let d = cfg.d_model;
-        let token1 = Linear::new(s.pp("token.0"), cfg.slot_dim + BOX_FEATURES, d, rng)?;
+        let token1 = Linear::new(s.pp("token.0"), cfg.slot_dim + cfg.box_inputs(), d, rng)?;
         let token2 = Linear::new(s.pp("token.1"), d, d, rng)?;
         let nothing = s.var("nothing", &[1, 1, d], Init::Uniform(0.035), rng)?;
         let fusion = (0..cfg.fusion_layers)
@@ -312,7 +333,12 @@ impl DdnPolicy {
                 b.slots.dims()
             )));
         }
-        let x = Tensor::cat(&[&b.slots, &b.boxes], 2)?;
+        let boxes = if self.cfg.proposal_depth {
+            b.boxes.clone()
+        } else {
+            b.boxes.narrow(2, 0, BOX_FEATURES_WITHOUT_DEPTH)?
+        };
+        let x = Tensor::cat(&[&b.slots, &boxes], 2)?;
         let tokens = self.token2.forward(&self.token1.forward(&x)?.relu()?)?;
         let nothing = self.nothing.broadcast_as((n, 1, self.cfg.d_model))?;
         let mut memory = Tensor::cat(&[&nothing, &tokens], 1)?;

@@ -20,8 +20,13 @@ use crate::learned::model::BOX_FEATURES;
 
 /// Trajectories per shard.
 pub const SHARD_TRAJECTORIES: usize = 64;
-/// The shard format.
-pub const STORE_FORMAT: &str = "ddn-features/2";
+/// The shard format: since `/3`, a proposal's box features end with its predicted
+/// log-depth ([`BOX_FEATURES`] of them).
+pub const STORE_FORMAT: &str = "ddn-features/3";
+/// The format before the proposals' depth: six box features, read with a depth of 0 (what a
+/// front end without a depth head gives; the stores of a depth-headed front end are named
+/// apart, so none of theirs is read this way).
+const STORE_FORMAT_WITHOUT_DEPTH: &str = "ddn-features/2";
 
 /// The per-step inputs of one trajectory, as stored.
 #[derive(Clone, Debug, PartialEq)]
@@ -231,12 +236,18 @@ pub fn read_shard(path: &Path, identity: &str) -> Result<(StoreShape, Vec<Stored
             .ok_or_else(|| bad(path, format!("no {k:?} in its metadata")))
     };
     let format = get("format")?;
-    if format != STORE_FORMAT {
-        return Err(bad(
-            path,
-            format!("format {format:?}, expected {STORE_FORMAT:?}"),
-        ));
-    }
+    let stored_box_features = match format.as_str() {
+        STORE_FORMAT => BOX_FEATURES,
+        STORE_FORMAT_WITHOUT_DEPTH => BOX_FEATURES - 1,
+        _ => {
+            return Err(bad(
+                path,
+                format!(
+                    "format {format:?}, expected {STORE_FORMAT:?} (or the older {STORE_FORMAT_WITHOUT_DEPTH:?})"
+                ),
+            ));
+        }
+    };
     let theirs = get("identity")?;
     if theirs != identity {
         return Err(bad(
@@ -272,6 +283,15 @@ pub fn read_shard(path: &Path, identity: &str) -> Result<(StoreShape, Vec<Stored
         .map(|c| u16::from_le_bytes([c[0], c[1]]))
         .collect();
     let boxes = f32s(tensor("boxes", Dtype::F32)?);
+    // An older shard's boxes gain a depth of 0.
+    let boxes = if stored_box_features == BOX_FEATURES {
+        boxes
+    } else {
+        boxes
+            .chunks(stored_box_features)
+            .flat_map(|b| b.iter().copied().chain(std::iter::once(0.0)))
+            .collect()
+    };
     let global = f32s(tensor("global", Dtype::F32)?);
     let demand = f32s(tensor("demand", Dtype::F32)?);
     let labels = tensor("labels", Dtype::U8)?;

@@ -31,13 +31,15 @@ fn tiny_cfg() -> PolicyConfig {
         lstm_layers: 2,
         dropout: 0.1,
         blocked_move: false,
+        proposal_depth: false,
     }
 }
 
-/// [`tiny_cfg`] reading blocked moves.
+/// [`tiny_cfg`] reading blocked moves and the proposals' depth.
 fn tiny_blocked_cfg() -> PolicyConfig {
     PolicyConfig {
         blocked_move: true,
+        proposal_depth: true,
         ..tiny_cfg()
     }
 }
@@ -69,6 +71,50 @@ fn a_blocked_move_is_its_own_previous_action() {
         params.get("action_embedding").unwrap().dims(),
         &[ACTIONS + 2, cfg.action_dim]
     );
+}
+
+#[test]
+fn only_a_policy_with_proposal_depth_reads_the_depth_column() {
+    let dev = Device::Cpu;
+    let data = store(1, 7);
+    let steps = batch_tensors(&data, &[0], 1.0, &dev).unwrap().steps;
+    // The same steps with every proposal's depth moved.
+    let shifted = {
+        let (n, k, w) = steps.boxes.dims3().unwrap();
+        let mut v: Vec<f32> = steps.boxes.flatten_all().unwrap().to_vec1().unwrap();
+        for row in v.chunks_mut(w) {
+            row[BOX_FEATURES - 1] += 1.0;
+        }
+        StepBatch {
+            boxes: Tensor::from_vec(v, (n, k, w), &dev).unwrap(),
+            ..steps.clone()
+        }
+    };
+    let encode = |cfg: &PolicyConfig, b: &StepBatch| -> Vec<f32> {
+        let (p, _) = DdnPolicy::init(cfg, &dev, &mut ChaCha8Rng::seed_from_u64(4)).unwrap();
+        p.encode::<ChaCha8Rng>(b, None)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap()
+    };
+    let without = tiny_cfg();
+    assert_eq!(without.box_inputs(), BOX_FEATURES - 1);
+    assert_eq!(encode(&without, &steps), encode(&without, &shifted));
+    let with = tiny_blocked_cfg();
+    assert_eq!(with.box_inputs(), BOX_FEATURES);
+    assert_ne!(encode(&with, &steps), encode(&with, &shifted));
+    let (_, params) = DdnPolicy::init(&with, &dev, &mut ChaCha8Rng::seed_from_u64(4)).unwrap();
+    assert_eq!(
+        params.get("token.0.weight").unwrap().dims(),
+        &[with.d_model, with.slot_dim + BOX_FEATURES]
+    );
+    // A configuration written before the field existed reads as without it.
+    let mut json = serde_json::to_value(&with).unwrap();
+    json.as_object_mut().unwrap().remove("proposal_depth");
+    let back: PolicyConfig = serde_json::from_value(json).unwrap();
+    assert!(!back.proposal_depth && back.blocked_move);
 }
 
 fn shape() -> StoreShape {
@@ -108,6 +154,7 @@ fn trajectory(rng: &mut ChaCha8Rng, id: usize) -> StoredTrajectory {
                 0.6,
                 rng.random_range(0.05..1.0),
                 0.3,
+                0.4 + 0.1 * j as f32,
             ]);
         }
         labels.push(if step + 1 == len {
@@ -246,6 +293,64 @@ fn shards_round_trip_and_refuse_other_inputs() {
     let e = read_shard(&path, "id-a").unwrap_err().to_string();
     assert!(
         e.contains("shard-0000") && e.contains("not a feature shard"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_shard_of_the_format_before_the_proposals_depth_reads_with_depth_zero() {
+    use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+    let dir = tempfile::tempdir().unwrap();
+    let data = store(2, 8);
+    let path = shard_path(dir.path(), 0);
+    write_shard(&path, "id-a", shape(), &data.trajectories).unwrap();
+    // The same shard as the previous release wrote it: six box features, format /2.
+    let bytes = std::fs::read(&path).unwrap();
+    let st = SafeTensors::deserialize(&bytes).unwrap();
+    let (_, header) = SafeTensors::read_metadata(&bytes).unwrap();
+    let mut meta = header.metadata().clone().unwrap();
+    meta.insert("format".to_owned(), "ddn-features/2".to_owned());
+    let boxes = st.tensor("boxes").unwrap();
+    let six: Vec<u8> = boxes
+        .data()
+        .chunks(4 * BOX_FEATURES)
+        .flat_map(|b| b[..4 * (BOX_FEATURES - 1)].to_vec())
+        .collect();
+    let mut dims = boxes.shape().to_vec();
+    dims[2] = BOX_FEATURES - 1;
+    let mut tensors = vec![(
+        "boxes".to_owned(),
+        TensorView::new(Dtype::F32, dims, &six).unwrap(),
+    )];
+    for (name, t) in st.tensors() {
+        if name != "boxes" {
+            tensors.push((name, t));
+        }
+    }
+    std::fs::write(
+        &path,
+        safetensors::serialize(tensors, Some(meta.clone())).unwrap(),
+    )
+    .unwrap();
+    let (_, back) = read_shard(&path, "id-a").unwrap();
+    for (b, t) in back.iter().zip(&data.trajectories) {
+        for (got, want) in b
+            .boxes
+            .chunks(BOX_FEATURES)
+            .zip(t.boxes.chunks(BOX_FEATURES))
+        {
+            assert_eq!(got[..BOX_FEATURES - 1], want[..BOX_FEATURES - 1]);
+            assert_eq!(got[BOX_FEATURES - 1], 0.0);
+        }
+        assert_eq!(b.slots, t.slots);
+    }
+    // Any other format is named.
+    meta.insert("format".to_owned(), "ddn-features/9".to_owned());
+    let tensors: Vec<(String, TensorView<'_>)> = st.tensors();
+    std::fs::write(&path, safetensors::serialize(tensors, Some(meta)).unwrap()).unwrap();
+    let e = read_shard(&path, "id-a").unwrap_err().to_string();
+    assert!(
+        e.contains("ddn-features/9") && e.contains("ddn-features/3"),
         "{e}"
     );
 }
