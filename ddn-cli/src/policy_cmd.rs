@@ -167,6 +167,12 @@ pub struct PolicyArgs {
     /// and stop: the `features` stage of `ddn run`, shared by every policy row.
     #[arg(long)]
     features_only: bool,
+    /// Each proposal's token also reads the front end's predicted log-depth of its box
+    /// (`PolicyConfig::proposal_depth`; the perception run needs the depth head). Off by
+    /// default: on the reported run it did not lower the Done calls made too far from the
+    /// object (README, the DDN agent).
+    #[arg(long)]
+    proposal_depth: bool,
     /// With --features-only: compute only shard I of N of the stores' files (file i when
     /// i is I modulo N) into the shared --features folder, from OUT/shards/shard-I-of-N;
     /// a run without --shard then finds every file there and computes nothing.
@@ -212,6 +218,7 @@ impl PolicyArgs {
             model,
             size: 300,
             features_only: false,
+            proposal_depth: false,
             shard: None,
             dataset,
         }
@@ -580,10 +587,16 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         None if spec.uses_attribute_module => format!("untrained paper module, seed {}", args.seed),
         None => "none".to_owned(),
     };
-    // The proposals' depth is an input only when the front end predicts it.
+    // The proposals' depth is an input only when asked for, and the front end predicts it.
     let front_end_depth = step_enc.front_end().config().depth;
+    if args.proposal_depth && !front_end_depth {
+        bail!(
+            "--proposal-depth needs a front end with the depth head, and {} has none: train one with this release's `ddn train perception`",
+            perception_ckpt.display()
+        );
+    }
     let model = PolicyConfig {
-        proposal_depth: front_end_depth,
+        proposal_depth: args.proposal_depth,
         ..PolicyConfig::preset(
             match args.preset {
                 PolicyPreset::Quick => "quick",

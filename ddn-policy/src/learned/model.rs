@@ -74,8 +74,9 @@ pub struct PolicyConfig {
     /// Whether each proposal's token also reads the front end's predicted log-depth of its
     /// box ([`ddn_grounding::Proposal::log_depth`]): how far the object is, which decides a
     /// success (within 1.5 m) and which the box's size tells only through the object's
-    /// unknown real size. Configurations written before it existed have none.
-    #[serde(default)]
+    /// unknown real size. Configurations written before it existed have none, and one
+    /// without it is written as they were (so earlier run folders keep their identity).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub proposal_depth: bool,
 }
 

@@ -101,6 +101,9 @@ fn only_a_policy_with_proposal_depth_reads_the_depth_column() {
     };
     let without = tiny_cfg();
     assert_eq!(without.box_inputs(), BOX_FEATURES - 1);
+    // Written as before the field existed, so earlier run folders keep their identity.
+    let json = serde_json::to_value(&without).unwrap();
+    assert!(json.get("proposal_depth").is_none() && json.get("blocked_move").is_some());
     assert_eq!(encode(&without, &steps), encode(&without, &shifted));
     let with = tiny_blocked_cfg();
     assert_eq!(with.box_inputs(), BOX_FEATURES);
