@@ -103,6 +103,12 @@ impl DepthGrid {
     }
 }
 
+/// The cell, along one axis of `extent` pixels cut into `side` cells, that holds the
+/// coordinate `v` (clamped to the grid).
+pub(crate) fn grid_cell(v: f32, extent: f32, side: usize) -> usize {
+    ((v / extent * side as f32).floor().max(0.0) as usize).min(side - 1)
+}
+
 /// The log-depth of what `bbox` (pixels of a `width` × `height` frame that `grid` covers)
 /// holds: the median of the cells whose centres fall in the box's central half (half its
 /// width and half its height, so the background around an object's outline counts little),
@@ -129,10 +135,10 @@ pub fn box_log_depth(grid: &DepthGrid, bbox: BBox, width: u32, height: u32) -> f
         }
     }
     if cells.is_empty() {
-        let cell = |v: f32, extent: f32| {
-            ((v / extent * side as f32).floor().max(0.0) as usize).min(side - 1)
-        };
-        let (r, c) = (cell((y0 + y1) / 2.0, h), cell((x0 + x1) / 2.0, w));
+        let (r, c) = (
+            grid_cell((y0 + y1) / 2.0, h, side),
+            grid_cell((x0 + x1) / 2.0, w, side),
+        );
         return grid.log_depth.get(r * side + c).copied().unwrap_or(0.0);
     }
     cells.sort_by(f32::total_cmp);

@@ -33,7 +33,7 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::decode::{HeadMaps, decode_peaks, nms};
-use crate::depth::{DEPTH_POOL, DepthGrid, box_log_depth};
+use crate::depth::{DEPTH_POOL, DepthGrid, box_log_depth, grid_cell};
 use crate::error::{GroundingError, Result};
 use crate::image::RgbImage;
 use crate::perception::{DEFAULT_K, Percept, Perception, Proposal};
@@ -435,9 +435,7 @@ impl FrontEnd {
             )));
         }
         let g = self.cfg.coarse_grid();
-        let cell = |v: f32, extent: u32| -> usize {
-            ((v / extent as f32 * g as f32).floor().max(0.0) as usize).min(g - 1)
-        };
+        let cell = |v: f32, extent: u32| grid_cell(v, extent as f32, g);
         let rows: Vec<u32> = boxes
             .iter()
             .map(|(b, _)| {
@@ -451,17 +449,7 @@ impl FrontEnd {
         let n = rows.len();
         let emb = self.embed_rows(heads, &Tensor::from_vec(rows, n, &self.device)?)?;
         let emb: Vec<Vec<f32>> = emb.to_dtype(DType::F32)?.to_vec2()?;
-        let depth = match &heads.depth {
-            Some(d) => {
-                let d = d.get(i)?;
-                let side = d.dim(1)?;
-                Some(DepthGrid {
-                    side,
-                    log_depth: d.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?,
-                })
-            }
-            None => None,
-        };
+        let depth = self.depth_grid(heads, i)?;
         Ok(boxes
             .iter()
             .zip(emb)
@@ -484,13 +472,20 @@ impl FrontEnd {
         let Some(d) = &heads.depth else {
             return Ok(None);
         };
-        let (n, _, h, _) = d.dims4()?;
-        let v: Vec<Vec<f32>> = d.to_dtype(DType::F32)?.reshape((n, h * h))?.to_vec2()?;
-        Ok(Some(
-            v.into_iter()
-                .map(|log_depth| DepthGrid { side: h, log_depth })
-                .collect(),
-        ))
+        (0..d.dim(0)?).map(|i| self.depth_grid(heads, i)).collect()
+    }
+
+    /// The predicted log-depth grid of image `i` of a batch's heads (none without the
+    /// depth head).
+    fn depth_grid(&self, heads: &Heads, i: usize) -> Result<Option<DepthGrid>> {
+        let Some(d) = &heads.depth else {
+            return Ok(None);
+        };
+        let d = d.get(i)?;
+        Ok(Some(DepthGrid {
+            side: d.dim(1)?,
+            log_depth: d.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?,
+        }))
     }
 
     /// The embeddings (not normalised), (m, dim), of the coarse cells `rows` of a batch:

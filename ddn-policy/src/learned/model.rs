@@ -33,8 +33,9 @@ pub const BLOCKED_MOVE: usize = ACTIONS + 1;
 /// log-depth (0 from a front end without a depth head). A token reads the first
 /// [`PolicyConfig::box_inputs`] of them.
 pub const BOX_FEATURES: usize = 7;
-/// The per-proposal scalars of a policy without [`PolicyConfig::proposal_depth`].
-const BOX_FEATURES_WITHOUT_DEPTH: usize = 6;
+/// The per-proposal scalars of a policy without [`PolicyConfig::proposal_depth`] (and of
+/// feature shards written before it): [`BOX_FEATURES`] less the depth.
+pub const BOX_FEATURES_WITHOUT_DEPTH: usize = BOX_FEATURES - 1;
 
 /// Sizes of a [`DdnPolicy`].
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

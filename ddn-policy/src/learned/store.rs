@@ -16,7 +16,7 @@ use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{PolicyError, Result};
-use crate::learned::model::BOX_FEATURES;
+use crate::learned::model::{BOX_FEATURES, BOX_FEATURES_WITHOUT_DEPTH};
 
 /// Trajectories per shard.
 pub const SHARD_TRAJECTORIES: usize = 64;
@@ -238,7 +238,7 @@ pub fn read_shard(path: &Path, identity: &str) -> Result<(StoreShape, Vec<Stored
     let format = get("format")?;
     let stored_box_features = match format.as_str() {
         STORE_FORMAT => BOX_FEATURES,
-        STORE_FORMAT_WITHOUT_DEPTH => BOX_FEATURES - 1,
+        STORE_FORMAT_WITHOUT_DEPTH => BOX_FEATURES_WITHOUT_DEPTH,
         _ => {
             return Err(bad(
                 path,
