@@ -1210,6 +1210,10 @@ pub struct ValidateArgs {
     /// Seed of the episode draw (the training run's --seed draws the same episodes).
     #[arg(long, default_value_t = 2023)]
     seed: u64,
+    /// The ways of acting to run (repeatable; default all three). The training run's own
+    /// closed-loop validation acts by its --acting, greedy by default.
+    #[arg(long, value_enum)]
+    acting: Vec<ActingArg>,
     /// Frame size of the camera, square (16..=1024).
     #[arg(long, default_value_t = 300, value_parser = RangedU64ValueParser::<u32>::new().range(crate::eval_cmd::SIZES))]
     size: u32,
@@ -1255,7 +1259,12 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
         args.weights
     );
     out!("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
-    for acting in [ActingArg::Greedy, ActingArg::Sample, ActingArg::SampleMoves] {
+    let actings = if args.acting.is_empty() {
+        vec![ActingArg::Greedy, ActingArg::Sample, ActingArg::SampleMoves]
+    } else {
+        args.acting.clone()
+    };
+    for acting in actings {
         let (nsr, rollouts) = closed_loop_rollouts(&eps, &houses, camera, |e| {
             DdnAgent::with_acting(
                 spec.name.clone(),

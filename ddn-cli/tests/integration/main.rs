@@ -1015,6 +1015,103 @@ fn train_policy_resumes_and_its_agent_evaluates() {
     for mode in ["| Greedy |", "| Sample |", "| SampleMoves |"] {
         assert!(stdout.contains(mode), "{stdout}");
     }
+    // One way of acting when named, with the same figures.
+    let o = ddn(&[
+        "validate",
+        "--checkpoint",
+        c,
+        "--weights",
+        "bc-best",
+        "--episodes",
+        "2",
+        "--size",
+        "64",
+        "--model",
+        &m,
+        "--acting",
+        "greedy",
+    ]);
+    let (only, stderr) = text(&o);
+    assert!(o.status.success(), "{stderr}");
+    let greedy_row = |s: &str| {
+        s.lines()
+            .find(|l| l.starts_with("| Greedy |"))
+            .map(str::to_owned)
+    };
+    assert_eq!(greedy_row(&only), greedy_row(&stdout));
+    assert!(!only.contains("| Sample |") && !only.contains("| SampleMoves |"));
+    // A learning-curve point: the first 3 of the 6 trajectories, from the same feature
+    // store; more than the set holds is refused by name.
+    let half = tmp.path().join("first-3");
+    let (code, _, stderr) = run(&half, &["--first", "3"]);
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(
+        stderr.contains("training on the first 3 trajectories"),
+        "{stderr}"
+    );
+    assert!(log(&half, "run.json").contains("\"first\": 3"));
+    let (code, _, stderr) = run(&tmp.path().join("first-7"), &["--first", "7"]);
+    assert_eq!(code, Some(1), "{stderr}");
+    assert!(
+        stderr.contains("--first 7") && stderr.contains("holds 6 training trajectories"),
+        "{stderr}"
+    );
+    let e_half = tmp.path().join("eval-first-3");
+    let (code, _, stderr) = eval(&e_half, &["--checkpoint", half.to_str().unwrap()]);
+    assert_eq!(code, Some(0), "{stderr}");
+    let lc = tmp.path().join("curve");
+    let curve = |extra: &[&str]| {
+        let mut args = vec!["learning-curve", "--out", lc.to_str().unwrap(), "--point"];
+        let (p3, p6) = (
+            format!("3={}", e_half.display()),
+            format!("6={}", e1.display()),
+        );
+        args.extend([p3.as_str(), "--point", p6.as_str()]);
+        args.extend_from_slice(extra);
+        let o = ddn(&args);
+        let (stdout, stderr) = text(&o);
+        (o.status.code(), stdout, stderr)
+    };
+    let (code, stdout, stderr) = curve(&[]);
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(
+        stdout.contains("| 3 |") && stdout.contains("| 6 |"),
+        "{stdout}"
+    );
+    for f in [
+        "learning_curve.png",
+        "learning_curve.md",
+        "learning_curve.json",
+    ] {
+        assert!(lc.join(f).is_file(), "{f} missing");
+    }
+    // Another episode list is refused, naming the folder.
+    let other = tmp.path().join("eval-other");
+    let o = ddn(&[
+        "eval",
+        "--agent",
+        "random",
+        "--episodes",
+        "3",
+        "--seeds",
+        "1",
+        "--houses",
+        "4",
+        "--size",
+        "64",
+        "--model",
+        &m,
+        "--out",
+        other.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o).1);
+    let r = format!("random={}", other.display());
+    let (code, _, stderr) = curve(&["--reference", r.as_str()]);
+    assert_eq!(code, Some(1), "{stderr}");
+    assert!(
+        stderr.contains("eval-other") && stderr.contains("other episode lists"),
+        "{stderr}"
+    );
     // The selector, trained on the same stages with the policy's own Done poses added
     // (segmentation proposals: a 2-step front end boxes nothing), paused and resumed to the
     // same bits, then naming every agent's box.
