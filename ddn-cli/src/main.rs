@@ -17,6 +17,7 @@ macro_rules! out_raw {
 }
 
 mod args;
+mod curve_cmd;
 mod dataset_cmd;
 mod eval_cmd;
 mod grounding_cmd;
@@ -77,6 +78,9 @@ pub(crate) enum Command {
     /// The closed-loop NSR of a trained policy on validation-house episodes, for each way of
     /// acting (greedy, sampled, sampled moves): for choosing how the agent acts.
     Validate(policy_cmd::ValidateArgs),
+    /// NSR against the number of training trajectories: a chart and a table from the `ddn
+    /// eval` folders of policies trained on nested subsets (`ddn train policy --first N`).
+    LearningCurve(curve_cmd::CurveArgs),
     /// Train a stage of DDN (attribute module, perception, policy, grounding selector) in a
     /// resumable run folder.
     #[command(subcommand)]
@@ -124,6 +128,7 @@ pub(crate) fn dispatch(command: Command) -> anyhow::Result<()> {
         Command::Merge(args) => merge_cmd::merge(args),
         Command::Models(cmd) => models_cmd::run(cmd),
         Command::Validate(args) => policy_cmd::validate(args),
+        Command::LearningCurve(args) => curve_cmd::learning_curve(args),
         Command::Train(cmd) => train_cmd::run(cmd),
     }
 }

@@ -512,3 +512,89 @@ pub fn grounding_curves(
         &lines,
     )
 }
+
+/// One line of [`learning_curve`]: its label and its points (x, y, ± standard error).
+pub type ErrorSeries = (String, Vec<(f64, f64, f64)>);
+
+/// learning_curve.png: NSR of each setting (with ± one standard error) and their mean
+/// against the number of training trajectories on a log axis, and each reference agent's
+/// mean NSR as a dashed level.
+pub fn learning_curve(
+    path: &Path,
+    settings: &[ErrorSeries],
+    mean: &[(f64, f64)],
+    levels: &[(String, f64)],
+) -> Result<()> {
+    let xs = || mean.iter().map(|p| p.0);
+    let (x0, x1) = (
+        xs().fold(f64::INFINITY, f64::min),
+        xs().fold(1.0f64, f64::max),
+    );
+    let top = settings
+        .iter()
+        .flat_map(|(_, p)| p.iter().map(|q| q.1 + q.2))
+        .chain(levels.iter().map(|l| l.1))
+        .fold(0.05f64, f64::max)
+        * 1.15;
+    atomic_png(path, "learning curve", |tmp| {
+        let root = BitMapBackend::new(tmp, (800, 480)).into_drawing_area();
+        root.fill(&WHITE)?;
+        let mut chart = ChartBuilder::on(&root)
+            .caption("NSR against training trajectories", ("sans-serif", 22))
+            .margin(14)
+            .x_label_area_size(44)
+            .y_label_area_size(64)
+            .build_cartesian_2d((x0 / 1.3..x1 * 1.3).log_scale(), 0.0..top)?;
+        chart
+            .configure_mesh()
+            .x_desc("training trajectories (log scale)")
+            .y_desc("NSR")
+            .x_label_formatter(&|v| format!("{v:.0}"))
+            .y_label_formatter(&|v| format!("{:.0}%", 100.0 * v))
+            .label_style(("sans-serif", 14))
+            .draw()?;
+        for (i, (label, points)) in settings.iter().enumerate() {
+            let c = PALETTE[i % PALETTE.len()];
+            chart
+                .draw_series(LineSeries::new(
+                    points.iter().map(|p| (p.0, p.1)),
+                    c.stroke_width(2),
+                ))?
+                .label(label.as_str())
+                .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], c.stroke_width(2)));
+            chart.draw_series(points.iter().map(|&(x, y, se)| {
+                PathElement::new([(x, (y - se).max(0.0)), (x, y + se)], c.stroke_width(1))
+            }))?;
+            chart.draw_series(
+                points
+                    .iter()
+                    .map(|&(x, y, _)| Circle::new((x, y), 3, c.filled())),
+            )?;
+        }
+        chart
+            .draw_series(LineSeries::new(mean.iter().copied(), BLACK.stroke_width(3)))?
+            .label("mean of the four")
+            .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLACK.stroke_width(3)));
+        for (i, (name, level)) in levels.iter().enumerate() {
+            let c = PALETTE[(7 + i) % PALETTE.len()];
+            chart
+                .draw_series(DashedLineSeries::new(
+                    [(x0 / 1.3, *level), (x1 * 1.3, *level)],
+                    8,
+                    5,
+                    c.stroke_width(2),
+                ))?
+                .label(format!("{name} (mean)"))
+                .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], c.stroke_width(2)));
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperLeft)
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 14))
+            .draw()?;
+        root.present()?;
+        Ok(())
+    })
+}

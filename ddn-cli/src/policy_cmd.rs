@@ -91,6 +91,11 @@ pub struct PolicyArgs {
     /// Trajectories to collect when --trajectories is not given (1..=200000).
     #[arg(long, value_parser = RangedU64ValueParser::<usize>::new().range(1..=200_000))]
     episodes: Option<usize>,
+    /// Train on the first N trajectories of the training set only (1..=200000, at most
+    /// the set's size): the points of a learning curve, nested subsets that share one
+    /// feature store (`ddn learning-curve` plots their evaluations).
+    #[arg(long, value_name = "N", conflicts_with = "features_only", value_parser = RangedU64ValueParser::<usize>::new().range(1..=200_000))]
+    first: Option<usize>,
     /// Training houses the collected trajectories are spread over (1..=5000).
     #[arg(long, default_value_t = 1000, value_parser = RangedU64ValueParser::<u64>::new().range(1..=5000))]
     houses: u64,
@@ -197,6 +202,7 @@ impl PolicyArgs {
             preset: PolicyPreset::Quick,
             trajectories: None,
             episodes: None,
+            first: None,
             houses: 1000,
             attribute: Some(attribute),
             perception: Some(perception),
@@ -579,6 +585,16 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         args.seed,
         &args,
     )?;
+    if let Some(n) = args.first
+        && n > train.len()
+    {
+        bail!(
+            "--first {n}: {} holds {} training trajectories; give at most {}",
+            train_dir.join(TRAJECTORIES_FILE).display(),
+            train.len(),
+            train.len()
+        );
+    }
     let train_fp = fingerprint_file(&train_dir.join(TRAJECTORIES_FILE))?;
     let val_fp = fingerprint_file(&val_dir.join(TRAJECTORIES_FILE))?;
     let perception_fp = fingerprint_file(&perception_ckpt)?;
@@ -619,9 +635,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
     train_cfg.validate()?;
     // The feature stores carry their own identity; a features-only run has no other state.
     if !args.features_only {
-        check_identity(
-            &out,
-            &json!({
+        let mut identity = json!({
                 "command": "train policy",
                 "ddn_version": env!("CARGO_PKG_VERSION"),
                 "preset": args.preset,
@@ -642,8 +656,12 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
                 // (rounds are sequential and each is checkpointed).
                 "dagger": {"episodes": args.dagger_episodes, "epochs": args.dagger_epochs},
                 "dataset": args.dataset.describe(),
-            }),
-        )?;
+        });
+        // Only a learning-curve point says so, so full-set runs keep their identity.
+        if let Some(n) = args.first {
+            identity["first"] = json!(n);
+        }
+        check_identity(&out, &identity)?;
         write_atomic(&out.join(AGENT_FILE), &serde_json::to_string_pretty(&spec)?)?;
     }
 
@@ -746,7 +764,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
             }
         }
     };
-    let train_store = make_store("train", &train, &train_fp)?;
+    let mut train_store = make_store("train", &train, &train_fp)?;
     let val_store = make_store("val", &val, &val_fp)?;
     let feat_s = t_feat.elapsed().as_secs_f64();
     note!(
@@ -805,13 +823,23 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         eval_every: args.eval_every,
         stop_at: args.stop_at,
     };
+    // A learning-curve point trains on a prefix of the whole set's store.
+    let mut train_store_id = store_id(&train_fp);
+    if let Some(n) = args.first {
+        train_store.trajectories.truncate(n);
+        train_store_id = format!("{train_store_id} first {n}");
+        note!(
+            "training on the first {n} trajectories ({} steps)",
+            train_store.steps()
+        );
+    }
     let t_train = Instant::now();
     let mut timings = Timings::default();
     let mut trainer = PolicyTrainer::new(
         &model,
         train_cfg.clone(),
         train_store.clone(),
-        store_id(&train_fp),
+        train_store_id.clone(),
         &device,
     )?;
     let Some(bc) = ctx.run(&mut trainer, "bc", &mut timings)? else {
@@ -889,7 +917,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
                 &model,
                 cfg,
                 aggregate.clone(),
-                format!("{}+{id}", store_id(&train_fp)),
+                format!("{train_store_id}+{id}"),
                 &device,
             )?;
             next.warm_start(current.params())?;
