@@ -89,6 +89,9 @@ pub struct RunArgs {
 #[derive(Debug, Clone)]
 struct Origin(String);
 
+/// The keys whose lists hold whole numbers (every other list holds strings).
+const INTEGER_LISTS: [&str; 1] = ["curve.trajectories"];
+
 /// The resolved settings: the preset, then the file, then `--set`.
 #[derive(Debug, Clone)]
 pub struct Config {
@@ -172,10 +175,15 @@ impl Config {
                 kind(old)
             ),
         };
-        if let Value::Array(items) = &value
-            && let Some(bad) = items.iter().find(|v| !v.is_str())
-        {
-            bail!("{origin}: {table}.{key} lists {bad}, which is not a string");
+        if let Value::Array(items) = &value {
+            let numbers = INTEGER_LISTS.contains(&format!("{table}.{key}").as_str());
+            if numbers {
+                if let Some(bad) = items.iter().find(|v| v.as_integer().is_none_or(|i| i < 1)) {
+                    bail!("{origin}: {table}.{key} lists {bad}, which is not a whole number ≥ 1");
+                }
+            } else if let Some(bad) = items.iter().find(|v| !v.is_str()) {
+                bail!("{origin}: {table}.{key} lists {bad}, which is not a string");
+            }
         }
         t.insert(key.to_owned(), value);
         self.origins
@@ -249,6 +257,14 @@ impl Config {
         self.get(table, key)?
             .as_integer()
             .with_context(|| format!("{table}.{key} is not an integer"))
+    }
+
+    fn int_list(&self, table: &str, key: &str) -> Result<Vec<i64>> {
+        Ok(self
+            .get(table, key)?
+            .as_array()
+            .map(|a| a.iter().filter_map(Value::as_integer).collect())
+            .unwrap_or_default())
     }
 
     fn list(&self, table: &str, key: &str) -> Result<Vec<String>> {
@@ -462,6 +478,60 @@ fn stages(cfg: &Config, dir: &Path) -> Result<Vec<Stage>> {
         ));
     }
 
+    // The learning curve's points: the method on the first N collected trajectories.
+    let total = cfg.int("collect", "episodes")?;
+    let mut points = cfg.int_list("curve", "trajectories")?;
+    points.sort_unstable();
+    if let Some(w) = points.windows(2).find(|w| w[0] == w[1]) {
+        bail!(
+            "config: curve.trajectories (from {}) lists {} twice; each point once",
+            cfg.origin("curve.trajectories"),
+            w[0]
+        );
+    }
+    if let Some(n) = points.iter().find(|&&n| n >= total) {
+        bail!(
+            "config: curve.trajectories (from {}) lists {n}, and each point must be below collect.episodes ({total}): the ddn row is the curve's last point",
+            cfg.origin("curve.trajectories")
+        );
+    }
+    let equal_steps = match cfg.get("curve", "equal_steps")? {
+        Value::Boolean(b) => *b,
+        v => bail!("config: curve.equal_steps = {v} must be true or false"),
+    };
+    for &n in &points {
+        let name = format!("curve/policy-{n}");
+        // Equal steps: every point takes the ddn row's optimiser steps (its epochs and
+        // validation spacing scaled by the data), so only the data's size differs.
+        let scale = |k: &str| -> Result<String> {
+            let v = cfg.int("policy", k)?;
+            Ok(if equal_steps {
+                ((v * total + n - 1) / n).to_string()
+            } else {
+                v.to_string()
+            })
+        };
+        let mut rest = cfg.flags("policy", &["ablations", "epochs", "eval_every"])?;
+        rest.extend([
+            "--epochs".to_owned(),
+            scale("epochs")?,
+            "--eval-every".to_owned(),
+            scale("eval_every")?,
+            "--first".to_owned(),
+            n.to_string(),
+            "--val-trajectories".to_owned(),
+            int("features", "val_trajectories")?,
+        ]);
+        rest.extend(common(true, true, true)?);
+        out.push(stage(
+            &name,
+            "policy",
+            line(&["train", "policy"], &name, &inputs, rest),
+            &reads_inputs,
+            false,
+        ));
+    }
+
     out.push(stage(
         "grounding",
         "grounding",
@@ -517,6 +587,55 @@ fn stages(cfg: &Config, dir: &Path) -> Result<Vec<Stage>> {
             &name,
             "eval",
             line(&["eval"], &name, &[], rest),
+            &after,
+            true,
+        ));
+    }
+    if !points.is_empty() {
+        let mut plot = vec!["learning-curve".to_owned()];
+        let mut after = Vec::new();
+        for &n in &points {
+            let name = format!("curve/eval-{n}");
+            let policy = format!("curve/policy-{n}");
+            let mut rest = vec![
+                "--agent".to_owned(),
+                "ddn".to_owned(),
+                "--checkpoint".to_owned(),
+                p(&policy),
+                "--grounding".to_owned(),
+                p("grounding"),
+            ];
+            rest.extend(cfg.flags("eval", &["baselines", "save_episodes"])?);
+            rest.extend(common(true, false, true)?);
+            out.push(stage(
+                &name,
+                "eval",
+                line(&["eval"], &name, &[], rest),
+                &["grounding", policy.as_str()],
+                true,
+            ));
+            plot.extend(["--point".to_owned(), format!("{n}={}", p(&name))]);
+            after.push(name);
+        }
+        plot.extend(["--point".to_owned(), format!("{total}={}", p("eval/ddn"))]);
+        after.push("eval/ddn".to_owned());
+        if baselines.iter().any(|b| b == "random") {
+            plot.extend([
+                "--reference".to_owned(),
+                format!("random={}", p("eval/random")),
+            ]);
+            after.push("eval/random".to_owned());
+        }
+        let after: Vec<&str> = after.iter().map(String::as_str).collect();
+        out.push(stage(
+            "curve/plot",
+            "curve",
+            line(
+                &plot.iter().map(String::as_str).collect::<Vec<_>>(),
+                "curve/plot",
+                &[],
+                vec![],
+            ),
             &after,
             true,
         ));
@@ -638,6 +757,14 @@ fn expected_s(st: &Stage, cfg: &Config, last: Option<&StageRecord>) -> f64 {
             40.0 + 0.012 * i("collect", "episodes") * i("policy", "epochs")
                 + 0.8 * i("policy", "val_episodes")
         }
+        "curve" if st.name.starts_with("curve/policy") => {
+            40.0 + 0.012 * i("collect", "episodes") * i("policy", "epochs")
+                + 0.8 * i("policy", "val_episodes")
+        }
+        "curve" if st.name.starts_with("curve/eval") => {
+            5.0 + 0.3 * 4.0 * i("eval", "episodes") * i("eval", "seeds")
+        }
+        "curve" => 1.0,
         "grounding" => 10.0 + 0.05 * i("grounding", "episodes") * i("grounding", "epochs") / 15.0,
         "eval" => {
             let n = 4.0 * i("eval", "episodes") * i("eval", "seeds");
@@ -1073,10 +1200,26 @@ fn report(dir: &Path, plan: &[Stage], cfg: &Config, preset: &str) -> Result<Stri
         &dir.join("policy/ddn/bc-curves.png"),
         "policy loss, offline accuracy and closed-loop validation NSR",
     ));
-    let _ = writeln!(
-        r,
-        "\nThe learning curve (NSR against the number of training trajectories) is not part of the run: it needs one policy per data size."
-    );
+    let _ = writeln!(r, "\n## Learning curve\n");
+    match std::fs::read_to_string(dir.join("curve/plot/learning_curve.md")) {
+        Ok(m) => {
+            let _ = writeln!(
+                r,
+                "The method retrained on the first N collected trajectories (`curve.trajectories`; the last point is the ddn row), each evaluated on the same episodes as the table.\n\n{m}"
+            );
+            r.extend(image_line(
+                dir,
+                &dir.join("curve/plot/learning_curve.png"),
+                "NSR against training trajectories",
+            ));
+        }
+        Err(_) => {
+            let _ = writeln!(
+                r,
+                "Not drawn in this run: `curve.trajectories` lists no points (e.g. `--set 'curve.trajectories=[100, 200]'`)."
+            );
+        }
+    }
     let _ = writeln!(r, "\n## Visual grounding\n");
     if let Ok(m) = std::fs::read_to_string(dir.join("grounding/eval.md")) {
         let _ = writeln!(r, "{m}");
@@ -1236,6 +1379,66 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("not a string"), "{e}");
+    }
+
+    #[test]
+    fn a_learning_curve_adds_a_policy_and_an_eval_per_point_and_a_plot() {
+        let mut cfg = Config::preset(PresetArg::Quick).unwrap();
+        cfg.apply_set("curve.trajectories=[200, 100]").unwrap();
+        let plan = stages(&cfg, Path::new("D")).unwrap();
+        check_stages(&cfg, &plan).unwrap();
+        let st = |name: &str| plan.iter().find(|s| s.name == name).unwrap().argv.join(" ");
+        // Equal steps: 400 collected trajectories, 12 epochs and validation every 6.
+        let p100 = st("curve/policy-100");
+        assert!(
+            p100.contains("--epochs 48 --eval-every 24 --first 100"),
+            "{p100}"
+        );
+        assert!(st("curve/policy-200").contains("--epochs 24 --eval-every 12 --first 200"));
+        assert!(st("curve/eval-100").contains("--checkpoint D/curve/policy-100"));
+        let plot = st("curve/plot");
+        assert!(
+            plot.starts_with("learning-curve --point")
+                && plot.ends_with("--out D/curve/plot")
+                && plot.contains("--point 100=D/curve/eval-100 --point 200=D/curve/eval-200 --point 400=D/eval/ddn")
+                && plot.contains("--reference random=D/eval/random"),
+            "{plot}"
+        );
+        // The table's rows stay the same: the points are not eval/ stages.
+        let evals = plan.iter().filter(|s| s.name.starts_with("eval/")).count();
+        let base = stages(&Config::preset(PresetArg::Quick).unwrap(), Path::new("D")).unwrap();
+        assert_eq!(
+            evals,
+            base.iter().filter(|s| s.name.starts_with("eval/")).count()
+        );
+        cfg.apply_set("curve.equal_steps=false").unwrap();
+        let plan = stages(&cfg, Path::new("D")).unwrap();
+        let p = plan.iter().find(|s| s.name == "curve/policy-100").unwrap();
+        assert!(
+            p.argv
+                .join(" ")
+                .contains("--epochs 12 --eval-every 6 --first 100")
+        );
+        // Points at or past the collected set, repeated points and non-numbers are refused.
+        cfg.apply_set("curve.trajectories=[400]").unwrap();
+        let e = stages(&cfg, Path::new("D")).unwrap_err().to_string();
+        assert!(
+            e.contains("curve.trajectories") && e.contains("below collect.episodes (400)"),
+            "{e}"
+        );
+        cfg.apply_set("curve.trajectories=[100, 100]").unwrap();
+        let e = stages(&cfg, Path::new("D")).unwrap_err().to_string();
+        assert!(e.contains("lists 100 twice"), "{e}");
+        let e = cfg
+            .apply_set("curve.trajectories=[\"many\"]")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("not a whole number"), "{e}");
+        let e = cfg
+            .apply_set("curve.trajectories=[0]")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("not a whole number ≥ 1"), "{e}");
     }
 
     #[test]
