@@ -168,7 +168,11 @@ pub fn learning_curve(args: CurveArgs) -> Result<()> {
         );
     }
     // Every point and reference on the same episode lists and seeds as the first point.
-    let first = read_eval(&points[0].1)?;
+    let evals = points
+        .iter()
+        .map(|(_, dir)| read_eval(dir))
+        .collect::<Result<Vec<_>>>()?;
+    let first = &evals[0];
     let same = |e: &Evaluation, dir: &Path| -> Result<()> {
         if e.episodes != first.episodes {
             bail!(
@@ -189,19 +193,13 @@ pub fn learning_curve(args: CurveArgs) -> Result<()> {
         Ok(())
     };
     let mut out_points = Vec::new();
-    for (i, (n, dir)) in points.iter().enumerate() {
-        let e = if i == 0 {
-            read_eval(dir)?
-        } else {
-            let e = read_eval(dir)?;
-            same(&e, dir)?;
-            e
-        };
+    for ((n, dir), e) in points.iter().zip(&evals) {
+        same(e, dir)?;
         let settings = cells(&e.summary, dir)?;
         out_points.push(Point {
             trajectories: *n,
             eval: dir.clone(),
-            agent: e.agent,
+            agent: e.agent.clone(),
             mean_nsr: mean_nsr(&settings),
             settings,
         });
