@@ -317,20 +317,30 @@ fn two_evaluations_into_one_folder_one_is_refused() {
             .unwrap()
     };
     let shared = out.path().join("shared");
-    let (a, b) = (run(&shared), run(&shared));
-    let (a, b) = (a.wait_with_output().unwrap(), b.wait_with_output().unwrap());
-    let codes = [a.status.code(), b.status.code()];
+    // A folder held by another process (this test, through the same advisory lock a ddn
+    // process takes) is refused, naming the holder, and nothing is written. Two ddn
+    // processes started together cannot test this: the first builds its houses before it
+    // locks the folder and then evaluates random episodes in milliseconds, so on a loaded
+    // machine it can finish before the second asks.
+    let held =
+        ddn_dataset::io::DirLock::acquire(&shared, "ddn eval --agent random (held by the test)")
+            .unwrap();
+    let refused = run(&shared).wait_with_output().unwrap();
+    assert_eq!(refused.status.code(), Some(1), "{}", text(&refused).1);
+    let err = text(&refused).1;
     assert!(
-        codes == [Some(0), Some(1)] || codes == [Some(1), Some(0)],
-        "{codes:?}: {} / {}",
-        text(&a).1,
-        text(&b).1
-    );
-    let refused = if codes[0] == Some(1) { &a } else { &b };
-    let err = text(refused).1;
-    assert!(
-        err.contains("in use by another ddn process") && err.contains("ddn eval"),
+        err.contains("in use by another ddn process") && err.contains("held by the test"),
         "{err}"
+    );
+    assert!(!shared.join("records.jsonl").exists() && !shared.join("run.json").exists());
+    drop(held);
+    let a = run(&shared).wait_with_output().unwrap();
+    assert!(a.status.success(), "{}", text(&a).1);
+    // The ddn process wrote its own holder line: its pid and its command line.
+    let line = std::fs::read_to_string(shared.join(ddn_dataset::io::LOCK_FILE)).unwrap();
+    assert!(
+        line.starts_with("pid ") && line.contains("ddn eval") && line.contains("since unix time"),
+        "{line}"
     );
     let alone = out.path().join("alone");
     assert!(run(&alone).wait_with_output().unwrap().status.success());
