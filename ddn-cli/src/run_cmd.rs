@@ -575,21 +575,28 @@ fn stages(cfg: &Config, dir: &Path) -> Result<Vec<Stage>> {
     for b in baselines.iter().filter(|b| *b != "random") {
         eval_rows.push((b.clone(), vec!["--agent".to_owned(), b.clone()], None));
     }
-    for (row, agent, policy) in eval_rows {
-        let name = format!("eval/{row}");
+    // An evaluation of `agent` with the selector (the table's rows and the curve's points).
+    let eval_stage = |name: &str, agent: Vec<String>, policy: Option<&str>| -> Result<Stage> {
         let mut rest = agent;
         rest.extend(["--grounding".to_owned(), p("grounding")]);
         rest.extend(cfg.flags("eval", &["baselines", "save_episodes"])?);
         rest.extend(common(true, false, true)?);
         let mut after = vec!["grounding"];
-        after.extend(policy.as_deref());
-        out.push(stage(
-            &name,
+        after.extend(policy);
+        Ok(stage(
+            name,
             "eval",
-            line(&["eval"], &name, &[], rest),
+            line(&["eval"], name, &[], rest),
             &after,
             true,
-        ));
+        ))
+    };
+    for (row, agent, policy) in eval_rows {
+        out.push(eval_stage(
+            &format!("eval/{row}"),
+            agent,
+            policy.as_deref(),
+        )?);
     }
     if !points.is_empty() {
         let mut plot = vec!["learning-curve".to_owned()];
@@ -597,23 +604,13 @@ fn stages(cfg: &Config, dir: &Path) -> Result<Vec<Stage>> {
         for &n in &points {
             let name = format!("curve/eval-{n}");
             let policy = format!("curve/policy-{n}");
-            let mut rest = vec![
+            let agent = vec![
                 "--agent".to_owned(),
                 "ddn".to_owned(),
                 "--checkpoint".to_owned(),
                 p(&policy),
-                "--grounding".to_owned(),
-                p("grounding"),
             ];
-            rest.extend(cfg.flags("eval", &["baselines", "save_episodes"])?);
-            rest.extend(common(true, false, true)?);
-            out.push(stage(
-                &name,
-                "eval",
-                line(&["eval"], &name, &[], rest),
-                &["grounding", policy.as_str()],
-                true,
-            ));
+            out.push(eval_stage(&name, agent, Some(&policy))?);
             plot.extend(["--point".to_owned(), format!("{n}={}", p(&name))]);
             after.push(name);
         }

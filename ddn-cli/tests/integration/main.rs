@@ -1007,40 +1007,31 @@ fn train_policy_resumes_and_its_agent_evaluates() {
     assert_eq!(code, Some(0), "{stderr}");
     assert!(stdout.contains("| ddn + DAgger (1 round) |"), "{stdout}");
     // The ways of acting, compared on validation houses.
-    let o = ddn(&[
-        "validate",
-        "--checkpoint",
-        c,
-        "--weights",
-        "bc-best",
-        "--episodes",
-        "2",
-        "--size",
-        "64",
-        "--model",
-        &m,
-    ]);
+    let validate = |extra: &[&str]| {
+        let mut args = vec![
+            "validate",
+            "--checkpoint",
+            c,
+            "--weights",
+            "bc-best",
+            "--episodes",
+            "2",
+            "--size",
+            "64",
+            "--model",
+            &m,
+        ];
+        args.extend_from_slice(extra);
+        ddn(&args)
+    };
+    let o = validate(&[]);
     let (stdout, stderr) = text(&o);
     assert!(o.status.success(), "{stderr}");
     for mode in ["| Greedy |", "| Sample |", "| SampleMoves |"] {
         assert!(stdout.contains(mode), "{stdout}");
     }
     // One way of acting when named, with the same figures.
-    let o = ddn(&[
-        "validate",
-        "--checkpoint",
-        c,
-        "--weights",
-        "bc-best",
-        "--episodes",
-        "2",
-        "--size",
-        "64",
-        "--model",
-        &m,
-        "--acting",
-        "greedy",
-    ]);
+    let o = validate(&["--acting", "greedy"]);
     let (only, stderr) = text(&o);
     assert!(o.status.success(), "{stderr}");
     let greedy_row = |s: &str| {
