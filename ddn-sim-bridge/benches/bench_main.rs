@@ -137,5 +137,52 @@ fn houses(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, steps, frames, houses);
+/// The expert's work: whole A* searches (goal tests included) to random object types, and
+/// one goal test alone (ids only, at the expert's 64×64, inside a target's rectangle).
+fn expert(c: &mut Criterion) {
+    use ddn_sim_bridge::{Expert, ExpertConfig, targets_of};
+    let mut searches = Vec::new();
+    for seed in 0..8u64 {
+        let (prepared, start) = setup(HouseSplit::Train.seed(seed));
+        let types = prepared.house.object_types();
+        for k in 0..5 {
+            let t = types[(k * 7 + seed as usize) % types.len()];
+            searches.push((prepared.clone(), start, targets_of(&prepared.house, &[t])));
+        }
+    }
+    let mut g = c.benchmark_group("expert");
+    g.throughput(Throughput::Elements(1));
+    let mut ex = Expert::new(ExpertConfig::default()).expect("expert");
+    let mut i = 0usize;
+    g.bench_function("plan", |b| {
+        b.iter(|| {
+            let (prepared, start, targets) = &searches[i % searches.len()];
+            i += 1;
+            black_box(ex.plan(prepared, *start, targets).is_ok())
+        })
+    });
+    // A goal test from the start pose of each search, at the first target's rectangle.
+    let cam = ExpertConfig::default().camera;
+    let mut renderer = Renderer::new(cam).expect("renderer");
+    let tests: Vec<_> = searches
+        .iter()
+        .filter_map(|(prepared, start, targets)| {
+            let o = &prepared.house.objects[*targets.first()?];
+            let r = 0.5 * (o.size[0].powi(2) + o.size[1].powi(2) + o.size[2].powi(2)).sqrt();
+            let rect = renderer.sphere_rect(start, o.center, r)?;
+            Some((prepared.clone(), *start, rect))
+        })
+        .collect();
+    let mut j = 0usize;
+    g.bench_function("goal_test_ids_64", |b| {
+        b.iter(|| {
+            let (prepared, pose, rect) = &tests[j % tests.len()];
+            j += 1;
+            black_box(renderer.render_ids(&prepared.scene, pose, *rect).rect())
+        })
+    });
+    g.finish();
+}
+
+criterion_group!(benches, steps, frames, houses, expert);
 criterion_main!(benches);

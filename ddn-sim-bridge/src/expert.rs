@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 use crate::action::{Action, LATTICE_M, Pose};
 use crate::embedded::PreparedHouse;
 use crate::error::Result;
-use crate::render::{CameraConfig, Frame, Renderer};
+use crate::render::{CameraConfig, Renderer};
 use crate::sim::VISIBILITY_M;
 
 /// Settings of the expert.
@@ -92,7 +92,6 @@ pub struct Expert {
     cfg: ExpertConfig,
     stats: ExpertStats,
     renderer: Renderer,
-    frame: Frame,
     tan_h: f32,
     tan_v: f32,
 }
@@ -140,7 +139,6 @@ impl Expert {
         let tan_h = tan_v * cfg.camera.width as f32 / cfg.camera.height as f32;
         Ok(Expert {
             stats: ExpertStats::default(),
-            frame: Frame::new(&cfg.camera),
             renderer,
             cfg,
             tan_h,
@@ -210,24 +208,17 @@ impl Expert {
             }
         }
         if full {
-            self.renderer.render(&prepared.scene, pose, &mut self.frame);
-        } else if rect[0] <= rect[2] && rect[1] <= rect[3] {
-            self.renderer
-                .render_scissored(&prepared.scene, pose, &mut self.frame, rect);
-        } else {
+            rect = [0, 0, i32::MAX, i32::MAX];
+        } else if rect[0] > rect[2] || rect[1] > rect[3] {
             return None;
         }
-        // Instance id k + 1 is object k; stop at the first target pixel.
-        let hit = self
-            .frame
-            .ids
-            .iter()
-            .find_map(|&id| near.iter().copied().find(|&t| id as usize == t + 1))?;
-        self.frame
-            .detections()
-            .into_iter()
-            .find(|d| d.object == hit)
-            .map(|d| (hit, d.bbox))
+        // Ids only, inside the targets' rectangle: outside it no target can have a pixel.
+        // Instance id k + 1 is object k; stop at the first target pixel in raster order.
+        let window = self.renderer.render_ids(&prepared.scene, pose, rect);
+        let hit = window
+            .pixels()
+            .find_map(|(_, _, id)| near.iter().copied().find(|&t| id as usize == t + 1))?;
+        window.detection(hit as u16 + 1).map(|d| (hit, d.bbox))
     }
 
     /// Plans from `start` to a pose that sees one of `targets` (indices into

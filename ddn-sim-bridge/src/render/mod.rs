@@ -22,6 +22,6 @@ mod raster;
 
 pub use camera::CameraConfig;
 pub use mesh::{Instance, Scene};
-pub use raster::Renderer;
+pub use raster::{IdWindow, Renderer};
 
 pub use crate::frame::{Detection, Frame};

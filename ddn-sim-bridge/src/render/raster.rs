@@ -1,11 +1,14 @@
-//! The rasteriser: culls groups by bounding sphere and by 16×16-pixel occlusion tiles,
-//! clips at the near plane and fills RGB, depth and ids with a 1/z buffer.
+//! The rasteriser: culls groups by bounding sphere and by 16×16-pixel occlusion tiles, and
+//! boxes and triangles whose projection misses the scissor; clips at the near plane and fills
+//! RGB, depth and ids with a 1/z buffer. Every culling rule only skips what could not have
+//! drawn a pixel, so frames keep their bits (`frames_keep_their_bits` pins them).
 
 use super::camera::CameraConfig;
 use super::mesh::{FACES, Scene};
 use crate::action::Pose;
 use crate::error::Result;
-use crate::frame::Frame;
+use crate::frame::{Detection, Frame};
+use ddn_metrics::BBox;
 
 /// Renders scenes; holds the scratch buffers so frames allocate nothing.
 #[derive(Clone, Debug)]
@@ -18,6 +21,8 @@ pub struct Renderer {
     tiles_valid: bool,
     occlusion: bool,
     scissor: [i32; 4],
+    /// The ids of [`Renderer::render_ids`].
+    ids: Vec<u16>,
 }
 
 const NEAR: f32 = 0.05;
@@ -39,6 +44,7 @@ impl Renderer {
             tiles_valid: false,
             occlusion: true,
             scissor: [0, 0, cam.width as i32 - 1, cam.height as i32 - 1],
+            ids: Vec::new(),
         })
     }
 
@@ -64,7 +70,60 @@ impl Renderer {
         frame.rgb.fill(0);
         frame.ids.fill(0);
         self.inv_z.fill(0.0);
+        self.draw::<true>(scene, pose, &mut frame.rgb, &mut frame.ids);
+        for (d, iz) in frame.depth.iter_mut().zip(&self.inv_z) {
+            *d = if *iz > 0.0 { 1.0 / iz } else { f32::INFINITY };
+        }
+    }
 
+    /// Renders the instance ids alone, inside `rect` ([x0, y0, x1, y1], inclusive) only:
+    /// no colour, no depth, and nothing cleared or read outside the rectangle (rounded out to
+    /// whole occlusion tiles). Every id inside is exactly what [`Renderer::render`] gives
+    /// there. This is the simulator's visibility test (the expert's goal check), which needs
+    /// only whether, and where, an object has pixels near its projection.
+    pub fn render_ids(&mut self, scene: &Scene, pose: &Pose, rect: [i32; 4]) -> IdWindow<'_> {
+        let (w, h) = (self.cam.width as usize, self.cam.height as usize);
+        let rect = [
+            rect[0].max(0),
+            rect[1].max(0),
+            rect[2].min(w as i32 - 1),
+            rect[3].min(h as i32 - 1),
+        ];
+        let mut ids = std::mem::take(&mut self.ids);
+        ids.resize(w * h, 0);
+        if rect[0] <= rect[2] && rect[1] <= rect[3] {
+            let [x0, y0, x1, y1] = rect.map(|v| v as usize);
+            for y in y0..=y1 {
+                ids[y * w + x0..=y * w + x1].fill(0);
+            }
+            // The occlusion tiles read whole tiles: clear those the rectangle meets.
+            let (tx0, tx1) = ((x0 / TILE) * TILE, ((x1 / TILE + 1) * TILE).min(w));
+            for y in (y0 / TILE) * TILE..((y1 / TILE + 1) * TILE).min(h) {
+                self.inv_z[y * w + tx0..y * w + tx1].fill(0.0);
+            }
+            let full = self.scissor;
+            self.scissor = rect;
+            self.draw::<false>(scene, pose, &mut [], &mut ids);
+            self.scissor = full;
+        }
+        self.ids = ids;
+        IdWindow {
+            width: w,
+            rect,
+            ids: &self.ids,
+        }
+    }
+
+    /// Draws `scene` from `pose` into the depth buffer, `ids` and (when `RGB`) `rgb`, within
+    /// the scissor, which the caller has cleared.
+    fn draw<const RGB: bool>(
+        &mut self,
+        scene: &Scene,
+        pose: &Pose,
+        rgb: &mut [u8],
+        ids: &mut [u16],
+    ) {
+        let (w, h) = (self.cam.width as usize, self.cam.height as usize);
         let eye = [pose.x(), self.cam.eye_height_m, pose.z()];
         let (fwd, right, up) = pose.camera_axes();
         let f = self.focal;
@@ -120,6 +179,9 @@ impl Renderer {
             for b in &scene.boxes[g.box_start as usize..g.box_end as usize] {
                 // Eight corners to camera space once; up to three faces face the eye.
                 let cc = b.corners.map(to_cam);
+                if self.off_scissor(&cc) {
+                    continue;
+                }
                 for (f, face) in FACES.iter().enumerate() {
                     let n = b.normals[f];
                     let p0 = b.corners[face[0]];
@@ -128,8 +190,9 @@ impl Renderer {
                         continue;
                     }
                     for tri in [[face[0], face[1], face[2]], [face[0], face[2], face[3]]] {
-                        self.clip_and_raster(
-                            frame,
+                        self.clip_and_raster::<RGB>(
+                            rgb,
+                            ids,
                             [cc[tri[0]], cc[tri[1]], cc[tri[2]]],
                             b.colors[f],
                             g.id,
@@ -145,27 +208,49 @@ impl Renderer {
                     }
                 }
                 let cv = [to_cam(t.v[0]), to_cam(t.v[1]), to_cam(t.v[2])];
-                self.clip_and_raster(frame, cv, t.color, t.id);
+                self.clip_and_raster::<RGB>(rgb, ids, cv, t.color, t.id);
             }
         }
         self.order = order;
-        for (d, iz) in frame.depth.iter_mut().zip(&self.inv_z) {
-            *d = if *iz > 0.0 { 1.0 / iz } else { f32::INFINITY };
-        }
     }
 
-    /// Recomputes each tile's farthest 1/z (0 where a pixel is still empty).
+    /// Recomputes each tile's farthest 1/z (0 where a pixel is still empty), for the tiles
+    /// that meet the scissor only: [`Renderer::hidden`] reads no others.
+    ///
+    /// A tile's 16 columns are folded element-wise over its rows (fixed-size lanes, so it
+    /// vectorises), then across. `inv_z` holds +0 or positive finite values only, so `<`
+    /// gives exactly what `f32::min` would.
     fn refresh_tiles(&mut self) {
         let (w, h) = (self.cam.width as usize, self.cam.height as usize);
         let (tw, th) = (w.div_ceil(TILE), h.div_ceil(TILE));
         self.tiles.clear();
         self.tiles.resize(tw * th, f32::INFINITY);
-        for y in 0..h {
-            let row = &self.inv_z[y * w..(y + 1) * w];
-            let trow = &mut self.tiles[(y / TILE) * tw..(y / TILE + 1) * tw];
-            for (t, chunk) in trow.iter_mut().zip(row.chunks(TILE)) {
-                let m = chunk.iter().copied().fold(f32::INFINITY, f32::min);
-                *t = t.min(m);
+        let [sx0, sy0, sx1, sy1] = self.scissor.map(|v| v.max(0) as usize);
+        if sx0 > sx1 || sy0 > sy1 {
+            return;
+        }
+        let min = |m: f32, v: f32| if v < m { v } else { m };
+        for ty in sy0 / TILE..=(sy1 / TILE).min(th - 1) {
+            let rows = ty * TILE..((ty + 1) * TILE).min(h);
+            for tx in sx0 / TILE..=(sx1 / TILE).min(tw - 1) {
+                let x0 = tx * TILE;
+                let m = if x0 + TILE <= w {
+                    let mut lanes = [f32::INFINITY; TILE];
+                    for y in rows.clone() {
+                        let px: &[f32; TILE] = self.inv_z[y * w + x0..y * w + x0 + TILE]
+                            .try_into()
+                            .expect("a whole tile");
+                        for (l, &v) in lanes.iter_mut().zip(px) {
+                            *l = min(*l, v);
+                        }
+                    }
+                    lanes.into_iter().fold(f32::INFINITY, min)
+                } else {
+                    rows.clone()
+                        .flat_map(|y| &self.inv_z[y * w + x0..y * w + w])
+                        .fold(f32::INFINITY, |m, &v| min(m, v))
+                };
+                self.tiles[ty * tw + tx] = m;
             }
         }
     }
@@ -223,6 +308,35 @@ impl Renderer {
         self.scissor = full;
     }
 
+    /// Whether a box (its eight camera-space corners) projects wholly outside the scissor,
+    /// with a margin wider than the rasteriser's edge tolerance, so none of its pixels
+    /// could be drawn. Boxes that reach the near plane are never skipped.
+    fn off_scissor(&self, corners: &[[f32; 3]; 8]) -> bool {
+        let (hw, hh, f) = (
+            self.cam.width as f32 / 2.0,
+            self.cam.height as f32 / 2.0,
+            self.focal,
+        );
+        let (mut lo, mut hi) = ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]);
+        for c in corners {
+            if c[2] < NEAR {
+                return false;
+            }
+            let iz = 1.0 / c[2];
+            let p = [hw + f * c[0] * iz, hh - f * c[1] * iz];
+            for k in 0..2 {
+                lo[k] = lo[k].min(p[k]);
+                hi[k] = hi[k].max(p[k]);
+            }
+        }
+        let [sx0, sy0, sx1, sy1] = self.scissor.map(|v| v as f32);
+        let off = |lo: f32, hi: f32, s0: f32, s1: f32| {
+            let slack = slack(lo, hi);
+            hi + slack < s0 || lo - slack > s1 + 1.0
+        };
+        off(lo[0], hi[0], sx0, sx1) || off(lo[1], hi[1], sy0, sy1)
+    }
+
     /// Whether a sphere (camera-space centre `c`, radius `r`) is behind what the tiles
     /// already hold, or outside the scissor.
     fn hidden(&self, c: [f32; 3], r: f32) -> bool {
@@ -254,7 +368,14 @@ impl Renderer {
 
     /// Clips a camera-space triangle at the near plane, projects it and rasterises it.
     #[inline]
-    fn clip_and_raster(&mut self, frame: &mut Frame, cv: [[f32; 3]; 3], color: [u8; 3], id: u16) {
+    fn clip_and_raster<const RGB: bool>(
+        &mut self,
+        rgb: &mut [u8],
+        ids: &mut [u16],
+        cv: [[f32; 3]; 3],
+        color: [u8; 3],
+        id: u16,
+    ) {
         if cv[0][2] < NEAR && cv[1][2] < NEAR && cv[2][2] < NEAR {
             return;
         }
@@ -274,7 +395,7 @@ impl Renderer {
             s[k] = [hw + f * poly[k][0] * iz, hh - f * poly[k][1] * iz, iz];
         }
         for k in 1..n - 1 {
-            self.raster(frame, [s[0], s[k], s[k + 1]], color, id);
+            self.raster::<RGB>(rgb, ids, [s[0], s[k], s[k + 1]], color, id);
         }
     }
 
@@ -282,7 +403,14 @@ impl Renderer {
     /// the three edge inequalities for the span of pixel centres inside, so no pixel outside
     /// the triangle is visited; 1/z is stepped along the span.
     #[inline]
-    fn raster(&mut self, frame: &mut Frame, v: [[f32; 3]; 3], color: [u8; 3], id: u16) {
+    fn raster<const RGB: bool>(
+        &mut self,
+        rgb: &mut [u8],
+        ids: &mut [u16],
+        v: [[f32; 3]; 3],
+        color: [u8; 3],
+        id: u16,
+    ) {
         let (w, h) = (self.cam.width as i32, self.cam.height as i32);
         let area =
             (v[1][0] - v[0][0]) * (v[2][1] - v[0][1]) - (v[1][1] - v[0][1]) * (v[2][0] - v[0][0]);
@@ -295,6 +423,12 @@ impl Renderer {
             .min(sy1)
             .min(h - 1);
         if min_y > max_y {
+            return;
+        }
+        let min_x = v[0][0].min(v[1][0]).min(v[2][0]);
+        let max_x = v[0][0].max(v[1][0]).max(v[2][0]);
+        let sl = slack(min_x, max_x);
+        if max_x + sl < sx0 as f32 || min_x - sl > sx1 as f32 + 1.0 {
             return;
         }
         let inv_area = 1.0 / area;
@@ -310,45 +444,134 @@ impl Renderer {
         let zb = e[0].1 * v[0][2] + e[1].1 * v[1][2] + e[2].1 * v[2][2];
         let zc = e[0].2 * v[0][2] + e[1].2 * v[1][2] + e[2].2 * v[2][2];
         let wmax = w - 1;
-        let inv_a = e.map(|(a, _, _)| if a != 0.0 { 1.0 / a } else { 0.0 });
+        // Each edge bounds the span from the left (A > 0), from the right (A < 0), or, when
+        // level (A = 0), keeps or empties whole rows: sorted once per triangle, not per row.
+        let mut left = [(0.0f32, 0.0f32, 0.0f32); 3];
+        let mut right = [(0.0f32, 0.0f32, 0.0f32); 3];
+        let mut level = [(0.0f32, 0.0f32); 3];
+        let (mut nl, mut nr, mut nv) = (0, 0, 0);
+        for &(a, b, c) in &e {
+            if a > 0.0 {
+                left[nl] = (b, c, 1.0 / a);
+                nl += 1;
+            } else if a < 0.0 {
+                right[nr] = (b, c, 1.0 / a);
+                nr += 1;
+            } else {
+                level[nv] = (b, c);
+                nv += 1;
+            }
+        }
+        let (left, right, level) = (&left[..nl], &right[..nr], &level[..nv]);
         for y in min_y..=max_y {
             let py = y as f32 + 0.5;
             // Intersect the three half-lines in x (pixel centre at x + 0.5).
-            let (mut lo, mut hi) = (sx0, wmax.min(sx1));
-            let mut empty = false;
-            for ((a, b, c), ia) in e.iter().zip(inv_a) {
-                let r = b * py + c + EDGE_EPS;
-                if *a > 0.0 {
-                    lo = lo.max(ceil_i(-r * ia - 0.5));
-                } else if *a < 0.0 {
-                    hi = hi.min(floor_i(-r * ia - 0.5));
-                } else if r < 0.0 {
-                    empty = true;
-                }
+            if level.iter().any(|&(b, c)| b * py + c + EDGE_EPS < 0.0) {
+                continue;
             }
-            if empty || lo > hi {
+            // The span the whole frame would draw starts at `start`; 1/z is stepped from
+            // there, so a scissored render gives the very bits of a full one.
+            let (mut start, mut hi) = (0, wmax.min(sx1));
+            for &(b, c, ia) in left {
+                start = start.max(ceil_i(-(b * py + c + EDGE_EPS) * ia - 0.5));
+            }
+            for &(b, c, ia) in right {
+                hi = hi.min(floor_i(-(b * py + c + EDGE_EPS) * ia - 0.5));
+            }
+            let lo = start.max(sx0);
+            if lo > hi {
                 continue;
             }
             let (x0, x1) = (lo as usize, hi as usize);
             let row = y as usize * w as usize;
-            let mut iz = za * (x0 as f32 + 0.5) + zb * py + zc;
-            let zbuf = &mut self.inv_z[row + x0..=row + x1];
-            let ids = &mut frame.ids[row + x0..=row + x1];
-            let rgb = &mut frame.rgb[3 * (row + x0)..3 * (row + x1 + 1)];
-            for ((zb_px, id_px), px) in zbuf
-                .iter_mut()
-                .zip(ids.iter_mut())
-                .zip(rgb.chunks_exact_mut(3))
-            {
-                if iz > *zb_px {
-                    *zb_px = iz;
-                    *id_px = id;
-                    px.copy_from_slice(&color);
-                }
+            let mut iz = za * (start as f32 + 0.5) + zb * py + zc;
+            for _ in start..lo {
                 iz += za;
+            }
+            let zbuf = &mut self.inv_z[row + x0..=row + x1];
+            let ids = &mut ids[row + x0..=row + x1];
+            if RGB {
+                let rgb = &mut rgb[3 * (row + x0)..3 * (row + x1 + 1)];
+                for ((zb_px, id_px), px) in zbuf
+                    .iter_mut()
+                    .zip(ids.iter_mut())
+                    .zip(rgb.chunks_exact_mut(3))
+                {
+                    if iz > *zb_px {
+                        *zb_px = iz;
+                        *id_px = id;
+                        px.copy_from_slice(&color);
+                    }
+                    iz += za;
+                }
+            } else {
+                for (zb_px, id_px) in zbuf.iter_mut().zip(ids.iter_mut()) {
+                    if iz > *zb_px {
+                        *zb_px = iz;
+                        *id_px = id;
+                    }
+                    iz += za;
+                }
             }
         }
     }
+}
+
+/// The instance ids of a [`Renderer::render_ids`] call, inside its rectangle.
+#[derive(Clone, Copy, Debug)]
+pub struct IdWindow<'a> {
+    width: usize,
+    rect: [i32; 4],
+    ids: &'a [u16],
+}
+
+impl IdWindow<'_> {
+    /// The rectangle rendered ([x0, y0, x1, y1], inclusive, within the frame; empty when
+    /// x0 > x1 or y0 > y1).
+    pub fn rect(&self) -> [i32; 4] {
+        self.rect
+    }
+
+    /// The ids row by row, in raster order: (x, y, id) for every pixel of the rectangle.
+    pub fn pixels(&self) -> impl Iterator<Item = (u32, u32, u16)> + '_ {
+        let [x0, y0, x1, y1] = self.rect;
+        // No rows when the rectangle has no columns.
+        let y_end = if x0 <= x1 { y1 } else { y0 - 1 };
+        (y0..=y_end).flat_map(move |y| {
+            let start = y as usize * self.width;
+            self.ids[start + x0 as usize..=start + x1 as usize]
+                .iter()
+                .enumerate()
+                .map(move |(i, &v)| (x0 as u32 + i as u32, y as u32, v))
+        })
+    }
+
+    /// The pixels of instance id `id` in the rectangle and their box, as
+    /// [`Frame::detections`] gives them (`object` is `id - 1`), or `None` without pixels.
+    pub fn detection(&self, id: u16) -> Option<Detection> {
+        let (mut n, mut lo, mut hi) = (0u32, [u32::MAX; 2], [0u32; 2]);
+        for (x, y, v) in self.pixels() {
+            if v == id {
+                n += 1;
+                lo = [lo[0].min(x), lo[1].min(y)];
+                hi = [hi[0].max(x), hi[1].max(y)];
+            }
+        }
+        (n > 0 && id > 0).then(|| Detection {
+            object: id as usize - 1,
+            pixels: n,
+            bbox: BBox::from_inclusive(lo[0], lo[1], hi[0], hi[1]),
+        })
+    }
+}
+
+/// How far outside a triangle (or box) spanning `lo..hi` on one screen axis a pixel centre
+/// may still pass the edge tests: the tolerance [`EDGE_EPS`] moves each barycentric bound by
+/// at most `EDGE_EPS` of the extent, and rounding by a few parts in 10⁷ of the coordinates;
+/// this is a pixel plus 10⁻⁴ of both, far wider.
+#[inline]
+fn slack(lo: f32, hi: f32) -> f32 {
+    1.0 + 1e-4 * ((hi - lo) + lo.abs().max(hi.abs()))
 }
 
 /// ⌊x⌋ as an integer, saturating, without a call into libm (the default x86-64 target has

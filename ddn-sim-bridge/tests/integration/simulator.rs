@@ -227,3 +227,107 @@ fn shared_types_are_send_and_sync() {
     send_sync::<ddn_sim_bridge::Expert>();
     send_sync::<ddn_sim_bridge::SimError>();
 }
+
+/// Random reachable poses of a house (every yaw and horizon), from a seeded stream.
+fn random_poses(prepared: &PreparedHouse, n: usize, seed: u64) -> Vec<ddn_sim_bridge::Pose> {
+    use rand::{RngExt, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let (w, h, ox, oz) = prepared.nav.extent();
+    let free: Vec<(i32, i32)> = (0..w as i32)
+        .flat_map(|x| (0..h as i32).map(move |z| (ox + x, oz + z)))
+        .filter(|&(x, z)| prepared.nav.is_free(x, z))
+        .collect();
+    (0..n)
+        .map(|_| {
+            let (ix, iz) = free[rng.random_range(0..free.len())];
+            ddn_sim_bridge::Pose {
+                ix,
+                iz,
+                yaw: rng.random_range(0..12u8),
+                horizon: [-30i8, 0, 30, 60][rng.random_range(0..4)],
+            }
+        })
+        .collect()
+}
+
+#[test]
+fn scissored_and_id_only_renders_match_the_full_frame_inside_their_rectangle() {
+    use ddn_sim_bridge::{Frame, Renderer};
+    use rand::{RngExt, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    for (seed, w, h) in [(5u64, 300, 300), (2_000_004, 64, 64), (1_000_002, 97, 61)] {
+        let house = Arc::new(generate_house(seed, &GeneratorConfig::default()).unwrap());
+        let prepared = PreparedHouse::new(house).unwrap();
+        let cam = CameraConfig::with_size(w, h);
+        let mut full = Renderer::new(cam).unwrap();
+        // One renderer for both partial kinds, so stale state from either would show.
+        let mut part = Renderer::new(cam).unwrap();
+        let (mut f, mut s) = (Frame::new(&cam), Frame::new(&cam));
+        let (wi, hi) = (w as i32, h as i32);
+        for (k, pose) in random_poses(&prepared, 40, seed).iter().enumerate() {
+            full.render(&prepared.scene, pose, &mut f);
+            let x0 = rng.random_range(-8..wi);
+            let y0 = rng.random_range(-8..hi);
+            let rect = match k % 4 {
+                0 => [0, 0, wi - 1, hi - 1],
+                1 => [x0, y0, x0 - 1, y0 + 5], // empty
+                _ => [
+                    x0,
+                    y0,
+                    x0 + rng.random_range(0..wi),
+                    y0 + rng.random_range(0..hi),
+                ],
+            };
+            let inside =
+                |x: i32, y: i32| x >= rect[0] && x <= rect[2] && y >= rect[1] && y <= rect[3];
+            if k % 2 == 0 {
+                part.render_scissored(&prepared.scene, pose, &mut s, rect);
+                for y in 0..hi {
+                    for x in 0..wi {
+                        let j = (y * wi + x) as usize;
+                        if inside(x, y) {
+                            assert_eq!(
+                                (s.ids[j], &s.rgb[3 * j..3 * j + 3], s.depth[j].to_bits()),
+                                (f.ids[j], &f.rgb[3 * j..3 * j + 3], f.depth[j].to_bits()),
+                                "house {seed}, pose {k} ({pose}), pixel ({x}, {y}) in {rect:?}"
+                            );
+                        } else {
+                            assert_eq!((s.ids[j], s.depth[j]), (0, f32::INFINITY));
+                        }
+                    }
+                }
+            }
+            let window = part.render_ids(&prepared.scene, pose, rect);
+            let r = window.rect();
+            let mut seen = std::collections::BTreeMap::<u16, (u32, [u32; 4])>::new();
+            let mut count = 0;
+            for (x, y, id) in window.pixels() {
+                count += 1;
+                assert!(
+                    inside(x as i32, y as i32),
+                    "pixel ({x}, {y}) outside {rect:?}"
+                );
+                let j = (y * w + x) as usize;
+                assert_eq!(
+                    id, f.ids[j],
+                    "house {seed}, pose {k}, id at ({x}, {y}) in {rect:?}"
+                );
+                let e = seen.entry(id).or_insert((0, [x, y, x, y]));
+                e.0 += 1;
+                e.1 = [e.1[0].min(x), e.1[1].min(y), e.1[2].max(x), e.1[3].max(y)];
+            }
+            let expected = if r[0] > r[2] || r[1] > r[3] {
+                0
+            } else {
+                (r[2] - r[0] + 1) * (r[3] - r[1] + 1)
+            };
+            assert_eq!(count, expected, "the window covers its clamped rectangle");
+            for (&id, &(n, [x0, y0, x1, y1])) in seen.iter().filter(|(id, _)| **id > 0) {
+                let d = window.detection(id).unwrap();
+                assert_eq!((d.object, d.pixels), (id as usize - 1, n));
+                assert_eq!(d.bbox, ddn_metrics::BBox::from_inclusive(x0, y0, x1, y1));
+            }
+            assert!(window.detection(0).is_none());
+        }
+    }
+}
