@@ -51,8 +51,7 @@ impl Frame {
     /// Every object with at least one pixel, with its pixel count and box, in object order.
     pub fn detections(&self) -> Vec<Detection> {
         let n = self.objects as usize;
-        // (pixels, min x, min y, max x, max y)
-        let mut acc = vec![(0u32, u32::MAX, u32::MAX, 0u32, 0u32); n + 1];
+        let mut acc = vec![PixelBox::default(); n + 1];
         let w = self.width as usize;
         for (row, line) in self.ids.chunks_exact(w).enumerate() {
             for (col, &id) in line.iter().enumerate() {
@@ -60,23 +59,50 @@ impl Frame {
                 if id == 0 || id > n {
                     continue;
                 }
-                let a = &mut acc[id];
-                a.0 += 1;
-                a.1 = a.1.min(col as u32);
-                a.2 = a.2.min(row as u32);
-                a.3 = a.3.max(col as u32);
-                a.4 = a.4.max(row as u32);
+                acc[id].add(col as u32, row as u32);
             }
         }
         acc.iter()
             .enumerate()
             .skip(1)
-            .filter(|(_, a)| a.0 > 0)
-            .map(|(id, a)| Detection {
-                object: id - 1,
-                pixels: a.0,
-                bbox: BBox::from_inclusive(a.1, a.2, a.3, a.4),
-            })
+            .filter_map(|(id, a)| a.detection(id - 1))
             .collect()
+    }
+}
+
+/// The pixel count and inclusive extents of one id's pixels, gathered pixel by pixel.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct PixelBox {
+    pixels: u32,
+    lo: [u32; 2],
+    hi: [u32; 2],
+}
+
+impl Default for PixelBox {
+    fn default() -> Self {
+        PixelBox {
+            pixels: 0,
+            lo: [u32::MAX; 2],
+            hi: [0; 2],
+        }
+    }
+}
+
+impl PixelBox {
+    /// Counts the pixel at column `x`, row `y`.
+    #[inline]
+    pub(crate) fn add(&mut self, x: u32, y: u32) {
+        self.pixels += 1;
+        self.lo = [self.lo[0].min(x), self.lo[1].min(y)];
+        self.hi = [self.hi[0].max(x), self.hi[1].max(y)];
+    }
+
+    /// The detection of `object` (its box half-open), or `None` without pixels.
+    pub(crate) fn detection(&self, object: usize) -> Option<Detection> {
+        (self.pixels > 0).then(|| Detection {
+            object,
+            pixels: self.pixels,
+            bbox: BBox::from_inclusive(self.lo[0], self.lo[1], self.hi[0], self.hi[1]),
+        })
     }
 }

@@ -7,8 +7,7 @@ use super::camera::CameraConfig;
 use super::mesh::{FACES, Scene};
 use crate::action::Pose;
 use crate::error::Result;
-use crate::frame::{Detection, Frame};
-use ddn_metrics::BBox;
+use crate::frame::{Detection, Frame, PixelBox};
 
 /// Renders scenes; holds the scratch buffers so frames allocate nothing.
 #[derive(Clone, Debug)]
@@ -83,12 +82,7 @@ impl Renderer {
     /// only whether, and where, an object has pixels near its projection.
     pub fn render_ids(&mut self, scene: &Scene, pose: &Pose, rect: [i32; 4]) -> IdWindow<'_> {
         let (w, h) = (self.cam.width as usize, self.cam.height as usize);
-        let rect = [
-            rect[0].max(0),
-            rect[1].max(0),
-            rect[2].min(w as i32 - 1),
-            rect[3].min(h as i32 - 1),
-        ];
+        let rect = self.within_frame(rect);
         let mut ids = std::mem::take(&mut self.ids);
         ids.resize(w * h, 0);
         if rect[0] <= rect[2] && rect[1] <= rect[3] {
@@ -297,15 +291,21 @@ impl Renderer {
         frame: &mut Frame,
         rect: [i32; 4],
     ) {
-        let full = [0, 0, self.cam.width as i32 - 1, self.cam.height as i32 - 1];
-        self.scissor = [
-            rect[0].max(0),
-            rect[1].max(0),
-            rect[2].min(full[2]),
-            rect[3].min(full[3]),
-        ];
+        let full = self.scissor;
+        self.scissor = self.within_frame(rect);
         self.render(scene, pose, frame);
         self.scissor = full;
+    }
+
+    /// `rect` ([x0, y0, x1, y1], inclusive) clamped to the frame; empty when x0 > x1 or
+    /// y0 > y1.
+    fn within_frame(&self, rect: [i32; 4]) -> [i32; 4] {
+        [
+            rect[0].max(0),
+            rect[1].max(0),
+            rect[2].min(self.cam.width as i32 - 1),
+            rect[3].min(self.cam.height as i32 - 1),
+        ]
     }
 
     /// Whether a box (its eight camera-space corners) projects wholly outside the scissor,
@@ -329,12 +329,8 @@ impl Renderer {
                 hi[k] = hi[k].max(p[k]);
             }
         }
-        let [sx0, sy0, sx1, sy1] = self.scissor.map(|v| v as f32);
-        let off = |lo: f32, hi: f32, s0: f32, s1: f32| {
-            let slack = slack(lo, hi);
-            hi + slack < s0 || lo - slack > s1 + 1.0
-        };
-        off(lo[0], hi[0], sx0, sx1) || off(lo[1], hi[1], sy0, sy1)
+        let [sx0, sy0, sx1, sy1] = self.scissor;
+        misses(lo[0], hi[0], sx0, sx1) || misses(lo[1], hi[1], sy0, sy1)
     }
 
     /// Whether a sphere (camera-space centre `c`, radius `r`) is behind what the tiles
@@ -427,8 +423,7 @@ impl Renderer {
         }
         let min_x = v[0][0].min(v[1][0]).min(v[2][0]);
         let max_x = v[0][0].max(v[1][0]).max(v[2][0]);
-        let sl = slack(min_x, max_x);
-        if max_x + sl < sx0 as f32 || min_x - sl > sx1 as f32 + 1.0 {
+        if misses(min_x, max_x, sx0, sx1) {
             return;
         }
         let inv_area = 1.0 / area;
@@ -549,29 +544,26 @@ impl IdWindow<'_> {
     /// The pixels of instance id `id` in the rectangle and their box, as
     /// [`Frame::detections`] gives them (`object` is `id - 1`), or `None` without pixels.
     pub fn detection(&self, id: u16) -> Option<Detection> {
-        let (mut n, mut lo, mut hi) = (0u32, [u32::MAX; 2], [0u32; 2]);
-        for (x, y, v) in self.pixels() {
-            if v == id {
-                n += 1;
-                lo = [lo[0].min(x), lo[1].min(y)];
-                hi = [hi[0].max(x), hi[1].max(y)];
-            }
+        if id == 0 {
+            return None;
         }
-        (n > 0 && id > 0).then(|| Detection {
-            object: id as usize - 1,
-            pixels: n,
-            bbox: BBox::from_inclusive(lo[0], lo[1], hi[0], hi[1]),
-        })
+        let mut acc = PixelBox::default();
+        for (x, y, _) in self.pixels().filter(|p| p.2 == id) {
+            acc.add(x, y);
+        }
+        acc.detection(id as usize - 1)
     }
 }
 
-/// How far outside a triangle (or box) spanning `lo..hi` on one screen axis a pixel centre
-/// may still pass the edge tests: the tolerance [`EDGE_EPS`] moves each barycentric bound by
-/// at most `EDGE_EPS` of the extent, and rounding by a few parts in 10⁷ of the coordinates;
-/// this is a pixel plus 10⁻⁴ of both, far wider.
+/// Whether a triangle (or box) spanning `lo..hi` on one screen axis can draw no pixel of
+/// `s0..=s1` on that axis. A pixel centre may pass the edge tests only a little outside the
+/// extent: the tolerance [`EDGE_EPS`] moves each barycentric bound by at most `EDGE_EPS` of
+/// the extent, and rounding by a few parts in 10⁷ of the coordinates; the margin here is a
+/// pixel plus 10⁻⁴ of both, far wider.
 #[inline]
-fn slack(lo: f32, hi: f32) -> f32 {
-    1.0 + 1e-4 * ((hi - lo) + lo.abs().max(hi.abs()))
+fn misses(lo: f32, hi: f32, s0: i32, s1: i32) -> bool {
+    let slack = 1.0 + 1e-4 * ((hi - lo) + lo.abs().max(hi.abs()));
+    hi + slack < s0 as f32 || lo - slack > s1 as f32 + 1.0
 }
 
 /// ⌊x⌋ as an integer, saturating, without a call into libm (the default x86-64 target has
