@@ -312,6 +312,7 @@ fn ddn_models(args: &EvalArgs, demands: &[&str]) -> Result<Option<(DdnRun, Strin
     let table = crate::policy_cmd::demand_table(&text, demands.iter().copied())?;
     let models = Arc::new(DdnModels {
         encoder,
+        proposals: spec.boxes,
         policy,
         demands: Arc::new(table),
         device,

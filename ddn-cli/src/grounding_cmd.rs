@@ -304,10 +304,11 @@ fn draw_points(
             "policy",
             "grounding-policy",
         )?;
-        let (_, penc, policy) = load_agent(dir, "best", text, device)?;
+        let (pspec, penc, policy) = load_agent(dir, "best", text, device)?;
         let table = demand_table(text, policy_eps.iter().map(|e| e.demand.as_str()))?;
         let models = Arc::new(DdnModels {
             encoder: penc,
+            proposals: pspec.boxes,
             policy,
             demands: Arc::new(table),
             device: device.clone(),

@@ -24,7 +24,9 @@ use ddn_policy::learned::store::{FeatureStore, StoreShape, build_store, build_st
 use ddn_policy::learned::train::{
     PolicyTrainConfig, PolicyTrainer, ValidationEntry, offline_scores,
 };
-use ddn_policy::learned::{Acting, DdnAgent, DdnModels, DemandTable, PolicyConfig, StepEncoder};
+use ddn_policy::learned::{
+    Acting, DdnAgent, DdnModels, DemandTable, PolicyConfig, Proposals, StepEncoder,
+};
 use ddn_policy::trajectory::{TRAJECTORIES_FILE, Trajectory, read_trajectories};
 use ddn_sim_bridge::{CameraConfig, GeneratorConfig, HouseRef, HouseSplit};
 use rand::SeedableRng;
@@ -110,6 +112,12 @@ pub struct PolicyArgs {
     /// The ablation.
     #[arg(long, value_enum, default_value_t = Ablation::None)]
     ablation: Ablation,
+    /// Where the proposals come from, in training and in evaluation: the perception run's
+    /// learned boxes (the method), or the true boxes of each frame's instance ids embedded
+    /// by the same crop head (`segmentation`: privileged, a starred row; the bound that
+    /// tells what the learned boxes cost).
+    #[arg(long, value_enum, default_value_t = BoxesArg::Learned)]
+    boxes: BoxesArg,
     /// What embeds the proposals: the perception run's learned crop head, or CLIP's image
     /// tower on their crops (`clip`: --model must be a CLIP folder, which then also gives
     /// every text feature; the attribute and perception runs must use the same --model).
@@ -207,6 +215,7 @@ impl PolicyArgs {
             attribute: Some(attribute),
             perception: Some(perception),
             ablation: Ablation::None,
+            boxes: BoxesArg::Learned,
             crops: CropsArg::Learned,
             epochs: None,
             batch: 16,
@@ -254,6 +263,25 @@ impl ActingArg {
     }
 }
 
+/// Where the proposals of `ddn train policy` come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum BoxesArg {
+    /// The perception run's learned boxes.
+    Learned,
+    /// The true boxes of the frame's instance ids (privileged).
+    Segmentation,
+}
+
+impl BoxesArg {
+    /// The library's enum.
+    pub fn proposals(self) -> Proposals {
+        match self {
+            BoxesArg::Learned => Proposals::Learned,
+            BoxesArg::Segmentation => Proposals::Segmentation,
+        }
+    }
+}
+
 /// What embeds the proposals of `ddn train policy`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum CropsArg {
@@ -287,6 +315,10 @@ pub struct AgentSpec {
     /// encoder is then that CLIP model) rather than the front end's crop head.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub clip_crops: bool,
+    /// Where the proposals come from (runs written before it was recorded used the learned
+    /// boxes); on segmentation boxes the agent is privileged.
+    #[serde(default = "learned_boxes", skip_serializing_if = "is_learned")]
+    pub boxes: Proposals,
     /// The dataset the run was trained on.
     pub dataset: String,
     /// How it acts unless `ddn eval --acting` says otherwise.
@@ -295,6 +327,14 @@ pub struct AgentSpec {
 
 fn minilm_dim() -> usize {
     384
+}
+
+fn learned_boxes() -> Proposals {
+    Proposals::Learned
+}
+
+fn is_learned(p: &Proposals) -> bool {
+    *p == Proposals::Learned
 }
 
 /// The perception run `given`, or one trained with its defaults into OUT/perception (once;
@@ -527,8 +567,14 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
             &args.model,
         )?),
     };
+    let proposals = args.boxes.proposals();
     let spec = AgentSpec {
-        name: args.ablation.agent_name().to_owned(),
+        name: match proposals {
+            Proposals::Learned => args.ablation.agent_name().to_owned(),
+            Proposals::Segmentation => {
+                format!("{}, segmentation boxes*", args.ablation.agent_name())
+            }
+        },
         ablation: args.ablation,
         perception: std::path::absolute(&perception_ckpt)?,
         attribute: attribute_dir
@@ -540,6 +586,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         text_encoder: encoder.id().to_owned(),
         text_dim: encoder.dim(),
         clip_crops: args.crops == CropsArg::Clip,
+        boxes: proposals,
         dataset: args.dataset.describe(),
         acting: args.acting,
     };
@@ -661,6 +708,10 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         if let Some(n) = args.first {
             identity["first"] = json!(n);
         }
+        // Only a segmentation-box run says so, for the same reason.
+        if proposals == Proposals::Segmentation {
+            identity["boxes"] = json!("segmentation");
+        }
         check_identity(&out, &identity)?;
         write_atomic(&out.join(AGENT_FILE), &serde_json::to_string_pretty(&spec)?)?;
     }
@@ -682,6 +733,9 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         // ddn-features/3; named apart from the older ones, which hold none.
         if front_end_depth {
             id["proposal_depth"] = json!(true);
+        }
+        if proposals == Proposals::Segmentation {
+            id["boxes"] = json!("segmentation");
         }
         id.to_string()
     };
@@ -712,8 +766,9 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         );
         let id = store_id(fp);
         let dir = store_dir(name, &id);
-        let compute =
-            |r: std::ops::Range<usize>| featurize(&ts[r], &houses, camera, &step_enc, &demands);
+        let compute = |r: std::ops::Range<usize>| {
+            featurize(&ts[r], &houses, camera, &step_enc, proposals, &demands)
+        };
         let progress = |done: usize| pb.set_position(done as u64);
         let built = match part {
             Some(s) => Built::Part(build_store_shard(
@@ -817,6 +872,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         val_houses: &val_houses,
         camera,
         step_enc: &step_enc,
+        proposals,
         demands: demand_feats.clone(),
         name: &spec.name,
         acting: args.acting.acting(),
@@ -874,6 +930,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
             let table = demand_feats_map(&demand_feats, &encoder, &eps)?;
             let models = Arc::new(DdnModels {
                 encoder: step_enc.clone(),
+                proposals,
                 policy: current.policy().clone(),
                 demands: Arc::new(DemandTable(table)),
                 device: device.clone(),
@@ -884,7 +941,8 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
             current.save_policy(&out.join(format!("dagger-{round}-policy.safetensors")))?;
             let weights_fp = fingerprint_params(current.params())?;
             let id = json!({"dagger_round": round, "policy": weights_fp, "episodes": args.dagger_episodes,
-                            "perception": perception_fp, "attribute": attribute_fp, "slots": step_enc.kind()}).to_string();
+                            "perception": perception_fp, "attribute": attribute_fp, "slots": step_enc.kind(),
+                            "boxes": (proposals == Proposals::Segmentation).then_some("segmentation")}).to_string();
             let pb = bar(eps.len() as u64, "DAgger rollouts");
             let gathered = {
                 let eps = &eps;
@@ -1006,6 +1064,7 @@ struct Phase<'a> {
     val_houses: &'a HouseSet,
     camera: CameraConfig,
     step_enc: &'a StepEncoder,
+    proposals: Proposals,
     demands: Arc<dyn ddn_policy::learned::DemandFeatures>,
     name: &'a str,
     acting: Acting,
@@ -1051,6 +1110,7 @@ impl Phase<'_> {
             let (nsr, nsr_other) = if epoch.is_multiple_of(self.eval_every) || trainer.finished() {
                 let models = Arc::new(DdnModels {
                     encoder: self.step_enc.clone(),
+                    proposals: self.proposals,
                     policy: trainer.policy().clone(),
                     demands: self.demands.clone(),
                     device: self.device.clone(),
@@ -1276,6 +1336,7 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
     let table = demand_table(&text, eps.iter().map(|e| e.demand.as_str()))?;
     let models = Arc::new(DdnModels {
         encoder: enc,
+        proposals: spec.boxes,
         policy,
         demands: Arc::new(table),
         device,

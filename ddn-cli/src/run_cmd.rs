@@ -446,7 +446,13 @@ fn stages(cfg: &Config, dir: &Path) -> Result<Vec<Stage>> {
     let mut rows: Vec<(String, &'static str, Vec<String>)> =
         vec![("ddn".to_owned(), "policy", vec![])];
     for a in cfg.list("policy", "ablations")? {
-        rows.push((a.clone(), "policy", vec!["--ablation".to_owned(), a]));
+        // The perception bound is a row of its own, not an ablation of the model.
+        let flags = if a == "segmentation-boxes" {
+            vec!["--boxes".to_owned(), "segmentation".to_owned()]
+        } else {
+            vec!["--ablation".to_owned(), a.clone()]
+        };
+        rows.push((a, "policy", flags));
     }
     let rounds = cfg.int("dagger", "rounds")?;
     if rounds > 0 {
@@ -1270,6 +1276,16 @@ mod tests {
             .collect();
         assert!(names.contains(&"policy/ddn-dagger".to_owned()));
         assert!(names.contains(&"eval/no-attribute-module".to_owned()));
+        let seg = stages(&paper, Path::new("D"))
+            .unwrap()
+            .into_iter()
+            .find(|s| s.name == "policy/segmentation-boxes")
+            .expect("the paper preset has the segmentation-boxes* row");
+        let args = seg.argv.join(" ");
+        assert!(
+            args.contains("--boxes segmentation") && !args.contains("--ablation"),
+            "{args}"
+        );
     }
 
     #[test]

@@ -6,6 +6,7 @@ use std::hint::black_box;
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use ddn_policy::eval::{EpisodeListConfig, HouseSet, make_episode_lists};
+use ddn_policy::learned::Proposals;
 use ddn_policy::{FbeAgent, rollout};
 use ddn_sim_bridge::{CameraConfig, Expert, ExpertConfig, SimConfig, targets_of};
 
@@ -190,6 +191,7 @@ fn learned(c: &mut Criterion) {
     table.0.insert("I am thirsty.".into(), demand.clone());
     let models = Arc::new(DdnModels {
         encoder: enc,
+        proposals: Proposals::Learned,
         policy,
         demands: Arc::new(table),
         device: dev.clone(),

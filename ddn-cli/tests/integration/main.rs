@@ -561,6 +561,35 @@ fn model_dir() -> String {
         .into_owned()
 }
 
+/// One short attribute run (2 steps, the default text encoder), trained once per test
+/// process and read by every test that needs an attribute module but does not test it:
+/// most of such a run is encoding the dataset's texts and scoring the space, the same work
+/// every time.
+fn shared_attribute() -> &'static Path {
+    static RUN: std::sync::OnceLock<tempfile::TempDir> = std::sync::OnceLock::new();
+    RUN.get_or_init(|| {
+        let tmp = tempfile::Builder::new()
+            .prefix("ddn-shared-attribute-")
+            .tempdir()
+            .unwrap();
+        let m = model_dir();
+        let out = tmp.path().join("attribute");
+        let o = ddn(&[
+            "train",
+            "attribute",
+            "--steps",
+            "2",
+            "--model",
+            &m,
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", text(&o).1);
+        tmp
+    })
+    .path()
+}
+
 #[test]
 fn train_attribute_pauses_resumes_evaluates_and_draws() {
     let tmp = tempfile::tempdir().unwrap();
@@ -702,19 +731,8 @@ fn house_warnings_print_once_and_plain() {
 fn train_perception_pauses_resumes_and_scores() {
     let tmp = tempfile::tempdir().unwrap();
     // One short attribute run serves every perception run's transfer measurement.
-    let attribute = tmp.path().join("attribute");
+    let attribute = shared_attribute().join("attribute");
     let m = model_dir();
-    let o = ddn(&[
-        "train",
-        "attribute",
-        "--steps",
-        "2",
-        "--model",
-        &m,
-        "--out",
-        attribute.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", text(&o).1);
     let attribute_s = attribute.to_str().unwrap().to_owned();
     let run = |dir: &Path, extra: &[&str]| {
         let mut args = vec![
@@ -834,18 +852,7 @@ fn train_perception_pauses_resumes_and_scores() {
 fn train_policy_resumes_and_its_agent_evaluates() {
     let tmp = tempfile::tempdir().unwrap();
     let m = model_dir();
-    let attribute = tmp.path().join("attribute");
-    let o = ddn(&[
-        "train",
-        "attribute",
-        "--steps",
-        "2",
-        "--model",
-        &m,
-        "--out",
-        attribute.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", text(&o).1);
+    let attribute = shared_attribute().join("attribute");
     let perception = tmp.path().join("perception");
     let o = ddn(&[
         "train",

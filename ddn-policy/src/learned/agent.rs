@@ -16,9 +16,8 @@ use ddn_sim_bridge::{Action, Frame, Observation};
 
 use crate::agent::{Agent, Task};
 use crate::error::{PolicyError, Result};
-use crate::frames::rgb_image;
 use crate::learned::features::{StepEncoder, StepFeatures};
-use crate::learned::grounding::candidates;
+use crate::learned::grounding::{Proposals, candidates, frame_features};
 use crate::learned::model::{BOX_FEATURES, DdnPolicy, START_ACTION, StepBatch, greedy, slot_mask};
 
 /// Demand texts to demand features (the frozen text encoder's, computed once per demand).
@@ -46,6 +45,9 @@ impl DemandFeatures for DemandTable {
 pub struct DdnModels {
     /// Frames to step features.
     pub encoder: StepEncoder,
+    /// Where the proposals come from: the front end's boxes (the method), or the true
+    /// boxes of the frame's instance ids (privileged: an agent on these is starred).
+    pub proposals: Proposals,
     /// The policy.
     pub policy: DdnPolicy,
     /// Demand features.
@@ -175,11 +177,7 @@ impl Agent for DdnAgent {
             )
         })?;
         let m = &self.models;
-        let image = rgb_image(frame)?;
-        let features = m
-            .encoder
-            .encode(std::slice::from_ref(&image), &self.demand)?
-            .remove(0);
+        let features = frame_features(&m.encoder, m.proposals, frame, &self.demand)?;
         // The previous action as the policy reads it: a blocked move is its own value.
         let prev = match Action::from_index(self.prev) {
             Some(a) => m
@@ -215,12 +213,8 @@ impl Agent for DdnAgent {
         let features = match &self.last {
             Some(f) => f,
             None => {
-                let image = rgb_image(frame)?;
-                encoded = self
-                    .models
-                    .encoder
-                    .encode(std::slice::from_ref(&image), &self.demand)?
-                    .remove(0);
+                let m = &self.models;
+                encoded = frame_features(&m.encoder, m.proposals, frame, &self.demand)?;
                 &encoded
             }
         };
@@ -232,6 +226,12 @@ impl Agent for DdnAgent {
             frame.height,
         );
         Ok(AttributeArgmax.select(&c)?.map(|s| s.bbox))
+    }
+
+    /// On segmentation proposals the agent reads the frame's instance ids, which no real
+    /// camera gives: it is a starred row.
+    fn privileged(&self) -> bool {
+        self.models.proposals == Proposals::Segmentation
     }
 }
 

@@ -18,6 +18,7 @@ use crate::error::{PolicyError, Result};
 use crate::frames::rgb_image;
 use crate::learned::agent::DemandFeatures;
 use crate::learned::features::StepEncoder;
+use crate::learned::grounding::{Proposals, segmentation_boxes};
 use crate::learned::model::{ACTIONS, START_ACTION};
 use crate::learned::store::{StoredTrajectory, to_f16_bits};
 use crate::rollout::rollout;
@@ -25,13 +26,15 @@ use crate::trajectory::Trajectory;
 
 /// Each trajectory's steps through `encoder`: its frames re-rendered at its poses in
 /// `houses`, its demand's feature from `demands`, the expert's actions as labels and the
-/// previous expert action as the policy's previous action (teacher forcing). In parallel,
-/// in order.
+/// previous expert action as the policy's previous action (teacher forcing). The proposals
+/// are the front end's, or with [`Proposals::Segmentation`] the true boxes of each frame's
+/// instance ids (privileged). In parallel, in order.
 pub fn featurize(
     trajectories: &[Trajectory],
     houses: &HouseSet,
     camera: CameraConfig,
     encoder: &StepEncoder,
+    proposals: Proposals,
     demands: &dyn DemandFeatures,
 ) -> Result<Vec<StoredTrajectory>> {
     trajectories
@@ -53,6 +56,7 @@ pub fn featurize(
                 },
             )?;
             let mut images = Vec::with_capacity(t.poses.len());
+            let mut true_boxes = Vec::new();
             for pose in &t.poses {
                 sim.reset(&EpisodeStart {
                     pose: *pose,
@@ -60,9 +64,21 @@ pub fn featurize(
                 })?;
                 let frame = sim.current_frame()?;
                 images.push(rgb_image(&frame)?);
+                if proposals == Proposals::Segmentation {
+                    true_boxes.push(segmentation_boxes(&frame));
+                }
             }
             let demand = demands.feature(&t.demand)?;
-            let feats = encoder.encode(&images, &demand)?;
+            let feats = match proposals {
+                Proposals::Learned => encoder.encode(&images, &demand)?,
+                Proposals::Segmentation => {
+                    let mut feats = Vec::with_capacity(images.len());
+                    for (im, b) in images.chunks(32).zip(true_boxes.chunks(32)) {
+                        feats.extend(encoder.encode_boxes(im, b, &demand)?);
+                    }
+                    feats
+                }
+            };
             let labels: Vec<u8> = t.actions.iter().map(|a| a.index() as u8).collect();
             let prev: Vec<u8> = std::iter::once(START_ACTION as u8)
                 .chain(labels[..labels.len() - 1].iter().copied())

@@ -10,7 +10,7 @@ use ddn_attribute::{AttributeConfig, AttributeModule, Backbone};
 use ddn_grounding::{FrontEnd, FrontEndConfig};
 use ddn_policy::learned::prepare::{closed_loop, featurize};
 use ddn_policy::learned::store::extend_f32;
-use ddn_policy::learned::{DdnAgent, DdnModels, DemandTable, PolicyConfig, StepEncoder};
+use ddn_policy::learned::{DdnAgent, DdnModels, DemandTable, PolicyConfig, Proposals, StepEncoder};
 use ddn_policy::trajectory::{CollectConfig, collect_trajectories};
 use ddn_policy::{Agent, rollout};
 use ddn_sim_bridge::{CameraConfig, HouseSplit, SimConfig};
@@ -89,7 +89,15 @@ fn the_agent_reads_what_training_stored_and_runs_without_privileges() {
             .chain(f.lists.episodes.iter().map(|e| e.demand.clone())),
         6,
     );
-    let stored = featurize(&ts, &train_houses, camera, &encoder, &table).unwrap();
+    let stored = featurize(
+        &ts,
+        &train_houses,
+        camera,
+        &encoder,
+        Proposals::Learned,
+        &table,
+    )
+    .unwrap();
     assert_eq!(stored.len(), ts.len());
     for (s, t) in stored.iter().zip(&ts) {
         assert_eq!(s.len(), t.actions.len());
@@ -108,6 +116,7 @@ fn the_agent_reads_what_training_stored_and_runs_without_privileges() {
     .0;
     let models = Arc::new(DdnModels {
         encoder,
+        proposals: Proposals::Learned,
         policy,
         demands: Arc::new(table),
         device: Device::Cpu,
@@ -179,6 +188,117 @@ fn the_agent_reads_what_training_stored_and_runs_without_privileges() {
 }
 
 #[test]
+fn on_segmentation_boxes_the_agent_reads_the_true_boxes_is_starred_and_matches_its_store() {
+    use ddn_policy::learned::grounding::segmentation_boxes;
+    use ddn_sim_bridge::Simulator;
+
+    let f = fixture();
+    let camera = CameraConfig::with_size(48, 48);
+    let encoder = tiny_encoder(true);
+    let train_houses = ddn_policy::eval::HouseSet::generate(
+        (0..8).map(|i| HouseSplit::Train.seed(i)),
+        &Default::default(),
+    )
+    .unwrap();
+    let cfg = CollectConfig {
+        split: HouseSplit::Train,
+        episodes: 2,
+        houses: 8,
+        seed: 4,
+        camera,
+    };
+    let ts = collect_trajectories(&f.dataset, &cfg, &train_houses, &|| {})
+        .unwrap()
+        .trajectories;
+    let table = demands(ts.iter().map(|t| t.demand.clone()), 6);
+    let seg = featurize(
+        &ts,
+        &train_houses,
+        camera,
+        &encoder,
+        Proposals::Segmentation,
+        &table,
+    )
+    .unwrap();
+    let learned = featurize(
+        &ts,
+        &train_houses,
+        camera,
+        &encoder,
+        Proposals::Learned,
+        &table,
+    )
+    .unwrap();
+    assert_eq!(seg.len(), ts.len());
+    assert_ne!(
+        seg[0].boxes, learned[0].boxes,
+        "the true boxes are not the learned ones"
+    );
+
+    let policy = ddn_policy::learned::DdnPolicy::init(
+        &PolicyConfig::quick(10, 6, encoder.global_dim(), 5),
+        &Device::Cpu,
+        &mut ChaCha8Rng::seed_from_u64(2),
+    )
+    .unwrap()
+    .0;
+    let models = Arc::new(DdnModels {
+        encoder,
+        proposals: Proposals::Segmentation,
+        policy,
+        demands: Arc::new(table),
+        device: Device::Cpu,
+    });
+    let mut agent = DdnAgent::new("ddn, segmentation boxes*", models);
+    assert!(
+        agent.privileged(),
+        "an agent on instance ids is a starred row"
+    );
+    let mut sim = train_houses
+        .simulator(
+            &ts[0].house,
+            SimConfig {
+                camera,
+                render: false,
+            },
+        )
+        .unwrap();
+    let mut obs = sim
+        .reset(&ddn_sim_bridge::EpisodeStart {
+            pose: ts[0].poses[0],
+            max_steps: 100,
+        })
+        .unwrap();
+    let frame = sim.current_frame().unwrap();
+    let truth = segmentation_boxes(&frame);
+    obs.frame = Some(frame);
+    agent
+        .reset(&ddn_policy::Task {
+            demand: &ts[0].demand,
+            oracle: None,
+        })
+        .unwrap();
+    agent.act(&obs).unwrap();
+    let live = agent.last_features().unwrap();
+    // The proposals are the frame's largest true boxes, in order, and what training stored.
+    let n = truth.len().min(5);
+    assert!(n > 0, "the expert's first view holds objects");
+    assert_eq!(live.percept.proposals.len(), n);
+    for (p, t) in live.percept.proposals.iter().zip(&truth) {
+        assert_eq!(p.bbox, *t);
+    }
+    // Box features to the last bits of the score (one frame against a batch of them).
+    for (a, b) in live.boxes.iter().zip(&seg[0].boxes) {
+        assert!((a - b).abs() <= 1e-5, "{a} vs {b}");
+    }
+    let mut stored0 = Vec::new();
+    extend_f32(&mut stored0, &seg[0].slots[..live.slots.len()]);
+    for (a, b) in live.slots.iter().zip(&stored0) {
+        assert!((a - b).abs() <= 1e-2 * a.abs().max(1.0), "{a} vs {b}");
+    }
+}
+
+#[test]
 fn an_unknown_demand_and_a_frameless_step_are_errors() {
     let encoder = tiny_encoder(false);
     let policy = ddn_policy::learned::DdnPolicy::init(
@@ -190,6 +310,7 @@ fn an_unknown_demand_and_a_frameless_step_are_errors() {
     .0;
     let models = Arc::new(DdnModels {
         encoder,
+        proposals: Proposals::Learned,
         policy,
         demands: Arc::new(DemandTable::default()),
         device: Device::Cpu,
@@ -211,7 +332,7 @@ fn selector_frames_are_labelled_by_the_judge_and_no_proposal_names_no_box() {
     use ddn_grounding::vg::ExampleSet;
     use ddn_metrics::Judge;
     use ddn_policy::learned::grounding::{done_points, example_shape, grounding_examples};
-    use ddn_policy::learned::{Grounded, Grounder, Proposals};
+    use ddn_policy::learned::{Grounded, Grounder};
 
     let f = fixture();
     let camera = CameraConfig::with_size(48, 48);
