@@ -568,6 +568,9 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         )?),
     };
     let proposals = args.boxes.proposals();
+    // What the identities of a segmentation-box run add (runs on the learned boxes add
+    // nothing, so they keep the identities and store names they had).
+    let boxes_tag = (proposals == Proposals::Segmentation).then_some("segmentation");
     let spec = AgentSpec {
         name: match proposals {
             Proposals::Learned => args.ablation.agent_name().to_owned(),
@@ -708,9 +711,8 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         if let Some(n) = args.first {
             identity["first"] = json!(n);
         }
-        // Only a segmentation-box run says so, for the same reason.
-        if proposals == Proposals::Segmentation {
-            identity["boxes"] = json!("segmentation");
+        if let Some(b) = boxes_tag {
+            identity["boxes"] = json!(b);
         }
         check_identity(&out, &identity)?;
         write_atomic(&out.join(AGENT_FILE), &serde_json::to_string_pretty(&spec)?)?;
@@ -734,8 +736,8 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         if front_end_depth {
             id["proposal_depth"] = json!(true);
         }
-        if proposals == Proposals::Segmentation {
-            id["boxes"] = json!("segmentation");
+        if let Some(b) = boxes_tag {
+            id["boxes"] = json!(b);
         }
         id.to_string()
     };
@@ -940,9 +942,12 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
             // process to the next (a resumed run would not find its own rounds).
             current.save_policy(&out.join(format!("dagger-{round}-policy.safetensors")))?;
             let weights_fp = fingerprint_params(current.params())?;
-            let id = json!({"dagger_round": round, "policy": weights_fp, "episodes": args.dagger_episodes,
-                            "perception": perception_fp, "attribute": attribute_fp, "slots": step_enc.kind(),
-                            "boxes": (proposals == Proposals::Segmentation).then_some("segmentation")}).to_string();
+            let mut id = json!({"dagger_round": round, "policy": weights_fp, "episodes": args.dagger_episodes,
+                            "perception": perception_fp, "attribute": attribute_fp, "slots": step_enc.kind()});
+            if let Some(b) = boxes_tag {
+                id["boxes"] = json!(b);
+            }
+            let id = id.to_string();
             let pb = bar(eps.len() as u64, "DAgger rollouts");
             let gathered = {
                 let eps = &eps;

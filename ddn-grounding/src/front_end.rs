@@ -566,7 +566,8 @@ impl FrontEnd {
 }
 
 /// One box list an image, or an error naming both counts.
-fn check_box_lists(images: &[RgbImage], boxes: &[Vec<BBox>]) -> Result<()> {
+/// An error naming both counts unless `boxes` holds one box list per image.
+pub fn check_box_lists(images: &[RgbImage], boxes: &[Vec<BBox>]) -> Result<()> {
     if images.len() != boxes.len() {
         return Err(GroundingError::Image(format!(
             "{} images but {} box lists",

@@ -43,6 +43,10 @@ pub struct StepFeatures {
     pub percept: Percept,
 }
 
+/// Frames a forward pass of [`StepEncoder::encode`] and [`StepEncoder::encode_boxes`]
+/// takes at most (a bound on the activations' memory).
+const ENCODE_BATCH: usize = 32;
+
 /// Frames and a demand to [`StepFeatures`]: the front end, and the frozen attribute module
 /// when the slots are attribute features.
 #[derive(Clone, Debug)]
@@ -161,7 +165,7 @@ impl StepEncoder {
     /// The features of `images` (one episode's or several, all under the same `demand`).
     pub fn encode(&self, images: &[RgbImage], demand: &[f32]) -> Result<Vec<StepFeatures>> {
         let mut out = Vec::with_capacity(images.len());
-        for chunk in images.chunks(32) {
+        for chunk in images.chunks(ENCODE_BATCH) {
             let percepts = self.perceive(chunk)?;
             out.extend(self.read(chunk, percepts, demand)?);
         }
@@ -170,23 +174,28 @@ impl StepEncoder {
 
     /// The features of `images` with segmentation proposals (privileged, * in tables): the
     /// given boxes of each image (its largest `k`, by the order given) embedded by the
-    /// front end's head, objectness 1.
+    /// front end's head, objectness 1. In batches, as [`StepEncoder::encode`].
     pub fn encode_boxes(
         &self,
         images: &[RgbImage],
         boxes: &[Vec<ddn_metrics::BBox>],
         demand: &[f32],
     ) -> Result<Vec<StepFeatures>> {
+        ddn_grounding::front_end::check_box_lists(images, boxes)?;
         let k = self.k();
-        let boxes: Vec<Vec<ddn_metrics::BBox>> = boxes
-            .iter()
-            .map(|b| b.iter().take(k).copied().collect())
-            .collect();
-        let mut percepts = self.front_end.perceive_boxes(images, &boxes)?;
-        if let Some(c) = &self.clip {
-            ddn_grounding::clip::embed_crops(c, images, &mut percepts)?;
+        let mut out = Vec::with_capacity(images.len());
+        for (images, boxes) in images.chunks(ENCODE_BATCH).zip(boxes.chunks(ENCODE_BATCH)) {
+            let boxes: Vec<Vec<ddn_metrics::BBox>> = boxes
+                .iter()
+                .map(|b| b.iter().take(k).copied().collect())
+                .collect();
+            let mut percepts = self.front_end.perceive_boxes(images, &boxes)?;
+            if let Some(c) = &self.clip {
+                ddn_grounding::clip::embed_crops(c, images, &mut percepts)?;
+            }
+            out.extend(self.read(images, percepts, demand)?);
         }
-        self.read(images, percepts, demand)
+        Ok(out)
     }
 
     /// The features of percepts already computed for `images`.

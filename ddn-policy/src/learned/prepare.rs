@@ -71,13 +71,7 @@ pub fn featurize(
             let demand = demands.feature(&t.demand)?;
             let feats = match proposals {
                 Proposals::Learned => encoder.encode(&images, &demand)?,
-                Proposals::Segmentation => {
-                    let mut feats = Vec::with_capacity(images.len());
-                    for (im, b) in images.chunks(32).zip(true_boxes.chunks(32)) {
-                        feats.extend(encoder.encode_boxes(im, b, &demand)?);
-                    }
-                    feats
-                }
+                Proposals::Segmentation => encoder.encode_boxes(&images, &true_boxes, &demand)?,
             };
             let labels: Vec<u8> = t.actions.iter().map(|a| a.index() as u8).collect();
             let prev: Vec<u8> = std::iter::once(START_ACTION as u8)

@@ -8,12 +8,13 @@ use std::sync::Arc;
 use candle_core::Device;
 use ddn_attribute::{AttributeConfig, AttributeModule, Backbone};
 use ddn_grounding::{FrontEnd, FrontEndConfig};
+use ddn_policy::eval::HouseSet;
 use ddn_policy::learned::prepare::{closed_loop, featurize};
 use ddn_policy::learned::store::extend_f32;
 use ddn_policy::learned::{DdnAgent, DdnModels, DemandTable, PolicyConfig, Proposals, StepEncoder};
-use ddn_policy::trajectory::{CollectConfig, collect_trajectories};
+use ddn_policy::trajectory::{CollectConfig, Trajectory, collect_trajectories};
 use ddn_policy::{Agent, rollout};
-use ddn_sim_bridge::{CameraConfig, HouseSplit, SimConfig};
+use ddn_sim_bridge::{CameraConfig, HouseSplit, Observation, SimConfig, Simulator};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -53,6 +54,97 @@ fn tiny_encoder_scored(attribute: bool, min_score: f32) -> StepEncoder {
     StepEncoder::new(fe, module, &dev).unwrap()
 }
 
+/// `episodes` expert trajectories in the first 8 training houses (collection seed 4), with
+/// those houses.
+fn training_trajectories(
+    f: &crate::Fixture,
+    camera: CameraConfig,
+    episodes: usize,
+) -> (HouseSet, Vec<Trajectory>) {
+    let cfg = CollectConfig {
+        split: HouseSplit::Train,
+        episodes,
+        houses: 8,
+        seed: 4,
+        camera,
+    };
+    let train_houses = HouseSet::generate(
+        (0..8).map(|i| HouseSplit::Train.seed(i)),
+        &Default::default(),
+    )
+    .unwrap();
+    let ts = collect_trajectories(&f.dataset, &cfg, &train_houses, &|| {})
+        .unwrap()
+        .trajectories;
+    (train_houses, ts)
+}
+
+/// A random quick policy over `encoder`'s slots, with `proposals` and `demands`.
+fn tiny_models(encoder: StepEncoder, proposals: Proposals, demands: DemandTable) -> Arc<DdnModels> {
+    let policy = ddn_policy::learned::DdnPolicy::init(
+        &PolicyConfig::quick(encoder.slot_dim(), 6, encoder.global_dim(), 5),
+        &Device::Cpu,
+        &mut ChaCha8Rng::seed_from_u64(2),
+    )
+    .unwrap()
+    .0;
+    Arc::new(DdnModels {
+        encoder,
+        proposals,
+        policy,
+        demands: Arc::new(demands),
+        device: Device::Cpu,
+    })
+}
+
+/// The observation, frame rendered, at the first pose of `t`.
+fn first_view(houses: &HouseSet, t: &Trajectory, camera: CameraConfig) -> Observation {
+    let mut sim = houses
+        .simulator(
+            &t.house,
+            SimConfig {
+                camera,
+                render: false,
+            },
+        )
+        .unwrap();
+    let mut obs = sim
+        .reset(&ddn_sim_bridge::EpisodeStart {
+            pose: t.poses[0],
+            max_steps: 100,
+        })
+        .unwrap();
+    obs.frame = Some(sim.current_frame().unwrap());
+    obs
+}
+
+/// The agent acting at the first pose of `t`, reset to its demand.
+fn act_at_first_pose(
+    agent: &mut DdnAgent,
+    houses: &HouseSet,
+    t: &Trajectory,
+    camera: CameraConfig,
+) -> Observation {
+    let obs = first_view(houses, t, camera);
+    agent
+        .reset(&ddn_policy::Task {
+            demand: &t.demand,
+            oracle: None,
+        })
+        .unwrap();
+    agent.act(&obs).unwrap();
+    obs
+}
+
+/// Live slots equal stored f16 slots to f16 precision.
+fn assert_slots_match(live: &[f32], stored: &[u16]) {
+    let mut stored0 = Vec::new();
+    extend_f32(&mut stored0, &stored[..live.len()]);
+    for (a, b) in live.iter().zip(&stored0) {
+        assert!((a - b).abs() <= 1e-2 * a.abs().max(1.0), "{a} vs {b}");
+    }
+}
+
 fn demands(texts: impl IntoIterator<Item = String>, dim: usize) -> DemandTable {
     DemandTable(
         texts
@@ -68,21 +160,7 @@ fn the_agent_reads_what_training_stored_and_runs_without_privileges() {
     let f = fixture();
     let camera = CameraConfig::with_size(48, 48);
     let encoder = tiny_encoder(true);
-    let cfg = CollectConfig {
-        split: HouseSplit::Train,
-        episodes: 3,
-        houses: 8,
-        seed: 4,
-        camera,
-    };
-    let train_houses = ddn_policy::eval::HouseSet::generate(
-        (0..8).map(|i| HouseSplit::Train.seed(i)),
-        &Default::default(),
-    )
-    .unwrap();
-    let ts = collect_trajectories(&f.dataset, &cfg, &train_houses, &|| {})
-        .unwrap()
-        .trajectories;
+    let (train_houses, ts) = training_trajectories(f, camera, 3);
     let table = demands(
         ts.iter()
             .map(|t| t.demand.clone())
@@ -107,52 +185,11 @@ fn the_agent_reads_what_training_stored_and_runs_without_privileges() {
 
     // The first frame of a trajectory, acted on by the agent, gives the stored features
     // (to f16 precision).
-    let policy = ddn_policy::learned::DdnPolicy::init(
-        &PolicyConfig::quick(10, 6, encoder.global_dim(), 5),
-        &Device::Cpu,
-        &mut ChaCha8Rng::seed_from_u64(2),
-    )
-    .unwrap()
-    .0;
-    let models = Arc::new(DdnModels {
-        encoder,
-        proposals: Proposals::Learned,
-        policy,
-        demands: Arc::new(table),
-        device: Device::Cpu,
-    });
+    let models = tiny_models(encoder, Proposals::Learned, table);
     let mut agent = DdnAgent::new("ddn", models.clone());
     assert!(!agent.privileged());
-    let mut sim = train_houses
-        .simulator(
-            &ts[0].house,
-            SimConfig {
-                camera,
-                render: false,
-            },
-        )
-        .unwrap();
-    use ddn_sim_bridge::Simulator;
-    let mut obs = sim
-        .reset(&ddn_sim_bridge::EpisodeStart {
-            pose: ts[0].poses[0],
-            max_steps: 100,
-        })
-        .unwrap();
-    obs.frame = Some(sim.current_frame().unwrap());
-    agent
-        .reset(&ddn_policy::Task {
-            demand: &ts[0].demand,
-            oracle: None,
-        })
-        .unwrap();
-    agent.act(&obs).unwrap();
-    let live = &agent.last_features().unwrap().slots;
-    let mut stored0 = Vec::new();
-    extend_f32(&mut stored0, &stored[0].slots[..live.len()]);
-    for (a, b) in live.iter().zip(&stored0) {
-        assert!((a - b).abs() <= 1e-2 * a.abs().max(1.0), "{a} vs {b}");
-    }
+    act_at_first_pose(&mut agent, &train_houses, &ts[0], camera);
+    assert_slots_match(&agent.last_features().unwrap().slots, &stored[0].slots);
 
     // Episodes of the fixed lists run to a record; at Done the agent names a box when it
     // has proposals.
@@ -190,26 +227,11 @@ fn the_agent_reads_what_training_stored_and_runs_without_privileges() {
 #[test]
 fn on_segmentation_boxes_the_agent_reads_the_true_boxes_is_starred_and_matches_its_store() {
     use ddn_policy::learned::grounding::segmentation_boxes;
-    use ddn_sim_bridge::Simulator;
 
     let f = fixture();
     let camera = CameraConfig::with_size(48, 48);
     let encoder = tiny_encoder(true);
-    let train_houses = ddn_policy::eval::HouseSet::generate(
-        (0..8).map(|i| HouseSplit::Train.seed(i)),
-        &Default::default(),
-    )
-    .unwrap();
-    let cfg = CollectConfig {
-        split: HouseSplit::Train,
-        episodes: 2,
-        houses: 8,
-        seed: 4,
-        camera,
-    };
-    let ts = collect_trajectories(&f.dataset, &cfg, &train_houses, &|| {})
-        .unwrap()
-        .trajectories;
+    let (train_houses, ts) = training_trajectories(f, camera, 2);
     let table = demands(ts.iter().map(|t| t.demand.clone()), 6);
     let seg = featurize(
         &ts,
@@ -235,50 +257,14 @@ fn on_segmentation_boxes_the_agent_reads_the_true_boxes_is_starred_and_matches_i
         "the true boxes are not the learned ones"
     );
 
-    let policy = ddn_policy::learned::DdnPolicy::init(
-        &PolicyConfig::quick(10, 6, encoder.global_dim(), 5),
-        &Device::Cpu,
-        &mut ChaCha8Rng::seed_from_u64(2),
-    )
-    .unwrap()
-    .0;
-    let models = Arc::new(DdnModels {
-        encoder,
-        proposals: Proposals::Segmentation,
-        policy,
-        demands: Arc::new(table),
-        device: Device::Cpu,
-    });
+    let models = tiny_models(encoder, Proposals::Segmentation, table);
     let mut agent = DdnAgent::new("ddn, segmentation boxes*", models);
     assert!(
         agent.privileged(),
         "an agent on instance ids is a starred row"
     );
-    let mut sim = train_houses
-        .simulator(
-            &ts[0].house,
-            SimConfig {
-                camera,
-                render: false,
-            },
-        )
-        .unwrap();
-    let mut obs = sim
-        .reset(&ddn_sim_bridge::EpisodeStart {
-            pose: ts[0].poses[0],
-            max_steps: 100,
-        })
-        .unwrap();
-    let frame = sim.current_frame().unwrap();
-    let truth = segmentation_boxes(&frame);
-    obs.frame = Some(frame);
-    agent
-        .reset(&ddn_policy::Task {
-            demand: &ts[0].demand,
-            oracle: None,
-        })
-        .unwrap();
-    agent.act(&obs).unwrap();
+    let obs = act_at_first_pose(&mut agent, &train_houses, &ts[0], camera);
+    let truth = segmentation_boxes(obs.frame.as_ref().unwrap());
     let live = agent.last_features().unwrap();
     // The proposals are the frame's largest true boxes, in order, and what training stored.
     let n = truth.len().min(5);
@@ -291,30 +277,16 @@ fn on_segmentation_boxes_the_agent_reads_the_true_boxes_is_starred_and_matches_i
     for (a, b) in live.boxes.iter().zip(&seg[0].boxes) {
         assert!((a - b).abs() <= 1e-5, "{a} vs {b}");
     }
-    let mut stored0 = Vec::new();
-    extend_f32(&mut stored0, &seg[0].slots[..live.slots.len()]);
-    for (a, b) in live.slots.iter().zip(&stored0) {
-        assert!((a - b).abs() <= 1e-2 * a.abs().max(1.0), "{a} vs {b}");
-    }
+    assert_slots_match(&live.slots, &seg[0].slots);
 }
 
 #[test]
 fn an_unknown_demand_and_a_frameless_step_are_errors() {
-    let encoder = tiny_encoder(false);
-    let policy = ddn_policy::learned::DdnPolicy::init(
-        &PolicyConfig::quick(6, 6, encoder.global_dim(), 5),
-        &Device::Cpu,
-        &mut ChaCha8Rng::seed_from_u64(2),
-    )
-    .unwrap()
-    .0;
-    let models = Arc::new(DdnModels {
-        encoder,
-        proposals: Proposals::Learned,
-        policy,
-        demands: Arc::new(DemandTable::default()),
-        device: Device::Cpu,
-    });
+    let models = tiny_models(
+        tiny_encoder(false),
+        Proposals::Learned,
+        DemandTable::default(),
+    );
     let mut agent = DdnAgent::new("no attribute module", models);
     let e = agent
         .reset(&ddn_policy::Task {
