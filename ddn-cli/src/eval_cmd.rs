@@ -315,6 +315,7 @@ fn ddn_models(args: &EvalArgs, demands: &[&str]) -> Result<Option<(DdnRun, Strin
         proposals: spec.boxes,
         policy,
         demands: Arc::new(table),
+        words: spec.words.clone().map(Arc::new),
         device,
     });
     let acting = args.acting.unwrap_or(spec.acting);

@@ -311,6 +311,7 @@ fn draw_points(
             proposals: pspec.boxes,
             policy,
             demands: Arc::new(table),
+            words: pspec.words.clone().map(Arc::new),
             device: device.clone(),
         });
         let t = Instant::now();

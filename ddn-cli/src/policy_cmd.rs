@@ -25,7 +25,8 @@ use ddn_policy::learned::train::{
     PolicyTrainConfig, PolicyTrainer, ValidationEntry, offline_scores,
 };
 use ddn_policy::learned::{
-    Acting, DdnAgent, DdnModels, DemandTable, PolicyConfig, Proposals, StepEncoder,
+    Acting, DdnAgent, DdnModels, DemandTable, PolicyConfig, Proposals, StepEncoder, Vocabulary,
+    WordsConfig,
 };
 use ddn_policy::trajectory::{TRAJECTORIES_FILE, Trajectory, read_trajectories};
 use ddn_sim_bridge::{CameraConfig, GeneratorConfig, HouseRef, HouseSplit};
@@ -64,6 +65,11 @@ pub enum Ablation {
     NoAttrTransformer,
     /// No attribute module: the proposals' embeddings go straight into the policy.
     NoAttributeModule,
+    /// The paper's "w/o BERT": the policy's instruction input is a learned MLP over a bag
+    /// of the words of the training (seen) instructions instead of the text encoder's
+    /// feature; the attribute module still reads the demand's text feature (the paper's
+    /// CLIP-text path), so the method's feature stores are shared.
+    NoTextEncoder,
 }
 
 impl Ablation {
@@ -74,6 +80,7 @@ impl Ablation {
             Ablation::NoAttrPretrain => "ddn w/o attr pretrain",
             Ablation::NoAttrTransformer => "ddn w/o attr transformer",
             Ablation::NoAttributeModule => "no attribute module",
+            Ablation::NoTextEncoder => "ddn w/o text encoder",
         }
     }
 }
@@ -319,6 +326,10 @@ pub struct AgentSpec {
     /// boxes); on segmentation boxes the agent is privileged.
     #[serde(default = "learned_boxes", skip_serializing_if = "is_learned")]
     pub boxes: Proposals,
+    /// The vocabulary of the training instructions whose bag of words the policy reads
+    /// (`--ablation no-text-encoder`; None for every other run).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub words: Option<Vocabulary>,
     /// The dataset the run was trained on.
     pub dataset: String,
     /// How it acts unless `ddn eval --acting` says otherwise.
@@ -567,6 +578,29 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
             &args.model,
         )?),
     };
+    let dataset = args.dataset.load()?;
+    // Without the text encoder the policy reads the words of the instructions it trains on.
+    let words = (args.ablation == Ablation::NoTextEncoder)
+        .then(|| {
+            Vocabulary::from_texts(
+                dataset
+                    .split(ddn_dataset::Split::Seen)
+                    .map(|d| d.text.as_str()),
+            )
+        })
+        .transpose()?;
+    if let Some(v) = &words {
+        // How much of the unseen instructions the bags can say (the rest is dropped).
+        let (known, all) = dataset
+            .split(ddn_dataset::Split::Unseen)
+            .map(|d| v.coverage(&d.text))
+            .fold((0, 0), |(k, a), (dk, da)| (k + dk, a + da));
+        note!(
+            "the policy reads bags over {} words of the seen instructions; they know {known} of the {all} words of the unseen instructions ({:.1}%)",
+            v.len(),
+            100.0 * known as f64 / all.max(1) as f64
+        );
+    }
     let proposals = args.boxes.proposals();
     // What the identities of a segmentation-box run add (runs on the learned boxes add
     // nothing, so they keep the identities and store names they had).
@@ -590,6 +624,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         text_dim: encoder.dim(),
         clip_crops: args.crops == CropsArg::Clip,
         boxes: proposals,
+        words,
         dataset: args.dataset.describe(),
         acting: args.acting,
     };
@@ -663,6 +698,10 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
     }
     let model = PolicyConfig {
         proposal_depth: args.proposal_depth,
+        words: spec.words.as_ref().map(|v| WordsConfig {
+            vocabulary: v.len(),
+            hidden: WordsConfig::HIDDEN,
+        }),
         ..PolicyConfig::preset(
             match args.preset {
                 PolicyPreset::Quick => "quick",
@@ -713,6 +752,9 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         }
         if let Some(b) = boxes_tag {
             identity["boxes"] = json!(b);
+        }
+        if let Some(v) = &spec.words {
+            identity["words"] = json!(v.fingerprint());
         }
         check_identity(&out, &identity)?;
         write_atomic(&out.join(AGENT_FILE), &serde_json::to_string_pretty(&spec)?)?;
@@ -822,7 +864,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         }
     };
     let mut train_store = make_store("train", &train, &train_fp)?;
-    let val_store = make_store("val", &val, &val_fp)?;
+    let mut val_store = make_store("val", &val, &val_fp)?;
     let feat_s = t_feat.elapsed().as_secs_f64();
     note!(
         "features: {} training trajectories ({} steps), {} validation ({} steps) in {feat_s:.1} s",
@@ -847,12 +889,26 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         return Ok(());
     }
 
+    // Without the text encoder the stores' demand inputs become the bags of the words.
+    let mut train_store_id = store_id(&train_fp);
+    if let Some(v) = &spec.words {
+        let bag = |store: &mut FeatureStore, ts: &[Trajectory]| -> Result<()> {
+            let pairs: Vec<(&str, &str)> = ts
+                .iter()
+                .map(|t| (t.id.as_str(), t.demand.as_str()))
+                .collect();
+            Ok(v.bag_store(store, &pairs)?)
+        };
+        bag(&mut train_store, &train)?;
+        bag(&mut val_store, &val)?;
+        train_store_id = format!("{train_store_id} words {}", v.fingerprint());
+    }
+
     // Closed-loop validation episodes in validation houses.
     let val_houses = HouseSet::generate(
         (0..200).map(|i| HouseSplit::Val.seed(i)),
         &GeneratorConfig::default(),
     )?;
-    let dataset = args.dataset.load()?;
     let val_eps = validation_episodes(
         &dataset,
         &val_houses,
@@ -866,6 +922,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
     let demand_feats: Arc<dyn ddn_policy::learned::DemandFeatures> =
         Arc::new(DemandTable(all_demands));
 
+    let words = spec.words.clone().map(Arc::new);
     let ctx = Phase {
         out: &out,
         device: &device,
@@ -876,13 +933,13 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         step_enc: &step_enc,
         proposals,
         demands: demand_feats.clone(),
+        words: words.clone(),
         name: &spec.name,
         acting: args.acting.acting(),
         eval_every: args.eval_every,
         stop_at: args.stop_at,
     };
     // A learning-curve point trains on a prefix of the whole set's store.
-    let mut train_store_id = store_id(&train_fp);
     if let Some(n) = args.first {
         train_store.trajectories.truncate(n);
         train_store_id = format!("{train_store_id} first {n}");
@@ -935,6 +992,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
                 proposals,
                 policy: current.policy().clone(),
                 demands: Arc::new(DemandTable(table)),
+                words: words.clone(),
                 device: device.clone(),
             });
             // The policy's weights by content: the file's bytes are not a fingerprint, as
@@ -956,7 +1014,12 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
                 build_store(
                     &features_dir.join(format!("dagger-{round}-{}", &weights_fp[..8])),
                     &id,
-                    shape,
+                    // What the policy reads of the demand: the bag of words of a policy
+                    // without the text encoder.
+                    StoreShape {
+                        demand_dim: model.demand_input(),
+                        ..shape
+                    },
                     eps.len(),
                     &|r| Ok(dagger_trajectories(&eps[r], houses, camera, models)?.0),
                     &|done| pb.set_position(done as u64),
@@ -1071,6 +1134,7 @@ struct Phase<'a> {
     step_enc: &'a StepEncoder,
     proposals: Proposals,
     demands: Arc<dyn ddn_policy::learned::DemandFeatures>,
+    words: Option<Arc<Vocabulary>>,
     name: &'a str,
     acting: Acting,
     eval_every: usize,
@@ -1118,6 +1182,7 @@ impl Phase<'_> {
                     proposals: self.proposals,
                     policy: trainer.policy().clone(),
                     demands: self.demands.clone(),
+                    words: self.words.clone(),
                     device: self.device.clone(),
                 });
                 let other = match self.acting {
@@ -1266,6 +1331,21 @@ pub fn load_agent(
     })?;
     let enc = step_encoder(&spec, text_model.clip(), device)?;
     let c = policy.config();
+    let vocabulary = spec.words.as_ref().map(Vocabulary::len);
+    if c.words.map(|w| w.vocabulary) != vocabulary {
+        bail!(
+            "{}: a policy reading {}, but {} gives {}",
+            best.display(),
+            c.words.map_or("the text feature".to_owned(), |w| format!(
+                "bags of {} words",
+                w.vocabulary
+            )),
+            spec_path.display(),
+            vocabulary.map_or("no vocabulary".to_owned(), |n| format!(
+                "a vocabulary of {n} words"
+            ))
+        );
+    }
     if (c.k, c.slot_dim, c.global_dim) != (enc.k(), enc.slot_dim(), enc.global_dim()) {
         bail!(
             "{}: a policy for k {}, slots {}, global {}, but its front end and attribute module give {}, {}, {}",
@@ -1344,6 +1424,7 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
         proposals: spec.boxes,
         policy,
         demands: Arc::new(table),
+        words: spec.words.clone().map(Arc::new),
         device,
     });
     let camera = CameraConfig::with_size(args.size, args.size);

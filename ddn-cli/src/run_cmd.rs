@@ -1276,6 +1276,7 @@ mod tests {
             .collect();
         assert!(names.contains(&"policy/ddn-dagger".to_owned()));
         assert!(names.contains(&"eval/no-attribute-module".to_owned()));
+        assert!(names.contains(&"eval/no-text-encoder".to_owned()));
         let seg = stages(&paper, Path::new("D"))
             .unwrap()
             .into_iter()

@@ -194,6 +194,7 @@ fn learned(c: &mut Criterion) {
         proposals: Proposals::Learned,
         policy,
         demands: Arc::new(table),
+        words: None,
         device: dev.clone(),
     });
     let mut agent = DdnAgent::new("ddn", models);

@@ -1093,6 +1093,56 @@ fn train_policy_resumes_and_its_agent_evaluates() {
     ] {
         assert!(lc.join(f).is_file(), "{f} missing");
     }
+    // Without the text encoder: the policy reads bags of the seen instructions' words from
+    // the method's own feature store (no new store), through BC and a DAgger round, and its
+    // agent evaluates under its row name.
+    let words = tmp.path().join("no-text-encoder");
+    let (code, stdout, stderr) = run(&words, &["--ablation", "no-text-encoder"]);
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(stdout.contains("ddn w/o text encoder: best"), "{stdout}");
+    assert!(
+        stderr.contains("the policy reads bags over")
+            && stderr.contains("of the unseen instructions"),
+        "{stderr}"
+    );
+    let trained: Vec<String> = std::fs::read_dir(&features)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with("train-"))
+        .collect();
+    assert_eq!(trained.len(), 1, "{trained:?}");
+    let spec: serde_json::Value = serde_json::from_str(&log(&words, "agent.json")).unwrap();
+    let vocabulary = spec["words"]["words"].as_array().unwrap().len();
+    assert!(vocabulary > 10, "{spec}");
+    assert!(log(&words, "run.json").contains("\"vocabulary\": "));
+    let (code, stdout, stderr) = eval(
+        &tmp.path().join("eval-words"),
+        &["--checkpoint", words.to_str().unwrap()],
+    );
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(stdout.contains("| ddn w/o text encoder |"), "{stdout}");
+    // Its weights under another run's agent.json are refused, naming both files.
+    std::fs::copy(
+        words.join("best.safetensors"),
+        half.join("dagger-9-best.safetensors"),
+    )
+    .unwrap();
+    let (code, _, stderr) = eval(
+        &tmp.path().join("eval-mixed"),
+        &[
+            "--checkpoint",
+            half.to_str().unwrap(),
+            "--weights",
+            "dagger-9-best",
+        ],
+    );
+    assert_eq!(code, Some(1), "{stderr}");
+    assert!(
+        stderr.contains("dagger-9-best.safetensors")
+            && stderr.contains(&format!("bags of {vocabulary} words"))
+            && stderr.contains("agent.json"),
+        "{stderr}"
+    );
     // Another episode list is refused, naming the folder.
     let other = tmp.path().join("eval-other");
     let o = ddn(&[

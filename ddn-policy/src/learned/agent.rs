@@ -19,6 +19,7 @@ use crate::error::{PolicyError, Result};
 use crate::learned::features::{StepEncoder, StepFeatures};
 use crate::learned::grounding::{Proposals, candidates, frame_features};
 use crate::learned::model::{BOX_FEATURES, DdnPolicy, START_ACTION, StepBatch, greedy, slot_mask};
+use crate::learned::words::Vocabulary;
 
 /// Demand texts to demand features (the frozen text encoder's, computed once per demand).
 pub trait DemandFeatures: Send + Sync {
@@ -52,19 +53,49 @@ pub struct DdnModels {
     pub policy: DdnPolicy,
     /// Demand features.
     pub demands: Arc<dyn DemandFeatures>,
+    /// The vocabulary of a policy without the text encoder
+    /// ([`PolicyConfig::words`](crate::learned::PolicyConfig::words)): its demand input is
+    /// the bag of the instruction's words. None for every other policy, whose input is the
+    /// demand feature.
+    pub words: Option<Arc<Vocabulary>>,
     /// Where tensors live.
     pub device: Device,
+}
+
+impl DdnModels {
+    /// The policy's demand input for `demand`, whose text feature (what the attribute
+    /// module reads) is `feature`: that feature, or the bag of the instruction's words for a
+    /// policy that reads words. A vocabulary that does not fit the policy is an error.
+    pub fn instruction(&self, demand: &str, feature: &[f32]) -> Result<Vec<f32>> {
+        let wants = self.policy.config().words.map(|w| w.vocabulary);
+        match (&self.words, wants) {
+            (None, None) => Ok(feature.to_vec()),
+            (Some(v), Some(n)) if v.len() == n => Ok(v.bag(demand)),
+            (Some(v), Some(n)) => Err(PolicyError::Model(format!(
+                "a policy of a {n}-word vocabulary was given one of {} words",
+                v.len()
+            ))),
+            (None, Some(n)) => Err(PolicyError::Model(format!(
+                "the policy reads bags of words (a {n}-word vocabulary), and none was given"
+            ))),
+            (Some(v), None) => Err(PolicyError::Model(format!(
+                "a {}-word vocabulary was given to a policy that reads the text feature",
+                v.len()
+            ))),
+        }
+    }
 }
 
 impl std::fmt::Debug for DdnModels {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("DdnModels")
             .field("policy", self.policy.config())
+            .field("words", &self.words.as_ref().map(|v| v.len()))
             .finish_non_exhaustive()
     }
 }
 
-/// One step's policy input from its features.
+/// One step's policy input from its features and the policy's demand input.
 pub fn step_batch(
     features: &StepFeatures,
     demand: &[f32],
@@ -107,7 +138,10 @@ pub struct DdnAgent {
     models: Arc<DdnModels>,
     acting: Acting,
     rng: rand_chacha::ChaCha8Rng,
+    /// The demand's text feature (what the attribute module reads).
     demand: Vec<f32>,
+    /// What the policy reads of the demand ([`DdnModels::instruction`]).
+    instruction: Vec<f32>,
     state: Option<LstmState>,
     prev: usize,
     last: Option<StepFeatures>,
@@ -135,6 +169,7 @@ impl DdnAgent {
             acting,
             rng: rand::SeedableRng::seed_from_u64(seed),
             demand: Vec::new(),
+            instruction: Vec::new(),
             state: None,
             prev: START_ACTION,
             last: None,
@@ -163,6 +198,7 @@ impl Agent for DdnAgent {
 
     fn reset(&mut self, task: &Task<'_>) -> Result<()> {
         self.demand = self.models.demands.feature(task.demand)?;
+        self.instruction = self.models.instruction(task.demand, &self.demand)?;
         self.state = Some(self.models.policy.start_state(1)?);
         self.prev = START_ACTION;
         self.last = None;
@@ -186,7 +222,7 @@ impl Agent for DdnAgent {
                 .previous_action(a, obs.last_action_success),
             None => self.prev,
         };
-        let batch = step_batch(&features, &self.demand, prev, m.encoder.k(), &m.device)?;
+        let batch = step_batch(&features, &self.instruction, prev, m.encoder.k(), &m.device)?;
         let state = match &self.state {
             Some(s) => s,
             None => return Err(PolicyError::Model("act before reset".into())),

@@ -26,7 +26,12 @@
 //! pretrain* is a randomly initialised attribute module that also stays frozen, so it
 //! measures what the contrastive pretraining puts into the features (not how well the
 //! policy could train the module from scratch); *w/o attr transformer* uses a frozen
-//! pretrained `mlp` module; *no attribute module* feeds the frozen embeddings themselves.
+//! pretrained `mlp` module; *no attribute module* feeds the frozen embeddings themselves;
+//! *w/o text encoder* ([`words`]) replaces the demand feature the policy's query reads with
+//! a learned MLP over a bag of the training instructions' words, trained with the policy,
+//! while the attribute module keeps reading the text feature (the paper's BERT feeds the
+//! policy, its attribute module reads CLIP's text tower), so it trains on the method's own
+//! feature store.
 //!
 //! **Sizes.** Preset `quick`: tokens of 64, one fusion layer, LSTM of 128 (0.39 M
 //! parameters); `paper`: tokens of 128, two fusion layers, LSTM of 256 (1.54 M). The paper's
@@ -41,11 +46,13 @@ pub mod model;
 pub mod prepare;
 pub mod store;
 pub mod train;
+pub mod words;
 
 pub use agent::{Acting, DdnAgent, DdnModels, DemandFeatures, DemandTable};
 pub use features::{SlotKind, StepEncoder, StepFeatures};
 pub use grounding::{Grounded, Grounder, Proposals};
-pub use model::{DdnPolicy, PolicyConfig, StepBatch};
+pub use model::{DdnPolicy, PolicyConfig, StepBatch, WordsConfig};
+pub use words::Vocabulary;
 
 #[cfg(test)]
 mod tests;

@@ -10,8 +10,9 @@
 //! a frame without proposals (a wall) still has something to attend to.
 
 use candle_core::{D, DType, Device, Tensor};
+use ddn_attribute::nn::l2_normalize;
 use ddn_attribute::nn::{
-    DecoderBlock, Init, LayerNorm, Linear, Lstm, LstmState, Params, Scope, TransformerBlock,
+    DecoderBlock, Init, LayerNorm, Linear, Lstm, LstmState, Mlp, Params, Scope, TransformerBlock,
 };
 use ddn_sim_bridge::Action;
 use rand::Rng;
@@ -79,6 +80,29 @@ pub struct PolicyConfig {
     /// without it is written as they were (so earlier run folders keep their identity).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub proposal_depth: bool,
+    /// The `w/o text encoder` ablation: the policy's demand input is a bag of words
+    /// ([`Vocabulary::bag`](super::words::Vocabulary::bag)) that a learned MLP maps to the
+    /// `demand_dim`-wide feature the query reads, instead of the text encoder's feature.
+    /// Configurations without it are written as before.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub words: Option<WordsConfig>,
+}
+
+/// The learned instruction encoder of a [`PolicyConfig::words`] policy: a bag of
+/// `vocabulary` words → `hidden` (ReLU, dropout) → the policy's `demand_dim`, scaled to
+/// unit length as the text encoder's features are.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct WordsConfig {
+    /// Words in the vocabulary (the width of a bag).
+    pub vocabulary: usize,
+    /// Width of the MLP's hidden layer.
+    pub hidden: usize,
+}
+
+impl WordsConfig {
+    /// The MLP's hidden width of the ablation's runs: 256, about a bag's width (263 words
+    /// on the official data's seen instructions) and below the 384-d feature it replaces.
+    pub const HIDDEN: usize = 256;
 }
 
 impl PolicyConfig {
@@ -100,6 +124,7 @@ impl PolicyConfig {
             dropout: 0.1,
             blocked_move: true,
             proposal_depth: true,
+            words: None,
         }
     }
 
@@ -158,6 +183,12 @@ impl PolicyConfig {
         }
     }
 
+    /// Width of the demand input a step batch holds: the bag of words of a
+    /// [`words`](Self::words) policy, else the demand feature.
+    pub fn demand_input(&self) -> usize {
+        self.words.map_or(self.demand_dim, |w| w.vocabulary)
+    }
+
     /// Checks the sizes.
     pub fn validate(&self) -> Result<()> {
         let sizes = [
@@ -172,7 +203,13 @@ impl PolicyConfig {
             ("lstm_hidden", self.lstm_hidden),
             ("lstm_layers", self.lstm_layers),
         ];
-        if let Some((f, _)) = sizes.iter().find(|(_, v)| *v == 0) {
+        let words = self.words.map_or([("", 1), ("", 1)], |w| {
+            [
+                ("words.vocabulary", w.vocabulary),
+                ("words.hidden", w.hidden),
+            ]
+        });
+        if let Some((f, _)) = sizes.iter().chain(&words).find(|(_, v)| *v == 0) {
             return Err(PolicyError::Model(format!(
                 "policy config: {f} is 0; every size must be positive"
             )));
@@ -205,7 +242,8 @@ pub struct StepBatch {
     pub mask: Tensor,
     /// (n, global_dim).
     pub global: Tensor,
-    /// (n, demand_dim).
+    /// (n, demand_dim): the demand feature; (n, vocabulary) bags of words for a
+    /// [`PolicyConfig::words`] policy.
     pub demand: Tensor,
     /// (n,) u32: the previous action's index, [`START_ACTION`] at a first step.
     pub prev_action: Tensor,
@@ -235,6 +273,8 @@ pub struct DdnPolicy {
     action_emb: Tensor,
     lstm: Lstm,
     head: Linear,
+    /// The bag-of-words instruction encoder of a [`PolicyConfig::words`] policy.
+    words: Option<Mlp>,
 }
 
 impl DdnPolicy {
@@ -287,6 +327,18 @@ impl DdnPolicy {
             rng,
         )?;
         let head = Linear::new(s.pp("head"), cfg.lstm_hidden, ACTIONS, rng)?;
+        // Drawn last, so the other weights of a seed are those of a policy without it.
+        let words = cfg
+            .words
+            .map(|w| {
+                Mlp::new(
+                    s.pp("words"),
+                    &[w.vocabulary, w.hidden, cfg.demand_dim],
+                    cfg.dropout,
+                    rng,
+                )
+            })
+            .transpose()?;
         Ok(DdnPolicy {
             cfg: cfg.clone(),
             token1,
@@ -300,6 +352,7 @@ impl DdnPolicy {
             action_emb,
             lstm,
             head,
+            words,
         })
     }
 
@@ -335,6 +388,19 @@ impl DdnPolicy {
                 b.slots.dims()
             )));
         }
+        let (dn, dd) = b.demand.dims2()?;
+        if dn != n || dd != self.cfg.demand_input() {
+            return Err(PolicyError::Model(format!(
+                "a policy reading {}-d {} got a demand input of shape {:?} for {n} steps",
+                self.cfg.demand_input(),
+                if self.cfg.words.is_some() {
+                    "bags of words"
+                } else {
+                    "demand features"
+                },
+                b.demand.dims()
+            )));
+        }
         let boxes = if self.cfg.proposal_depth {
             b.boxes.clone()
         } else {
@@ -350,9 +416,14 @@ impl DdnPolicy {
             memory = block.forward_t(&memory, Some(&mask), rng.as_deref_mut())?;
         }
         let memory = self.memory_ln.forward(&memory)?;
+        let demand = match &self.words {
+            // At unit length, as the text encoder's features are.
+            Some(mlp) => l2_normalize(&mlp.forward_t(&b.demand, rng.as_deref_mut())?)?,
+            None => b.demand.clone(),
+        };
         let q = self
             .query
-            .forward(&Tensor::cat(&[&b.demand, &b.global], 1)?)?
+            .forward(&Tensor::cat(&[&demand, &b.global], 1)?)?
             .unsqueeze(1)?;
         let o = self
             .decoder

@@ -380,7 +380,8 @@ pub fn dagger_trajectories(
                 }
                 obs = sim.step(action)?.observation;
             }
-            let demand = models.demands.feature(&e.demand)?;
+            // What the policy read: the text feature, or the bag of the words.
+            let demand = models.instruction(&e.demand, &models.demands.feature(&e.demand)?)?;
             Ok((
                 StoredTrajectory {
                     id: format!("dagger/{}", e.id),

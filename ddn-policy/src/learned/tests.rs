@@ -32,6 +32,7 @@ fn tiny_cfg() -> PolicyConfig {
         dropout: 0.1,
         blocked_move: false,
         proposal_depth: false,
+        words: None,
     }
 }
 
@@ -492,4 +493,147 @@ fn a_store_of_other_sizes_and_bad_configs_are_refused() {
         .to_string();
     assert!(e.contains("heads 3"), "{e}");
     assert!(PolicyConfig::preset("huge", 1, 1, 1, 1).is_err());
+}
+
+/// `data` with each trajectory's demand input the bag of an instruction that decides its
+/// labels ("go left": RotateLeft at every step, "go ahead": MoveAhead) and no previous
+/// action to copy, so only a policy that reads the words can imitate it.
+fn worded(mut data: FeatureStore) -> (FeatureStore, super::words::Vocabulary) {
+    let texts: Vec<&str> = (0..data.trajectories.len())
+        .map(|i| if i % 2 == 0 { "Go left." } else { "go ahead" })
+        .collect();
+    let vocab = super::words::Vocabulary::from_texts(texts.iter().copied()).unwrap();
+    for (t, text) in data.trajectories.iter_mut().zip(&texts) {
+        let label = if text.contains("left") { 1 } else { 0 };
+        t.labels = vec![label; t.labels.len()];
+        t.prev = vec![START_ACTION as u8; t.labels.len()];
+    }
+    let pairs: Vec<(String, &str)> = data
+        .trajectories
+        .iter()
+        .map(|t| t.id.clone())
+        .zip(texts.iter().copied())
+        .collect();
+    let pairs: Vec<(&str, &str)> = pairs.iter().map(|(i, t)| (i.as_str(), *t)).collect();
+    vocab.bag_store(&mut data, &pairs).unwrap();
+    assert_eq!(data.shape.demand_dim, vocab.len());
+    // The store's order is checked.
+    let mut swapped = pairs.clone();
+    swapped.swap(0, 1);
+    let e = vocab
+        .bag_store(&mut data.clone(), &swapped)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("other trajectories"), "{e}");
+    (data, vocab)
+}
+
+/// A policy reading bags of `vocabulary` words, wider than [`tiny_cfg`]: at tokens of 8 the
+/// policy often fails to learn a label from its demand input at all (the loss stays at
+/// ln 2 for 200 epochs, text feature or words alike), at 32 it learns it every time.
+fn tiny_words_cfg(vocabulary: usize) -> PolicyConfig {
+    PolicyConfig {
+        d_model: 32,
+        ffn_dim: 64,
+        lstm_hidden: 32,
+        words: Some(super::model::WordsConfig {
+            vocabulary,
+            hidden: 16,
+        }),
+        ..tiny_blocked_cfg()
+    }
+}
+
+#[test]
+fn a_policy_without_the_text_encoder_learns_from_the_words_through_its_own_mlp() {
+    let dev = Device::Cpu;
+    let (data, vocab) = worded(store(24, 6));
+    let cfg = tiny_words_cfg(vocab.len());
+    assert_eq!(cfg.demand_input(), vocab.len());
+    // Every variable gets a gradient, the words MLP's included.
+    let (policy, params) = DdnPolicy::init(&cfg, &dev, &mut ChaCha8Rng::seed_from_u64(0)).unwrap();
+    assert!(params.get("words.0.weight").is_some() && params.get("words.1.weight").is_some());
+    let idx: Vec<usize> = (0..6).collect();
+    let batch = batch_tensors(&data, &idx, 2.0, &dev).unwrap();
+    let logits = policy
+        .forward_sequences(
+            &batch.steps,
+            &batch.layout,
+            batch.b,
+            batch.t,
+            Some(&mut ChaCha8Rng::seed_from_u64(3)),
+        )
+        .unwrap();
+    let loss = (logits.reshape((batch.b * batch.t, ACTIONS)).unwrap() * &batch.targets)
+        .unwrap()
+        .sum_all()
+        .unwrap();
+    let grads = loss.backward().unwrap();
+    assert_eq!(
+        missing_gradients(&params, &grads).unwrap(),
+        Vec::<String>::new()
+    );
+    // The other weights of a seed are those of the same policy reading the text feature.
+    let plain_cfg = PolicyConfig {
+        words: None,
+        ..cfg.clone()
+    };
+    let (_, plain) = DdnPolicy::init(&plain_cfg, &dev, &mut ChaCha8Rng::seed_from_u64(0)).unwrap();
+    let plain = plain.export().unwrap();
+    let worded_params = params.export().unwrap();
+    for (name, v) in &plain {
+        assert_eq!(worded_params.get(name), Some(v), "{name}");
+    }
+    // A demand feature where the bags belong is refused, naming both widths.
+    let e = PolicyTrainer::new(&cfg, train_cfg(), store(2, 1), "fp".into(), &dev)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("demand 5"), "{e}");
+    let e = policy
+        .encode::<ChaCha8Rng>(
+            &batch_tensors(&store(1, 1), &[0], 1.0, &dev).unwrap().steps,
+            None,
+        )
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains(&format!("{}-d bags of words", vocab.len())),
+        "{e}"
+    );
+
+    // The labels follow the instruction alone; the policy learns them from the bags.
+    let long = PolicyTrainConfig {
+        epochs: 60,
+        ..train_cfg()
+    };
+    let mut t = PolicyTrainer::new(&cfg, long, data.clone(), "fp".into(), &dev).unwrap();
+    while !t.finished() {
+        t.step().unwrap();
+    }
+    let scores = offline_scores(t.policy(), &data, &dev).unwrap();
+    assert!(scores.accuracy > 0.9, "{scores:?}");
+    // With every bag emptied it cannot tell the instructions apart.
+    let mut blank = data.clone();
+    for tr in &mut blank.trajectories {
+        tr.demand = vec![0.0; 3];
+    }
+    let blind = offline_scores(t.policy(), &blank, &dev).unwrap();
+    assert!(
+        blind.accuracy < scores.accuracy - 0.2,
+        "{blind:?} {scores:?}"
+    );
+    // Written with its vocabulary size; read back the same.
+    let json = serde_json::to_string(&cfg).unwrap();
+    assert!(
+        json.contains("\"words\":{\"vocabulary\":3,\"hidden\":16}"),
+        "{json}"
+    );
+    assert_eq!(serde_json::from_str::<PolicyConfig>(&json).unwrap(), cfg);
+    assert!(
+        serde_json::to_value(tiny_cfg())
+            .unwrap()
+            .get("words")
+            .is_none()
+    );
 }

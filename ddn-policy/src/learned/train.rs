@@ -252,7 +252,12 @@ impl PolicyTrainer {
         }
         let s = data.shape;
         if (s.k, s.slot_dim, s.global_dim, s.demand_dim)
-            != (model.k, model.slot_dim, model.global_dim, model.demand_dim)
+            != (
+                model.k,
+                model.slot_dim,
+                model.global_dim,
+                model.demand_input(),
+            )
         {
             return Err(PolicyError::Model(format!(
                 "the feature store has k {}, slots {}, global {}, demand {}; the policy wants {}, {}, {}, {}",
@@ -263,7 +268,7 @@ impl PolicyTrainer {
                 model.k,
                 model.slot_dim,
                 model.global_dim,
-                model.demand_dim
+                model.demand_input()
             )));
         }
         let (policy, params) =

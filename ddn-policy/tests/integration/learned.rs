@@ -93,6 +93,7 @@ fn tiny_models(encoder: StepEncoder, proposals: Proposals, demands: DemandTable)
         proposals,
         policy,
         demands: Arc::new(demands),
+        words: None,
         device: Device::Cpu,
     })
 }
