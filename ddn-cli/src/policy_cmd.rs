@@ -578,29 +578,31 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
             &args.model,
         )?),
     };
-    let dataset = args.dataset.load()?;
-    // Without the text encoder the policy reads the words of the instructions it trains on.
-    let words = (args.ablation == Ablation::NoTextEncoder)
-        .then(|| {
-            Vocabulary::from_texts(
+    // Without the text encoder the policy reads the words of the seen instructions (the
+    // ones it trains on); only this ablation reads the dataset here, so feature shards and
+    // --features-only runs still need it only to collect missing trajectories.
+    let words = match args.ablation {
+        Ablation::NoTextEncoder => {
+            let dataset = args.dataset.load()?;
+            let v = Vocabulary::from_texts(
                 dataset
                     .split(ddn_dataset::Split::Seen)
                     .map(|d| d.text.as_str()),
-            )
-        })
-        .transpose()?;
-    if let Some(v) = &words {
-        // How much of the unseen instructions the bags can say (the rest is dropped).
-        let (known, all) = dataset
-            .split(ddn_dataset::Split::Unseen)
-            .map(|d| v.coverage(&d.text))
-            .fold((0, 0), |(k, a), (dk, da)| (k + dk, a + da));
-        note!(
-            "the policy reads bags over {} words of the seen instructions; they know {known} of the {all} words of the unseen instructions ({:.1}%)",
-            v.len(),
-            100.0 * known as f64 / all.max(1) as f64
-        );
-    }
+            )?;
+            // How much of the unseen instructions the bags can say (the rest is dropped).
+            let (known, all) = dataset
+                .split(ddn_dataset::Split::Unseen)
+                .map(|d| v.coverage(&d.text))
+                .fold((0, 0), |(k, a), (dk, da)| (k + dk, a + da));
+            note!(
+                "the policy reads bags over {} words of the seen instructions; they know {known} of the {all} words of the unseen instructions ({:.1}%)",
+                v.len(),
+                100.0 * known as f64 / all.max(1) as f64
+            );
+            Some(v)
+        }
+        _ => None,
+    };
     let proposals = args.boxes.proposals();
     // What the identities of a segmentation-box run add (runs on the learned boxes add
     // nothing, so they keep the identities and store names they had).
@@ -698,10 +700,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
     }
     let model = PolicyConfig {
         proposal_depth: args.proposal_depth,
-        words: spec.words.as_ref().map(|v| WordsConfig {
-            vocabulary: v.len(),
-            hidden: WordsConfig::HIDDEN,
-        }),
+        words: spec.words.as_ref().map(|v| v.config(WordsConfig::HIDDEN)),
         ..PolicyConfig::preset(
             match args.preset {
                 PolicyPreset::Quick => "quick",
@@ -909,6 +908,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         (0..200).map(|i| HouseSplit::Val.seed(i)),
         &GeneratorConfig::default(),
     )?;
+    let dataset = args.dataset.load()?;
     let val_eps = validation_episodes(
         &dataset,
         &val_houses,
@@ -1005,6 +1005,8 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
             if let Some(b) = boxes_tag {
                 id["boxes"] = json!(b);
             }
+            // A words run's rounds are told apart by the weights' fingerprint, which covers
+            // the words MLP's variables (a text policy has none).
             let id = id.to_string();
             let pb = bar(eps.len() as u64, "DAgger rollouts");
             let gathered = {
@@ -1331,19 +1333,23 @@ pub fn load_agent(
     })?;
     let enc = step_encoder(&spec, text_model.clip(), device)?;
     let c = policy.config();
-    let vocabulary = spec.words.as_ref().map(Vocabulary::len);
-    if c.words.map(|w| w.vocabulary) != vocabulary {
+    // The words the bags stand for must be the weights' own, not only as many.
+    let reads = |n: usize, fp: &str| format!("bags of {n} words (vocabulary {fp})");
+    let wants = c
+        .words
+        .as_ref()
+        .map(|w| reads(w.vocabulary, &w.fingerprint));
+    let given = spec
+        .words
+        .as_ref()
+        .map(|v| reads(v.len(), &v.fingerprint()));
+    if wants != given {
         bail!(
             "{}: a policy reading {}, but {} gives {}",
             best.display(),
-            c.words.map_or("the text feature".to_owned(), |w| format!(
-                "bags of {} words",
-                w.vocabulary
-            )),
+            wants.unwrap_or_else(|| "the text feature".to_owned()),
             spec_path.display(),
-            vocabulary.map_or("no vocabulary".to_owned(), |n| format!(
-                "a vocabulary of {n} words"
-            ))
+            given.unwrap_or_else(|| "no vocabulary".to_owned())
         );
     }
     if (c.k, c.slot_dim, c.global_dim) != (enc.k(), enc.slot_dim(), enc.global_dim()) {

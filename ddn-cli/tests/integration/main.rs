@@ -1121,6 +1121,12 @@ fn train_policy_resumes_and_its_agent_evaluates() {
     );
     assert_eq!(code, Some(0), "{stderr}");
     assert!(stdout.contains("| ddn w/o text encoder |"), "{stdout}");
+    // The same command again resumes the finished run and changes nothing.
+    let before = log(&words, "dagger-1-log.jsonl");
+    let (code, _, stderr) = run(&words, &["--ablation", "no-text-encoder"]);
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(stderr.contains("dagger-1: resuming at step"), "{stderr}");
+    assert_eq!(log(&words, "dagger-1-log.jsonl"), before);
     // Its weights under another run's agent.json are refused, naming both files.
     std::fs::copy(
         words.join("best.safetensors"),
@@ -1141,6 +1147,27 @@ fn train_policy_resumes_and_its_agent_evaluates() {
         stderr.contains("dagger-9-best.safetensors")
             && stderr.contains(&format!("bags of {vocabulary} words"))
             && stderr.contains("agent.json"),
+        "{stderr}"
+    );
+    // And the other way: text-feature weights under the words run's agent.json.
+    std::fs::copy(
+        half.join("best.safetensors"),
+        words.join("dagger-9-best.safetensors"),
+    )
+    .unwrap();
+    let (code, _, stderr) = eval(
+        &tmp.path().join("eval-mixed-2"),
+        &[
+            "--checkpoint",
+            words.to_str().unwrap(),
+            "--weights",
+            "dagger-9-best",
+        ],
+    );
+    assert_eq!(code, Some(1), "{stderr}");
+    assert!(
+        stderr.contains("a policy reading the text feature")
+            && stderr.contains(&format!("bags of {vocabulary} words")),
         "{stderr}"
     );
     // Another episode list is refused, naming the folder.

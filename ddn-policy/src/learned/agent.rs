@@ -67,16 +67,22 @@ impl DdnModels {
     /// module reads) is `feature`: that feature, or the bag of the instruction's words for a
     /// policy that reads words. A vocabulary that does not fit the policy is an error.
     pub fn instruction(&self, demand: &str, feature: &[f32]) -> Result<Vec<f32>> {
-        let wants = self.policy.config().words.map(|w| w.vocabulary);
+        let wants = self.policy.config().words.as_ref();
         match (&self.words, wants) {
             (None, None) => Ok(feature.to_vec()),
-            (Some(v), Some(n)) if v.len() == n => Ok(v.bag(demand)),
-            (Some(v), Some(n)) => Err(PolicyError::Model(format!(
-                "a policy of a {n}-word vocabulary was given one of {} words",
-                v.len()
+            (Some(v), Some(w)) if v.len() == w.vocabulary && v.fingerprint() == w.fingerprint => {
+                Ok(v.bag(demand))
+            }
+            (Some(v), Some(w)) => Err(PolicyError::Model(format!(
+                "a policy of a {}-word vocabulary ({}) was given one of {} words ({})",
+                w.vocabulary,
+                w.fingerprint,
+                v.len(),
+                v.fingerprint()
             ))),
-            (None, Some(n)) => Err(PolicyError::Model(format!(
-                "the policy reads bags of words (a {n}-word vocabulary), and none was given"
+            (None, Some(w)) => Err(PolicyError::Model(format!(
+                "the policy reads bags of words (a {}-word vocabulary), and none was given",
+                w.vocabulary
             ))),
             (Some(v), None) => Err(PolicyError::Model(format!(
                 "a {}-word vocabulary was given to a policy that reads the text feature",

@@ -91,12 +91,15 @@ pub struct PolicyConfig {
 /// The learned instruction encoder of a [`PolicyConfig::words`] policy: a bag of
 /// `vocabulary` words → `hidden` (ReLU, dropout) → the policy's `demand_dim`, scaled to
 /// unit length as the text encoder's features are.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct WordsConfig {
     /// Words in the vocabulary (the width of a bag).
     pub vocabulary: usize,
     /// Width of the MLP's hidden layer.
     pub hidden: usize,
+    /// [`Vocabulary::fingerprint`](super::words::Vocabulary::fingerprint) of the words the
+    /// bag's inputs stand for: weights are refused with another vocabulary of the same size.
+    pub fingerprint: String,
 }
 
 impl WordsConfig {
@@ -186,7 +189,9 @@ impl PolicyConfig {
     /// Width of the demand input a step batch holds: the bag of words of a
     /// [`words`](Self::words) policy, else the demand feature.
     pub fn demand_input(&self) -> usize {
-        self.words.map_or(self.demand_dim, |w| w.vocabulary)
+        self.words
+            .as_ref()
+            .map_or(self.demand_dim, |w| w.vocabulary)
     }
 
     /// Checks the sizes.
@@ -203,7 +208,7 @@ impl PolicyConfig {
             ("lstm_hidden", self.lstm_hidden),
             ("lstm_layers", self.lstm_layers),
         ];
-        let words = self.words.map_or([("", 1), ("", 1)], |w| {
+        let words = self.words.as_ref().map_or([("", 1), ("", 1)], |w| {
             [
                 ("words.vocabulary", w.vocabulary),
                 ("words.hidden", w.hidden),
@@ -330,6 +335,7 @@ impl DdnPolicy {
         // Drawn last, so the other weights of a seed are those of a policy without it.
         let words = cfg
             .words
+            .as_ref()
             .map(|w| {
                 Mlp::new(
                     s.pp("words"),

@@ -531,15 +531,12 @@ fn worded(mut data: FeatureStore) -> (FeatureStore, super::words::Vocabulary) {
 /// A policy reading bags of `vocabulary` words, wider than [`tiny_cfg`]: at tokens of 8 the
 /// policy often fails to learn a label from its demand input at all (the loss stays at
 /// ln 2 for 200 epochs, text feature or words alike), at 32 it learns it every time.
-fn tiny_words_cfg(vocabulary: usize) -> PolicyConfig {
+fn tiny_words_cfg(vocab: &super::words::Vocabulary) -> PolicyConfig {
     PolicyConfig {
         d_model: 32,
         ffn_dim: 64,
         lstm_hidden: 32,
-        words: Some(super::model::WordsConfig {
-            vocabulary,
-            hidden: 16,
-        }),
+        words: Some(vocab.config(16)),
         ..tiny_blocked_cfg()
     }
 }
@@ -548,7 +545,7 @@ fn tiny_words_cfg(vocabulary: usize) -> PolicyConfig {
 fn a_policy_without_the_text_encoder_learns_from_the_words_through_its_own_mlp() {
     let dev = Device::Cpu;
     let (data, vocab) = worded(store(24, 6));
-    let cfg = tiny_words_cfg(vocab.len());
+    let cfg = tiny_words_cfg(&vocab);
     assert_eq!(cfg.demand_input(), vocab.len());
     // Every variable gets a gradient, the words MLP's included.
     let (policy, params) = DdnPolicy::init(&cfg, &dev, &mut ChaCha8Rng::seed_from_u64(0)).unwrap();
@@ -625,10 +622,11 @@ fn a_policy_without_the_text_encoder_learns_from_the_words_through_its_own_mlp()
     );
     // Written with its vocabulary size; read back the same.
     let json = serde_json::to_string(&cfg).unwrap();
-    assert!(
-        json.contains("\"words\":{\"vocabulary\":3,\"hidden\":16}"),
-        "{json}"
+    let words = format!(
+        "\"words\":{{\"vocabulary\":3,\"hidden\":16,\"fingerprint\":\"{}\"}}",
+        vocab.fingerprint()
     );
+    assert!(json.contains(&words), "{json}");
     assert_eq!(serde_json::from_str::<PolicyConfig>(&json).unwrap(), cfg);
     assert!(
         serde_json::to_value(tiny_cfg())

@@ -1,6 +1,6 @@
 //! The instruction input of the `w/o text encoder` ablation (the paper's "w/o BERT"): a bag
 //! of words over the vocabulary of the training instructions, which the policy maps to its
-//! instruction feature with a learned MLP ([`WordsConfig`](super::model::WordsConfig))
+//! instruction feature with a learned MLP ([`WordsConfig`])
 //! instead of reading the frozen text encoder's feature.
 //!
 //! In the paper the instruction reaches the agent twice: BERT encodes it for the policy's
@@ -14,6 +14,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::error::{PolicyError, Result};
+use crate::learned::model::WordsConfig;
 use crate::learned::store::FeatureStore;
 
 /// The words of a text as the vocabulary counts them: lowercase runs of letters and
@@ -110,6 +111,15 @@ impl Vocabulary {
         }
         store.shape.demand_dim = self.len();
         Ok(())
+    }
+
+    /// The configuration of a policy reading its bags through an MLP of `hidden` units.
+    pub fn config(&self, hidden: usize) -> WordsConfig {
+        WordsConfig {
+            vocabulary: self.len(),
+            hidden,
+            fingerprint: self.fingerprint(),
+        }
     }
 
     /// FNV-64 of its words, in hex (run identities name it by this).
