@@ -518,13 +518,16 @@ pub fn save_policy(path: &Path, cfg: &PolicyConfig, params: &Params) -> Result<(
 /// Loads a policy written by [`save_policy`].
 pub fn load_policy(path: &Path, device: &Device) -> Result<DdnPolicy> {
     let ck = checkpoint::load(path, WEIGHTS_FORMAT)?;
-    let cfg: PolicyConfig = ck
-        .metadata
-        .get("model_config")
-        .and_then(|s| serde_json::from_str(s).ok())
-        .ok_or_else(|| {
-            PolicyError::Model(format!("{}: no model_config metadata", path.display()))
-        })?;
+    let text = ck.metadata.get("model_config").ok_or_else(|| {
+        PolicyError::Model(format!("{}: no model_config metadata", path.display()))
+    })?;
+    // A configuration this release cannot read names the field, not a missing entry.
+    let cfg: PolicyConfig = serde_json::from_str(text).map_err(|e| {
+        PolicyError::Model(format!(
+            "{}: its model_config is not a policy configuration of this release: {e}",
+            path.display()
+        ))
+    })?;
     let (policy, params) = DdnPolicy::init(&cfg, device, &mut ChaCha8Rng::seed_from_u64(0))?;
     params.import("", &ck.tensors)?;
     Ok(policy)
