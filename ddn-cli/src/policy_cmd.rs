@@ -1333,23 +1333,28 @@ pub fn load_agent(
     })?;
     let enc = step_encoder(&spec, text_model.clip(), device)?;
     let c = policy.config();
-    // The words the bags stand for must be the weights' own, not only as many.
-    let reads = |n: usize, fp: &str| format!("bags of {n} words (vocabulary {fp})");
-    let wants = c
-        .words
-        .as_ref()
-        .map(|w| reads(w.vocabulary, &w.fingerprint));
+    // The words the bags stand for must be the weights' own, not only as many: the config
+    // the run's vocabulary gives must be the weights' one.
+    let wants = c.words.as_ref();
     let given = spec
         .words
         .as_ref()
-        .map(|v| reads(v.len(), &v.fingerprint()));
-    if wants != given {
+        .map(|v| v.config(wants.map_or(WordsConfig::HIDDEN, |w| w.hidden)));
+    if wants != given.as_ref() {
+        let reads = |w: &WordsConfig| {
+            format!(
+                "bags of {} words (vocabulary {})",
+                w.vocabulary, w.fingerprint
+            )
+        };
         bail!(
             "{}: a policy reading {}, but {} gives {}",
             best.display(),
-            wants.unwrap_or_else(|| "the text feature".to_owned()),
+            wants.map_or_else(|| "the text feature".to_owned(), reads),
             spec_path.display(),
-            given.unwrap_or_else(|| "no vocabulary".to_owned())
+            given
+                .as_ref()
+                .map_or_else(|| "no vocabulary".to_owned(), reads)
         );
     }
     if (c.k, c.slot_dim, c.global_dim) != (enc.k(), enc.slot_dim(), enc.global_dim()) {

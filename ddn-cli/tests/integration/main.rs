@@ -1127,44 +1127,35 @@ fn train_policy_resumes_and_its_agent_evaluates() {
     assert_eq!(code, Some(0), "{stderr}");
     assert!(stderr.contains("dagger-1: resuming at step"), "{stderr}");
     assert_eq!(log(&words, "dagger-1-log.jsonl"), before);
-    // Its weights under another run's agent.json are refused, naming both files.
-    std::fs::copy(
-        words.join("best.safetensors"),
-        half.join("dagger-9-best.safetensors"),
-    )
-    .unwrap();
-    let (code, _, stderr) = eval(
-        &tmp.path().join("eval-mixed"),
-        &[
-            "--checkpoint",
-            half.to_str().unwrap(),
-            "--weights",
-            "dagger-9-best",
-        ],
-    );
-    assert_eq!(code, Some(1), "{stderr}");
+    // Its weights under another run's agent.json are refused, naming both files, and the
+    // other way round: `from`'s best weights as `into`'s dagger-9-best.
+    let mixed = |from: &Path, into: &Path, out: &str| {
+        std::fs::copy(
+            from.join("best.safetensors"),
+            into.join("dagger-9-best.safetensors"),
+        )
+        .unwrap();
+        let (code, _, stderr) = eval(
+            &tmp.path().join(out),
+            &[
+                "--checkpoint",
+                into.to_str().unwrap(),
+                "--weights",
+                "dagger-9-best",
+            ],
+        );
+        assert_eq!(code, Some(1), "{stderr}");
+        stderr
+    };
+    let stderr = mixed(&words, &half, "eval-mixed");
     assert!(
         stderr.contains("dagger-9-best.safetensors")
             && stderr.contains(&format!("bags of {vocabulary} words"))
             && stderr.contains("agent.json"),
         "{stderr}"
     );
-    // And the other way: text-feature weights under the words run's agent.json.
-    std::fs::copy(
-        half.join("best.safetensors"),
-        words.join("dagger-9-best.safetensors"),
-    )
-    .unwrap();
-    let (code, _, stderr) = eval(
-        &tmp.path().join("eval-mixed-2"),
-        &[
-            "--checkpoint",
-            words.to_str().unwrap(),
-            "--weights",
-            "dagger-9-best",
-        ],
-    );
-    assert_eq!(code, Some(1), "{stderr}");
+    // Text-feature weights under the words run's agent.json.
+    let stderr = mixed(&half, &words, "eval-mixed-2");
     assert!(
         stderr.contains("a policy reading the text feature")
             && stderr.contains(&format!("bags of {vocabulary} words")),

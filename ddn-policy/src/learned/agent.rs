@@ -70,9 +70,7 @@ impl DdnModels {
         let wants = self.policy.config().words.as_ref();
         match (&self.words, wants) {
             (None, None) => Ok(feature.to_vec()),
-            (Some(v), Some(w)) if v.len() == w.vocabulary && v.fingerprint() == w.fingerprint => {
-                Ok(v.bag(demand))
-            }
+            (Some(v), Some(w)) if v.config(w.hidden) == *w => Ok(v.bag(demand)),
             (Some(v), Some(w)) => Err(PolicyError::Model(format!(
                 "a policy of a {}-word vocabulary ({}) was given one of {} words ({})",
                 w.vocabulary,

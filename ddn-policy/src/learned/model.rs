@@ -196,7 +196,7 @@ impl PolicyConfig {
 
     /// Checks the sizes.
     pub fn validate(&self) -> Result<()> {
-        let sizes = [
+        let mut sizes = vec![
             ("slot_dim", self.slot_dim),
             ("demand_dim", self.demand_dim),
             ("global_dim", self.global_dim),
@@ -208,13 +208,13 @@ impl PolicyConfig {
             ("lstm_hidden", self.lstm_hidden),
             ("lstm_layers", self.lstm_layers),
         ];
-        let words = self.words.as_ref().map_or([("", 1), ("", 1)], |w| {
-            [
+        if let Some(w) = &self.words {
+            sizes.extend([
                 ("words.vocabulary", w.vocabulary),
                 ("words.hidden", w.hidden),
-            ]
-        });
-        if let Some((f, _)) = sizes.iter().chain(&words).find(|(_, v)| *v == 0) {
+            ]);
+        }
+        if let Some((f, _)) = sizes.iter().find(|(_, v)| *v == 0) {
             return Err(PolicyError::Model(format!(
                 "policy config: {f} is 0; every size must be positive"
             )));

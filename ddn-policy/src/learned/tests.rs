@@ -508,13 +508,8 @@ fn worded(mut data: FeatureStore) -> (FeatureStore, super::words::Vocabulary) {
         t.labels = vec![label; t.labels.len()];
         t.prev = vec![START_ACTION as u8; t.labels.len()];
     }
-    let pairs: Vec<(String, &str)> = data
-        .trajectories
-        .iter()
-        .map(|t| t.id.clone())
-        .zip(texts.iter().copied())
-        .collect();
-    let pairs: Vec<(&str, &str)> = pairs.iter().map(|(i, t)| (i.as_str(), *t)).collect();
+    let ids: Vec<String> = data.trajectories.iter().map(|t| t.id.clone()).collect();
+    let pairs: Vec<(&str, &str)> = ids.iter().map(String::as_str).zip(texts).collect();
     vocab.bag_store(&mut data, &pairs).unwrap();
     assert_eq!(data.shape.demand_dim, vocab.len());
     // The store's order is checked.
