@@ -310,14 +310,14 @@ fn ddn_models(args: &EvalArgs, demands: &[&str]) -> Result<Option<(DdnRun, Strin
         );
     }
     let table = crate::policy_cmd::demand_table(&text, demands.iter().copied())?;
-    let models = Arc::new(DdnModels {
+    let models = Arc::new(DdnModels::new(
         encoder,
-        proposals: spec.boxes,
+        spec.boxes,
         policy,
-        demands: Arc::new(table),
-        words: spec.words.clone().map(Arc::new),
+        Arc::new(table),
+        spec.words.clone().map(Arc::new),
         device,
-    });
+    )?);
     let acting = args.acting.unwrap_or(spec.acting);
     let name = match args
         .weights

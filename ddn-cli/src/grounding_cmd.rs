@@ -306,14 +306,14 @@ fn draw_points(
         )?;
         let (pspec, penc, policy) = load_agent(dir, "best", text, device)?;
         let table = demand_table(text, policy_eps.iter().map(|e| e.demand.as_str()))?;
-        let models = Arc::new(DdnModels {
-            encoder: penc,
-            proposals: pspec.boxes,
+        let models = Arc::new(DdnModels::new(
+            penc,
+            pspec.boxes,
             policy,
-            demands: Arc::new(table),
-            words: pspec.words.clone().map(Arc::new),
-            device: device.clone(),
-        });
+            Arc::new(table),
+            pspec.words.clone().map(Arc::new),
+            device.clone(),
+        )?);
         let t = Instant::now();
         let own = policy_done_points(&policy_eps, train_houses, camera, &models)?;
         note!(

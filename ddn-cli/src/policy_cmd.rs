@@ -987,14 +987,14 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
                 args.seed ^ (round as u64) << 32,
             )?;
             let table = demand_feats_map(&demand_feats, &encoder, &eps)?;
-            let models = Arc::new(DdnModels {
-                encoder: step_enc.clone(),
+            let models = Arc::new(DdnModels::new(
+                step_enc.clone(),
                 proposals,
-                policy: current.policy().clone(),
-                demands: Arc::new(DemandTable(table)),
-                words: words.clone(),
-                device: device.clone(),
-            });
+                current.policy().clone(),
+                Arc::new(DemandTable(table)),
+                words.clone(),
+                device.clone(),
+            )?);
             // The policy's weights by content: the file's bytes are not a fingerprint, as
             // safetensors writes its metadata in a hash map's order, which changes from one
             // process to the next (a resumed run would not find its own rounds).
@@ -1179,14 +1179,14 @@ impl Phase<'_> {
             let off = offline_scores(trainer.policy(), self.val_store, self.device)?;
             let (loss, accuracy, done_recall) = (off.loss, off.accuracy, off.recall[5]);
             let (nsr, nsr_other) = if epoch.is_multiple_of(self.eval_every) || trainer.finished() {
-                let models = Arc::new(DdnModels {
-                    encoder: self.step_enc.clone(),
-                    proposals: self.proposals,
-                    policy: trainer.policy().clone(),
-                    demands: self.demands.clone(),
-                    words: self.words.clone(),
-                    device: self.device.clone(),
-                });
+                let models = Arc::new(DdnModels::new(
+                    self.step_enc.clone(),
+                    self.proposals,
+                    trainer.policy().clone(),
+                    self.demands.clone(),
+                    self.words.clone(),
+                    self.device.clone(),
+                )?);
                 let other = match self.acting {
                     Acting::Greedy => Acting::Sample,
                     Acting::Sample | Acting::SampleMoves => Acting::Greedy,
@@ -1430,14 +1430,14 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
         args.seed,
     )?;
     let table = demand_table(&text, eps.iter().map(|e| e.demand.as_str()))?;
-    let models = Arc::new(DdnModels {
-        encoder: enc,
-        proposals: spec.boxes,
+    let models = Arc::new(DdnModels::new(
+        enc,
+        spec.boxes,
         policy,
-        demands: Arc::new(table),
-        words: spec.words.clone().map(Arc::new),
+        Arc::new(table),
+        spec.words.clone().map(Arc::new),
         device,
-    });
+    )?);
     let camera = CameraConfig::with_size(args.size, args.size);
     out!(
         "| {} ({}) acting | validation NSR | Done called | mean steps | MoveAhead | turns | looks | blocked moves | repeated blocks | positions | longest stay |",

@@ -189,14 +189,17 @@ fn learned(c: &mut Criterion) {
     let (policy, _) = DdnPolicy::init(&cfg, &dev, &mut rng).expect("policy");
     let mut table = DemandTable::default();
     table.0.insert("I am thirsty.".into(), demand.clone());
-    let models = Arc::new(DdnModels {
-        encoder: enc,
-        proposals: Proposals::Learned,
-        policy,
-        demands: Arc::new(table),
-        words: None,
-        device: dev.clone(),
-    });
+    let models = Arc::new(
+        DdnModels::new(
+            enc,
+            Proposals::Learned,
+            policy,
+            Arc::new(table),
+            None,
+            dev.clone(),
+        )
+        .expect("models"),
+    );
     let mut agent = DdnAgent::new("ddn", models);
     agent
         .reset(&Task {

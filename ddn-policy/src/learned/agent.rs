@@ -42,50 +42,119 @@ impl DemandFeatures for DemandTable {
     }
 }
 
-/// What every DDN agent of a run shares.
+/// What every DDN agent of a run shares: the encoder, the policy and what feeds it,
+/// checked against each other once, at [`DdnModels::new`].
 pub struct DdnModels {
-    /// Frames to step features.
-    pub encoder: StepEncoder,
-    /// Where the proposals come from: the front end's boxes (the method), or the true
-    /// boxes of the frame's instance ids (privileged: an agent on these is starred).
-    pub proposals: Proposals,
-    /// The policy.
-    pub policy: DdnPolicy,
-    /// Demand features.
-    pub demands: Arc<dyn DemandFeatures>,
-    /// The vocabulary of a policy without the text encoder
-    /// ([`PolicyConfig::words`](crate::learned::PolicyConfig::words)): its demand input is
-    /// the bag of the instruction's words. None for every other policy, whose input is the
-    /// demand feature.
-    pub words: Option<Arc<Vocabulary>>,
-    /// Where tensors live.
-    pub device: Device,
+    encoder: StepEncoder,
+    proposals: Proposals,
+    policy: DdnPolicy,
+    demands: Arc<dyn DemandFeatures>,
+    words: Option<Arc<Vocabulary>>,
+    device: Device,
 }
 
 impl DdnModels {
+    /// The models of a run's agents. `encoder` turns frames into step features and
+    /// `proposals` says where their boxes come from: the front end's (the method), or the
+    /// true boxes of the frame's instance ids (privileged: an agent on these is starred).
+    /// `demands` gives each demand's text feature. `words` is the vocabulary of a policy
+    /// without the text encoder ([`PolicyConfig::words`](crate::learned::PolicyConfig::words)),
+    /// whose demand input is the bag of the instruction's words; None for every other
+    /// policy, whose input is the demand feature.
+    ///
+    /// Errors when the encoder's proposals, slot features or global feature are not the
+    /// widths the policy reads, or when the vocabulary is not the policy's own (another
+    /// vocabulary, one given to a policy that reads the text feature, or none given to one
+    /// that reads words).
+    pub fn new(
+        encoder: StepEncoder,
+        proposals: Proposals,
+        policy: DdnPolicy,
+        demands: Arc<dyn DemandFeatures>,
+        words: Option<Arc<Vocabulary>>,
+        device: Device,
+    ) -> Result<DdnModels> {
+        let c = policy.config();
+        let made = (encoder.k(), encoder.slot_dim(), encoder.global_dim());
+        if made != (c.k, c.slot_dim, c.global_dim) {
+            return Err(PolicyError::Model(format!(
+                "the step encoder makes {} proposals of {}-d slot features and a {}-d global \
+                 feature, and the policy reads {} of {}-d and a {}-d global feature",
+                made.0, made.1, made.2, c.k, c.slot_dim, c.global_dim
+            )));
+        }
+        match (&words, c.words.as_ref()) {
+            (None, None) => {}
+            (Some(v), Some(w)) if v.config(w.hidden) == *w => {}
+            (Some(v), Some(w)) => {
+                return Err(PolicyError::Model(format!(
+                    "a policy of a {}-word vocabulary ({}) was given one of {} words ({})",
+                    w.vocabulary,
+                    w.fingerprint,
+                    v.len(),
+                    v.fingerprint()
+                )));
+            }
+            (None, Some(w)) => {
+                return Err(PolicyError::Model(format!(
+                    "the policy reads bags of words (a {}-word vocabulary), and none was given",
+                    w.vocabulary
+                )));
+            }
+            (Some(v), None) => {
+                return Err(PolicyError::Model(format!(
+                    "a {}-word vocabulary was given to a policy that reads the text feature",
+                    v.len()
+                )));
+            }
+        }
+        Ok(DdnModels {
+            encoder,
+            proposals,
+            policy,
+            demands,
+            words,
+            device,
+        })
+    }
+
+    /// Frames to step features.
+    pub fn encoder(&self) -> &StepEncoder {
+        &self.encoder
+    }
+
+    /// Where the proposals come from.
+    pub fn proposals(&self) -> Proposals {
+        self.proposals
+    }
+
+    /// The policy.
+    pub fn policy(&self) -> &DdnPolicy {
+        &self.policy
+    }
+
+    /// The text feature of `demand`.
+    pub fn demand_feature(&self, demand: &str) -> Result<Vec<f32>> {
+        self.demands.feature(demand)
+    }
+
+    /// The vocabulary of a policy that reads words.
+    pub fn words(&self) -> Option<&Vocabulary> {
+        self.words.as_deref()
+    }
+
+    /// Where tensors live.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
     /// The policy's demand input for `demand`, whose text feature (what the attribute
     /// module reads) is `feature`: that feature, or the bag of the instruction's words for a
-    /// policy that reads words. A vocabulary that does not fit the policy is an error.
-    pub fn instruction(&self, demand: &str, feature: &[f32]) -> Result<Vec<f32>> {
-        let wants = self.policy.config().words.as_ref();
-        match (&self.words, wants) {
-            (None, None) => Ok(feature.to_vec()),
-            (Some(v), Some(w)) if v.config(w.hidden) == *w => Ok(v.bag(demand)),
-            (Some(v), Some(w)) => Err(PolicyError::Model(format!(
-                "a policy of a {}-word vocabulary ({}) was given one of {} words ({})",
-                w.vocabulary,
-                w.fingerprint,
-                v.len(),
-                v.fingerprint()
-            ))),
-            (None, Some(w)) => Err(PolicyError::Model(format!(
-                "the policy reads bags of words (a {}-word vocabulary), and none was given",
-                w.vocabulary
-            ))),
-            (Some(v), None) => Err(PolicyError::Model(format!(
-                "a {}-word vocabulary was given to a policy that reads the text feature",
-                v.len()
-            ))),
+    /// policy that reads words (whose vocabulary [`DdnModels::new`] checked).
+    pub fn instruction(&self, demand: &str, feature: &[f32]) -> Vec<f32> {
+        match &self.words {
+            Some(v) => v.bag(demand),
+            None => feature.to_vec(),
         }
     }
 }
@@ -202,7 +271,7 @@ impl Agent for DdnAgent {
 
     fn reset(&mut self, task: &Task<'_>) -> Result<()> {
         self.demand = self.models.demands.feature(task.demand)?;
-        self.instruction = self.models.instruction(task.demand, &self.demand)?;
+        self.instruction = self.models.instruction(task.demand, &self.demand);
         self.state = Some(self.models.policy.start_state(1)?);
         self.prev = START_ACTION;
         self.last = None;

@@ -381,7 +381,7 @@ pub fn dagger_trajectories(
                 obs = sim.step(action)?.observation;
             }
             // What the policy read: the text feature, or the bag of the words.
-            let demand = models.instruction(&e.demand, &models.demands.feature(&e.demand)?)?;
+            let demand = models.instruction(&e.demand, &models.demand_feature(&e.demand)?);
             Ok((
                 StoredTrajectory {
                     id: format!("dagger/{}", e.id),

@@ -88,14 +88,17 @@ fn tiny_models(encoder: StepEncoder, proposals: Proposals, demands: DemandTable)
     )
     .unwrap()
     .0;
-    Arc::new(DdnModels {
-        encoder,
-        proposals,
-        policy,
-        demands: Arc::new(demands),
-        words: None,
-        device: Device::Cpu,
-    })
+    Arc::new(
+        DdnModels::new(
+            encoder,
+            proposals,
+            policy,
+            Arc::new(demands),
+            None,
+            Device::Cpu,
+        )
+        .expect("models"),
+    )
 }
 
 /// The observation, frame rendered, at the first pose of `t`.
@@ -377,4 +380,80 @@ fn selector_frames_are_labelled_by_the_judge_and_no_proposal_names_no_box() {
     assert_eq!(r.record.predicted_box, None);
     let score = Judge::DDN.score(&r.record);
     assert!(score.navigation && !score.selection);
+}
+
+/// The models are checked once, when they are put together: an encoder of other widths,
+/// another vocabulary, none for a policy that reads words, or one for a policy that reads
+/// the text feature are refused, naming both sides.
+#[test]
+fn models_refuse_parts_that_do_not_fit() {
+    let encoder = tiny_encoder(true);
+    let new_policy = |cfg: &PolicyConfig| {
+        ddn_policy::learned::DdnPolicy::init(cfg, &Device::Cpu, &mut ChaCha8Rng::seed_from_u64(2))
+            .unwrap()
+            .0
+    };
+    let demands = || Arc::new(DemandTable::default());
+    let text_cfg = PolicyConfig::quick(encoder.slot_dim(), 6, encoder.global_dim(), 5);
+    let err = |r: ddn_policy::Result<DdnModels>| r.expect_err("refused").to_string();
+
+    // Another number of proposals, another slot width.
+    for (k, slot) in [(4, encoder.slot_dim()), (5, encoder.slot_dim() + 1)] {
+        let cfg = PolicyConfig::quick(slot, 6, encoder.global_dim(), k);
+        let e = err(DdnModels::new(
+            encoder.clone(),
+            Proposals::Learned,
+            new_policy(&cfg),
+            demands(),
+            None,
+            Device::Cpu,
+        ));
+        assert!(e.contains(&format!("policy reads {k} of {slot}-d")), "{e}");
+    }
+
+    let seen = Arc::new(
+        ddn_policy::learned::Vocabulary::from_texts(["I am thirsty", "I want to sleep"]).unwrap(),
+    );
+    let other = Arc::new(
+        ddn_policy::learned::Vocabulary::from_texts(["I am hungry", "I want to read"]).unwrap(),
+    );
+    assert_eq!(seen.len(), other.len());
+    let words_cfg = PolicyConfig {
+        words: Some(seen.config(16)),
+        ..text_cfg.clone()
+    };
+    let cases = [
+        (&words_cfg, Some(other), "was given one of 6 words"),
+        (&words_cfg, None, "and none was given"),
+        (
+            &text_cfg,
+            Some(seen.clone()),
+            "policy that reads the text feature",
+        ),
+    ];
+    for (cfg, words, says) in cases {
+        let e = err(DdnModels::new(
+            encoder.clone(),
+            Proposals::Learned,
+            new_policy(cfg),
+            demands(),
+            words,
+            Device::Cpu,
+        ));
+        assert!(e.contains(says), "{e}");
+    }
+    // Its own vocabulary fits, and the policy's demand input is the bag.
+    let models = DdnModels::new(
+        encoder,
+        Proposals::Learned,
+        new_policy(&words_cfg),
+        demands(),
+        Some(seen.clone()),
+        Device::Cpu,
+    )
+    .unwrap();
+    assert_eq!(
+        models.instruction("I am thirsty", &[0.0; 6]),
+        seen.bag("I am thirsty")
+    );
 }
