@@ -17,12 +17,12 @@ use ddn_grounding::Perception;
 use ddn_grounding::clip::ClipEncoder;
 use ddn_policy::eval::HouseSet;
 use ddn_policy::learned::prepare::{
-    Behaviour, closed_loop, closed_loop_rollouts, dagger_trajectories, featurize,
-    validation_episodes,
+    Behaviour, IN_VIEW_PIXELS, closed_loop, closed_loop_rollouts, dagger_trajectories, featurize,
+    in_view_labels, validation_episodes,
 };
 use ddn_policy::learned::store::{FeatureStore, StoreShape, build_store, build_store_shard};
 use ddn_policy::learned::train::{
-    PolicyTrainConfig, PolicyTrainer, ValidationEntry, offline_scores,
+    PolicyTrainConfig, PolicyTrainer, ValidationEntry, offline_in_view, offline_scores,
 };
 use ddn_policy::learned::{
     Acting, DdnAgent, DdnModels, DemandTable, PolicyConfig, Proposals, StepEncoder, Vocabulary,
@@ -193,6 +193,14 @@ pub struct PolicyArgs {
     /// object (README, the DDN agent).
     #[arg(long)]
     proposal_depth: bool,
+    /// Beyond the paper: an auxiliary head on each step's fused output predicts whether an
+    /// object that satisfies the demand is in view (at least 50 pixels, any distance), its
+    /// binary cross-entropy added to the action loss with this weight, a number in (0, 100]
+    /// (`PolicyConfig::aux_in_view`). The targets come from the simulator's instance ids
+    /// at the trajectories' poses, for training only; acting never reads the head.
+    /// Behaviour cloning only (DAgger rounds do not record the targets yet).
+    #[arg(long, value_name = "WEIGHT", value_parser = parse_aux_weight, conflicts_with = "dagger")]
+    aux_in_view: Option<f32>,
     /// With --features-only: compute only shard I of N of the stores' files (file i when
     /// i is I modulo N) into the shared --features folder, from OUT/shards/shard-I-of-N;
     /// a run without --shard then finds every file there and computes nothing.
@@ -241,9 +249,17 @@ impl PolicyArgs {
             size: 300,
             features_only: false,
             proposal_depth: false,
+            aux_in_view: None,
             shard: None,
             dataset,
         }
+    }
+}
+
+fn parse_aux_weight(s: &str) -> std::result::Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(v) if v.is_finite() && v > 0.0 && v <= 100.0 => Ok(v),
+        _ => Err(format!("{s:?} is not a loss weight in (0, 100]")),
     }
 }
 
@@ -701,6 +717,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
     let model = PolicyConfig {
         proposal_depth: args.proposal_depth,
         words: spec.words.as_ref().map(|v| v.config(WordsConfig::HIDDEN)),
+        aux_in_view: args.aux_in_view.is_some(),
         ..PolicyConfig::preset(
             match args.preset {
                 PolicyPreset::Quick => "quick",
@@ -719,6 +736,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         warmup: 20,
         seed: args.seed,
         inflection_weighting: true,
+        aux_weight: args.aux_in_view.unwrap_or(0.0),
     };
     train_cfg.validate()?;
     // The feature stores carry their own identity; a features-only run has no other state.
@@ -909,6 +927,38 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         &GeneratorConfig::default(),
     )?;
     let dataset = args.dataset.load()?;
+    // The in-view head's targets, from the instance ids at the stored poses (privileged,
+    // so training data only; the acting agent never reads the head).
+    let (mut train_in_view, val_in_view) = match args.aux_in_view {
+        None => (None, None),
+        Some(_) => {
+            let t = Instant::now();
+            let label = |ts: &[Trajectory]| -> Result<Vec<Vec<u8>>> {
+                Ok(in_view_labels(
+                    ts,
+                    &houses_of(ts)?,
+                    &dataset,
+                    camera,
+                    IN_VIEW_PIXELS,
+                )?)
+            };
+            let (tr, va) = (label(&train)?, label(&val)?);
+            let share = |l: &[Vec<u8>]| {
+                let (p, n) = l
+                    .iter()
+                    .flatten()
+                    .fold((0usize, 0usize), |(p, n), &v| (p + usize::from(v), n + 1));
+                100.0 * p as f64 / n.max(1) as f64
+            };
+            note!(
+                "in-view targets: a satisfying object shows {IN_VIEW_PIXELS}+ pixels in {:.1}% of the training steps and {:.1}% of the validation steps ({:.1} s)",
+                share(&tr),
+                share(&va),
+                t.elapsed().as_secs_f64()
+            );
+            (Some(tr), Some(va))
+        }
+    };
     let val_eps = validation_episodes(
         &dataset,
         &val_houses,
@@ -927,6 +977,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         out: &out,
         device: &device,
         val_store: &val_store,
+        val_in_view: val_in_view.as_deref(),
         val_eps: &val_eps,
         val_houses: &val_houses,
         camera,
@@ -942,6 +993,9 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
     // A learning-curve point trains on a prefix of the whole set's store.
     if let Some(n) = args.first {
         train_store.trajectories.truncate(n);
+        if let Some(tr) = &mut train_in_view {
+            tr.truncate(n);
+        }
         train_store_id = format!("{train_store_id} first {n}");
         note!(
             "training on the first {n} trajectories ({} steps)",
@@ -957,6 +1011,9 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         train_store_id.clone(),
         &device,
     )?;
+    if let Some(tr) = &train_in_view {
+        trainer = trainer.with_in_view(tr.clone())?;
+    }
     let Some(bc) = ctx.run(&mut trainer, "bc", &mut timings)? else {
         return Ok(());
     };
@@ -1130,6 +1187,8 @@ struct Phase<'a> {
     out: &'a Path,
     device: &'a candle_core::Device,
     val_store: &'a FeatureStore,
+    /// The validation trajectories' in-view targets, for a policy with the in-view head.
+    val_in_view: Option<&'a [Vec<u8>]>,
     val_eps: &'a [ddn_sim_bridge::Episode],
     val_houses: &'a HouseSet,
     camera: CameraConfig,
@@ -1178,6 +1237,10 @@ impl Phase<'_> {
             let tv = Instant::now();
             let off = offline_scores(trainer.policy(), self.val_store, self.device)?;
             let (loss, accuracy, done_recall) = (off.loss, off.accuracy, off.recall[5]);
+            let in_view = match self.val_in_view {
+                Some(l) => offline_in_view(trainer.policy(), self.val_store, l, self.device)?,
+                None => None,
+            };
             let (nsr, nsr_other) = if epoch.is_multiple_of(self.eval_every) || trainer.finished() {
                 let models = Arc::new(DdnModels::new(
                     self.step_enc.clone(),
@@ -1224,6 +1287,7 @@ impl Phase<'_> {
                 done_recall,
                 nsr,
                 nsr_other,
+                in_view,
             });
             let closed = nsr.zip(nsr_other).map_or(String::new(), |(n, o)| {
                 format!(
@@ -1235,8 +1299,12 @@ impl Phase<'_> {
             crate::args::note_above(
                 &pb,
                 format_args!(
-                    "{tag} epoch {epoch}: train loss {:.3}, validation loss {loss:.3}, action accuracy {accuracy:.3}, Done recall {done_recall:.3}{closed}",
-                    e.loss
+                    "{tag} epoch {epoch}: train loss {:.3}, validation loss {loss:.3}, action accuracy {accuracy:.3}, Done recall {done_recall:.3}{}{closed}",
+                    e.loss,
+                    in_view.map_or(String::new(), |v| format!(
+                        ", in view: accuracy {:.3} (positives {:.3}), recall {:.3}",
+                        v.accuracy, v.positives, v.recall
+                    ))
                 ),
             );
             if let Some(n) = nsr

@@ -253,6 +253,7 @@ fn learned(c: &mut Criterion) {
             warmup: 0,
             seed: 1,
             inflection_weighting: true,
+            aux_weight: 0.0,
         };
         let mut trainer =
             PolicyTrainer::new(&cfg, tc, store.clone(), "bench".into(), &dev).expect("trainer");

@@ -879,7 +879,8 @@ fn train_policy_resumes_and_its_agent_evaluates() {
     assert!(o.status.success(), "{}", text(&o).1);
     let trajectories = tmp.path().join("trajectories");
     let features = tmp.path().join("features");
-    let run = |dir: &Path, extra: &[&str]| {
+    // Behaviour cloning and, with `dagger`, one DAgger round.
+    let train = |dir: &Path, dagger: bool, extra: &[&str]| {
         let mut args = vec![
             "train",
             "policy",
@@ -899,15 +900,19 @@ fn train_policy_resumes_and_its_agent_evaluates() {
             "4",
             "--size",
             "64",
-            "--dagger",
-            "1",
-            "--dagger-episodes",
-            "2",
-            "--dagger-epochs",
-            "1",
             "--model",
         ];
         args.push(&m);
+        if dagger {
+            args.extend([
+                "--dagger",
+                "1",
+                "--dagger-episodes",
+                "2",
+                "--dagger-epochs",
+                "1",
+            ]);
+        }
         let (a, p, t, f) = (
             attribute.to_str().unwrap(),
             perception.to_str().unwrap(),
@@ -930,6 +935,7 @@ fn train_policy_resumes_and_its_agent_evaluates() {
         let (stdout, stderr) = text(&o);
         (o.status.code(), stdout, stderr)
     };
+    let run = |dir: &Path, extra: &[&str]| train(dir, true, extra);
     let straight = tmp.path().join("straight");
     let (code, stdout, stderr) = run(&straight, &[]);
     assert_eq!(code, Some(0), "{stderr}");
@@ -1093,6 +1099,39 @@ fn train_policy_resumes_and_its_agent_evaluates() {
     ] {
         assert!(lc.join(f).is_file(), "{f} missing");
     }
+    // The in-view head: its targets come from the instance ids at the stored poses, the
+    // stores are the method's own, the validation reports the head, and its agent
+    // evaluates (acting never reads the head). Not with DAgger yet, nor at weight 0.
+    let aux = tmp.path().join("aux-in-view");
+    let (code, _, stderr) = run(&aux, &["--aux-in-view", "1"]);
+    assert_eq!(code, Some(2), "{stderr}");
+    assert!(stderr.contains("cannot be used with"), "{stderr}");
+    let (code, _, stderr) = train(&aux, false, &["--aux-in-view", "0"]);
+    assert_eq!(code, Some(2), "{stderr}");
+    assert!(stderr.contains("not a loss weight in (0, 100]"), "{stderr}");
+    let (code, stdout, stderr) = train(&aux, false, &["--aux-in-view", "0.5"]);
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(
+        stdout.contains("best closed-loop validation NSR"),
+        "{stdout}"
+    );
+    assert!(
+        stderr.contains("in-view targets: a satisfying object shows 50+ pixels in")
+            && stderr.contains("in view: accuracy"),
+        "{stderr}"
+    );
+    let identity = log(&aux, "run.json");
+    assert!(
+        identity.contains("\"aux_in_view\": true") && identity.contains("\"aux_weight\": 0.5"),
+        "{identity}"
+    );
+    assert!(log(&aux, "bc-validation.jsonl").contains("\"in_view\":{"));
+    let (code, _, stderr) = eval(
+        &tmp.path().join("eval-aux"),
+        &["--checkpoint", aux.to_str().unwrap()],
+    );
+    assert_eq!(code, Some(0), "{stderr}");
+
     // Without the text encoder: the policy reads bags of the seen instructions' words from
     // the method's own feature store (no new store), through BC and a DAgger round, and its
     // agent evaluates under its row name.

@@ -33,6 +33,16 @@
 //! policy, its attribute module reads CLIP's text tower), so it trains on the method's own
 //! feature store.
 //!
+//! **Beyond the paper: the in-view head** ([`PolicyConfig::aux_in_view`]). Behaviour
+//! cloning labels the Done decision once a trajectory, at its last step. An auxiliary head
+//! on each step's fused output predicts whether an object that satisfies the demand shows
+//! in the frame ([`prepare::in_view_labels`]: at least [`prepare::IN_VIEW_PIXELS`] pixels of
+//! the simulator's instance ids, any distance), trained by binary cross-entropy beside the
+//! actions ([`train::PolicyTrainConfig::aux_weight`]), so every step teaches the fusion
+//! what the Done decision and the approach need to see. The targets are privileged and
+//! exist in training only; acting never reads the head. Its weights are drawn after all
+//! others, so every other weight of a seed is that of the same policy without it.
+//!
 //! **Sizes.** Preset `quick`: tokens of 64, one fusion layer, LSTM of 128 (0.39 M
 //! parameters); `paper`: tokens of 128, two fusion layers, LSTM of 256 (1.54 M). The paper's
 //! policy is wider, but a behaviour-cloning step of 16 trajectories costs about 0.2 s

@@ -86,6 +86,15 @@ pub struct PolicyConfig {
     /// Configurations without it are written as before.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub words: Option<WordsConfig>,
+    /// An auxiliary head (beyond the paper): from each step's fused output, before the
+    /// LSTM, a logit of whether an object that satisfies the demand is in view
+    /// ([`in_view_labels`](super::prepare::in_view_labels)), trained beside the actions
+    /// ([`PolicyTrainConfig::aux_weight`](super::train::PolicyTrainConfig::aux_weight)).
+    /// Behaviour cloning labels Done once a trajectory; this labels every step with what
+    /// the Done decision and the approach need to see. Acting never reads the head.
+    /// Configurations without it are written as before.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub aux_in_view: bool,
 }
 
 /// The learned instruction encoder of a [`PolicyConfig::words`] policy: a bag of
@@ -128,6 +137,7 @@ impl PolicyConfig {
             blocked_move: true,
             proposal_depth: true,
             words: None,
+            aux_in_view: false,
         }
     }
 
@@ -280,6 +290,8 @@ pub struct DdnPolicy {
     head: Linear,
     /// The bag-of-words instruction encoder of a [`PolicyConfig::words`] policy.
     words: Option<Mlp>,
+    /// The in-view head of a [`PolicyConfig::aux_in_view`] policy.
+    aux: Option<Linear>,
 }
 
 impl DdnPolicy {
@@ -345,6 +357,11 @@ impl DdnPolicy {
                 )
             })
             .transpose()?;
+        // After the words, for the same reason.
+        let aux = cfg
+            .aux_in_view
+            .then(|| Linear::new(s.pp("aux_in_view"), d, 1, rng))
+            .transpose()?;
         Ok(DdnPolicy {
             cfg: cfg.clone(),
             token1,
@@ -359,6 +376,7 @@ impl DdnPolicy {
             lstm,
             head,
             words,
+            aux,
         })
     }
 
@@ -453,14 +471,36 @@ impl DdnPolicy {
         t: usize,
         rng: Option<&mut R>,
     ) -> Result<Tensor> {
+        Ok(self.forward_with_aux(steps, layout, b, t, rng)?.0)
+    }
+
+    /// [`forward_sequences`](Self::forward_sequences) and, for a
+    /// [`PolicyConfig::aux_in_view`] policy, the in-view logits of the real steps (n, in
+    /// `steps`' order).
+    pub fn forward_with_aux<R: Rng + ?Sized>(
+        &self,
+        steps: &StepBatch,
+        layout: &Tensor,
+        b: usize,
+        t: usize,
+        rng: Option<&mut R>,
+    ) -> Result<(Tensor, Option<Tensor>)> {
         let x = self.encode(steps, rng)?;
+        let aux = match &self.aux {
+            // The fused output, before the previous action joins it.
+            Some(head) => Some(
+                head.forward(&x.narrow(1, 0, self.cfg.d_model)?)?
+                    .squeeze(1)?,
+            ),
+            None => None,
+        };
         let w = x.dim(1)?;
         let zero = Tensor::zeros((1, w), x.dtype(), x.device())?;
         let x = Tensor::cat(&[&x, &zero], 0)?
             .index_select(layout, 0)?
             .reshape((b, t, w))?;
         let (h, _) = self.lstm.forward(&x, None)?;
-        Ok(self.head.forward(&h)?)
+        Ok((self.head.forward(&h)?, aux))
     }
 
     /// The recurrent state of `batch` episodes at their start.

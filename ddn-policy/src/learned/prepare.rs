@@ -24,6 +24,60 @@ use crate::learned::store::{StoredTrajectory, to_f16_bits};
 use crate::rollout::rollout;
 use crate::trajectory::Trajectory;
 
+/// The fewest pixels an object shows for [`in_view_labels`] to count it in view: the
+/// perception labels' threshold ([`FrameConfig::new`](crate::frames::FrameConfig::new)),
+/// below which the front end is not taught to box an object.
+pub const IN_VIEW_PIXELS: u32 = 50;
+
+/// The targets of [`PolicyConfig::aux_in_view`](super::PolicyConfig::aux_in_view), one
+/// per step of each trajectory: 1 where an object of a type that satisfies the trajectory's
+/// demand in `dataset` shows at least `min_pixels` pixels in the frame at the step's pose
+/// in `houses`, at any distance, else 0. Training data only (the simulator's instance ids
+/// are privileged); the acting agent never sees them. In parallel, in order; a demand
+/// the dataset does not hold is an error naming the trajectory.
+pub fn in_view_labels(
+    trajectories: &[Trajectory],
+    houses: &HouseSet,
+    dataset: &Dataset,
+    camera: CameraConfig,
+    min_pixels: u32,
+) -> Result<Vec<Vec<u8>>> {
+    trajectories
+        .par_iter()
+        .map(|t| {
+            let id = dataset.find(&t.demand).ok_or_else(|| {
+                PolicyError::Episodes(format!(
+                    "trajectory {}: its demand {:?} is not in the dataset",
+                    t.id, t.demand
+                ))
+            })?;
+            let mut sim = houses.simulator(
+                &t.house,
+                SimConfig {
+                    camera,
+                    render: false,
+                },
+            )?;
+            let targets = targets_of(sim.house(), &dataset.demand(id).objects);
+            t.poses
+                .iter()
+                .map(|pose| {
+                    sim.reset(&EpisodeStart {
+                        pose: *pose,
+                        max_steps: MAX_STEPS,
+                    })?;
+                    let seen = sim
+                        .current_frame()?
+                        .detections()
+                        .iter()
+                        .any(|d| d.pixels >= min_pixels && targets.contains(&d.object));
+                    Ok(u8::from(seen))
+                })
+                .collect()
+        })
+        .collect()
+}
+
 /// Each trajectory's steps through `encoder`: its frames re-rendered at its poses in
 /// `houses`, its demand's feature from `demands`, the expert's actions as labels and the
 /// previous expert action as the policy's previous action (teacher forcing). The proposals

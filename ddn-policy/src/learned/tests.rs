@@ -33,6 +33,7 @@ fn tiny_cfg() -> PolicyConfig {
         blocked_move: false,
         proposal_depth: false,
         words: None,
+        aux_in_view: false,
     }
 }
 
@@ -419,6 +420,7 @@ fn train_cfg() -> PolicyTrainConfig {
         warmup: 2,
         seed: 9,
         inflection_weighting: true,
+        aux_weight: 0.0,
     }
 }
 
@@ -629,4 +631,151 @@ fn a_policy_without_the_text_encoder_learns_from_the_words_through_its_own_mlp()
             .get("words")
             .is_none()
     );
+}
+
+/// In-view targets for [`store`]: 1 where a step's second global feature is positive.
+fn in_view_of(data: &FeatureStore) -> Vec<Vec<u8>> {
+    let g = data.shape.global_dim;
+    data.trajectories
+        .iter()
+        .map(|t| {
+            (0..t.len())
+                .map(|j| u8::from(t.global[j * g + 1] > 0.0))
+                .collect()
+        })
+        .collect()
+}
+
+#[test]
+fn the_in_view_head_gets_gradients_and_learns_its_targets() {
+    use super::train::{in_view_loss, in_view_targets, offline_in_view};
+    let dev = Device::Cpu;
+    let data = store(24, 6);
+    let labels = in_view_of(&data);
+    let cfg = PolicyConfig {
+        d_model: 32,
+        ffn_dim: 64,
+        lstm_hidden: 32,
+        aux_in_view: true,
+        ..tiny_blocked_cfg()
+    };
+    // Every variable gets a gradient from the two losses, the head's included.
+    let (policy, params) = DdnPolicy::init(&cfg, &dev, &mut ChaCha8Rng::seed_from_u64(0)).unwrap();
+    assert_eq!(params.get("aux_in_view.weight").unwrap().dims(), &[1, 32]);
+    let idx: Vec<usize> = (0..6).collect();
+    let batch = batch_tensors(&data, &idx, 2.0, &dev).unwrap();
+    let (logits, aux) = policy
+        .forward_with_aux(
+            &batch.steps,
+            &batch.layout,
+            batch.b,
+            batch.t,
+            Some(&mut ChaCha8Rng::seed_from_u64(3)),
+        )
+        .unwrap();
+    let aux = aux.unwrap();
+    assert_eq!(aux.dims(), &[batch.valid]);
+    let y = in_view_targets(&labels, &idx, &dev).unwrap();
+    let loss = ((logits.reshape((batch.b * batch.t, ACTIONS)).unwrap() * &batch.targets)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        + in_view_loss(&aux, &y).unwrap())
+    .unwrap();
+    let grads = loss.backward().unwrap();
+    assert_eq!(
+        missing_gradients(&params, &grads).unwrap(),
+        Vec::<String>::new()
+    );
+    // The loss is the binary cross-entropy, computed stably.
+    let x = Tensor::new(&[-40f32, -1.0, 0.0, 2.0, 40.0], &dev).unwrap();
+    let t = Tensor::new(&[0f32, 1.0, 1.0, 0.0, 1.0], &dev).unwrap();
+    let naive: f32 = [
+        (-40f32, 0f32),
+        (-1.0, 1.0),
+        (0.0, 1.0),
+        (2.0, 0.0),
+        (40.0, 1.0),
+    ]
+    .iter()
+    .map(|&(x, t)| {
+        let p = 1.0 / (1.0 + (-f64::from(x)).exp());
+        -(f64::from(t) * p.max(1e-300).ln() + (1.0 - f64::from(t)) * (1.0 - p).max(1e-300).ln())
+            as f32
+    })
+    .sum::<f32>()
+        / 5.0;
+    let stable = in_view_loss(&x, &t).unwrap().to_scalar::<f32>().unwrap();
+    assert!((stable - naive).abs() < 1e-4, "{stable} {naive}");
+    // The other weights of a seed are those of the same policy without the head, and a
+    // configuration without it is written as before.
+    let plain_cfg = PolicyConfig {
+        aux_in_view: false,
+        ..cfg.clone()
+    };
+    let (plain_policy, plain) =
+        DdnPolicy::init(&plain_cfg, &dev, &mut ChaCha8Rng::seed_from_u64(0)).unwrap();
+    let with = params.export().unwrap();
+    for (name, v) in &plain.export().unwrap() {
+        assert_eq!(with.get(name), Some(v), "{name}");
+    }
+    assert!(
+        serde_json::to_value(&plain_cfg)
+            .unwrap()
+            .get("aux_in_view")
+            .is_none()
+    );
+    assert_eq!(
+        offline_in_view(&plain_policy, &data, &labels, &dev).unwrap(),
+        None
+    );
+
+    // The head and its loss go together; the targets must fit the data.
+    let weighted = PolicyTrainConfig {
+        aux_weight: 1.0,
+        epochs: 60,
+        ..train_cfg()
+    };
+    for (model, tc) in [(&cfg, train_cfg()), (&plain_cfg, weighted.clone())] {
+        let e = PolicyTrainer::new(model, tc, data.clone(), "fp".into(), &dev)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("go together"), "{e}");
+    }
+    let mut short = labels.clone();
+    short[3].pop();
+    let e = PolicyTrainer::new(&cfg, weighted.clone(), data.clone(), "fp".into(), &dev)
+        .unwrap()
+        .with_in_view(short)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("trajectory t/3"), "{e}");
+    let mut no_targets =
+        PolicyTrainer::new(&cfg, weighted.clone(), data.clone(), "fp".into(), &dev).unwrap();
+    assert!(
+        no_targets
+            .step()
+            .unwrap_err()
+            .to_string()
+            .contains("with_in_view")
+    );
+
+    // Trained, the head tells the in-view steps from the others far above the majority.
+    let mut t = PolicyTrainer::new(&cfg, weighted, data.clone(), "fp".into(), &dev)
+        .unwrap()
+        .with_in_view(labels.clone())
+        .unwrap();
+    let first = t.step().unwrap();
+    assert!(first.aux_loss.is_some());
+    while !t.finished() {
+        t.step().unwrap();
+    }
+    let s = offline_in_view(t.policy(), &data, &labels, &dev)
+        .unwrap()
+        .unwrap();
+    let majority = s.positives.max(1.0 - s.positives);
+    assert!(s.accuracy > majority + 0.2, "{s:?}");
+    assert!(t.log().last().unwrap().aux_loss.unwrap() < first.aux_loss.unwrap());
 }

@@ -35,6 +35,16 @@ pub struct PolicyTrainConfig {
     pub seed: u64,
     /// Weigh each step where the expert changes action by steps / such steps.
     pub inflection_weighting: bool,
+    /// Weight of the in-view loss of a [`PolicyConfig::aux_in_view`] policy: binary
+    /// cross-entropy per step against [`in_view_labels`](super::prepare::in_view_labels),
+    /// added to the action loss (both means over the batch's steps). 0 for a policy
+    /// without the head; configurations without it are written as before.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub aux_weight: f32,
+}
+
+fn is_zero(v: &f32) -> bool {
+    *v == 0.0
 }
 
 impl PolicyTrainConfig {
@@ -50,6 +60,12 @@ impl PolicyTrainConfig {
             return Err(PolicyError::Model(format!(
                 "learning rate {} is outside (0, 1]",
                 self.lr
+            )));
+        }
+        if !(self.aux_weight.is_finite() && (0.0..=100.0).contains(&self.aux_weight)) {
+            return Err(PolicyError::Model(format!(
+                "in-view loss weight {} is outside [0, 100]",
+                self.aux_weight
             )));
         }
         Ok(())
@@ -69,6 +85,9 @@ pub struct PolicyLogEntry {
     pub accuracy: f32,
     /// The learning rate.
     pub lr: f32,
+    /// Mean in-view binary cross-entropy per step, for a policy with the in-view head.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub aux_loss: Option<f32>,
 }
 
 /// Validation figures after an epoch.
@@ -88,6 +107,10 @@ pub struct ValidationEntry {
     /// The same episodes acting the other way (greedy when the run samples, and the
     /// reverse), for comparison.
     pub nsr_other: Option<f32>,
+    /// The in-view head's offline scores on the validation trajectories, for a policy with
+    /// it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub in_view: Option<InViewScores>,
 }
 
 /// A batch of stored trajectories as tensors: the real steps (trajectory after
@@ -223,6 +246,104 @@ fn loss_and_predictions(logits: &Tensor, batch: &Batch) -> Result<(Tensor, Vec<(
     Ok((loss, steps))
 }
 
+/// A count of in-view targets that does not match a trajectory's steps is an error.
+fn check_in_view(store: &FeatureStore, labels: &[Vec<u8>]) -> Result<()> {
+    if labels.len() != store.trajectories.len() {
+        return Err(PolicyError::Model(format!(
+            "{} trajectories of in-view targets for {} stored trajectories",
+            labels.len(),
+            store.trajectories.len()
+        )));
+    }
+    for (t, l) in store.trajectories.iter().zip(labels) {
+        if l.len() != t.len() {
+            return Err(PolicyError::Model(format!(
+                "trajectory {}: {} in-view targets for {} steps",
+                t.id,
+                l.len(),
+                t.len()
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// The in-view targets of trajectories `idx`, in the order of their real steps in a batch
+/// ([`batch_tensors`]): (n,) of 0 and 1.
+pub fn in_view_targets(labels: &[Vec<u8>], idx: &[usize], device: &Device) -> Result<Tensor> {
+    let y: Vec<f32> = idx
+        .iter()
+        .flat_map(|&i| labels[i].iter().map(|&v| f32::from(v)))
+        .collect();
+    let n = y.len();
+    Ok(Tensor::from_vec(y, n, device)?)
+}
+
+/// Mean binary cross-entropy of `logits` against `targets` (both (n,)), in the stable form
+/// max(x, 0) − x·y + ln(1 + e^−|x|), from ops that all pass gradients in candle.
+pub fn in_view_loss(logits: &Tensor, targets: &Tensor) -> Result<Tensor> {
+    let soft = (logits.relu()? + logits.abs()?.neg()?.exp()?.affine(1.0, 1.0)?.log()?)?;
+    Ok((soft - (logits * targets)?)?.mean_all()?)
+}
+
+/// How well the in-view head of a policy tells steps with a satisfying object in view
+/// from the others, on stored trajectories.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct InViewScores {
+    /// Mean binary cross-entropy per step.
+    pub loss: f32,
+    /// Share of steps whose logit's sign is the target.
+    pub accuracy: f32,
+    /// Share of the steps whose target is 1 (the accuracy of always answering the
+    /// majority is the larger of it and its complement).
+    pub positives: f32,
+    /// Recall of the steps whose target is 1.
+    pub recall: f32,
+}
+
+/// [`InViewScores`] of an [`aux_in_view`](PolicyConfig::aux_in_view) policy on every step
+/// of `store`, whose targets are `labels`; None for a policy without the head.
+pub fn offline_in_view(
+    policy: &DdnPolicy,
+    store: &FeatureStore,
+    labels: &[Vec<u8>],
+    device: &Device,
+) -> Result<Option<InViewScores>> {
+    if !policy.config().aux_in_view {
+        return Ok(None);
+    }
+    check_in_view(store, labels)?;
+    let (mut loss, mut n, mut right, mut pos, mut hit) = (0f64, 0usize, 0usize, 0usize, 0usize);
+    let idx: Vec<usize> = (0..store.trajectories.len()).collect();
+    for chunk in idx.chunks(32) {
+        let batch = batch_tensors(store, chunk, 1.0, device)?;
+        let (_, aux) = policy.forward_with_aux::<ChaCha8Rng>(
+            &batch.steps,
+            &batch.layout,
+            batch.b,
+            batch.t,
+            None,
+        )?;
+        let aux = aux.ok_or_else(|| PolicyError::Model("no in-view logits".into()))?;
+        let y = in_view_targets(labels, chunk, device)?;
+        loss += f64::from(in_view_loss(&aux, &y)?.to_scalar::<f32>()?) * batch.valid as f64;
+        n += batch.valid;
+        for (x, t) in aux.to_vec1::<f32>()?.into_iter().zip(y.to_vec1::<f32>()?) {
+            let (said, truth) = (x > 0.0, t > 0.5);
+            right += usize::from(said == truth);
+            pos += usize::from(truth);
+            hit += usize::from(said && truth);
+        }
+    }
+    let share = |a: usize, b: usize| a as f32 / b.max(1) as f32;
+    Ok(Some(InViewScores {
+        loss: (loss / n.max(1) as f64) as f32,
+        accuracy: share(right, n),
+        positives: share(pos, n),
+        recall: share(hit, pos),
+    }))
+}
+
 /// Trains a [`DdnPolicy`] on a feature store.
 pub struct PolicyTrainer {
     policy: DdnPolicy,
@@ -232,6 +353,8 @@ pub struct PolicyTrainer {
     data: FeatureStore,
     fingerprint: String,
     inflection: f32,
+    /// Per trajectory of `data`, the in-view target of each step (an aux_in_view policy).
+    in_view: Option<Vec<Vec<u8>>>,
     step: usize,
     log: Vec<PolicyLogEntry>,
     validation: Vec<ValidationEntry>,
@@ -271,6 +394,13 @@ impl PolicyTrainer {
                 model.demand_input()
             )));
         }
+        if model.aux_in_view != (cfg.aux_weight > 0.0) {
+            return Err(PolicyError::Model(format!(
+                "the in-view head and its loss go together: the policy {} one and the loss weight is {}",
+                if model.aux_in_view { "has" } else { "has no" },
+                cfg.aux_weight
+            )));
+        }
         let (policy, params) =
             DdnPolicy::init(model, device, &mut ChaCha8Rng::seed_from_u64(cfg.seed))?;
         let opt = AdamW::new(
@@ -293,10 +423,26 @@ impl PolicyTrainer {
             data,
             fingerprint,
             inflection,
+            in_view: None,
             step: 0,
             log: Vec::new(),
             validation: Vec::new(),
         })
+    }
+
+    /// Gives an [`aux_in_view`](PolicyConfig::aux_in_view) policy's trainer the in-view
+    /// targets of its data, one per step of each trajectory in order
+    /// ([`in_view_labels`](super::prepare::in_view_labels)); a count that does not match a
+    /// trajectory's steps is an error naming it.
+    pub fn with_in_view(mut self, labels: Vec<Vec<u8>>) -> Result<Self> {
+        check_in_view(&self.data, &labels)?;
+        if !self.policy.config().aux_in_view {
+            return Err(PolicyError::Model(
+                "in-view targets were given to a policy without the in-view head".into(),
+            ));
+        }
+        self.in_view = Some(labels);
+        Ok(self)
     }
 
     /// Starts from the weights in `from` (a policy of the same config) instead of the
@@ -376,14 +522,26 @@ impl PolicyTrainer {
         let batch = batch_tensors(&self.data, &idx, self.inflection, &device)?;
         let valid = batch.valid;
         let mut drop_rng = step_rng(self.cfg.seed, self.step);
-        let logits = self.policy.forward_sequences(
+        let (logits, aux) = self.policy.forward_with_aux(
             &batch.steps,
             &batch.layout,
             batch.b,
             batch.t,
             Some(&mut drop_rng),
         )?;
-        let (loss, steps) = loss_and_predictions(&logits, &batch)?;
+        let (mut loss, steps) = loss_and_predictions(&logits, &batch)?;
+        let mut aux_loss = None;
+        if let Some(aux) = aux {
+            let labels = self.in_view.as_ref().ok_or_else(|| {
+                PolicyError::Model(
+                    "a policy with the in-view head trains with in-view targets (with_in_view)"
+                        .into(),
+                )
+            })?;
+            let a = in_view_loss(&aux, &in_view_targets(labels, &idx, &device)?)?;
+            aux_loss = Some(a.to_scalar::<f32>()?);
+            loss = (loss + (a * f64::from(self.cfg.aux_weight))?)?;
+        }
         let hits = steps.iter().filter(|(p, l)| p == l).count();
         let lr = warmup_cosine(
             self.step,
@@ -395,10 +553,13 @@ impl PolicyTrainer {
         let grads = loss.backward()?;
         self.opt.step(&self.params, &grads, lr)?;
         self.step += 1;
+        let total: f32 = loss.to_scalar()?;
         let e = PolicyLogEntry {
             step: self.step,
             epoch: epoch + 1,
-            loss: loss.to_scalar()?,
+            // The action loss alone, comparable with a policy without the head.
+            loss: total - aux_loss.map_or(0.0, |a| a * self.cfg.aux_weight),
+            aux_loss,
             accuracy: hits as f32 / valid.max(1) as f32,
             lr: lr as f32,
         };

@@ -457,3 +457,35 @@ fn models_refuse_parts_that_do_not_fit() {
         seen.bag("I am thirsty")
     );
 }
+
+/// The in-view targets are one a step, and at an expert trajectory's Done, where the
+/// expert sees its target, they say so; a demand the dataset lacks is refused.
+#[test]
+fn in_view_labels_mark_where_the_expert_saw_its_target() {
+    use ddn_policy::learned::prepare::{IN_VIEW_PIXELS, in_view_labels};
+    let f = fixture();
+    let camera = CameraConfig::with_size(48, 48);
+    let (houses, ts) = training_trajectories(f, camera, 4);
+    let any = in_view_labels(&ts, &houses, &f.dataset, camera, 1).unwrap();
+    let sized = in_view_labels(&ts, &houses, &f.dataset, camera, IN_VIEW_PIXELS).unwrap();
+    for ((t, a), s) in ts.iter().zip(&any).zip(&sized) {
+        assert_eq!(a.len(), t.poses.len());
+        assert_eq!(a.last(), Some(&1), "{}", t.id);
+        // A larger threshold only takes steps away.
+        assert!(a.iter().zip(s).all(|(a, s)| s <= a));
+    }
+    // Same inputs, same labels.
+    assert_eq!(
+        in_view_labels(&ts, &houses, &f.dataset, camera, 1).unwrap(),
+        any
+    );
+    let mut odd = ts[..1].to_vec();
+    odd[0].demand = "no such demand".into();
+    let e = in_view_labels(&odd, &houses, &f.dataset, camera, 1)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains(&odd[0].id) && e.contains("not in the dataset"),
+        "{e}"
+    );
+}
