@@ -17,6 +17,7 @@ macro_rules! out_raw {
 }
 
 mod args;
+mod compare_cmd;
 mod curve_cmd;
 mod dataset_cmd;
 mod eval_cmd;
@@ -81,6 +82,10 @@ pub(crate) enum Command {
     /// NSR against the number of training trajectories: a chart and a table from the `ddn
     /// eval` folders of policies trained on nested subsets (`ddn train policy --first N`).
     LearningCurve(curve_cmd::CurveArgs),
+    /// Two `ddn eval` folders that ran the same episodes, compared episode by episode: per
+    /// setting and over all settings, B − A with a 95% interval, the episodes only one
+    /// agent solved, and the exact McNemar p-value.
+    Compare(compare_cmd::CompareArgs),
     /// Train a stage of DDN (attribute module, perception, policy, grounding selector) in a
     /// resumable run folder.
     #[command(subcommand)]
@@ -129,6 +134,7 @@ pub(crate) fn dispatch(command: Command) -> anyhow::Result<()> {
         Command::Models(cmd) => models_cmd::run(cmd),
         Command::Validate(args) => policy_cmd::validate(args),
         Command::LearningCurve(args) => curve_cmd::learning_curve(args),
+        Command::Compare(args) => compare_cmd::compare(args),
         Command::Train(cmd) => train_cmd::run(cmd),
     }
 }

@@ -56,6 +56,7 @@
 mod aggregate;
 mod bbox;
 mod error;
+pub mod paired;
 mod record;
 
 pub use aggregate::{MeanStd, ResultsTable, SeedRates, SettingSummary, Summary};

@@ -278,6 +278,54 @@ fn eval_writes_the_table_and_resumes() {
         assert_eq!(o.status.code(), Some(1), "{err}");
         assert!(err.contains(&format!("with {field} = ")), "{err}");
     }
+    // Compared episode by episode: with itself, no difference; with the oracle* on the same
+    // episodes, its successes; with other episode lists, refused.
+    let compare = |a: &Path, b: &Path, extra: &[&str]| {
+        let mut c = vec!["compare", a.to_str().unwrap(), b.to_str().unwrap()];
+        c.extend_from_slice(extra);
+        let o = ddn(&c);
+        let (stdout, stderr) = text(&o);
+        (o.status.code(), stdout, stderr)
+    };
+    let (code, stdout, stderr) = compare(&dir, &dir, &[]);
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(
+        stdout.contains("| all settings | 24 |")
+            && stdout.contains("| +0.00 (+0.00, +0.00) | 0 | 0 | 1.000 |"),
+        "{stdout}"
+    );
+    let run_into = |agent: &str, episodes: &str, name: &str| {
+        let d = out.path().join(name);
+        let mut a = args.to_vec();
+        a[2] = agent;
+        a[6] = episodes;
+        let d_s = d.to_str().unwrap().to_owned();
+        let mut a: Vec<String> = a.iter().map(|s| (*s).to_owned()).collect();
+        *a.last_mut().unwrap() = d_s;
+        let a: Vec<&str> = a.iter().map(String::as_str).collect();
+        let o = ddn(&a);
+        assert_eq!(o.status.code(), Some(0), "{}", text(&o).1);
+        d
+    };
+    let oracle = run_into("oracle", "3", "oracle");
+    let json_path = out.path().join("compare.json");
+    let (code, stdout, stderr) = compare(&dir, &oracle, &["--json", json_path.to_str().unwrap()]);
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(
+        stdout.contains("A = random") && stdout.contains("B = oracle"),
+        "{stdout}"
+    );
+    let doc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json_path).unwrap()).unwrap();
+    let all = doc["rows"].as_array().unwrap().last().unwrap();
+    assert!(all["setting"].is_null(), "{all}");
+    assert_eq!(all["nsr"]["b"].as_f64(), Some(1.0), "{all}");
+    assert!(all["nsr"]["p_value"].as_f64().unwrap() < 0.01, "{all}");
+    let longer = run_into("random", "4", "longer");
+    let (code, _, stderr) = compare(&dir, &longer, &[]);
+    assert_eq!(code, Some(1), "{stderr}");
+    assert!(stderr.contains("is in one run and not in A"), "{stderr}");
+
     // A record line appended twice (or two writers) is an error, never counted twice.
     let log = dir.join("records.jsonl");
     let t = std::fs::read_to_string(&log).unwrap();
