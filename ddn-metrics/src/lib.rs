@@ -10,7 +10,9 @@
 //!   box of one of those objects;
 //! - **SPL** (Anderson et al. 2018): S · ℓ / max(ℓ, p) with planar path lengths;
 //! - **NSR / NSPL / SSR** per setting (seen or unseen houses × seen or unseen instructions),
-//!   as mean and sample standard deviation over seeds, in the paper's table layout.
+//!   as mean and sample standard deviation over seeds, in the paper's table layout;
+//! - **paired comparisons** of two agents on the same episodes ([`paired`]): B − A with a
+//!   95% interval and the exact McNemar test on the episodes only one of them solved.
 //!
 //! Types match exactly by default; [`TypeMatch::OfficialSubstring`] reproduces the
 //! official code's substring rule for comparisons with published numbers.
