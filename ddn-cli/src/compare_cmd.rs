@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use ddn_metrics::paired::{compare_records, to_markdown};
-use ddn_metrics::{EpisodeRecord, Judge, ResultsTable};
+use ddn_metrics::{EpisodeRecord, Judge};
 use serde_json::json;
 
 use crate::args::write_atomic;
@@ -27,23 +27,7 @@ pub struct CompareArgs {
 
 /// An evaluation folder's agent name, judge and records, read without changing anything.
 fn read(dir: &Path) -> Result<(String, Judge, Vec<EpisodeRecord>)> {
-    let path = dir.join("results.json");
-    let text = std::fs::read_to_string(&path).with_context(|| {
-        format!(
-            "cannot read {}: a finished `ddn eval --out {}` writes it",
-            path.display(),
-            dir.display()
-        )
-    })?;
-    let table: ResultsTable = serde_json::from_str(&text).with_context(|| {
-        format!(
-            "{}: not a `ddn eval` results table (written by this release's `ddn eval`)",
-            path.display()
-        )
-    })?;
-    let Some((agent, summary)) = table.rows.into_iter().next() else {
-        bail!("{}: the table has no rows", path.display());
-    };
+    let (agent, summary) = crate::curve_cmd::first_row(dir)?;
     let path = dir.join(ddn_policy::run::RECORDS_FILE);
     let text = std::fs::read_to_string(&path)
         .with_context(|| format!("cannot read {}", path.display()))?;

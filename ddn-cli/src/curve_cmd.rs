@@ -90,7 +90,8 @@ struct Evaluation {
     episodes: Vec<u8>,
 }
 
-fn read_eval(dir: &Path) -> Result<Evaluation> {
+/// The first row of a `ddn eval` folder's results table: its agent and summary.
+pub(crate) fn first_row(dir: &Path) -> Result<(String, Summary)> {
     let path = dir.join("results.json");
     let text = std::fs::read_to_string(&path).with_context(|| {
         format!(
@@ -105,9 +106,15 @@ fn read_eval(dir: &Path) -> Result<Evaluation> {
             path.display()
         )
     })?;
-    let Some((agent, summary)) = table.rows.into_iter().next() else {
-        bail!("{}: the table has no rows", path.display());
-    };
+    table
+        .rows
+        .into_iter()
+        .next()
+        .with_context(|| format!("{}: the table has no rows", path.display()))
+}
+
+fn read_eval(dir: &Path) -> Result<Evaluation> {
+    let (agent, summary) = first_row(dir)?;
     let lists = dir.join(ddn_policy::run::EPISODES_FILE);
     let episodes =
         std::fs::read(&lists).with_context(|| format!("cannot read {}", lists.display()))?;

@@ -2,12 +2,14 @@
 //! the stored poses, then through the [`StepEncoder`]), fixed validation episodes, and the
 //! closed-loop NSR of an agent on them.
 
+use std::sync::Arc;
+
 use ddn_dataset::Dataset;
 use ddn_dataset::hash::keyed_seed;
 use ddn_metrics::{EpisodeRecord, Judge, Setting};
 use ddn_sim_bridge::{
-    CameraConfig, Episode, EpisodeStart, Expert, ExpertConfig, HouseSplit, MAX_STEPS, SimConfig,
-    Simulator, targets_of,
+    CameraConfig, EmbeddedSim, Episode, EpisodeStart, Expert, ExpertConfig, Frame, HouseSplit,
+    MAX_STEPS, Pose, SimConfig, Simulator, targets_of,
 };
 use rayon::prelude::*;
 use serde::Serialize;
@@ -23,6 +25,23 @@ use crate::learned::model::{ACTIONS, START_ACTION};
 use crate::learned::store::{StoredTrajectory, to_f16_bits};
 use crate::rollout::rollout;
 use crate::trajectory::Trajectory;
+
+/// A simulator of `camera` that renders only when asked (frames at stored poses).
+fn still(camera: CameraConfig) -> SimConfig {
+    SimConfig {
+        camera,
+        render: false,
+    }
+}
+
+/// The frame at `pose`.
+fn frame_at(sim: &mut EmbeddedSim, pose: &Pose) -> Result<Arc<Frame>> {
+    sim.reset(&EpisodeStart {
+        pose: *pose,
+        max_steps: MAX_STEPS,
+    })?;
+    Ok(sim.current_frame()?)
+}
 
 /// The fewest pixels an object shows for [`in_view_labels`] to count it in view: the
 /// perception labels' threshold ([`FrameConfig::new`](crate::frames::FrameConfig::new)),
@@ -51,23 +70,12 @@ pub fn in_view_labels(
                     t.id, t.demand
                 ))
             })?;
-            let mut sim = houses.simulator(
-                &t.house,
-                SimConfig {
-                    camera,
-                    render: false,
-                },
-            )?;
+            let mut sim = houses.simulator(&t.house, still(camera))?;
             let targets = targets_of(sim.house(), &dataset.demand(id).objects);
             t.poses
                 .iter()
                 .map(|pose| {
-                    sim.reset(&EpisodeStart {
-                        pose: *pose,
-                        max_steps: MAX_STEPS,
-                    })?;
-                    let seen = sim
-                        .current_frame()?
+                    let seen = frame_at(&mut sim, pose)?
                         .detections()
                         .iter()
                         .any(|d| d.pixels >= min_pixels && targets.contains(&d.object));
@@ -102,21 +110,11 @@ pub fn featurize(
                     t.actions.len()
                 )));
             }
-            let mut sim = houses.simulator(
-                &t.house,
-                SimConfig {
-                    camera,
-                    render: false,
-                },
-            )?;
+            let mut sim = houses.simulator(&t.house, still(camera))?;
             let mut images = Vec::with_capacity(t.poses.len());
             let mut true_boxes = Vec::new();
             for pose in &t.poses {
-                sim.reset(&EpisodeStart {
-                    pose: *pose,
-                    max_steps: MAX_STEPS,
-                })?;
-                let frame = sim.current_frame()?;
+                let frame = frame_at(&mut sim, pose)?;
                 images.push(rgb_image(&frame)?);
                 if proposals == Proposals::Segmentation {
                     true_boxes.push(segmentation_boxes(&frame));
