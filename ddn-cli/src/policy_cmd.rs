@@ -22,7 +22,7 @@ use ddn_policy::learned::prepare::{
 };
 use ddn_policy::learned::store::{FeatureStore, StoreShape, build_store, build_store_shard};
 use ddn_policy::learned::train::{
-    PolicyTrainConfig, PolicyTrainer, ValidationEntry, offline_in_view, offline_scores,
+    PolicyTrainConfig, PolicyTrainer, ValidationEntry, offline_scores_and_in_view,
 };
 use ddn_policy::learned::{
     Acting, DdnAgent, DdnModels, DemandTable, PolicyConfig, Proposals, StepEncoder, Vocabulary,
@@ -1235,12 +1235,13 @@ impl Phase<'_> {
             }
             let epoch = e.step / per;
             let tv = Instant::now();
-            let off = offline_scores(trainer.policy(), self.val_store, self.device)?;
+            let (off, in_view) = offline_scores_and_in_view(
+                trainer.policy(),
+                self.val_store,
+                self.val_in_view,
+                self.device,
+            )?;
             let (loss, accuracy, done_recall) = (off.loss, off.accuracy, off.recall[5]);
-            let in_view = match self.val_in_view {
-                Some(l) => offline_in_view(trainer.policy(), self.val_store, l, self.device)?,
-                None => None,
-            };
             let (nsr, nsr_other) = if epoch.is_multiple_of(self.eval_every) || trainer.finished() {
                 let models = Arc::new(DdnModels::new(
                     self.step_enc.clone(),

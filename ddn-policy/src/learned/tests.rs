@@ -648,7 +648,7 @@ fn in_view_of(data: &FeatureStore) -> Vec<Vec<u8>> {
 
 #[test]
 fn the_in_view_head_gets_gradients_and_learns_its_targets() {
-    use super::train::{in_view_loss, in_view_targets, offline_in_view};
+    use super::train::{in_view_loss, in_view_targets, offline_scores_and_in_view};
     let dev = Device::Cpu;
     let data = store(24, 6);
     let labels = in_view_of(&data);
@@ -726,7 +726,9 @@ fn the_in_view_head_gets_gradients_and_learns_its_targets() {
             .is_none()
     );
     assert_eq!(
-        offline_in_view(&plain_policy, &data, &labels, &dev).unwrap(),
+        offline_scores_and_in_view(&plain_policy, &data, Some(&labels), &dev)
+            .unwrap()
+            .1,
         None
     );
 
@@ -772,8 +774,9 @@ fn the_in_view_head_gets_gradients_and_learns_its_targets() {
     while !t.finished() {
         t.step().unwrap();
     }
-    let s = offline_in_view(t.policy(), &data, &labels, &dev)
+    let s = offline_scores_and_in_view(t.policy(), &data, Some(&labels), &dev)
         .unwrap()
+        .1
         .unwrap();
     let majority = s.positives.max(1.0 - s.positives);
     assert!(s.accuracy > majority + 0.2, "{s:?}");

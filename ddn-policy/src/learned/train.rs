@@ -301,49 +301,6 @@ pub struct InViewScores {
     pub recall: f32,
 }
 
-/// [`InViewScores`] of an [`aux_in_view`](PolicyConfig::aux_in_view) policy on every step
-/// of `store`, whose targets are `labels`; None for a policy without the head.
-pub fn offline_in_view(
-    policy: &DdnPolicy,
-    store: &FeatureStore,
-    labels: &[Vec<u8>],
-    device: &Device,
-) -> Result<Option<InViewScores>> {
-    if !policy.config().aux_in_view {
-        return Ok(None);
-    }
-    check_in_view(store, labels)?;
-    let (mut loss, mut n, mut right, mut pos, mut hit) = (0f64, 0usize, 0usize, 0usize, 0usize);
-    let idx: Vec<usize> = (0..store.trajectories.len()).collect();
-    for chunk in idx.chunks(32) {
-        let batch = batch_tensors(store, chunk, 1.0, device)?;
-        let (_, aux) = policy.forward_with_aux::<ChaCha8Rng>(
-            &batch.steps,
-            &batch.layout,
-            batch.b,
-            batch.t,
-            None,
-        )?;
-        let aux = aux.ok_or_else(|| PolicyError::Model("no in-view logits".into()))?;
-        let y = in_view_targets(labels, chunk, device)?;
-        loss += f64::from(in_view_loss(&aux, &y)?.to_scalar::<f32>()?) * batch.valid as f64;
-        n += batch.valid;
-        for (x, t) in aux.to_vec1::<f32>()?.into_iter().zip(y.to_vec1::<f32>()?) {
-            let (said, truth) = (x > 0.0, t > 0.5);
-            right += usize::from(said == truth);
-            pos += usize::from(truth);
-            hit += usize::from(said && truth);
-        }
-    }
-    let share = |a: usize, b: usize| a as f32 / b.max(1) as f32;
-    Ok(Some(InViewScores {
-        loss: (loss / n.max(1) as f64) as f32,
-        accuracy: share(right, n),
-        positives: share(pos, n),
-        recall: share(hit, pos),
-    }))
-}
-
 /// Trains a [`DdnPolicy`] on a feature store.
 pub struct PolicyTrainer {
     policy: DdnPolicy,
@@ -530,6 +487,8 @@ impl PolicyTrainer {
             Some(&mut drop_rng),
         )?;
         let (mut loss, steps) = loss_and_predictions(&logits, &batch)?;
+        // The action loss alone, comparable with a policy without the head.
+        let action_loss: f32 = loss.to_scalar()?;
         let mut aux_loss = None;
         if let Some(aux) = aux {
             let labels = self.in_view.as_ref().ok_or_else(|| {
@@ -553,12 +512,10 @@ impl PolicyTrainer {
         let grads = loss.backward()?;
         self.opt.step(&self.params, &grads, lr)?;
         self.step += 1;
-        let total: f32 = loss.to_scalar()?;
         let e = PolicyLogEntry {
             step: self.step,
             epoch: epoch + 1,
-            // The action loss alone, comparable with a policy without the head.
-            loss: total - aux_loss.map_or(0.0, |a| a * self.cfg.aux_weight),
+            loss: action_loss,
             aux_loss,
             accuracy: hits as f32 / valid.max(1) as f32,
             lr: lr as f32,
@@ -630,12 +587,30 @@ pub fn offline_scores(
     store: &FeatureStore,
     device: &Device,
 ) -> Result<OfflineScores> {
+    Ok(offline_scores_and_in_view(policy, store, None, device)?.0)
+}
+
+/// [`OfflineScores`] of `policy` on every step of `store` and, for an
+/// [`aux_in_view`](PolicyConfig::aux_in_view) policy given the store's in-view targets
+/// `in_view`, the head's [`InViewScores`] from the same forward pass (None otherwise).
+pub fn offline_scores_and_in_view(
+    policy: &DdnPolicy,
+    store: &FeatureStore,
+    in_view: Option<&[Vec<u8>]>,
+    device: &Device,
+) -> Result<(OfflineScores, Option<InViewScores>)> {
+    let in_view = in_view.filter(|_| policy.config().aux_in_view);
+    if let Some(labels) = in_view {
+        check_in_view(store, labels)?;
+    }
     let (mut loss, mut total) = (0f64, 0usize);
     let (mut seen, mut right) = ([0usize; ACTIONS], [0usize; ACTIONS]);
+    // In view: loss sum, steps right, positive steps, positives said.
+    let (mut v_loss, mut v_right, mut v_pos, mut v_hit) = (0f64, 0usize, 0usize, 0usize);
     let idx: Vec<usize> = (0..store.trajectories.len()).collect();
     for chunk in idx.chunks(32) {
         let batch = batch_tensors(store, chunk, 1.0, device)?;
-        let logits = policy.forward_sequences::<ChaCha8Rng>(
+        let (logits, aux) = policy.forward_with_aux::<ChaCha8Rng>(
             &batch.steps,
             &batch.layout,
             batch.b,
@@ -649,6 +624,16 @@ pub fn offline_scores(
             seen[l as usize] += 1;
             right[l as usize] += usize::from(p == l);
         }
+        if let (Some(labels), Some(aux)) = (in_view, aux) {
+            let y = in_view_targets(labels, chunk, device)?;
+            v_loss += f64::from(in_view_loss(&aux, &y)?.to_scalar::<f32>()?) * batch.valid as f64;
+            for (x, t) in aux.to_vec1::<f32>()?.into_iter().zip(y.to_vec1::<f32>()?) {
+                let (said, truth) = (x > 0.0, t > 0.5);
+                v_right += usize::from(said == truth);
+                v_pos += usize::from(truth);
+                v_hit += usize::from(said && truth);
+            }
+        }
     }
     let mut recall = [f32::NAN; ACTIONS];
     for a in 0..ACTIONS {
@@ -656,11 +641,19 @@ pub fn offline_scores(
             recall[a] = right[a] as f32 / seen[a] as f32;
         }
     }
-    Ok(OfflineScores {
+    let share = |a: usize, b: usize| a as f32 / b.max(1) as f32;
+    let scores = OfflineScores {
         loss: (loss / total.max(1) as f64) as f32,
-        accuracy: right.iter().sum::<usize>() as f32 / total.max(1) as f32,
+        accuracy: share(right.iter().sum::<usize>(), total),
         recall,
-    })
+    };
+    let in_view = in_view.map(|_| InViewScores {
+        loss: (v_loss / total.max(1) as f64) as f32,
+        accuracy: share(v_right, total),
+        positives: share(v_pos, total),
+        recall: share(v_hit, v_pos),
+    });
+    Ok((scores, in_view))
 }
 
 /// The file format of a policy's weights alone.
