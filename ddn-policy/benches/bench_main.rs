@@ -230,10 +230,12 @@ fn learned(c: &mut Criterion) {
                 labels: (0..n).map(|j| (j % 6) as u8).collect(),
                 prev: (0..n).map(|j| ((j + 5) % 7) as u8).collect(),
                 slots: to_f16_bits(&slots),
+                // x0, y0, x1, y1, objectness, score and log-depth (BOX_FEATURES).
                 boxes: (0..n * 16)
-                    .flat_map(|_| [0.1, 0.1, 0.4, 0.5, 0.3, 0.2])
+                    .flat_map(|_| [0.1, 0.1, 0.4, 0.5, 0.3, 0.2, 0.5])
                     .collect(),
                 global: vec![0.1; n * 64],
+                in_view: None,
             }
         })
         .collect();
