@@ -197,9 +197,9 @@ pub struct PolicyArgs {
     /// object that satisfies the demand is in view (at least 50 pixels, any distance), its
     /// binary cross-entropy added to the action loss with this weight, a number in (0, 100]
     /// (`PolicyConfig::aux_in_view`). The targets come from the simulator's instance ids
-    /// at the trajectories' poses, for training only; acting never reads the head.
-    /// Behaviour cloning only (DAgger rounds do not record the targets yet).
-    #[arg(long, value_name = "WEIGHT", value_parser = parse_aux_weight, conflicts_with = "dagger")]
+    /// at the trajectories' poses, for training only; acting never reads the head. DAgger
+    /// rounds record them at every pose their rollouts visit.
+    #[arg(long, value_name = "WEIGHT", value_parser = parse_aux_weight)]
     aux_in_view: Option<f32>,
     /// With --features-only: compute only shard I of N of the stores' files (file i when
     /// i is I modulo N) into the shared --features folder, from OUT/shards/shard-I-of-N;
@@ -1086,6 +1086,21 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
             };
             pb.finish_and_clear();
             let steps = gathered.steps();
+            // The in-view head trains on the targets the rollouts recorded; a store of
+            // rollouts that did not record them (an older build's) is refused by name.
+            if let Some(tr) = &mut train_in_view {
+                for t in &gathered.trajectories {
+                    tr.push(t.in_view.clone().with_context(|| {
+                        format!(
+                            "{}: trajectory {} has no in-view targets (a store written before DAgger recorded them); delete the folder to recompute it",
+                            features_dir
+                                .join(format!("dagger-{round}-{}", &weights_fp[..8]))
+                                .display(),
+                            t.id
+                        )
+                    })?);
+                }
+            }
             aggregate.trajectories.extend(gathered.trajectories);
             let rollout_s = t_round.elapsed().as_secs_f64();
             timings.dagger_rollouts_s += rollout_s;
@@ -1106,6 +1121,9 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
                 &device,
             )?;
             next.warm_start(current.params())?;
+            if let Some(tr) = &train_in_view {
+                next = next.with_in_view(tr.clone())?;
+            }
             let Some(b) = ctx.run(&mut next, &format!("dagger-{round}"), &mut timings)? else {
                 return Ok(());
             };

@@ -1147,17 +1147,15 @@ fn train_policy_resumes_and_its_agent_evaluates() {
     ] {
         assert!(lc.join(f).is_file(), "{f} missing");
     }
-    // The in-view head: its targets come from the instance ids at the stored poses, the
-    // stores are the method's own, the validation reports the head, and its agent
-    // evaluates (acting never reads the head). Not with DAgger yet, nor at weight 0.
+    // The in-view head: its targets come from the instance ids at the stored poses and at
+    // the poses the DAgger round visits, the stores are the method's own, the validation
+    // reports the head, and its agent evaluates (acting never reads the head). Not at
+    // weight 0.
     let aux = tmp.path().join("aux-in-view");
-    let (code, _, stderr) = run(&aux, &["--aux-in-view", "1"]);
-    assert_eq!(code, Some(2), "{stderr}");
-    assert!(stderr.contains("cannot be used with"), "{stderr}");
     let (code, _, stderr) = train(&aux, false, &["--aux-in-view", "0"]);
     assert_eq!(code, Some(2), "{stderr}");
     assert!(stderr.contains("not a loss weight in (0, 100]"), "{stderr}");
-    let (code, stdout, stderr) = train(&aux, false, &["--aux-in-view", "0.5"]);
+    let (code, stdout, stderr) = run(&aux, &["--aux-in-view", "0.5"]);
     assert_eq!(code, Some(0), "{stderr}");
     assert!(
         stdout.contains("best closed-loop validation NSR"),
@@ -1174,6 +1172,7 @@ fn train_policy_resumes_and_its_agent_evaluates() {
         "{identity}"
     );
     assert!(log(&aux, "bc-validation.jsonl").contains("\"in_view\":{"));
+    assert!(log(&aux, "dagger-1-validation.jsonl").contains("\"in_view\":{"));
     let (code, _, stderr) = eval(
         &tmp.path().join("eval-aux"),
         &["--checkpoint", aux.to_str().unwrap()],

@@ -145,6 +145,7 @@ pub fn featurize(
                 slots,
                 boxes,
                 global,
+                in_view: None,
             })
         })
         .collect()
@@ -349,8 +350,11 @@ impl Behaviour {
 /// drives each episode; at every pose it visits the A* expert is asked for its next action,
 /// which becomes that step's label, while the policy's own action is executed (and is the
 /// next step's previous action). An episode ends at the policy's Done, at the step limit,
-/// or where the expert has no plan. Returns the labelled trajectories and the share of
-/// episodes the policy completed (NSR). In parallel, in order.
+/// or where the expert has no plan. Each step also records its in-view target (whether an
+/// object satisfying the demand shows [`IN_VIEW_PIXELS`]+ pixels in the frame, as
+/// [`in_view_labels`] gives it), so a policy with the in-view head trains on DAgger's data
+/// too. Returns the labelled trajectories and the share of episodes the policy completed
+/// (NSR). In parallel, in order.
 ///
 /// The embedded simulator can afford this because the expert plans from any pose in
 /// milliseconds; while the policy follows the expert's plan the rest of that plan is reused
@@ -389,6 +393,7 @@ pub fn dagger_trajectories(
             })?;
             let (mut labels, mut prev) = (Vec::new(), Vec::new());
             let (mut slots, mut boxes, mut global) = (Vec::new(), Vec::new(), Vec::new());
+            let mut in_view = Vec::new();
             let mut plan: Option<(Vec<Action>, Vec<ddn_sim_bridge::Pose>)> = None;
             let mut success = false;
             while labels.len() < MAX_STEPS as usize {
@@ -405,9 +410,21 @@ pub fn dagger_trajectories(
                     break;
                 };
                 let label = actions[0];
-                if obs.frame.is_none() {
-                    obs.frame = Some(sim.current_frame()?);
-                }
+                let frame = match &obs.frame {
+                    Some(f) => f.clone(),
+                    None => {
+                        let f = sim.current_frame()?;
+                        obs.frame = Some(f.clone());
+                        f
+                    }
+                };
+                // The in-view target, as `in_view_labels` would give it at this pose.
+                in_view.push(u8::from(
+                    frame
+                        .detections()
+                        .iter()
+                        .any(|d| d.pixels >= IN_VIEW_PIXELS && targets.contains(&d.object)),
+                ));
                 let action = agent.act(&obs)?;
                 let f = agent
                     .last_features()
@@ -443,6 +460,7 @@ pub fn dagger_trajectories(
                     slots,
                     boxes,
                     global,
+                    in_view: Some(in_view),
                 },
                 success,
             ))

@@ -21,7 +21,9 @@ use crate::learned::model::{BOX_FEATURES, BOX_FEATURES_WITHOUT_DEPTH};
 /// Trajectories per shard.
 pub const SHARD_TRAJECTORIES: usize = 64;
 /// The shard format: since `/3`, a proposal's box features end with its predicted
-/// log-depth ([`BOX_FEATURES`] of them).
+/// log-depth ([`BOX_FEATURES`] of them). A shard may also hold an `in_view` tensor (u8, one
+/// per step: [`StoredTrajectory::in_view`]); readers that do not know it ignore it, so it
+/// did not change the format.
 pub const STORE_FORMAT: &str = "ddn-features/3";
 /// The format before the proposals' depth: six box features, read with a depth of 0 (what a
 /// front end without a depth head gives; the stores of a depth-headed front end are named
@@ -45,6 +47,13 @@ pub struct StoredTrajectory {
     pub boxes: Vec<f32>,
     /// steps × global_dim.
     pub global: Vec<f32>,
+    /// Per step, whether an object satisfying the demand was in view (1) or not (0), the
+    /// targets of [`PolicyConfig::aux_in_view`](super::PolicyConfig::aux_in_view), where
+    /// they were recorded: DAgger rollouts record them from the frames they render
+    /// ([`dagger_trajectories`](super::prepare::dagger_trajectories)); expert trajectories'
+    /// come from [`in_view_labels`](super::prepare::in_view_labels) instead and are not
+    /// stored (None). Privileged: training data only.
+    pub in_view: Option<Vec<u8>>,
 }
 
 impl StoredTrajectory {
@@ -111,9 +120,22 @@ pub fn write_shard(
     let mut global = Vec::with_capacity(steps * shape.global_dim * 4);
     let mut demand = Vec::with_capacity(n * shape.demand_dim * 4);
     let (mut labels, mut prev, mut lengths) = (Vec::new(), Vec::new(), Vec::new());
+    // The in-view targets are stored when every trajectory has them, and a shard of some
+    // with and some without is refused (it could not be read back as it was).
+    let with_in_view = trajectories.iter().filter(|t| t.in_view.is_some()).count();
+    if with_in_view != 0 && with_in_view != n {
+        return Err(bad(
+            path,
+            format!(
+                "{with_in_view} of its {n} trajectories have in-view targets: all or none expected"
+            ),
+        ));
+    }
+    let mut in_view = Vec::with_capacity(if with_in_view == n { steps } else { 0 });
     for t in trajectories {
         let s = t.len();
         let ok = t.prev.len() == s
+            && t.in_view.as_ref().is_none_or(|v| v.len() == s)
             && t.slots.len() == s * shape.k * shape.slot_dim
             && t.boxes.len() == s * shape.k * BOX_FEATURES
             && t.global.len() == s * shape.global_dim
@@ -133,6 +155,9 @@ pub fn write_shard(
         demand.extend(t.demand.iter().flat_map(|v| v.to_le_bytes()));
         labels.extend_from_slice(&t.labels);
         prev.extend_from_slice(&t.prev);
+        if let Some(v) = &t.in_view {
+            in_view.extend_from_slice(v);
+        }
         lengths.extend((s as u32).to_le_bytes());
     }
     fn view<'a>(
@@ -144,7 +169,7 @@ pub fn write_shard(
         TensorView::new(dtype, shape, bytes).map_err(|e| bad(path, e.to_string()))
     }
     let k = shape.k;
-    let tensors = vec![
+    let mut tensors = vec![
         (
             "slots",
             view(path, Dtype::F16, vec![steps, k, shape.slot_dim], &slots)?,
@@ -165,6 +190,9 @@ pub fn write_shard(
         ("prev", view(path, Dtype::U8, vec![steps], &prev)?),
         ("lengths", view(path, Dtype::U32, vec![n], &lengths)?),
     ];
+    if n > 0 && with_in_view == n {
+        tensors.push(("in_view", view(path, Dtype::U8, vec![steps], &in_view)?));
+    }
     let ids: Vec<&str> = trajectories.iter().map(|t| t.id.as_str()).collect();
     let meta = HashMap::from([
         ("format".to_owned(), STORE_FORMAT.to_owned()),
@@ -296,6 +324,13 @@ pub fn read_shard(path: &Path, identity: &str) -> Result<(StoreShape, Vec<Stored
     let demand = f32s(tensor("demand", Dtype::F32)?);
     let labels = tensor("labels", Dtype::U8)?;
     let prev = tensor("prev", Dtype::U8)?;
+    // Optional: the in-view targets of DAgger rollouts (shards written without them, and
+    // every expert store, have none).
+    let in_view = if st.names().contains(&"in_view") {
+        Some(tensor("in_view", Dtype::U8)?)
+    } else {
+        None
+    };
     let lengths: Vec<usize> = tensor("lengths", Dtype::U32)?
         .chunks_exact(4)
         .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]) as usize)
@@ -305,6 +340,7 @@ pub fn read_shard(path: &Path, identity: &str) -> Result<(StoreShape, Vec<Stored
     if ids.len() != lengths.len()
         || labels.len() != steps
         || prev.len() != steps
+        || in_view.as_ref().is_some_and(|v| v.len() != steps)
         || slots.len() != steps * k * f
         || boxes.len() != steps * k * BOX_FEATURES
         || global.len() != steps * g
@@ -324,6 +360,7 @@ pub fn read_shard(path: &Path, identity: &str) -> Result<(StoreShape, Vec<Stored
             slots: slots[r.start * k * f..r.end * k * f].to_vec(),
             boxes: boxes[r.start * k * BOX_FEATURES..r.end * k * BOX_FEATURES].to_vec(),
             global: global[r.start * g..r.end * g].to_vec(),
+            in_view: in_view.as_ref().map(|v| v[r.clone()].to_vec()),
         });
         at += len;
     }

@@ -195,6 +195,7 @@ fn trajectory(rng: &mut ChaCha8Rng, id: usize) -> StoredTrajectory {
                 }
             })
             .collect(),
+        in_view: None,
     }
 }
 
@@ -781,4 +782,35 @@ fn the_in_view_head_gets_gradients_and_learns_its_targets() {
     let majority = s.positives.max(1.0 - s.positives);
     assert!(s.accuracy > majority + 0.2, "{s:?}");
     assert!(t.log().last().unwrap().aux_loss.unwrap() < first.aux_loss.unwrap());
+}
+
+#[test]
+fn shards_keep_in_view_targets_and_refuse_a_mix() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut data = store(3, 5);
+    for t in &mut data.trajectories {
+        t.in_view = Some((0..t.len()).map(|i| (i % 2) as u8).collect());
+    }
+    let path = shard_path(dir.path(), 0);
+    write_shard(&path, "id", shape(), &data.trajectories).unwrap();
+    let (_, back) = read_shard(&path, "id").unwrap();
+    assert_eq!(back, data.trajectories);
+    // Targets of the wrong length, or some trajectories with and some without, are refused.
+    let mut short = data.trajectories.clone();
+    short[1].in_view.as_mut().unwrap().pop();
+    let e = write_shard(&path, "id", shape(), &short)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains(&short[1].id), "{e}");
+    let mut mixed = data.trajectories.clone();
+    mixed[2].in_view = None;
+    let e = write_shard(&path, "id", shape(), &mixed)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("2 of its 3 trajectories have in-view targets"),
+        "{e}"
+    );
+    // The shard on disk is still the one written first.
+    assert_eq!(read_shard(&path, "id").unwrap().1, data.trajectories);
 }

@@ -489,3 +489,97 @@ fn in_view_labels_mark_where_the_expert_saw_its_target() {
         "{e}"
     );
 }
+
+#[test]
+fn dagger_rollouts_record_the_in_view_targets_of_the_poses_they_visit() {
+    use ddn_policy::learned::prepare::{
+        IN_VIEW_PIXELS, dagger_trajectories, in_view_labels, validation_episodes,
+    };
+    let f = fixture();
+    let camera = CameraConfig::with_size(64, 64);
+    let train_houses = HouseSet::generate(
+        (0..8).map(|i| HouseSplit::Train.seed(i)),
+        &Default::default(),
+    )
+    .unwrap();
+    let mut eps =
+        validation_episodes(&f.dataset, &train_houses, HouseSplit::Train, 8, 6, 7).unwrap();
+    // Half the episodes start where the expert's path ends, a target in view, so the
+    // targets are not all 0.
+    for e in eps.iter_mut().step_by(2) {
+        let mut sim = train_houses
+            .simulator(
+                &e.house,
+                SimConfig {
+                    camera,
+                    render: false,
+                },
+            )
+            .unwrap();
+        let mut obs = sim
+            .reset(&ddn_sim_bridge::EpisodeStart {
+                pose: e.start,
+                max_steps: 100,
+            })
+            .unwrap();
+        for a in &e.expert_actions[..e.expert_actions.len() - 1] {
+            obs = sim.step(*a).unwrap().observation;
+        }
+        e.start = obs.pose;
+    }
+    let table = demands(eps.iter().map(|e| e.demand.clone()), 6);
+    let models = tiny_models(tiny_encoder(true), Proposals::Learned, table);
+    let (stored, _) = dagger_trajectories(&eps, &train_houses, camera, &models).unwrap();
+    assert!(!stored.is_empty());
+    // The same greedy policy, replayed through the ordinary rollout, visits the same poses;
+    // at each of them the recorded target is what `in_view_labels` gives there.
+    let (mut positives, mut steps) = (0, 0);
+    for s in &stored {
+        let e = eps
+            .iter()
+            .find(|e| s.id == format!("dagger/{}", e.id))
+            .unwrap();
+        let recorded = s.in_view.as_ref().expect("DAgger records in-view targets");
+        assert_eq!(recorded.len(), s.len(), "{}", s.id);
+        let mut sim = train_houses
+            .simulator(
+                &e.house,
+                SimConfig {
+                    camera,
+                    render: false,
+                },
+            )
+            .unwrap();
+        let r = rollout(
+            &mut sim,
+            e,
+            &mut DdnAgent::new("ddn", models.clone()),
+            0,
+            false,
+        )
+        .unwrap();
+        let replay = Trajectory {
+            id: s.id.clone(),
+            house: e.house.clone(),
+            demand: e.demand.clone(),
+            poses: r.poses[..s.len()].to_vec(),
+            actions: r.actions[..s.len()].to_vec(),
+            target: None,
+            target_box: None,
+            path_m: 0.0,
+        };
+        let labels = in_view_labels(
+            std::slice::from_ref(&replay),
+            &train_houses,
+            &f.dataset,
+            camera,
+            IN_VIEW_PIXELS,
+        )
+        .unwrap();
+        assert_eq!(&labels[0], recorded, "{}", s.id);
+        positives += recorded.iter().filter(|&&v| v == 1).count();
+        steps += recorded.len();
+    }
+    eprintln!("{positives} of {steps} DAgger steps in view");
+    assert!(positives > 0 && positives < steps, "{positives} of {steps}");
+}
