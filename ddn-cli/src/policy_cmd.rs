@@ -815,12 +815,14 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         Whole(FeatureStore),
         Part(usize),
     }
+    // The houses of the trajectories, generated once for the stores and the in-view targets.
+    let (train_traj_houses, val_traj_houses) = (houses_of(&train)?, houses_of(&val)?);
     let make = |name: &str,
                 ts: &[Trajectory],
+                houses: &HouseSet,
                 fp: &str,
                 part: Option<ddn_policy::shard::Shard>|
      -> Result<Built> {
-        let houses = houses_of(ts)?;
         let pb = bar(
             part.map_or(ts.len(), |s| ts.len().div_ceil(s.count)) as u64,
             name,
@@ -828,7 +830,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         let id = store_id(fp);
         let dir = store_dir(name, &id);
         let compute = |r: std::ops::Range<usize>| {
-            featurize(&ts[r], &houses, camera, &step_enc, proposals, &demands)
+            featurize(&ts[r], houses, camera, &step_enc, proposals, &demands)
         };
         let progress = |done: usize| pb.set_position(done as u64);
         let built = match part {
@@ -855,8 +857,11 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
     };
     if let Some(s) = shard {
         let mut held = Vec::new();
-        for (name, ts, fp) in [("train", &train, &train_fp), ("val", &val, &val_fp)] {
-            let n = match make(name, ts, fp, Some(s))? {
+        for (name, ts, houses, fp) in [
+            ("train", &train, &train_traj_houses, &train_fp),
+            ("val", &val, &val_traj_houses, &val_fp),
+        ] {
+            let n = match make(name, ts, houses, fp, Some(s))? {
                 Built::Part(n) => n,
                 Built::Whole(store) => store.trajectories.len(),
             };
@@ -872,16 +877,17 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         );
         return Ok(());
     }
-    let make_store = |name: &str, ts: &[Trajectory], fp: &str| -> Result<FeatureStore> {
-        match make(name, ts, fp, None)? {
-            Built::Whole(store) => Ok(store),
-            Built::Part(_) => {
-                bail!("{name}: part of a store was built where the whole was asked for")
+    let make_store =
+        |name: &str, ts: &[Trajectory], houses: &HouseSet, fp: &str| -> Result<FeatureStore> {
+            match make(name, ts, houses, fp, None)? {
+                Built::Whole(store) => Ok(store),
+                Built::Part(_) => {
+                    bail!("{name}: part of a store was built where the whole was asked for")
+                }
             }
-        }
-    };
-    let mut train_store = make_store("train", &train, &train_fp)?;
-    let mut val_store = make_store("val", &val, &val_fp)?;
+        };
+    let mut train_store = make_store("train", &train, &train_traj_houses, &train_fp)?;
+    let mut val_store = make_store("val", &val, &val_traj_houses, &val_fp)?;
     let feat_s = t_feat.elapsed().as_secs_f64();
     note!(
         "features: {} training trajectories ({} steps), {} validation ({} steps) in {feat_s:.1} s",
@@ -933,16 +939,19 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         None => (None, None),
         Some(_) => {
             let t = Instant::now();
-            let label = |ts: &[Trajectory]| -> Result<Vec<Vec<u8>>> {
+            let label = |ts: &[Trajectory], houses: &HouseSet| -> Result<Vec<Vec<u8>>> {
                 Ok(in_view_labels(
                     ts,
-                    &houses_of(ts)?,
+                    houses,
                     &dataset,
                     camera,
                     IN_VIEW_PIXELS,
                 )?)
             };
-            let (tr, va) = (label(&train)?, label(&val)?);
+            let (tr, va) = (
+                label(&train, &train_traj_houses)?,
+                label(&val, &val_traj_houses)?,
+            );
             let share = |l: &[Vec<u8>]| {
                 let (p, n) = l
                     .iter()
