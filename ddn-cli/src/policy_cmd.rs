@@ -624,12 +624,22 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
     // nothing, so they keep the identities and store names they had).
     let boxes_tag = (proposals == Proposals::Segmentation).then_some("segmentation");
     let spec = AgentSpec {
-        name: match proposals {
-            Proposals::Learned => args.ablation.agent_name().to_owned(),
-            Proposals::Segmentation => {
-                format!("{}, segmentation boxes*", args.ablation.agent_name())
+        // The row says what was added to the method: the in-view head (a training-only
+        // loss, so not starred), the segmentation boxes (privileged, starred).
+        name: format!(
+            "{}{}{}",
+            args.ablation.agent_name(),
+            if proposals == Proposals::Segmentation {
+                ", segmentation boxes*"
+            } else {
+                ""
+            },
+            if args.aux_in_view.is_some() {
+                " + in-view head"
+            } else {
+                ""
             }
-        },
+        ),
         ablation: args.ablation,
         perception: std::path::absolute(&perception_ckpt)?,
         attribute: attribute_dir

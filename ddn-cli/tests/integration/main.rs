@@ -1173,11 +1173,20 @@ fn train_policy_resumes_and_its_agent_evaluates() {
     );
     assert!(log(&aux, "bc-validation.jsonl").contains("\"in_view\":{"));
     assert!(log(&aux, "dagger-1-validation.jsonl").contains("\"in_view\":{"));
-    let (code, _, stderr) = eval(
+    let (code, stdout, stderr) = eval(
         &tmp.path().join("eval-aux"),
-        &["--checkpoint", aux.to_str().unwrap()],
+        &[
+            "--checkpoint",
+            aux.to_str().unwrap(),
+            "--weights",
+            "dagger-1-best",
+        ],
     );
     assert_eq!(code, Some(0), "{stderr}");
+    assert!(
+        stdout.contains("| ddn + in-view head + DAgger (1 round) |"),
+        "{stdout}"
+    );
 
     // Without the text encoder: the policy reads bags of the seen instructions' words from
     // the method's own feature store (no new store), through BC and a DAgger round, and its
