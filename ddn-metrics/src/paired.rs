@@ -215,6 +215,16 @@ pub fn compare_records(
         .collect()
 }
 
+/// A p-value for a table: three decimals, or two significant digits below 0.001 (where
+/// three decimals would print 0.000 for a result a reader must be able to tell apart).
+pub fn format_p(p: f64) -> String {
+    if p >= 0.001 || p == 0.0 {
+        format!("{p:.3}")
+    } else {
+        format!("{p:.1e}")
+    }
+}
+
 /// A markdown table of `rows` (from [`compare_records`]) for agents named `a` and `b`, in
 /// percent.
 pub fn to_markdown(rows: &[PairedComparison], a: &str, b: &str) -> String {
@@ -230,7 +240,7 @@ pub fn to_markdown(rows: &[PairedComparison], a: &str, b: &str) -> String {
             100.0 * r.ci95.1
         )
     };
-    let p = |r: &PairedRates| r.p_value.map_or("-".to_owned(), |p| format!("{p:.3}"));
+    let p = |r: &PairedRates| r.p_value.map_or("-".to_owned(), format_p);
     for r in rows {
         s.push_str(&format!(
             "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
@@ -268,6 +278,15 @@ mod tests {
             tail += c;
         }
         (2.0 * tail / 2f64.powi(n as i32)).min(1.0)
+    }
+
+    #[test]
+    fn small_p_values_keep_two_significant_digits() {
+        assert_eq!(format_p(0.2222), "0.222");
+        assert_eq!(format_p(0.001), "0.001");
+        // 11 against 40 discordant episodes: three decimals would say 0.000.
+        assert_eq!(format_p(mcnemar_exact(11, 40)), "5.7e-5");
+        assert_eq!(format_p(0.0), "0.000");
     }
 
     #[test]
