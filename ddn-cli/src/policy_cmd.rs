@@ -1084,13 +1084,14 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
             // A words run's rounds are told apart by the weights' fingerprint, which covers
             // the words MLP's variables (a text policy has none).
             let id = id.to_string();
+            let round_dir = features_dir.join(format!("dagger-{round}-{}", &weights_fp[..8]));
             let pb = bar(eps.len() as u64, "DAgger rollouts");
             let gathered = {
                 let eps = &eps;
                 let houses = &train_houses;
                 let models = &models;
                 build_store(
-                    &features_dir.join(format!("dagger-{round}-{}", &weights_fp[..8])),
+                    &round_dir,
                     &id,
                     // What the policy reads of the demand: the bag of words of a policy
                     // without the text encoder.
@@ -1112,9 +1113,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
                     tr.push(t.in_view.clone().with_context(|| {
                         format!(
                             "{}: trajectory {} has no in-view targets (a store written before DAgger recorded them); delete the folder to recompute it",
-                            features_dir
-                                .join(format!("dagger-{round}-{}", &weights_fp[..8]))
-                                .display(),
+                            round_dir.display(),
                             t.id
                         )
                     })?);

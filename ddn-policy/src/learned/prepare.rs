@@ -48,6 +48,17 @@ fn frame_at(sim: &mut EmbeddedSim, pose: &Pose) -> Result<Arc<Frame>> {
 /// below which the front end is not taught to box an object.
 pub const IN_VIEW_PIXELS: u32 = 50;
 
+/// Whether one of the object instances `targets` shows at least `min_pixels` pixels in
+/// `frame` (1) or not (0): the in-view target of a step.
+fn in_view(frame: &Frame, targets: &[usize], min_pixels: u32) -> u8 {
+    u8::from(
+        frame
+            .detections()
+            .iter()
+            .any(|d| d.pixels >= min_pixels && targets.contains(&d.object)),
+    )
+}
+
 /// The targets of [`PolicyConfig::aux_in_view`](super::PolicyConfig::aux_in_view), one
 /// per step of each trajectory: 1 where an object of a type that satisfies the trajectory's
 /// demand in `dataset` shows at least `min_pixels` pixels in the frame at the step's pose
@@ -74,13 +85,7 @@ pub fn in_view_labels(
             let targets = targets_of(sim.house(), &dataset.demand(id).objects);
             t.poses
                 .iter()
-                .map(|pose| {
-                    let seen = frame_at(&mut sim, pose)?
-                        .detections()
-                        .iter()
-                        .any(|d| d.pixels >= min_pixels && targets.contains(&d.object));
-                    Ok(u8::from(seen))
-                })
+                .map(|pose| Ok(in_view(&*frame_at(&mut sim, pose)?, &targets, min_pixels)))
                 .collect()
         })
         .collect()
@@ -373,13 +378,7 @@ pub fn dagger_trajectories(
         .par_iter()
         .map(|e| -> Result<(StoredTrajectory, bool)> {
             let prepared = houses.require(&e.house)?;
-            let mut sim = houses.simulator(
-                &e.house,
-                SimConfig {
-                    camera,
-                    render: false,
-                },
-            )?;
+            let mut sim = houses.simulator(&e.house, still(camera))?;
             let mut expert = Expert::new(ExpertConfig::default())?;
             let targets = targets_of(sim.house(), &e.satisfying_types);
             let mut agent = DdnAgent::new("dagger", models.clone());
@@ -393,7 +392,7 @@ pub fn dagger_trajectories(
             })?;
             let (mut labels, mut prev) = (Vec::new(), Vec::new());
             let (mut slots, mut boxes, mut global) = (Vec::new(), Vec::new(), Vec::new());
-            let mut in_view = Vec::new();
+            let mut in_views = Vec::new();
             let mut plan: Option<(Vec<Action>, Vec<ddn_sim_bridge::Pose>)> = None;
             let mut success = false;
             while labels.len() < MAX_STEPS as usize {
@@ -411,20 +410,11 @@ pub fn dagger_trajectories(
                 };
                 let label = actions[0];
                 let frame = match &obs.frame {
-                    Some(f) => f.clone(),
-                    None => {
-                        let f = sim.current_frame()?;
-                        obs.frame = Some(f.clone());
-                        f
-                    }
+                    Some(f) => f,
+                    None => obs.frame.insert(sim.current_frame()?),
                 };
-                // The in-view target, as `in_view_labels` would give it at this pose.
-                in_view.push(u8::from(
-                    frame
-                        .detections()
-                        .iter()
-                        .any(|d| d.pixels >= IN_VIEW_PIXELS && targets.contains(&d.object)),
-                ));
+                // The in-view target, as `in_view_labels` gives it at this pose.
+                in_views.push(in_view(frame, &targets, IN_VIEW_PIXELS));
                 let action = agent.act(&obs)?;
                 let f = agent
                     .last_features()
@@ -460,7 +450,7 @@ pub fn dagger_trajectories(
                     slots,
                     boxes,
                     global,
-                    in_view: Some(in_view),
+                    in_view: Some(in_views),
                 },
                 success,
             ))

@@ -14,7 +14,9 @@ use ddn_policy::learned::store::extend_f32;
 use ddn_policy::learned::{DdnAgent, DdnModels, DemandTable, PolicyConfig, Proposals, StepEncoder};
 use ddn_policy::trajectory::{CollectConfig, Trajectory, collect_trajectories};
 use ddn_policy::{Agent, rollout};
-use ddn_sim_bridge::{CameraConfig, HouseSplit, Observation, SimConfig, Simulator};
+use ddn_sim_bridge::{
+    CameraConfig, EmbeddedSim, HouseRef, HouseSplit, Observation, SimConfig, Simulator,
+};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -54,6 +56,15 @@ fn tiny_encoder_scored(attribute: bool, min_score: f32) -> StepEncoder {
     StepEncoder::new(fe, module, &dev).unwrap()
 }
 
+/// The first 8 training houses.
+fn train_houses() -> HouseSet {
+    HouseSet::generate(
+        (0..8).map(|i| HouseSplit::Train.seed(i)),
+        &Default::default(),
+    )
+    .unwrap()
+}
+
 /// `episodes` expert trajectories in the first 8 training houses (collection seed 4), with
 /// those houses.
 fn training_trajectories(
@@ -68,11 +79,7 @@ fn training_trajectories(
         seed: 4,
         camera,
     };
-    let train_houses = HouseSet::generate(
-        (0..8).map(|i| HouseSplit::Train.seed(i)),
-        &Default::default(),
-    )
-    .unwrap();
+    let train_houses = train_houses();
     let ts = collect_trajectories(&f.dataset, &cfg, &train_houses, &|| {})
         .unwrap()
         .trajectories;
@@ -101,17 +108,22 @@ fn tiny_models(encoder: StepEncoder, proposals: Proposals, demands: DemandTable)
     )
 }
 
-/// The observation, frame rendered, at the first pose of `t`.
-fn first_view(houses: &HouseSet, t: &Trajectory, camera: CameraConfig) -> Observation {
-    let mut sim = houses
+/// A simulator of `house` that renders only when asked.
+fn still_sim(houses: &HouseSet, house: &HouseRef, camera: CameraConfig) -> EmbeddedSim {
+    houses
         .simulator(
-            &t.house,
+            house,
             SimConfig {
                 camera,
                 render: false,
             },
         )
-        .unwrap();
+        .unwrap()
+}
+
+/// The observation, frame rendered, at the first pose of `t`.
+fn first_view(houses: &HouseSet, t: &Trajectory, camera: CameraConfig) -> Observation {
+    let mut sim = still_sim(houses, &t.house, camera);
     let mut obs = sim
         .reset(&ddn_sim_bridge::EpisodeStart {
             pose: t.poses[0],
@@ -207,16 +219,7 @@ fn the_agent_reads_what_training_stored_and_runs_without_privileges() {
     for r in &records {
         assert!(r.steps <= 100);
     }
-    let mut sim = f
-        .houses
-        .simulator(
-            &eps[0].house,
-            SimConfig {
-                camera,
-                render: false,
-            },
-        )
-        .unwrap();
+    let mut sim = still_sim(&f.houses, &eps[0].house, camera);
     let r = rollout(
         &mut sim,
         &eps[0],
@@ -363,16 +366,7 @@ fn selector_frames_are_labelled_by_the_judge_and_no_proposal_names_no_box() {
         )
         .unwrap(),
     );
-    let mut sim = f
-        .houses
-        .simulator(
-            &eps[0].house,
-            SimConfig {
-                camera,
-                render: false,
-            },
-        )
-        .unwrap();
+    let mut sim = still_sim(&f.houses, &eps[0].house, camera);
     let mut agent = Grounded::new(ddn_policy::OracleAgent::new(), grounder);
     assert!(agent.privileged());
     let r = rollout(&mut sim, &eps[0], &mut agent, 0, false).unwrap();
@@ -497,25 +491,13 @@ fn dagger_rollouts_record_the_in_view_targets_of_the_poses_they_visit() {
     };
     let f = fixture();
     let camera = CameraConfig::with_size(64, 64);
-    let train_houses = HouseSet::generate(
-        (0..8).map(|i| HouseSplit::Train.seed(i)),
-        &Default::default(),
-    )
-    .unwrap();
+    let train_houses = train_houses();
     let mut eps =
         validation_episodes(&f.dataset, &train_houses, HouseSplit::Train, 8, 6, 7).unwrap();
     // Half the episodes start where the expert's path ends, a target in view, so the
     // targets are not all 0.
     for e in eps.iter_mut().step_by(2) {
-        let mut sim = train_houses
-            .simulator(
-                &e.house,
-                SimConfig {
-                    camera,
-                    render: false,
-                },
-            )
-            .unwrap();
+        let mut sim = still_sim(&train_houses, &e.house, camera);
         let mut obs = sim
             .reset(&ddn_sim_bridge::EpisodeStart {
                 pose: e.start,
@@ -541,15 +523,7 @@ fn dagger_rollouts_record_the_in_view_targets_of_the_poses_they_visit() {
             .unwrap();
         let recorded = s.in_view.as_ref().expect("DAgger records in-view targets");
         assert_eq!(recorded.len(), s.len(), "{}", s.id);
-        let mut sim = train_houses
-            .simulator(
-                &e.house,
-                SimConfig {
-                    camera,
-                    render: false,
-                },
-            )
-            .unwrap();
+        let mut sim = still_sim(&train_houses, &e.house, camera);
         let r = rollout(
             &mut sim,
             e,
