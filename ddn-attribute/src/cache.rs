@@ -29,15 +29,7 @@ impl EmbeddingCache {
     /// dimension is an error naming both.
     pub fn open(path: impl AsRef<Path>, model: &str, dim: usize) -> Result<EmbeddingCache> {
         let path = path.as_ref().to_owned();
-        let mut cache = EmbeddingCache {
-            path: path.clone(),
-            model: model.to_owned(),
-            dim,
-            index: HashMap::new(),
-            texts: Vec::new(),
-            rows: Vec::new(),
-            dirty: false,
-        };
+        let mut cache = EmbeddingCache::open_empty(&path, model, dim);
         if !path.exists() {
             return Ok(cache);
         }
@@ -79,6 +71,19 @@ impl EmbeddingCache {
             .collect();
         cache.texts = texts;
         Ok(cache)
+    }
+
+    /// An empty cache that [`save`](Self::save) writes to `path`, whatever is there now.
+    fn open_empty(path: &Path, model: &str, dim: usize) -> EmbeddingCache {
+        EmbeddingCache {
+            path: path.to_owned(),
+            model: model.to_owned(),
+            dim,
+            index: HashMap::new(),
+            texts: Vec::new(),
+            rows: Vec::new(),
+            dirty: false,
+        }
     }
 
     /// The vectors of `texts` if every one is cached (encoding nothing), else `None`.
@@ -185,6 +190,119 @@ impl EmbeddingCache {
     }
 }
 
+/// A set of texts and their vectors, from [`embed_set`].
+#[derive(Clone, Debug)]
+pub struct EmbeddedSet {
+    /// Each distinct text of the set with its vector.
+    pub vectors: HashMap<String, Vec<f32>>,
+    /// Whether the vectors were read from the set's file (nothing encoded).
+    pub from_cache: bool,
+    /// Why the set's file was not used or not written, when it was not: a damaged file
+    /// (encoded again) or a folder that cannot be written (encoded, not kept).
+    pub warning: Option<String>,
+}
+
+/// What [`embed_set`]'s files are keyed by besides the model and the texts: this crate's
+/// version and the way a set is encoded. Change the tag whenever an encoder's output
+/// changes for the same model files (pooling, normalisation, batching), so no process reads
+/// vectors an older encoding wrote.
+pub const SET_ENCODING: &str = concat!(
+    "ddn-attribute ",
+    env!("CARGO_PKG_VERSION"),
+    "; sorted, distinct, batches of 64; mean-pooled, unit length"
+);
+
+/// The file name [`embed_set`] keeps a set in: [`SET_ENCODING`], the model and the
+/// sorted, distinct texts, hashed.
+pub fn set_file_name(model: &str, texts: &[&str]) -> String {
+    use ddn_dataset::hash::{FNV_OFFSET, fnv1a};
+    let mut uniq: Vec<&str> = texts.to_vec();
+    uniq.sort_unstable();
+    uniq.dedup();
+    let mut h = fnv1a(FNV_OFFSET, SET_ENCODING.as_bytes());
+    h = fnv1a(fnv1a(h, &[0xfe]), model.as_bytes());
+    for t in &uniq {
+        h = fnv1a(fnv1a(h, &[0xff]), t.as_bytes());
+    }
+    format!("texts-{h:016x}.safetensors")
+}
+
+/// The vectors of a set of texts, encoded exactly as [`EmbeddingCache::embed`] encodes
+/// them into an empty cache (sorted, distinct, in batches of 64), so the same set gives the
+/// same bits wherever it is asked for; with `dir`, the set is kept there in a file named by
+/// the model and the set ([`set_file_name`]) and read back by the next process that asks
+/// for the same set, encoding nothing.
+///
+/// A text's vector depends on the batch it was encoded in (padding changes the last
+/// bits), which is why the file holds one whole set and nothing else: a cache of single
+/// texts would give a vector that depends on which set asked for it first. A file that is
+/// unreadable, of another model, or holds another set is encoded again and replaced; a
+/// folder that cannot be written leaves the set encoded but not kept. Both say so in
+/// [`EmbeddedSet::warning`].
+pub fn embed_set(
+    encoder: &dyn TextEncoder,
+    model: &str,
+    texts: &[&str],
+    dir: Option<&Path>,
+) -> Result<EmbeddedSet> {
+    let mut uniq: Vec<&str> = texts.to_vec();
+    uniq.sort_unstable();
+    uniq.dedup();
+    let collect = |vectors: Vec<Vec<f32>>| -> HashMap<String, Vec<f32>> {
+        uniq.iter().map(|t| (*t).to_owned()).zip(vectors).collect()
+    };
+    let Some(dir) = dir else {
+        let mut cache = EmbeddingCache::open_empty(Path::new(""), model, encoder.dim());
+        let v = cache.embed(encoder, &uniq)?;
+        return Ok(EmbeddedSet {
+            vectors: collect(v),
+            from_cache: false,
+            warning: None,
+        });
+    };
+    let path = dir.join(set_file_name(model, &uniq));
+    let mut warning = None;
+    if path.exists() {
+        match EmbeddingCache::open(&path, model, encoder.dim()) {
+            Ok(c) if c.len() == uniq.len() => {
+                if let Some(v) = c.lookup(&uniq) {
+                    return Ok(EmbeddedSet {
+                        vectors: collect(v),
+                        from_cache: true,
+                        warning: None,
+                    });
+                }
+                warning = Some(format!("{} holds another set of texts", path.display()));
+            }
+            Ok(c) => {
+                warning = Some(format!(
+                    "{} holds {} texts, not the {} asked for",
+                    path.display(),
+                    c.len(),
+                    uniq.len()
+                ));
+            }
+            Err(e) => warning = Some(e.to_string()),
+        }
+    }
+    let mut cache = EmbeddingCache::open_empty(&path, model, encoder.dim());
+    let v = cache.embed(encoder, &uniq)?;
+    if let Err(e) = cache.save() {
+        let note = format!("the encoded texts were not kept: {e}");
+        warning = Some(match warning {
+            Some(w) => format!("{w}; {note}"),
+            None => note,
+        });
+    } else if let Some(w) = &mut warning {
+        w.push_str("; encoded again and replaced");
+    }
+    Ok(EmbeddedSet {
+        vectors: collect(v),
+        from_cache: false,
+        warning,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -234,5 +352,70 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("\"fake\"") && e.contains("other-model"), "{e}");
+    }
+
+    /// A set is encoded once, as an empty cache encodes it; the next ask reads the file,
+    /// another set or model gets its own file, and a damaged file is encoded again.
+    #[test]
+    fn a_set_is_kept_whole_and_read_back_bit_for_bit() {
+        let dir = tempfile::tempdir().unwrap();
+        let enc = Counting {
+            calls: Cell::new(0),
+        };
+        let texts = ["mug", "cup", "mug", "kettle"];
+        let fresh = embed_set(&enc, "fake", &texts, None).unwrap();
+        assert_eq!((enc.calls.get(), fresh.from_cache), (3, false));
+        let mut plain =
+            EmbeddingCache::open(dir.path().join("plain.safetensors"), "fake", 4).unwrap();
+        let v = plain.embed(&enc, &["cup", "kettle", "mug"]).unwrap();
+        assert_eq!(fresh.vectors["cup"], v[0]);
+        enc.calls.set(0);
+
+        let first = embed_set(&enc, "fake", &texts, Some(dir.path())).unwrap();
+        assert_eq!((enc.calls.get(), first.from_cache), (3, false));
+        assert!(first.warning.is_none());
+        let file = dir
+            .path()
+            .join(set_file_name("fake", &["kettle", "cup", "mug"]));
+        assert!(file.is_file());
+        let again = embed_set(&enc, "fake", &["kettle", "cup", "mug"], Some(dir.path())).unwrap();
+        assert_eq!(
+            (enc.calls.get(), again.from_cache),
+            (3, true),
+            "read, not encoded"
+        );
+        for t in ["mug", "cup", "kettle"] {
+            let bits =
+                |s: &EmbeddedSet| s.vectors[t].iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&again), bits(&fresh), "{t}");
+        }
+        // A subset and another model are other sets.
+        assert_ne!(
+            set_file_name("fake", &["cup", "mug"]),
+            file.file_name().unwrap().to_str().unwrap()
+        );
+        assert_ne!(
+            set_file_name("other", &texts),
+            set_file_name("fake", &texts)
+        );
+        embed_set(&enc, "fake", &["cup", "mug"], Some(dir.path())).unwrap();
+        assert_eq!(enc.calls.get(), 5);
+        // A damaged file: encoded again, replaced, said.
+        std::fs::write(&file, b"not a safetensors file").unwrap();
+        let mended = embed_set(&enc, "fake", &texts, Some(dir.path())).unwrap();
+        assert!(!mended.from_cache);
+        let w = mended.warning.unwrap();
+        assert!(
+            w.contains(file.to_str().unwrap()) && w.contains("replaced"),
+            "{w}"
+        );
+        assert_eq!(mended.vectors["cup"], fresh.vectors["cup"]);
+        let back = embed_set(&enc, "fake", &texts, Some(dir.path())).unwrap();
+        assert!(back.from_cache && back.warning.is_none());
+        // A folder that cannot be written: encoded, not kept, said.
+        let blocked = dir.path().join("a-file");
+        std::fs::write(&blocked, b"").unwrap();
+        let loose = embed_set(&enc, "fake", &texts, Some(&blocked)).unwrap();
+        assert!(!loose.from_cache && loose.warning.unwrap().contains("not kept"));
     }
 }

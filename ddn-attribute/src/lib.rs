@@ -11,7 +11,8 @@
 //!
 //! The pieces, in pipeline order:
 //! - [`TextEncoder`] / [`BertTextEncoder`]: all-MiniLM-L6-v2 (or any BERT-family folder)
-//!   through candle, frozen; [`EmbeddingCache`] keeps each text's vector once per model.
+//!   through candle, frozen; [`EmbeddingCache`] keeps each text's vector once per model, and
+//!   [`embed_set`] keeps a whole set of texts between processes, bit for bit.
 //! - [`ObjectEncoder`]: an object to a feature in the same space; [`TextObjectEncoder`]
 //!   encodes its name (a visual encoder of image crops is a later stage).
 //! - [`AttributeModule`]: (demand feature, object feature) → attribute feature, presets
@@ -79,7 +80,7 @@ mod object;
 mod text;
 mod train;
 
-pub use cache::EmbeddingCache;
+pub use cache::{EmbeddedSet, EmbeddingCache, SET_ENCODING, embed_set, set_file_name};
 pub use data::AttributeData;
 pub use error::{AttributeError, Result};
 pub use module::{AttributeConfig, AttributeModule, Backbone};

@@ -35,7 +35,9 @@ impl<T: TextEncoder + ?Sized> TextEncoder for &T {
 /// the tokenizer pads to the longest text of the batch (not to the 128 tokens the shipped
 /// tokenizer.json asks for), the hidden states are mean-pooled over the attention mask, then
 /// L2-normalised. The model runs frozen: candle's fused LayerNorm and softmax carry no
-/// gradient, which is fine for an encoder nobody trains.
+/// gradient, which is fine for an encoder nobody trains. A change to what `encode`
+/// computes for the same files must change [`crate::SET_ENCODING`], which keys the sets of
+/// texts kept between processes.
 pub struct BertTextEncoder {
     model: BertModel,
     tokenizer: Tokenizer,

@@ -183,8 +183,7 @@ fn list_houses(
     files: Option<(&PathBuf, &PathBuf)>,
 ) -> Result<(HouseSet, HashMap<HouseRef, String>, Option<String>)> {
     let Some((seen, unseen)) = files else {
-        let houses = HouseSet::generate(cfg.house_seeds(), &cfg.generator)
-            .context("cannot build the houses")?;
+        let houses = HouseSet::lazy(cfg.house_seeds(), &cfg.generator);
         return Ok((houses, HashMap::new(), None));
     };
     let indices: Vec<usize> = (0..cfg.houses_per_split as usize).collect();
@@ -795,10 +794,9 @@ pub fn collect(args: CollectArgs) -> Result<()> {
     let _lock = DirLock::acquire(&out, &holder())?;
     check_identity(&out, &identity)?;
     let seeds: Vec<u64> = (0..args.houses).map(|i| split.seed(i)).collect();
-    let pb = bar(seeds.len() as u64, "houses");
-    let houses = HouseSet::generate(seeds, &ddn_sim_bridge::GeneratorConfig::default())?;
-    pb.finish_and_clear();
-    let t_houses = t0.elapsed().as_secs_f64();
+    // Each house is generated when a draw first picks it: a few validation trajectories
+    // from 200 houses touch a handful.
+    let houses = HouseSet::lazy(seeds, &ddn_sim_bridge::GeneratorConfig::default());
     let pb = bar(args.episodes as u64, "trajectories");
     let collected = collect_shard(&dataset, &cfg, &houses, shard, &|| pb.inc(1))?;
     pb.finish_and_clear();
@@ -819,11 +817,12 @@ pub fn collect(args: CollectArgs) -> Result<()> {
         .count();
     let steps: usize = trajectories.iter().map(|t| t.actions.len()).sum();
     out!(
-        "{n} {} trajectories ({steps} steps, {:.1} per trajectory; {no_box} without a box at {} px) in {:.1} s ({t_houses:.1} s for {} houses); skipped draws: {}; wrote {}",
+        "{n} {} trajectories ({steps} steps, {:.1} per trajectory; {no_box} without a box at {} px) in {:.1} s ({} of {} houses used); skipped draws: {}; wrote {}",
         split_name(split),
         steps as f64 / n.max(1) as f64,
         args.size,
         t0.elapsed().as_secs_f64(),
+        houses.prepared(),
         args.houses,
         collected.skipped.total(),
         path.display()

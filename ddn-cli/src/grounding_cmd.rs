@@ -454,19 +454,18 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
     // Where Done succeeds: episodes in training, validation and test houses.
     let t_points = Instant::now();
     let dataset = args.dataset.load()?;
-    let pb = bar(args.houses + 200, "houses");
-    let train_houses = HouseSet::generate(
+    // Each house is generated when a draw first picks it.
+    let train_houses = HouseSet::lazy(
         (0..args.houses).map(|i| HouseSplit::Train.seed(i)),
         &GeneratorConfig::default(),
-    )?;
-    let val_houses = HouseSet::generate(
+    );
+    let val_houses = HouseSet::lazy(
         (0..200).map(|i| HouseSplit::Val.seed(i)),
         &GeneratorConfig::default(),
-    )?;
-    pb.finish_and_clear();
+    );
     let mut list_cfg = EpisodeListConfig::new(&dataset);
     list_cfg.per_setting = args.test_episodes;
-    let test_houses = HouseSet::generate(list_cfg.house_seeds(), &list_cfg.generator)?;
+    let test_houses = HouseSet::lazy(list_cfg.house_seeds(), &list_cfg.generator);
     let houses = [&train_houses, &val_houses, &test_houses];
     // The points are cached: drawing the episodes and the policy's rollouts are most of
     // this stage's time, and a resumed run needs the same points.

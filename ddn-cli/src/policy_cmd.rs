@@ -501,21 +501,20 @@ pub fn step_encoder(
     }
 }
 
-/// Every distinct demand of `demands`, encoded once.
+/// Every distinct demand of `demands`, encoded once, as one set (sorted, in batches of
+/// 64), kept in the text cache ([`crate::text_model::cache_dir`]) for the next command
+/// that asks for the same set: the same bits, encoded or read.
 pub fn demand_table<'a>(
     encoder: &crate::text_model::TextModel,
     demands: impl IntoIterator<Item = &'a str>,
 ) -> Result<DemandTable> {
-    let mut uniq: Vec<&str> = demands.into_iter().collect();
-    uniq.sort_unstable();
-    uniq.dedup();
-    let mut map = HashMap::with_capacity(uniq.len());
-    for chunk in uniq.chunks(64) {
-        for (d, v) in chunk.iter().zip(encoder.encode(chunk)?) {
-            map.insert((*d).to_owned(), v);
-        }
+    let texts: Vec<&str> = demands.into_iter().collect();
+    let dir = crate::text_model::cache_dir();
+    let set = ddn_attribute::embed_set(encoder, encoder.id(), &texts, dir.as_deref())?;
+    if let Some(w) = &set.warning {
+        eprintln!("warning: text cache: {w}");
     }
-    Ok(DemandTable(map))
+    Ok(DemandTable(set.vectors))
 }
 
 fn houses_of(ts: &[Trajectory]) -> Result<HouseSet> {
@@ -938,10 +937,10 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
     }
 
     // Closed-loop validation episodes in validation houses.
-    let val_houses = HouseSet::generate(
+    let val_houses = HouseSet::lazy(
         (0..200).map(|i| HouseSplit::Val.seed(i)),
         &GeneratorConfig::default(),
-    )?;
+    );
     let dataset = args.dataset.load()?;
     // The in-view head's targets, from the instance ids at the stored poses (privileged,
     // so training data only; the acting agent never reads the head).
@@ -1048,10 +1047,10 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
     // every pose it visits, and training continues on everything gathered so far.
     let mut aggregate = train_store;
     if args.dagger > 0 {
-        let train_houses = HouseSet::generate(
+        let train_houses = HouseSet::lazy(
             (0..args.houses).map(|i| HouseSplit::Train.seed(i)),
             &GeneratorConfig::default(),
-        )?;
+        );
         for round in 1..=args.dagger {
             let t_round = Instant::now();
             let eps = validation_episodes(
@@ -1522,10 +1521,10 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
         .context("cannot load the text encoder")?;
     let (spec, enc, policy) = load_agent(&args.checkpoint, &args.weights, &text, &device)?;
     let dataset = args.dataset.load()?;
-    let houses = HouseSet::generate(
+    let houses = HouseSet::lazy(
         (0..200).map(|i| HouseSplit::Val.seed(i)),
         &GeneratorConfig::default(),
-    )?;
+    );
     let eps = validation_episodes(
         &dataset,
         &houses,

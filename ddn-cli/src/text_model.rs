@@ -11,6 +11,24 @@ use candle_core::Device;
 use ddn_attribute::{BertTextEncoder, TextEncoder};
 use ddn_grounding::clip::ClipEncoder;
 
+/// The folder where encoded sets of texts are kept between commands
+/// ([`ddn_attribute::embed_set`]): `DDN_CACHE_DIR`, else `$XDG_CACHE_HOME/ddn`, else
+/// `$HOME/.cache/ddn`; `DDN_CACHE_DIR` set to the empty string keeps nothing. A kept set
+/// gives the bits its encoding gives, so the cache changes how long a command takes,
+/// never what it computes.
+pub fn cache_dir() -> Option<std::path::PathBuf> {
+    let var = |k: &str| std::env::var_os(k);
+    if let Some(d) = var("DDN_CACHE_DIR") {
+        return (!d.is_empty()).then(|| d.into());
+    }
+    if let Some(d) = var("XDG_CACHE_HOME").filter(|d| !d.is_empty()) {
+        return Some(std::path::PathBuf::from(d).join("ddn"));
+    }
+    var("HOME")
+        .filter(|d| !d.is_empty())
+        .map(|h| std::path::PathBuf::from(h).join(".cache").join("ddn"))
+}
+
 /// A text encoder of either kind.
 pub enum TextModel {
     /// A BERT-family sentence encoder.

@@ -3,7 +3,7 @@
 //! and expert-trajectory collection use ([`draw_retrying`]).
 
 use std::collections::{BTreeMap, HashMap};
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 
 use ddn_dataset::Dataset;
 use ddn_dataset::hash::splitmix;
@@ -20,10 +20,34 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{PolicyError, Result};
 
-/// Prepared houses by reference.
+/// Prepared houses by reference: generated up front ([`HouseSet::generate`]) or each on
+/// first use ([`HouseSet::lazy`]).
 #[derive(Clone, Debug, Default)]
 pub struct HouseSet {
     houses: HashMap<HouseRef, PreparedHouse>,
+    /// Houses prepared when first asked for: a draw from a pool of 200 validation houses
+    /// for 2 episodes touches a handful, and generating a house costs about 30 ms.
+    on_demand: HashMap<HouseRef, Arc<OnDemand>>,
+}
+
+/// One house of [`HouseSet::lazy`]: its seed, the generator, and the house once prepared
+/// (or why it could not be).
+#[derive(Debug)]
+struct OnDemand {
+    seed: u64,
+    cfg: GeneratorConfig,
+    cell: OnceLock<std::result::Result<PreparedHouse, String>>,
+}
+
+impl OnDemand {
+    fn get(&self) -> &std::result::Result<PreparedHouse, String> {
+        // Generating a house uses no rayon, so a worker waiting here for another one's
+        // house cannot be the thread that house's generation waits for.
+        self.cell.get_or_init(|| {
+            let h = generate_house(self.seed, &self.cfg).map_err(|e| e.to_string())?;
+            PreparedHouse::new(Arc::new(h)).map_err(|e| e.to_string())
+        })
+    }
 }
 
 impl HouseSet {
@@ -40,24 +64,58 @@ impl HouseSet {
                 Ok((HouseRef::Seed(s), PreparedHouse::new(Arc::new(h))?))
             })
             .collect::<Result<HashMap<_, _>>>()?;
-        Ok(HouseSet { houses })
+        Ok(HouseSet {
+            houses,
+            on_demand: HashMap::new(),
+        })
+    }
+
+    /// The houses `seeds`, each generated and prepared when first asked for (by
+    /// [`get`](Self::get), a draw, a simulator), once, by whichever thread asks first. The
+    /// same houses as [`generate`](Self::generate), bit for bit, for work that touches few
+    /// of many (a handful of validation episodes drawn from 200 houses).
+    pub fn lazy(seeds: impl IntoIterator<Item = u64>, cfg: &GeneratorConfig) -> HouseSet {
+        let on_demand = seeds
+            .into_iter()
+            .map(|seed| {
+                let d = OnDemand {
+                    seed,
+                    cfg: cfg.clone(),
+                    cell: OnceLock::new(),
+                };
+                (HouseRef::Seed(seed), Arc::new(d))
+            })
+            .collect();
+        HouseSet {
+            houses: HashMap::new(),
+            on_demand,
+        }
     }
 
     /// Adds a prepared house under `house`.
     pub fn insert(&mut self, house: HouseRef, prepared: PreparedHouse) {
+        self.on_demand.remove(&house);
         self.houses.insert(house, prepared);
     }
 
-    /// The house `house`.
+    /// The house `house`, prepared now if it is one of [`lazy`](Self::lazy)'s and was not
+    /// asked for before; `None` if the set does not hold it (or it could not be generated:
+    /// [`require`](Self::require) says why).
     pub fn get(&self, house: &HouseRef) -> Option<&PreparedHouse> {
-        self.houses.get(house)
+        match self.houses.get(house) {
+            Some(p) => Some(p),
+            None => self.on_demand.get(house)?.get().as_ref().ok(),
+        }
     }
 
     fn missing(&self, house: &HouseRef) -> String {
-        format!(
-            "house {house} is not among the {} loaded houses",
-            self.len()
-        )
+        match self.on_demand.get(house).map(|d| d.get()) {
+            Some(Err(e)) => format!("house {house} could not be generated: {e}"),
+            _ => format!(
+                "house {house} is not among the {} loaded houses",
+                self.len()
+            ),
+        }
     }
 
     /// The house `house`, or an error naming it.
@@ -74,19 +132,29 @@ impl HouseSet {
         EmbeddedSim::new(cfg, prepared.clone())
     }
 
-    /// All prepared houses.
+    /// The houses prepared so far: all of [`generate`](Self::generate)'s, those of
+    /// [`lazy`](Self::lazy)'s that were asked for.
     pub fn iter(&self) -> impl Iterator<Item = (&HouseRef, &PreparedHouse)> {
-        self.houses.iter()
+        let ready = self
+            .on_demand
+            .iter()
+            .filter_map(|(h, d)| Some((h, d.cell.get()?.as_ref().ok()?)));
+        self.houses.iter().chain(ready)
     }
 
-    /// Number of houses.
+    /// How many houses the set holds, prepared or not.
     pub fn len(&self) -> usize {
-        self.houses.len()
+        self.houses.len() + self.on_demand.len()
+    }
+
+    /// How many of them are prepared.
+    pub fn prepared(&self) -> usize {
+        self.iter().count()
     }
 
     /// Whether there are none.
     pub fn is_empty(&self) -> bool {
-        self.houses.is_empty()
+        self.len() == 0
     }
 }
 

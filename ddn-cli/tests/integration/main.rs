@@ -6,11 +6,29 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+/// The `ddn` binary, with its text cache in this test process's own folder (shared by its
+/// tests, so each set of demands is encoded once per process, and nothing is left in the
+/// user's cache).
+fn ddn_command() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_ddn"));
+    c.env("DDN_CACHE_DIR", text_cache());
+    c
+}
+
+fn text_cache() -> &'static Path {
+    static CACHE: std::sync::OnceLock<tempfile::TempDir> = std::sync::OnceLock::new();
+    CACHE
+        .get_or_init(|| {
+            tempfile::Builder::new()
+                .prefix("ddn-test-cache-")
+                .tempdir()
+                .unwrap()
+        })
+        .path()
+}
+
 fn ddn(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_ddn"))
-        .args(args)
-        .output()
-        .expect("run ddn")
+    ddn_command().args(args).output().expect("run ddn")
 }
 
 fn text(o: &Output) -> (String, String) {
@@ -343,7 +361,7 @@ fn eval_writes_the_table_and_resumes() {
 fn two_evaluations_into_one_folder_one_is_refused() {
     let out = tempfile::tempdir().unwrap();
     let run = |dir: &Path| {
-        std::process::Command::new(env!("CARGO_BIN_EXE_ddn"))
+        ddn_command()
             .args([
                 "eval",
                 "--agent",
@@ -1061,6 +1079,18 @@ fn train_policy_resumes_and_its_agent_evaluates() {
     let (code, _, stderr) = eval(&e2, &["--checkpoint", c, "--weights", "bc-best"]);
     assert_eq!(code, Some(0), "{stderr}");
     assert_eq!(log(&e1, "records.jsonl"), log(&e2, "records.jsonl"));
+    // The second evaluation read the dataset's demands from the text cache.
+    let kept = std::fs::read_dir(text_cache())
+        .unwrap()
+        .filter(|e| {
+            e.as_ref()
+                .unwrap()
+                .file_name()
+                .to_string_lossy()
+                .starts_with("texts-")
+        })
+        .count();
+    assert!(kept >= 1, "no set of texts in {}", text_cache().display());
     let (code, stdout, stderr) = eval(
         &tmp.path().join("e3"),
         &["--checkpoint", c, "--weights", "dagger-1-best"],
@@ -1742,7 +1772,7 @@ fn thor_eval_records_simulator_failures_keeps_finished_episodes_and_retries() {
     let fake =
         PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../ddn-sim-bridge/tests/fake_ai2thor");
     let run = |out: &Path, extra: &[&str], env: &[(&str, &str)]| {
-        let mut c = Command::new(env!("CARGO_BIN_EXE_ddn"));
+        let mut c = ddn_command();
         c.args([
             "eval",
             "--agent",
@@ -1991,7 +2021,7 @@ fn dataset_generate_asks_a_chat_server_retries_bad_answers_caches_and_resumes() 
     }
     });
     let generate = |url: &str, out: &Path, attempts: &str| {
-        Command::new(env!("CARGO_BIN_EXE_ddn"))
+        ddn_command()
             .args([
                 "dataset",
                 "generate",

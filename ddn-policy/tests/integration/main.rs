@@ -344,6 +344,46 @@ fn shared_types_are_send_and_sync() {
     send_sync::<PolicyError>();
 }
 
+/// Houses prepared on first use are the generated ones: the same episode lists from a lazy
+/// set, which prepares only the houses the draws picked, and the same rollouts in them.
+#[test]
+fn lazy_houses_give_the_generated_lists_and_prepare_what_draws_touch() {
+    let f = fixture();
+    let mut cfg = f.lists.config.clone();
+    cfg.per_setting = 1;
+    cfg.houses_per_split = 200;
+    let lazy = HouseSet::lazy(cfg.house_seeds(), &cfg.generator);
+    assert_eq!((lazy.len(), lazy.prepared()), (400, 0));
+    let lists = make_episode_lists(&f.dataset, &cfg, &lazy).unwrap();
+    let touched = lazy.prepared();
+    assert!(
+        (1..=8).contains(&touched),
+        "{touched} houses prepared for 4 episodes"
+    );
+    let used: std::collections::BTreeSet<_> = lists.episodes.iter().map(|e| &e.house).collect();
+    let eager = HouseSet::generate(
+        used.iter().filter_map(|h| match h {
+            HouseRef::Seed(s) => Some(*s),
+            _ => None,
+        }),
+        &cfg.generator,
+    )
+    .unwrap();
+    for e in &lists.episodes {
+        let mut sim_a = lazy.simulator(&e.house, sim_cfg(32)).unwrap();
+        let mut sim_b = eager.simulator(&e.house, sim_cfg(32)).unwrap();
+        let a = rollout(&mut sim_a, e, &mut RandomAgent::new(7), 0, false).unwrap();
+        let b = rollout(&mut sim_b, e, &mut RandomAgent::new(7), 0, false).unwrap();
+        assert_eq!(a.record, b.record, "{}", e.id);
+        assert_eq!((a.actions, a.poses), (b.actions, b.poses), "{}", e.id);
+    }
+    assert_eq!(
+        lazy.prepared(),
+        touched,
+        "rollouts in drawn houses prepare nothing new"
+    );
+}
+
 /// A list that cannot be drawn says why, with the skip counts.
 #[test]
 fn an_undrawable_list_names_its_skips() {
