@@ -251,19 +251,10 @@ pub fn embed_set(
     let collect = |vectors: Vec<Vec<f32>>| -> HashMap<String, Vec<f32>> {
         uniq.iter().map(|t| (*t).to_owned()).zip(vectors).collect()
     };
-    let Some(dir) = dir else {
-        let mut cache = EmbeddingCache::open_empty(Path::new(""), model, encoder.dim());
-        let v = cache.embed(encoder, &uniq)?;
-        return Ok(EmbeddedSet {
-            vectors: collect(v),
-            from_cache: false,
-            warning: None,
-        });
-    };
-    let path = dir.join(set_file_name(model, &uniq));
+    let path = dir.map(|d| d.join(set_file_name(model, &uniq)));
     let mut warning = None;
-    if path.exists() {
-        match EmbeddingCache::open(&path, model, encoder.dim()) {
+    if let Some(path) = path.as_ref().filter(|p| p.exists()) {
+        match EmbeddingCache::open(path, model, encoder.dim()) {
             Ok(c) if c.len() == uniq.len() => {
                 if let Some(v) = c.lookup(&uniq) {
                     return Ok(EmbeddedSet {
@@ -285,16 +276,27 @@ pub fn embed_set(
             Err(e) => warning = Some(e.to_string()),
         }
     }
-    let mut cache = EmbeddingCache::open_empty(&path, model, encoder.dim());
+    let mut cache = EmbeddingCache::open_empty(
+        path.as_deref().unwrap_or(Path::new("")),
+        model,
+        encoder.dim(),
+    );
     let v = cache.embed(encoder, &uniq)?;
-    if let Err(e) = cache.save() {
-        let note = format!("the encoded texts were not kept: {e}");
-        warning = Some(match warning {
-            Some(w) => format!("{w}; {note}"),
-            None => note,
-        });
-    } else if let Some(w) = &mut warning {
-        w.push_str("; encoded again and replaced");
+    if path.is_some() {
+        match cache.save() {
+            Err(e) => {
+                let note = format!("the encoded texts were not kept: {e}");
+                warning = Some(match warning {
+                    Some(w) => format!("{w}; {note}"),
+                    None => note,
+                });
+            }
+            Ok(()) => {
+                if let Some(w) = &mut warning {
+                    w.push_str("; encoded again and replaced");
+                }
+            }
+        }
     }
     Ok(EmbeddedSet {
         vectors: collect(v),

@@ -275,7 +275,10 @@ pub fn parse_weights(s: &str) -> std::result::Result<String, String> {
 type DdnRun = (String, Arc<DdnModels>, ddn_policy::learned::Acting);
 
 /// The learned agent (`--agent ddn`) and its checkpoint's fingerprint.
-fn ddn_models(args: &EvalArgs, demands: &[&str]) -> Result<Option<(DdnRun, String)>> {
+fn ddn_models(
+    args: &EvalArgs,
+    texts: &crate::policy_cmd::SharedTexts<'_>,
+) -> Result<Option<(DdnRun, String)>> {
     let Some(dir) = &args.checkpoint else {
         if matches!(args.agent, AgentArg::Ddn) {
             anyhow::bail!(
@@ -288,10 +291,8 @@ fn ddn_models(args: &EvalArgs, demands: &[&str]) -> Result<Option<(DdnRun, Strin
         anyhow::bail!("--checkpoint is for --agent ddn only");
     }
     let device = candle_core::Device::Cpu;
-    let text = crate::text_model::TextModel::load(&args.model, &device)
-        .context("cannot load the text encoder")?;
-    let (spec, encoder, policy) =
-        crate::policy_cmd::load_agent(dir, &args.weights, &text, &device)?;
+    let text = texts.encoder()?;
+    let (spec, encoder, policy) = crate::policy_cmd::load_agent(dir, &args.weights, text, &device)?;
     if spec.dataset != args.dataset.describe() {
         anyhow::bail!(
             "{}: the policy was trained on dataset {}, this evaluation uses {}",
@@ -308,12 +309,11 @@ fn ddn_models(args: &EvalArgs, demands: &[&str]) -> Result<Option<(DdnRun, Strin
             text.id()
         );
     }
-    let table = crate::policy_cmd::demand_table(&text, demands.iter().copied())?;
     let models = Arc::new(DdnModels::new(
         encoder,
         spec.boxes,
         policy,
-        Arc::new(table),
+        texts.table()?,
         spec.words.clone().map(Arc::new),
         device,
     )?);
@@ -362,7 +362,9 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     let camera = CameraConfig::with_size(args.size, args.size);
     let agent_arg = args.agent;
     let demands: Vec<&str> = dataset.demands().iter().map(|d| d.text.as_str()).collect();
-    let ddn = ddn_models(&args, &demands)?;
+    let device = candle_core::Device::Cpu;
+    let texts = crate::policy_cmd::SharedTexts::new(&args.model, &demands, &device);
+    let ddn = ddn_models(&args, &texts)?;
     let ddn_ref = ddn.as_ref().map(|(run, _)| run.clone());
     // A policy run folder that holds a selector run in grounding/ uses it by default.
     let grounding_dir = args.grounding.clone().or_else(|| {
@@ -373,10 +375,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     });
     let grounding = match &grounding_dir {
         Some(dir) => {
-            let device = candle_core::Device::Cpu;
-            let text = crate::text_model::TextModel::load(&args.model, &device)
-                .context("cannot load the text encoder")?;
-            let (g, spec, fp) = crate::grounding_cmd::load_grounder(dir, &text, &demands, &device)?;
+            let (g, spec, fp) = crate::grounding_cmd::load_grounder(dir, &texts, &device)?;
             if spec.dataset != args.dataset.describe() || spec.camera != args.size {
                 anyhow::bail!(
                     "{}: the selector was trained on dataset {} with {} px frames, this evaluation uses {} with {} px",

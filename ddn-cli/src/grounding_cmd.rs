@@ -156,13 +156,15 @@ pub struct GroundingSpec {
     pub proposals: ProposalsArg,
 }
 
-/// A selector run's grounder for `demands`, with its spec and its weights' fingerprint.
+/// A selector run's grounder for the demands of `texts`, with its spec and its weights'
+/// fingerprint. The demands are encoded (or taken from `texts`, if the policy asked first)
+/// after the run's files are checked.
 pub fn load_grounder(
     dir: &Path,
-    text: &crate::text_model::TextModel,
-    demands: &[&str],
+    texts: &crate::policy_cmd::SharedTexts<'_>,
     device: &candle_core::Device,
 ) -> Result<(Arc<Grounder>, GroundingSpec, String)> {
+    let text = texts.encoder()?;
     let spec_path = dir.join(GROUNDING_FILE);
     let raw = std::fs::read_to_string(&spec_path).with_context(|| {
         format!(
@@ -189,12 +191,11 @@ pub fn load_grounder(
     })?;
     let encoder = load_step_encoder(&spec.perception, Some(&spec.attribute), text.dim(), device)?;
     check_fits(&vg, &encoder, text.dim(), &weights)?;
-    let table = demand_table(text, demands.iter().copied())?;
     let grounder = Grounder::new(
         encoder,
         spec.proposals.proposals(),
         Arc::new(vg),
-        Arc::new(table),
+        texts.table()?,
     )?;
     Ok((Arc::new(grounder), spec, fingerprint_file(&weights)?))
 }

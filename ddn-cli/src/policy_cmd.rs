@@ -517,6 +517,54 @@ pub fn demand_table<'a>(
     Ok(DemandTable(set.vectors))
 }
 
+/// The text encoder of `--model` and the features of a fixed list of demands, each loaded
+/// once, when something first asks for it: `ddn eval` hands one to the policy and the
+/// selector, which read the same table.
+pub struct SharedTexts<'a> {
+    model: &'a Path,
+    demands: &'a [&'a str],
+    device: &'a candle_core::Device,
+    encoder: std::cell::OnceCell<crate::text_model::TextModel>,
+    table: std::cell::OnceCell<Arc<DemandTable>>,
+}
+
+impl<'a> SharedTexts<'a> {
+    /// Nothing loaded yet: the encoder in `model`, the features of `demands`.
+    pub fn new(
+        model: &'a Path,
+        demands: &'a [&'a str],
+        device: &'a candle_core::Device,
+    ) -> SharedTexts<'a> {
+        SharedTexts {
+            model,
+            demands,
+            device,
+            encoder: std::cell::OnceCell::new(),
+            table: std::cell::OnceCell::new(),
+        }
+    }
+
+    /// The text encoder, loaded on the first call.
+    pub fn encoder(&self) -> Result<&crate::text_model::TextModel> {
+        if let Some(e) = self.encoder.get() {
+            return Ok(e);
+        }
+        let e = crate::text_model::TextModel::load(self.model, self.device)
+            .context("cannot load the text encoder")?;
+        Ok(self.encoder.get_or_init(|| e))
+    }
+
+    /// The demands' features ([`demand_table`]), encoded (or read from the text cache) on
+    /// the first call.
+    pub fn table(&self) -> Result<Arc<DemandTable>> {
+        if let Some(t) = self.table.get() {
+            return Ok(t.clone());
+        }
+        let t = Arc::new(demand_table(self.encoder()?, self.demands.iter().copied())?);
+        Ok(self.table.get_or_init(|| t).clone())
+    }
+}
+
 fn houses_of(ts: &[Trajectory]) -> Result<HouseSet> {
     let mut seeds: Vec<u64> = ts.iter().filter_map(|t| t.house.seed()).collect();
     seeds.sort_unstable();

@@ -43,11 +43,14 @@ impl OnDemand {
     fn get(&self) -> &std::result::Result<PreparedHouse, String> {
         // Generating a house uses no rayon, so a worker waiting here for another one's
         // house cannot be the thread that house's generation waits for.
-        self.cell.get_or_init(|| {
-            let h = generate_house(self.seed, &self.cfg).map_err(|e| e.to_string())?;
-            PreparedHouse::new(Arc::new(h)).map_err(|e| e.to_string())
-        })
+        self.cell
+            .get_or_init(|| prepare(self.seed, &self.cfg).map_err(|e| e.to_string()))
     }
+}
+
+/// House `seed` generated with `cfg` and prepared for the simulator.
+fn prepare(seed: u64, cfg: &GeneratorConfig) -> Result<PreparedHouse> {
+    Ok(PreparedHouse::new(Arc::new(generate_house(seed, cfg)?))?)
 }
 
 impl HouseSet {
@@ -59,10 +62,7 @@ impl HouseSet {
         let seeds: Vec<u64> = seeds.into_iter().collect();
         let houses = seeds
             .par_iter()
-            .map(|&s| {
-                let h = generate_house(s, cfg)?;
-                Ok((HouseRef::Seed(s), PreparedHouse::new(Arc::new(h))?))
-            })
+            .map(|&s| Ok((HouseRef::Seed(s), prepare(s, cfg)?)))
             .collect::<Result<HashMap<_, _>>>()?;
         Ok(HouseSet {
             houses,

@@ -1079,7 +1079,7 @@ fn train_policy_resumes_and_its_agent_evaluates() {
     let (code, _, stderr) = eval(&e2, &["--checkpoint", c, "--weights", "bc-best"]);
     assert_eq!(code, Some(0), "{stderr}");
     assert_eq!(log(&e1, "records.jsonl"), log(&e2, "records.jsonl"));
-    // The second evaluation read the dataset's demands from the text cache.
+    // The demand sets were kept in this process's text cache for the commands after them.
     let kept = std::fs::read_dir(text_cache())
         .unwrap()
         .filter(|e| {

@@ -349,6 +349,11 @@ fn shared_types_are_send_and_sync() {
 #[test]
 fn lazy_houses_give_the_generated_lists_and_prepare_what_draws_touch() {
     let f = fixture();
+    let same = HouseSet::lazy(f.lists.config.house_seeds(), &f.lists.config.generator);
+    assert_eq!(
+        make_episode_lists(&f.dataset, &f.lists.config, &same).unwrap(),
+        f.lists
+    );
     let mut cfg = f.lists.config.clone();
     cfg.per_setting = 1;
     cfg.houses_per_split = 200;
