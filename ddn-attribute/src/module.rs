@@ -274,6 +274,35 @@ impl AttributeModule {
         &self.cfg
     }
 
+    /// A snapshot of the module for inference: every layer [frozen](crate::nn::Linear::frozen),
+    /// so it computes the same bits without a gradient graph and with its weights kept
+    /// transposed, about a quarter faster on the few pairs of a policy step. What a step
+    /// encoder holds; training keeps the original.
+    pub fn frozen(&self) -> Result<AttributeModule> {
+        let backbone = match &self.backbone {
+            BackboneImpl::Transformer {
+                type_emb,
+                blocks,
+                ln_f,
+            } => BackboneImpl::Transformer {
+                type_emb: type_emb.copy()?.detach(),
+                blocks: blocks
+                    .iter()
+                    .map(TransformerBlock::frozen)
+                    .collect::<Result<_>>()?,
+                ln_f: ln_f.frozen()?,
+            },
+            BackboneImpl::Mlp(mlp) => BackboneImpl::Mlp(mlp.as_ref().map(Mlp::frozen).transpose()?),
+        };
+        Ok(AttributeModule {
+            cfg: self.cfg.clone(),
+            demand_in: self.demand_in.frozen()?,
+            object_in: self.object_in.frozen()?,
+            backbone,
+            head: self.head.frozen()?,
+        })
+    }
+
     /// Attribute features, without dropout: `demand` (n, demand_dim) and `object`
     /// (n, object_dim) row by row to (n, out_dim). Not normalised.
     pub fn forward(&self, demand: &Tensor, object: &Tensor) -> Result<Tensor> {
@@ -347,6 +376,43 @@ mod tests {
             Tensor::from_vec(a, (n, dd), &Device::Cpu).unwrap(),
             Tensor::from_vec(b, (n, od), &Device::Cpu).unwrap(),
         )
+    }
+
+    #[test]
+    fn a_frozen_module_gives_the_same_bits_and_keeps_its_weights() {
+        // Both presets at their real sizes, on the 17 pairs of a policy step (16 proposals
+        // and the demand's own text) and on one pair.
+        for name in ["paper", "mlp"] {
+            let cfg = AttributeConfig::preset(name, 384, 384).unwrap();
+            let mut rng = ChaCha8Rng::seed_from_u64(5);
+            let (module, params) = AttributeModule::init(&cfg, &Device::Cpu, &mut rng).unwrap();
+            let frozen = module.frozen().unwrap();
+            for n in [17, 1] {
+                let (d, o) = inputs(n, 384, 384, &mut rng);
+                let bits = |m: &AttributeModule| -> Vec<u32> {
+                    let y = m.forward(&d, &o).unwrap().flatten_all().unwrap();
+                    y.to_vec1::<f32>()
+                        .unwrap()
+                        .into_iter()
+                        .map(f32::to_bits)
+                        .collect()
+                };
+                assert!(bits(&module) == bits(&frozen), "{name}, {n} pairs");
+            }
+            // A snapshot: changing the original's variables leaves it as it was.
+            let (d, o) = inputs(3, 384, 384, &mut rng);
+            let before = frozen.forward(&d, &o).unwrap().to_vec2::<f32>().unwrap();
+            let w = params.get("head.1.weight").unwrap();
+            w.set(&w.as_tensor().zeros_like().unwrap()).unwrap();
+            assert_eq!(
+                frozen.forward(&d, &o).unwrap().to_vec2::<f32>().unwrap(),
+                before
+            );
+            assert_ne!(
+                module.forward(&d, &o).unwrap().to_vec2::<f32>().unwrap(),
+                before
+            );
+        }
     }
 
     fn small(backbone: Backbone) -> AttributeConfig {

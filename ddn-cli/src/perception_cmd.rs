@@ -303,7 +303,7 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
             .iter()
             .map(|f| f.objects.iter().map(|o| o.bbox).collect())
             .collect();
-        let heads = fe.forward(&fe.input_tensor(&images)?)?;
+        let heads = fe.infer(&fe.input_tensor(&images)?)?;
         percepts.extend(fe.percepts(&heads, &images)?);
         seg.extend(fe.box_percepts(&heads, &images, &boxes)?);
         depth_pred.extend(fe.depth_grids(&heads)?.unwrap_or_default());

@@ -213,6 +213,26 @@ fn up2(x: &Tensor) -> Result<Tensor> {
         .reshape((n, c, 2 * h, 2 * w))?)
 }
 
+/// [`up2`] for inference, the same values: each row of a contiguous `f32` CPU tensor written
+/// twice, each value twice within it (candle's broadcast and reshape copy it one strided
+/// index at a time). Other tensors go through `up2`.
+fn up2_copy(x: &Tensor) -> Result<Tensor> {
+    let (n, c, h, w) = x.dims4()?;
+    let doubled = ddn_attribute::nn::with_cpu_f32(x, |v| {
+        let mut out = Vec::with_capacity(4 * v.len());
+        for row in v.chunks_exact(w) {
+            let start = out.len();
+            out.extend(row.iter().flat_map(|&a| [a, a]));
+            out.extend_from_within(start..);
+        }
+        out
+    })?;
+    match doubled {
+        Some(v) => Ok(Tensor::from_vec(v, (n, c, 2 * h, 2 * w), x.device())?),
+        None => up2(x),
+    }
+}
+
 impl FrontEnd {
     /// A front end with weights drawn from `rng` into `s`'s store; the heatmap bias starts
     /// at CenterNet's prior.
@@ -330,22 +350,44 @@ impl FrontEnd {
         Ok(Tensor::from_vec(v, (images.len(), 3, s, s), &self.device)?)
     }
 
-    /// The heads on a batch of input tensors (see [`FrontEnd::input_tensor`]).
+    /// The heads on a batch of input tensors (see [`FrontEnd::input_tensor`]), with the
+    /// gradient graph training needs.
     pub fn forward(&self, x: &Tensor) -> Result<Heads> {
+        self.forward_with(x, false)
+    }
+
+    /// The heads of [`FrontEnd::forward`], bit for bit, for inference: no gradient graph,
+    /// the convolutions through [`Conv2d::forward_inference`] and the upsampling by plain
+    /// copies (together less than two thirds of `forward`'s time on this CPU). Everything
+    /// that perceives uses it; training uses `forward`.
+    pub fn infer(&self, x: &Tensor) -> Result<Heads> {
+        self.forward_with(&x.detach(), true)
+    }
+
+    /// The network, for training or (`inference`) through the inference paths.
+    fn forward_with(&self, x: &Tensor, inference: bool) -> Result<Heads> {
+        let conv = |layer: &Conv2d, x: &Tensor, relu: bool| -> Result<Tensor> {
+            if inference {
+                return Ok(layer.forward_inference(x, relu)?);
+            }
+            let y = layer.forward(x)?;
+            Ok(if relu { y.relu()? } else { y })
+        };
+        let up2 = |x: &Tensor| if inference { up2_copy(x) } else { up2(x) };
         let b = &self.backbone;
-        let stem = b[0].forward(x)?.relu()?;
-        let fine = b[1].forward(&stem)?.relu()?;
-        let coarse = b[2].forward(&fine)?.relu()?;
-        let context = b[4].forward(&b[3].forward(&coarse)?.relu()?)?.relu()?;
-        let coarse = self.refine.forward(&(coarse + up2(&context)?)?)?.relu()?;
+        let stem = conv(&b[0], x, true)?;
+        let fine = conv(&b[1], &stem, true)?;
+        let coarse = conv(&b[2], &fine, true)?;
+        let context = conv(&b[4], &conv(&b[3], &coarse, true)?, true)?;
+        let coarse = conv(&self.refine, &(coarse + up2(&context)?)?, true)?;
         let fused = Tensor::cat(&[&up2(&coarse)?, &fine], 1)?;
-        let neck = self.neck.forward(&fused)?.relu()?;
-        let neck = self.hidden.forward(&neck)?.relu()?;
-        let raw = self.boxes.forward(&neck)?;
+        let neck = conv(&self.neck, &fused, true)?;
+        let neck = conv(&self.hidden, &neck, true)?;
+        let raw = conv(&self.boxes, &neck, false)?;
         let pooled = coarse.mean((2, 3))?;
         let (depth, global) = match &self.depth {
             Some(head) => {
-                let d = head.forward(&coarse)?;
+                let d = conv(head, &coarse, false)?;
                 let (n, _, h, w) = d.dims4()?;
                 let p = DEPTH_POOL;
                 let grid = d
@@ -359,7 +401,7 @@ impl FrontEnd {
             None => (None, pooled),
         };
         Ok(Heads {
-            heat_logits: self.heat.forward(&neck)?,
+            heat_logits: conv(&self.heat, &neck, false)?,
             ltrb: raw.clamp(-6f32, 6f32)?.exp()?,
             global,
             coarse,
@@ -440,14 +482,23 @@ impl FrontEnd {
             .iter()
             .map(|(b, _)| {
                 let (cx, cy) = ((b.x0 + b.x1) / 2.0, (b.y0 + b.y1) / 2.0);
-                (i * g * g + cell(cy, height) * g + cell(cx, width)) as u32
+                (cell(cy, height) * g + cell(cx, width)) as u32
             })
             .collect();
         if rows.is_empty() {
             return Ok(Vec::new());
         }
         let n = rows.len();
-        let emb = self.embed_rows(heads, &Tensor::from_vec(rows, n, &self.device)?)?;
+        // The cells of image i alone ([`FrontEnd::embed_rows`] lays out the whole batch,
+        // which for one image of a batch of 32 copied all 32).
+        let (c, h, w) = heads.coarse.get(i)?.dims3()?;
+        let cells = heads
+            .coarse
+            .get(i)?
+            .permute((1, 2, 0))?
+            .reshape((h * w, c))?
+            .index_select(&Tensor::from_vec(rows, n, &self.device)?, 0)?;
+        let emb = self.embed.forward(&cells)?;
         let emb: Vec<Vec<f32>> = emb.to_dtype(DType::F32)?.to_vec2()?;
         let depth = self.depth_grid(heads, i)?;
         Ok(boxes
@@ -508,7 +559,7 @@ impl FrontEnd {
         if images.is_empty() {
             return Ok(Vec::new());
         }
-        let heads = self.forward(&self.input_tensor(images)?)?;
+        let heads = self.infer(&self.input_tensor(images)?)?;
         self.box_percepts(&heads, images, boxes)
     }
 
@@ -611,7 +662,7 @@ impl Perception for FrontEnd {
         if images.is_empty() {
             return Ok(Vec::new());
         }
-        let heads = self.forward(&self.input_tensor(images)?)?;
+        let heads = self.infer(&self.input_tensor(images)?)?;
         self.percepts(&heads, images)
     }
 }
@@ -633,6 +684,34 @@ mod tests {
             .map(|i| (i as u8).wrapping_mul(seed).wrapping_add(seed))
             .collect();
         RgbImage::new(w, h, data).unwrap()
+    }
+
+    #[test]
+    fn inference_gives_the_bits_of_training_forward() {
+        // The default sizes (128 × 128 input, widths 16-32-64, the depth head), a batch of
+        // two frames of other sizes: every head of `infer` is `forward`'s, bit for bit.
+        let cfg = FrontEndConfig::new(24);
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let (fe, _) = FrontEnd::init(&cfg, &Device::Cpu, &mut rng).unwrap();
+        let x = fe
+            .input_tensor(&[image(3, 300, 300), image(7, 160, 120)])
+            .unwrap();
+        let (a, b) = (fe.forward(&x).unwrap(), fe.infer(&x).unwrap());
+        let bits = |t: &Tensor| -> Vec<u32> {
+            let v = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            v.into_iter().map(f32::to_bits).collect()
+        };
+        let pairs = [
+            (&a.heat_logits, &b.heat_logits),
+            (&a.ltrb, &b.ltrb),
+            (&a.coarse, &b.coarse),
+            (&a.global, &b.global),
+            (a.depth.as_ref().unwrap(), b.depth.as_ref().unwrap()),
+        ];
+        for (i, (a, b)) in pairs.into_iter().enumerate() {
+            assert_eq!(a.dims(), b.dims());
+            assert!(bits(a) == bits(b), "head {i} differs");
+        }
     }
 
     #[test]

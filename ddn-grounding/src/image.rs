@@ -139,30 +139,138 @@ impl RgbImage {
                 .collect()
         };
         let (cols, rows) = (spans(width, sw, self.width), spans(height, sh, self.height));
+        let stride = 3 * self.width as usize;
         let mut out = Vec::with_capacity(3 * width as usize * height as usize);
         for (r0, rw) in &rows {
             for (c0, cw) in &cols {
-                let mut acc = [0f32; 3];
+                // The sum in the order the weights are listed: rows, then columns, each
+                // term (row weight × column weight) × value.
+                // Four lanes, the fourth a neighbour's byte that is never used, so the
+                // three sums run side by side in one vector, each in its own order.
+                let mut acc = [0f32; 4];
                 for (dr, wr) in rw.iter().enumerate() {
-                    let row = (r0 + dr) * self.width as usize;
-                    for (dc, wc) in cw.iter().enumerate() {
-                        let i = 3 * (row + c0 + dc);
-                        for (c, a) in acc.iter_mut().enumerate() {
-                            *a += wr * wc * f32::from(self.data[i + c]);
+                    let start = (r0 + dr) * stride + 3 * c0;
+                    for (j, wc) in cw.iter().enumerate() {
+                        let wrc = wr * wc;
+                        let i = start + 3 * j;
+                        match self.data.get(i..i + 4) {
+                            Some(p) => {
+                                for (a, &v) in acc.iter_mut().zip(p) {
+                                    *a += wrc * f32::from(v);
+                                }
+                            }
+                            None => {
+                                for (a, &v) in acc.iter_mut().zip(&self.data[i..i + 3]) {
+                                    *a += wrc * f32::from(v);
+                                }
+                            }
                         }
                     }
                 }
-                out.extend(acc.map(|a| a.round().clamp(0.0, 255.0) as u8));
+                out.extend([acc[0], acc[1], acc[2]].map(round_to_u8));
             }
         }
         RgbImage::new(width, height, out)
     }
 }
 
+/// `v.round().clamp(0.0, 255.0) as u8`, exactly, without the call to the C library's
+/// `roundf` that `f32::round` compiles to (a sixth of a resize's time): the truncation,
+/// plus one where the fraction is at least a half (halves away from zero, as `round`).
+/// Negative values and NaN give 0, as there.
+fn round_to_u8(v: f32) -> u8 {
+    let t = v as u32; // truncates; saturates below 0 and above u32::MAX, NaN to 0
+    let up = v - t as f32 >= 0.5;
+    (t + u32::from(up)).min(255) as u8
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
+
+    /// The resize as first written: the reference the faster loop must match byte for byte.
+    fn resize_reference(img: &RgbImage, width: u32, height: u32) -> Vec<u8> {
+        let (sw, sh) = (
+            img.width as f32 / width as f32,
+            img.height as f32 / height as f32,
+        );
+        let spans = |n_out: u32, scale: f32, n_in: u32| -> Vec<(usize, Vec<f32>)> {
+            (0..n_out)
+                .map(|o| {
+                    let (a, b) = (o as f32 * scale, (o as f32 + 1.0) * scale);
+                    let first = a.floor() as usize;
+                    let last = (b.ceil() as usize).min(n_in as usize).max(first + 1);
+                    let w: Vec<f32> = (first..last)
+                        .map(|i| ((i + 1) as f32).min(b) - (i as f32).max(a))
+                        .map(|w| w.max(0.0))
+                        .collect();
+                    let total: f32 = w.iter().sum::<f32>().max(f32::MIN_POSITIVE);
+                    (first, w.into_iter().map(|x| x / total).collect())
+                })
+                .collect()
+        };
+        let (cols, rows) = (spans(width, sw, img.width), spans(height, sh, img.height));
+        let mut out = Vec::new();
+        for (r0, rw) in &rows {
+            for (c0, cw) in &cols {
+                let mut acc = [0f32; 3];
+                for (dr, wr) in rw.iter().enumerate() {
+                    let row = (r0 + dr) * img.width as usize;
+                    for (dc, wc) in cw.iter().enumerate() {
+                        let i = 3 * (row + c0 + dc);
+                        for (c, a) in acc.iter_mut().enumerate() {
+                            *a += wr * wc * f32::from(img.data[i + c]);
+                        }
+                    }
+                }
+                out.extend(acc.map(|a| a.round().clamp(0.0, 255.0) as u8));
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn resize_keeps_its_bytes() {
+        let mut state = 12345u32;
+        let mut byte = || {
+            state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            (state >> 24) as u8
+        };
+        for (w, h, ow, oh) in [
+            (300, 300, 128, 128),
+            (300, 225, 128, 96),
+            (7, 5, 3, 4),
+            (5, 9, 11, 2),
+        ] {
+            let img = RgbImage::new(w, h, (0..3 * w * h).map(|_| byte()).collect()).unwrap();
+            let got = img.resize(ow, oh).unwrap();
+            assert!(
+                got.as_bytes() == resize_reference(&img, ow, oh),
+                "{w}x{h} to {ow}x{oh}"
+            );
+        }
+        // Flat images of every value, and the rounding's edge cases.
+        for v in [0u8, 1, 127, 128, 254, 255] {
+            let img = RgbImage::new(300, 300, vec![v; 3 * 300 * 300]).unwrap();
+            assert!(img.resize(128, 128).unwrap().as_bytes() == resize_reference(&img, 128, 128));
+        }
+        for v in [
+            -3.0f32,
+            -0.5,
+            0.0,
+            0.49999997,
+            0.5,
+            1.5,
+            2.5,
+            254.5,
+            255.4,
+            300.0,
+            f32::NAN,
+        ] {
+            assert_eq!(round_to_u8(v), v.round().clamp(0.0, 255.0) as u8, "{v}");
+        }
+    }
 
     #[test]
     fn sizes_are_checked() {

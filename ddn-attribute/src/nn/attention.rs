@@ -141,6 +141,16 @@ impl SelfAttention {
         })
     }
 
+    /// A snapshot for inference (see [`Linear::frozen`]).
+    pub fn frozen(&self) -> Result<SelfAttention> {
+        Ok(SelfAttention {
+            qkv: self.qkv.frozen()?,
+            proj: self.proj.frozen()?,
+            heads: self.heads,
+            loop_max: self.loop_max,
+        })
+    }
+
     /// `x` (n, t, d) to (n, t, d); `key_mask` (n, t) marks the real tokens.
     pub fn forward(&self, x: &Tensor, key_mask: Option<&Tensor>) -> Result<Tensor> {
         let (n, t, d) = x.dims3()?;
@@ -258,6 +268,18 @@ impl TransformerBlock {
     /// `x` (n, t, d) to (n, t, d), without dropout and without padding.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         self.forward_t::<rand_chacha::ChaCha8Rng>(x, None, None)
+    }
+
+    /// A snapshot for inference (see [`Linear::frozen`]).
+    pub fn frozen(&self) -> Result<TransformerBlock> {
+        Ok(TransformerBlock {
+            ln1: self.ln1.frozen()?,
+            attn: self.attn.frozen()?,
+            ln2: self.ln2.frozen()?,
+            ff1: self.ff1.frozen()?,
+            ff2: self.ff2.frozen()?,
+            dropout: self.dropout,
+        })
     }
 
     /// With a key padding mask (n, t) and, in training, dropout masks from `rng` (attention

@@ -6,12 +6,22 @@ use rand::{Rng, RngExt};
 use super::params::{Init, Scope};
 use crate::error::{AttributeError, Result};
 
+/// The fewest rows for which a [frozen](Linear::frozen) layer multiplies by its transposed
+/// copy. gemm takes another path for one to four rows, whose sums run in another order
+/// when the weight's layout differs (measured for the widths of this workspace: one row
+/// differs always, up to four for narrow outputs); from eight rows on the bits are the
+/// same, and fewer rows gain nothing from the copy anyway.
+const FROZEN_MIN_ROWS: usize = 8;
+
 /// `y = x Wᵀ + b` over the last axis of `x` (any rank ≥ 2), as PyTorch's `nn.Linear`;
 /// variables `weight` (out, in) and `bias` (out), both uniform in ±1/√in.
 #[derive(Clone, Debug)]
 pub struct Linear {
     w: Tensor,
     b: Option<Tensor>,
+    /// A [frozen](Linear::frozen) layer's weight, transposed and contiguous: the matrix
+    /// product then reads it row by row instead of packing a transposed view every call.
+    wt: Option<Tensor>,
 }
 
 impl Linear {
@@ -47,7 +57,24 @@ impl Linear {
         let b = bias
             .then(|| s.var("bias", &[dout], Init::fan_in(din), rng))
             .transpose()?;
-        Ok(Linear { w, b })
+        Ok(Linear { w, b, wt: None })
+    }
+
+    /// A snapshot of the layer for inference: copies of its weight and bias, outside any
+    /// gradient graph, with the weight also kept transposed. It computes the bits of the
+    /// layer it was taken from (the product sums in the same order; the unit tests check
+    /// it), in about three quarters of the time for the few-row inputs of a policy step;
+    /// later updates of the original's variables do not reach it.
+    pub fn frozen(&self) -> Result<Linear> {
+        Ok(Linear {
+            w: self.w.copy()?.detach(),
+            b: self
+                .b
+                .as_ref()
+                .map(|b| b.copy().map(|b| b.detach()))
+                .transpose()?,
+            wt: Some(self.w.t()?.contiguous()?.detach()),
+        })
     }
 
     /// The weight, (out, in).
@@ -82,7 +109,10 @@ impl Linear {
     }
 
     fn forward_2d(&self, x: &Tensor) -> Result<Tensor> {
-        let y = x.matmul(&self.w.t()?)?;
+        let y = match &self.wt {
+            Some(wt) if x.dim(0)? >= FROZEN_MIN_ROWS => x.matmul(wt)?,
+            _ => x.matmul(&self.w.t()?)?,
+        };
         Ok(match &self.b {
             Some(b) => y.broadcast_add(b)?,
             None => y,
@@ -106,6 +136,16 @@ impl LayerNorm {
         let g = s.const_var("weight", &[d], 1.0)?;
         let b = s.const_var("bias", &[d], 0.0)?;
         Ok(LayerNorm { g, b, eps: 1e-5 })
+    }
+
+    /// A snapshot for inference: copies of the gain and shift outside any gradient graph
+    /// (see [`Linear::frozen`]).
+    pub fn frozen(&self) -> Result<LayerNorm> {
+        Ok(LayerNorm {
+            g: self.g.copy()?.detach(),
+            b: self.b.copy()?.detach(),
+            eps: self.eps,
+        })
     }
 
     /// `x` of shape (…, d), normalised over d.
@@ -209,6 +249,19 @@ impl Mlp {
         })
     }
 
+    /// A snapshot for inference, layer by layer (see [`Linear::frozen`]).
+    pub fn frozen(&self) -> Result<Mlp> {
+        Ok(Mlp {
+            layers: self
+                .layers
+                .iter()
+                .map(Linear::frozen)
+                .collect::<Result<_>>()?,
+            dropout: self.dropout,
+            activate_output: self.activate_output,
+        })
+    }
+
     /// ReLU and dropout after the last layer too (a stack of hidden layers).
     pub fn activate_output(mut self) -> Mlp {
         self.activate_output = true;
@@ -251,6 +304,41 @@ mod tests {
     use candle_core::Device;
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
+
+    #[test]
+    fn a_frozen_linear_gives_the_bits_of_the_layer() {
+        // The widths of the attribute module, the policy and the selector, from one row to
+        // more than gemm's small-matrix size.
+        let mut rng = ChaCha8Rng::seed_from_u64(8);
+        let mut p = Params::new(&Device::Cpu);
+        let shapes = [
+            (384, 128),
+            (128, 384),
+            (128, 128),
+            (128, 256),
+            (256, 128),
+            (256, 512),
+            (512, 64),
+            (64, 192),
+            (1536, 256),
+        ];
+        for (i, (din, dout)) in shapes.into_iter().enumerate() {
+            let l = Linear::new(p.pp(&i.to_string()), din, dout, &mut rng).unwrap();
+            let f = l.frozen().unwrap();
+            for rows in [1, 2, 3, 4, 7, 8, 9, 17, 34, 64, 65, 70, 130] {
+                let x = random(&[rows, din], &mut rng);
+                let bits = |l: &Linear| -> Vec<u32> {
+                    let y = l.forward(&x).unwrap().flatten_all().unwrap();
+                    y.to_vec1::<f32>()
+                        .unwrap()
+                        .into_iter()
+                        .map(f32::to_bits)
+                        .collect()
+                };
+                assert!(bits(&l) == bits(&f), "{din} → {dout}, {rows} rows");
+            }
+        }
+    }
 
     #[test]
     fn linear_shapes_and_rank_3_equals_its_rows() {

@@ -60,7 +60,8 @@ pub struct StepEncoder {
 
 impl StepEncoder {
     /// Attribute slots when `module` is given, embedding slots when not. The module's
-    /// object slot must take the front end's embeddings.
+    /// object slot must take the front end's embeddings. The encoder keeps a
+    /// [frozen](AttributeModule::frozen) snapshot of the module.
     pub fn new(
         front_end: FrontEnd,
         module: Option<AttributeModule>,
@@ -84,6 +85,9 @@ impl StepEncoder {
                 m.config().object_dim
             )));
         }
+        // A snapshot: the same bits as the module, without a gradient graph and with its
+        // weights kept transposed (`AttributeModule::frozen`).
+        let module = module.as_ref().map(AttributeModule::frozen).transpose()?;
         Ok(StepEncoder {
             front_end,
             module,
