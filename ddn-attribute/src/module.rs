@@ -276,8 +276,8 @@ impl AttributeModule {
 
     /// A snapshot of the module for inference: every layer [frozen](crate::nn::Linear::frozen),
     /// so it computes the same bits without a gradient graph and with its weights kept
-    /// transposed, about a quarter faster on the few pairs of a policy step. What a step
-    /// encoder holds; training keeps the original.
+    /// transposed (a fifth fewer instructions on the 17 pairs of a policy step). What a
+    /// step encoder holds; training keeps the original.
     pub fn frozen(&self) -> Result<AttributeModule> {
         let backbone = match &self.backbone {
             BackboneImpl::Transformer {

@@ -63,7 +63,7 @@ impl Linear {
     /// A snapshot of the layer for inference: copies of its weight and bias, outside any
     /// gradient graph, with the weight also kept transposed. It computes the bits of the
     /// layer it was taken from (the product sums in the same order; the unit tests check
-    /// it), in about three quarters of the time for the few-row inputs of a policy step;
+    /// it), 5–50% faster for the few-row inputs of a policy step (measured at 17–34 rows);
     /// later updates of the original's variables do not reach it.
     pub fn frozen(&self) -> Result<Linear> {
         Ok(Linear {
