@@ -362,6 +362,7 @@ impl AttributeModule {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::nn::test_util::bits;
     use rand::{RngExt, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
@@ -389,15 +390,11 @@ mod tests {
             let frozen = module.frozen().unwrap();
             for n in [17, 1] {
                 let (d, o) = inputs(n, 384, 384, &mut rng);
-                let bits = |m: &AttributeModule| -> Vec<u32> {
-                    let y = m.forward(&d, &o).unwrap().flatten_all().unwrap();
-                    y.to_vec1::<f32>()
-                        .unwrap()
-                        .into_iter()
-                        .map(f32::to_bits)
-                        .collect()
-                };
-                assert!(bits(&module) == bits(&frozen), "{name}, {n} pairs");
+                let (a, b) = (
+                    module.forward(&d, &o).unwrap(),
+                    frozen.forward(&d, &o).unwrap(),
+                );
+                assert!(bits(&a) == bits(&b), "{name}, {n} pairs");
             }
             // A snapshot: changing the original's variables leaves it as it was.
             let (d, o) = inputs(3, 384, 384, &mut rng);

@@ -491,10 +491,9 @@ impl FrontEnd {
         let n = rows.len();
         // The cells of image i alone ([`FrontEnd::embed_rows`] lays out the whole batch,
         // which for one image of a batch of 32 copied all 32).
-        let (c, h, w) = heads.coarse.get(i)?.dims3()?;
-        let cells = heads
-            .coarse
-            .get(i)?
+        let coarse = heads.coarse.get(i)?;
+        let (c, h, w) = coarse.dims3()?;
+        let cells = coarse
             .permute((1, 2, 0))?
             .reshape((h * w, c))?
             .index_select(&Tensor::from_vec(rows, n, &self.device)?, 0)?;

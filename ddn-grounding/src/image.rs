@@ -122,23 +122,10 @@ impl RgbImage {
             self.width as f32 / width as f32,
             self.height as f32 / height as f32,
         );
-        // Per output column: (first input column, its weights); the same for rows.
-        let spans = |n_out: u32, scale: f32, n_in: u32| -> Vec<(usize, Vec<f32>)> {
-            (0..n_out)
-                .map(|o| {
-                    let (a, b) = (o as f32 * scale, (o as f32 + 1.0) * scale);
-                    let first = a.floor() as usize;
-                    let last = (b.ceil() as usize).min(n_in as usize).max(first + 1);
-                    let w: Vec<f32> = (first..last)
-                        .map(|i| ((i + 1) as f32).min(b) - (i as f32).max(a))
-                        .map(|w| w.max(0.0))
-                        .collect();
-                    let total: f32 = w.iter().sum::<f32>().max(f32::MIN_POSITIVE);
-                    (first, w.into_iter().map(|x| x / total).collect())
-                })
-                .collect()
-        };
-        let (cols, rows) = (spans(width, sw, self.width), spans(height, sh, self.height));
+        let (cols, rows) = (
+            area_spans(width, sw, self.width),
+            area_spans(height, sh, self.height),
+        );
         let stride = 3 * self.width as usize;
         let mut out = Vec::with_capacity(3 * width as usize * height as usize);
         for (r0, rw) in &rows {
@@ -153,17 +140,13 @@ impl RgbImage {
                     for (j, wc) in cw.iter().enumerate() {
                         let wrc = wr * wc;
                         let i = start + 3 * j;
-                        match self.data.get(i..i + 4) {
-                            Some(p) => {
-                                for (a, &v) in acc.iter_mut().zip(p) {
-                                    *a += wrc * f32::from(v);
-                                }
-                            }
-                            None => {
-                                for (a, &v) in acc.iter_mut().zip(&self.data[i..i + 3]) {
-                                    *a += wrc * f32::from(v);
-                                }
-                            }
+                        // The last pixel of the image has no fourth byte after it.
+                        let p = match self.data.get(i..i + 4) {
+                            Some(p) => [p[0], p[1], p[2], p[3]],
+                            None => [self.data[i], self.data[i + 1], self.data[i + 2], 0],
+                        };
+                        for (a, v) in acc.iter_mut().zip(p) {
+                            *a += wrc * f32::from(v);
                         }
                     }
                 }
@@ -172,6 +155,25 @@ impl RgbImage {
         }
         RgbImage::new(width, height, out)
     }
+}
+
+/// The area-averaging weights of a resize along one axis: per output pixel, the first
+/// input pixel its footprint (`scale` input pixels wide) covers and the normalised
+/// overlap of each input pixel from there on.
+fn area_spans(n_out: u32, scale: f32, n_in: u32) -> Vec<(usize, Vec<f32>)> {
+    (0..n_out)
+        .map(|o| {
+            let (a, b) = (o as f32 * scale, (o as f32 + 1.0) * scale);
+            let first = a.floor() as usize;
+            let last = (b.ceil() as usize).min(n_in as usize).max(first + 1);
+            let w: Vec<f32> = (first..last)
+                .map(|i| ((i + 1) as f32).min(b) - (i as f32).max(a))
+                .map(|w| w.max(0.0))
+                .collect();
+            let total: f32 = w.iter().sum::<f32>().max(f32::MIN_POSITIVE);
+            (first, w.into_iter().map(|x| x / total).collect())
+        })
+        .collect()
 }
 
 /// `v.round().clamp(0.0, 255.0) as u8`, exactly, without the call to the C library's
@@ -189,28 +191,17 @@ fn round_to_u8(v: f32) -> u8 {
 mod tests {
     use super::*;
 
-    /// The resize as first written: the reference the faster loop must match byte for byte.
+    /// The resize's sums as first written (the weights are the resize's own): the reference
+    /// the faster loop must match byte for byte.
     fn resize_reference(img: &RgbImage, width: u32, height: u32) -> Vec<u8> {
         let (sw, sh) = (
             img.width as f32 / width as f32,
             img.height as f32 / height as f32,
         );
-        let spans = |n_out: u32, scale: f32, n_in: u32| -> Vec<(usize, Vec<f32>)> {
-            (0..n_out)
-                .map(|o| {
-                    let (a, b) = (o as f32 * scale, (o as f32 + 1.0) * scale);
-                    let first = a.floor() as usize;
-                    let last = (b.ceil() as usize).min(n_in as usize).max(first + 1);
-                    let w: Vec<f32> = (first..last)
-                        .map(|i| ((i + 1) as f32).min(b) - (i as f32).max(a))
-                        .map(|w| w.max(0.0))
-                        .collect();
-                    let total: f32 = w.iter().sum::<f32>().max(f32::MIN_POSITIVE);
-                    (first, w.into_iter().map(|x| x / total).collect())
-                })
-                .collect()
-        };
-        let (cols, rows) = (spans(width, sw, img.width), spans(height, sh, img.height));
+        let (cols, rows) = (
+            area_spans(width, sw, img.width),
+            area_spans(height, sh, img.height),
+        );
         let mut out = Vec::new();
         for (r0, rw) in &rows {
             for (c0, cw) in &cols {

@@ -101,6 +101,15 @@ impl Conv2d {
     /// `forward`. Inputs that are not contiguous `f32` on the CPU, and 1 × 1 kernels with a
     /// stride or padding, fall back to `forward`.
     pub fn forward_inference(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
+        if let Some(y) = self.inference_path(x, relu)? {
+            return Ok(y);
+        }
+        let y = self.forward(&x.detach())?;
+        Ok(if relu { y.relu()? } else { y })
+    }
+
+    /// [`Conv2d::forward_inference`]'s own path, `None` where it falls back.
+    fn inference_path(&self, x: &Tensor, relu: bool) -> Result<Option<Tensor>> {
         let dims = x.dims();
         let [cout, cin, k, _] = *self.w.dims() else {
             unreachable!("a convolution's weight is (out, in, k, k)")
@@ -111,7 +120,10 @@ impl Conv2d {
         let other_algorithm = k == 1 && (s != 1 || p != 0);
         let fits =
             dims.len() == 4 && dims[1] == cin && dims[2] + 2 * p >= k && dims[3] + 2 * p >= k;
-        let weight = with_cpu_f32(&self.w, |w| {
+        if other_algorithm || !fits {
+            return Ok(None);
+        }
+        let Some(weight) = with_cpu_f32(&self.w, |w| {
             // (out, in, ky, kx) to (out, ky, kx, in): candle's order of the patch rows.
             let mut flat = Vec::with_capacity(w.len());
             for o in w.chunks_exact(cin * k * k) {
@@ -120,11 +132,12 @@ impl Conv2d {
                 }
             }
             flat
-        })?;
-        let bias = with_cpu_f32(&self.b, <[f32]>::to_vec)?;
-        let (Some(weight), Some(bias), true, false) = (weight, bias, fits, other_algorithm) else {
-            let y = self.forward(&x.detach())?;
-            return Ok(if relu { y.relu()? } else { y });
+        })?
+        else {
+            return Ok(None);
+        };
+        let Some(bias) = with_cpu_f32(&self.b, <[f32]>::to_vec)? else {
+            return Ok(None);
         };
         let (n, h, w) = (dims[0], dims[2], dims[3]);
         let (oh, ow) = ((h + 2 * p - k) / s + 1, (w + 2 * p - k) / s + 1);
@@ -160,13 +173,8 @@ impl Conv2d {
             let parts = images.map(one).collect::<Result<Vec<_>>>()?;
             Ok(parts.concat())
         })?;
-        match out {
-            Some(out) => Ok(Tensor::from_vec(out?, (n, cout, oh, ow), device)?),
-            None => {
-                let y = self.forward(&x.detach())?;
-                Ok(if relu { y.relu()? } else { y })
-            }
-        }
+        out.map(|out| Ok(Tensor::from_vec(out?, (n, cout, oh, ow), device)?))
+            .transpose()
     }
 }
 
@@ -242,7 +250,7 @@ mod tests {
 
     use super::*;
     use crate::nn::Params;
-    use crate::nn::test_util::{assert_all_grads, random};
+    use crate::nn::test_util::{assert_all_grads, bits, random};
 
     #[test]
     fn shapes_padding_and_gradients() {
@@ -286,10 +294,6 @@ mod tests {
                 let want = if relu { want.relu().unwrap() } else { want };
                 let got = conv.forward_inference(&x, relu).unwrap();
                 assert_eq!(got.dims(), want.dims(), "case {i}");
-                let bits = |t: &Tensor| -> Vec<u32> {
-                    let v = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-                    v.into_iter().map(f32::to_bits).collect()
-                };
                 assert!(
                     bits(&got) == bits(&want),
                     "case {i} (relu {relu}): other bits"

@@ -300,7 +300,7 @@ impl Mlp {
 mod tests {
     use super::*;
     use crate::nn::Params;
-    use crate::nn::test_util::{assert_all_grads, random};
+    use crate::nn::test_util::{assert_all_grads, bits, random};
     use candle_core::Device;
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
@@ -327,15 +327,8 @@ mod tests {
             let f = l.frozen().unwrap();
             for rows in [1, 2, 3, 4, 7, 8, 9, 17, 34, 64, 65, 70, 130] {
                 let x = random(&[rows, din], &mut rng);
-                let bits = |l: &Linear| -> Vec<u32> {
-                    let y = l.forward(&x).unwrap().flatten_all().unwrap();
-                    y.to_vec1::<f32>()
-                        .unwrap()
-                        .into_iter()
-                        .map(f32::to_bits)
-                        .collect()
-                };
-                assert!(bits(&l) == bits(&f), "{din} → {dout}, {rows} rows");
+                let (a, b) = (l.forward(&x).unwrap(), f.forward(&x).unwrap());
+                assert!(bits(&a) == bits(&b), "{din} → {dout}, {rows} rows");
             }
         }
     }

@@ -13,6 +13,12 @@ pub(crate) fn random(shape: &[usize], rng: &mut ChaCha8Rng) -> Tensor {
     Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
 }
 
+/// The bits of every value of an f32 tensor, for checks that two paths agree exactly.
+pub(crate) fn bits(t: &Tensor) -> Vec<u32> {
+    let v = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    v.into_iter().map(f32::to_bits).collect()
+}
+
 /// CANDLE-NOTES trap 1: after one backward pass of a loss that weighs every value of `y`
 /// by a fixed random factor, every variable of `params` has a non-zero gradient.
 pub(crate) fn assert_all_grads(params: &Params, y: &Tensor) {
