@@ -80,9 +80,19 @@ fn benches(c: &mut Criterion) {
                 .expect("resize")
         })
         .collect();
+    // The default front end has the depth head: every frame gets a log-depth target (a
+    // ramp down the rows, a floor receding), so every variable has a gradient.
+    let cells = cfg.coarse_grid();
+    let ramp: Vec<f32> = (0..cells * cells)
+        .map(|i| 1.5 - (i / cells) as f32 / cells as f32)
+        .collect();
     let targets: Vec<_> = frames
         .iter()
-        .map(|f| grid_targets(&cfg, 300.0, 300.0, &f.1))
+        .map(|f| {
+            let mut t = grid_targets(&cfg, 300.0, 300.0, &f.1);
+            t.depth = cfg.depth.then(|| ramp.clone());
+            t
+        })
         .collect();
     let mut opt = AdamW::new(AdamWConfig::default(), &params).expect("adamw");
     let w = LossWeights::default();
