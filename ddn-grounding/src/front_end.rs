@@ -203,36 +203,6 @@ const HEAT_PRIOR_BIAS: f32 = -2.19;
 /// The depth head's starting bias: log-depth 1 (2.7 m), about a room's mean.
 const DEPTH_PRIOR_BIAS: f32 = 1.0;
 
-/// `x` (n, c, h, w) to (n, c, 2h, 2w), nearest neighbour, through a broadcast (candle's
-/// `upsample_nearest2d` backward overwrites, instead of adding to, a gradient its input
-/// already has from another path).
-fn up2(x: &Tensor) -> Result<Tensor> {
-    let (n, c, h, w) = x.dims4()?;
-    Ok(x.reshape((n, c, h, 1, w, 1))?
-        .broadcast_as((n, c, h, 2, w, 2))?
-        .reshape((n, c, 2 * h, 2 * w))?)
-}
-
-/// [`up2`] for inference, the same values: each row of a contiguous `f32` CPU tensor written
-/// twice, each value twice within it (candle's broadcast and reshape copy it one strided
-/// index at a time). Other tensors go through `up2`.
-fn up2_copy(x: &Tensor) -> Result<Tensor> {
-    let (n, c, h, w) = x.dims4()?;
-    let doubled = ddn_attribute::nn::with_cpu_f32(x, |v| {
-        let mut out = Vec::with_capacity(4 * v.len());
-        for row in v.chunks_exact(w) {
-            let start = out.len();
-            out.extend(row.iter().flat_map(|&a| [a, a]));
-            out.extend_from_within(start..);
-        }
-        out
-    })?;
-    match doubled {
-        Some(v) => Ok(Tensor::from_vec(v, (n, c, 2 * h, 2 * w), x.device())?),
-        None => up2(x),
-    }
-}
-
 impl FrontEnd {
     /// A front end with weights drawn from `rng` into `s`'s store; the heatmap bias starts
     /// at CenterNet's prior.
@@ -373,7 +343,7 @@ impl FrontEnd {
             let y = layer.forward(x)?;
             Ok(if relu { y.relu()? } else { y })
         };
-        let up2 = |x: &Tensor| if inference { up2_copy(x) } else { up2(x) };
+        let up2 = ddn_attribute::nn::upsample2;
         let b = &self.backbone;
         let stem = conv(&b[0], x, true)?;
         let fine = conv(&b[1], &stem, true)?;
@@ -834,20 +804,6 @@ mod tests {
         let grads = loss.backward().unwrap();
         let missing = ddn_attribute::nn::missing_gradients(&params, &grads).unwrap();
         assert!(missing.is_empty(), "no or zero gradient for {missing:?}");
-    }
-
-    #[test]
-    fn upsampling_adds_gradients_from_every_path() {
-        let x = candle_core::Var::new(&[[[[1f32, 2.0], [3.0, 4.0]]]], &Device::Cpu).unwrap();
-        let u = up2(x.as_tensor()).unwrap();
-        let u_v: Vec<Vec<f32>> = u.get(0).unwrap().get(0).unwrap().to_vec2().unwrap();
-        assert_eq!(u_v[1], vec![1.0, 1.0, 2.0, 2.0]);
-        assert_eq!(u_v[2], vec![3.0, 3.0, 4.0, 4.0]);
-        // Two paths into x: 1 from the sum of x, 4 from its four copies.
-        let loss = (u.sum_all().unwrap() + x.as_tensor().sum_all().unwrap()).unwrap();
-        let g = loss.backward().unwrap();
-        let gx: Vec<f32> = g.get(&x).unwrap().flatten_all().unwrap().to_vec1().unwrap();
-        assert_eq!(gx, vec![5.0; 4]);
     }
 
     #[test]

@@ -1,6 +1,6 @@
 //! 2-D convolution, for the perception front end's backbone and heads.
 
-use candle_core::{DType, Storage, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Shape, Storage, Tensor};
 use rand::Rng;
 use rayon::prelude::*;
 
@@ -9,13 +9,22 @@ use crate::error::{AttributeError, Result};
 
 /// A square 2-D convolution over NCHW input, as PyTorch's `nn.Conv2d` (no groups or
 /// dilation): variables `weight` (out, in, k, k) and `bias` (out), both uniform in
-/// ±1/√(in·k·k). Its input gradient goes through candle's `conv_transpose2d`, about 6× the
-/// forward's cost on this CPU (CANDLE-NOTES): keep early layers thin.
+/// ±1/√(in·k·k).
 ///
-/// A trap of candle 0.11 found here: with stride 2, the input gradient of an input whose
-/// height and width differ in parity (9 × 10, say) comes back one column short and the
-/// backward pass fails with a shape mismatch; square inputs (all the front end uses) are
-/// fine.
+/// On the CPU, [`Conv2d::forward`] runs as an explicit im2col ([`Im2Col`], a custom op with
+/// its own backward pass, col2im) followed by candle's matrix product, so that both halves
+/// of the backward pass are matrix products too, and adds the bias through [`ChannelBias`],
+/// whose gradient is a sum over contiguous rows (candle's backward of a broadcast add sums
+/// over the batch and both spatial axes at once, one strided index at a time). candle 0.11's own convolution sends the
+/// input gradient through `conv_transpose2d`, a direct loop with no GEMM, about 6× the
+/// forward's cost on this CPU (CANDLE-NOTES). The forward numbers are candle's
+/// `conv2d`'s, bit for bit (the tests check it); the gradients agree with candle's to
+/// rounding. Other devices and dtypes, and 1 × 1 kernels with a stride or padding, go
+/// through candle's `conv2d`.
+///
+/// A trap of candle 0.11 found here, which only that fallback still has: with stride 2,
+/// the input gradient of an input whose height and width differ in parity (9 × 10, say)
+/// comes back one column short and the backward pass fails with a shape mismatch.
 #[derive(Clone, Debug)]
 pub struct Conv2d {
     w: Tensor,
@@ -71,19 +80,48 @@ impl Conv2d {
         self.w.dims()[0]
     }
 
-    /// `x` (n, in, h, w) to (n, out, h', w').
+    /// `x` (n, in, h, w) to (n, out, h', w'), with the gradient graph (see the type's docs
+    /// for how it runs).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let dims = x.dims();
-        if dims.len() != 4 || dims[1] != self.w.dims()[1] {
+        let cin = self.w.dims()[1];
+        if dims.len() != 4 || dims[1] != cin {
             return Err(AttributeError::Mismatch(format!(
-                "a convolution of {} input channels wants (n, {}, h, w), got {dims:?}",
-                self.w.dims()[1],
-                self.w.dims()[1]
+                "a convolution of {cin} input channels wants (n, {cin}, h, w), got {dims:?}"
             )));
         }
-        let y = x.conv2d(&self.w, self.padding, self.stride, 1, 1)?;
-        let b = self.b.reshape((1, self.out_channels(), 1, 1))?;
-        Ok(y.broadcast_add(&b)?)
+        let cout = self.out_channels();
+        let on_cpu = x.device().is_cpu() && x.dtype() == DType::F32;
+        let Some(g) = self.geometry(dims).filter(|_| on_cpu) else {
+            let y = x.conv2d(&self.w, self.padding, self.stride, 1, 1)?;
+            return Ok(y.broadcast_add(&self.b.reshape((1, cout, 1, 1))?)?);
+        };
+        let n = dims[0];
+        let cols = if g.k == 1 {
+            // A 1 × 1 convolution at stride 1 is the product itself.
+            x.reshape((n, g.cin, g.hw()))?
+        } else {
+            x.contiguous()?.apply_op1(Im2Col(g))?
+        };
+        // (out, in, ky, kx) to (out, ky, kx, in): the order of the patch rows.
+        let w = self.w.permute((0, 2, 3, 1))?.reshape((cout, g.kk()))?;
+        let y = w.broadcast_matmul(&cols)?.apply_op2(&self.b, ChannelBias)?;
+        Ok(y.reshape((n, cout, g.oh, g.ow))?)
+    }
+
+    /// The patch geometry of an input of `dims` (n, in, h, w), `None` where this layer
+    /// runs as candle's `conv2d` (a 1 × 1 kernel with a stride or padding, which candle runs
+    /// through another algorithm whose bits a product of patches does not reproduce) or
+    /// the input is too small for the kernel.
+    fn geometry(&self, dims: &[usize]) -> Option<Geometry> {
+        let [_, cin, k, _] = *self.w.dims() else {
+            unreachable!("a convolution's weight is (out, in, k, k)")
+        };
+        let (s, p) = (self.stride, self.padding);
+        let other_algorithm = k == 1 && (s != 1 || p != 0);
+        let fits =
+            dims.len() == 4 && dims[1] == cin && dims[2] + 2 * p >= k && dims[3] + 2 * p >= k;
+        (fits && !other_algorithm).then(|| Geometry::new(cin, dims[2], dims[3], k, s, p))
     }
 
     /// The forward pass for inference, with the ReLU after it fused when `relu` is set:
@@ -98,8 +136,8 @@ impl Conv2d {
     /// candle's (kernel row, kernel column, input channel), and multiplied by candle's own
     /// matrix product with the same inner dimension. The product's summation order depends
     /// on that dimension alone, so every output is candle's, as the tests check against
-    /// `forward`. Inputs that are not contiguous `f32` on the CPU, and 1 × 1 kernels with a
-    /// stride or padding, fall back to `forward`.
+    /// candle's `conv2d`. Inputs that are not contiguous `f32` on the CPU, and 1 × 1
+    /// kernels with a stride or padding, fall back to `forward`.
     pub fn forward_inference(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
         if let Some(y) = self.inference_path(x, relu)? {
             return Ok(y);
@@ -110,19 +148,10 @@ impl Conv2d {
 
     /// [`Conv2d::forward_inference`]'s own path, `None` where it falls back.
     fn inference_path(&self, x: &Tensor, relu: bool) -> Result<Option<Tensor>> {
-        let dims = x.dims();
-        let [cout, cin, k, _] = *self.w.dims() else {
-            unreachable!("a convolution's weight is (out, in, k, k)")
-        };
-        let (s, p) = (self.stride, self.padding);
-        // candle runs a 1 × 1 kernel with a stride or padding through another algorithm
-        // (a full im2col, transposed), whose bits this path does not reproduce.
-        let other_algorithm = k == 1 && (s != 1 || p != 0);
-        let fits =
-            dims.len() == 4 && dims[1] == cin && dims[2] + 2 * p >= k && dims[3] + 2 * p >= k;
-        if other_algorithm || !fits {
+        let Some(g) = self.geometry(x.dims()) else {
             return Ok(None);
-        }
+        };
+        let (cin, k, cout) = (g.cin, g.k, self.out_channels());
         let Some(weight) = with_cpu_f32(&self.w, |w| {
             // (out, in, ky, kx) to (out, ky, kx, in): candle's order of the patch rows.
             let mut flat = Vec::with_capacity(w.len());
@@ -139,9 +168,7 @@ impl Conv2d {
         let Some(bias) = with_cpu_f32(&self.b, <[f32]>::to_vec)? else {
             return Ok(None);
         };
-        let (n, h, w) = (dims[0], dims[2], dims[3]);
-        let (oh, ow) = ((h + 2 * p - k) / s + 1, (w + 2 * p - k) / s + 1);
-        let (kk, hw) = (cin * k * k, oh * ow);
+        let (kk, hw) = (g.kk(), g.hw());
         let device = x.device();
         let weight = Tensor::from_vec(weight, (cout, kk), device)?;
         // One image: its patches, the product, the bias and the ReLU.
@@ -150,7 +177,9 @@ impl Conv2d {
                 // A 1 × 1 convolution is the product itself: (out, in) × (in, h·w).
                 img.to_vec()
             } else {
-                patches(img, cin, h, w, k, s, p, oh, ow)
+                let mut cols = vec![0f32; kk * hw];
+                g.patches(img, &mut cols);
+                cols
             };
             let y = weight.matmul(&Tensor::from_vec(cols, (kk, hw), device)?)?;
             let mut out = Vec::with_capacity(cout * hw);
@@ -169,12 +198,18 @@ impl Conv2d {
         // The images of a batch in parallel (candle parallelises its own convolution over
         // them too); each image's numbers do not depend on the split.
         let out = with_cpu_f32(x, |input| -> Result<Vec<f32>> {
-            let images = input.par_chunks_exact(cin * h * w);
+            let images = input.par_chunks_exact(g.image_len());
             let parts = images.map(one).collect::<Result<Vec<_>>>()?;
             Ok(parts.concat())
         })?;
-        out.map(|out| Ok(Tensor::from_vec(out?, (n, cout, oh, ow), device)?))
-            .transpose()
+        out.map(|out| {
+            Ok(Tensor::from_vec(
+                out?,
+                (x.dims()[0], cout, g.oh, g.ow),
+                device,
+            )?)
+        })
+        .transpose()
     }
 }
 
@@ -193,12 +228,10 @@ pub fn with_cpu_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<Option
     Ok(Some(f(values)))
 }
 
-/// The patch matrix of one (cin, h, w) image for a k × k kernel at stride `s` and padding
-/// `p`: (k·k·cin, oh·ow), row (ky·k + kx)·cin + c holding input channel c shifted by the
-/// kernel offset (ky, kx), zero where the kernel reads the padding.
-#[allow(clippy::too_many_arguments)]
-fn patches(
-    img: &[f32],
+/// How a k × k kernel at stride `s` and padding `p` reads a (cin, h, w) image whose output
+/// is oh × ow.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct Geometry {
     cin: usize,
     h: usize,
     w: usize,
@@ -207,38 +240,354 @@ fn patches(
     p: usize,
     oh: usize,
     ow: usize,
-) -> Vec<f32> {
-    let hw = oh * ow;
-    let mut cols = vec![0f32; k * k * cin * hw];
-    for ky in 0..k {
-        for kx in 0..k {
-            // The output columns whose input column ox·s + kx − p lies inside the image.
-            let first = p.saturating_sub(kx).div_ceil(s);
-            let last = (w + p).saturating_sub(kx).div_ceil(s).min(ow);
-            if first >= last {
-                continue;
-            }
-            for c in 0..cin {
-                let row = ((ky * k + kx) * cin + c) * hw;
-                let chan = &img[c * h * w..(c + 1) * h * w];
-                for oy in 0..oh {
-                    let Some(iy) = (oy * s + ky).checked_sub(p).filter(|&iy| iy < h) else {
-                        continue;
-                    };
-                    let dst = &mut cols[row + oy * ow + first..row + oy * ow + last];
-                    let x0 = iy * w + first * s + kx - p;
-                    if s == 1 {
-                        dst.copy_from_slice(&chan[x0..x0 + dst.len()]);
-                    } else {
-                        for (j, d) in dst.iter_mut().enumerate() {
-                            *d = chan[x0 + j * s];
-                        }
+}
+
+impl Geometry {
+    /// The geometry of a kernel that fits the padded image (`h + 2p ≥ k`, `w + 2p ≥ k`).
+    fn new(cin: usize, h: usize, w: usize, k: usize, s: usize, p: usize) -> Geometry {
+        let (oh, ow) = ((h + 2 * p - k) / s + 1, (w + 2 * p - k) / s + 1);
+        Geometry {
+            cin,
+            h,
+            w,
+            k,
+            s,
+            p,
+            oh,
+            ow,
+        }
+    }
+
+    /// Rows of the patch matrix: k·k·cin.
+    fn kk(&self) -> usize {
+        self.k * self.k * self.cin
+    }
+
+    /// Columns of the patch matrix: oh·ow.
+    fn hw(&self) -> usize {
+        self.oh * self.ow
+    }
+
+    /// Values of one input image.
+    fn image_len(&self) -> usize {
+        self.cin * self.h * self.w
+    }
+
+    /// Calls `f(row, c, x0, first, last, oy)` for every stretch of the patch matrix that
+    /// reads the image: patch row `row` = (ky·k + kx)·cin + c, output row `oy`, output
+    /// columns `first..last`, reading input channel `c`'s values from index `x0` of the
+    /// channel on, at stride `s`. The other entries read the padding (zero).
+    fn for_each_stretch(&self, mut f: impl FnMut(usize, usize, usize, usize, usize, usize)) {
+        let Geometry {
+            cin,
+            h,
+            w,
+            k,
+            s,
+            p,
+            oh,
+            ow,
+        } = *self;
+        for ky in 0..k {
+            for kx in 0..k {
+                // The output columns whose input column ox·s + kx − p lies inside the image.
+                let first = p.saturating_sub(kx).div_ceil(s);
+                let last = (w + p).saturating_sub(kx).div_ceil(s).min(ow);
+                if first >= last {
+                    continue;
+                }
+                for c in 0..cin {
+                    let row = (ky * k + kx) * cin + c;
+                    for oy in 0..oh {
+                        let Some(iy) = (oy * s + ky).checked_sub(p).filter(|&iy| iy < h) else {
+                            continue;
+                        };
+                        f(row, c, iy * w + first * s + kx - p, first, last, oy);
                     }
                 }
             }
         }
     }
-    cols
+
+    /// Writes the patch matrix of one image into `cols` (k·k·cin, oh·ow), which must be
+    /// zero where the kernel reads the padding (a fresh zeroed buffer).
+    fn patches(&self, img: &[f32], cols: &mut [f32]) {
+        let (hw, plane, s, ow) = (self.hw(), self.h * self.w, self.s, self.ow);
+        self.for_each_stretch(|row, c, x0, first, last, oy| {
+            let chan = &img[c * plane..(c + 1) * plane];
+            let dst = &mut cols[row * hw + oy * ow + first..row * hw + oy * ow + last];
+            if s == 1 {
+                dst.copy_from_slice(&chan[x0..x0 + dst.len()]);
+            } else {
+                for (j, d) in dst.iter_mut().enumerate() {
+                    *d = chan[x0 + j * s];
+                }
+            }
+        });
+    }
+
+    /// The adjoint of [`Geometry::patches`] (col2im): adds every entry of the patch matrix
+    /// `cols` to the image value it was read from, into `img` (zeroed by the caller).
+    fn add_patches(&self, cols: &[f32], img: &mut [f32]) {
+        let (hw, plane, s, ow) = (self.hw(), self.h * self.w, self.s, self.ow);
+        self.for_each_stretch(|row, c, x0, first, last, oy| {
+            let chan = &mut img[c * plane..(c + 1) * plane];
+            let src = &cols[row * hw + oy * ow + first..row * hw + oy * ow + last];
+            for (j, &v) in src.iter().enumerate() {
+                chan[x0 + j * s] += v;
+            }
+        });
+    }
+}
+
+/// The contiguous `f32` values of a custom op's CPU input.
+fn cpu_values<'a>(
+    storage: &'a CpuStorage,
+    layout: &Layout,
+    op: &str,
+) -> candle_core::Result<&'a [f32]> {
+    let Some((start, end)) = layout.contiguous_offsets() else {
+        candle_core::bail!("{op} wants a contiguous input");
+    };
+    Ok(&storage.as_slice::<f32>()?[start..end])
+}
+
+/// im2col as a candle op with a backward pass: (n, cin, h, w) to the patch matrices
+/// (n, k·k·cin, oh·ow) of [`Geometry::patches`], the images in parallel. Its gradient is
+/// [`Col2Im`].
+#[derive(Clone, Copy, Debug)]
+struct Im2Col(Geometry);
+
+impl CustomOp1 for Im2Col {
+    fn name(&self) -> &'static str {
+        "ddn-im2col"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &CpuStorage,
+        layout: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let g = self.0;
+        let input = cpu_values(storage, layout, self.name())?;
+        let n = input.len() / g.image_len();
+        if n * g.image_len() != input.len() {
+            candle_core::bail!(
+                "{}: {:?} is not images of {g:?}",
+                self.name(),
+                layout.dims()
+            );
+        }
+        let per = g.kk() * g.hw();
+        let mut cols = vec![0f32; n * per];
+        cols.par_chunks_mut(per)
+            .zip(input.par_chunks(g.image_len()))
+            .for_each(|(dst, img)| g.patches(img, dst));
+        Ok((CpuStorage::F32(cols), Shape::from((n, g.kk(), g.hw()))))
+    }
+
+    fn bwd(
+        &self,
+        _arg: &Tensor,
+        _res: &Tensor,
+        grad_res: &Tensor,
+    ) -> candle_core::Result<Option<Tensor>> {
+        Ok(Some(grad_res.contiguous()?.apply_op1(Col2Im(self.0))?))
+    }
+}
+
+/// col2im, [`Im2Col`]'s adjoint: patch matrices (n, k·k·cin, oh·ow) to the images
+/// (n, cin, h, w) their entries were read from, each entry added where it was read. Its
+/// gradient is [`Im2Col`].
+#[derive(Clone, Copy, Debug)]
+struct Col2Im(Geometry);
+
+impl CustomOp1 for Col2Im {
+    fn name(&self) -> &'static str {
+        "ddn-col2im"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &CpuStorage,
+        layout: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let g = self.0;
+        let cols = cpu_values(storage, layout, self.name())?;
+        let per = g.kk() * g.hw();
+        let n = cols.len() / per;
+        if n * per != cols.len() {
+            candle_core::bail!(
+                "{}: {:?} is not patches of {g:?}",
+                self.name(),
+                layout.dims()
+            );
+        }
+        let mut img = vec![0f32; n * g.image_len()];
+        img.par_chunks_mut(g.image_len())
+            .zip(cols.par_chunks(per))
+            .for_each(|(dst, src)| g.add_patches(src, dst));
+        Ok((CpuStorage::F32(img), Shape::from((n, g.cin, g.h, g.w))))
+    }
+
+    fn bwd(
+        &self,
+        _arg: &Tensor,
+        _res: &Tensor,
+        grad_res: &Tensor,
+    ) -> candle_core::Result<Option<Tensor>> {
+        Ok(Some(grad_res.contiguous()?.apply_op1(Im2Col(self.0))?))
+    }
+}
+
+/// `y` (n, c, m) plus a bias `b` (c) on every channel's row, as `broadcast_add` (the same
+/// bits), with a gradient for `b` summed along contiguous rows.
+#[derive(Clone, Copy, Debug)]
+struct ChannelBias;
+
+impl CustomOp2 for ChannelBias {
+    fn name(&self) -> &'static str {
+        "ddn-channel-bias"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (y, b) = (
+            cpu_values(s1, l1, self.name())?,
+            cpu_values(s2, l2, self.name())?,
+        );
+        let &[_, c, m] = l1.dims() else {
+            candle_core::bail!("{}: wants (n, c, m), got {:?}", self.name(), l1.dims());
+        };
+        if b.len() != c {
+            candle_core::bail!("{}: {} biases for {c} channels", self.name(), b.len());
+        }
+        let mut out = Vec::with_capacity(y.len());
+        for (row, &bias) in y.chunks_exact(m).zip(b.iter().cycle()) {
+            out.extend(row.iter().map(|&v| v + bias));
+        }
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        _y: &Tensor,
+        _b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        Ok((Some(grad.clone()), Some(grad.sum(2)?.sum(0)?)))
+    }
+}
+
+/// `x` (n, c, h, w) to (n, c, 2h, 2w), each value repeated over a 2 × 2 block (nearest
+/// neighbour), with a gradient that sums each block. On the CPU it is a custom op whose
+/// forward copies rows and whose backward sums blocks in one pass (candle's own
+/// `upsample_nearest2d` overwrites, instead of adding to, a gradient its input already has
+/// from another path; a broadcast's backward sums one strided index at a time); elsewhere
+/// a broadcast. The values are the same either way.
+pub fn upsample2(x: &Tensor) -> Result<Tensor> {
+    let (n, c, h, w) = x.dims4()?;
+    if x.device().is_cpu() && x.dtype() == DType::F32 {
+        return Ok(x.contiguous()?.apply_op1(Up2)?);
+    }
+    Ok(x.reshape((n, c, h, 1, w, 1))?
+        .broadcast_as((n, c, h, 2, w, 2))?
+        .reshape((n, c, 2 * h, 2 * w))?)
+}
+
+/// [`upsample2`] on the CPU; its gradient is [`Down2Sum`].
+#[derive(Clone, Copy, Debug)]
+struct Up2;
+
+impl CustomOp1 for Up2 {
+    fn name(&self) -> &'static str {
+        "ddn-up2"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &CpuStorage,
+        layout: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let v = cpu_values(storage, layout, self.name())?;
+        let &[n, c, h, w] = layout.dims() else {
+            candle_core::bail!(
+                "{}: wants (n, c, h, w), got {:?}",
+                self.name(),
+                layout.dims()
+            );
+        };
+        let mut out = Vec::with_capacity(4 * v.len());
+        for row in v.chunks_exact(w) {
+            let start = out.len();
+            out.extend(row.iter().flat_map(|&a| [a, a]));
+            out.extend_from_within(start..);
+        }
+        Ok((CpuStorage::F32(out), Shape::from((n, c, 2 * h, 2 * w))))
+    }
+
+    fn bwd(
+        &self,
+        _arg: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<Option<Tensor>> {
+        Ok(Some(grad.contiguous()?.apply_op1(Down2Sum)?))
+    }
+}
+
+/// [`Up2`]'s adjoint: (n, c, 2h, 2w) to (n, c, h, w), the sum of each 2 × 2 block. Its
+/// gradient is [`Up2`].
+#[derive(Clone, Copy, Debug)]
+struct Down2Sum;
+
+impl CustomOp1 for Down2Sum {
+    fn name(&self) -> &'static str {
+        "ddn-down2-sum"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &CpuStorage,
+        layout: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let v = cpu_values(storage, layout, self.name())?;
+        let &[n, c, h2, w2] = layout.dims() else {
+            candle_core::bail!(
+                "{}: wants (n, c, h, w), got {:?}",
+                self.name(),
+                layout.dims()
+            );
+        };
+        if h2 % 2 != 0 || w2 % 2 != 0 {
+            candle_core::bail!("{}: odd sides {h2} × {w2}", self.name());
+        }
+        let mut out = Vec::with_capacity(v.len() / 4);
+        for pair in v.chunks_exact(2 * w2) {
+            let (top, bottom) = pair.split_at(w2);
+            out.extend(
+                top.chunks_exact(2)
+                    .zip(bottom.chunks_exact(2))
+                    .map(|(t, b)| (t[0] + t[1]) + (b[0] + b[1])),
+            );
+        }
+        Ok((CpuStorage::F32(out), Shape::from((n, c, h2 / 2, w2 / 2))))
+    }
+
+    fn bwd(
+        &self,
+        _arg: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<Option<Tensor>> {
+        Ok(Some(grad.contiguous()?.apply_op1(Up2)?))
+    }
 }
 
 #[cfg(test)]
@@ -266,54 +615,192 @@ mod tests {
         assert!(Conv2d::new(p.pp("c"), 3, 0, 3, 1, &mut rng).is_err());
     }
 
+    /// The front end's layers at their real sizes (a 128 × 128 input) plus odd shapes: not
+    /// square, odd sides, a 5 × 5 kernel, a 1 × 1 kernel at stride 2 (candle's own path).
+    const CASES: [(usize, usize, usize, usize, usize, usize); 12] = [
+        (3, 16, 3, 2, 128, 128),
+        (16, 32, 3, 2, 64, 64),
+        (32, 64, 3, 2, 32, 32),
+        (64, 64, 3, 2, 16, 16),
+        (64, 64, 3, 1, 8, 8),
+        (64, 64, 3, 1, 16, 16),
+        (96, 32, 1, 1, 32, 32),
+        (32, 4, 1, 1, 32, 32),
+        (5, 7, 3, 2, 9, 14),
+        (5, 7, 3, 1, 13, 6),
+        (4, 3, 5, 1, 7, 3),
+        (4, 3, 1, 2, 7, 5),
+    ];
+
+    /// candle's own convolution of the layer, the reference of both paths.
+    fn candle_conv(conv: &Conv2d, x: &Tensor) -> Tensor {
+        let b = conv.b.reshape((1, conv.out_channels(), 1, 1)).unwrap();
+        x.conv2d(&conv.w, conv.padding, conv.stride, 1, 1)
+            .unwrap()
+            .broadcast_add(&b)
+            .unwrap()
+    }
+
     #[test]
-    fn inference_gives_the_bits_of_forward() {
-        // The front end's layers at their real sizes (a 128 × 128 input), a batch of two,
-        // plus odd shapes: not square, odd sides, a 5 × 5 kernel, a 1 × 1 kernel at stride 2.
+    fn forward_and_inference_give_the_bits_of_candle() {
         let mut rng = ChaCha8Rng::seed_from_u64(11);
         let mut p = Params::new(&Device::Cpu);
-        let cases = [
-            (3, 16, 3, 2, 128, 128),
-            (16, 32, 3, 2, 64, 64),
-            (32, 64, 3, 2, 32, 32),
-            (64, 64, 3, 2, 16, 16),
-            (64, 64, 3, 1, 8, 8),
-            (64, 64, 3, 1, 16, 16),
-            (96, 32, 1, 1, 32, 32),
-            (32, 4, 1, 1, 32, 32),
-            (5, 7, 3, 2, 9, 14),
-            (5, 7, 3, 1, 13, 6),
-            (4, 3, 5, 1, 7, 3),
-            (4, 3, 1, 2, 7, 5),
-        ];
-        for (i, &(cin, cout, k, stride, h, w)) in cases.iter().enumerate() {
+        for (i, &(cin, cout, k, stride, h, w)) in CASES.iter().enumerate() {
             let conv = Conv2d::new(p.pp(&format!("c{i}")), cin, cout, k, stride, &mut rng).unwrap();
             let x = random(&[2, cin, h, w], &mut rng);
+            let want = candle_conv(&conv, &x);
+            let got = conv.forward(&x).unwrap();
+            assert_eq!(got.dims(), want.dims(), "case {i}");
+            assert!(bits(&got) == bits(&want), "case {i}: forward, other bits");
             for relu in [false, true] {
-                let want = conv.forward(&x).unwrap();
-                let want = if relu { want.relu().unwrap() } else { want };
+                let want = if relu {
+                    want.relu().unwrap()
+                } else {
+                    want.clone()
+                };
                 let got = conv.forward_inference(&x, relu).unwrap();
-                assert_eq!(got.dims(), want.dims(), "case {i}");
                 assert!(
                     bits(&got) == bits(&want),
                     "case {i} (relu {relu}): other bits"
                 );
             }
         }
-        // Not contiguous: the fallback, the same numbers.
+        // Not contiguous: the same numbers.
         let conv = Conv2d::new(p.pp("t"), 3, 2, 3, 1, &mut rng).unwrap();
         let x = random(&[1, 3, 6, 5], &mut rng).transpose(2, 3).unwrap();
-        let (a, b) = (
-            conv.forward(&x).unwrap(),
-            conv.forward_inference(&x, false).unwrap(),
-        );
-        assert_eq!(
-            a.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
-            b.flatten_all().unwrap().to_vec1::<f32>().unwrap()
-        );
+        let want = bits(&candle_conv(&conv, &x));
+        assert!(bits(&conv.forward(&x).unwrap()) == want);
+        assert!(bits(&conv.forward_inference(&x, false).unwrap()) == want);
         assert!(
             conv.forward_inference(&random(&[1, 4, 6, 6], &mut rng), true)
                 .is_err()
+        );
+    }
+
+    #[test]
+    fn gradients_agree_with_candles_convolution() {
+        // Both paths' gradients of sum(y · r) for the input, the weight and the bias. Only
+        // shapes candle's backward handles (its parity trap aside).
+        let mut rng = ChaCha8Rng::seed_from_u64(12);
+        let mut p = Params::new(&Device::Cpu);
+        let cases = [
+            (3, 8, 3, 2, 16, 16),
+            (8, 6, 3, 1, 9, 9),
+            (5, 7, 3, 2, 9, 13),
+            (4, 3, 5, 1, 7, 6),
+            (6, 4, 1, 1, 5, 5),
+        ];
+        for (i, &(cin, cout, k, stride, h, w)) in cases.iter().enumerate() {
+            let conv = Conv2d::new(p.pp(&format!("g{i}")), cin, cout, k, stride, &mut rng).unwrap();
+            let x = candle_core::Var::from_tensor(&random(&[3, cin, h, w], &mut rng)).unwrap();
+            let r = random(conv.forward(&x).unwrap().dims(), &mut rng);
+            let grads = |y: Tensor| {
+                let g = (y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+                [x.as_tensor(), &conv.w, &conv.b].map(|t| {
+                    g.get(t)
+                        .unwrap()
+                        .flatten_all()
+                        .unwrap()
+                        .to_vec1::<f32>()
+                        .unwrap()
+                })
+            };
+            let (ours, theirs) = (
+                grads(conv.forward(&x).unwrap()),
+                grads(candle_conv(&conv, &x)),
+            );
+            for (name, (a, b)) in ["input", "weight", "bias"]
+                .iter()
+                .zip(ours.iter().zip(&theirs))
+            {
+                assert_eq!(a.len(), b.len());
+                let scale = b.iter().fold(1f32, |m, v| m.max(v.abs()));
+                let worst = a.iter().zip(b).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+                assert!(
+                    worst <= 1e-5 * scale,
+                    "case {i}, {name}: off by {worst} (scale {scale})"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn col2im_is_the_adjoint_of_im2col() {
+        // <im2col(x), c> = <x, col2im(c)> for random x and c, for every stride, padding and
+        // parity (9 × 10 at stride 2 is the shape candle's own backward fails on).
+        let mut rng = ChaCha8Rng::seed_from_u64(13);
+        for &(cin, h, w, k, s) in &[
+            (3, 9, 10, 3, 2),
+            (2, 7, 7, 3, 1),
+            (4, 6, 5, 5, 2),
+            (1, 3, 3, 3, 3),
+        ] {
+            let g = Geometry::new(cin, h, w, k, s, (k - 1) / 2);
+            let x = random(&[2, cin, h, w], &mut rng);
+            let c = random(&[2, g.kk(), g.hw()], &mut rng);
+            let left = (x.apply_op1(Im2Col(g)).unwrap() * &c)
+                .unwrap()
+                .sum_all()
+                .unwrap();
+            let right = (&x * c.apply_op1(Col2Im(g)).unwrap())
+                .unwrap()
+                .sum_all()
+                .unwrap();
+            let (l, r) = (
+                left.to_scalar::<f32>().unwrap(),
+                right.to_scalar::<f32>().unwrap(),
+            );
+            assert!(
+                (l - r).abs() <= 1e-4 * l.abs().max(1.0),
+                "{g:?}: {l} vs {r}"
+            );
+        }
+        // The parity candle's backward fails on trains here.
+        let mut p = Params::new(&Device::Cpu);
+        let conv = Conv2d::new(p.pp("odd"), 3, 4, 3, 2, &mut rng).unwrap();
+        let y = conv.forward(&random(&[2, 3, 9, 10], &mut rng)).unwrap();
+        assert_eq!(y.dims(), &[2, 4, 5, 5]);
+        assert_all_grads(&p, &y);
+    }
+
+    #[test]
+    fn upsampling_copies_and_adds_gradients_from_every_path() {
+        let x = candle_core::Var::new(&[[[[1f32, 2.0], [3.0, 4.0]]]], &Device::Cpu).unwrap();
+        let u = upsample2(x.as_tensor()).unwrap();
+        let u_v: Vec<Vec<f32>> = u.get(0).unwrap().get(0).unwrap().to_vec2().unwrap();
+        assert_eq!(u_v[1], vec![1.0, 1.0, 2.0, 2.0]);
+        assert_eq!(u_v[2], vec![3.0, 3.0, 4.0, 4.0]);
+        // Two paths into x: 1 from the sum of x, 4 from its four copies.
+        let loss = (u.sum_all().unwrap() + x.as_tensor().sum_all().unwrap()).unwrap();
+        let g = loss.backward().unwrap();
+        let gx: Vec<f32> = g.get(&x).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(gx, vec![5.0; 4]);
+        // The values of a broadcast, and its gradient under random weights.
+        let mut rng = ChaCha8Rng::seed_from_u64(14);
+        let x = candle_core::Var::from_tensor(&random(&[2, 3, 4, 5], &mut rng)).unwrap();
+        let broadcast = x
+            .reshape((2, 3, 4, 1, 5, 1))
+            .unwrap()
+            .broadcast_as((2, 3, 4, 2, 5, 2))
+            .unwrap()
+            .reshape((2, 3, 8, 10))
+            .unwrap();
+        let ours = upsample2(&x).unwrap();
+        assert!(bits(&ours) == bits(&broadcast));
+        let r = random(&[2, 3, 8, 10], &mut rng);
+        let grad = |y: &Tensor| {
+            let g = (y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            g.get(&x)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+        };
+        let (a, b) = (grad(&ours), grad(&broadcast));
+        assert!(
+            a.iter().zip(&b).all(|(a, b)| (a - b).abs() <= 1e-6),
+            "{a:?} vs {b:?}"
         );
     }
 

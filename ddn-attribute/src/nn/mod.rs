@@ -62,7 +62,7 @@ mod params;
 pub(crate) mod test_util;
 
 pub use attention::{CrossAttention, DecoderBlock, SelfAttention, TransformerBlock, padding_mask};
-pub use conv::{Conv2d, with_cpu_f32};
+pub use conv::{Conv2d, upsample2, with_cpu_f32};
 pub use layers::{Dropout, LayerNorm, Linear, Mlp};
 pub use lstm::{Lstm, LstmState};
 pub use ops::{l2_normalize, rows_tensor};
