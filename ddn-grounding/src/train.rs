@@ -39,7 +39,7 @@ pub struct PerceptionTrainConfig {
 impl Default for PerceptionTrainConfig {
     fn default() -> Self {
         PerceptionTrainConfig {
-            steps: 850,
+            steps: 1700,
             batch: 32,
             lr: 4e-3,
             warmup: 50,
