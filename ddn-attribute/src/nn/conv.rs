@@ -11,16 +11,17 @@ use crate::error::{AttributeError, Result};
 /// dilation): variables `weight` (out, in, k, k) and `bias` (out), both uniform in
 /// ±1/√(in·k·k).
 ///
-/// On the CPU, [`Conv2d::forward`] runs as an explicit im2col ([`Im2Col`], a custom op with
+/// On the CPU, [`Conv2d::forward`] runs as an explicit im2col (`Im2Col`, a custom op with
 /// its own backward pass, col2im) followed by candle's matrix product, so that both halves
-/// of the backward pass are matrix products too, and adds the bias through [`ChannelBias`],
+/// of the backward pass are matrix products too, and adds the bias through `ChannelBias`,
 /// whose gradient is a sum over contiguous rows (candle's backward of a broadcast add sums
-/// over the batch and both spatial axes at once, one strided index at a time). candle 0.11's own convolution sends the
-/// input gradient through `conv_transpose2d`, a direct loop with no GEMM, about 6× the
-/// forward's cost on this CPU (CANDLE-NOTES). The forward numbers are candle's
-/// `conv2d`'s, bit for bit (the tests check it); the gradients agree with candle's to
-/// rounding. Other devices and dtypes, and 1 × 1 kernels with a stride or padding, go
-/// through candle's `conv2d`.
+/// over the batch and both spatial axes at once, one strided index at a time). candle
+/// 0.11's own convolution sends the input gradient through `conv_transpose2d`, a direct
+/// loop with no GEMM, about 6× the forward's cost on this CPU (CANDLE-NOTES); a training
+/// step of the front end takes about half the time this way. The forward numbers are
+/// candle's `conv2d`'s, bit for bit (the tests check it); the gradients agree with
+/// candle's to rounding. Other devices and dtypes, and 1 × 1 kernels with a stride or
+/// padding, go through candle's `conv2d`.
 ///
 /// A trap of candle 0.11 found here, which only that fallback still has: with stride 2,
 /// the input gradient of an input whose height and width differ in parity (9 × 10, say)
