@@ -525,7 +525,8 @@ impl CustomOp1 for Up2 {
             );
         };
         let mut out = Vec::with_capacity(4 * v.len());
-        for row in v.chunks_exact(w) {
+        // An empty tensor (w = 0) has no rows to copy.
+        for row in v.chunks_exact(w.max(1)) {
             let start = out.len();
             out.extend(row.iter().flat_map(|&a| [a, a]));
             out.extend_from_within(start..);
@@ -570,7 +571,7 @@ impl CustomOp1 for Down2Sum {
             candle_core::bail!("{}: odd sides {h2} × {w2}", self.name());
         }
         let mut out = Vec::with_capacity(v.len() / 4);
-        for pair in v.chunks_exact(2 * w2) {
+        for pair in v.chunks_exact((2 * w2).max(2)) {
             let (top, bottom) = pair.split_at(w2);
             out.extend(
                 top.chunks_exact(2)
@@ -803,6 +804,11 @@ mod tests {
             a.iter().zip(&b).all(|(a, b)| (a - b).abs() <= 1e-6),
             "{a:?} vs {b:?}"
         );
+        // Empty sides stay empty.
+        for dims in [(1, 2, 0, 3), (1, 2, 3, 0)] {
+            let e = upsample2(&Tensor::zeros(dims, DType::F32, &Device::Cpu).unwrap()).unwrap();
+            assert_eq!(e.dims4().unwrap(), (1, 2, 2 * dims.2, 2 * dims.3));
+        }
     }
 
     #[test]
