@@ -327,8 +327,8 @@ impl FrontEnd {
     }
 
     /// The heads of [`FrontEnd::forward`], bit for bit, for inference: no gradient graph,
-    /// the convolutions through [`Conv2d::forward_inference`] and the upsampling by plain
-    /// copies (about half of `forward`'s time for a frame on this CPU). Everything that
+    /// the convolutions through [`Conv2d::forward_inference`] (about half of `forward`'s
+    /// time for a frame on this CPU). Everything that
     /// perceives uses it; training uses `forward`.
     pub fn infer(&self, x: &Tensor) -> Result<Heads> {
         self.forward_with(&x.detach(), true)

@@ -91,6 +91,16 @@ impl Conv2d {
                 "a convolution of {cin} input channels wants (n, {cin}, h, w), got {dims:?}"
             )));
         }
+        let (k, p) = (self.w.dims()[2], self.padding);
+        if dims[2] + 2 * p < k || dims[3] + 2 * p < k {
+            // candle's own sizes would underflow here.
+            return Err(AttributeError::Mismatch(format!(
+                "a {k} × {k} kernel with padding {p} needs an input of at least {m} × {m}, got {} × {}",
+                dims[2],
+                dims[3],
+                m = k - 2 * p,
+            )));
+        }
         let cout = self.out_channels();
         let on_cpu = x.device().is_cpu() && x.dtype() == DType::F32;
         let Some(g) = self.geometry(dims).filter(|_| on_cpu) else {
@@ -135,9 +145,11 @@ impl Conv2d {
     /// the matrix product. Here the patch matrix of an image is built a row of the output
     /// at a time (a contiguous copy at stride 1, a gather at stride 2) in the order of
     /// candle's (kernel row, kernel column, input channel), and multiplied by candle's own
-    /// matrix product with the same inner dimension. The product's summation order depends
-    /// on that dimension alone, so every output is candle's, as the tests check against
-    /// candle's `conv2d`. Inputs that are not contiguous `f32` on the CPU, and 1 × 1
+    /// matrix product with the same inner dimension. gemm 0.19 blocks that dimension by its
+    /// length, the product's other sizes and the cache sizes, never by the thread count,
+    /// and for the front end's shapes candle's tiles and these products block it alike: so
+    /// every output is candle's, as the tests check against candle's `conv2d` at those
+    /// shapes (other shapes may differ in their last bits). Inputs that are not contiguous `f32` on the CPU, and 1 × 1
     /// kernels with a stride or padding, fall back to `forward`.
     pub fn forward_inference(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
         if let Some(y) = self.inference_path(x, relu)? {
@@ -614,6 +626,17 @@ mod tests {
         assert_eq!(y.dims(), &[2, 4, 5, 5]);
         assert_all_grads(&p, &y);
         assert!(a.forward(&random(&[2, 4, 9, 9], &mut rng)).is_err());
+        // Smaller than the kernel: an error naming the sizes, not candle's underflow.
+        let c5 = Conv2d::new(p.pp("c5"), 1, 1, 5, 1, &mut rng).unwrap();
+        let err = c5.forward(&random(&[1, 1, 0, 3], &mut rng)).unwrap_err();
+        assert!(
+            err.to_string().contains("at least 1 × 1, got 0 × 3"),
+            "{err}"
+        );
+        assert!(
+            c5.forward_inference(&random(&[1, 1, 3, 0], &mut rng), false)
+                .is_err()
+        );
         assert!(Conv2d::new(p.pp("c"), 3, 0, 3, 1, &mut rng).is_err());
     }
 
