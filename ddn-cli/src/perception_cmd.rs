@@ -42,10 +42,10 @@ pub struct PerceptionArgs {
     #[arg(long, default_value_t = 3000, value_parser = RangedU64ValueParser::<usize>::new().range(1..=50_000))]
     frames: usize,
     /// Optimiser steps (1..=1000000).
-    #[arg(long, default_value_t = 1700, value_parser = RangedU64ValueParser::<usize>::new().range(1..=1_000_000))]
+    #[arg(long, default_value_t = PerceptionTrainConfig::default().steps, value_parser = RangedU64ValueParser::<usize>::new().range(1..=1_000_000))]
     steps: usize,
     /// Frames per batch (1..=1024).
-    #[arg(long, default_value_t = 32, value_parser = RangedU64ValueParser::<usize>::new().range(1..=1024))]
+    #[arg(long, default_value_t = PerceptionTrainConfig::default().batch, value_parser = RangedU64ValueParser::<usize>::new().range(1..=1024))]
     batch: usize,
     /// Seed of the frames, the weights and the batches.
     #[arg(long, default_value_t = 2023)]

@@ -328,8 +328,8 @@ impl FrontEnd {
 
     /// The heads of [`FrontEnd::forward`], bit for bit, for inference: no gradient graph,
     /// the convolutions through [`Conv2d::forward_inference`] (about half of `forward`'s
-    /// time for a frame on this CPU). Everything that
-    /// perceives uses it; training uses `forward`.
+    /// time for a frame on this CPU). Everything that perceives uses it; training uses
+    /// `forward`.
     pub fn infer(&self, x: &Tensor) -> Result<Heads> {
         self.forward_with(&x.detach(), true)
     }
@@ -459,15 +459,12 @@ impl FrontEnd {
             return Ok(Vec::new());
         }
         let n = rows.len();
-        // The cells of image i alone ([`FrontEnd::embed_rows`] lays out the whole batch,
-        // which for one image of a batch of 32 copied all 32).
-        let coarse = heads.coarse.get(i)?;
-        let (c, h, w) = coarse.dims3()?;
-        let cells = coarse
-            .permute((1, 2, 0))?
-            .reshape((h * w, c))?
-            .index_select(&Tensor::from_vec(rows, n, &self.device)?, 0)?;
-        let emb = self.embed.forward(&cells)?;
+        // The cells of image i alone (the whole batch's layout, for one image of a batch
+        // of 32, copied all 32).
+        let emb = self.embed_cells(
+            &heads.coarse.narrow(0, i, 1)?,
+            &Tensor::from_vec(rows, n, &self.device)?,
+        )?;
         let emb: Vec<Vec<f32>> = emb.to_dtype(DType::F32)?.to_vec2()?;
         let depth = self.depth_grid(heads, i)?;
         Ok(boxes
@@ -511,9 +508,14 @@ impl FrontEnd {
     /// The embeddings (not normalised), (m, dim), of the coarse cells `rows` of a batch:
     /// indices into its (image, row, column) cells, row-major.
     pub fn embed_rows(&self, heads: &Heads, rows: &Tensor) -> Result<Tensor> {
-        let (n, c, h, w) = heads.coarse.dims4()?;
-        let f = heads
-            .coarse
+        self.embed_cells(&heads.coarse, rows)
+    }
+
+    /// The embeddings of the cells `rows` of `coarse` (n, c, h, w): indices into its
+    /// (image, row, column) cells, row-major.
+    fn embed_cells(&self, coarse: &Tensor, rows: &Tensor) -> Result<Tensor> {
+        let (n, c, h, w) = coarse.dims4()?;
+        let f = coarse
             .permute((0, 2, 3, 1))?
             .reshape((n * h * w, c))?
             .index_select(rows, 0)?;

@@ -118,14 +118,7 @@ impl RgbImage {
                 expected: "a positive width and height",
             });
         }
-        let (sw, sh) = (
-            self.width as f32 / width as f32,
-            self.height as f32 / height as f32,
-        );
-        let (cols, rows) = (
-            area_spans(width, sw, self.width),
-            area_spans(height, sh, self.height),
-        );
+        let (cols, rows) = self.area_spans(width, height);
         let stride = 3 * self.width as usize;
         let mut out = Vec::with_capacity(3 * width as usize * height as usize);
         for (r0, rw) in &rows {
@@ -154,6 +147,23 @@ impl RgbImage {
             }
         }
         RgbImage::new(width, height, out)
+    }
+
+    /// The area-averaging weights of a resize to `width` × `height`: the columns' spans,
+    /// then the rows' ([`area_spans`]).
+    fn area_spans(
+        &self,
+        width: u32,
+        height: u32,
+    ) -> (Vec<(usize, Vec<f32>)>, Vec<(usize, Vec<f32>)>) {
+        let (sw, sh) = (
+            self.width as f32 / width as f32,
+            self.height as f32 / height as f32,
+        );
+        (
+            area_spans(width, sw, self.width),
+            area_spans(height, sh, self.height),
+        )
     }
 }
 
@@ -194,14 +204,7 @@ mod tests {
     /// The resize's sums as first written (the weights are the resize's own): the reference
     /// the faster loop must match byte for byte.
     fn resize_reference(img: &RgbImage, width: u32, height: u32) -> Vec<u8> {
-        let (sw, sh) = (
-            img.width as f32 / width as f32,
-            img.height as f32 / height as f32,
-        );
-        let (cols, rows) = (
-            area_spans(width, sw, img.width),
-            area_spans(height, sh, img.height),
-        );
+        let (cols, rows) = img.area_spans(width, height);
         let mut out = Vec::new();
         for (r0, rw) in &rows {
             for (c0, cw) in &cols {

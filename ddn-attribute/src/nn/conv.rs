@@ -84,16 +84,40 @@ impl Conv2d {
     /// `x` (n, in, h, w) to (n, out, h', w'), with the gradient graph (see the type's docs
     /// for how it runs).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let dims = x.dims();
-        let cin = self.w.dims()[1];
+        self.check_input(x.dims())?;
+        let cout = self.out_channels();
+        let on_cpu = x.device().is_cpu() && x.dtype() == DType::F32;
+        let Some(g) = self.geometry(x.dims()).filter(|_| on_cpu) else {
+            let y = x.conv2d(&self.w, self.padding, self.stride, 1, 1)?;
+            return Ok(y.broadcast_add(&self.b.reshape((1, cout, 1, 1))?)?);
+        };
+        let n = x.dims()[0];
+        let cols = if g.k == 1 {
+            // A 1 × 1 convolution at stride 1 is the product itself.
+            x.reshape((n, g.cin, g.hw()))?
+        } else {
+            x.contiguous()?.apply_op1(Im2Col(g))?
+        };
+        let y = self
+            .patch_weight(&g)?
+            .broadcast_matmul(&cols)?
+            .apply_op2(&self.b, ChannelBias)?;
+        Ok(y.reshape((n, cout, g.oh, g.ow))?)
+    }
+
+    /// Refuses an input that is not (n, in, h, w) or is smaller than the kernel (where
+    /// candle's own size arithmetic would underflow).
+    fn check_input(&self, dims: &[usize]) -> Result<()> {
+        let [_, cin, k, _] = *self.w.dims() else {
+            unreachable!("a convolution's weight is (out, in, k, k)")
+        };
         if dims.len() != 4 || dims[1] != cin {
             return Err(AttributeError::Mismatch(format!(
                 "a convolution of {cin} input channels wants (n, {cin}, h, w), got {dims:?}"
             )));
         }
-        let (k, p) = (self.w.dims()[2], self.padding);
+        let p = self.padding;
         if dims[2] + 2 * p < k || dims[3] + 2 * p < k {
-            // candle's own sizes would underflow here.
             return Err(AttributeError::Mismatch(format!(
                 "a {k} × {k} kernel with padding {p} needs an input of at least {m} × {m}, got {} × {}",
                 dims[2],
@@ -101,38 +125,28 @@ impl Conv2d {
                 m = k - 2 * p,
             )));
         }
-        let cout = self.out_channels();
-        let on_cpu = x.device().is_cpu() && x.dtype() == DType::F32;
-        let Some(g) = self.geometry(dims).filter(|_| on_cpu) else {
-            let y = x.conv2d(&self.w, self.padding, self.stride, 1, 1)?;
-            return Ok(y.broadcast_add(&self.b.reshape((1, cout, 1, 1))?)?);
-        };
-        let n = dims[0];
-        let cols = if g.k == 1 {
-            // A 1 × 1 convolution at stride 1 is the product itself.
-            x.reshape((n, g.cin, g.hw()))?
-        } else {
-            x.contiguous()?.apply_op1(Im2Col(g))?
-        };
-        // (out, in, ky, kx) to (out, ky, kx, in): the order of the patch rows.
-        let w = self.w.permute((0, 2, 3, 1))?.reshape((cout, g.kk()))?;
-        let y = w.broadcast_matmul(&cols)?.apply_op2(&self.b, ChannelBias)?;
-        Ok(y.reshape((n, cout, g.oh, g.ow))?)
+        Ok(())
     }
 
-    /// The patch geometry of an input of `dims` (n, in, h, w), `None` where this layer
-    /// runs as candle's `conv2d` (a 1 × 1 kernel with a stride or padding, which candle runs
-    /// through another algorithm whose bits a product of patches does not reproduce) or
-    /// the input is too small for the kernel.
+    /// The patch geometry of an input of `dims` (n, in, h, w) that
+    /// [`check_input`](Conv2d::check_input) accepted, `None` where this layer runs as
+    /// candle's `conv2d`: a 1 × 1 kernel with a stride or padding, which candle runs through
+    /// another algorithm whose bits a product of patches does not reproduce.
     fn geometry(&self, dims: &[usize]) -> Option<Geometry> {
         let [_, cin, k, _] = *self.w.dims() else {
             unreachable!("a convolution's weight is (out, in, k, k)")
         };
         let (s, p) = (self.stride, self.padding);
         let other_algorithm = k == 1 && (s != 1 || p != 0);
-        let fits =
-            dims.len() == 4 && dims[1] == cin && dims[2] + 2 * p >= k && dims[3] + 2 * p >= k;
-        (fits && !other_algorithm).then(|| Geometry::new(cin, dims[2], dims[3], k, s, p))
+        (!other_algorithm).then(|| Geometry::new(cin, dims[2], dims[3], k, s, p))
+    }
+
+    /// The weight (out, in, ky, kx) as (out, ky·kx·in): the order of the patch rows.
+    fn patch_weight(&self, g: &Geometry) -> Result<Tensor> {
+        Ok(self
+            .w
+            .permute((0, 2, 3, 1))?
+            .reshape((self.out_channels(), g.kk()))?)
     }
 
     /// The forward pass for inference, with the ReLU after it fused when `relu` is set:
@@ -149,8 +163,9 @@ impl Conv2d {
     /// length, the product's other sizes and the cache sizes, never by the thread count,
     /// and for the front end's shapes candle's tiles and these products block it alike: so
     /// every output is candle's, as the tests check against candle's `conv2d` at those
-    /// shapes (other shapes may differ in their last bits). Inputs that are not contiguous `f32` on the CPU, and 1 × 1
-    /// kernels with a stride or padding, fall back to `forward`.
+    /// shapes (other shapes may differ in their last bits). Inputs that are not contiguous
+    /// `f32` on the CPU, and 1 × 1 kernels with a stride or padding, fall back to
+    /// `forward`.
     pub fn forward_inference(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
         if let Some(y) = self.inference_path(x, relu)? {
             return Ok(y);
@@ -161,29 +176,17 @@ impl Conv2d {
 
     /// [`Conv2d::forward_inference`]'s own path, `None` where it falls back.
     fn inference_path(&self, x: &Tensor, relu: bool) -> Result<Option<Tensor>> {
+        self.check_input(x.dims())?;
         let Some(g) = self.geometry(x.dims()) else {
             return Ok(None);
         };
-        let (cin, k, cout) = (g.cin, g.k, self.out_channels());
-        let Some(weight) = with_cpu_f32(&self.w, |w| {
-            // (out, in, ky, kx) to (out, ky, kx, in): candle's order of the patch rows.
-            let mut flat = Vec::with_capacity(w.len());
-            for o in w.chunks_exact(cin * k * k) {
-                for kyx in 0..k * k {
-                    flat.extend((0..cin).map(|c| o[c * k * k + kyx]));
-                }
-            }
-            flat
-        })?
-        else {
-            return Ok(None);
-        };
+        let (k, cout) = (g.k, self.out_channels());
         let Some(bias) = with_cpu_f32(&self.b, <[f32]>::to_vec)? else {
             return Ok(None);
         };
         let (kk, hw) = (g.kk(), g.hw());
         let device = x.device();
-        let weight = Tensor::from_vec(weight, (cout, kk), device)?;
+        let weight = self.patch_weight(&g)?.detach();
         // One image: its patches, the product, the bias and the ReLU.
         let one = |img: &[f32]| -> Result<Vec<f32>> {
             let cols = if k == 1 {
@@ -365,6 +368,27 @@ fn cpu_values<'a>(
     Ok(&storage.as_slice::<f32>()?[start..end])
 }
 
+/// The images of a batch in parallel: `input` is a run of images of `in_len` values each,
+/// and `f(image, out)` writes each one's `out_len` values into a zeroed buffer. Returns the
+/// number of images and their outputs, in order.
+fn per_image(
+    op: &str,
+    input: &[f32],
+    in_len: usize,
+    out_len: usize,
+    f: impl Fn(&[f32], &mut [f32]) + Sync,
+) -> candle_core::Result<(usize, Vec<f32>)> {
+    let n = input.len() / in_len;
+    if n * in_len != input.len() {
+        candle_core::bail!("{op}: {} values are not images of {in_len}", input.len());
+    }
+    let mut out = vec![0f32; n * out_len];
+    out.par_chunks_mut(out_len)
+        .zip(input.par_chunks(in_len))
+        .for_each(|(dst, src)| f(src, dst));
+    Ok((n, out))
+}
+
 /// im2col as a candle op with a backward pass: (n, cin, h, w) to the patch matrices
 /// (n, k·k·cin, oh·ow) of [`Geometry::patches`], the images in parallel. Its gradient is
 /// [`Col2Im`].
@@ -383,19 +407,13 @@ impl CustomOp1 for Im2Col {
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let g = self.0;
         let input = cpu_values(storage, layout, self.name())?;
-        let n = input.len() / g.image_len();
-        if n * g.image_len() != input.len() {
-            candle_core::bail!(
-                "{}: {:?} is not images of {g:?}",
-                self.name(),
-                layout.dims()
-            );
-        }
-        let per = g.kk() * g.hw();
-        let mut cols = vec![0f32; n * per];
-        cols.par_chunks_mut(per)
-            .zip(input.par_chunks(g.image_len()))
-            .for_each(|(dst, img)| g.patches(img, dst));
+        let (n, cols) = per_image(
+            self.name(),
+            input,
+            g.image_len(),
+            g.kk() * g.hw(),
+            |img, dst| g.patches(img, dst),
+        )?;
         Ok((CpuStorage::F32(cols), Shape::from((n, g.kk(), g.hw()))))
     }
 
@@ -427,19 +445,13 @@ impl CustomOp1 for Col2Im {
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let g = self.0;
         let cols = cpu_values(storage, layout, self.name())?;
-        let per = g.kk() * g.hw();
-        let n = cols.len() / per;
-        if n * per != cols.len() {
-            candle_core::bail!(
-                "{}: {:?} is not patches of {g:?}",
-                self.name(),
-                layout.dims()
-            );
-        }
-        let mut img = vec![0f32; n * g.image_len()];
-        img.par_chunks_mut(g.image_len())
-            .zip(cols.par_chunks(per))
-            .for_each(|(dst, src)| g.add_patches(src, dst));
+        let (n, img) = per_image(
+            self.name(),
+            cols,
+            g.kk() * g.hw(),
+            g.image_len(),
+            |src, dst| g.add_patches(src, dst),
+        )?;
         Ok((CpuStorage::F32(img), Shape::from((n, g.cin, g.h, g.w))))
     }
 
