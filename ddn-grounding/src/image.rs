@@ -151,11 +151,7 @@ impl RgbImage {
 
     /// The area-averaging weights of a resize to `width` × `height`: the columns' spans,
     /// then the rows' ([`area_spans`]).
-    fn area_spans(
-        &self,
-        width: u32,
-        height: u32,
-    ) -> (Vec<(usize, Vec<f32>)>, Vec<(usize, Vec<f32>)>) {
+    fn area_spans(&self, width: u32, height: u32) -> (Spans, Spans) {
         let (sw, sh) = (
             self.width as f32 / width as f32,
             self.height as f32 / height as f32,
@@ -167,10 +163,14 @@ impl RgbImage {
     }
 }
 
+/// Per output pixel of one axis: the first input pixel it reads and the weights of the
+/// input pixels from there on.
+type Spans = Vec<(usize, Vec<f32>)>;
+
 /// The area-averaging weights of a resize along one axis: per output pixel, the first
 /// input pixel its footprint (`scale` input pixels wide) covers and the normalised
 /// overlap of each input pixel from there on.
-fn area_spans(n_out: u32, scale: f32, n_in: u32) -> Vec<(usize, Vec<f32>)> {
+fn area_spans(n_out: u32, scale: f32, n_in: u32) -> Spans {
     (0..n_out)
         .map(|o| {
             let (a, b) = (o as f32 * scale, (o as f32 + 1.0) * scale);
