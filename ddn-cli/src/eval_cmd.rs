@@ -90,6 +90,12 @@ pub struct EvalArgs {
     /// How `--agent ddn` acts (default: as its training run validated it).
     #[arg(long, value_enum)]
     acting: Option<crate::policy_cmd::ActingArg>,
+    /// A gate on `--agent ddn`'s Done, `score=S[,depth=D]` (beyond the paper): the policy's
+    /// Done stands only where some proposal has an attribute score of at least S (and a
+    /// predicted depth of at most D metres); otherwise the agent takes its most likely
+    /// move. Choose S and D with `ddn validate --done-gate` on validation houses.
+    #[arg(long, value_name = "GATE")]
+    done_gate: Option<ddn_policy::learned::DoneGate>,
     /// A selector run (`ddn train grounding`): every agent names its box at Done with its
     /// trained selector in the Done frame (the paper evaluates every method so). Default:
     /// CHECKPOINT/grounding when the --checkpoint folder holds one. Without one, each agent
@@ -309,16 +315,20 @@ fn ddn_models(
             text.id()
         );
     }
-    let models = Arc::new(DdnModels::new(
-        encoder,
-        spec.boxes,
-        policy,
-        texts.table()?,
-        spec.words.clone().map(Arc::new),
-        device,
-    )?);
+    let models = Arc::new(
+        DdnModels::new(
+            encoder,
+            spec.boxes,
+            policy,
+            texts.table()?,
+            spec.words.clone().map(Arc::new),
+            device,
+        )?
+        .with_done_gate(args.done_gate)
+        .with_context(|| format!("--done-gate for the policy of {}", dir.display()))?,
+    );
     let acting = args.acting.unwrap_or(spec.acting);
-    let name = match args
+    let mut name = match args
         .weights
         .strip_prefix("dagger-")
         .and_then(|r| r.strip_suffix("-best"))
@@ -330,6 +340,9 @@ fn ddn_models(
         ),
         None => spec.name,
     };
+    if let Some(g) = args.done_gate {
+        name = format!("{name} + Done gate ({g})");
+    }
     Ok(Some((
         (name, models, acting.acting()),
         crate::policy_cmd::checkpoint_fingerprint(dir, &args.weights)?,
@@ -433,6 +446,10 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     }
     if let Some(fp) = &houses_fp {
         identity["house_files"] = json!(fp);
+    }
+    // Only gated agents name a gate, so folders written before the gate resume.
+    if let Some(g) = args.done_gate {
+        identity["done_gate"] = json!(g);
     }
     // Only runs with a selector name one, so folders written before selectors resume.
     if let Some((_, fp)) = &grounding {

@@ -1550,6 +1550,10 @@ pub struct ValidateArgs {
     /// closed-loop validation acts by its --acting, greedy by default.
     #[arg(long, value_enum)]
     acting: Vec<ActingArg>,
+    /// Gates on the Done to compare (repeatable): `none`, or `score=S[,depth=D]` as
+    /// `ddn eval --done-gate` takes it. Default: none. Each way of acting runs with each.
+    #[arg(long, value_name = "GATE", value_parser = parse_gate)]
+    done_gate: Vec<Option<ddn_policy::learned::DoneGate>>,
     /// Frame size of the camera, square (16..=1024).
     #[arg(long, default_value_t = 300, value_parser = RangedU64ValueParser::<u32>::new().range(crate::eval_cmd::SIZES))]
     size: u32,
@@ -1560,6 +1564,15 @@ pub struct ValidateArgs {
     model: PathBuf,
     #[command(flatten)]
     dataset: DatasetArg,
+}
+
+/// `none` or a [`DoneGate`](ddn_policy::learned::DoneGate).
+fn parse_gate(s: &str) -> std::result::Result<Option<ddn_policy::learned::DoneGate>, String> {
+    if s == "none" {
+        Ok(None)
+    } else {
+        s.parse().map(Some)
+    }
 }
 
 pub fn validate(args: ValidateArgs) -> Result<()> {
@@ -1582,27 +1595,40 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
         args.seed,
     )?;
     let table = demand_table(&text, eps.iter().map(|e| e.demand.as_str()))?;
-    let models = Arc::new(DdnModels::new(
+    let models = DdnModels::new(
         enc,
         spec.boxes,
         policy,
         Arc::new(table),
         spec.words.clone().map(Arc::new),
         device,
-    )?);
+    )?;
+    let gates = if args.done_gate.is_empty() {
+        vec![None]
+    } else {
+        args.done_gate.clone()
+    };
+    // One set of models per gate (they share the encoder's and policy's weights).
+    let gated: Vec<(Option<ddn_policy::learned::DoneGate>, Arc<DdnModels>)> = gates
+        .iter()
+        .map(|&g| Ok((g, Arc::new(models.clone().with_done_gate(g)?))))
+        .collect::<Result<_>>()?;
     let camera = CameraConfig::with_size(args.size, args.size);
     out!(
-        "| {} ({}) acting | validation NSR | Done called | mean steps | MoveAhead | turns | looks | blocked moves | repeated blocks | positions | longest stay |",
+        "| {} ({}) acting | Done gate | validation NSR | Done called | mean steps | MoveAhead | turns | looks | blocked moves | repeated blocks | positions | longest stay |",
         spec.name,
         args.weights
     );
-    out!("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+    out!("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     let actings = if args.acting.is_empty() {
         vec![ActingArg::Greedy, ActingArg::Sample, ActingArg::SampleMoves]
     } else {
         args.acting.clone()
     };
-    for acting in actings {
+    for (acting, (gate, models)) in actings
+        .iter()
+        .flat_map(|a| gated.iter().map(move |g| (a, g)))
+    {
         let (nsr, rollouts) = closed_loop_rollouts(&eps, &houses, camera, |e| {
             DdnAgent::with_acting(
                 spec.name.clone(),
@@ -1611,12 +1637,13 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
                 ddn_dataset::hash::keyed_seed(0, &e.id),
             )
         })?;
+        let gate = gate.map_or_else(|| "none".to_owned(), |g| g.to_string());
         let b = Behaviour::of(&rollouts);
         let done = rollouts.iter().filter(|r| r.record.called_done).count();
         let steps: u32 = rollouts.iter().map(|r| r.record.steps).sum();
         let s = b.action_share;
         out!(
-            "| {acting:?} | {nsr:.3} | {done}/{} | {:.1} | {:.2} | {:.2} | {:.2} | {:.2} | {} | {:.1} | {:.1} |",
+            "| {acting:?} | {gate} | {nsr:.3} | {done}/{} | {:.1} | {:.2} | {:.2} | {:.2} | {:.2} | {} | {:.1} | {:.1} |",
             rollouts.len(),
             f64::from(steps) / rollouts.len().max(1) as f64,
             s[0],

@@ -1132,6 +1132,49 @@ fn train_policy_resumes_and_its_agent_evaluates() {
     };
     assert_eq!(greedy_row(&only), greedy_row(&stdout));
     assert!(!only.contains("| Sample |") && !only.contains("| SampleMoves |"));
+    // Done gates, compared beside no gate: one row each, the ungated one first and equal
+    // to the row above.
+    let o = validate(&[
+        "--acting",
+        "greedy",
+        "--done-gate",
+        "none",
+        "--done-gate",
+        "score=0.5,depth=1.5",
+    ]);
+    let (gated, stderr) = text(&o);
+    assert!(o.status.success(), "{stderr}");
+    assert!(
+        gated.contains("| Greedy | score=0.5,depth=1.5 |"),
+        "{gated}"
+    );
+    assert_eq!(greedy_row(&gated), greedy_row(&only));
+    // A gated evaluation names its gate in the table and in its identity; a bad gate is
+    // refused with what a gate is.
+    let eg = tmp.path().join("eval-gated");
+    let (code, stdout, stderr) = eval(
+        &eg,
+        &[
+            "--checkpoint",
+            c,
+            "--weights",
+            "bc-best",
+            "--done-gate",
+            "score=0.5,depth=1.5",
+        ],
+    );
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(
+        stdout.contains("| ddn + Done gate (score=0.5,depth=1.5) |"),
+        "{stdout}"
+    );
+    assert!(log(&eg, "run.json").contains("\"done_gate\""));
+    let (code, _, stderr) = eval(
+        &tmp.path().join("eval-bad-gate"),
+        &["--checkpoint", c, "--done-gate", "score=0.5,size=2"],
+    );
+    assert_eq!(code, Some(2), "{stderr}");
+    assert!(stderr.contains("the keys are score and depth"), "{stderr}");
     // A learning-curve point: the first 3 of the 6 trajectories, from the same feature
     // store; more than the set holds is refused by name.
     let half = tmp.path().join("first-3");

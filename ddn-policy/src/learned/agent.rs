@@ -4,6 +4,15 @@
 //! with the highest attribute score for the demand ([`AttributeArgmax`]); wrapped in
 //! [`Grounded`](crate::learned::grounding::Grounded) it names the one a trained selector
 //! picks.
+//!
+//! **Beyond the paper: the Done gate** ([`DoneGate`]). The agent's commonest failure is a
+//! Done where nothing satisfying is near: the policy judges the stop from the same step
+//! features as every move, and imitation labels a Done once a trajectory. A gate lets the
+//! policy's Done stand only where the frame holds a proposal whose attribute score under
+//! the demand, and (with a depth head) whose predicted depth, pass fixed thresholds;
+//! otherwise the agent takes the policy's most likely move. The gate reads the agent's own
+//! perception of the frame (no privileged fact), and its thresholds are chosen on
+//! validation houses (`ddn validate --done-gate`).
 
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -43,7 +52,8 @@ impl DemandFeatures for DemandTable {
 }
 
 /// What every DDN agent of a run shares: the encoder, the policy and what feeds it,
-/// checked against each other once, at [`DdnModels::new`].
+/// checked against each other once, at [`DdnModels::new`]. A clone shares the weights.
+#[derive(Clone)]
 pub struct DdnModels {
     encoder: StepEncoder,
     proposals: Proposals,
@@ -51,6 +61,7 @@ pub struct DdnModels {
     demands: Arc<dyn DemandFeatures>,
     words: Option<Arc<Vocabulary>>,
     device: Device,
+    gate: Option<DoneGate>,
 }
 
 impl DdnModels {
@@ -115,7 +126,28 @@ impl DdnModels {
             demands,
             words,
             device,
+            gate: None,
         })
+    }
+
+    /// The same models whose agents' Done must pass `gate` (None: the policy's Done
+    /// stands). Errors when the gate tests depth and the front end predicts none.
+    pub fn with_done_gate(mut self, gate: Option<DoneGate>) -> Result<DdnModels> {
+        if let Some(g) = &gate
+            && g.max_depth.is_some()
+            && !self.encoder.front_end().config().depth
+        {
+            return Err(PolicyError::Model(format!(
+                "the Done gate {g} tests the proposals' predicted depth, and this front end has no depth head; give the gate no depth= part"
+            )));
+        }
+        self.gate = gate;
+        Ok(self)
+    }
+
+    /// The gate on the agents' Done.
+    pub fn done_gate(&self) -> Option<DoneGate> {
+        self.gate
     }
 
     /// Frames to step features.
@@ -220,6 +252,8 @@ pub struct DdnAgent {
     last: Option<StepFeatures>,
     /// The previous-action input the policy read at the last step.
     last_prev: usize,
+    /// Dones the gate turned into moves this episode.
+    gated: u32,
 }
 
 impl DdnAgent {
@@ -247,7 +281,13 @@ impl DdnAgent {
             prev: START_ACTION,
             last: None,
             last_prev: START_ACTION,
+            gated: 0,
         }
+    }
+
+    /// How many of the policy's Dones the gate turned into moves since the last reset.
+    pub fn gated_dones(&self) -> u32 {
+        self.gated
     }
 
     /// The features of the last frame it acted on (proposals and their attribute scores).
@@ -276,6 +316,7 @@ impl Agent for DdnAgent {
         self.prev = START_ACTION;
         self.last = None;
         self.last_prev = START_ACTION;
+        self.gated = 0;
         Ok(())
     }
 
@@ -302,7 +343,7 @@ impl Agent for DdnAgent {
         };
         let (logits, next) = m.policy.step(&batch, state)?;
         let logits: Vec<f32> = logits.flatten_all()?.to_vec1()?;
-        let action = match self.acting {
+        let mut action = match self.acting {
             Acting::Greedy => greedy(&logits),
             Acting::Sample => sample(&logits, &mut self.rng),
             Acting::SampleMoves => match greedy(&logits) {
@@ -310,6 +351,17 @@ impl Agent for DdnAgent {
                 _ => sample(&logits[..Action::Done.index()], &mut self.rng),
             },
         };
+        if action == Action::Done
+            && let Some(gate) = m.gate
+            && !gate.admits(&features)
+        {
+            let moves = &logits[..Action::Done.index()];
+            action = match self.acting {
+                Acting::Greedy => greedy(moves),
+                Acting::Sample | Acting::SampleMoves => sample(moves, &mut self.rng),
+            };
+            self.gated += 1;
+        }
         self.state = Some(next);
         self.prev = action.index();
         self.last = Some(features);
@@ -358,4 +410,86 @@ pub fn sample(logits: &[f32], rng: &mut impl rand::Rng) -> Action {
         u -= pi;
     }
     Action::from_index(p.len() - 1).unwrap_or(Action::Done)
+}
+
+/// A check on the policy's Done (see the [module docs](self)): the Done stands only when
+/// some proposal of the frame has an attribute score of at least `min_score` and, when
+/// `max_depth` is set, a predicted depth (the median of the depth head's cells in its
+/// box's centre) of at most `max_depth` metres. Written and parsed as
+/// `score=0.5,depth=1.5` (`depth` optional).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct DoneGate {
+    /// The least attribute score of a proposal that lets Done stand (a cosine, -1..=1).
+    pub min_score: f32,
+    /// The farthest predicted depth, in metres, of such a proposal; None: no depth test.
+    pub max_depth: Option<f32>,
+}
+
+impl DoneGate {
+    /// Whether the Done of a step with features `f` stands.
+    pub fn admits(&self, f: &StepFeatures) -> bool {
+        f.scores
+            .iter()
+            .zip(&f.percept.proposals)
+            .any(|(&score, p)| {
+                score >= self.min_score
+                    && match self.max_depth {
+                        None => true,
+                        Some(d) => p.log_depth.is_some_and(|l| l.exp() <= d),
+                    }
+            })
+    }
+}
+
+impl std::fmt::Display for DoneGate {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "score={}", self.min_score)?;
+        if let Some(d) = self.max_depth {
+            write!(f, ",depth={d}")?;
+        }
+        Ok(())
+    }
+}
+
+impl std::str::FromStr for DoneGate {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<DoneGate, String> {
+        let mut score = None;
+        let mut depth = None;
+        for part in s.split(',') {
+            let (key, value) = part.split_once('=').ok_or_else(|| {
+                format!("{part:?} in {s:?} is not KEY=VALUE; a gate is score=S[,depth=D]")
+            })?;
+            let v: f32 = value
+                .trim()
+                .parse()
+                .map_err(|_| format!("{key}={value:?} in {s:?}: the value is not a number"))?;
+            match key.trim() {
+                "score" if (-1.0..=1.0).contains(&v) => score = Some(v),
+                "score" => {
+                    return Err(format!(
+                        "score={v} in {s:?}: an attribute score is a cosine, in -1..=1"
+                    ));
+                }
+                "depth" if v.is_finite() && v > 0.0 => depth = Some(v),
+                "depth" => {
+                    return Err(format!(
+                        "depth={v} in {s:?}: a depth is a positive number of metres"
+                    ));
+                }
+                other => {
+                    return Err(format!(
+                        "{other:?} in {s:?} is not a key of a gate; the keys are score and depth"
+                    ));
+                }
+            }
+        }
+        let min_score =
+            score.ok_or_else(|| format!("{s:?} has no score=S; a gate is score=S[,depth=D]"))?;
+        Ok(DoneGate {
+            min_score,
+            max_depth: depth,
+        })
+    }
 }

@@ -43,6 +43,12 @@
 //! exist in training only; acting never reads the head. Its weights are drawn after all
 //! others, so every other weight of a seed is that of the same policy without it.
 //!
+//! **Beyond the paper: the Done gate** ([`agent::DoneGate`]). At acting time only, a
+//! policy's Done can be made to stand only where the frame holds a proposal of high enough
+//! attribute score (and, with a depth head, near enough by its predicted depth); a refused
+//! Done becomes the policy's most likely move. It reads the agent's own perception, no
+//! privileged fact, and its thresholds are chosen with `ddn validate --done-gate`.
+//!
 //! **Sizes.** Preset `quick`: tokens of 64, one fusion layer, LSTM of 128 (0.39 M
 //! parameters); `paper`: tokens of 128, two fusion layers, LSTM of 256 (1.54 M). The paper's
 //! policy is wider, but a behaviour-cloning step of 16 trajectories costs about 0.2 s
@@ -58,7 +64,7 @@ pub mod store;
 pub mod train;
 pub mod words;
 
-pub use agent::{Acting, DdnAgent, DdnModels, DemandFeatures, DemandTable};
+pub use agent::{Acting, DdnAgent, DdnModels, DemandFeatures, DemandTable, DoneGate};
 pub use features::{SlotKind, StepEncoder, StepFeatures};
 pub use grounding::{Grounded, Grounder, Proposals};
 pub use model::{DdnPolicy, PolicyConfig, StepBatch, WordsConfig};

@@ -30,17 +30,7 @@ fn tiny_encoder(attribute: bool) -> StepEncoder {
 fn tiny_encoder_scored(attribute: bool, min_score: f32) -> StepEncoder {
     let dev = Device::Cpu;
     let mut rng = ChaCha8Rng::seed_from_u64(1);
-    let cfg = FrontEndConfig {
-        input: 32,
-        widths: [4, 8, 8],
-        neck: 4,
-        dim: 6,
-        k: 5,
-        min_score,
-        nms_iou: 1.0,
-        depth: true,
-    };
-    let (fe, _) = FrontEnd::init(&cfg, &dev, &mut rng).unwrap();
+    let (fe, _) = FrontEnd::init(&tiny_front_end(min_score, true), &dev, &mut rng).unwrap();
     let module = attribute.then(|| {
         let acfg = AttributeConfig {
             demand_dim: 6,
@@ -54,6 +44,21 @@ fn tiny_encoder_scored(attribute: bool, min_score: f32) -> StepEncoder {
         AttributeModule::init(&acfg, &dev, &mut rng).unwrap().0
     });
     StepEncoder::new(fe, module, &dev).unwrap()
+}
+
+/// A tiny front end (32 × 32 input, 6-d embeddings, 5 proposals) keeping peaks above
+/// `min_score`, with a depth head when `depth`.
+fn tiny_front_end(min_score: f32, depth: bool) -> FrontEndConfig {
+    FrontEndConfig {
+        input: 32,
+        widths: [4, 8, 8],
+        neck: 4,
+        dim: 6,
+        k: 5,
+        min_score,
+        nms_iou: 1.0,
+        depth,
+    }
 }
 
 /// The first 8 training houses.
@@ -556,4 +561,154 @@ fn dagger_rollouts_record_the_in_view_targets_of_the_poses_they_visit() {
     }
     eprintln!("{positives} of {steps} DAgger steps in view");
     assert!(positives > 0 && positives < steps, "{positives} of {steps}");
+}
+
+/// Tiny models on a quick policy (weights of seed 2) whose Done logit is pushed by
+/// `done_bias`, so the policy calls Done wherever it stands (+) or never (−).
+fn models_with_done_bias(table: &DemandTable, done_bias: f32) -> DdnModels {
+    let encoder = tiny_encoder(true);
+    let (policy, params) = ddn_policy::learned::DdnPolicy::init(
+        &PolicyConfig::quick(encoder.slot_dim(), 6, encoder.global_dim(), 5),
+        &Device::Cpu,
+        &mut ChaCha8Rng::seed_from_u64(2),
+    )
+    .unwrap();
+    let mut bias = vec![0f32; 6];
+    bias[ddn_sim_bridge::Action::Done.index()] = done_bias;
+    params
+        .get("head.bias")
+        .expect("the action head's bias")
+        .set(&candle_core::Tensor::from_vec(bias, 6, &Device::Cpu).unwrap())
+        .unwrap();
+    DdnModels::new(
+        encoder,
+        Proposals::Learned,
+        policy,
+        Arc::new(table.clone()),
+        None,
+        Device::Cpu,
+    )
+    .unwrap()
+}
+
+#[test]
+fn the_done_gate_turns_a_refused_done_into_the_policys_best_move() {
+    use ddn_policy::learned::DoneGate;
+    use ddn_policy::learned::prepare::closed_loop_rollouts;
+    let f = fixture();
+    let camera = CameraConfig::with_size(48, 48);
+    let table = demands(f.lists.episodes.iter().map(|e| e.demand.clone()), 6);
+    let eps: Vec<_> = f.lists.episodes.iter().take(2).cloned().collect();
+    let run = |models: DdnModels| {
+        let models = Arc::new(models);
+        closed_loop_rollouts(&eps, &f.houses, camera, |_| {
+            DdnAgent::new("ddn", models.clone())
+        })
+        .unwrap()
+        .1
+    };
+    let eager = models_with_done_bias(&table, 100.0);
+    let actions =
+        |rs: &[ddn_policy::Rollout]| rs.iter().map(|r| r.actions.clone()).collect::<Vec<_>>();
+
+    // Ungated, the eager policy stops at its first step.
+    for r in run(eager.clone()) {
+        assert!(
+            r.record.called_done && r.record.steps == 1,
+            "{:?}",
+            r.actions
+        );
+    }
+    // A gate every frame passes changes nothing.
+    let open: DoneGate = "score=-1".parse().unwrap();
+    assert_eq!(
+        actions(&run(eager.clone().with_done_gate(Some(open)).unwrap())),
+        actions(&run(eager.clone()))
+    );
+    // A gate no frame passes (depths are clamped to at least 0.1 m): the agent walks all
+    // its steps, and each step is the move the same policy takes when it never wants Done,
+    // so a refused Done becomes the policy's most likely move and nothing else changes.
+    let shut: DoneGate = "score=-1,depth=0.01".parse().unwrap();
+    let gated = run(eager.with_done_gate(Some(shut)).unwrap());
+    let never = run(models_with_done_bias(&table, -100.0));
+    for r in &gated {
+        assert!(!r.record.called_done);
+        assert_eq!(r.record.steps, 100);
+    }
+    assert_eq!(actions(&gated), actions(&never));
+}
+
+#[test]
+fn a_done_gate_reads_scores_and_depths_and_bad_gates_are_refused() {
+    use ddn_grounding::{Percept, Proposal};
+    use ddn_policy::learned::{DoneGate, StepFeatures};
+    let proposal = |log_depth| Proposal {
+        bbox: ddn_metrics::BBox::new(0.0, 0.0, 4.0, 4.0),
+        objectness: 0.9,
+        embedding: vec![0.0; 6],
+        log_depth,
+    };
+    let step = |scores: Vec<f32>, depths: Vec<Option<f32>>| StepFeatures {
+        slots: Vec::new(),
+        boxes: Vec::new(),
+        global: Vec::new(),
+        scores,
+        percept: Percept {
+            proposals: depths.into_iter().map(proposal).collect(),
+            global: Vec::new(),
+        },
+    };
+    let gate: DoneGate = "score=0.5,depth=1.5".parse().unwrap();
+    assert_eq!(gate.to_string(), "score=0.5,depth=1.5");
+    assert_eq!(gate.to_string().parse::<DoneGate>().unwrap(), gate);
+    let near = 1.0f32.ln();
+    let far = 2.0f32.ln();
+    // One proposal both high and near is enough; high-and-far plus low-and-near is not.
+    assert!(gate.admits(&step(vec![0.2, 0.6], vec![Some(far), Some(near)])));
+    assert!(!gate.admits(&step(vec![0.6, 0.2], vec![Some(far), Some(near)])));
+    // Without a predicted depth, a depth test fails and a score-only gate reads the score.
+    assert!(!gate.admits(&step(vec![0.9], vec![None])));
+    let scored: DoneGate = "score=0.5".parse().unwrap();
+    assert!(scored.admits(&step(vec![0.9], vec![None])));
+    assert!(!scored.admits(&step(vec![0.4], vec![None])));
+    // No proposals, no Done.
+    assert!(!scored.admits(&step(vec![], vec![])));
+
+    for (bad, says) in [
+        ("depth=1.5", "no score"),
+        ("score=2", "-1..=1"),
+        ("score=0.5,depth=-1", "positive number of metres"),
+        ("score=0.5,size=3", "the keys are score and depth"),
+        ("score=high", "not a number"),
+        ("score", "KEY=VALUE"),
+    ] {
+        let e = bad.parse::<DoneGate>().unwrap_err();
+        assert!(e.contains(says) && e.contains(bad), "{bad}: {e}");
+    }
+}
+
+#[test]
+fn a_depth_gate_is_refused_for_a_front_end_without_depth() {
+    let f = fixture();
+    let table = demands(f.lists.episodes.iter().map(|e| e.demand.clone()), 6);
+    let dev = Device::Cpu;
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let front_end = FrontEnd::init(&tiny_front_end(0.0, false), &dev, &mut rng).unwrap();
+    let encoder = StepEncoder::new(front_end.0, None, &dev).unwrap();
+    let models = Arc::unwrap_or_clone(tiny_models(encoder, Proposals::Learned, table));
+    let depth = "score=0.3,depth=1.5".parse().unwrap();
+    let e = models
+        .clone()
+        .with_done_gate(Some(depth))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("no depth head") && e.contains("depth=1.5"),
+        "{e}"
+    );
+    assert!(
+        models
+            .with_done_gate(Some("score=0.3".parse().unwrap()))
+            .is_ok()
+    );
 }
