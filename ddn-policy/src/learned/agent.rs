@@ -252,8 +252,6 @@ pub struct DdnAgent {
     last: Option<StepFeatures>,
     /// The previous-action input the policy read at the last step.
     last_prev: usize,
-    /// Dones the gate turned into moves this episode.
-    gated: u32,
 }
 
 impl DdnAgent {
@@ -281,13 +279,7 @@ impl DdnAgent {
             prev: START_ACTION,
             last: None,
             last_prev: START_ACTION,
-            gated: 0,
         }
-    }
-
-    /// How many of the policy's Dones the gate turned into moves since the last reset.
-    pub fn gated_dones(&self) -> u32 {
-        self.gated
     }
 
     /// The features of the last frame it acted on (proposals and their attribute scores).
@@ -316,7 +308,6 @@ impl Agent for DdnAgent {
         self.prev = START_ACTION;
         self.last = None;
         self.last_prev = START_ACTION;
-        self.gated = 0;
         Ok(())
     }
 
@@ -360,7 +351,6 @@ impl Agent for DdnAgent {
                 Acting::Greedy => greedy(moves),
                 Acting::Sample | Acting::SampleMoves => sample(moves, &mut self.rng),
             };
-            self.gated += 1;
         }
         self.state = Some(next);
         self.prev = action.index();

@@ -93,13 +93,23 @@ fn training_trajectories(
 
 /// A random quick policy over `encoder`'s slots, with `proposals` and `demands`.
 fn tiny_models(encoder: StepEncoder, proposals: Proposals, demands: DemandTable) -> Arc<DdnModels> {
-    let policy = ddn_policy::learned::DdnPolicy::init(
+    tiny_models_adjusted(encoder, proposals, demands, |_| {})
+}
+
+/// [`tiny_models`] with its policy's weights changed by `adjust` first.
+fn tiny_models_adjusted(
+    encoder: StepEncoder,
+    proposals: Proposals,
+    demands: DemandTable,
+    adjust: impl FnOnce(&ddn_attribute::nn::Params),
+) -> Arc<DdnModels> {
+    let (policy, params) = ddn_policy::learned::DdnPolicy::init(
         &PolicyConfig::quick(encoder.slot_dim(), 6, encoder.global_dim(), 5),
         &Device::Cpu,
         &mut ChaCha8Rng::seed_from_u64(2),
     )
-    .unwrap()
-    .0;
+    .unwrap();
+    adjust(&params);
     Arc::new(
         DdnModels::new(
             encoder,
@@ -563,32 +573,18 @@ fn dagger_rollouts_record_the_in_view_targets_of_the_poses_they_visit() {
     assert!(positives > 0 && positives < steps, "{positives} of {steps}");
 }
 
-/// Tiny models on a quick policy (weights of seed 2) whose Done logit is pushed by
-/// `done_bias`, so the policy calls Done wherever it stands (+) or never (−).
+/// [`tiny_models`] whose Done logit is pushed by `done_bias`, so the policy calls Done
+/// wherever it stands (+) or never (−).
 fn models_with_done_bias(table: &DemandTable, done_bias: f32) -> DdnModels {
-    let encoder = tiny_encoder(true);
-    let (policy, params) = ddn_policy::learned::DdnPolicy::init(
-        &PolicyConfig::quick(encoder.slot_dim(), 6, encoder.global_dim(), 5),
-        &Device::Cpu,
-        &mut ChaCha8Rng::seed_from_u64(2),
-    )
-    .unwrap();
     let mut bias = vec![0f32; 6];
     bias[ddn_sim_bridge::Action::Done.index()] = done_bias;
-    params
-        .get("head.bias")
-        .expect("the action head's bias")
-        .set(&candle_core::Tensor::from_vec(bias, 6, &Device::Cpu).unwrap())
-        .unwrap();
-    DdnModels::new(
-        encoder,
-        Proposals::Learned,
-        policy,
-        Arc::new(table.clone()),
-        None,
-        Device::Cpu,
-    )
-    .unwrap()
+    let models = tiny_models_adjusted(tiny_encoder(true), Proposals::Learned, table.clone(), |p| {
+        p.get("head.bias")
+            .expect("the action head's bias")
+            .set(&candle_core::Tensor::from_vec(bias, 6, &Device::Cpu).unwrap())
+            .unwrap();
+    });
+    Arc::unwrap_or_clone(models)
 }
 
 #[test]
