@@ -96,6 +96,11 @@ pub struct EvalArgs {
     /// move. Choose S and D with `ddn validate --done-gate` on validation houses.
     #[arg(long, value_name = "GATE")]
     done_gate: Option<ddn_policy::learned::DoneGate>,
+    /// The way of acting and the Done gate chosen on validation houses by `ddn validate
+    /// --out DIR` (its DIR/choice.json), for the same `--checkpoint` weights; instead of
+    /// `--acting` and `--done-gate`.
+    #[arg(long, value_name = "FILE", requires = "checkpoint", conflicts_with_all = ["acting", "done_gate"])]
+    choice: Option<PathBuf>,
     /// A selector run (`ddn train grounding`): every agent names its box at Done with its
     /// trained selector in the Done frame (the paper evaluates every method so). Default:
     /// CHECKPOINT/grounding when the --checkpoint folder holds one. Without one, each agent
@@ -349,8 +354,13 @@ fn ddn_models(
     )))
 }
 
-pub fn eval(args: EvalArgs) -> Result<()> {
+pub fn eval(mut args: EvalArgs) -> Result<()> {
     let t_start = std::time::Instant::now();
+    if let (Some(file), Some(dir)) = (&args.choice, &args.checkpoint) {
+        let (acting, gate) = crate::policy_cmd::Choice::read_for(file, dir, &args.weights)?;
+        args.acting = Some(acting);
+        args.done_gate = gate;
+    }
     let dataset = args.dataset.load()?;
     let mut cfg = EpisodeListConfig::new(&dataset);
     cfg.per_setting = args.episodes;

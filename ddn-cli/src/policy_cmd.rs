@@ -1562,8 +1562,69 @@ pub struct ValidateArgs {
     /// Face CLIP folder (config.json with text_config, model.safetensors, tokenizer.json).
     #[arg(long, value_name = "DIR", default_value = ddn_attribute::DEFAULT_MODEL_DIR)]
     model: PathBuf,
+    /// Also write the table as DIR/validation.json and the best row (the highest NSR; a
+    /// tie goes to the row listed first) as DIR/choice.json, which `ddn eval --choice`
+    /// reads: list `none` first to keep the ungated policy unless a gate beats it.
+    #[arg(long, value_name = "DIR")]
+    out: Option<PathBuf>,
     #[command(flatten)]
     dataset: DatasetArg,
+}
+
+/// What `ddn validate --out DIR` writes as `DIR/choice.json`: the way of acting and the
+/// Done gate with the best validation NSR, for the weights it was measured on.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Choice {
+    /// The policy run folder, as given.
+    pub checkpoint: String,
+    /// Which weights of it.
+    pub weights: String,
+    /// Their fingerprint ([`checkpoint_fingerprint`]): `ddn eval --choice` refuses other
+    /// weights.
+    pub weights_fingerprint: String,
+    pub acting: ActingArg,
+    /// `score=S[,depth=D]`, or None: no gate.
+    pub done_gate: Option<String>,
+    pub validation_nsr: f64,
+    pub episodes: usize,
+    pub seed: u64,
+}
+
+impl Choice {
+    /// Reads a `choice.json` and checks it was made for `dir`'s `weights`.
+    pub fn read_for(
+        path: &Path,
+        dir: &Path,
+        weights: &str,
+    ) -> Result<(ActingArg, Option<ddn_policy::learned::DoneGate>)> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read the choice {}", path.display()))?;
+        let c: Choice = serde_json::from_str(&text).with_context(|| {
+            format!(
+                "{}: not a choice of `ddn validate --out` (acting, done_gate, weights_fingerprint, ...)",
+                path.display()
+            )
+        })?;
+        let gate = match &c.done_gate {
+            None => None,
+            Some(g) => Some(
+                g.parse()
+                    .map_err(|e| anyhow::anyhow!("{}: done_gate {g:?}: {e}", path.display()))?,
+            ),
+        };
+        let fp = checkpoint_fingerprint(dir, weights)?;
+        if fp != c.weights_fingerprint || weights != c.weights {
+            bail!(
+                "{}: chosen for the {} weights of {} (fingerprint {}), but this run uses the {weights} weights of {} (fingerprint {fp}); run `ddn validate --out` on them",
+                path.display(),
+                c.weights,
+                c.checkpoint,
+                c.weights_fingerprint,
+                dir.display()
+            );
+        }
+        Ok((c.acting, gate))
+    }
 }
 
 /// `none` or a [`DoneGate`](ddn_policy::learned::DoneGate).
@@ -1625,6 +1686,8 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
     } else {
         args.acting.clone()
     };
+    let mut rows = Vec::new();
+    let mut best: Option<(f64, ActingArg, Option<String>)> = None;
     for (acting, (gate, models)) in actings
         .iter()
         .flat_map(|a| gated.iter().map(move |g| (a, g)))
@@ -1637,11 +1700,25 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
                 ddn_dataset::hash::keyed_seed(0, &e.id),
             )
         })?;
-        let gate = gate.map_or_else(|| "none".to_owned(), |g| g.to_string());
+        let gate_str = gate.map(|g| g.to_string());
+        // The f32 share as its shortest decimal (0.05, not 0.0500000007).
+        let nsr: f64 = nsr.to_string().parse().unwrap_or(f64::from(nsr));
+        if best.as_ref().is_none_or(|(b, _, _)| nsr > *b) {
+            best = Some((nsr, *acting, gate_str.clone()));
+        }
+        let gate = gate_str.unwrap_or_else(|| "none".to_owned());
         let b = Behaviour::of(&rollouts);
         let done = rollouts.iter().filter(|r| r.record.called_done).count();
         let steps: u32 = rollouts.iter().map(|r| r.record.steps).sum();
         let s = b.action_share;
+        rows.push(json!({
+            "acting": acting,
+            "done_gate": gate,
+            "validation_nsr": nsr,
+            "done_called": done,
+            "episodes": rollouts.len(),
+            "mean_steps": f64::from(steps) / rollouts.len().max(1) as f64,
+        }));
         out!(
             "| {acting:?} | {gate} | {nsr:.3} | {done}/{} | {:.1} | {:.2} | {:.2} | {:.2} | {:.2} | {} | {:.1} | {:.1} |",
             rollouts.len(),
@@ -1653,6 +1730,41 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
             b.repeated_blocked,
             b.distinct_positions,
             b.longest_stay
+        );
+    }
+    if let (Some(dir), Some((nsr, acting, gate))) = (&args.out, best) {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        let choice = Choice {
+            checkpoint: args.checkpoint.display().to_string(),
+            weights: args.weights.clone(),
+            weights_fingerprint: checkpoint_fingerprint(&args.checkpoint, &args.weights)?,
+            acting,
+            done_gate: gate,
+            validation_nsr: nsr,
+            episodes: eps.len(),
+            seed: args.seed,
+        };
+        let table = json!({
+            "checkpoint": choice.checkpoint,
+            "weights": choice.weights,
+            "episodes": eps.len(),
+            "seed": args.seed,
+            "seconds": t0.elapsed().as_secs_f64(),
+            "rows": rows,
+        });
+        write_atomic(
+            &dir.join("validation.json"),
+            &serde_json::to_string_pretty(&table)?,
+        )?;
+        write_atomic(
+            &dir.join("choice.json"),
+            &serde_json::to_string_pretty(&choice)?,
+        )?;
+        note!(
+            "chose {:?} acting, Done gate {} (validation NSR {nsr:.3}): {}",
+            acting,
+            choice.done_gate.as_deref().unwrap_or("none"),
+            dir.join("choice.json").display()
         );
     }
     note!(

@@ -581,24 +581,63 @@ fn stages(cfg: &Config, dir: &Path) -> Result<Vec<Stage>> {
     for b in baselines.iter().filter(|b| *b != "random") {
         eval_rows.push((b.clone(), vec!["--agent".to_owned(), b.clone()], None));
     }
-    // An evaluation of `agent` with the selector (the table's rows and the curve's points).
-    let eval_stage = |name: &str, agent: Vec<String>, policy: Option<&str>| -> Result<Stage> {
+    // The Done gates to choose among on validation houses (none: no gate stage).
+    let gates = cfg.list("gate", "done_gate")?;
+    // The gate stage of a learned row: `ddn validate` over the gates, writing the choice
+    // its evaluation acts by.
+    let gate_stage = |name: &str, policy: &str| -> Result<Stage> {
+        let mut rest = vec![
+            "--checkpoint".to_owned(),
+            p(policy),
+            "--acting".to_owned(),
+            cfg.str_of("policy", "acting")?,
+        ];
+        rest.extend(cfg.flags("gate", &["done_gate"])?);
+        for g in &gates {
+            rest.extend(["--done-gate".to_owned(), g.clone()]);
+        }
+        rest.extend(common(true, true, true)?);
+        Ok(stage(
+            name,
+            "gate",
+            line(&["validate"], name, &[], rest),
+            &[policy],
+            true,
+        ))
+    };
+    // An evaluation of `agent` with the selector (the table's rows and the curve's points),
+    // a learned one acting by its gate stage's choice when there is one.
+    let eval_stage = |name: &str, agent: Vec<String>, policy: Option<&str>| -> Result<Vec<Stage>> {
         let mut rest = agent;
+        let mut out = Vec::new();
+        let mut after = vec!["grounding".to_owned()];
+        if let Some(policy) = policy {
+            after.push(policy.to_owned());
+            if !gates.is_empty() {
+                let gate = name.replacen("eval", "gate", 1);
+                out.push(gate_stage(&gate, policy)?);
+                rest.extend([
+                    "--choice".to_owned(),
+                    dir.join(&gate).join("choice.json").display().to_string(),
+                ]);
+                after.push(gate);
+            }
+        }
         rest.extend(["--grounding".to_owned(), p("grounding")]);
         rest.extend(cfg.flags("eval", &["baselines", "save_episodes"])?);
         rest.extend(common(true, false, true)?);
-        let mut after = vec!["grounding"];
-        after.extend(policy);
-        Ok(stage(
+        let after: Vec<&str> = after.iter().map(String::as_str).collect();
+        out.push(stage(
             name,
             "eval",
             line(&["eval"], name, &[], rest),
             &after,
             true,
-        ))
+        ));
+        Ok(out)
     };
     for (row, agent, policy) in eval_rows {
-        out.push(eval_stage(
+        out.extend(eval_stage(
             &format!("eval/{row}"),
             agent,
             policy.as_deref(),
@@ -616,7 +655,7 @@ fn stages(cfg: &Config, dir: &Path) -> Result<Vec<Stage>> {
                 "--checkpoint".to_owned(),
                 p(&policy),
             ];
-            out.push(eval_stage(&name, agent, Some(&policy))?);
+            out.extend(eval_stage(&name, agent, Some(&policy))?);
             plot.extend(["--point".to_owned(), format!("{n}={}", p(&name))]);
             after.push(name);
         }
@@ -767,7 +806,21 @@ fn expected_s(st: &Stage, cfg: &Config, last: Option<&StageRecord>) -> f64 {
         "curve" if st.name.starts_with("curve/eval") => {
             5.0 + 0.3 * 4.0 * i("eval", "episodes") * i("eval", "seeds")
         }
+        "curve" if st.name.starts_with("curve/gate") => {
+            5.0 + 0.45
+                * i("gate", "episodes")
+                * cfg
+                    .list("gate", "done_gate")
+                    .map_or(1.0, |g| g.len() as f64)
+        }
         "curve" => 1.0,
+        "gate" => {
+            5.0 + 0.45
+                * i("gate", "episodes")
+                * cfg
+                    .list("gate", "done_gate")
+                    .map_or(1.0, |g| g.len() as f64)
+        }
         "grounding" => 10.0 + 0.05 * i("grounding", "episodes") * i("grounding", "epochs") / 15.0,
         "eval" => {
             let n = 4.0 * i("eval", "episodes") * i("eval", "seeds");
@@ -1197,6 +1250,54 @@ fn report(dir: &Path, plan: &[Stage], cfg: &Config, preset: &str) -> Result<Stri
             );
         }
     }
+    let gates: Vec<&Stage> = plan.iter().filter(|s| s.table == "gate").collect();
+    if !gates.is_empty() {
+        let _ = writeln!(
+            r,
+            "\nThe Done gate of each learned row (`gate.done_gate`, beyond the paper), chosen by closed-loop NSR on validation-house episodes (`ddn validate`; a tie goes to the gate listed first):\n\n| stage | validation episodes | chosen gate | its validation NSR | every gate's |\n|---|---:|---|---:|---|"
+        );
+        for st in gates {
+            let d = dir.join(&st.name);
+            let (Some(c), Some(v)) = (
+                read_json(&d.join("choice.json")),
+                read_json(&d.join("validation.json")),
+            ) else {
+                continue;
+            };
+            let all: Vec<String> = v
+                .get("rows")
+                .and_then(serde_json::Value::as_array)
+                .into_iter()
+                .flatten()
+                .map(|row| {
+                    format!(
+                        "{} {:.3}",
+                        row.get("done_gate")
+                            .and_then(serde_json::Value::as_str)
+                            .unwrap_or("?"),
+                        row.get("validation_nsr")
+                            .and_then(serde_json::Value::as_f64)
+                            .unwrap_or(f64::NAN)
+                    )
+                })
+                .collect();
+            let _ = writeln!(
+                r,
+                "| {} | {} | {} | {:.3} | {} |",
+                st.name,
+                c.get("episodes")
+                    .and_then(serde_json::Value::as_u64)
+                    .unwrap_or(0),
+                c.get("done_gate")
+                    .and_then(serde_json::Value::as_str)
+                    .unwrap_or("none"),
+                c.get("validation_nsr")
+                    .and_then(serde_json::Value::as_f64)
+                    .unwrap_or(f64::NAN),
+                all.join(", ")
+            );
+        }
+    }
     let _ = writeln!(r);
     r.extend(image_line(
         dir,
@@ -1287,6 +1388,108 @@ mod tests {
             args.contains("--boxes segmentation") && !args.contains("--ablation"),
             "{args}"
         );
+    }
+
+    #[test]
+    fn each_learned_row_acts_by_a_gate_chosen_on_validation_houses() {
+        let paper = Config::preset(PresetArg::Paper).unwrap();
+        let plan = stages(&paper, Path::new("D")).unwrap();
+        let st = |n: &str| {
+            plan.iter()
+                .find(|s| s.name == n)
+                .unwrap_or_else(|| panic!("no stage {n}"))
+        };
+        // Every learned row and curve point has its gate stage, validating its own weights
+        // over every listed gate; the baselines have none.
+        for (gate, policy, eval) in [
+            ("gate/ddn", "policy/ddn", "eval/ddn"),
+            ("gate/ddn-dagger", "policy/ddn-dagger", "eval/ddn-dagger"),
+            (
+                "gate/no-text-encoder",
+                "policy/no-text-encoder",
+                "eval/no-text-encoder",
+            ),
+            ("curve/gate-1000", "curve/policy-1000", "curve/eval-1000"),
+        ] {
+            let g = st(gate);
+            let line = g.argv.join(" ");
+            assert!(
+                line.starts_with("validate --out D/gate")
+                    || line.starts_with("validate --out D/curve/gate"),
+                "{line}"
+            );
+            assert!(
+                line.contains(&format!("--checkpoint D/{policy} ")),
+                "{line}"
+            );
+            assert!(
+                line.contains("--episodes 200") && line.contains("--acting greedy"),
+                "{line}"
+            );
+            assert!(
+                line.contains(
+                    "--done-gate none --done-gate score=0.7,depth=1 --done-gate score=0.8,depth=1"
+                ),
+                "{line}"
+            );
+            assert_eq!(g.after, vec![policy.to_owned()]);
+            let e = st(eval);
+            assert!(
+                e.argv
+                    .join(" ")
+                    .contains(&format!("--choice D/{gate}/choice.json")),
+                "{:?}",
+                e.argv
+            );
+            assert!(e.after.contains(&gate.to_owned()), "{:?}", e.after);
+            let at = |n: &str| plan.iter().position(|s| s.name == n).unwrap();
+            assert!(at(gate) < at(eval) && at(policy) < at(gate));
+        }
+        assert!(
+            !plan
+                .iter()
+                .any(|s| s.name == "gate/random" || s.name == "gate/oracle")
+        );
+        assert!(!st("eval/random").argv.contains(&"--choice".to_owned()));
+
+        // A changed gate setting reruns the gate stages and the learned rows' evaluations
+        // (and the curve drawn from them), nothing else.
+        let mut changed = paper.clone();
+        changed.apply_set("gate.episodes=100").unwrap();
+        let before = fingerprints(&plan);
+        let after = fingerprints(&stages(&changed, Path::new("D")).unwrap());
+        let moved: Vec<&str> = plan
+            .iter()
+            .zip(before.iter().zip(&after))
+            .filter(|(_, (b, a))| b.1 != a.1)
+            .map(|(s, _)| s.name.as_str())
+            .collect();
+        assert!(
+            moved
+                .iter()
+                .all(|n| n.contains("gate") || n.contains("eval") || *n == "curve/plot"),
+            "{moved:?}"
+        );
+        assert!(
+            moved.contains(&"eval/ddn") && !moved.contains(&"eval/random"),
+            "{moved:?}"
+        );
+
+        // No gates: no gate stage, and the rows act by their training run's settings.
+        let mut none = paper.clone();
+        none.apply_set("gate.done_gate=[]").unwrap();
+        let plan = stages(&none, Path::new("D")).unwrap();
+        assert!(!plan.iter().any(|s| s.table == "gate"));
+        assert!(!plan.iter().any(|s| s.argv.contains(&"--choice".to_owned())));
+
+        // A bad gate is refused before anything runs, naming the key.
+        let mut bad = Config::preset(PresetArg::Quick).unwrap();
+        bad.apply_set("gate.done_gate=[\"none\", \"score=2\"]")
+            .unwrap();
+        let e = check_stages(&bad, &stages(&bad, Path::new("D")).unwrap())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("gate.done_gate") && e.contains("score=2"), "{e}");
     }
 
     #[test]

@@ -1175,6 +1175,77 @@ fn train_policy_resumes_and_its_agent_evaluates() {
     );
     assert_eq!(code, Some(2), "{stderr}");
     assert!(stderr.contains("the keys are score and depth"), "{stderr}");
+    // `validate --out` writes every row and the best one; `eval --choice` acts by it, for
+    // the weights it was made for only.
+    let chosen = tmp.path().join("gate");
+    let o = validate(&[
+        "--acting",
+        "greedy",
+        "--done-gate",
+        "none",
+        "--done-gate",
+        "score=0.5,depth=1.5",
+        "--out",
+        chosen.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o).1);
+    let choice: serde_json::Value = serde_json::from_str(&log(&chosen, "choice.json")).unwrap();
+    let table: serde_json::Value = serde_json::from_str(&log(&chosen, "validation.json")).unwrap();
+    let rows = table["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 2, "{table}");
+    let best = rows
+        .iter()
+        .map(|r| r["validation_nsr"].as_f64().unwrap())
+        .fold(f64::MIN, f64::max);
+    assert_eq!(choice["validation_nsr"].as_f64(), Some(best), "{choice}");
+    let first_best = rows
+        .iter()
+        .find(|r| r["validation_nsr"].as_f64() == Some(best))
+        .unwrap();
+    assert_eq!(
+        choice["done_gate"].as_str().unwrap_or("none"),
+        first_best["done_gate"].as_str().unwrap(),
+        "a tie goes to the row listed first: {choice}"
+    );
+    assert_eq!(choice["weights"], "bc-best");
+    let file = chosen.join("choice.json");
+    let file = file.to_str().unwrap();
+    let ec = tmp.path().join("eval-chosen");
+    let (code, stdout, stderr) = eval(
+        &ec,
+        &["--checkpoint", c, "--weights", "bc-best", "--choice", file],
+    );
+    assert_eq!(code, Some(0), "{stderr}");
+    match choice["done_gate"].as_str() {
+        Some(g) => assert!(
+            stdout.contains(&format!("| ddn + Done gate ({g}) |")),
+            "{stdout}"
+        ),
+        None => assert!(!log(&ec, "run.json").contains("done_gate"), "{stdout}"),
+    }
+    // Other weights, or a gate beside the choice, are refused.
+    let (code, _, stderr) = eval(
+        &tmp.path().join("eval-chosen-other"),
+        &["--checkpoint", c, "--weights", "best", "--choice", file],
+    );
+    assert_eq!(code, Some(1), "{stderr}");
+    assert!(
+        stderr.contains("choice.json") && stderr.contains("chosen for the bc-best weights"),
+        "{stderr}"
+    );
+    let (code, _, stderr) = eval(
+        &tmp.path().join("eval-chosen-gated"),
+        &[
+            "--checkpoint",
+            c,
+            "--choice",
+            file,
+            "--done-gate",
+            "score=0.5",
+        ],
+    );
+    assert_eq!(code, Some(2), "{stderr}");
+    assert!(stderr.contains("--done-gate"), "{stderr}");
     // A learning-curve point: the first 3 of the 6 trajectories, from the same feature
     // store; more than the set holds is refused by name.
     let half = tmp.path().join("first-3");
@@ -1652,6 +1723,7 @@ fn run_builds_every_stage_skips_what_is_done_and_reruns_what_changed() {
         "eval.houses=4",
         "eval.save_episodes=1",
         "eval.baselines=[\"random\"]",
+        "gate.episodes=2",
         "run.size=64",
     ];
     let run = |extra: &[&str]| -> (String, String) {
@@ -1668,15 +1740,17 @@ fn run_builds_every_stage_skips_what_is_done_and_reruns_what_changed() {
     };
     let (stdout, stderr) = run(&[]);
     assert!(
-        stdout.contains("| random |") && stdout.contains("| ddn |"),
+        stdout.contains("| random |") && stdout.contains("| ddn "),
         "{stdout}"
     );
-    assert!(stderr.contains("[8/8] eval/ddn: done"), "{stderr}");
+    assert!(stderr.contains("[9/9] eval/ddn: done"), "{stderr}");
     for f in [
         "config.toml",
         "report.md",
         "results.json",
         "collect/stage.json",
+        "gate/ddn/choice.json",
+        "gate/ddn/validation.json",
         "eval/ddn/stage.json",
     ] {
         assert!(dir.join(f).is_file(), "{f}");
@@ -1684,13 +1758,29 @@ fn run_builds_every_stage_skips_what_is_done_and_reruns_what_changed() {
     let report = std::fs::read_to_string(dir.join("report.md")).unwrap();
     for part in [
         "## Results",
-        "| ddn |",
+        "| ddn ",
         "## Stages",
         "attribute/loss.png",
         "grounding/curves.png",
         "_map.png",
+        "| gate/ddn | 2 |",
     ] {
         assert!(report.contains(part), "{part} not in the report:\n{report}");
+    }
+    // The ddn row acts by the gate stage's choice, made on validation houses for its
+    // weights, and names its gate when one was chosen.
+    let choice: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("gate/ddn/choice.json")).unwrap())
+            .unwrap();
+    let eval_run: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("eval/ddn/run.json")).unwrap())
+            .unwrap();
+    match choice["done_gate"].as_str() {
+        None => assert!(eval_run.get("done_gate").is_none(), "{eval_run}"),
+        Some(g) => assert!(
+            stdout.contains(&format!("| ddn + Done gate ({g}) |")),
+            "{stdout}"
+        ),
     }
     // The features stage in two shards into another store folder: the same files.
     let stage: serde_json::Value =
@@ -1735,7 +1825,7 @@ fn run_builds_every_stage_skips_what_is_done_and_reruns_what_changed() {
         stderr
             .matches("done before with these settings, skipped")
             .count(),
-        8,
+        9,
         "{stderr}"
     );
     // One evaluation setting changed: only the evaluation stages run again.
@@ -1744,7 +1834,7 @@ fn run_builds_every_stage_skips_what_is_done_and_reruns_what_changed() {
         stderr
             .matches("done before with these settings, skipped")
             .count(),
-        6,
+        7,
         "{stderr}"
     );
     assert!(
