@@ -53,15 +53,17 @@ fn benches(c: &mut Criterion) {
     let frames: Vec<(RgbImage, Vec<Target>)> = (0..32).map(|_| frame(&mut rng)).collect();
     let images: Vec<RgbImage> = frames.iter().map(|f| f.0.clone()).collect();
 
+    // The front end as the agents perceive with it: a frozen snapshot (the same bits).
+    let frozen = fe.frozen().expect("frozen front end");
     let mut g = c.benchmark_group("front_end");
     g.sample_size(20);
     g.throughput(Throughput::Elements(1));
     g.bench_function("one_300px_frame", |b| {
-        b.iter(|| black_box(fe.perceive(&images[0]).expect("percept")))
+        b.iter(|| black_box(frozen.perceive(&images[0]).expect("percept")))
     });
     g.throughput(Throughput::Elements(32));
     g.bench_function("batch_of_32_300px_frames", |b| {
-        b.iter(|| black_box(fe.perceive_batch(&images).expect("percepts")))
+        b.iter(|| black_box(frozen.perceive_batch(&images).expect("percepts")))
     });
     g.finish();
 

@@ -289,6 +289,33 @@ impl FrontEnd {
         self
     }
 
+    /// A snapshot for inference: every layer [frozen](Conv2d::frozen) (copies outside any
+    /// gradient graph, the convolutions' weights laid out once in their patch order), so
+    /// [`FrontEnd::infer`] and perceiving give the same bits at less cost. Later updates of
+    /// this network's variables do not reach it.
+    pub fn frozen(&self) -> Result<FrontEnd> {
+        let conv = |c: &Conv2d| c.frozen();
+        let b = &self.backbone;
+        Ok(FrontEnd {
+            cfg: self.cfg.clone(),
+            backbone: [
+                conv(&b[0])?,
+                conv(&b[1])?,
+                conv(&b[2])?,
+                conv(&b[3])?,
+                conv(&b[4])?,
+            ],
+            refine: conv(&self.refine)?,
+            neck: conv(&self.neck)?,
+            hidden: conv(&self.hidden)?,
+            heat: conv(&self.heat)?,
+            boxes: conv(&self.boxes)?,
+            embed: self.embed.frozen()?,
+            depth: self.depth.as_ref().map(conv).transpose()?,
+            device: self.device.clone(),
+        })
+    }
+
     /// The sizes.
     pub fn config(&self) -> &FrontEndConfig {
         &self.cfg
@@ -683,6 +710,26 @@ mod tests {
             assert_eq!(a.dims(), b.dims());
             assert!(bits(a) == bits(b), "head {i} differs");
         }
+        // The frozen snapshot the agents perceive with: the same heads and proposals.
+        let frozen = fe.frozen().unwrap();
+        let c = frozen.infer(&x).unwrap();
+        for (i, (a, c)) in [
+            (&a.heat_logits, &c.heat_logits),
+            (&a.ltrb, &c.ltrb),
+            (&a.coarse, &c.coarse),
+            (&a.global, &c.global),
+            (a.depth.as_ref().unwrap(), c.depth.as_ref().unwrap()),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            assert!(
+                bits(a) == bits(c),
+                "head {i} of the frozen front end differs"
+            );
+        }
+        let img = image(3, 300, 300);
+        assert_eq!(fe.perceive(&img).unwrap(), frozen.perceive(&img).unwrap());
     }
 
     #[test]

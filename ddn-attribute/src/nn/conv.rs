@@ -32,6 +32,9 @@ pub struct Conv2d {
     b: Tensor,
     stride: usize,
     padding: usize,
+    /// A [frozen](Conv2d::frozen) layer's weight in the patch order (out, ky·kx·in) and
+    /// its bias, laid out once instead of every frame.
+    patch: Option<(Tensor, Vec<f32>)>,
 }
 
 impl Conv2d {
@@ -73,6 +76,37 @@ impl Conv2d {
             b,
             stride,
             padding: (k - 1) / 2,
+            patch: None,
+        })
+    }
+
+    /// A snapshot for inference: copies of the weight and bias outside any gradient graph,
+    /// with the weight also kept in the patch order of [`Conv2d::forward_inference`] (the
+    /// same values, so the same bits), which that path otherwise lays out on every call
+    /// (about 9% of a front-end frame, measured). Later updates of the original's variables
+    /// do not reach it.
+    pub fn frozen(&self) -> Result<Conv2d> {
+        let w = self.w.copy()?.detach();
+        let b = self.b.copy()?.detach();
+        let [cout, cin, k, _] = *w.dims() else {
+            unreachable!("a convolution's weight is (out, in, k, k)")
+        };
+        let patch = with_cpu_f32(&b, <[f32]>::to_vec)?
+            .map(|bias| -> Result<(Tensor, Vec<f32>)> {
+                let weight = w
+                    .permute((0, 2, 3, 1))?
+                    .reshape((cout, k * k * cin))?
+                    .contiguous()?
+                    .detach();
+                Ok((weight, bias))
+            })
+            .transpose()?;
+        Ok(Conv2d {
+            w,
+            b,
+            stride: self.stride,
+            padding: self.padding,
+            patch,
         })
     }
 
@@ -181,12 +215,19 @@ impl Conv2d {
             return Ok(None);
         };
         let (k, cout) = (g.k, self.out_channels());
-        let Some(bias) = with_cpu_f32(&self.b, <[f32]>::to_vec)? else {
-            return Ok(None);
+        let laid_out;
+        let (weight, bias) = match &self.patch {
+            Some((w, b)) => (w, b.as_slice()),
+            None => {
+                let Some(bias) = with_cpu_f32(&self.b, <[f32]>::to_vec)? else {
+                    return Ok(None);
+                };
+                laid_out = (self.patch_weight(&g)?.detach(), bias);
+                (&laid_out.0, laid_out.1.as_slice())
+            }
         };
         let (kk, hw) = (g.kk(), g.hw());
         let device = x.device();
-        let weight = self.patch_weight(&g)?.detach();
         // One image: its patches, the product, the bias and the ReLU.
         let one = |img: &[f32]| -> Result<Vec<f32>> {
             let cols = if k == 1 {
@@ -200,7 +241,7 @@ impl Conv2d {
             let y = weight.matmul(&Tensor::from_vec(cols, (kk, hw), device)?)?;
             let mut out = Vec::with_capacity(cout * hw);
             with_cpu_f32(&y, |y| {
-                for (row, &b) in y.chunks_exact(hw).zip(&bias) {
+                for (row, &b) in y.chunks_exact(hw).zip(bias) {
                     if relu {
                         out.extend(row.iter().map(|&v| (v + b).max(0f32)));
                     } else {
@@ -700,6 +741,12 @@ mod tests {
                     bits(&got) == bits(&want),
                     "case {i} (relu {relu}): other bits"
                 );
+                // A frozen snapshot (its weights laid out once): the same bits.
+                let frozen = conv.frozen().unwrap().forward_inference(&x, relu).unwrap();
+                assert!(
+                    bits(&frozen) == bits(&want),
+                    "case {i} (relu {relu}): the frozen layer gives other bits"
+                );
             }
         }
         // Not contiguous: the same numbers.
@@ -712,6 +759,21 @@ mod tests {
             conv.forward_inference(&random(&[1, 4, 6, 6], &mut rng), true)
                 .is_err()
         );
+    }
+
+    #[test]
+    fn a_frozen_layer_keeps_its_weights_when_the_original_trains() {
+        let mut rng = ChaCha8Rng::seed_from_u64(13);
+        let mut p = Params::new(&Device::Cpu);
+        let conv = Conv2d::new(p.pp("f"), 3, 4, 3, 1, &mut rng).unwrap();
+        let x = random(&[1, 3, 6, 6], &mut rng);
+        let before = bits(&conv.forward_inference(&x, false).unwrap());
+        let frozen = conv.frozen().unwrap();
+        for v in p.vars().values() {
+            v.set(&(v.as_tensor() * 2.0).unwrap()).unwrap();
+        }
+        assert!(bits(&conv.forward_inference(&x, false).unwrap()) != before);
+        assert!(bits(&frozen.forward_inference(&x, false).unwrap()) == before);
     }
 
     #[test]

@@ -60,8 +60,9 @@ pub struct StepEncoder {
 
 impl StepEncoder {
     /// Attribute slots when `module` is given, embedding slots when not. The module's
-    /// object slot must take the front end's embeddings. The encoder keeps a
-    /// [frozen](AttributeModule::frozen) snapshot of the module.
+    /// object slot must take the front end's embeddings. The encoder keeps
+    /// [frozen](AttributeModule::frozen) snapshots of the module and the
+    /// [front end](FrontEnd::frozen).
     pub fn new(
         front_end: FrontEnd,
         module: Option<AttributeModule>,
@@ -88,6 +89,9 @@ impl StepEncoder {
         // A snapshot: the same bits as the module, without a gradient graph and with its
         // weights kept transposed (`AttributeModule::frozen`).
         let module = module.as_ref().map(AttributeModule::frozen).transpose()?;
+        // The front end too (`FrontEnd::frozen`: the same bits, its convolutions' weights
+        // laid out once).
+        let front_end = front_end.frozen()?;
         Ok(StepEncoder {
             front_end,
             module,
