@@ -16,7 +16,7 @@ use ddn_dataset::ObjectType;
 use ddn_dataset::hash::{FNV_OFFSET, fnv64_words};
 use ddn_dataset::io::{DirLock, check_identity};
 use ddn_grounding::depth::depth_scores;
-use ddn_grounding::eval::{GroundTruth, PerceptionScores, nearest_type, score};
+use ddn_grounding::eval::{GroundTruth, PerceptionScores, miss_reasons, nearest_type, score};
 use ddn_grounding::loss::Target;
 use ddn_grounding::train::{PerceptionTrainConfig, PerceptionTrainer, TrainingSet};
 use ddn_grounding::transfer::{TransferScore, score_transfer, transfer_queries};
@@ -292,6 +292,19 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
     let test_houses = houses(test_cfg.split, test_cfg.houses)?;
     let test = sample_frames(&test_houses, &test_cfg, args.eval_frames)?;
     let fe = trainer.front_end();
+    // The same heads decoded with no limit on the proposals' number (`kept`), and with no
+    // score floor or suppression either (`open`): where the misses are lost.
+    let decoding = |min_score: f32, nms_iou: f32| FrontEndConfig {
+        k: MISS_K,
+        min_score,
+        nms_iou,
+        ..fe.config().clone()
+    };
+    let unlimited = fe
+        .clone()
+        .with_decoding(decoding(fe.config().min_score, fe.config().nms_iou));
+    let open = fe.clone().with_decoding(decoding(0.0, 1.0));
+    let (mut kept, mut peaks) = (Vec::new(), Vec::new());
     // One forward pass a chunk gives the learned proposals and the segmentation-proposal
     // upper bound (privileged: the true boxes, embedded by the same head).
     let mut percepts = Vec::with_capacity(test.len());
@@ -305,6 +318,8 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
             .collect();
         let heads = fe.infer(&fe.input_tensor(&images)?)?;
         percepts.extend(fe.percepts(&heads, &images)?);
+        kept.extend(unlimited.percepts(&heads, &images)?);
+        peaks.extend(open.percepts(&heads, &images)?);
         seg.extend(fe.box_percepts(&heads, &images, &boxes)?);
         depth_pred.extend(fe.depth_grids(&heads)?.unwrap_or_default());
     }
@@ -320,11 +335,33 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
     };
     let truths = ground_truth(&test);
     let scores = score(&percepts, &truths, &table, fe.k());
+    let misses = miss_reasons(
+        &percepts,
+        &kept,
+        &peaks,
+        &truths,
+        fe.k(),
+        fe.config().min_score,
+    );
     // Every true box is a proposal: k is the most objects a frame has.
     let most = truths.iter().map(Vec::len).max().unwrap_or(0).max(1);
     let seg_scores = score(&seg, &truths, &table, most);
     let perceive_s = t_eval.elapsed().as_secs_f64();
     print_scores(&scores, &seg_scores, split_name(args.eval_split));
+    let m = &misses;
+    out!(
+        "objects of >= {} px missed by the top {}: {} of {}; no peak {}, a loose box (IoU 0.3-0.5) {}, under the score floor {}, suppressed {}, beyond the top {} {}",
+        ddn_grounding::eval::LARGE_PX,
+        fe.k(),
+        m.missed,
+        m.objects,
+        m.no_peak,
+        m.loose_box,
+        m.below_min_score,
+        m.suppressed,
+        fe.k(),
+        m.beyond_k
+    );
     if let Some(d) = &depth {
         out!(
             "depth on the {0} × {0} grid: mean |log error| {1:.3} (a factor {2:.2}), within 25% in {3:.1}% of {4} cells",
@@ -397,6 +434,7 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
             serde_json::to_value(&seg_scores)?,
         );
         m.insert("transfer".into(), transfer);
+        m.insert("large_misses".into(), serde_json::to_value(&misses)?);
         if let Some(d) = &depth {
             m.insert("depth".into(), serde_json::to_value(d)?);
         }
@@ -411,6 +449,10 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
     );
     Ok(())
 }
+
+/// Proposals a frame of the miss analysis' unlimited decodings (more than the 32 × 32
+/// cells of the default heatmap can hold as local maxima).
+const MISS_K: usize = 1024;
 
 fn save(trainer: &PerceptionTrainer, out: &Path) -> Result<()> {
     trainer.save_checkpoint(&out.join(CHECKPOINT))?;

@@ -1201,6 +1201,20 @@ fn report(dir: &Path, plan: &[Stage], cfg: &Config, preset: &str) -> Result<Stri
                 f(b, "type_top5")
             );
         }
+        if let Some(m) = v.get("large_misses") {
+            let n = |k: &str| m.get(k).and_then(serde_json::Value::as_u64).unwrap_or(0);
+            let _ = writeln!(
+                r,
+                "\nObjects of >= 400 px that the top proposals miss: {} of {}. Where the decoding loses them: no heatmap peak {}, a loose box (IoU 0.3-0.5) {}, under the score floor {}, suppressed by a better box {}, beyond the top k {}.",
+                n("missed"),
+                n("objects"),
+                n("no_peak"),
+                n("loose_box"),
+                n("below_min_score"),
+                n("suppressed"),
+                n("beyond_k")
+            );
+        }
         if let Some(t) = v.get("transfer") {
             let _ = writeln!(
                 r,

@@ -127,6 +127,69 @@ pub fn score(
     }
 }
 
+/// Why the objects of ≥ [`LARGE_PX`] pixels that the top k proposals miss (no proposal at
+/// IoU ≥ 0.5) are missed, each at the first step of the decoding that loses them: the
+/// heatmap's local maxima (every one, box-voted) → those of at least `min_score` → those
+/// non-maximum suppression keeps → the first k.
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct MissReasons {
+    /// Objects of ≥ [`LARGE_PX`] pixels scored.
+    pub objects: usize,
+    /// Those with no top-k proposal at IoU ≥ 0.5 (`objects` × (1 − recall)).
+    pub missed: usize,
+    /// No local maximum's box reaches IoU 0.3 with it: the heatmap has no peak for it.
+    pub no_peak: usize,
+    /// The best local maximum's box has IoU 0.3–0.5: found, but boxed too loosely.
+    pub loose_box: usize,
+    /// Every local maximum at IoU ≥ 0.5 scores below `min_score`.
+    pub below_min_score: usize,
+    /// Some do not, but suppression removes all of them (a better-scored box overlaps).
+    pub suppressed: usize,
+    /// One survives suppression but ranks below the first k.
+    pub beyond_k: usize,
+}
+
+/// [`MissReasons`] of one decoding, frame by frame: `top` are the proposals scored (the
+/// first `k` of each), `kept` the same decoding with no limit on their number, and `open`
+/// every local maximum (no score floor, no suppression, no limit), all best first.
+pub fn miss_reasons(
+    top: &[Percept],
+    kept: &[Percept],
+    open: &[Percept],
+    truths: &[Vec<GroundTruth>],
+    k: usize,
+    min_score: f32,
+) -> MissReasons {
+    let mut m = MissReasons::default();
+    let boxes = |p: &Percept| -> Vec<(BBox, f32)> {
+        p.proposals.iter().map(|q| (q.bbox, q.objectness)).collect()
+    };
+    for (((t, kp), op), gt) in top.iter().zip(kept).zip(open).zip(truths) {
+        let (t, kp, op) = (boxes(t), boxes(kp), boxes(op));
+        for g in gt.iter().filter(|g| g.pixels >= LARGE_PX) {
+            m.objects += 1;
+            let hit = |b: &(BBox, f32)| b.0.iou(&g.bbox) >= 0.5;
+            if t.iter().take(k).any(hit) {
+                continue;
+            }
+            m.missed += 1;
+            let best = op.iter().map(|b| b.0.iou(&g.bbox)).fold(0f32, f32::max);
+            if best < 0.3 {
+                m.no_peak += 1;
+            } else if best < 0.5 {
+                m.loose_box += 1;
+            } else if !op.iter().any(|b| hit(b) && b.1 >= min_score) {
+                m.below_min_score += 1;
+            } else if !kp.iter().any(hit) {
+                m.suppressed += 1;
+            } else {
+                m.beyond_k += 1;
+            }
+        }
+    }
+    m
+}
+
 /// How many phrases are strictly nearer `embedding` than phrase `truth` (0: it is nearest).
 pub fn type_rank(embedding: &[f32], phrases: &[Vec<f32>], truth: usize) -> usize {
     let dot = |p: &[f32]| p.iter().zip(embedding).map(|(a, b)| a * b).sum::<f32>();
@@ -201,5 +264,72 @@ mod tests {
         // With k = 1 only the first proposal counts.
         assert_eq!(score(&percepts, &truths, &phrases, 1).bins[0].matched, 1);
         assert_eq!(nearest_type(&[0.7, 0.7], &phrases), Some(2));
+    }
+
+    #[test]
+    fn each_missed_large_object_gets_the_step_that_lost_it() {
+        let prop = |b: BBox, objectness: f32| Proposal {
+            bbox: b,
+            objectness,
+            embedding: vec![],
+            log_depth: None,
+        };
+        let percept = |props: Vec<Proposal>| Percept {
+            proposals: props,
+            global: vec![],
+        };
+        let square = |x: f32| BBox::new(x, 0.0, x + 30.0, 30.0);
+        let truth = |x: f32| GroundTruth {
+            bbox: square(x),
+            type_index: 0,
+            pixels: 900,
+        };
+        // Six large objects 100 px apart and a small one: found (0), no peak (100), a
+        // loose box (200), a peak under the score floor (300), suppressed (400), beyond
+        // k (500), and a small miss that is not counted (600).
+        let truths = vec![vec![
+            truth(0.0),
+            truth(100.0),
+            truth(200.0),
+            truth(300.0),
+            truth(400.0),
+            truth(500.0),
+            GroundTruth {
+                bbox: BBox::new(600.0, 0.0, 610.0, 10.0),
+                type_index: 0,
+                pixels: 100,
+            },
+        ]];
+        let loose = BBox::new(200.0, 0.0, 245.0, 45.0); // IoU 900 / 2025 = 0.44
+        let open = vec![percept(vec![
+            prop(square(0.0), 0.9),
+            prop(loose, 0.8),
+            prop(square(300.0), 0.05),
+            prop(square(400.0), 0.6),
+            prop(square(500.0), 0.3),
+        ])];
+        let kept = vec![percept(vec![
+            prop(square(0.0), 0.9),
+            prop(loose, 0.8),
+            prop(square(500.0), 0.3),
+        ])];
+        let top = vec![percept(vec![prop(square(0.0), 0.9), prop(loose, 0.8)])];
+        let m = miss_reasons(&top, &kept, &open, &truths, 2, 0.1);
+        assert_eq!(
+            m,
+            MissReasons {
+                objects: 6,
+                missed: 5,
+                no_peak: 1,
+                loose_box: 1,
+                below_min_score: 1,
+                suppressed: 1,
+                beyond_k: 1,
+            }
+        );
+        // With room for three proposals the one beyond k is found.
+        let top3 = vec![kept[0].clone()];
+        let m = miss_reasons(&top3, &kept, &open, &truths, 3, 0.1);
+        assert_eq!((m.missed, m.beyond_k), (4, 0));
     }
 }

@@ -853,6 +853,32 @@ fn train_perception_pauses_resumes_and_scores() {
         eval["segmentation_upper_bound*"]["bins"][0]["box_recall_at_k"],
         1.0
     );
+    // Every large object the top 16 miss has one reason, and they are the bin's misses.
+    let m = &eval["large_misses"];
+    let n = |k: &str| {
+        m[k].as_u64()
+            .unwrap_or_else(|| panic!("large_misses.{k}: {eval}"))
+    };
+    let large = &eval["bins"][1];
+    assert_eq!(n("objects"), large["objects"].as_u64().unwrap());
+    let found = large["box_recall_at_k"]
+        .as_f64()
+        .map_or(0, |r| (r * n("objects") as f64).round() as u64);
+    assert_eq!(n("missed"), n("objects") - found, "{m}");
+    assert_eq!(
+        n("missed"),
+        [
+            "no_peak",
+            "loose_box",
+            "below_min_score",
+            "suppressed",
+            "beyond_k"
+        ]
+        .iter()
+        .map(|k| n(k))
+        .sum::<u64>(),
+        "{m}"
+    );
     for key in [
         "attribute_top1",
         "raw_top1",
