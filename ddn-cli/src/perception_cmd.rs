@@ -64,9 +64,13 @@ pub struct PerceptionArgs {
     #[arg(long, default_value_t = 500, value_parser = RangedU64ValueParser::<usize>::new().range(1..=20_000))]
     eval_frames: usize,
     /// Frame size of the camera, square (16..=1024); frames are resized to the network's
-    /// 128 × 128 input.
+    /// `--input` × `--input`.
     #[arg(long, default_value_t = 300, value_parser = RangedU64ValueParser::<u32>::new().range(crate::eval_cmd::SIZES))]
     size: u32,
+    /// The network's square input, pixels (a multiple of 16 in 16..=1024). A finer input
+    /// localises small boxes better and costs about its area in compute.
+    #[arg(long, default_value_t = 128, value_parser = parse_input)]
+    input: usize,
     /// The text encoder's folder, for the type phrases the embeddings are trained against.
     /// A sentence-transformers BERT folder (the default all-MiniLM-L6-v2) or a Hugging
     /// Face CLIP folder (config.json with text_config, model.safetensors, tokenizer.json).
@@ -104,6 +108,7 @@ impl PerceptionArgs {
             eval_split: EvalSplit::Test,
             eval_frames: 500,
             size: 300,
+            input: 128,
             model,
             stop_at: None,
             attribute,
@@ -171,7 +176,10 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
     let encoder = crate::text_model::TextModel::load(&args.model, &device)
         .context("cannot load the text encoder")?;
     // The crop head embeds in the text encoder's space (384 for MiniLM, 512 for CLIP).
-    let model = FrontEndConfig::new(ddn_attribute::TextEncoder::dim(&encoder));
+    let model = FrontEndConfig {
+        input: args.input,
+        ..FrontEndConfig::new(ddn_attribute::TextEncoder::dim(&encoder))
+    };
     let train_cfg = PerceptionTrainConfig {
         steps: args.steps,
         batch: args.batch,
@@ -185,6 +193,9 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
     frame_cfg.camera = camera;
     frame_cfg.houses = args.houses;
     frame_cfg.seed = args.seed;
+    // The depth targets pool onto the front end's stride-8 grid (32 cells for the
+    // default 128-pixel input's 16).
+    frame_cfg.depth_cells = ddn_policy::frames::depth_cells_for(model.coarse_grid());
     if let Some(d) = &args.attribute {
         attribute_config(d, &args.dataset)?;
     }
@@ -448,6 +459,14 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
         out.display()
     );
     Ok(())
+}
+
+/// `--input`: a multiple of 16 in 16..=1024.
+fn parse_input(s: &str) -> std::result::Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(v) if (16..=1024).contains(&v) && v % 16 == 0 => Ok(v),
+        _ => Err(format!("{s:?} is not a multiple of 16 in 16..=1024")),
+    }
 }
 
 /// Proposals a frame of the miss analysis' unlimited decodings (more than the 32 × 32

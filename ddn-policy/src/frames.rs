@@ -49,24 +49,44 @@ pub struct LabelledFrame {
     pub image: RgbImage,
     /// The objects with at least [`FrameConfig::min_pixels`] pixels, in object order.
     pub objects: Vec<LabelledBox>,
-    /// The renderer's depth as mean log-depth on a [`DEPTH_GRID`]² grid (the front end's
-    /// depth target).
+    /// The renderer's depth as mean log-depth on a [`FrameConfig::depth_cells`]² grid (the
+    /// front end's depth target).
     pub depth: DepthGrid,
 }
 
-/// Cells a side of a labelled frame's depth grid: a multiple of the front end's stride-8
-/// grid at its 128-pixel input (16) and of the 4 × 4 pooling.
+/// Cells a side of a labelled frame's depth grid by default: a multiple of the front end's
+/// stride-8 grid at its 128-pixel input (16) and of the 4 × 4 pooling.
 pub const DEPTH_GRID: usize = 32;
 
 /// A frame's depth as a [`DEPTH_GRID`]² grid.
 pub fn depth_grid(frame: &Frame) -> Result<DepthGrid> {
+    depth_grid_of(frame, DEPTH_GRID)
+}
+
+/// A frame's depth as a `cells`² grid (at most the frame's smaller side).
+pub fn depth_grid_of(frame: &Frame, cells: usize) -> Result<DepthGrid> {
     DepthGrid::from_depth(
         &frame.depth,
         frame.width as usize,
         frame.height as usize,
-        DEPTH_GRID.min(frame.width.min(frame.height) as usize),
+        cells.min(frame.width.min(frame.height) as usize),
     )
     .map_err(|e| PolicyError::Episodes(format!("frame depth: {e}")))
+}
+
+/// The depth grid for a front end whose stride-8 grid has `coarse` cells a side: the
+/// smallest multiple of it of at least [`DEPTH_GRID`] cells (32 for the default 16).
+pub fn depth_cells_for(coarse: usize) -> usize {
+    let c = coarse.max(1);
+    DEPTH_GRID.div_ceil(c) * c
+}
+
+fn is_default_depth_grid(cells: &usize) -> bool {
+    *cells == DEPTH_GRID
+}
+
+fn default_depth_grid() -> usize {
+    DEPTH_GRID
 }
 
 /// How frames are sampled.
@@ -83,6 +103,14 @@ pub struct FrameConfig {
     pub houses: u64,
     /// Seed of the draw.
     pub seed: u64,
+    /// Cells a side of each frame's depth grid ([`DEPTH_GRID`] unless a front end with
+    /// another input needs a multiple of its own grid, [`depth_cells_for`]). Left out of
+    /// the written config at the default, so older run identities still match.
+    #[serde(
+        default = "default_depth_grid",
+        skip_serializing_if = "is_default_depth_grid"
+    )]
+    pub depth_cells: usize,
 }
 
 impl FrameConfig {
@@ -94,6 +122,7 @@ impl FrameConfig {
             split,
             houses: 100,
             seed: 0,
+            depth_cells: DEPTH_GRID,
         }
     }
 }
@@ -161,7 +190,7 @@ pub fn sample_frames(houses: &HouseSet, cfg: &FrameConfig, n: usize) -> Result<V
                 pose,
                 image: rgb_image(&frame)?,
                 objects,
-                depth: depth_grid(&frame)?,
+                depth: depth_grid_of(&frame, cfg.depth_cells)?,
             })
         })
         .collect()

@@ -440,6 +440,10 @@ fn out_of_range_flags_are_usage_errors_before_any_work() {
             "1..=20000",
         ),
         (
+            vec!["train", "perception", "--input", "150", "--out", d],
+            "not a multiple of 16 in 16..=1024",
+        ),
+        (
             vec![
                 "eval",
                 "--agent",

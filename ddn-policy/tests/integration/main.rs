@@ -435,6 +435,35 @@ fn labelled_frames_are_seeded_and_consistent() {
         }
     }
     assert!(labelled > 40, "only {labelled} objects in 40 frames");
+    // The depth grid: 32 cells by default, left out of the written config there (older
+    // identities match); another size for a front end of another input, pooled from the
+    // same depth.
+    use ddn_policy::frames::{DEPTH_GRID, depth_cells_for};
+    assert_eq!(a[0].depth.side, DEPTH_GRID);
+    assert!(!serde_json::to_string(&cfg).unwrap().contains("depth_cells"));
+    assert_eq!(
+        (
+            depth_cells_for(16),
+            depth_cells_for(20),
+            depth_cells_for(24)
+        ),
+        (32, 40, 48)
+    );
+    let mut wide = cfg;
+    wide.depth_cells = depth_cells_for(20);
+    assert!(
+        serde_json::to_string(&wide)
+            .unwrap()
+            .contains("\"depth_cells\":40")
+    );
+    let c = sample_frames(&houses, &wide, 2).unwrap();
+    assert_eq!(c[0].depth.side, 40);
+    assert_eq!(
+        (c[0].image.clone(), c[0].pose),
+        (a[0].image.clone(), a[0].pose)
+    );
+    let back: FrameConfig = serde_json::from_str(&serde_json::to_string(&cfg).unwrap()).unwrap();
+    assert_eq!(back, cfg);
     // Another seed, other frames; no houses, an error naming the house.
     cfg.seed = 1;
     assert_ne!(sample_frames(&houses, &cfg, 40).unwrap(), a);
