@@ -1605,13 +1605,14 @@ impl Choice {
                 path.display()
             )
         })?;
-        let gate = match &c.done_gate {
-            None => None,
-            Some(g) => Some(
+        let gate = c
+            .done_gate
+            .as_deref()
+            .map(|g| {
                 g.parse()
-                    .map_err(|e| anyhow::anyhow!("{}: done_gate {g:?}: {e}", path.display()))?,
-            ),
-        };
+                    .map_err(|e| anyhow::anyhow!("{}: done_gate {g:?}: {e}", path.display()))
+            })
+            .transpose()?;
         let fp = checkpoint_fingerprint(dir, weights)?;
         if fp != c.weights_fingerprint || weights != c.weights {
             bail!(

@@ -806,7 +806,8 @@ fn expected_s(st: &Stage, cfg: &Config, last: Option<&StageRecord>) -> f64 {
         "curve" if st.name.starts_with("curve/eval") => {
             5.0 + 0.3 * 4.0 * i("eval", "episodes") * i("eval", "seeds")
         }
-        "curve" if st.name.starts_with("curve/gate") => {
+        // The gate stages of the rows (gate/ROW) and of the curve's points (curve/gate-N).
+        "gate" | "curve" if root == "gate" || st.name.starts_with("curve/gate") => {
             5.0 + 0.45
                 * i("gate", "episodes")
                 * cfg
@@ -814,13 +815,6 @@ fn expected_s(st: &Stage, cfg: &Config, last: Option<&StageRecord>) -> f64 {
                     .map_or(1.0, |g| g.len() as f64)
         }
         "curve" => 1.0,
-        "gate" => {
-            5.0 + 0.45
-                * i("gate", "episodes")
-                * cfg
-                    .list("gate", "done_gate")
-                    .map_or(1.0, |g| g.len() as f64)
-        }
         "grounding" => 10.0 + 0.05 * i("grounding", "episodes") * i("grounding", "epochs") / 15.0,
         "eval" => {
             let n = 4.0 * i("eval", "episodes") * i("eval", "seeds");
@@ -1086,6 +1080,37 @@ fn read_json(path: &Path) -> Option<serde_json::Value> {
     serde_json::from_str(&std::fs::read_to_string(path).ok()?).ok()
 }
 
+/// The report's reads of a stage's JSON: field `k` of `v`, or 0 where it is missing or no
+/// count.
+fn json_u64(v: &serde_json::Value, k: &str) -> u64 {
+    v.get(k).and_then(serde_json::Value::as_u64).unwrap_or(0)
+}
+
+/// Field `k` of `v`, or NaN where it is missing or no number.
+fn json_f64(v: &serde_json::Value, k: &str) -> f64 {
+    v.get(k)
+        .and_then(serde_json::Value::as_f64)
+        .unwrap_or(f64::NAN)
+}
+
+/// Field `k` of `v`, or `default` where it is missing or no string.
+fn json_str<'a>(v: &'a serde_json::Value, k: &str, default: &'a str) -> &'a str {
+    v.get(k)
+        .and_then(serde_json::Value::as_str)
+        .unwrap_or(default)
+}
+
+/// The elements of array field `k` of `v` (none where it is missing or no array).
+fn json_items<'a>(
+    v: &'a serde_json::Value,
+    k: &str,
+) -> impl Iterator<Item = &'a serde_json::Value> {
+    v.get(k)
+        .and_then(serde_json::Value::as_array)
+        .into_iter()
+        .flatten()
+}
+
 /// Writes `DIR/report.md` and `DIR/results.{md,csv,json}` from the stage folders, and returns
 /// the table in Markdown.
 fn report(dir: &Path, plan: &[Stage], cfg: &Config, preset: &str) -> Result<String> {
@@ -1176,33 +1201,22 @@ fn report(dir: &Path, plan: &[Stage], cfg: &Config, preset: &str) -> Result<Stri
         let _ = writeln!(
             r,
             "Test frames: {}; top {} proposals at IoU >= 0.5 (perception/eval.json).\n\n| objects | n | box recall@k | type top-1 | type top-5 |\n|---|---:|---:|---:|---:|",
-            v.get("frames")
-                .and_then(serde_json::Value::as_u64)
-                .unwrap_or(0),
-            v.get("k").and_then(serde_json::Value::as_u64).unwrap_or(0)
+            json_u64(&v, "frames"),
+            json_u64(&v, "k")
         );
-        for b in v
-            .get("bins")
-            .and_then(serde_json::Value::as_array)
-            .into_iter()
-            .flatten()
-        {
+        for b in json_items(&v, "bins") {
             let _ = writeln!(
                 r,
                 "| {} | {} | {} | {} | {} |",
-                b.get("bin")
-                    .and_then(serde_json::Value::as_str)
-                    .unwrap_or("?"),
-                b.get("objects")
-                    .and_then(serde_json::Value::as_u64)
-                    .unwrap_or(0),
+                json_str(b, "bin", "?"),
+                json_u64(b, "objects"),
                 f(b, "box_recall_at_k"),
                 f(b, "type_top1"),
                 f(b, "type_top5")
             );
         }
         if let Some(m) = v.get("large_misses") {
-            let n = |k: &str| m.get(k).and_then(serde_json::Value::as_u64).unwrap_or(0);
+            let n = |k: &str| json_u64(m, k);
             let _ = writeln!(
                 r,
                 "\nObjects of >= 400 px that the top proposals miss: {} of {}. Where the decoding loses them: no heatmap peak {}, a loose box (IoU 0.3-0.5) {}, under the score floor {}, suppressed by a better box {}, beyond the top k {}.",
@@ -1252,15 +1266,9 @@ fn report(dir: &Path, plan: &[Stage], cfg: &Config, preset: &str) -> Result<Stri
                 r,
                 "- {}: best closed-loop validation NSR {:.3} over {} validation episodes, {} training trajectories.",
                 st.name,
-                v.get("best_validation_nsr")
-                    .and_then(serde_json::Value::as_f64)
-                    .unwrap_or(f64::NAN),
-                v.get("validation_episodes")
-                    .and_then(serde_json::Value::as_u64)
-                    .unwrap_or(0),
-                v.get("training_trajectories")
-                    .and_then(serde_json::Value::as_u64)
-                    .unwrap_or(0)
+                json_f64(&v, "best_validation_nsr"),
+                json_u64(&v, "validation_episodes"),
+                json_u64(&v, "training_trajectories")
             );
         }
     }
@@ -1278,20 +1286,12 @@ fn report(dir: &Path, plan: &[Stage], cfg: &Config, preset: &str) -> Result<Stri
             ) else {
                 continue;
             };
-            let all: Vec<String> = v
-                .get("rows")
-                .and_then(serde_json::Value::as_array)
-                .into_iter()
-                .flatten()
+            let all: Vec<String> = json_items(&v, "rows")
                 .map(|row| {
                     format!(
                         "{} {:.3}",
-                        row.get("done_gate")
-                            .and_then(serde_json::Value::as_str)
-                            .unwrap_or("?"),
-                        row.get("validation_nsr")
-                            .and_then(serde_json::Value::as_f64)
-                            .unwrap_or(f64::NAN)
+                        json_str(row, "done_gate", "?"),
+                        json_f64(row, "validation_nsr")
                     )
                 })
                 .collect();
@@ -1299,15 +1299,9 @@ fn report(dir: &Path, plan: &[Stage], cfg: &Config, preset: &str) -> Result<Stri
                 r,
                 "| {} | {} | {} | {:.3} | {} |",
                 st.name,
-                c.get("episodes")
-                    .and_then(serde_json::Value::as_u64)
-                    .unwrap_or(0),
-                c.get("done_gate")
-                    .and_then(serde_json::Value::as_str)
-                    .unwrap_or("none"),
-                c.get("validation_nsr")
-                    .and_then(serde_json::Value::as_f64)
-                    .unwrap_or(f64::NAN),
+                json_u64(&c, "episodes"),
+                json_str(&c, "done_gate", "none"),
+                json_f64(&c, "validation_nsr"),
                 all.join(", ")
             );
         }

@@ -86,28 +86,19 @@ impl Conv2d {
     /// (about 9% of a front-end frame, measured). Later updates of the original's variables
     /// do not reach it.
     pub fn frozen(&self) -> Result<Conv2d> {
-        let w = self.w.copy()?.detach();
-        let b = self.b.copy()?.detach();
-        let [cout, cin, k, _] = *w.dims() else {
-            unreachable!("a convolution's weight is (out, in, k, k)")
-        };
-        let patch = with_cpu_f32(&b, <[f32]>::to_vec)?
-            .map(|bias| -> Result<(Tensor, Vec<f32>)> {
-                let weight = w
-                    .permute((0, 2, 3, 1))?
-                    .reshape((cout, k * k * cin))?
-                    .contiguous()?
-                    .detach();
-                Ok((weight, bias))
-            })
-            .transpose()?;
-        Ok(Conv2d {
-            w,
-            b,
+        let mut frozen = Conv2d {
+            w: self.w.copy()?.detach(),
+            b: self.b.copy()?.detach(),
             stride: self.stride,
             padding: self.padding,
-            patch,
-        })
+            patch: None,
+        };
+        frozen.patch = with_cpu_f32(&frozen.b, <[f32]>::to_vec)?
+            .map(|bias| -> Result<(Tensor, Vec<f32>)> {
+                Ok((frozen.patch_weight()?.detach(), bias))
+            })
+            .transpose()?;
+        Ok(frozen)
     }
 
     /// Output channels.
@@ -133,7 +124,7 @@ impl Conv2d {
             x.contiguous()?.apply_op1(Im2Col(g))?
         };
         let y = self
-            .patch_weight(&g)?
+            .patch_weight()?
             .broadcast_matmul(&cols)?
             .apply_op2(&self.b, ChannelBias)?;
         Ok(y.reshape((n, cout, g.oh, g.ow))?)
@@ -176,11 +167,11 @@ impl Conv2d {
     }
 
     /// The weight (out, in, ky, kx) as (out, ky·kx·in): the order of the patch rows.
-    fn patch_weight(&self, g: &Geometry) -> Result<Tensor> {
-        Ok(self
-            .w
-            .permute((0, 2, 3, 1))?
-            .reshape((self.out_channels(), g.kk()))?)
+    fn patch_weight(&self) -> Result<Tensor> {
+        let [cout, cin, k, _] = *self.w.dims() else {
+            unreachable!("a convolution's weight is (out, in, k, k)")
+        };
+        Ok(self.w.permute((0, 2, 3, 1))?.reshape((cout, k * k * cin))?)
     }
 
     /// The forward pass for inference, with the ReLU after it fused when `relu` is set:
@@ -222,7 +213,7 @@ impl Conv2d {
                 let Some(bias) = with_cpu_f32(&self.b, <[f32]>::to_vec)? else {
                     return Ok(None);
                 };
-                laid_out = (self.patch_weight(&g)?.detach(), bias);
+                laid_out = (self.patch_weight()?.detach(), bias);
                 (&laid_out.0, laid_out.1.as_slice())
             }
         };

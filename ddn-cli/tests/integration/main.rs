@@ -1163,7 +1163,8 @@ fn train_policy_resumes_and_its_agent_evaluates() {
     assert_eq!(greedy_row(&only), greedy_row(&stdout));
     assert!(!only.contains("| Sample |") && !only.contains("| SampleMoves |"));
     // Done gates, compared beside no gate: one row each, the ungated one first and equal
-    // to the row above.
+    // to the row above. With `--out` the table and the best row are written too.
+    let chosen = tmp.path().join("gate");
     let o = validate(&[
         "--acting",
         "greedy",
@@ -1171,6 +1172,8 @@ fn train_policy_resumes_and_its_agent_evaluates() {
         "none",
         "--done-gate",
         "score=0.5,depth=1.5",
+        "--out",
+        chosen.to_str().unwrap(),
     ]);
     let (gated, stderr) = text(&o);
     assert!(o.status.success(), "{stderr}");
@@ -1205,20 +1208,8 @@ fn train_policy_resumes_and_its_agent_evaluates() {
     );
     assert_eq!(code, Some(2), "{stderr}");
     assert!(stderr.contains("the keys are score and depth"), "{stderr}");
-    // `validate --out` writes every row and the best one; `eval --choice` acts by it, for
-    // the weights it was made for only.
-    let chosen = tmp.path().join("gate");
-    let o = validate(&[
-        "--acting",
-        "greedy",
-        "--done-gate",
-        "none",
-        "--done-gate",
-        "score=0.5,depth=1.5",
-        "--out",
-        chosen.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", text(&o).1);
+    // `validate --out` (above) wrote every row and the best one; `eval --choice` acts by
+    // it, for the weights it was made for only.
     let choice: serde_json::Value = serde_json::from_str(&log(&chosen, "choice.json")).unwrap();
     let table: serde_json::Value = serde_json::from_str(&log(&chosen, "validation.json")).unwrap();
     let rows = table["rows"].as_array().unwrap();
