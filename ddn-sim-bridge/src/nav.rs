@@ -94,10 +94,12 @@ impl NavGrid {
     /// limits (before anything is allocated).
     pub fn try_build(house: &House) -> Result<NavGrid> {
         house.check_limits()?;
-        Ok(NavGrid::build_within_limits(house))
+        Ok(NavGrid::build_within_limits(house, true))
     }
 
-    fn build_within_limits(house: &House) -> NavGrid {
+    /// `shortcut`: skip the sweep test of moves whose ends are far from every obstacle (off
+    /// only to check that it changes nothing).
+    fn build_within_limits(house: &House, shortcut: bool) -> NavGrid {
         let r = AGENT_RADIUS_M;
         let mut obstacles: Vec<Obstacle> = Vec::new();
         for w in &house.walls {
@@ -139,6 +141,8 @@ impl NavGrid {
         let mut bits = vec![0u16; w * h];
         // Floors: mark nodes inside a room polygon, room by room over its bounding box.
         let mut on_floor = vec![false; w * h];
+        // Each free node's distance to the nearest obstacle of its bucket.
+        let mut clearance = vec![0.0f32; w * h];
         for room in &house.rooms {
             let (mut rx0, mut rz0, mut rx1, mut rz1) = (f32::MAX, f32::MAX, f32::MIN, f32::MIN);
             for p in &room.polygon {
@@ -197,15 +201,25 @@ impl NavGrid {
                     (oz + row as i32) as f32 * LATTICE_M,
                 ];
                 let (bc, br) = bucket_of(p[0], p[1]);
-                let clear = buckets[br * bw + bc]
+                let c = buckets[br * bw + bc]
                     .iter()
-                    .all(|&i| obstacles[i as usize].point_distance(p) >= r);
-                if clear {
+                    .map(|&i| obstacles[i as usize].point_distance(p))
+                    .fold(f32::INFINITY, f32::min);
+                clearance[row * w + col] = c;
+                if c >= r {
                     bits[row * w + col] = FREE;
                 }
             }
         }
-        // Moves: the six yaws 0°..150°; the other six are their reverses.
+        // Moves: the six yaws 0°..150°; the other six are their reverses. A move whose two
+        // ends both clear every obstacle by `sure` is clear without the sweep test: a point
+        // within r of the segment lies within √(r² + (move / 2)²) of an end (every move is
+        // 0.25 m), and an obstacle missing from an end's bucket is farther than
+        // `reach` > `sure` from it. The 0.01 m margin dwarfs rounding, so the bits are those
+        // of the sweep test.
+        let sure = (r * r + 0.25 * crate::action::MOVE_M * crate::action::MOVE_M).sqrt() + 0.01;
+        debug_assert!(sure < reach);
+        debug_assert!(MOVE_DELTAS.iter().all(|(dx, dz)| dx * dx + dz * dz == 25));
         for row in 0..h {
             for col in 0..w {
                 if bits[row * w + col] & FREE == 0 {
@@ -226,9 +240,11 @@ impl NavGrid {
                         continue;
                     }
                     let b = [a[0] + *dx as f32 * LATTICE_M, a[1] + *dz as f32 * LATTICE_M];
-                    let clear = buckets[br * bw + bc]
-                        .iter()
-                        .all(|&i| obstacles[i as usize].segment_distance(a, b) >= r);
+                    let clear =
+                        (shortcut && clearance[row * w + col] >= sure && clearance[j] >= sure)
+                            || buckets[br * bw + bc]
+                                .iter()
+                                .all(|&i| obstacles[i as usize].segment_distance(a, b) >= r);
                     if clear {
                         bits[row * w + col] |= 1 << k;
                         bits[j] |= 1 << (k + YAWS / 2);
@@ -363,4 +379,21 @@ impl Distances {
 /// Whether planar point `p` is inside some room of `house` (used by samplers).
 pub fn on_floor(house: &House, p: P2) -> bool {
     house.rooms.iter().any(|r| point_in_polygon(p, &r.polygon))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::generator::{GeneratorConfig, generate_house};
+
+    #[test]
+    fn the_move_shortcut_changes_no_bit() {
+        for seed in 0..6 {
+            let house = generate_house(seed, &GeneratorConfig::default()).unwrap();
+            let fast = NavGrid::build_within_limits(&house, true);
+            let swept = NavGrid::build_within_limits(&house, false);
+            assert!(fast.free_count() > 100, "house {seed}");
+            assert_eq!(fast.bits, swept.bits, "house {seed}");
+        }
+    }
 }
