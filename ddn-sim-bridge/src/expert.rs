@@ -193,9 +193,8 @@ impl Expert {
         let mut rect = [i32::MAX, i32::MAX, i32::MIN, i32::MIN];
         let mut full = false;
         for &t in &near {
-            let o = &prepared.house.objects[t];
-            let r = 0.5 * (o.size[0].powi(2) + o.size[1].powi(2) + o.size[2].powi(2)).sqrt();
-            match self.renderer.sphere_rect(pose, o.center, r) {
+            match self.renderer.object_rect(&prepared.scene, pose, t) {
+                Some(q) if q[0] > q[2] || q[1] > q[3] => {}
                 Some(q) => {
                     rect = [
                         rect[0].min(q[0]),

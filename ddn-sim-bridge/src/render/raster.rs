@@ -139,6 +139,10 @@ impl Renderer {
         // test rejects most hidden pixels before they are written.
         let mut order = std::mem::take(&mut self.order);
         order.clear();
+        // A scissor smaller than the frame (the goal test's) also drops, before the sort,
+        // the groups that [`Renderer::hidden`] would skip as outside it.
+        let [sx0, sy0, sx1, sy1] = self.scissor;
+        let partial = self.scissor != [0, 0, w as i32 - 1, h as i32 - 1];
         for (k, g) in scene.groups.iter().enumerate() {
             let c = to_cam(g.center);
             let r = g.radius;
@@ -147,6 +151,13 @@ impl Renderer {
                 || -c[0] - tx * c[2] > r * kx
                 || c[1] - ty * c[2] > r * ky
                 || -c[1] - ty * c[2] > r * ky
+            {
+                continue;
+            }
+            if partial
+                && self.rect_of(c, r).is_some_and(|[x0, y0, x1, y1]| {
+                    x0.max(sx0) > x1.min(sx1) || y0.max(sy0) > y1.min(sy1)
+                })
             {
                 continue;
             }
@@ -280,6 +291,57 @@ impl Renderer {
         let d = [center[0] - eye[0], center[1] - eye[1], center[2] - eye[2]];
         let dot = |a: [f32; 3]| a[0] * d[0] + a[1] * d[1] + a[2] * d[2];
         self.rect_of([dot(right), dot(up), dot(fwd)], radius)
+    }
+
+    /// The pixel rectangle ([x0, y0, x1, y1], inclusive, clamped to the frame; empty when
+    /// x0 > x1 or y0 > y1) outside which `house.objects[object]` has no pixel from `pose`:
+    /// the projection of its boxes' corners, widened by the margin of [`misses`]. `None`
+    /// when a corner reaches the near plane (its faces are clipped there), or when `object`
+    /// is not an object of `scene`. Tighter than [`Renderer::sphere_rect`] of the object's
+    /// bounding sphere, so a [`Renderer::render_ids`] inside it culls more.
+    pub fn object_rect(&self, scene: &Scene, pose: &Pose, object: usize) -> Option<[i32; 4]> {
+        if object >= scene.num_objects {
+            return None;
+        }
+        let g = scene.groups.get(object)?;
+        debug_assert_eq!(g.id as usize, object + 1);
+        if g.start != g.end {
+            // Objects are boxes only; a triangle would need its own bound.
+            return None;
+        }
+        let eye = [pose.x(), self.cam.eye_height_m, pose.z()];
+        let (fwd, right, up) = pose.camera_axes();
+        let (hw, hh, f) = (
+            self.cam.width as f32 / 2.0,
+            self.cam.height as f32 / 2.0,
+            self.focal,
+        );
+        let (mut lo, mut hi) = ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]);
+        for b in &scene.boxes[g.box_start as usize..g.box_end as usize] {
+            for p in &b.corners {
+                let d = [p[0] - eye[0], p[1] - eye[1], p[2] - eye[2]];
+                let dot = |a: [f32; 3]| a[0] * d[0] + a[1] * d[1] + a[2] * d[2];
+                let (x, y, z) = (dot(right), dot(up), dot(fwd));
+                if z < NEAR {
+                    return None;
+                }
+                let q = [hw + f * x / z, hh - f * y / z];
+                for k in 0..2 {
+                    lo[k] = lo[k].min(q[k]);
+                    hi[k] = hi[k].max(q[k]);
+                }
+            }
+        }
+        if lo[0] > hi[0] {
+            return Some([0, 0, -1, -1]);
+        }
+        let slack = |k: usize| 1.0 + 1e-4 * ((hi[k] - lo[k]) + lo[k].abs().max(hi[k].abs()));
+        Some(self.within_frame([
+            floor_i(lo[0] - slack(0)),
+            floor_i(lo[1] - slack(1)),
+            ceil_i(hi[0] + slack(0)),
+            ceil_i(hi[1] + slack(1)),
+        ]))
     }
 
     /// Renders only the pixels inside `rect` ([x0, y0, x1, y1], inclusive); the rest of the

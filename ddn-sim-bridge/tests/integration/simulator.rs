@@ -331,3 +331,58 @@ fn scissored_and_id_only_renders_match_the_full_frame_inside_their_rectangle() {
         }
     }
 }
+
+#[test]
+fn every_object_pixel_lies_inside_its_object_rect() {
+    use ddn_sim_bridge::{Frame, Renderer};
+    let (mut pixels, mut clipped, mut tighter) = (0usize, 0usize, 0usize);
+    for (seed, w, h) in [(5u64, 300, 300), (2_000_004, 64, 64), (1_000_002, 97, 61)] {
+        let house = Arc::new(generate_house(seed, &GeneratorConfig::default()).unwrap());
+        let prepared = PreparedHouse::new(house.clone()).unwrap();
+        let cam = CameraConfig::with_size(w, h);
+        let mut r = Renderer::new(cam).unwrap();
+        let mut f = Frame::new(&cam);
+        for (k, pose) in random_poses(&prepared, 40, seed).iter().enumerate() {
+            r.render(&prepared.scene, pose, &mut f);
+            for (t, o) in house.objects.iter().enumerate() {
+                let Some(rect) = r.object_rect(&prepared.scene, pose, t) else {
+                    clipped += 1;
+                    continue;
+                };
+                let radius =
+                    0.5 * (o.size[0].powi(2) + o.size[1].powi(2) + o.size[2].powi(2)).sqrt();
+                if let Some(s) = r.sphere_rect(pose, o.center, radius) {
+                    let area = |q: [i32; 4]| {
+                        (q[2] - q[0] + 1).max(0) as i64 * (q[3] - q[1] + 1).max(0) as i64
+                    };
+                    tighter += usize::from(area(rect) < area(s));
+                }
+                for (j, &id) in f.ids.iter().enumerate() {
+                    if id as usize == t + 1 {
+                        pixels += 1;
+                        let (x, y) = ((j % w as usize) as i32, (j / w as usize) as i32);
+                        assert!(
+                            x >= rect[0] && x <= rect[2] && y >= rect[1] && y <= rect[3],
+                            "house {seed}, pose {k} ({pose}), object {t}: pixel ({x}, {y}) \
+                             outside {rect:?}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+    assert!(pixels > 10_000, "{pixels} object pixels checked");
+    assert!(
+        clipped > 0 && tighter > 100,
+        "{clipped} clipped, {tighter} tighter"
+    );
+    // Not an object: no rectangle.
+    let house = Arc::new(generate_house(5, &GeneratorConfig::default()).unwrap());
+    let prepared = PreparedHouse::new(house.clone()).unwrap();
+    let r = Renderer::new(CameraConfig::with_size(64, 64)).unwrap();
+    let pose = random_poses(&prepared, 1, 5)[0];
+    assert!(
+        r.object_rect(&prepared.scene, &pose, house.objects.len())
+            .is_none()
+    );
+}
