@@ -30,6 +30,7 @@ use candle_core::{DType, Device, Tensor};
 use ddn_attribute::nn::{Conv2d, Linear, Params, Scope};
 use ddn_metrics::BBox;
 use rand::Rng;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::decode::{HeadMaps, decode_peaks, nms};
@@ -325,25 +326,27 @@ impl FrontEnd {
     /// [-2, 2] ((v / 255 - 0.5) / 0.25), (n, 3, input, input). An empty image is an error.
     pub fn input_tensor(&self, images: &[RgbImage]) -> Result<Tensor> {
         let s = self.cfg.input;
-        let mut v = Vec::with_capacity(images.len() * 3 * s * s);
-        for img in images {
-            let resized;
-            let r = if img.width() as usize == s && img.height() as usize == s {
-                img
-            } else {
-                resized = img.resize(s as u32, s as u32)?;
-                &resized
-            };
-            let px = r.as_bytes();
-            for c in 0..3 {
-                v.extend(
-                    px.iter()
-                        .skip(c)
-                        .step_by(3)
-                        .map(|&b| (f32::from(b) / 255.0 - 0.5) * 4.0),
-                );
-            }
-        }
+        // Each image resized and laid out on its own core (a resize is a sixth of a frame),
+        // straight into its part of the batch's buffer.
+        let mut v = vec![0f32; images.len() * 3 * s * s];
+        v.par_chunks_mut(3 * s * s)
+            .zip(images)
+            .try_for_each(|(planes, img)| -> Result<()> {
+                let resized;
+                let r = if img.width() as usize == s && img.height() as usize == s {
+                    img
+                } else {
+                    resized = img.resize(s as u32, s as u32)?;
+                    &resized
+                };
+                let px = r.as_bytes();
+                for (c, plane) in planes.chunks_exact_mut(s * s).enumerate() {
+                    for (out, &b) in plane.iter_mut().zip(px.iter().skip(c).step_by(3)) {
+                        *out = (f32::from(b) / 255.0 - 0.5) * 4.0;
+                    }
+                }
+                Ok(())
+            })?;
         Ok(Tensor::from_vec(v, (images.len(), 3, s, s), &self.device)?)
     }
 
@@ -590,7 +593,7 @@ impl FrontEnd {
         &self,
         heads: &Heads,
         images: &[RgbImage],
-        proposals: impl Fn(usize, &RgbImage) -> Result<Vec<Proposal>>,
+        proposals: impl Fn(usize, &RgbImage) -> Result<Vec<Proposal>> + Sync,
     ) -> Result<Vec<Percept>> {
         let global = heads.global.to_dtype(DType::F32)?.to_vec2::<f32>()?;
         if global.len() != images.len() {
@@ -600,16 +603,17 @@ impl FrontEnd {
                 images.len()
             )));
         }
+        let percept = |(i, (img, global)): (usize, (&RgbImage, Vec<f32>))| {
+            Ok(Percept {
+                proposals: proposals(i, img)?,
+                global,
+            })
+        };
         images
-            .iter()
+            .par_iter()
             .zip(global)
             .enumerate()
-            .map(|(i, (img, global))| {
-                Ok(Percept {
-                    proposals: proposals(i, img)?,
-                    global,
-                })
-            })
+            .map(percept)
             .collect()
     }
 }
