@@ -107,6 +107,7 @@ fn init_logging(verbose: u8) {
 }
 
 fn main() -> ExitCode {
+    pin_thread_counts();
     // clap exits with 2 on usage errors and 0 for --help / --version.
     let cli = Cli::parse();
     init_logging(cli.verbose);
@@ -120,6 +121,31 @@ fn main() -> ExitCode {
             ExitCode::FAILURE
         }
     }
+}
+
+/// Fixes the thread counts once, before any thread exists. candle's CPU matrix product
+/// asks on every call how many threads to use, and with `RAYON_NUM_THREADS` unset it counts
+/// the physical cores afresh, reading and parsing `/proc/cpuinfo` (4,225 reads in two
+/// seconds of the front end's batch bench; a 300 × 300 frame on two threads 3.50 → 3.11 ms
+/// with the variable set). Setting the variable to the count candle would choose makes that
+/// a lookup and changes no count: rayon's global pool is built here with its own default,
+/// every logical core, which the variable would otherwise override. A variable the user
+/// set is left alone.
+#[allow(unsafe_code)]
+fn pin_thread_counts() {
+    if std::env::var_os("RAYON_NUM_THREADS").is_some() {
+        return;
+    }
+    let candle = candle_core::utils::get_num_threads();
+    let logical = std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get);
+    // SAFETY: called first in `main`, so no other thread exists that could read the
+    // environment while it changes (the reason `set_var` is unsafe).
+    unsafe { std::env::set_var("RAYON_NUM_THREADS", candle.to_string()) };
+    // Nothing has used rayon yet, so this cannot fail; if it did, the pool would take the
+    // variable's count, which is candle's.
+    let _ = rayon::ThreadPoolBuilder::new()
+        .num_threads(logical)
+        .build_global();
 }
 
 /// Runs one command (`ddn run` runs its stages through this too).
