@@ -7,7 +7,9 @@
 //! on one crop, 16 crops and one text.
 //!
 //! One core: `RAYON_NUM_THREADS=1 cargo bench -p ddn-grounding -- front_end/one` (or
-//! `-- selector`).
+//! `-- selector`). Every core as the `ddn` binary runs them: set the variable to the core
+//! count (`RAYON_NUM_THREADS=2` here); unset, candle re-reads `/proc/cpuinfo` on every
+//! matrix product (see the crate docs).
 
 use std::hint::black_box;
 

@@ -12,6 +12,11 @@
 //! simulator frames, so the same code runs on AI2-THOR frames or photos. It depends on
 //! `ddn-attribute` (encoders, the neural-network toolkit) and `ddn-metrics` (boxes).
 //!
+//! Speed on the CPU: set `RAYON_NUM_THREADS` in the process that perceives (the `ddn`
+//! binary sets it at start). candle 0.11's matrix product asks for its thread count on every
+//! call, and without the variable it reads and parses `/proc/cpuinfo` each time: a 300 × 300
+//! frame on two threads took 3.50 ms without it and 3.11 ms with it in the crate's bench.
+//!
 //! The pieces:
 //! - [`Perception`], [`Proposal`], [`Percept`]: the interface; [`RgbImage`]: the input.
 //! - [`FrontEnd`] ([`front_end`]): the learned front end, a small encoder–decoder CNN
