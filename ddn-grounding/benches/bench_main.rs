@@ -63,6 +63,10 @@ fn benches(c: &mut Criterion) {
     g.bench_function("one_300px_frame", |b| {
         b.iter(|| black_box(frozen.perceive(&images[0]).expect("percept")))
     });
+    g.bench_function("resize_300px_to_input", |b| {
+        let side = cfg.input as u32;
+        b.iter(|| black_box(images[0].resize(side, side).expect("resize")))
+    });
     g.throughput(Throughput::Elements(32));
     g.bench_function("batch_of_32_300px_frames", |b| {
         b.iter(|| black_box(frozen.perceive_batch(&images).expect("percepts")))

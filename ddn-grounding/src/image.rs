@@ -120,30 +120,31 @@ impl RgbImage {
         }
         let (cols, rows) = self.area_spans(width, height);
         let stride = 3 * self.width as usize;
-        let mut out = Vec::with_capacity(3 * width as usize * height as usize);
+        let mut out = vec![0u8; 3 * width as usize * height as usize];
+        let mut pixels = out.chunks_exact_mut(3);
         for (r0, rw) in &rows {
             for (c0, cw) in &cols {
                 // The sum in the order the weights are listed: rows, then columns, each
-                // term (row weight × column weight) × value.
-                // Four lanes, the fourth a neighbour's byte that is never used, so the
-                // three sums run side by side in one vector, each in its own order.
+                // term (row weight × column weight) × value. Four lanes, the fourth always
+                // 0, so the three sums run side by side in one vector, each in its own
+                // order; each row of the footprint is one slice, so no index is checked
+                // per term.
                 let mut acc = [0f32; 4];
-                for (dr, wr) in rw.iter().enumerate() {
+                for (dr, &wr) in rw.iter().enumerate() {
                     let start = (r0 + dr) * stride + 3 * c0;
-                    for (j, wc) in cw.iter().enumerate() {
+                    let row = &self.data[start..start + 3 * cw.len()];
+                    for (p, &wc) in row.chunks_exact(3).zip(cw) {
                         let wrc = wr * wc;
-                        let i = start + 3 * j;
-                        // The last pixel of the image has no fourth byte after it.
-                        let p = match self.data.get(i..i + 4) {
-                            Some(p) => [p[0], p[1], p[2], p[3]],
-                            None => [self.data[i], self.data[i + 1], self.data[i + 2], 0],
-                        };
-                        for (a, v) in acc.iter_mut().zip(p) {
+                        for (a, v) in acc.iter_mut().zip([p[0], p[1], p[2], 0]) {
                             *a += wrc * f32::from(v);
                         }
                     }
                 }
-                out.extend([acc[0], acc[1], acc[2]].map(round_to_u8));
+                if let Some(px) = pixels.next() {
+                    for (o, a) in px.iter_mut().zip(acc) {
+                        *o = round_to_u8(a);
+                    }
+                }
             }
         }
         RgbImage::new(width, height, out)
