@@ -28,6 +28,8 @@ const NEAR: f32 = 0.05;
 const EDGE_EPS: f32 = 1e-5;
 /// Side of an occlusion tile in pixels.
 const TILE: usize = 16;
+/// Rows whose spans the rasteriser solves together.
+const ROWS: usize = 8;
 
 impl Renderer {
     /// A renderer for `cam`.
@@ -520,56 +522,81 @@ impl Renderer {
             }
         }
         let (left, right, level) = (&left[..nl], &right[..nr], &level[..nv]);
-        for y in min_y..=max_y {
-            let py = y as f32 + 0.5;
-            // Intersect the three half-lines in x (pixel centre at x + 0.5).
-            if level.iter().any(|&(b, c)| b * py + c + EDGE_EPS < 0.0) {
-                continue;
+        // The spans of ROWS rows at a time: each edge is solved for every row of the batch
+        // in one straight loop (no branch, so it vectorises), with the very arithmetic a
+        // row at a time would do, and the rows are drawn after.
+        let mut y0 = min_y;
+        while y0 <= max_y {
+            let mut py = [0f32; ROWS];
+            for (r, p) in py.iter_mut().enumerate() {
+                *p = (y0 + r as i32) as f32 + 0.5;
+            }
+            let mut keep = [true; ROWS];
+            for &(b, c) in level {
+                for (k, &p) in keep.iter_mut().zip(&py) {
+                    // A row is emptied where `b y + c + eps < 0`; NaN keeps it.
+                    let v = b * p + c + EDGE_EPS;
+                    *k &= v.is_nan() || v >= 0.0;
+                }
             }
             // The span the whole frame would draw starts at `start`; 1/z is stepped from
             // there, so a scissored render gives the very bits of a full one.
-            let (mut start, mut hi) = (0, wmax.min(sx1));
+            let mut start = [0i32; ROWS];
+            let mut end = [wmax.min(sx1); ROWS];
             for &(b, c, ia) in left {
-                start = start.max(ceil_i(-(b * py + c + EDGE_EPS) * ia - 0.5));
+                for (s, &p) in start.iter_mut().zip(&py) {
+                    *s = (*s).max(ceil_i(-(b * p + c + EDGE_EPS) * ia - 0.5));
+                }
             }
             for &(b, c, ia) in right {
-                hi = hi.min(floor_i(-(b * py + c + EDGE_EPS) * ia - 0.5));
-            }
-            let lo = start.max(sx0);
-            if lo > hi {
-                continue;
-            }
-            let (x0, x1) = (lo as usize, hi as usize);
-            let row = y as usize * w as usize;
-            let mut iz = za * (start as f32 + 0.5) + zb * py + zc;
-            for _ in start..lo {
-                iz += za;
-            }
-            let zbuf = &mut self.inv_z[row + x0..=row + x1];
-            let ids = &mut ids[row + x0..=row + x1];
-            if RGB {
-                let rgb = &mut rgb[3 * (row + x0)..3 * (row + x1 + 1)];
-                for ((zb_px, id_px), px) in zbuf
-                    .iter_mut()
-                    .zip(ids.iter_mut())
-                    .zip(rgb.chunks_exact_mut(3))
-                {
-                    if iz > *zb_px {
-                        *zb_px = iz;
-                        *id_px = id;
-                        px.copy_from_slice(&color);
-                    }
-                    iz += za;
-                }
-            } else {
-                for (zb_px, id_px) in zbuf.iter_mut().zip(ids.iter_mut()) {
-                    if iz > *zb_px {
-                        *zb_px = iz;
-                        *id_px = id;
-                    }
-                    iz += za;
+                for (e, &p) in end.iter_mut().zip(&py) {
+                    *e = (*e).min(floor_i(-(b * p + c + EDGE_EPS) * ia - 0.5));
                 }
             }
+            let rows = ((max_y - y0 + 1) as usize).min(ROWS);
+            for r in 0..rows {
+                if !keep[r] {
+                    continue;
+                }
+                let (start, hi, py) = (start[r], end[r], py[r]);
+                let lo = start.max(sx0);
+                if lo > hi {
+                    continue;
+                }
+                let y = y0 + r as i32;
+                let (x0, x1) = (lo as usize, hi as usize);
+                let row = y as usize * w as usize;
+                let mut iz = za * (start as f32 + 0.5) + zb * py + zc;
+                for _ in start..lo {
+                    iz += za;
+                }
+                let zbuf = &mut self.inv_z[row + x0..=row + x1];
+                let ids = &mut ids[row + x0..=row + x1];
+                if RGB {
+                    let rgb = &mut rgb[3 * (row + x0)..3 * (row + x1 + 1)];
+                    for ((zb_px, id_px), px) in zbuf
+                        .iter_mut()
+                        .zip(ids.iter_mut())
+                        .zip(rgb.chunks_exact_mut(3))
+                    {
+                        if iz > *zb_px {
+                            *zb_px = iz;
+                            *id_px = id;
+                            px.copy_from_slice(&color);
+                        }
+                        iz += za;
+                    }
+                } else {
+                    for (zb_px, id_px) in zbuf.iter_mut().zip(ids.iter_mut()) {
+                        if iz > *zb_px {
+                            *zb_px = iz;
+                            *id_px = id;
+                        }
+                        iz += za;
+                    }
+                }
+            }
+            y0 += ROWS as i32;
         }
     }
 }
