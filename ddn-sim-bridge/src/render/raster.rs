@@ -297,7 +297,7 @@ impl Renderer {
 
     /// The pixel rectangle ([x0, y0, x1, y1], inclusive, clamped to the frame; empty when
     /// x0 > x1 or y0 > y1) outside which `house.objects[object]` has no pixel from `pose`:
-    /// the projection of its boxes' corners, widened by the margin of [`misses`]. `None`
+    /// the projection of its boxes' corners, widened by the margin of `misses`. `None`
     /// when a corner reaches the near plane (its faces are clipped there), or when `object`
     /// is not an object of `scene`. Tighter than [`Renderer::sphere_rect`] of the object's
     /// bounding sphere, so a [`Renderer::render_ids`] inside it culls more.
