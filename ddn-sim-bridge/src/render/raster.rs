@@ -15,7 +15,8 @@ pub struct Renderer {
     cam: CameraConfig,
     inv_z: Vec<f32>,
     focal: f32,
-    order: Vec<(f32, u32)>,
+    /// The groups to draw: nearest depth, index, and the rectangle of their sphere.
+    order: Vec<(f32, u32, Option<[i32; 4]>)>,
     tiles: Vec<f32>,
     tiles_valid: bool,
     occlusion: bool,
@@ -141,8 +142,9 @@ impl Renderer {
         // test rejects most hidden pixels before they are written.
         let mut order = std::mem::take(&mut self.order);
         order.clear();
-        // A scissor smaller than the frame (the goal test's) also drops, before the sort,
-        // the groups that [`Renderer::hidden`] would skip as outside it.
+        // Each group's sphere rectangle is found once, here, for the occlusion test below;
+        // a scissor smaller than the frame (the goal test's) also drops, before the sort,
+        // the groups whose rectangle misses it, which [`Renderer::hidden`] would skip.
         let [sx0, sy0, sx1, sy1] = self.scissor;
         let partial = self.scissor != [0, 0, w as i32 - 1, h as i32 - 1];
         for (k, g) in scene.groups.iter().enumerate() {
@@ -156,14 +158,15 @@ impl Renderer {
             {
                 continue;
             }
+            let rect = self.rect_of(c, r);
             if partial
-                && self.rect_of(c, r).is_some_and(|[x0, y0, x1, y1]| {
+                && rect.is_some_and(|[x0, y0, x1, y1]| {
                     x0.max(sx0) > x1.min(sx1) || y0.max(sy0) > y1.min(sy1)
                 })
             {
                 continue;
             }
-            order.push(((c[2] - r).max(0.0), k as u32));
+            order.push(((c[2] - r).max(0.0), k as u32, rect));
         }
         order.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
         // Occlusion culling on 16×16 tiles: after the near groups are drawn, each tile keeps
@@ -171,7 +174,7 @@ impl Renderer {
         // tiles that are everywhere nearer than the sphere's nearest point is hidden.
         let mut next_refresh = 0usize;
         self.tiles_valid = false;
-        for (rank, &(key, k)) in order.iter().enumerate() {
+        for (rank, &(key, k, rect)) in order.iter().enumerate() {
             if rank == next_refresh {
                 if rank > 0 && self.occlusion {
                     self.refresh_tiles();
@@ -180,7 +183,8 @@ impl Renderer {
                 next_refresh = (rank * 2).max(8);
             }
             let g = &scene.groups[k as usize];
-            if key > NEAR && self.hidden(to_cam(g.center), g.radius) {
+            // Beyond the near plane the key is the sphere's nearest depth, c_z − r.
+            if key > NEAR && self.hidden(rect, key) {
                 continue;
             }
             for b in &scene.boxes[g.box_start as usize..g.box_end as usize] {
@@ -313,31 +317,19 @@ impl Renderer {
         }
         let eye = [pose.x(), self.cam.eye_height_m, pose.z()];
         let (fwd, right, up) = pose.camera_axes();
-        let (hw, hh, f) = (
-            self.cam.width as f32 / 2.0,
-            self.cam.height as f32 / 2.0,
-            self.focal,
-        );
-        let (mut lo, mut hi) = ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]);
-        for b in &scene.boxes[g.box_start as usize..g.box_end as usize] {
-            for p in &b.corners {
-                let d = [p[0] - eye[0], p[1] - eye[1], p[2] - eye[2]];
-                let dot = |a: [f32; 3]| a[0] * d[0] + a[1] * d[1] + a[2] * d[2];
-                let (x, y, z) = (dot(right), dot(up), dot(fwd));
-                if z < NEAR {
-                    return None;
-                }
-                let q = [hw + f * x / z, hh - f * y / z];
-                for k in 0..2 {
-                    lo[k] = lo[k].min(q[k]);
-                    hi[k] = hi[k].max(q[k]);
-                }
-            }
-        }
+        let to_cam = |p: &[f32; 3]| {
+            let d = [p[0] - eye[0], p[1] - eye[1], p[2] - eye[2]];
+            let dot = |a: [f32; 3]| a[0] * d[0] + a[1] * d[1] + a[2] * d[2];
+            [dot(right), dot(up), dot(fwd)]
+        };
+        let corners = scene.boxes[g.box_start as usize..g.box_end as usize]
+            .iter()
+            .flat_map(|b| b.corners.iter().map(to_cam));
+        let (lo, hi) = self.screen_extent(corners)?;
         if lo[0] > hi[0] {
             return Some([0, 0, -1, -1]);
         }
-        let slack = |k: usize| 1.0 + 1e-4 * ((hi[k] - lo[k]) + lo[k].abs().max(hi[k].abs()));
+        let slack = |k: usize| edge_slack(lo[k], hi[k]);
         Some(self.within_frame([
             floor_i(lo[0] - slack(0)),
             floor_i(lo[1] - slack(1)),
@@ -376,15 +368,28 @@ impl Renderer {
     /// with a margin wider than the rasteriser's edge tolerance, so none of its pixels
     /// could be drawn. Boxes that reach the near plane are never skipped.
     fn off_scissor(&self, corners: &[[f32; 3]; 8]) -> bool {
+        let Some((lo, hi)) = self.screen_extent(corners.iter().copied()) else {
+            return false;
+        };
+        let [sx0, sy0, sx1, sy1] = self.scissor;
+        misses(lo[0], hi[0], sx0, sx1) || misses(lo[1], hi[1], sy0, sy1)
+    }
+
+    /// The smallest and largest screen x and y of camera-space points (infinities when
+    /// there are none), or `None` when one reaches the near plane.
+    fn screen_extent(
+        &self,
+        points: impl IntoIterator<Item = [f32; 3]>,
+    ) -> Option<([f32; 2], [f32; 2])> {
         let (hw, hh, f) = (
             self.cam.width as f32 / 2.0,
             self.cam.height as f32 / 2.0,
             self.focal,
         );
         let (mut lo, mut hi) = ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]);
-        for c in corners {
+        for c in points {
             if c[2] < NEAR {
-                return false;
+                return None;
             }
             let iz = 1.0 / c[2];
             let p = [hw + f * c[0] * iz, hh - f * c[1] * iz];
@@ -393,14 +398,13 @@ impl Renderer {
                 hi[k] = hi[k].max(p[k]);
             }
         }
-        let [sx0, sy0, sx1, sy1] = self.scissor;
-        misses(lo[0], hi[0], sx0, sx1) || misses(lo[1], hi[1], sy0, sy1)
+        Some((lo, hi))
     }
 
-    /// Whether a sphere (camera-space centre `c`, radius `r`) is behind what the tiles
-    /// already hold, or outside the scissor.
-    fn hidden(&self, c: [f32; 3], r: f32) -> bool {
-        let Some([x0, y0, x1, y1]) = self.rect_of(c, r) else {
+    /// Whether a sphere (its [`Renderer::rect_of`] rectangle `rect` and nearest depth
+    /// `near_z`) is behind what the tiles already hold, or outside the scissor.
+    fn hidden(&self, rect: Option<[i32; 4]>, near_z: f32) -> bool {
+        let Some([x0, y0, x1, y1]) = rect else {
             return false;
         };
         let [sx0, sy0, sx1, sy1] = self.scissor;
@@ -411,7 +415,7 @@ impl Renderer {
         if !self.tiles_valid {
             return false;
         }
-        let near_iz = 1.0 / (c[2] - r);
+        let near_iz = 1.0 / near_z;
         let tw = (self.cam.width as usize).div_ceil(TILE);
         let (tx0, tx1, ty0, ty1) = (
             x0 as usize / TILE,
@@ -651,8 +655,15 @@ impl IdWindow<'_> {
 /// pixel plus 10⁻⁴ of both, far wider.
 #[inline]
 fn misses(lo: f32, hi: f32, s0: i32, s1: i32) -> bool {
-    let slack = 1.0 + 1e-4 * ((hi - lo) + lo.abs().max(hi.abs()));
+    let slack = edge_slack(lo, hi);
     hi + slack < s0 as f32 || lo - slack > s1 as f32 + 1.0
+}
+
+/// The margin of [`misses`] for an extent `lo..hi` on one screen axis: a pixel plus 10⁻⁴
+/// of the extent and of its farther end.
+#[inline]
+fn edge_slack(lo: f32, hi: f32) -> f32 {
+    1.0 + 1e-4 * ((hi - lo) + lo.abs().max(hi.abs()))
 }
 
 /// ⌊x⌋ as an integer, saturating, without a call into libm (the default x86-64 target has
