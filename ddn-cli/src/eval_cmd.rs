@@ -90,10 +90,12 @@ pub struct EvalArgs {
     /// How `--agent ddn` acts (default: as its training run validated it).
     #[arg(long, value_enum)]
     acting: Option<crate::policy_cmd::ActingArg>,
-    /// A gate on `--agent ddn`'s Done, `score=S[,depth=D]` (beyond the paper): the policy's
-    /// Done stands only where some proposal has an attribute score of at least S (and a
-    /// predicted depth of at most D metres); otherwise the agent takes its most likely
-    /// move. Choose S and D with `ddn validate --done-gate` on validation houses.
+    /// A gate on `--agent ddn`'s Done, `score=S[,depth=D][,p=P]` (beyond the paper): the
+    /// policy's Done stands only where some proposal has an attribute score of at least S
+    /// (and a predicted depth of at most D metres); otherwise the agent takes its most
+    /// likely move. With p=P the agent wants Done whenever the policy gives Done a
+    /// probability of at least P, not only when Done is its choice. Choose them with
+    /// `ddn validate --done-gate` on validation houses.
     #[arg(long, value_name = "GATE")]
     done_gate: Option<ddn_policy::learned::DoneGate>,
     /// The way of acting and the Done gate chosen on validation houses by `ddn validate

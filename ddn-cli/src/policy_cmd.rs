@@ -1550,7 +1550,7 @@ pub struct ValidateArgs {
     /// closed-loop validation acts by its --acting, greedy by default.
     #[arg(long, value_enum)]
     acting: Vec<ActingArg>,
-    /// Gates on the Done to compare (repeatable): `none`, or `score=S[,depth=D]` as
+    /// Gates on the Done to compare (repeatable): `none`, or `score=S[,depth=D][,p=P]` as
     /// `ddn eval --done-gate` takes it. Default: none. Each way of acting runs with each.
     #[arg(long, value_name = "GATE", value_parser = parse_gate)]
     done_gate: Vec<Option<ddn_policy::learned::DoneGate>>,
@@ -1583,7 +1583,7 @@ pub struct Choice {
     /// weights.
     pub weights_fingerprint: String,
     pub acting: ActingArg,
-    /// `score=S[,depth=D]`, or None: no gate.
+    /// `score=S[,depth=D][,p=P]`, or None: no gate.
     pub done_gate: Option<String>,
     pub validation_nsr: f64,
     pub episodes: usize,

@@ -1207,7 +1207,10 @@ fn train_policy_resumes_and_its_agent_evaluates() {
         &["--checkpoint", c, "--done-gate", "score=0.5,size=2"],
     );
     assert_eq!(code, Some(2), "{stderr}");
-    assert!(stderr.contains("the keys are score and depth"), "{stderr}");
+    assert!(
+        stderr.contains("the keys are score, depth and p"),
+        "{stderr}"
+    );
     // `validate --out` (above) wrote every row and the best one; `eval --choice` acts by
     // it, for the weights it was made for only.
     let choice: serde_json::Value = serde_json::from_str(&log(&chosen, "choice.json")).unwrap();

@@ -10,9 +10,13 @@
 //! features as every move, and imitation labels a Done once a trajectory. A gate lets the
 //! policy's Done stand only where the frame holds a proposal whose attribute score under
 //! the demand, and (with a depth head) whose predicted depth, pass fixed thresholds;
-//! otherwise the agent takes the policy's most likely move. The gate reads the agent's own
-//! perception of the frame (no privileged fact), and its thresholds are chosen on
-//! validation houses (`ddn validate --done-gate`).
+//! otherwise the agent takes the policy's most likely move. The opposite failure, a policy
+//! that never makes Done its most likely action (imitation from few trajectories), has
+//! the gate's Done probability (`p=`): the agent wants Done once the policy gives Done at
+//! least that probability, the way a stop threshold is set in instruction following.
+//! The gate reads the agent's own perception of the frame and the policy's output (no
+//! privileged fact), and its thresholds are chosen on validation houses
+//! (`ddn validate --done-gate`).
 
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -342,15 +346,16 @@ impl Agent for DdnAgent {
                 _ => sample(&logits[..Action::Done.index()], &mut self.rng),
             },
         };
-        if action == Action::Done
-            && let Some(gate) = m.gate
-            && !gate.admits(&features)
-        {
-            let moves = &logits[..Action::Done.index()];
-            action = match self.acting {
-                Acting::Greedy => greedy(moves),
-                Acting::Sample | Acting::SampleMoves => sample(moves, &mut self.rng),
-            };
+        if let Some(gate) = m.gate {
+            if gate.wants_done(action, done_probability(&logits)) && gate.admits(&features) {
+                action = Action::Done;
+            } else if action == Action::Done {
+                let moves = &logits[..Action::Done.index()];
+                action = match self.acting {
+                    Acting::Greedy => greedy(moves),
+                    Acting::Sample | Acting::SampleMoves => sample(moves, &mut self.rng),
+                };
+            }
         }
         self.state = Some(next);
         self.prev = action.index();
@@ -386,6 +391,13 @@ impl Agent for DdnAgent {
     }
 }
 
+/// The softmax probability of Done among the six `logits`.
+pub fn done_probability(logits: &[f32]) -> f32 {
+    let max = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let total: f32 = logits.iter().map(|&v| (v - max).exp()).sum();
+    (logits[Action::Done.index()] - max).exp() / total
+}
+
 /// An action drawn from the softmax of `logits`.
 pub fn sample(logits: &[f32], rng: &mut impl rand::Rng) -> Action {
     use rand::RngExt;
@@ -403,41 +415,68 @@ pub fn sample(logits: &[f32], rng: &mut impl rand::Rng) -> Action {
 }
 
 /// A check on the policy's Done (see the [module docs](self)): the Done stands only when
-/// some proposal of the frame has an attribute score of at least `min_score` and, when
-/// `max_depth` is set, a predicted depth (the median of the depth head's cells in its
-/// box's centre) of at most `max_depth` metres. Written and parsed as
-/// `score=0.5,depth=1.5` (`depth` optional).
+/// some proposal of the frame has an attribute score of at least `min_score` (when set)
+/// and, when `max_depth` is set, a predicted depth (the median of the depth head's cells
+/// in its box's centre) of at most `max_depth` metres. With `min_done_prob` set the gate
+/// also decides when the policy wants Done: when its Done probability is at least that,
+/// even where a move is more likely (imitation labels one Done a trajectory, so a policy
+/// trained on few trajectories may never make Done its most likely action). Written and
+/// parsed as `score=0.5,depth=1.5,p=0.2` (any of the three, at least one).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct DoneGate {
-    /// The least attribute score of a proposal that lets Done stand (a cosine, -1..=1).
-    pub min_score: f32,
+    /// The least attribute score of a proposal that lets Done stand (a cosine, -1..=1);
+    /// None: no score test.
+    pub min_score: Option<f32>,
     /// The farthest predicted depth, in metres, of such a proposal; None: no depth test.
     pub max_depth: Option<f32>,
+    /// The least Done probability at which the agent wants Done; None: it wants Done
+    /// when its way of acting picks it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub min_done_prob: Option<f32>,
 }
 
 impl DoneGate {
-    /// Whether the Done of a step with features `f` stands.
+    /// Whether the Done of a step with features `f` stands (always, for a gate that tests
+    /// neither score nor depth).
     pub fn admits(&self, f: &StepFeatures) -> bool {
+        if self.min_score.is_none() && self.max_depth.is_none() {
+            return true;
+        }
         f.scores
             .iter()
             .zip(&f.percept.proposals)
             .any(|(&score, p)| {
-                score >= self.min_score
+                self.min_score.is_none_or(|m| score >= m)
                     && match self.max_depth {
                         None => true,
                         Some(d) => p.log_depth.is_some_and(|l| l.exp() <= d),
                     }
             })
     }
+
+    /// Whether an agent whose way of acting picked `picked` wants Done, given the policy's
+    /// Done probability `p_done`.
+    pub fn wants_done(&self, picked: Action, p_done: f32) -> bool {
+        match self.min_done_prob {
+            Some(p) => p_done >= p,
+            None => picked == Action::Done,
+        }
+    }
 }
 
 impl std::fmt::Display for DoneGate {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "score={}", self.min_score)?;
-        if let Some(d) = self.max_depth {
-            write!(f, ",depth={d}")?;
+        let mut parts = Vec::new();
+        if let Some(s) = self.min_score {
+            parts.push(format!("score={s}"));
         }
-        Ok(())
+        if let Some(d) = self.max_depth {
+            parts.push(format!("depth={d}"));
+        }
+        if let Some(p) = self.min_done_prob {
+            parts.push(format!("p={p}"));
+        }
+        f.write_str(&parts.join(","))
     }
 }
 
@@ -447,9 +486,10 @@ impl std::str::FromStr for DoneGate {
     fn from_str(s: &str) -> std::result::Result<DoneGate, String> {
         let mut score = None;
         let mut depth = None;
+        let mut prob = None;
         for part in s.split(',') {
             let (key, value) = part.split_once('=').ok_or_else(|| {
-                format!("{part:?} in {s:?} is not KEY=VALUE; a gate is score=S[,depth=D]")
+                format!("{part:?} in {s:?} is not KEY=VALUE; a gate is score=S[,depth=D][,p=P]")
             })?;
             let v: f32 = value
                 .trim()
@@ -468,18 +508,26 @@ impl std::str::FromStr for DoneGate {
                         "depth={v} in {s:?}: a depth is a positive number of metres"
                     ));
                 }
+                "p" if (0.0..=1.0).contains(&v) => prob = Some(v),
+                "p" => {
+                    return Err(format!("p={v} in {s:?}: a Done probability is in 0..=1"));
+                }
                 other => {
                     return Err(format!(
-                        "{other:?} in {s:?} is not a key of a gate; the keys are score and depth"
+                        "{other:?} in {s:?} is not a key of a gate; the keys are score, depth and p"
                     ));
                 }
             }
         }
-        let min_score =
-            score.ok_or_else(|| format!("{s:?} has no score=S; a gate is score=S[,depth=D]"))?;
+        if score.is_none() && depth.is_none() && prob.is_none() {
+            return Err(format!(
+                "{s:?} is an empty gate; a gate is score=S, depth=D, p=P or several of them"
+            ));
+        }
         Ok(DoneGate {
-            min_score,
+            min_score: score,
             max_depth: depth,
+            min_done_prob: prob,
         })
     }
 }

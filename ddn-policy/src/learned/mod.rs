@@ -46,8 +46,11 @@
 //! **Beyond the paper: the Done gate** ([`agent::DoneGate`]). At acting time only, a
 //! policy's Done can be made to stand only where the frame holds a proposal of high enough
 //! attribute score (and, with a depth head, near enough by its predicted depth); a refused
-//! Done becomes the policy's most likely move. It reads the agent's own perception, no
-//! privileged fact, and its thresholds are chosen with `ddn validate --done-gate`.
+//! Done becomes the policy's most likely move. A gate may also set a Done probability at
+//! which the agent stops although a move is more likely (`p=`: a policy imitating one Done
+//! a trajectory from few trajectories may never make Done its argmax). It reads the
+//! agent's own perception and the policy's own output, no privileged fact, and its
+//! thresholds are chosen with `ddn validate --done-gate`.
 //!
 //! **Sizes.** Preset `quick`: tokens of 64, one fusion layer, LSTM of 128 (0.39 M
 //! parameters); `paper`: tokens of 128, two fusion layers, LSTM of 256 (1.54 M). The paper's
@@ -64,7 +67,9 @@ pub mod store;
 pub mod train;
 pub mod words;
 
-pub use agent::{Acting, DdnAgent, DdnModels, DemandFeatures, DemandTable, DoneGate};
+pub use agent::{
+    Acting, DdnAgent, DdnModels, DemandFeatures, DemandTable, DoneGate, done_probability,
+};
 pub use features::{SlotKind, StepEncoder, StepFeatures};
 pub use grounding::{Grounded, Grounder, Proposals};
 pub use model::{DdnPolicy, PolicyConfig, StepBatch, WordsConfig};

@@ -635,6 +635,53 @@ fn the_done_gate_turns_a_refused_done_into_the_policys_best_move() {
 }
 
 #[test]
+fn a_done_probability_gate_calls_done_where_the_policy_would_not() {
+    use ddn_policy::learned::DoneGate;
+    use ddn_policy::learned::prepare::closed_loop_rollouts;
+    let f = fixture();
+    let camera = CameraConfig::with_size(48, 48);
+    let table = demands(f.lists.episodes.iter().map(|e| e.demand.clone()), 6);
+    let eps: Vec<_> = f.lists.episodes.iter().take(2).cloned().collect();
+    let run = |models: DdnModels| {
+        let models = Arc::new(models);
+        closed_loop_rollouts(&eps, &f.houses, camera, |_| {
+            DdnAgent::new("ddn", models.clone())
+        })
+        .unwrap()
+        .1
+    };
+    let actions =
+        |rs: &[ddn_policy::Rollout]| rs.iter().map(|r| r.actions.clone()).collect::<Vec<_>>();
+    let never = models_with_done_bias(&table, -100.0);
+    let ungated = run(never.clone());
+    for r in &ungated {
+        assert!(!r.record.called_done);
+    }
+    // A threshold of 0: every Done probability passes, so the agent stops at once although
+    // Done is never its most likely action.
+    let zero: DoneGate = "p=0".parse().unwrap();
+    for r in run(never.clone().with_done_gate(Some(zero)).unwrap()) {
+        assert!(
+            r.record.called_done && r.record.steps == 1,
+            "{:?}",
+            r.actions
+        );
+    }
+    // A threshold it never reaches: the same walk as without the gate.
+    let high: DoneGate = "p=0.5".parse().unwrap();
+    assert_eq!(
+        actions(&run(never.clone().with_done_gate(Some(high)).unwrap())),
+        actions(&ungated)
+    );
+    // The threshold still needs the score and depth tests: shut, it never stops.
+    let shut: DoneGate = "score=-1,depth=0.01,p=0".parse().unwrap();
+    assert_eq!(
+        actions(&run(never.with_done_gate(Some(shut)).unwrap())),
+        actions(&ungated)
+    );
+}
+
+#[test]
 fn a_done_gate_reads_scores_and_depths_and_bad_gates_are_refused() {
     use ddn_grounding::{Percept, Proposal};
     use ddn_policy::learned::{DoneGate, StepFeatures};
@@ -670,13 +717,42 @@ fn a_done_gate_reads_scores_and_depths_and_bad_gates_are_refused() {
     // No proposals, no Done.
     assert!(!scored.admits(&step(vec![], vec![])));
 
+    // A depth-only gate reads the depth of any proposal.
+    let near_only: DoneGate = "depth=1.5".parse().unwrap();
+    assert_eq!(near_only.to_string(), "depth=1.5");
+    assert!(near_only.admits(&step(vec![-0.9], vec![Some(near)])));
+    assert!(!near_only.admits(&step(vec![0.9], vec![Some(far)])));
+    // A Done-probability gate: the agent wants Done at that probability whatever its way
+    // of acting picked; without one, exactly when the acting picked Done.
+    let eager: DoneGate = "p=0.2".parse().unwrap();
+    assert_eq!(eager.to_string(), "p=0.2");
+    assert!(
+        eager.admits(&step(vec![], vec![])),
+        "no score or depth test"
+    );
+    assert!(eager.wants_done(ddn_sim_bridge::Action::MoveAhead, 0.25));
+    assert!(!eager.wants_done(ddn_sim_bridge::Action::Done, 0.15));
+    assert!(gate.wants_done(ddn_sim_bridge::Action::Done, 0.0));
+    assert!(!gate.wants_done(ddn_sim_bridge::Action::MoveAhead, 1.0));
+    let all: DoneGate = "score=0.5,depth=1.5,p=0.1".parse().unwrap();
+    assert_eq!(all.to_string(), "score=0.5,depth=1.5,p=0.1");
+    assert_eq!(all.to_string().parse::<DoneGate>().unwrap(), all);
+    // The written form of a gate without p is the one earlier run folders hold.
+    assert_eq!(
+        serde_json::to_string(&gate).unwrap(),
+        r#"{"min_score":0.5,"max_depth":1.5}"#
+    );
+    let equal = ddn_policy::learned::done_probability(&[0.5; 6]);
+    assert!((equal - 1.0 / 6.0).abs() < 1e-6, "{equal}");
+
     for (bad, says) in [
-        ("depth=1.5", "no score"),
         ("score=2", "-1..=1"),
         ("score=0.5,depth=-1", "positive number of metres"),
-        ("score=0.5,size=3", "the keys are score and depth"),
+        ("score=0.5,size=3", "the keys are score, depth and p"),
         ("score=high", "not a number"),
         ("score", "KEY=VALUE"),
+        ("p=1.5", "0..=1"),
+        ("", "KEY=VALUE"),
     ] {
         let e = bad.parse::<DoneGate>().unwrap_err();
         assert!(e.contains(says) && e.contains(bad), "{bad}: {e}");
