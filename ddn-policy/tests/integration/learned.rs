@@ -587,15 +587,15 @@ fn models_with_done_bias(table: &DemandTable, done_bias: f32) -> DdnModels {
     Arc::unwrap_or_clone(models)
 }
 
-#[test]
-fn the_done_gate_turns_a_refused_done_into_the_policys_best_move() {
-    use ddn_policy::learned::DoneGate;
+/// The demand table of the fixture's episodes, and a run of its first two episodes by the
+/// greedy agents of given models (48 × 48 frames): what the Done-gate tests compare.
+fn gate_rollouts() -> (DemandTable, impl Fn(DdnModels) -> Vec<ddn_policy::Rollout>) {
     use ddn_policy::learned::prepare::closed_loop_rollouts;
     let f = fixture();
     let camera = CameraConfig::with_size(48, 48);
     let table = demands(f.lists.episodes.iter().map(|e| e.demand.clone()), 6);
     let eps: Vec<_> = f.lists.episodes.iter().take(2).cloned().collect();
-    let run = |models: DdnModels| {
+    let run = move |models: DdnModels| {
         let models = Arc::new(models);
         closed_loop_rollouts(&eps, &f.houses, camera, |_| {
             DdnAgent::new("ddn", models.clone())
@@ -603,18 +603,33 @@ fn the_done_gate_turns_a_refused_done_into_the_policys_best_move() {
         .unwrap()
         .1
     };
-    let eager = models_with_done_bias(&table, 100.0);
-    let actions =
-        |rs: &[ddn_policy::Rollout]| rs.iter().map(|r| r.actions.clone()).collect::<Vec<_>>();
+    (table, run)
+}
 
-    // Ungated, the eager policy stops at its first step.
-    for r in run(eager.clone()) {
+/// Asserts that every rollout called Done at its first step.
+fn stops_at_once(rs: &[ddn_policy::Rollout]) {
+    for r in rs {
         assert!(
             r.record.called_done && r.record.steps == 1,
             "{:?}",
             r.actions
         );
     }
+}
+
+/// The actions of each rollout.
+fn actions(rs: &[ddn_policy::Rollout]) -> Vec<Vec<ddn_sim_bridge::Action>> {
+    rs.iter().map(|r| r.actions.clone()).collect()
+}
+
+#[test]
+fn the_done_gate_turns_a_refused_done_into_the_policys_best_move() {
+    use ddn_policy::learned::DoneGate;
+    let (table, run) = gate_rollouts();
+    let eager = models_with_done_bias(&table, 100.0);
+
+    // Ungated, the eager policy stops at its first step.
+    stops_at_once(&run(eager.clone()));
     // A gate every frame passes changes nothing.
     let open: DoneGate = "score=-1".parse().unwrap();
     assert_eq!(
@@ -637,21 +652,7 @@ fn the_done_gate_turns_a_refused_done_into_the_policys_best_move() {
 #[test]
 fn a_done_probability_gate_calls_done_where_the_policy_would_not() {
     use ddn_policy::learned::DoneGate;
-    use ddn_policy::learned::prepare::closed_loop_rollouts;
-    let f = fixture();
-    let camera = CameraConfig::with_size(48, 48);
-    let table = demands(f.lists.episodes.iter().map(|e| e.demand.clone()), 6);
-    let eps: Vec<_> = f.lists.episodes.iter().take(2).cloned().collect();
-    let run = |models: DdnModels| {
-        let models = Arc::new(models);
-        closed_loop_rollouts(&eps, &f.houses, camera, |_| {
-            DdnAgent::new("ddn", models.clone())
-        })
-        .unwrap()
-        .1
-    };
-    let actions =
-        |rs: &[ddn_policy::Rollout]| rs.iter().map(|r| r.actions.clone()).collect::<Vec<_>>();
+    let (table, run) = gate_rollouts();
     let never = models_with_done_bias(&table, -100.0);
     let ungated = run(never.clone());
     for r in &ungated {
@@ -660,13 +661,7 @@ fn a_done_probability_gate_calls_done_where_the_policy_would_not() {
     // A threshold of 0: every Done probability passes, so the agent stops at once although
     // Done is never its most likely action.
     let zero: DoneGate = "p=0".parse().unwrap();
-    for r in run(never.clone().with_done_gate(Some(zero)).unwrap()) {
-        assert!(
-            r.record.called_done && r.record.steps == 1,
-            "{:?}",
-            r.actions
-        );
-    }
+    stops_at_once(&run(never.clone().with_done_gate(Some(zero)).unwrap()));
     // A threshold it never reaches: the same walk as without the gate.
     let high: DoneGate = "p=0.5".parse().unwrap();
     assert_eq!(
