@@ -71,6 +71,13 @@ pub struct PerceptionArgs {
     /// localises small boxes better and costs about its area in compute.
     #[arg(long, default_value_t = 128, value_parser = parse_input)]
     input: usize,
+    /// A skip from the stem (stride 2) to the box heads, folded 2 × 2 into channels
+    /// (`FrontEndConfig::stem_skip`): on validation houses it raised box recall@16 from
+    /// 0.608 to 0.618 (0.744 to 0.750 for objects of at least 400 px, 0.271 to 0.292
+    /// below) at 8% more training time. `--stem-skip false` trains the front end without
+    /// it.
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    stem_skip: bool,
     /// The text encoder's folder, for the type phrases the embeddings are trained against.
     /// A sentence-transformers BERT folder (the default all-MiniLM-L6-v2) or a Hugging
     /// Face CLIP folder (config.json with text_config, model.safetensors, tokenizer.json).
@@ -109,6 +116,7 @@ impl PerceptionArgs {
             eval_frames: 500,
             size: 300,
             input: 128,
+            stem_skip: true,
             model,
             stop_at: None,
             attribute,
@@ -178,6 +186,7 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
     // The crop head embeds in the text encoder's space (384 for MiniLM, 512 for CLIP).
     let model = FrontEndConfig {
         input: args.input,
+        stem_skip: args.stem_skip,
         ..FrontEndConfig::new(ddn_attribute::TextEncoder::dim(&encoder))
     };
     let train_cfg = PerceptionTrainConfig {

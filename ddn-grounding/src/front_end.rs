@@ -10,8 +10,9 @@
 //! which a box head must see to size a bed that fills the frame. The context is upsampled,
 //! added to the coarse features and refined by one more convolution (stride 8: the
 //! embeddings and the global feature); that is upsampled again and fused with the fine
-//! features by a 1 × 1 convolution and one hidden 1 × 1 layer (stride 4: the box heads,
-//! 1 × 1 convolutions). The embedding head is a linear map applied only where an embedding
+//! features by a 1 × 1 convolution, to which a 2 × 2 convolution of stride 2 adds the
+//! stem's features (the stem skip: each stride-4 cell reads its four stride-2 cells), and
+//! one hidden 1 × 1 layer (stride 4: the box heads, 1 × 1 convolutions). The embedding head is a linear map applied only where an embedding
 //! is wanted (a proposal's cell; an object's, in training), not at every cell. The box
 //! heads follow TTFNet (Liu et al. 2020, "Training-Time-Friendly Network for Real-Time
 //! Object Detection"): an objectness heatmap as in CenterNet, and at every cell the
@@ -24,7 +25,9 @@
 //! and a 32-channel neck the net is about 60 MFLOP a frame, a third of it the refining
 //! convolution; with the hidden layer it raised validation box recall@16 from 0.41 to 0.49
 //! at the same steps, while a second refining convolution added 0.01 for 13% more training
-//! time and was left out. See the crate's criterion bench for its speed.
+//! time and was left out. The stem skip (2026-12-23) raised it from 0.608 to 0.618 (0.271 to
+//! 0.292 for objects under 400 px) at 8% more training time and up to 5% more inference. See the crate's criterion bench for its
+//! speed.
 
 use candle_core::{DType, Device, Tensor};
 use ddn_attribute::nn::{Conv2d, Linear, Params, Scope};
@@ -70,6 +73,14 @@ pub struct FrontEndConfig {
     /// Checkpoints written before it existed have none.
     #[serde(default)]
     pub depth: bool,
+    /// A skip from the stem to the box heads: a 2 × 2 convolution of stride 2 (each
+    /// stride-4 cell reads its four stem cells unmixed, a 1 × 1 convolution over the stem
+    /// folded into channels) adds the stem's stride-2 features to the neck beside the
+    /// fused ones, so the box heads see where edges are at twice their grid's resolution. Checkpoints written before it
+    /// existed have none (and a front end without it writes none, so the records of
+    /// those runs still match).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub stem_skip: bool,
 }
 
 impl FrontEndConfig {
@@ -86,11 +97,12 @@ impl FrontEndConfig {
             min_score: 0.0,
             nms_iou: 1.0,
             depth: true,
+            stem_skip: false,
         }
     }
 
     /// The default: 128 × 128 input, widths 16-32-64, a 32-channel neck, k = 16,
-    /// embeddings of `dim`, the depth head.
+    /// embeddings of `dim`, the depth head and the stem skip.
     pub fn new(dim: usize) -> FrontEndConfig {
         FrontEndConfig {
             input: 128,
@@ -101,6 +113,7 @@ impl FrontEndConfig {
             min_score: 0.05,
             nms_iou: 0.7,
             depth: true,
+            stem_skip: true,
         }
     }
 
@@ -188,6 +201,8 @@ pub struct FrontEnd {
     boxes: Conv2d,
     embed: Linear,
     depth: Option<Conv2d>,
+    /// With [`FrontEndConfig::stem_skip`]: the stem's folded features into the neck.
+    skip: Option<Conv2d>,
     device: Device,
 }
 
@@ -256,6 +271,12 @@ impl FrontEnd {
         } else {
             None
         };
+        // After the depth head, so every other weight of a seed is the same without it.
+        let skip = if cfg.stem_skip {
+            Some(Conv2d::new(s.pp("skip"), ws, cfg.neck, 2, 2, rng)?)
+        } else {
+            None
+        };
         Ok(FrontEnd {
             cfg: cfg.clone(),
             backbone,
@@ -266,6 +287,7 @@ impl FrontEnd {
             boxes,
             embed,
             depth,
+            skip,
             device,
         })
     }
@@ -313,6 +335,7 @@ impl FrontEnd {
             boxes: conv(&self.boxes)?,
             embed: self.embed.frozen()?,
             depth: self.depth.as_ref().map(conv).transpose()?,
+            skip: self.skip.as_ref().map(conv).transpose()?,
             device: self.device.clone(),
         })
     }
@@ -381,7 +404,10 @@ impl FrontEnd {
         let context = conv(&b[4], &conv(&b[3], &coarse, true)?, true)?;
         let coarse = conv(&self.refine, &(coarse + up2(&context)?)?, true)?;
         let fused = Tensor::cat(&[&up2(&coarse)?, &fine], 1)?;
-        let neck = conv(&self.neck, &fused, true)?;
+        let neck = match &self.skip {
+            None => conv(&self.neck, &fused, true)?,
+            Some(skip) => (conv(&self.neck, &fused, false)? + conv(skip, &stem, false)?)?.relu()?,
+        };
         let neck = conv(&self.hidden, &neck, true)?;
         let raw = conv(&self.boxes, &neck, false)?;
         let pooled = coarse.mean((2, 3))?;
@@ -690,9 +716,19 @@ mod tests {
 
     #[test]
     fn inference_gives_the_bits_of_training_forward() {
-        // The default sizes (128 × 128 input, widths 16-32-64, the depth head), a batch of
-        // two frames of other sizes: every head of `infer` is `forward`'s, bit for bit.
-        let cfg = FrontEndConfig::new(24);
+        // The default sizes (128 × 128 input, widths 16-32-64, the depth head), with and
+        // without the stem skip, a batch of two frames of other sizes: every head of
+        // `infer` is `forward`'s, bit for bit.
+        for stem_skip in [false, true] {
+            inference_matches_forward(&FrontEndConfig {
+                stem_skip,
+                ..FrontEndConfig::new(24)
+            });
+        }
+    }
+
+    fn inference_matches_forward(cfg: &FrontEndConfig) {
+        let cfg = cfg.clone();
         let mut rng = ChaCha8Rng::seed_from_u64(4);
         let (fe, _) = FrontEnd::init(&cfg, &Device::Cpu, &mut rng).unwrap();
         let x = fe
@@ -838,8 +874,67 @@ mod tests {
     }
 
     #[test]
+    fn the_stem_skip_feeds_the_neck_and_leaves_the_other_weights() {
+        let cfg = FrontEndConfig {
+            stem_skip: true,
+            ..small()
+        };
+        let seed = || ChaCha8Rng::seed_from_u64(1);
+        let (fe, with) = FrontEnd::init(&cfg, &Device::Cpu, &mut seed()).unwrap();
+        let (plain, without) = FrontEnd::init(&small(), &Device::Cpu, &mut seed()).unwrap();
+        // A 2 × 2 kernel over the stem's 4 channels into the 4-channel neck.
+        assert_eq!(with.get("skip.weight").unwrap().dims(), &[4, 4, 2, 2]);
+        assert!(without.get("skip.weight").is_none());
+        let values = |p: &Params, name: &str| -> Vec<f32> {
+            p.get(name)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap()
+        };
+        for name in [
+            "backbone.0.weight",
+            "neck.weight",
+            "embed.weight",
+            "depth.weight",
+        ] {
+            assert_eq!(values(&with, name), values(&without, name), "{name}");
+        }
+        // It changes the box heads, not the embeddings' features.
+        let x = fe.input_tensor(&[image(3, 32, 32)]).unwrap();
+        let (a, b) = (fe.forward(&x).unwrap(), plain.forward(&x).unwrap());
+        let v = |t: &Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
+        assert_eq!(v(&a.coarse), v(&b.coarse));
+        assert_ne!(v(&a.ltrb), v(&b.ltrb));
+        // A config written before it has none.
+        let old = r#"{"input":32,"widths":[4,8,8],"neck":4,"dim":6,"k":5,"min_score":0.0,"nms_iou":1.0,"depth":true}"#;
+        let cfg: FrontEndConfig = serde_json::from_str(old).unwrap();
+        assert!(!cfg.stem_skip);
+        // And a config without it is written as before it existed.
+        let plain = serde_json::to_string(&cfg).unwrap();
+        assert!(!plain.contains("stem_skip"), "{plain}");
+        let mut cfg = cfg;
+        cfg.stem_skip = true;
+        assert!(
+            serde_json::to_string(&cfg)
+                .unwrap()
+                .contains(r#""stem_skip":true"#)
+        );
+    }
+
+    #[test]
     fn every_variable_gets_a_gradient() {
-        let cfg = small();
+        for stem_skip in [false, true] {
+            gradients_reach_every_variable(&FrontEndConfig {
+                stem_skip,
+                ..small()
+            });
+        }
+    }
+
+    fn gradients_reach_every_variable(cfg: &FrontEndConfig) {
+        let cfg = cfg.clone();
         let mut rng = ChaCha8Rng::seed_from_u64(2);
         let (fe, params) = FrontEnd::init(&cfg, &Device::Cpu, &mut rng).unwrap();
         let heads = fe

@@ -151,6 +151,7 @@ fn small_front_end() -> FrontEndConfig {
         min_score: 0.0,
         nms_iou: 1.0,
         depth: true,
+        stem_skip: false,
     }
 }
 

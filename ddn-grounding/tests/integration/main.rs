@@ -61,6 +61,7 @@ fn a_short_run_on_synthetic_frames_lowers_every_loss() {
         min_score: 0.05,
         nms_iou: 0.7,
         depth: true,
+        stem_skip: false,
     };
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     let (fe, params) = FrontEnd::init(&cfg, &Device::Cpu, &mut rng).unwrap();
@@ -134,6 +135,7 @@ fn a_paused_run_resumes_to_the_same_bits_and_a_damaged_or_foreign_checkpoint_is_
         min_score: 0.05,
         nms_iou: 0.7,
         depth: true,
+        stem_skip: false,
     };
     let mut rng = ChaCha8Rng::seed_from_u64(9);
     let table: Vec<f32> = (0..TYPES * 8)

@@ -58,6 +58,7 @@ fn tiny_front_end(min_score: f32, depth: bool) -> FrontEndConfig {
         min_score,
         nms_iou: 1.0,
         depth,
+        stem_skip: false,
     }
 }
 
