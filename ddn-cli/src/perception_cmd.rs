@@ -72,10 +72,10 @@ pub struct PerceptionArgs {
     #[arg(long, default_value_t = 128, value_parser = parse_input)]
     input: usize,
     /// A skip from the stem (stride 2) to the box heads, folded 2 × 2 into channels
-    /// (`FrontEndConfig::stem_skip`): on validation houses it raised box recall@16 from
-    /// 0.608 to 0.618 (0.744 to 0.750 for objects of at least 400 px, 0.271 to 0.292
-    /// below) at 8% more training time. `--stem-skip false` trains the front end without
-    /// it.
+    /// (`FrontEndConfig::stem_skip`): on validation houses, over two seeds, it raised box
+    /// recall@16 of objects under 400 px by 0.021 and 0.027 (large objects +0.006 and
+    /// −0.007) at 8–11% more training time. `--stem-skip false` trains the front end
+    /// without it.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     stem_skip: bool,
     /// The text encoder's folder, for the type phrases the embeddings are trained against.

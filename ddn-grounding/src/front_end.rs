@@ -25,8 +25,9 @@
 //! and a 32-channel neck the net is about 60 MFLOP a frame, a third of it the refining
 //! convolution; with the hidden layer it raised validation box recall@16 from 0.41 to 0.49
 //! at the same steps, while a second refining convolution added 0.01 for 13% more training
-//! time and was left out. The stem skip (2026-12-23) raised it from 0.608 to 0.618 (0.271 to
-//! 0.292 for objects under 400 px) at 8% more training time and up to 5% more inference. See the crate's criterion bench for its
+//! time and was left out. The stem skip (2026-12-23) raised the recall of objects under 400 px
+//! by 0.021 and 0.027 over two seeds (0.608 to 0.618 and 0.598 to 0.601 over all; large
+//! objects within seed noise) at 8–11% more training time and up to 5% more inference. See the crate's criterion bench for its
 //! speed.
 
 use candle_core::{DType, Device, Tensor};
