@@ -71,8 +71,8 @@ pub struct PerceptionArgs {
     /// localises small boxes better and costs about its area in compute.
     #[arg(long, default_value_t = 128, value_parser = parse_input)]
     input: usize,
-    /// A skip from the stem (stride 2) to the box heads, folded 2 × 2 into channels
-    /// (`FrontEndConfig::stem_skip`): on validation houses, over two seeds, it raised box
+    /// A skip from the stem (stride 2) to the box heads through a 2 × 2 convolution of
+    /// stride 2 (`FrontEndConfig::stem_skip`): on validation houses, over two seeds, it raised box
     /// recall@16 of objects under 400 px by 0.021 and 0.027 (large objects +0.006 and
     /// −0.007) at 8–11% more training time. `--stem-skip false` trains the front end
     /// without it.

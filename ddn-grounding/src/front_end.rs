@@ -12,23 +12,24 @@
 //! embeddings and the global feature); that is upsampled again and fused with the fine
 //! features by a 1 × 1 convolution, to which a 2 × 2 convolution of stride 2 adds the
 //! stem's features (the stem skip: each stride-4 cell reads its four stride-2 cells), and
-//! one hidden 1 × 1 layer (stride 4: the box heads, 1 × 1 convolutions). The embedding head is a linear map applied only where an embedding
-//! is wanted (a proposal's cell; an object's, in training), not at every cell. The box
-//! heads follow TTFNet (Liu et al. 2020, "Training-Time-Friendly Network for Real-Time
-//! Object Detection"): an objectness heatmap as in CenterNet, and at every cell the
-//! distances from the cell's centre to the box's four sides, trained with a GIoU loss at
-//! every cell of an object's central Gaussian region rather than at its centre cell alone —
-//! many more box samples an object, which is what makes it train in minutes.
+//! one hidden 1 × 1 layer (stride 4: the box heads, 1 × 1 convolutions). The embedding
+//! head is a linear map applied only where an embedding is wanted (a proposal's cell; an
+//! object's, in training), not at every cell. The box heads follow TTFNet (Liu et al.
+//! 2020, "Training-Time-Friendly Network for Real-Time Object Detection"): an objectness
+//! heatmap as in CenterNet, and at every cell the distances from the cell's centre to the
+//! box's four sides, trained with a GIoU loss at every cell of an object's central Gaussian
+//! region rather than at its centre cell alone — many more box samples an object, which is
+//! what makes it train in minutes.
 //!
 //! Sizes, from CANDLE-NOTES' measurements on this 2-core CPU (convolution backward ≈ 6×
 //! the forward) and choices made on validation houses: at 128 × 128 with widths 16-32-64
 //! and a 32-channel neck the net is about 60 MFLOP a frame, a third of it the refining
 //! convolution; with the hidden layer it raised validation box recall@16 from 0.41 to 0.49
 //! at the same steps, while a second refining convolution added 0.01 for 13% more training
-//! time and was left out. The stem skip (2026-12-23) raised the recall of objects under 400 px
-//! by 0.021 and 0.027 over two seeds (0.608 to 0.618 and 0.598 to 0.601 over all; large
-//! objects within seed noise) at 8–11% more training time and up to 5% more inference. See the crate's criterion bench for its
-//! speed.
+//! time and was left out. The stem skip (2026-12-23) raised the recall of objects under
+//! 400 px by 0.021 and 0.027 over two seeds (0.608 to 0.618 and 0.598 to 0.601 over all;
+//! large objects within seed noise) at 8–11% more training time and up to 5% more
+//! inference. See the crate's criterion bench for its speed.
 
 use candle_core::{DType, Device, Tensor};
 use ddn_attribute::nn::{Conv2d, Linear, Params, Scope};
@@ -77,9 +78,9 @@ pub struct FrontEndConfig {
     /// A skip from the stem to the box heads: a 2 × 2 convolution of stride 2 (each
     /// stride-4 cell reads its four stem cells unmixed, a 1 × 1 convolution over the stem
     /// folded into channels) adds the stem's stride-2 features to the neck beside the
-    /// fused ones, so the box heads see where edges are at twice their grid's resolution. Checkpoints written before it
-    /// existed have none (and a front end without it writes none, so the records of
-    /// those runs still match).
+    /// fused ones, so the box heads see where edges are at twice their grid's resolution.
+    /// Checkpoints written before it existed have none (and a front end without it writes
+    /// none, so the records of those runs still match).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub stem_skip: bool,
 }
@@ -202,7 +203,8 @@ pub struct FrontEnd {
     boxes: Conv2d,
     embed: Linear,
     depth: Option<Conv2d>,
-    /// With [`FrontEndConfig::stem_skip`]: the stem's folded features into the neck.
+    /// With [`FrontEndConfig::stem_skip`]: the 2 × 2 convolution from the stem into the
+    /// neck.
     skip: Option<Conv2d>,
     device: Device,
 }

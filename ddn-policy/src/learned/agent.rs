@@ -519,11 +519,6 @@ impl std::str::FromStr for DoneGate {
                 }
             }
         }
-        if score.is_none() && depth.is_none() && prob.is_none() {
-            return Err(format!(
-                "{s:?} is an empty gate; a gate is score=S, depth=D, p=P or several of them"
-            ));
-        }
         Ok(DoneGate {
             min_score: score,
             max_depth: depth,
