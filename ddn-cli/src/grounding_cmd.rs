@@ -397,7 +397,7 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
     }
     let encoder = load_step_encoder(&spec.perception, Some(&spec.attribute), text.dim(), &device)?;
     let shape = example_shape(&encoder, text.dim());
-    let perception_fp = fingerprint_file(&spec.perception)?;
+    let perception_fp = crate::policy_cmd::fingerprint_front_end(&spec.perception)?;
     let attribute_fp = fingerprint_file(&spec.attribute)?;
     let policy_fp = args
         .policy

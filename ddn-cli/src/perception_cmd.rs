@@ -18,6 +18,9 @@ use ddn_dataset::io::{DirLock, check_identity};
 use ddn_grounding::depth::depth_scores;
 use ddn_grounding::eval::{GroundTruth, PerceptionScores, miss_reasons, nearest_type, score};
 use ddn_grounding::loss::Target;
+use ddn_grounding::refine::{
+    REFINER_FILE, RefinerConfig, RefinerFrame, RefinerSet, RefinerTrainConfig, RefinerTrainer,
+};
 use ddn_grounding::train::{PerceptionTrainConfig, PerceptionTrainer, TrainingSet};
 use ddn_grounding::transfer::{TransferScore, score_transfer, transfer_queries};
 use ddn_grounding::{DepthGrid, FrontEndConfig, Perception, RgbImage};
@@ -78,6 +81,12 @@ pub struct PerceptionArgs {
     /// without it.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     stem_skip: bool,
+    /// Steps of the box refiner trained after the front end (`ddn_grounding::refine`: each
+    /// proposal cropped out of the full frame at twice its size and its box regressed
+    /// again); 0 trains none. The run folder keeps it as refiner.safetensors, and every
+    /// consumer of the front end loads it with the checkpoint.
+    #[arg(long, default_value_t = RefinerTrainConfig::default().steps, value_parser = RangedU64ValueParser::<usize>::new().range(0..=1_000_000))]
+    refine_steps: usize,
     /// The text encoder's folder, for the type phrases the embeddings are trained against.
     /// A sentence-transformers BERT folder (the default all-MiniLM-L6-v2) or a Hugging
     /// Face CLIP folder (config.json with text_config, model.safetensors, tokenizer.json).
@@ -117,6 +126,7 @@ impl PerceptionArgs {
             size: 300,
             input: 128,
             stem_skip: true,
+            refine_steps: RefinerTrainConfig::default().steps,
             model,
             stop_at: None,
             attribute,
@@ -197,6 +207,14 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
         warmup: PerceptionTrainConfig::default().warmup.min(args.steps / 10),
     };
     train_cfg.validate()?;
+    let refine = (args.refine_steps > 0).then(|| RefinerTrainConfig {
+        steps: args.refine_steps,
+        seed: args.seed,
+        ..RefinerTrainConfig::default()
+    });
+    if let Some(r) = &refine {
+        r.validate()?;
+    }
     let camera = CameraConfig::with_size(args.size, args.size);
     let mut frame_cfg = FrameConfig::new(HouseSplit::Train);
     frame_cfg.camera = camera;
@@ -213,20 +231,25 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
     // The dataset and the attribute run only feed the transfer measurement, which a rerun
     // of a finished run recomputes (eval.json names both): they are not part of the
     // identity, so one trained front end can be measured against several attribute runs.
-    check_identity(
-        out,
-        &json!({
-            "command": "train perception",
-            "ddn_version": env!("CARGO_PKG_VERSION"),
-            "frames": args.frames,
-            "frame_config": frame_cfg,
-            "model": model,
-            "training": train_cfg,
-            "text_encoder": encoder.id(),
-            "eval_frames": args.eval_frames,
-            "eval_split": args.eval_split,
-        }),
-    )?;
+    let mut identity = json!({
+        "command": "train perception",
+        "ddn_version": env!("CARGO_PKG_VERSION"),
+        "frames": args.frames,
+        "frame_config": frame_cfg,
+        "model": model,
+        "training": train_cfg,
+        "text_encoder": encoder.id(),
+        "eval_frames": args.eval_frames,
+        "eval_split": args.eval_split,
+    });
+    // A run without a refiner has no key for it, as before the refiner existed.
+    if let (Some(r), Some(m)) = (&refine, identity.as_object_mut()) {
+        m.insert(
+            "refiner".into(),
+            json!({"model": RefinerConfig::default(), "training": r}),
+        );
+    }
+    check_identity(out, &identity)?;
     // The 109 type phrases ("arm chair"), embedded once by the frozen text encoder.
     let phrases: Vec<String> = ObjectType::ALL.iter().map(|t| t.phrase()).collect();
     let refs: Vec<&str> = phrases.iter().map(String::as_str).collect();
@@ -250,9 +273,10 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
     };
     let depth: Vec<DepthGrid> = frames.iter().map(|f| f.depth.clone()).collect();
     drop(frames);
-    let data = TrainingSet::new(&model, &train, fingerprint)?.with_depth(&model, &depth)?;
+    let data = TrainingSet::new(&model, &train, fingerprint.clone())?.with_depth(&model, &depth)?;
     drop(depth);
-    drop(train);
+    // The refiner crops the frames at their own resolution after the front end is trained.
+    let train = if refine.is_some() { train } else { Vec::new() };
     note!(
         "{} training frames ({objects} objects of >= {} px) ready in {:.1} s",
         data.len(),
@@ -300,6 +324,17 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
         return Ok(());
     }
     crate::plots::perception_curves(&out.join("loss.png"), trainer.log())?;
+    let refiner = match &refine {
+        Some(r) => {
+            let done = train_refiner(&trainer, &train, &fingerprint, r, args.stop_at, out)?;
+            match done {
+                Some(refiner) => Some(refiner),
+                None => return Ok(()),
+            }
+        }
+        None => None,
+    };
+    drop(train);
 
     // Scores on 50 houses of the chosen split (test figures are never used for a choice).
     let t_eval = Instant::now();
@@ -311,7 +346,8 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
     test_cfg.houses = 50;
     let test_houses = houses(test_cfg.split, test_cfg.houses)?;
     let test = sample_frames(&test_houses, &test_cfg, args.eval_frames)?;
-    let fe = trainer.front_end();
+    let plain = trainer.front_end().clone();
+    let fe = &plain.clone().with_refiner(refiner);
     // The same heads decoded with no limit on the proposals' number (`kept`), and with no
     // score floor or suppression either (`open`): where the misses are lost.
     let decoding = |min_score: f32, nms_iou: f32| FrontEndConfig {
@@ -330,6 +366,7 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
     let mut percepts = Vec::with_capacity(test.len());
     let mut seg = Vec::with_capacity(test.len());
     let mut depth_pred = Vec::with_capacity(test.len());
+    let mut unrefined = Vec::new();
     for chunk in test.chunks(32) {
         let images: Vec<RgbImage> = chunk.iter().map(|f| f.image.clone()).collect();
         let boxes: Vec<Vec<ddn_metrics::BBox>> = chunk
@@ -341,6 +378,9 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
         kept.extend(unlimited.percepts(&heads, &images)?);
         peaks.extend(open.percepts(&heads, &images)?);
         seg.extend(fe.box_percepts(&heads, &images, &boxes)?);
+        if fe.refiner().is_some() {
+            unrefined.extend(plain.percepts(&heads, &images)?);
+        }
         depth_pred.extend(fe.depth_grids(&heads)?.unwrap_or_default());
     }
     // The depth head against the renderer's depth on the same grid.
@@ -368,6 +408,31 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
     let seg_scores = score(&seg, &truths, &table, most);
     let perceive_s = t_eval.elapsed().as_secs_f64();
     print_scores(&scores, &seg_scores, split_name(args.eval_split));
+    // The same front end's boxes before the refiner: what it adds.
+    let before = (!unrefined.is_empty()).then(|| score(&unrefined, &truths, &table, fe.k()));
+    if let Some(b) = &before {
+        let f = |v: Option<f64>| v.map_or("-".to_owned(), |v| format!("{v:.3}"));
+        let bins: Vec<String> = b
+            .bins
+            .iter()
+            .zip(&scores.bins)
+            .map(|(b, a)| {
+                format!(
+                    "{} {} -> {}",
+                    b.bin,
+                    f(b.box_recall_at_k),
+                    f(a.box_recall_at_k)
+                )
+            })
+            .collect();
+        out!(
+            "box refiner: box recall@{} before -> after: {}; precision {} -> {}",
+            fe.k(),
+            bins.join(", "),
+            f(b.box_precision_at_k),
+            f(scores.box_precision_at_k)
+        );
+    }
     let m = &misses;
     out!(
         "objects of >= {} px missed by the top {}: {} of {}; no peak {}, a loose box (IoU 0.3-0.5) {}, under the score floor {}, suppressed {}, beyond the top {} {}",
@@ -455,6 +520,9 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
         );
         m.insert("transfer".into(), transfer);
         m.insert("large_misses".into(), serde_json::to_value(&misses)?);
+        if let Some(b) = &before {
+            m.insert("without_refiner".into(), serde_json::to_value(b)?);
+        }
         if let Some(d) = &depth {
             m.insert("depth".into(), serde_json::to_value(d)?);
         }
@@ -468,6 +536,93 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
         out.display()
     );
     Ok(())
+}
+
+/// Trains (or resumes) the box refiner on the front end's proposals over the training
+/// frames; `None` when paused at `stop_at` (the refiner's steps count after the front
+/// end's), the trained refiner otherwise.
+fn train_refiner(
+    trainer: &PerceptionTrainer,
+    frames: &[TrainFrame],
+    fingerprint: &str,
+    cfg: &RefinerTrainConfig,
+    stop_at: Option<usize>,
+    out: &Path,
+) -> Result<Option<ddn_grounding::refine::BoxRefiner>> {
+    let t0 = Instant::now();
+    let model = RefinerConfig::default();
+    let fe = trainer.front_end().frozen()?;
+    let mut proposals = Vec::with_capacity(frames.len());
+    for chunk in frames.chunks(32) {
+        let images: Vec<RgbImage> = chunk.iter().map(|f| f.0.clone()).collect();
+        for p in fe.perceive_batch(&images)? {
+            proposals.push(p.proposals.into_iter().map(|q| q.bbox).collect::<Vec<_>>());
+        }
+    }
+    let refiner_frames: Vec<RefinerFrame<'_>> = frames
+        .iter()
+        .zip(proposals)
+        .map(|((image, targets), proposals)| RefinerFrame {
+            image,
+            truth: targets.iter().map(|t| t.bbox).collect(),
+            proposals,
+        })
+        .collect();
+    // The examples depend on the frames and the trained front end's weights.
+    let weights = crate::policy_cmd::fingerprint_params(trainer.params())?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed);
+    rng.set_stream(7);
+    let data = RefinerSet::build(
+        &model,
+        &refiner_frames,
+        cfg.jitters,
+        &mut rng,
+        format!("{fingerprint}/front-end {weights}"),
+    )?;
+    drop(refiner_frames);
+    note!(
+        "{} box-refiner examples ready in {:.1} s",
+        data.len(),
+        t0.elapsed().as_secs_f64()
+    );
+    let mut rt = RefinerTrainer::new(&model, cfg.clone(), data, &candle_core::Device::Cpu)?;
+    let path = out.join(REFINER_FILE);
+    if path.exists() {
+        rt.resume(&path)?;
+        note!("resuming the box refiner at step {}", rt.steps_done());
+    }
+    let base = trainer.steps_done();
+    let pb = bar(cfg.steps as u64, "refiner");
+    pb.set_position(rt.steps_done() as u64);
+    let (t_train, first) = (Instant::now(), rt.steps_done());
+    while !rt.finished() && stop_at.is_none_or(|s| base + rt.steps_done() < s) {
+        let l = rt.step()?;
+        pb.set_position(rt.steps_done() as u64);
+        pb.set_message(format!("loss {l:.3}"));
+        if rt.steps_done() % 250 == 0 {
+            rt.save_checkpoint(&path)?;
+        }
+    }
+    rt.save_checkpoint(&path)?;
+    pb.finish_and_clear();
+    let trained = rt.steps_done() - first;
+    if trained > 0 {
+        let s = t_train.elapsed().as_secs_f64();
+        note!(
+            "trained the box refiner {trained} steps in {s:.1} s ({:.0} crops/s)",
+            (trained * cfg.batch) as f64 / s
+        );
+    }
+    crate::plots::refiner_curve(&out.join("refiner.png"), rt.log())?;
+    if !rt.finished() {
+        note!(
+            "paused the box refiner at step {} of {}; run the same command to resume",
+            rt.steps_done(),
+            cfg.steps
+        );
+        return Ok(None);
+    }
+    Ok(Some(rt.refiner().frozen()?))
 }
 
 /// `--input`: a multiple of 16 in 16..=1024.

@@ -393,6 +393,30 @@ pub fn perception_curves(
     )
 }
 
+/// refiner.png of a perception run: the box refiner's training loss (1 − GIoU, mean of
+/// the last 20 steps) against the step.
+pub fn refiner_curve(path: &Path, log: &[(usize, f32)]) -> Result<()> {
+    if log.is_empty() {
+        return Ok(());
+    }
+    let raw: Vec<(f64, f64)> = log.iter().map(|&(s, l)| (s as f64, f64::from(l))).collect();
+    let lines = [Line {
+        label: Some("refined boxes (1 - GIoU)".into()),
+        points: trailing_mean(&raw),
+        color: PALETTE[0],
+        width: 2,
+        dots: false,
+    }];
+    let ymax = y_top(&lines);
+    line_chart(
+        path,
+        "Box refiner: training loss",
+        "loss (mean of the last 20 steps)",
+        0.0..ymax,
+        &lines,
+    )
+}
+
 /// curves.png of a policy run: the training loss and action accuracy (20-step means), and
 /// after each validated epoch the offline validation accuracy and the closed-loop
 /// validation NSR, against the optimiser step.

@@ -457,6 +457,18 @@ pub fn fingerprint_params(params: &ddn_attribute::nn::Params) -> Result<String> 
 }
 
 /// FNV-64 of a file's bytes, in hex (run identities name their inputs by it).
+/// The fingerprint of a trained front end: its checkpoint's ([`fingerprint_file`]), and
+/// with a box refiner beside it (`ddn_grounding::train::front_end_files`) the refiner's
+/// after it, so a feature store or selector made before the refiner was trained is not
+/// taken for one made with it.
+pub fn fingerprint_front_end(path: &Path) -> Result<String> {
+    let parts = ddn_grounding::train::front_end_files(path)
+        .iter()
+        .map(|p| fingerprint_file(p))
+        .collect::<Result<Vec<_>>>()?;
+    Ok(parts.join("+"))
+}
+
 pub fn fingerprint_file(path: &Path) -> Result<String> {
     let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
     Ok(format!("{:016x}", fnv64_words(FNV_OFFSET, &bytes)))
@@ -757,7 +769,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
     }
     let train_fp = fingerprint_file(&train_dir.join(TRAJECTORIES_FILE))?;
     let val_fp = fingerprint_file(&val_dir.join(TRAJECTORIES_FILE))?;
-    let perception_fp = fingerprint_file(&perception_ckpt)?;
+    let perception_fp = fingerprint_front_end(&perception_ckpt)?;
     let attribute_fp = match &spec.attribute {
         Some(p) => fingerprint_file(p)?,
         None if spec.uses_attribute_module => format!("untrained paper module, seed {}", args.seed),

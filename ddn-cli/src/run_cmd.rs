@@ -793,7 +793,11 @@ fn expected_s(st: &Stage, cfg: &Config, last: Option<&StageRecord>) -> f64 {
     match root {
         "collect" => 2.0 + 0.03 * i("collect", "episodes"),
         "attribute" => 20.0 + 0.35 * i("attribute", "steps"),
-        "perception" => 15.0 + 0.7 * i("perception", "steps"),
+        "perception" => {
+            // The box refiner: about 0.1 s a step of 128 crops (measured), 0 steps for none.
+            let refine = cfg.int("perception", "refine_steps").unwrap_or(0) as f64;
+            15.0 + 0.7 * i("perception", "steps") + 0.1 * refine
+        }
         "features" => 0.12 * i("collect", "episodes"),
         "policy" => {
             40.0 + 0.012 * i("collect", "episodes") * i("policy", "epochs")

@@ -1,5 +1,6 @@
 //! Criterion benches of ddn-grounding: the learned front end on 300 × 300 frames, one at a
-//! time (latency: resize, forward, decoding) and in batches of 32 (throughput), plus one
+//! time (latency: resize, forward, decoding) and in batches of 32 (throughput), each also
+//! with the box refiner attached (`_refined`), plus one
 //! training step of a batch of 32 (forward, loss, backward, AdamW); the selectors at Done
 //! (the trained classifier's `quick` size and the attribute argmax over 16 proposals) and
 //! one selector training step of 64 frames; CLIP ViT-B/32 at its real widths (random weights
@@ -17,6 +18,7 @@ use candle_core::{Device, Tensor};
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use ddn_attribute::nn::{AdamW, AdamWConfig, l2_normalize};
 use ddn_grounding::loss::{LossWeights, Target, grid_targets, losses};
+use ddn_grounding::refine::{BoxRefiner, RefinerConfig};
 use ddn_grounding::vg::{ExampleSet, ExampleShape, GroundingExample, selection_loss};
 use ddn_grounding::{
     AttributeArgmax, Candidates, FrontEnd, FrontEndConfig, Percept, Perception, Proposal, RgbImage,
@@ -70,6 +72,44 @@ fn benches(c: &mut Criterion) {
     g.throughput(Throughput::Elements(32));
     g.bench_function("batch_of_32_300px_frames", |b| {
         b.iter(|| black_box(frozen.perceive_batch(&images).expect("percepts")))
+    });
+    // With the default box refiner attached (random weights: the same work), which
+    // crops and refines every proposal of a frame (16 here).
+    let (refiner, _) = BoxRefiner::init(
+        &RefinerConfig::default(),
+        &Device::Cpu,
+        &mut ChaCha8Rng::seed_from_u64(7),
+    )
+    .expect("refiner");
+    let refined = fe
+        .clone()
+        .with_refiner(Some(refiner))
+        .frozen()
+        .expect("frozen front end");
+    let n = refined
+        .perceive(&images[0])
+        .expect("percept")
+        .proposals
+        .len();
+    assert!(n >= 12, "only {n} proposals to refine");
+    let boxes: Vec<BBox> = refined
+        .perceive(&images[0])
+        .expect("percept")
+        .proposals
+        .iter()
+        .map(|p| p.bbox)
+        .collect();
+    let r = refined.refiner().expect("refiner");
+    g.throughput(Throughput::Elements(1));
+    g.bench_function("refiner_alone_on_a_frame", |b| {
+        b.iter(|| black_box(r.refine(&[(&images[0], boxes.clone())]).expect("refined")))
+    });
+    g.bench_function("one_300px_frame_refined", |b| {
+        b.iter(|| black_box(refined.perceive(&images[0]).expect("percept")))
+    });
+    g.throughput(Throughput::Elements(32));
+    g.bench_function("batch_of_32_300px_frames_refined", |b| {
+        b.iter(|| black_box(refined.perceive_batch(&images).expect("percepts")))
     });
     g.finish();
 

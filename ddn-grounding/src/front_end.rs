@@ -43,6 +43,7 @@ use crate::depth::{DEPTH_POOL, DepthGrid, box_log_depth, grid_cell};
 use crate::error::{GroundingError, Result};
 use crate::image::RgbImage;
 use crate::perception::{DEFAULT_K, Percept, Perception, Proposal};
+use crate::refine::BoxRefiner;
 
 /// Input pixels per cell of the box heads' grid.
 pub const FINE_STRIDE: usize = 4;
@@ -206,6 +207,8 @@ pub struct FrontEnd {
     /// With [`FrontEndConfig::stem_skip`]: the 2 × 2 convolution from the stem into the
     /// neck.
     skip: Option<Conv2d>,
+    /// The second look at each decoded box ([`crate::refine`]), when one is attached.
+    refiner: Option<BoxRefiner>,
     device: Device,
 }
 
@@ -291,6 +294,7 @@ impl FrontEnd {
             embed,
             depth,
             skip,
+            refiner: None,
             device,
         })
     }
@@ -339,6 +343,7 @@ impl FrontEnd {
             embed: self.embed.frozen()?,
             depth: self.depth.as_ref().map(conv).transpose()?,
             skip: self.skip.as_ref().map(conv).transpose()?,
+            refiner: self.refiner.as_ref().map(BoxRefiner::frozen).transpose()?,
             device: self.device.clone(),
         })
     }
@@ -346,6 +351,18 @@ impl FrontEnd {
     /// The sizes.
     pub fn config(&self) -> &FrontEndConfig {
         &self.cfg
+    }
+
+    /// The same network with `refiner` refining every decoded box before it is embedded
+    /// (`None` detaches one).
+    pub fn with_refiner(mut self, refiner: Option<BoxRefiner>) -> FrontEnd {
+        self.refiner = refiner;
+        self
+    }
+
+    /// The attached box refiner, if any.
+    pub fn refiner(&self) -> Option<&BoxRefiner> {
+        self.refiner.as_ref()
     }
 
     /// Images to the network's input: resized to `input`², channels first, scaled to about
@@ -438,18 +455,56 @@ impl FrontEnd {
         })
     }
 
-    /// Decodes the heads of image `i` of a batch into proposals in an image of
-    /// `width` × `height` pixels: the heatmap's peaks (their boxes voted by hot neighbours,
-    /// [`BOX_VOTE`]), best first, non-maximum suppressed at
-    /// `nms_iou`, at most k, each with the L2-normalised embedding of the coarse cell
-    /// under its box's centre.
-    pub fn proposals(
+    /// Decodes the heads of image `i` of a batch into proposals in `image`: the heatmap's
+    /// peaks (their boxes voted by hot neighbours, [`BOX_VOTE`]), best first, non-maximum
+    /// suppressed at `nms_iou`, at most k; with a [refiner](FrontEnd::with_refiner) each box
+    /// refined on `image` and the refined boxes suppressed again; each with the
+    /// L2-normalised embedding of the coarse cell under its box's centre.
+    pub fn proposals(&self, heads: &Heads, i: usize, image: &RgbImage) -> Result<Vec<Proposal>> {
+        let boxes = self.decoded(heads, i, image.width(), image.height())?;
+        let boxes = match &self.refiner {
+            None => boxes,
+            Some(r) => self.refined(r, &[(image, boxes)])?.remove(0),
+        };
+        self.embed_boxes(heads, i, &boxes, image.width(), image.height())
+    }
+
+    /// Each image's decoded boxes refined by `r` in one batch, then suppressed again at
+    /// `nms_iou` (their scores kept).
+    fn refined(
+        &self,
+        r: &BoxRefiner,
+        decoded: &[(&RgbImage, Vec<(BBox, f32)>)],
+    ) -> Result<Vec<Vec<(BBox, f32)>>> {
+        let items: Vec<(&RgbImage, Vec<BBox>)> = decoded
+            .iter()
+            .map(|(img, b)| (*img, b.iter().map(|p| p.0).collect()))
+            .collect();
+        let refined = r.refine(&items)?;
+        Ok(decoded
+            .iter()
+            .zip(refined)
+            .map(|((_, before), boxes)| {
+                let scores: Vec<f32> = before.iter().map(|p| p.1).collect();
+                let kept: Vec<usize> = if self.cfg.nms_iou < 1.0 {
+                    nms(&boxes, &scores, self.cfg.nms_iou)
+                } else {
+                    (0..boxes.len()).collect()
+                };
+                kept.into_iter().map(|j| (boxes[j], scores[j])).collect()
+            })
+            .collect())
+    }
+
+    /// The boxes and scores of image `i`'s peaks in an image of `width` × `height`
+    /// pixels, before refinement (see [`FrontEnd::proposals`]).
+    fn decoded(
         &self,
         heads: &Heads,
         i: usize,
         width: u32,
         height: u32,
-    ) -> Result<Vec<Proposal>> {
+    ) -> Result<Vec<(BBox, f32)>> {
         let (_, _, h, w) = heads.heat_logits.dims4()?;
         let heat: Vec<f32> = sigmoid(&heads.heat_logits.get(i)?)?
             .flatten_all()?
@@ -475,7 +530,7 @@ impl FrontEnd {
         }
         peaks.truncate(k);
         let (sx, sy) = (width as f32 / s, height as f32 / s);
-        let boxes: Vec<(BBox, f32)> = peaks
+        Ok(peaks
             .iter()
             .map(|p| {
                 let b = p.bbox;
@@ -484,8 +539,7 @@ impl FrontEnd {
                     p.score,
                 )
             })
-            .collect();
-        self.embed_boxes(heads, i, &boxes, width, height)
+            .collect())
     }
 
     /// Proposals for given boxes of image `i` (in its `width` × `height` pixels), each with
@@ -596,8 +650,18 @@ impl FrontEnd {
     /// The percepts of a batch whose heads are computed: the decoded proposals of each
     /// image (what [`Perception::perceive_batch`] gives).
     pub fn percepts(&self, heads: &Heads, images: &[RgbImage]) -> Result<Vec<Percept>> {
+        let Some(r) = &self.refiner else {
+            return self.assemble(heads, images, |i, img| self.proposals(heads, i, img));
+        };
+        // Every image's boxes through the refiner in one batch.
+        let decoded = images
+            .par_iter()
+            .enumerate()
+            .map(|(i, img)| Ok((img, self.decoded(heads, i, img.width(), img.height())?)))
+            .collect::<Result<Vec<_>>>()?;
+        let boxes = self.refined(r, &decoded)?;
         self.assemble(heads, images, |i, img| {
-            self.proposals(heads, i, img.width(), img.height())
+            self.embed_boxes(heads, i, &boxes[i], img.width(), img.height())
         })
     }
 

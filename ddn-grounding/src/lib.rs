@@ -24,7 +24,9 @@
 //!   and an embedding head into the text space; [`decode`]: peaks and NMS;
 //!   [`FrontEnd::perceive_boxes`]: the segmentation-proposal upper bound (true boxes,
 //!   learned embeddings; privileged); [`depth`]: the coarse depth it learns from RGB, so
-//!   its global feature says where there is room to move.
+//!   its global feature says where there is room to move; [`refine`]: the box refiner, a
+//!   second look at each proposal cropped out of the full frame, which regresses its box
+//!   again (attached with [`FrontEnd::with_refiner`], loaded with the checkpoint).
 //! - [`loss`] and [`train`]: its targets, losses (focal, GIoU, symmetric InfoNCE against the
 //!   type phrases), a resumable trainer and [`train::load_front_end_for`]; [`eval`] and
 //!   [`matching`]: box and type scores; [`transfer`]: does the attribute module, trained on
@@ -62,6 +64,7 @@ mod image;
 pub mod loss;
 pub mod matching;
 mod perception;
+pub mod refine;
 pub mod selector;
 pub mod train;
 pub mod transfer;

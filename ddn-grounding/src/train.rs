@@ -17,6 +17,7 @@ use crate::error::{GroundingError, Result};
 use crate::front_end::{FrontEnd, FrontEndConfig};
 use crate::image::RgbImage;
 use crate::loss::{GridTargets, LossWeights, Target, grid_targets, losses};
+use crate::refine::{REFINER_FILE, load_refiner};
 
 /// The checkpoint format of a perception run.
 pub const FORMAT: &str = "ddn-perception/2";
@@ -355,10 +356,42 @@ fn to_json<T: Serialize>(v: &T) -> Result<String> {
     serde_json::to_string(v).map_err(|e| GroundingError::Checkpoint(e.to_string()))
 }
 
+/// The box refiner's file beside a front end's checkpoint `path` ([`REFINER_FILE`] in
+/// the same folder).
+pub fn refiner_path(path: &Path) -> std::path::PathBuf {
+    path.with_file_name(REFINER_FILE)
+}
+
+/// The files a trained front end is read from: its checkpoint, and the box refiner beside
+/// it when the run trained one. What a consumer's fingerprint of the perception stage
+/// must cover.
+pub fn front_end_files(path: &Path) -> Vec<std::path::PathBuf> {
+    let r = refiner_path(path);
+    if r.exists() {
+        vec![path.to_owned(), r]
+    } else {
+        vec![path.to_owned()]
+    }
+}
+
 /// Loads the trained front end of a checkpoint written by
-/// [`PerceptionTrainer::save_checkpoint`]; a damaged file, another format or a missing
-/// model configuration is an error naming the file.
+/// [`PerceptionTrainer::save_checkpoint`], with the box refiner of the same run folder
+/// attached when there is one ([`refiner_path`]); a damaged file, another format, a
+/// missing model configuration or a refiner whose training is unfinished is an error
+/// naming the file.
 pub fn load_front_end(path: &Path, device: &candle_core::Device) -> Result<FrontEnd> {
+    let fe = load_front_end_alone(path, device)?;
+    let r = refiner_path(path);
+    Ok(if r.exists() {
+        fe.with_refiner(Some(load_refiner(&r, device)?))
+    } else {
+        fe
+    })
+}
+
+/// [`load_front_end`] without the refiner beside it, if any: the front end as its own
+/// training left it.
+pub fn load_front_end_alone(path: &Path, device: &candle_core::Device) -> Result<FrontEnd> {
     let ck = checkpoint::load(path, FORMAT)?;
     let cfg: FrontEndConfig = ck
         .metadata

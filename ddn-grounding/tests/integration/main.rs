@@ -213,6 +213,7 @@ fn a_paused_run_resumes_to_the_same_bits_and_a_damaged_or_foreign_checkpoint_is_
         .unwrap_err()
         .to_string();
     assert!(e.contains("missing.safetensors"), "{e}");
+    the_refiner_beside_a_checkpoint_is_loaded_with_it(&ck, &frames);
     // A model of another embedding dimension does not resume it.
     let other_model = FrontEndConfig {
         dim: 6,
@@ -234,4 +235,71 @@ fn a_paused_run_resumes_to_the_same_bits_and_a_damaged_or_foreign_checkpoint_is_
     let mut t = PerceptionTrainer::new(&cfg, tc, data(), phrases).unwrap();
     let e = t.resume(&ck).unwrap_err().to_string();
     assert!(e.contains("checksum"), "{e}");
+}
+
+/// A box refiner trained on the frames' true boxes and saved beside the front end's
+/// checkpoint `ck`: loading the front end attaches it, and its file joins the front end's.
+fn the_refiner_beside_a_checkpoint_is_loaded_with_it(
+    ck: &std::path::Path,
+    frames: &[(RgbImage, Vec<ddn_grounding::loss::Target>)],
+) {
+    use ddn_grounding::Perception;
+    use ddn_grounding::refine::{
+        RefinerConfig, RefinerFrame, RefinerSet, RefinerTrainConfig, RefinerTrainer,
+    };
+    use ddn_grounding::train::{
+        front_end_files, load_front_end, load_front_end_alone, refiner_path,
+    };
+    assert_eq!(front_end_files(ck), vec![ck.to_owned()]);
+    let fe = load_front_end(ck, &Device::Cpu).unwrap();
+    assert!(fe.refiner().is_none());
+    let rf: Vec<RefinerFrame<'_>> = frames
+        .iter()
+        .map(|(image, t)| RefinerFrame {
+            image,
+            truth: t.iter().map(|t| t.bbox).collect(),
+            proposals: Vec::new(),
+        })
+        .collect();
+    let model = RefinerConfig::tiny();
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let set = RefinerSet::build(&model, &rf, 2, &mut rng, "synthetic".into()).unwrap();
+    let tc = RefinerTrainConfig {
+        steps: 3,
+        batch: 8,
+        ..RefinerTrainConfig::default()
+    };
+    let mut t = RefinerTrainer::new(&model, tc, set, &Device::Cpu).unwrap();
+    while !t.finished() {
+        t.step().unwrap();
+    }
+    let path = refiner_path(ck);
+    t.save_checkpoint(&path).unwrap();
+    assert_eq!(front_end_files(ck), vec![ck.to_owned(), path.clone()]);
+    let with = load_front_end(ck, &Device::Cpu).unwrap();
+    assert_eq!(with.refiner().unwrap().config(), &model);
+    assert!(
+        load_front_end_alone(ck, &Device::Cpu)
+            .unwrap()
+            .refiner()
+            .is_none()
+    );
+    // Batched perceiving refines as one frame at a time does, and moves the boxes.
+    let images: Vec<RgbImage> = frames.iter().take(3).map(|f| f.0.clone()).collect();
+    let batch = with.perceive_batch(&images).unwrap();
+    for (img, p) in images.iter().zip(&batch) {
+        assert_eq!(&with.perceive(img).unwrap(), p);
+    }
+    let plain = fe.perceive_batch(&images).unwrap();
+    let boxes = |ps: &[ddn_grounding::Percept]| -> Vec<ddn_metrics::BBox> {
+        ps.iter()
+            .flat_map(|p| p.proposals.iter().map(|q| q.bbox))
+            .collect()
+    };
+    assert_ne!(boxes(&batch), boxes(&plain));
+    assert_eq!(
+        with.frozen().unwrap().perceive_batch(&images).unwrap(),
+        batch
+    );
+    std::fs::remove_file(&path).unwrap();
 }
