@@ -108,6 +108,7 @@ fn init_logging(verbose: u8) {
 
 fn main() -> ExitCode {
     pin_thread_counts();
+    keep_freed_memory();
     // clap exits with 2 on usage errors and 0 for --help / --version.
     let cli = Cli::parse();
     init_logging(cli.verbose);
@@ -120,6 +121,25 @@ fn main() -> ExitCode {
             }
             ExitCode::FAILURE
         }
+    }
+}
+
+/// glibc's allocator hands buffers above 128 KiB to the kernel as fresh mappings and
+/// returns them when freed, so each frame's activations (the front end's patch matrices,
+/// a batch's feature maps) were mapped and zeroed page by page again on every frame. With
+/// the mapping threshold at 64 MiB and the trim threshold at 256 MiB the freed buffers are
+/// reused instead: in the front end's bench (run with the same settings through
+/// `GLIBC_TUNABLES`) one 300 × 300 frame on one core took 1.63–2.04 ms against 2.40–2.60
+/// ms. Memory is kept for reuse rather than returned, which no stage's peak exceeds. Other
+/// C libraries are left as they are.
+#[allow(unsafe_code)]
+fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: `mallopt` only sets the allocator's parameters; called first in `main`,
+    // before any other thread allocates.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 64 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 256 << 20);
     }
 }
 

@@ -7,6 +7,8 @@
 //! in the published layout, written at start-up: a few seconds and 600 MB of temporary disk)
 //! on one crop, 16 crops and one text.
 //!
+//! The benches run under the allocator settings of the `ddn` binary (see `main`).
+//!
 //! One core: `RAYON_NUM_THREADS=1 cargo bench -p ddn-grounding -- front_end/one` (or
 //! `-- selector`). Every core as the `ddn` binary runs them: set the variable to the core
 //! count (`RAYON_NUM_THREADS=2` here); unset, candle re-reads `/proc/cpuinfo` on every
@@ -15,7 +17,7 @@
 use std::hint::black_box;
 
 use candle_core::{Device, Tensor};
-use criterion::{Criterion, Throughput, criterion_group, criterion_main};
+use criterion::{Criterion, Throughput, criterion_group};
 use ddn_attribute::nn::{AdamW, AdamWConfig, l2_normalize};
 use ddn_grounding::loss::{LossWeights, Target, grid_targets, losses};
 use ddn_grounding::refine::{BoxRefiner, RefinerConfig};
@@ -286,4 +288,29 @@ fn clip_benches(c: &mut Criterion) {
 }
 
 criterion_group!(benches_group, benches, clip_benches);
-criterion_main!(benches_group);
+
+/// glibc's allocation thresholds as the `ddn` binary sets them at start (ddn-cli's
+/// `keep_freed_memory`): freed buffers are reused instead of mapped and zeroed afresh by
+/// the kernel on every frame.
+const BINARY_MALLOC: &str =
+    "glibc.malloc.mmap_threshold=67108864:glibc.malloc.trim_threshold=268435456";
+
+/// Runs the benches under the `ddn` binary's allocator settings: on glibc, unless
+/// `GLIBC_TUNABLES` is already set (set it to anything, e.g. `GLIBC_TUNABLES=none`, to
+/// measure glibc's defaults), the bench runs itself again with [`BINARY_MALLOC`], which
+/// glibc reads only at a process's start.
+fn main() {
+    if cfg!(all(target_os = "linux", target_env = "gnu"))
+        && std::env::var_os("GLIBC_TUNABLES").is_none()
+    {
+        let me = std::env::current_exe().expect("the bench's own path");
+        let status = std::process::Command::new(me)
+            .args(std::env::args_os().skip(1))
+            .env("GLIBC_TUNABLES", BINARY_MALLOC)
+            .status()
+            .expect("the bench, run again");
+        std::process::exit(status.code().unwrap_or(1));
+    }
+    benches_group();
+    Criterion::default().configure_from_args().final_summary();
+}

@@ -17,8 +17,8 @@
 //! Sizes, chosen on validation houses (the default front end of seed 2023, 2,116 objects
 //! of ≥ 400 px; box recall@16 at IoU ≥ 0.5 for them went from 0.750 without a refiner):
 //! 24 × 24 crops of twice the box's sides, three stride-2 3 × 3 convolutions of 8, 16 and
-//! 32 channels and a hidden layer of 128, trained 4,500 steps of 128 crops: 0.837, in 55 s
-//! of training. Wider ones scored within 0.005 of it at 2.5–4× its training time and up to
+//! 32 channels and a hidden layer of 128, trained 9,000 steps of 128 crops: 0.844, in 101 s
+//! of training (0.837 after 4,500 steps in 55 s). Wider ones scored within 0.005 of it at 2.5–4× its training time and up to
 //! 3× its inference (32 × 32 crops and widths 16-32-64: 0.835 after 1,500 steps, 0.842
 //! after 3,000; widths 12-24-48: 0.841); a hidden layer of 64 lost 0.008; refining the
 //! 32 × 32 one's boxes a second time gained 0.006 and a third lost it again. About 0.15 M
@@ -35,6 +35,7 @@ use ddn_attribute::nn::{
 use ddn_metrics::BBox;
 use rand::{Rng, RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{GroundingError, Result};
@@ -348,12 +349,18 @@ impl BoxRefiner {
 
     /// Each image's boxes refined: one batch through the network for all of them.
     pub fn refine(&self, items: &[(&RgbImage, Vec<BBox>)]) -> Result<Vec<Vec<BBox>>> {
-        let mut crops = Vec::new();
-        for (img, boxes) in items {
-            for &b in boxes {
-                crops.extend(self.cfg.crop_bytes(img, self.cfg.region(b)));
-            }
-        }
+        // Each image's crops on its own core.
+        let per_image: Vec<Vec<u8>> = items
+            .par_iter()
+            .map(|(img, boxes)| {
+                let mut c = Vec::with_capacity(boxes.len() * 3 * self.cfg.crop.pow(2));
+                for &b in boxes {
+                    c.extend(self.cfg.crop_bytes(img, self.cfg.region(b)));
+                }
+                c
+            })
+            .collect();
+        let crops = per_image.concat();
         if crops.is_empty() {
             return Ok(items.iter().map(|_| Vec::new()).collect());
         }
@@ -516,7 +523,7 @@ pub struct RefinerTrainConfig {
 impl Default for RefinerTrainConfig {
     fn default() -> Self {
         RefinerTrainConfig {
-            steps: 4500,
+            steps: 9000,
             batch: 128,
             lr: 2e-3,
             jitters: 2,

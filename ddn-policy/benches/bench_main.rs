@@ -111,6 +111,16 @@ fn learned(c: &mut Criterion) {
     let dev = Device::Cpu;
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let (fe, _) = FrontEnd::init(&FrontEndConfig::new(384), &dev, &mut rng).expect("front end");
+    // With the default box refiner, as `ddn train perception` trains it (its own seed, so
+    // the other weights are those of the bench before it).
+    let refiner = ddn_grounding::refine::BoxRefiner::init(
+        &ddn_grounding::refine::RefinerConfig::default(),
+        &dev,
+        &mut ChaCha8Rng::seed_from_u64(7),
+    )
+    .expect("refiner")
+    .0;
+    let fe = fe.with_refiner(Some(refiner));
     let (module, _) =
         AttributeModule::init(&AttributeConfig::paper(384, 384), &dev, &mut rng).expect("module");
     let enc = StepEncoder::new(fe, Some(module), &dev).expect("encoder");

@@ -820,6 +820,8 @@ fn train_perception_pauses_resumes_and_scores() {
             "8",
             "--size",
             "64",
+            "--refine-steps",
+            "4",
             "--model",
         ];
         args.push(&m);
@@ -840,17 +842,25 @@ fn train_perception_pauses_resumes_and_scores() {
     for f in [
         "run.json",
         "checkpoint.safetensors",
+        "refiner.safetensors",
         "log.jsonl",
         "loss.png",
+        "refiner.png",
         "eval.json",
     ] {
         assert!(straight.join(f).is_file(), "{f} missing");
     }
+    // The box refiner's scores beside those without it.
+    assert!(
+        stdout.contains("box refiner: box recall@16 before -> after"),
+        "{stdout}"
+    );
     let eval: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(straight.join("eval.json")).unwrap())
             .unwrap();
     assert_eq!(eval["k"], 16);
     assert_eq!(eval["bins"][0]["bin"], "all");
+    assert_eq!(eval["without_refiner"]["bins"][0]["bin"], "all");
     assert_eq!(eval["split"], "test");
     // The upper bound embeds every true box: recall 1 by construction.
     assert_eq!(
@@ -907,10 +917,32 @@ fn train_perception_pauses_resumes_and_scores() {
     let (code, _, stderr) = run(&paused, &["--stop-at", "2"]);
     assert_eq!(code, Some(0), "{stderr}");
     assert!(stderr.contains("paused at step 2 of 6"), "{stderr}");
-    let (code, _, stderr) = run(&paused, &[]);
+    // Paused again two steps into the box refiner (its steps count after the front end's).
+    let (code, _, stderr) = run(&paused, &["--stop-at", "8"]);
     assert_eq!(code, Some(0), "{stderr}");
     assert!(stderr.contains("resuming"), "{stderr}");
+    assert!(
+        stderr.contains("paused the box refiner at step 2 of 4"),
+        "{stderr}"
+    );
+    assert!(!paused.join("eval.json").exists());
+    let (code, _, stderr) = run(&paused, &[]);
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(
+        stderr.contains("resuming the box refiner at step 2"),
+        "{stderr}"
+    );
     let log = |d: &Path| std::fs::read_to_string(d.join("log.jsonl")).unwrap();
+    // The same weights, moments and log: the checksum over them (the files' bytes differ
+    // in the order of their metadata).
+    let checksum = |d: &Path| -> serde_json::Value {
+        let bytes = std::fs::read(d.join("refiner.safetensors")).unwrap();
+        let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+        let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+        header["__metadata__"]["checksum"].clone()
+    };
+    assert!(checksum(&paused).is_string());
+    assert_eq!(checksum(&paused), checksum(&straight));
     assert_eq!(log(&paused), log(&straight));
     assert_eq!(
         std::fs::read_to_string(paused.join("eval.json")).unwrap(),
@@ -965,6 +997,8 @@ fn train_policy_resumes_and_its_agent_evaluates() {
         "2",
         "--size",
         "64",
+        "--refine-steps",
+        "2",
         "--model",
         &m,
         "--attribute",
@@ -1733,6 +1767,7 @@ fn run_builds_every_stage_skips_what_is_done_and_reruns_what_changed() {
         "perception.steps=2",
         "perception.houses=4",
         "perception.eval_frames=6",
+        "perception.refine_steps=2",
         "features.val_trajectories=4",
         "policy.epochs=1",
         "policy.val_episodes=2",
@@ -2335,6 +2370,8 @@ fn clip_as_the_text_encoder_and_the_crop_embedder_trains_and_evaluates_the_agent
         "2",
         "--size",
         "64",
+        "--refine-steps",
+        "2",
         "--model",
         c,
         "--attribute",
