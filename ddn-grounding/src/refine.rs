@@ -40,6 +40,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{GroundingError, Result};
 use crate::image::RgbImage;
+use crate::train::{resume_with_log, save_with_log};
 
 /// The checkpoint format of a refiner.
 pub const FORMAT: &str = "ddn-refiner/1";
@@ -535,22 +536,14 @@ impl Default for RefinerTrainConfig {
 impl RefinerTrainConfig {
     /// Checks every setting, naming the first bad one.
     pub fn validate(&self) -> Result<()> {
-        let bad = GroundingError::invalid;
-        if !(1..=1_000_000).contains(&self.steps) {
-            return bad("refine_steps", self.steps.to_string(), "1..=1000000");
-        }
-        if !(1..=4096).contains(&self.batch) {
-            return bad("refine_batch", self.batch.to_string(), "1..=4096 crops");
-        }
-        if !(self.lr.is_finite() && self.lr > 0.0 && self.lr <= 1.0) {
-            return bad(
-                "refine_lr",
-                self.lr.to_string(),
-                "a learning rate in (0, 1]",
-            );
-        }
+        crate::train::check_schedule(
+            ["refine_steps", "refine_batch", "refine_lr"],
+            self.steps,
+            (self.batch, 4096, "1..=4096 crops"),
+            self.lr,
+        )?;
         if self.jitters > 64 {
-            return bad("refine_jitters", self.jitters.to_string(), "0..=64");
+            return GroundingError::invalid("refine_jitters", self.jitters.to_string(), "0..=64");
         }
         Ok(())
     }
@@ -665,39 +658,22 @@ impl RefinerTrainer {
     }
 
     fn metadata(&self) -> Result<HashMap<String, String>> {
-        Ok(HashMap::from([
-            ("model_config".to_owned(), to_json(self.refiner.config())?),
-            ("train_config".to_owned(), to_json(&self.cfg)?),
-            ("fingerprint".to_owned(), self.data.fingerprint.clone()),
-        ]))
+        crate::train::trainer_identity(self.refiner.config(), &self.cfg, &self.data.fingerprint)
     }
 
     /// Writes weights, moments, settings and the log to `path`, atomically.
     pub fn save_checkpoint(&self, path: &Path) -> Result<()> {
-        let mut meta = self.metadata()?;
         let log: Vec<(usize, u32)> = self.log.iter().map(|&(s, l)| (s, l.to_bits())).collect();
-        meta.insert("log".into(), to_json(&log)?);
-        Ok(checkpoint::save_training(
-            path,
-            FORMAT,
-            &self.params,
-            &self.opt,
-            self.step,
-            meta,
-        )?)
+        let at = (&self.params, &self.opt, self.step);
+        save_with_log(path, FORMAT, at, self.metadata()?, &log)
     }
 
     /// Resumes from a checkpoint written by [`RefinerTrainer::save_checkpoint`] with the
     /// same settings and data; anything else is refused naming what differs.
     pub fn resume(&mut self, path: &Path) -> Result<()> {
-        let (step, meta) = checkpoint::resume_training(
-            path,
-            FORMAT,
-            &self.metadata()?,
-            &self.params,
-            &mut self.opt,
-        )?;
-        let log: Vec<(usize, u32)> = checkpoint::metadata_value(path, &meta, "log")?;
+        let id = self.metadata()?;
+        let (step, log, _) =
+            resume_with_log::<Vec<(usize, u32)>>(path, FORMAT, &id, &self.params, &mut self.opt)?;
         self.step = step;
         self.log = log
             .into_iter()
@@ -705,10 +681,6 @@ impl RefinerTrainer {
             .collect();
         Ok(())
     }
-}
-
-fn to_json<T: Serialize>(v: &T) -> Result<String> {
-    serde_json::to_string(v).map_err(|e| GroundingError::Checkpoint(e.to_string()))
 }
 
 /// Loads the trained refiner of a checkpoint written by

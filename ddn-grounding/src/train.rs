@@ -53,15 +53,12 @@ impl PerceptionTrainConfig {
     /// Checks every setting, naming the first bad one.
     pub fn validate(&self) -> Result<()> {
         let bad = GroundingError::invalid;
-        if !(1..=1_000_000).contains(&self.steps) {
-            return bad("steps", self.steps.to_string(), "1..=1000000");
-        }
-        if !(1..=1024).contains(&self.batch) {
-            return bad("batch", self.batch.to_string(), "1..=1024 frames");
-        }
-        if !(self.lr.is_finite() && self.lr > 0.0 && self.lr <= 1.0) {
-            return bad("lr", self.lr.to_string(), "a learning rate in (0, 1]");
-        }
+        check_schedule(
+            ["steps", "batch", "lr"],
+            self.steps,
+            (self.batch, 1024, "1..=1024 frames"),
+            self.lr,
+        )?;
         if self.warmup >= self.steps {
             return bad(
                 "warmup",
@@ -71,6 +68,27 @@ impl PerceptionTrainConfig {
         }
         Ok(())
     }
+}
+
+/// Checks a trainer's steps (1..=1000000), batch (1..=`batch.1`, described by `batch.2`)
+/// and peak learning rate (in (0, 1]), naming the first bad one by its name in `names`.
+pub(crate) fn check_schedule(
+    names: [&'static str; 3],
+    steps: usize,
+    batch: (usize, usize, &'static str),
+    lr: f64,
+) -> Result<()> {
+    let bad = GroundingError::invalid;
+    if !(1..=1_000_000).contains(&steps) {
+        return bad(names[0], steps.to_string(), "1..=1000000");
+    }
+    if !(1..=batch.1).contains(&batch.0) {
+        return bad(names[1], batch.0.to_string(), batch.2);
+    }
+    if !(lr.is_finite() && lr > 0.0 && lr <= 1.0) {
+        return bad(names[2], lr.to_string(), "a learning rate in (0, 1]");
+    }
+    Ok(())
 }
 
 /// One logged step: the loss parts and the learning rate.
@@ -313,47 +331,79 @@ impl PerceptionTrainer {
     }
 
     fn metadata(&self) -> Result<HashMap<String, String>> {
-        Ok(HashMap::from([
-            ("model_config".to_owned(), to_json(self.fe.config())?),
-            ("train_config".to_owned(), to_json(&self.cfg)?),
-            ("fingerprint".to_owned(), self.data.fingerprint.clone()),
-        ]))
+        trainer_identity(self.fe.config(), &self.cfg, &self.data.fingerprint)
     }
 
     /// Writes weights, moments, settings and the log to `path`, atomically.
     pub fn save_checkpoint(&self, path: &Path) -> Result<()> {
-        let mut meta = self.metadata()?;
         let log: Vec<_> = self.log.iter().map(PerceptionLogEntry::bits).collect();
-        meta.insert("log".into(), to_json(&log)?);
-        Ok(checkpoint::save_training(
-            path,
-            FORMAT,
-            &self.params,
-            &self.opt,
-            self.step,
-            meta,
-        )?)
+        let at = (&self.params, &self.opt, self.step);
+        save_with_log(path, FORMAT, at, self.metadata()?, &log)
     }
 
     /// Resumes from a checkpoint written by [`PerceptionTrainer::save_checkpoint`] with the
     /// same settings and data; anything else is refused naming what differs.
     pub fn resume(&mut self, path: &Path) -> Result<()> {
-        let (step, meta) = checkpoint::resume_training(
+        let id = self.metadata()?;
+        let (step, log, _) = resume_with_log::<Vec<(usize, Vec<u32>)>>(
             path,
             FORMAT,
-            &self.metadata()?,
+            &id,
             &self.params,
             &mut self.opt,
         )?;
-        let log: Vec<(usize, Vec<u32>)> = checkpoint::metadata_value(path, &meta, "log")?;
         self.step = step;
         self.log = log.into_iter().map(PerceptionLogEntry::from_bits).collect();
         Ok(())
     }
 }
 
-fn to_json<T: Serialize>(v: &T) -> Result<String> {
+pub(crate) fn to_json<T: Serialize + ?Sized>(v: &T) -> Result<String> {
     serde_json::to_string(v).map_err(|e| GroundingError::Checkpoint(e.to_string()))
+}
+
+/// A trainer's identity entries: its model's and training's settings (as JSON) and its
+/// data's fingerprint, which a resumed run must match.
+pub(crate) fn trainer_identity(
+    model: &impl Serialize,
+    training: &impl Serialize,
+    fingerprint: &str,
+) -> Result<HashMap<String, String>> {
+    Ok(HashMap::from([
+        ("model_config".to_owned(), to_json(model)?),
+        ("train_config".to_owned(), to_json(training)?),
+        ("fingerprint".to_owned(), fingerprint.to_owned()),
+    ]))
+}
+
+/// Writes a trainer's checkpoint atomically ([`checkpoint::save_training`]): its variables,
+/// optimiser and step (`at`), its identity `meta`, and its `log` as JSON under `log`.
+pub(crate) fn save_with_log<L: Serialize + ?Sized>(
+    path: &Path,
+    format: &str,
+    at: (&Params, &AdamW, usize),
+    mut meta: HashMap<String, String>,
+    log: &L,
+) -> Result<()> {
+    meta.insert("log".into(), to_json(log)?);
+    let (params, opt, step) = at;
+    Ok(checkpoint::save_training(
+        path, format, params, opt, step, meta,
+    )?)
+}
+
+/// Reads back a checkpoint of [`save_with_log`] whose identity entries equal `identity`
+/// ([`checkpoint::resume_training`]): the step, the log and all the metadata.
+pub(crate) fn resume_with_log<L: serde::de::DeserializeOwned>(
+    path: &Path,
+    format: &str,
+    identity: &HashMap<String, String>,
+    params: &Params,
+    opt: &mut AdamW,
+) -> Result<(usize, L, HashMap<String, String>)> {
+    let (step, meta) = checkpoint::resume_training(path, format, identity, params, opt)?;
+    let log = checkpoint::metadata_value(path, &meta, "log")?;
+    Ok((step, log, meta))
 }
 
 /// The box refiner's file beside a front end's checkpoint `path` ([`REFINER_FILE`] in

@@ -844,29 +844,18 @@ impl VgTrainer {
     /// Writes weights, moments and logs atomically.
     pub fn save_checkpoint(&self, path: &Path) -> Result<()> {
         let mut meta = self.metadata()?;
-        meta.insert("log".into(), to_json(&self.log)?);
         meta.insert("validation".into(), to_json(&self.validation)?);
-        Ok(checkpoint::save_training(
-            path,
-            VG_FORMAT,
-            &self.params,
-            &self.opt,
-            self.step,
-            meta,
-        )?)
+        let at = (&self.params, &self.opt, self.step);
+        crate::train::save_with_log(path, VG_FORMAT, at, meta, &self.log)
     }
 
     /// Resumes from a checkpoint of the same model, training and data; anything else is
     /// refused naming what differs.
     pub fn resume(&mut self, path: &Path) -> Result<()> {
-        let (step, meta) = checkpoint::resume_training(
-            path,
-            VG_FORMAT,
-            &self.metadata()?,
-            &self.params,
-            &mut self.opt,
-        )?;
-        self.log = checkpoint::metadata_value(path, &meta, "log")?;
+        let id = self.metadata()?;
+        let (step, log, meta) =
+            crate::train::resume_with_log(path, VG_FORMAT, &id, &self.params, &mut self.opt)?;
+        self.log = log;
         self.validation = checkpoint::metadata_value(path, &meta, "validation")?;
         self.step = step;
         Ok(())
