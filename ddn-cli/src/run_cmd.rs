@@ -1219,6 +1219,18 @@ fn report(dir: &Path, plan: &[Stage], cfg: &Config, preset: &str) -> Result<Stri
                 f(b, "type_top5")
             );
         }
+        if let Some(w) = v.get("without_refiner") {
+            let recall: Vec<String> = json_items(w, "bins")
+                .map(|b| format!("{} {}", json_str(b, "bin", "?"), f(b, "box_recall_at_k")))
+                .collect();
+            let _ = writeln!(
+                r,
+                "\nThe box refiner's second look: without it, box recall@k {}; precision {} without it, {} with it.",
+                recall.join(", "),
+                f(w, "box_precision_at_k"),
+                f(&v, "box_precision_at_k")
+            );
+        }
         if let Some(m) = v.get("large_misses") {
             let n = |k: &str| json_u64(m, k);
             let _ = writeln!(
@@ -1251,6 +1263,11 @@ fn report(dir: &Path, plan: &[Stage], cfg: &Config, preset: &str) -> Result<Stri
         dir,
         &dir.join("perception/loss.png"),
         "perception loss",
+    ));
+    r.extend(image_line(
+        dir,
+        &dir.join("perception/refiner.png"),
+        "box refiner loss",
     ));
     if let Ok(rd) = std::fs::read_dir(dir.join("perception/examples")) {
         let mut ex: Vec<PathBuf> = rd

@@ -1823,6 +1823,8 @@ fn run_builds_every_stage_skips_what_is_done_and_reruns_what_changed() {
         "grounding/curves.png",
         "_map.png",
         "| gate/ddn | 2 |",
+        "The box refiner's second look: without it, box recall@k all ",
+        "perception/refiner.png",
     ] {
         assert!(report.contains(part), "{part} not in the report:\n{report}");
     }
