@@ -207,12 +207,16 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
         warmup: PerceptionTrainConfig::default().warmup.min(args.steps / 10),
     };
     train_cfg.validate()?;
-    let refine = (args.refine_steps > 0).then(|| RefinerTrainConfig {
-        steps: args.refine_steps,
-        seed: args.seed,
-        ..RefinerTrainConfig::default()
+    // The refiner's sizes and training, when one is trained.
+    let refine = (args.refine_steps > 0).then(|| {
+        let training = RefinerTrainConfig {
+            steps: args.refine_steps,
+            seed: args.seed,
+            ..RefinerTrainConfig::default()
+        };
+        (RefinerConfig::default(), training)
     });
-    if let Some(r) = &refine {
+    if let Some((_, r)) = &refine {
         r.validate()?;
     }
     let camera = CameraConfig::with_size(args.size, args.size);
@@ -243,10 +247,10 @@ pub fn perception(args: PerceptionArgs) -> Result<()> {
         "eval_split": args.eval_split,
     });
     // A run without a refiner has no key for it, as before the refiner existed.
-    if let (Some(r), Some(m)) = (&refine, identity.as_object_mut()) {
+    if let (Some((model, training)), Some(m)) = (&refine, identity.as_object_mut()) {
         m.insert(
             "refiner".into(),
-            json!({"model": RefinerConfig::default(), "training": r}),
+            json!({"model": model, "training": training}),
         );
     }
     check_identity(out, &identity)?;
@@ -545,12 +549,11 @@ fn train_refiner(
     trainer: &PerceptionTrainer,
     frames: &[TrainFrame],
     fingerprint: &str,
-    cfg: &RefinerTrainConfig,
+    (model, cfg): &(RefinerConfig, RefinerTrainConfig),
     stop_at: Option<usize>,
     out: &Path,
 ) -> Result<Option<ddn_grounding::refine::BoxRefiner>> {
     let t0 = Instant::now();
-    let model = RefinerConfig::default();
     let fe = trainer.front_end().frozen()?;
     let mut proposals = Vec::with_capacity(frames.len());
     for chunk in frames.chunks(32) {
@@ -573,7 +576,7 @@ fn train_refiner(
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed);
     rng.set_stream(7);
     let data = RefinerSet::build(
-        &model,
+        model,
         &refiner_frames,
         cfg.jitters,
         &mut rng,
@@ -585,7 +588,7 @@ fn train_refiner(
         data.len(),
         t0.elapsed().as_secs_f64()
     );
-    let mut rt = RefinerTrainer::new(&model, cfg.clone(), data, &candle_core::Device::Cpu)?;
+    let mut rt = RefinerTrainer::new(model, cfg.clone(), data, &candle_core::Device::Cpu)?;
     let path = out.join(REFINER_FILE);
     if path.exists() {
         rt.resume(&path)?;

@@ -456,7 +456,6 @@ pub fn fingerprint_params(params: &ddn_attribute::nn::Params) -> Result<String> 
     Ok(format!("{h:016x}"))
 }
 
-/// FNV-64 of a file's bytes, in hex (run identities name their inputs by it).
 /// The fingerprint of a trained front end: its checkpoint's ([`fingerprint_file`]), and
 /// with a box refiner beside it (`ddn_grounding::train::front_end_files`) the refiner's
 /// after it, so a feature store or selector made before the refiner was trained is not
@@ -469,6 +468,7 @@ pub fn fingerprint_front_end(path: &Path) -> Result<String> {
     Ok(parts.join("+"))
 }
 
+/// FNV-64 of a file's bytes, in hex (run identities name their inputs by it).
 pub fn fingerprint_file(path: &Path) -> Result<String> {
     let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
     Ok(format!("{:016x}", fnv64_words(FNV_OFFSET, &bytes)))

@@ -212,6 +212,12 @@ pub struct FrontEnd {
     device: Device,
 }
 
+/// A pixel byte as the network reads it: (v / 255 − 0.5) / 0.25, about [-2, 2]. The box
+/// refiner scales its crops alike.
+pub(crate) fn input_value(b: u8) -> f32 {
+    (f32::from(b) / 255.0 - 0.5) * 4.0
+}
+
 /// A peak's box is the heat-weighted mean of the boxes read at the cells of its 3 × 3
 /// window that are at least this hot relative to it ([`decode_peaks`]'s vote). Chosen on
 /// validation houses over 0.3–0.95 and no vote: it raised box recall@16 from 0.509 to 0.556
@@ -385,7 +391,7 @@ impl FrontEnd {
                 let px = r.as_bytes();
                 for (c, plane) in planes.chunks_exact_mut(s * s).enumerate() {
                     for (out, &b) in plane.iter_mut().zip(px.iter().skip(c).step_by(3)) {
-                        *out = (f32::from(b) / 255.0 - 0.5) * 4.0;
+                        *out = input_value(b);
                     }
                 }
                 Ok(())
@@ -486,14 +492,22 @@ impl FrontEnd {
             .zip(refined)
             .map(|((_, before), boxes)| {
                 let scores: Vec<f32> = before.iter().map(|p| p.1).collect();
-                let kept: Vec<usize> = if self.cfg.nms_iou < 1.0 {
-                    nms(&boxes, &scores, self.cfg.nms_iou)
-                } else {
-                    (0..boxes.len()).collect()
-                };
-                kept.into_iter().map(|j| (boxes[j], scores[j])).collect()
+                self.suppressed(&boxes, &scores)
+                    .into_iter()
+                    .map(|j| (boxes[j], scores[j]))
+                    .collect()
             })
             .collect())
+    }
+
+    /// The indices of `boxes` (best first, scored by `scores`) that non-maximum suppression
+    /// at `nms_iou` keeps; all of them at `nms_iou` 1.
+    fn suppressed(&self, boxes: &[BBox], scores: &[f32]) -> Vec<usize> {
+        if self.cfg.nms_iou < 1.0 {
+            nms(boxes, scores, self.cfg.nms_iou)
+        } else {
+            (0..boxes.len()).collect()
+        }
     }
 
     /// The boxes and scores of image `i`'s peaks in an image of `width` × `height`
@@ -525,8 +539,11 @@ impl FrontEnd {
         if self.cfg.nms_iou < 1.0 {
             let boxes: Vec<BBox> = peaks.iter().map(|p| p.bbox).collect();
             let scores: Vec<f32> = peaks.iter().map(|p| p.score).collect();
-            let kept = nms(&boxes, &scores, self.cfg.nms_iou);
-            peaks = kept.into_iter().map(|j| peaks[j]).collect();
+            peaks = self
+                .suppressed(&boxes, &scores)
+                .into_iter()
+                .map(|j| peaks[j])
+                .collect();
         }
         peaks.truncate(k);
         let (sx, sy) = (width as f32 / s, height as f32 / s);
@@ -650,16 +667,16 @@ impl FrontEnd {
     /// The percepts of a batch whose heads are computed: the decoded proposals of each
     /// image (what [`Perception::perceive_batch`] gives).
     pub fn percepts(&self, heads: &Heads, images: &[RgbImage]) -> Result<Vec<Percept>> {
-        let Some(r) = &self.refiner else {
-            return self.assemble(heads, images, |i, img| self.proposals(heads, i, img));
-        };
-        // Every image's boxes through the refiner in one batch.
         let decoded = images
             .par_iter()
             .enumerate()
             .map(|(i, img)| Ok((img, self.decoded(heads, i, img.width(), img.height())?)))
             .collect::<Result<Vec<_>>>()?;
-        let boxes = self.refined(r, &decoded)?;
+        // With a refiner, every image's boxes go through it in one batch.
+        let boxes: Vec<Vec<(BBox, f32)>> = match &self.refiner {
+            Some(r) => self.refined(r, &decoded)?,
+            None => decoded.into_iter().map(|(_, b)| b).collect(),
+        };
         self.assemble(heads, images, |i, img| {
             self.embed_boxes(heads, i, &boxes[i], img.width(), img.height())
         })

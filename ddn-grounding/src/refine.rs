@@ -39,6 +39,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{GroundingError, Result};
+use crate::front_end::input_value;
 use crate::image::RgbImage;
 use crate::train::{resume_with_log, save_with_log};
 
@@ -321,10 +322,7 @@ impl BoxRefiner {
     pub fn input_tensor(&self, crops: &[u8]) -> Result<Tensor> {
         let c = self.cfg.crop;
         let n = crops.len() / (3 * c * c);
-        let v: Vec<f32> = crops
-            .iter()
-            .map(|&b| (f32::from(b) / 255.0 - 0.5) * 4.0)
-            .collect();
+        let v: Vec<f32> = crops.iter().map(|&b| input_value(b)).collect();
         Ok(Tensor::from_vec(v, (n, 3, c, c), &self.device)?)
     }
 
@@ -365,19 +363,23 @@ impl BoxRefiner {
         if crops.is_empty() {
             return Ok(items.iter().map(|_| Vec::new()).collect());
         }
-        let d: Vec<Vec<f32>> = self
+        // Four numbers a box, the boxes of the images one after another.
+        let d: Vec<f32> = self
             .forward_with(&self.input_tensor(&crops)?, true)?
             .to_dtype(DType::F32)?
-            .to_vec2()?;
-        let mut d = d.into_iter();
+            .flatten_all()?
+            .to_vec1()?;
+        let mut first = 0;
         Ok(items
             .iter()
             .map(|(img, boxes)| {
                 let (w, h) = (img.width() as f32, img.height() as f32);
+                let rows = &d[4 * first..4 * (first + boxes.len())];
+                first += boxes.len();
                 boxes
                     .iter()
-                    .map(|&b| {
-                        let r = d.next().unwrap_or_default();
+                    .zip(rows.chunks_exact(4))
+                    .map(|(&b, r)| {
                         let r = apply_refinement(b, [r[0], r[1], r[2], r[3]]);
                         BBox::new(
                             r.x0.clamp(0.0, w),
