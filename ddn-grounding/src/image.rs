@@ -119,32 +119,62 @@ impl RgbImage {
             });
         }
         let (cols, rows) = self.area_spans(width, height);
-        let stride = 3 * self.width as usize;
-        let mut out = vec![0u8; 3 * width as usize * height as usize];
-        let mut pixels = out.chunks_exact_mut(3);
+        // Every column span padded to the longest with weights of 0 (a term of +0 leaves a
+        // sum of non-negative terms as it was, bit for bit), so that the pixels of an
+        // output row run in lockstep over slices of one length.
+        let span = cols.iter().map(|(_, w)| w.len()).max().unwrap_or(1);
+        let starts: Vec<usize> = cols.iter().map(|(c0, _)| *c0).collect();
+        // Every input pixel as four lanes of f32 (the fourth 0), converted once, each row
+        // followed by pixels of 0 that padded weights may reach.
+        let (w_in, stride) = (self.width as usize, self.width as usize + span.max(4));
+        let mut quads = vec![[0f32; 4]; stride * self.height as usize];
+        for (qrow, prow) in quads
+            .chunks_exact_mut(stride)
+            .zip(self.data.chunks_exact(3 * w_in))
+        {
+            for (q, p) in qrow.iter_mut().zip(prow.chunks_exact(3)) {
+                *q = [f32::from(p[0]), f32::from(p[1]), f32::from(p[2]), 0.0];
+            }
+        }
+        // Spans of up to four (every downscale by less than 3) as arrays of four, whose
+        // loop the compiler unrolls; longer ones as slices.
+        let short: Vec<[f32; 4]> = if span <= 4 {
+            cols.iter()
+                .map(|(_, cw)| {
+                    let mut w = [0f32; 4];
+                    for (w, v) in w.iter_mut().zip(padded(cw, 4)) {
+                        *w = v;
+                    }
+                    w
+                })
+                .collect()
+        } else {
+            Vec::new()
+        };
+        let long: Vec<f32> = if span > 4 {
+            cols.iter().flat_map(|(_, cw)| padded(cw, span)).collect()
+        } else {
+            Vec::new()
+        };
+        let mut out = Vec::with_capacity(3 * width as usize * height as usize);
+        let mut acc = vec![[0f32; 4]; width as usize];
         for (r0, rw) in &rows {
-            for (c0, cw) in &cols {
-                // The sum in the order the weights are listed: rows, then columns, each
-                // term (row weight × column weight) × value. Four lanes, the fourth always
-                // 0, so the three sums run side by side in one vector, each in its own
-                // order; each row of the footprint is one slice, so no index is checked
-                // per term.
-                let mut acc = [0f32; 4];
-                for (dr, &wr) in rw.iter().enumerate() {
-                    let start = (r0 + dr) * stride + 3 * c0;
-                    let row = &self.data[start..start + 3 * cw.len()];
-                    for (p, &wc) in row.chunks_exact(3).zip(cw) {
-                        let wrc = wr * wc;
-                        for (a, v) in acc.iter_mut().zip([p[0], p[1], p[2], 0]) {
-                            *a += wrc * f32::from(v);
-                        }
-                    }
+            // Each pixel's sum in the order its weights are listed: rows, then columns,
+            // each term (row weight × column weight) × value, the three channels side by
+            // side in one vector. A footprint row runs across the whole output row before
+            // the next, so the pixels' sums (each its own chain of additions) overlap
+            // instead of waiting on one another.
+            acc.fill([0.0; 4]);
+            for (dr, &wr) in rw.iter().enumerate() {
+                let row = &quads[(r0 + dr) * stride..(r0 + dr + 1) * stride];
+                if span <= 4 {
+                    accumulate_row(&mut acc, row, &starts, &short, wr);
+                } else {
+                    accumulate_row(&mut acc, row, &starts, long.chunks_exact(span), wr);
                 }
-                if let Some(px) = pixels.next() {
-                    for (o, a) in px.iter_mut().zip(acc) {
-                        *o = round_to_u8(a);
-                    }
-                }
+            }
+            for a in &acc {
+                out.extend([round_to_u8(a[0]), round_to_u8(a[1]), round_to_u8(a[2])]);
             }
         }
         RgbImage::new(width, height, out)
@@ -185,6 +215,33 @@ fn area_spans(n_out: u32, scale: f32, n_in: u32) -> Spans {
             (first, w.into_iter().map(|x| x / total).collect())
         })
         .collect()
+}
+
+/// The weights `w` followed by zeros, `n` in all.
+fn padded(w: &[f32], n: usize) -> impl Iterator<Item = f32> + '_ {
+    (0..n).map(move |i| w.get(i).copied().unwrap_or(0.0))
+}
+
+/// Adds one footprint row of weight `wr` to every output pixel of a row: pixel `j` reads
+/// `row[starts[j]..]` under the column weights `wts[j]`, in order.
+fn accumulate_row<W: AsRef<[f32]>>(
+    acc: &mut [[f32; 4]],
+    row: &[[f32; 4]],
+    starts: &[usize],
+    wts: impl IntoIterator<Item = W>,
+    wr: f32,
+) {
+    for ((a, &c0), w) in acc.iter_mut().zip(starts).zip(wts) {
+        let w = w.as_ref();
+        let mut sum = *a;
+        for (q, &wc) in row[c0..c0 + w.len()].iter().zip(w) {
+            let wrc = wr * wc;
+            for (s, &v) in sum.iter_mut().zip(q) {
+                *s += wrc * v;
+            }
+        }
+        *a = sum;
+    }
 }
 
 /// `v.round().clamp(0.0, 255.0) as u8`, exactly, without the call to the C library's

@@ -367,8 +367,8 @@ impl Geometry {
             if s == 1 {
                 dst.copy_from_slice(&chan[x0..x0 + dst.len()]);
             } else {
-                for (j, d) in dst.iter_mut().enumerate() {
-                    *d = chan[x0 + j * s];
+                for (d, &v) in dst.iter_mut().zip(chan[x0..].iter().step_by(s)) {
+                    *d = v;
                 }
             }
         });
