@@ -554,6 +554,24 @@ fn train_refiner(
     out: &Path,
 ) -> Result<Option<ddn_grounding::refine::BoxRefiner>> {
     let t0 = Instant::now();
+    // The examples depend on the frames and the trained front end's weights.
+    let weights = crate::policy_cmd::fingerprint_params(trainer.params())?;
+    let examples = format!("{fingerprint}/front-end {weights}");
+    let path = out.join(REFINER_FILE);
+    if path.exists() {
+        let device = candle_core::Device::Cpu;
+        if let Some((refiner, log)) =
+            ddn_grounding::refine::load_finished(&path, model, cfg, &examples, &device)?
+        {
+            note!(
+                "the box refiner is trained ({} steps; {})",
+                cfg.steps,
+                path.display()
+            );
+            crate::plots::refiner_curve(&out.join("refiner.png"), &log)?;
+            return Ok(Some(refiner));
+        }
+    }
     let fe = trainer.front_end().frozen()?;
     let mut proposals = Vec::with_capacity(frames.len());
     for chunk in frames.chunks(32) {
@@ -571,17 +589,9 @@ fn train_refiner(
             proposals,
         })
         .collect();
-    // The examples depend on the frames and the trained front end's weights.
-    let weights = crate::policy_cmd::fingerprint_params(trainer.params())?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed);
     rng.set_stream(7);
-    let data = RefinerSet::build(
-        model,
-        &refiner_frames,
-        cfg.jitters,
-        &mut rng,
-        format!("{fingerprint}/front-end {weights}"),
-    )?;
+    let data = RefinerSet::build(model, &refiner_frames, cfg.jitters, &mut rng, examples)?;
     drop(refiner_frames);
     note!(
         "{} box-refiner examples ready in {:.1} s",
@@ -589,7 +599,6 @@ fn train_refiner(
         t0.elapsed().as_secs_f64()
     );
     let mut rt = RefinerTrainer::new(model, cfg.clone(), data, &candle_core::Device::Cpu)?;
-    let path = out.join(REFINER_FILE);
     if path.exists() {
         rt.resume(&path)?;
         note!("resuming the box refiner at step {}", rt.steps_done());

@@ -685,6 +685,36 @@ impl RefinerTrainer {
     }
 }
 
+/// The refiner of the checkpoint at `path` and its training log, when its training is
+/// finished and it was trained with `model`, `cfg` and examples named `fingerprint` (the
+/// checkpoint [`RefinerTrainer::resume`] would take): read without building the examples,
+/// which a finished run does not need. `None` when its training is not finished (build the
+/// examples and resume it); a checkpoint of other settings or examples is refused naming
+/// the file and what differs, as `resume` does.
+pub fn load_finished(
+    path: &Path,
+    model: &RefinerConfig,
+    cfg: &RefinerTrainConfig,
+    fingerprint: &str,
+    device: &Device,
+) -> Result<Option<(BoxRefiner, Vec<(usize, f32)>)>> {
+    let ck = checkpoint::load(path, FORMAT)?;
+    let identity = crate::train::trainer_identity(model, cfg, fingerprint)?;
+    checkpoint::check_identity(path, &ck.metadata, &identity)?;
+    let step: usize = checkpoint::metadata_value(path, &ck.metadata, checkpoint::STEP_KEY)?;
+    if step < cfg.steps {
+        return Ok(None);
+    }
+    let log: Vec<(usize, u32)> = checkpoint::metadata_value(path, &ck.metadata, "log")?;
+    let (r, params) = BoxRefiner::init(model, device, &mut ChaCha8Rng::seed_from_u64(0))?;
+    params.import("model.", &ck.tensors)?;
+    let log = log
+        .into_iter()
+        .map(|(s, b)| (s, f32::from_bits(b)))
+        .collect();
+    Ok(Some((r.frozen()?, log)))
+}
+
 /// Loads the trained refiner of a checkpoint written by
 /// [`RefinerTrainer::save_checkpoint`]. A damaged file, another format, or a refiner whose
 /// training was paused before its last step is an error naming the file.
@@ -917,6 +947,13 @@ mod tests {
             e.contains("step 25 of 60") && e.contains(REFINER_FILE),
             "{e}"
         );
+        let (model, cfg, examples) = (
+            RefinerConfig::tiny(),
+            a.cfg.clone(),
+            a.data.fingerprint.clone(),
+        );
+        let finished = |p: &Path, f: &str| load_finished(p, &model, &cfg, f, &Device::Cpu);
+        assert!(finished(&path, &examples).unwrap().is_none());
         let mut b = trainer(60);
         b.resume(&path).unwrap();
         while !b.finished() {
@@ -931,8 +968,21 @@ mod tests {
         let boxes = vec![BBox::new(5.0, 5.0, 15.0, 15.0)];
         assert_eq!(
             loaded.refine(&[(&f[0].0, boxes.clone())]).unwrap(),
-            t.refiner().refine(&[(&f[0].0, boxes)]).unwrap()
+            t.refiner().refine(&[(&f[0].0, boxes.clone())]).unwrap()
         );
+        // A finished checkpoint reads without its examples: the trained weights and log.
+        let (done, log) = finished(&path, &examples).unwrap().unwrap();
+        assert_eq!(log, t.log());
+        assert_eq!(
+            done.refine(&[(&f[0].0, boxes.clone())]).unwrap(),
+            t.refiner()
+                .frozen()
+                .unwrap()
+                .refine(&[(&f[0].0, boxes)])
+                .unwrap()
+        );
+        let e = finished(&path, "other examples").unwrap_err().to_string();
+        assert!(e.contains("fingerprint") && e.contains(REFINER_FILE), "{e}");
         // Another run's checkpoint is refused, naming what differs.
         let mut other = trainer(61);
         let e = other.resume(&path).unwrap_err().to_string();

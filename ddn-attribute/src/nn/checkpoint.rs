@@ -209,10 +209,25 @@ pub fn resume_training(
     opt: &mut super::AdamW,
 ) -> Result<(usize, HashMap<String, String>)> {
     let ck = load(path, format)?;
+    check_identity(path, &ck.metadata, identity)?;
+    let step: usize = metadata_value(path, &ck.metadata, STEP_KEY)?;
+    params.import("model.", &ck.tensors)?;
+    opt.import("opt.", &ck.tensors, step)?;
+    Ok((step, ck.metadata))
+}
+
+/// Checks that the metadata of the checkpoint at `path` holds every entry of `identity`
+/// with the same value; the first that differs (in key order) is an error naming the file,
+/// the key and both values.
+pub fn check_identity(
+    path: &Path,
+    metadata: &HashMap<String, String>,
+    identity: &HashMap<String, String>,
+) -> Result<()> {
     let mut keys: Vec<&String> = identity.keys().collect();
     keys.sort();
     for key in keys {
-        let theirs = ck.metadata.get(key).map_or("(missing)", String::as_str);
+        let theirs = metadata.get(key).map_or("(missing)", String::as_str);
         if theirs != identity[key] {
             return Err(bad(
                 path,
@@ -223,10 +238,7 @@ pub fn resume_training(
             ));
         }
     }
-    let step: usize = metadata_value(path, &ck.metadata, STEP_KEY)?;
-    params.import("model.", &ck.tensors)?;
-    opt.import("opt.", &ck.tensors, step)?;
-    Ok((step, ck.metadata))
+    Ok(())
 }
 
 /// The JSON value of metadata entry `key` of the checkpoint at `path`, or an error naming

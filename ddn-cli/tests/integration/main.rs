@@ -948,6 +948,20 @@ fn train_perception_pauses_resumes_and_scores() {
         std::fs::read_to_string(paused.join("eval.json")).unwrap(),
         std::fs::read_to_string(straight.join("eval.json")).unwrap()
     );
+    // A rerun of the finished folder reads the trained refiner without rebuilding its
+    // examples, and scores the same.
+    let (code, _, stderr) = run(&paused, &[]);
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(
+        stderr.contains("the box refiner is trained (4 steps"),
+        "{stderr}"
+    );
+    assert!(!stderr.contains("box-refiner examples ready"), "{stderr}");
+    assert_eq!(checksum(&paused), checksum(&straight));
+    assert_eq!(
+        std::fs::read_to_string(paused.join("eval.json")).unwrap(),
+        std::fs::read_to_string(straight.join("eval.json")).unwrap()
+    );
     let (code, _, stderr) = run(&paused, &["--seed", "7"]);
     assert_eq!(code, Some(1), "{stderr}");
     assert!(stderr.contains("frame_config.seed = 2023"), "{stderr}");
