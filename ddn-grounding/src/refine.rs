@@ -685,6 +685,9 @@ impl RefinerTrainer {
     }
 }
 
+/// A refiner's training log: (step, mean loss of its batch).
+pub type RefinerLog = Vec<(usize, f32)>;
+
 /// The refiner of the checkpoint at `path` and its training log, when its training is
 /// finished and it was trained with `model`, `cfg` and examples named `fingerprint` (the
 /// checkpoint [`RefinerTrainer::resume`] would take): read without building the examples,
@@ -697,7 +700,7 @@ pub fn load_finished(
     cfg: &RefinerTrainConfig,
     fingerprint: &str,
     device: &Device,
-) -> Result<Option<(BoxRefiner, Vec<(usize, f32)>)>> {
+) -> Result<Option<(BoxRefiner, RefinerLog)>> {
     let ck = checkpoint::load(path, FORMAT)?;
     let identity = crate::train::trainer_identity(model, cfg, fingerprint)?;
     checkpoint::check_identity(path, &ck.metadata, &identity)?;
