@@ -19,7 +19,8 @@ use ddn_grounding::{AttributeArgmax, Perception, Selector};
 use ddn_metrics::{Judge, Setting};
 use ddn_policy::eval::{EpisodeListConfig, HouseSet, make_episode_lists};
 use ddn_policy::learned::grounding::{
-    FramePoint, GroundingFrame, done_points, example_shape, grounding_examples, policy_done_points,
+    ExampleSpec, FramePoint, GroundingFrame, done_points, example_shape, grounding_examples,
+    policy_done_points,
 };
 use ddn_policy::learned::prepare::draw_episodes;
 use ddn_policy::learned::{DdnModels, Grounder, Proposals, StepEncoder};
@@ -92,6 +93,11 @@ pub struct GroundingArgs {
     /// Dropout in training, a number in [0, 0.9].
     #[arg(long, default_value_t = 0.1, value_parser = parse_dropout)]
     dropout: f32,
+    /// Each proposal token also reads the proposal's predicted log-depth (the front end's
+    /// depth head; 0 without one). Beyond the paper: SSR counts a box only on an object
+    /// within 1.5 m.
+    #[arg(long)]
+    box_depth: bool,
     /// Epochs (1..=10000).
     #[arg(long, default_value_t = VgTrainConfig::default().epochs, value_parser = RangedU64ValueParser::<usize>::new().range(1..=10_000))]
     epochs: usize,
@@ -206,8 +212,8 @@ fn check_fits(
     demand_dim: usize,
     path: &Path,
 ) -> Result<()> {
-    let s = example_shape(encoder, demand_dim);
     let c = vg.config();
+    let s = example_shape(encoder, demand_dim, c.box_depth);
     if (c.k, c.token_dim(), c.demand_dim, c.global_dim)
         != (s.k, s.token_dim, s.demand_dim, s.global_dim)
     {
@@ -396,7 +402,7 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
         ))?;
     }
     let encoder = load_step_encoder(&spec.perception, Some(&spec.attribute), text.dim(), &device)?;
-    let shape = example_shape(&encoder, text.dim());
+    let shape = example_shape(&encoder, text.dim(), args.box_depth);
     let perception_fp = crate::policy_cmd::fingerprint_front_end(&spec.perception)?;
     let attribute_fp = fingerprint_file(&spec.attribute)?;
     let policy_fp = args
@@ -408,6 +414,7 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
         d_model: args.width,
         ffn_dim: 2 * args.width,
         dropout: args.dropout,
+        box_depth: args.box_depth,
         ..VgConfig::quick(
             encoder.front_end().dim(),
             encoder.slot_dim(),
@@ -515,12 +522,23 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
     // The frames through the front end and the attribute module, labelled (cached).
     let t_examples = Instant::now();
     let judge = Judge::DDN;
+    let spec = ExampleSpec {
+        proposals,
+        judge: &judge,
+        box_depth: args.box_depth,
+    };
     let examples_dir = out.join("examples");
     std::fs::create_dir_all(&examples_dir)
         .with_context(|| format!("cannot create {}", examples_dir.display()))?;
     let mut built = Vec::with_capacity(sets.len());
     for set in &sets {
-        let identity = json!({"set": set.name, "inputs": inputs, "points": hash_hex(&format!("{:?}", set.points)), "count": set.points.len()}).to_string();
+        let mut identity = json!({"set": set.name, "inputs": inputs, "points": hash_hex(&format!("{:?}", set.points)), "count": set.points.len()});
+        // Tokens with the proposals' depth are other examples; those without keep the
+        // identity they had before the option existed.
+        if args.box_depth {
+            identity["box_depth"] = json!(true);
+        }
+        let identity = identity.to_string();
         let path = examples_dir.join(format!("{}.safetensors", set.name));
         let examples = if path.exists() {
             ExampleSet::load(&path, &identity)?
@@ -528,9 +546,8 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
             let pb = bar(set.points.len() as u64, &set.name);
             let mut all = Vec::with_capacity(set.points.len());
             for chunk in set.points.chunks(64) {
-                let labelled = grounding_examples(
-                    chunk, set.houses, camera, &encoder, proposals, &demands, &judge,
-                )?;
+                let labelled =
+                    grounding_examples(chunk, set.houses, camera, &encoder, &demands, spec)?;
                 all.extend(labelled.into_iter().map(|l| l.example));
                 pb.inc(chunk.len() as u64);
             }
@@ -646,9 +663,8 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
         &test_houses,
         camera,
         &encoder,
-        proposals,
         &demands,
-        &judge,
+        spec,
     )?;
     let grounder = Grounder::new(
         encoder.clone(),

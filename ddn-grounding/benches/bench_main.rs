@@ -196,7 +196,7 @@ fn selector_benches(c: &mut Criterion, rng: &mut ChaCha8Rng) {
     g.bench_function("attribute_argmax_16_proposals", |b| {
         b.iter(|| black_box(AttributeArgmax.select(&cand).expect("select")))
     });
-    let (tokens, _) = cand.token_inputs(16).expect("tokens");
+    let (tokens, _) = cand.token_inputs(16, false).expect("tokens");
     let shape = ExampleShape {
         k: 16,
         token_dim: cfg.token_dim(),

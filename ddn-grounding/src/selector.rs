@@ -22,6 +22,12 @@ use crate::perception::Percept;
 /// objectness and the attribute score.
 pub const BOX_INPUTS: usize = 6;
 
+/// The per-proposal scalars of a token, with the proposal's predicted log-depth among
+/// them (`depth`, [`Candidates::token_inputs`]) or without it.
+pub fn box_inputs(depth: bool) -> usize {
+    BOX_INPUTS + usize::from(depth)
+}
+
 /// What a selector chooses from: one frame's proposals under one demand.
 #[derive(Clone, Copy, Debug)]
 pub struct Candidates<'a> {
@@ -77,8 +83,10 @@ impl Candidates<'_> {
 
     /// The selector tokens' inputs, `k` rows of [embedding, attribute feature, box, objectness,
     /// score] (zeros past the proposals, at most `k` of which are read), and the keep-mask
-    /// of the rows (1 for a proposal).
-    pub fn token_inputs(&self, k: usize) -> Result<(Vec<f32>, Vec<f32>)> {
+    /// of the rows (1 for a proposal). With `depth`, each row also holds the proposal's
+    /// predicted log-depth ([`Proposal::log_depth`](crate::Proposal::log_depth), 0 where
+    /// the front end has no depth head) before the score, which stays last.
+    pub fn token_inputs(&self, k: usize, depth: bool) -> Result<(Vec<f32>, Vec<f32>)> {
         self.validate()?;
         let a = self.attribute_dim();
         let e = self
@@ -86,7 +94,7 @@ impl Candidates<'_> {
             .proposals
             .first()
             .map_or(0, |p| p.embedding.len());
-        let w = e + a + BOX_INPUTS;
+        let w = e + a + box_inputs(depth);
         let mut rows = vec![0f32; k * w];
         let mut mask = vec![0f32; k];
         let (fw, fh) = (self.width as f32, self.height as f32);
@@ -101,14 +109,17 @@ impl Candidates<'_> {
             row[..e].copy_from_slice(&p.embedding);
             row[e..e + a].copy_from_slice(&self.attributes[i * a..(i + 1) * a]);
             let b = p.bbox;
-            row[e + a..].copy_from_slice(&[
+            row[e + a..e + a + 5].copy_from_slice(&[
                 b.x0 / fw,
                 b.y0 / fh,
                 b.x1 / fw,
                 b.y1 / fh,
                 p.objectness,
-                self.scores[i],
             ]);
+            if depth {
+                row[w - 2] = p.log_depth.unwrap_or(0.0);
+            }
+            row[w - 1] = self.scores[i];
             mask[i] = 1.0;
         }
         Ok((rows, mask))
@@ -229,7 +240,7 @@ mod tests {
             width: 100,
             height: 50,
         };
-        let (rows, mask) = c.token_inputs(3).unwrap();
+        let (rows, mask) = c.token_inputs(3, false).unwrap();
         let w = 3 + 2 + BOX_INPUTS;
         assert_eq!(rows.len(), 3 * w);
         assert_eq!(mask, vec![1.0, 1.0, 0.0]);
@@ -242,7 +253,7 @@ mod tests {
             scores: &[0.25],
             ..c
         };
-        let e = bad.token_inputs(3).unwrap_err().to_string();
+        let e = bad.token_inputs(3, false).unwrap_err().to_string();
         assert!(e.contains("2 proposals with 1 scores"), "{e}");
     }
 }

@@ -30,7 +30,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{GroundingError, Result};
-use crate::selector::{BOX_INPUTS, Candidates, Selection, Selector, argmax};
+use crate::selector::{Candidates, Selection, Selector, argmax, box_inputs};
 
 /// The checkpoint format of a selector's training run.
 pub const VG_FORMAT: &str = "ddn-grounding/1";
@@ -65,6 +65,11 @@ pub struct VgConfig {
     pub ffn_dim: usize,
     /// Dropout in training, in [0, 1).
     pub dropout: f32,
+    /// Whether each proposal token also reads the proposal's predicted log-depth
+    /// ([`Candidates::token_inputs`]). Beyond the paper: SSR counts a box only on an object
+    /// within 1.5 m. Off in configurations written before it existed.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub box_depth: bool,
 }
 
 impl VgConfig {
@@ -88,13 +93,14 @@ impl VgConfig {
             layers: 2,
             ffn_dim: 128,
             dropout: 0.1,
+            box_depth: false,
         }
     }
 
-    /// Width of a proposal token's input: embedding, attribute feature, box, objectness and
-    /// score.
+    /// Width of a proposal token's input: embedding, attribute feature, box, objectness,
+    /// (log-depth,) score.
     pub fn token_dim(&self) -> usize {
-        self.embedding_dim + self.attribute_dim + BOX_INPUTS
+        self.embedding_dim + self.attribute_dim + box_inputs(self.box_depth)
     }
 
     /// Checks the sizes, naming the first bad one.
@@ -251,7 +257,7 @@ impl Selector for VgModel {
             return Ok(None);
         }
         let cfg = &self.cfg;
-        let (rows, mask) = c.token_inputs(cfg.k)?;
+        let (rows, mask) = c.token_inputs(cfg.k, cfg.box_depth)?;
         if c.demand.len() != cfg.demand_dim || c.percept.global.len() != cfg.global_dim {
             return Err(GroundingError::Input(format!(
                 "a selector for {}-d demands and {}-d global features got {} and {}",
@@ -916,6 +922,7 @@ mod tests {
             layers: 2,
             ffn_dim: 16,
             dropout: 0.1,
+            box_depth: false,
         }
     }
 
@@ -1156,5 +1163,77 @@ mod tests {
         };
         let e = m.select(&wrong).unwrap_err().to_string();
         assert!(e.contains("5-d demands") && e.contains("got 4"), "{e}");
+    }
+
+    #[test]
+    fn a_selector_with_box_depth_reads_it_and_old_configs_have_none() {
+        let cfg = VgConfig {
+            box_depth: true,
+            ..tiny()
+        };
+        assert_eq!(cfg.token_dim(), tiny().token_dim() + 1);
+        // Configurations written before the option read as without it, and one without it
+        // is written as before.
+        let old = serde_json::to_value(tiny()).unwrap();
+        assert!(old.get("box_depth").is_none(), "{old}");
+        assert_eq!(serde_json::from_value::<VgConfig>(old).unwrap(), tiny());
+        let (m, params) =
+            VgModel::init(&cfg, &Device::Cpu, &mut ChaCha8Rng::seed_from_u64(3)).unwrap();
+        let proposals = |depth: f32| Percept {
+            proposals: (0..3)
+                .map(|i| Proposal {
+                    bbox: BBox::new(0.0, 0.0, 10.0 + i as f32, 10.0),
+                    objectness: 0.4,
+                    embedding: vec![0.1 * i as f32; 3],
+                    log_depth: Some(depth * i as f32),
+                })
+                .collect(),
+            global: vec![0.0, 1.0],
+        };
+        let (near, far) = (proposals(0.0), proposals(3.0));
+        let attributes = vec![0.2; 3 * 4];
+        let c = |p| Candidates {
+            demand: &[0.5; 5],
+            percept: p,
+            attributes: &attributes,
+            scores: &[0.1, 0.2, 0.3],
+            width: 32,
+            height: 32,
+        };
+        let (rows, _) = c(&far).token_inputs(4, true).unwrap();
+        let w = cfg.token_dim();
+        assert_eq!(rows.len(), 4 * w);
+        assert_eq!(&rows[2 * w + w - 2..3 * w], &[6.0, 0.3]);
+        // The depth changes the choice's confidence: the model reads it.
+        let (a, b) = (
+            m.select(&c(&near)).unwrap().unwrap(),
+            m.select(&c(&far)).unwrap().unwrap(),
+        );
+        assert_ne!(a.confidence, b.confidence);
+        // Every variable still gets a gradient.
+        let set = ExampleSet::new(
+            ExampleShape {
+                token_dim: w,
+                ..shape()
+            },
+            vec![GroundingExample {
+                id: "d/0".into(),
+                demand: vec![0.5; 5],
+                tokens: rows,
+                n: 3,
+                global: vec![0.0, 1.0],
+                positives: vec![0.0, 1.0, 0.0, 0.0],
+            }],
+        )
+        .unwrap();
+        let b = set.batch(&[0], &Device::Cpu).unwrap();
+        let loss = selection_loss(&m.logits::<ChaCha8Rng>(&b.0, None).unwrap(), &b.1)
+            .unwrap()
+            .mean_all()
+            .unwrap();
+        assert_eq!(
+            missing_gradients(&params, &loss.backward().unwrap()).unwrap(),
+            Vec::<String>::new()
+        );
     }
 }

@@ -1569,6 +1569,36 @@ fn train_policy_resumes_and_its_agent_evaluates() {
     let (code, _, stderr) = grounding(&g2, &["--lr", "0.5"]);
     assert_eq!(code, Some(1), "{stderr}");
     assert!(stderr.contains("training.lr"), "{stderr}");
+    // A selector that also reads the proposals' depth, from the same cached points: its
+    // examples are built anew (their tokens are wider), and agents name boxes with it.
+    let gd = tmp.path().join("grounding-depth");
+    std::fs::create_dir_all(gd.join("examples")).unwrap();
+    std::fs::copy(
+        g.join("examples/points.json"),
+        gd.join("examples/points.json"),
+    )
+    .unwrap();
+    let (code, stdout, stderr) = grounding(&gd, &["--box-depth"]);
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(stdout.contains("| test-UU |"), "{stdout}");
+    assert!(!stderr.contains("the policy called Done in"), "{stderr}");
+    let run: serde_json::Value = serde_json::from_str(&log(&gd, "run.json")).unwrap();
+    assert_eq!(run["model"]["box_depth"], true, "{run}");
+    let plain: serde_json::Value = serde_json::from_str(&log(&g, "run.json")).unwrap();
+    assert!(plain["model"].get("box_depth").is_none(), "{plain}");
+    let (code, stdout, stderr) = eval(
+        &tmp.path().join("eg-ddn-depth"),
+        &[
+            "--checkpoint",
+            c,
+            "--weights",
+            "bc-best",
+            "--grounding",
+            gd.to_str().unwrap(),
+        ],
+    );
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(stdout.contains("| ddn |"), "{stdout}");
     let gs = g.to_str().unwrap();
     let (code, stdout, stderr) = eval(
         &tmp.path().join("eg-ddn"),

@@ -341,30 +341,49 @@ pub struct GroundingFrame {
     pub targets: Vec<BBox>,
 }
 
-/// The shape of the examples `encoder` makes under `demand_dim`-d demand features.
-pub fn example_shape(encoder: &StepEncoder, demand_dim: usize) -> ExampleShape {
+/// The shape of the examples `encoder` makes under `demand_dim`-d demand features, with
+/// each proposal's log-depth in its token or without (`depth`).
+pub fn example_shape(encoder: &StepEncoder, demand_dim: usize, depth: bool) -> ExampleShape {
     ExampleShape {
         k: encoder.k(),
         token_dim: encoder.front_end().dim()
             + encoder.slot_dim()
-            + ddn_grounding::selector::BOX_INPUTS,
+            + ddn_grounding::selector::box_inputs(depth),
         demand_dim,
         global_dim: encoder.global_dim(),
     }
 }
 
-/// The frame at each point through `encoder` with `proposals`, labelled by `judge`: the proposals with IoU
-/// above its threshold with the box of an object that makes Done succeed. Points where
-/// Done would not succeed are left out. In parallel, in order.
+/// How frames become selector examples: whose proposals, the rule that labels them, and
+/// whether the tokens hold each proposal's log-depth
+/// ([`Candidates::token_inputs`](ddn_grounding::Candidates::token_inputs)).
+#[derive(Clone, Copy, Debug)]
+pub struct ExampleSpec<'a> {
+    /// The proposals the selector chooses from.
+    pub proposals: Proposals,
+    /// What counts as a right proposal.
+    pub judge: &'a Judge,
+    /// Each token also reads its proposal's predicted log-depth.
+    pub box_depth: bool,
+}
+
+/// The frame at each point through `encoder` with `spec.proposals`, labelled by
+/// `spec.judge`: the proposals with IoU above its threshold with the box of an object that
+/// makes Done succeed. Points where Done would not succeed are left out. In parallel, in
+/// order.
 pub fn grounding_examples(
     points: &[FramePoint],
     houses: &HouseSet,
     camera: CameraConfig,
     encoder: &StepEncoder,
-    proposals: Proposals,
     demands: &dyn DemandFeatures,
-    judge: &Judge,
+    spec: ExampleSpec<'_>,
 ) -> Result<Vec<GroundingFrame>> {
+    let ExampleSpec {
+        proposals,
+        judge,
+        box_depth: depth,
+    } = spec;
     if encoder.kind() != SlotKind::Attribute {
         return Err(PolicyError::Model(
             "selector examples need attribute features: the encoder has no attribute module".into(),
@@ -397,7 +416,7 @@ pub fn grounding_examples(
             let demand = demands.feature(&p.demand)?;
             let f = frame_features(encoder, proposals, &frame, &demand)?;
             let c = candidates(&f, &demand, k, frame.width, frame.height);
-            let (tokens, _) = c.token_inputs(k)?;
+            let (tokens, _) = c.token_inputs(k, depth)?;
             let proposals: Vec<BBox> = f.percept.proposals.iter().take(k).map(|q| q.bbox).collect();
             let mut positives = vec![0f32; k];
             for (i, b) in proposals.iter().enumerate() {

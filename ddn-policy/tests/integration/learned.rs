@@ -326,7 +326,9 @@ fn selector_frames_are_labelled_by_the_judge_and_no_proposal_names_no_box() {
     use ddn_grounding::AttributeArgmax;
     use ddn_grounding::vg::ExampleSet;
     use ddn_metrics::Judge;
-    use ddn_policy::learned::grounding::{done_points, example_shape, grounding_examples};
+    use ddn_policy::learned::grounding::{
+        ExampleSpec, done_points, example_shape, grounding_examples,
+    };
     use ddn_policy::learned::{Grounded, Grounder};
 
     let f = fixture();
@@ -346,9 +348,12 @@ fn selector_frames_are_labelled_by_the_judge_and_no_proposal_names_no_box() {
         &f.houses,
         camera,
         &encoder,
-        Proposals::Segmentation,
         &table,
-        &Judge::DDN,
+        ExampleSpec {
+            proposals: Proposals::Segmentation,
+            judge: &Judge::DDN,
+            box_depth: false,
+        },
     )
     .unwrap();
     assert!(
@@ -367,8 +372,33 @@ fn selector_frames_are_labelled_by_the_judge_and_no_proposal_names_no_box() {
         }
     }
     assert!(frames.iter().any(|g| g.example.has_positive()));
-    let shape = example_shape(&encoder, 6);
+    let shape = example_shape(&encoder, 6, false);
     ExampleSet::new(shape, frames.iter().map(|g| g.example.clone()).collect()).unwrap();
+    // With the proposals' depth in the tokens: one more input a proposal, before the score,
+    // which stays last; the same frames and labels otherwise.
+    let deep = grounding_examples(
+        &points,
+        &f.houses,
+        camera,
+        &encoder,
+        &table,
+        ExampleSpec {
+            proposals: Proposals::Segmentation,
+            judge: &Judge::DDN,
+            box_depth: true,
+        },
+    )
+    .unwrap();
+    let deep_shape = example_shape(&encoder, 6, true);
+    assert_eq!(deep_shape.token_dim, shape.token_dim + 1);
+    for (a, b) in frames.iter().zip(&deep) {
+        assert_eq!(a.example.positives, b.example.positives);
+        assert_eq!(
+            a.example.scores(shape.token_dim),
+            b.example.scores(deep_shape.token_dim)
+        );
+    }
+    ExampleSet::new(deep_shape, deep.into_iter().map(|g| g.example).collect()).unwrap();
 
     // A front end that proposes nothing: the grounded agent still calls Done, with no box;
     // navigation is judged, selection fails, nothing panics.
