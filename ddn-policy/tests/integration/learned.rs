@@ -343,19 +343,15 @@ fn selector_frames_are_labelled_by_the_judge_and_no_proposal_names_no_box() {
 
     // Segmentation proposals hold the true boxes, so the expert's final frames (where Done
     // succeeds) have right proposals; the labels are the judge's IoU rule.
-    let frames = grounding_examples(
-        &points,
-        &f.houses,
-        camera,
-        &encoder,
-        &table,
-        ExampleSpec {
+    let labelled = |box_depth| {
+        let spec = ExampleSpec {
             proposals: Proposals::Segmentation,
             judge: &Judge::DDN,
-            box_depth: false,
-        },
-    )
-    .unwrap();
+            box_depth,
+        };
+        grounding_examples(&points, &f.houses, camera, &encoder, &table, spec).unwrap()
+    };
+    let frames = labelled(false);
     assert!(
         frames
             .iter()
@@ -376,19 +372,7 @@ fn selector_frames_are_labelled_by_the_judge_and_no_proposal_names_no_box() {
     ExampleSet::new(shape, frames.iter().map(|g| g.example.clone()).collect()).unwrap();
     // With the proposals' depth in the tokens: one more input a proposal, before the score,
     // which stays last; the same frames and labels otherwise.
-    let deep = grounding_examples(
-        &points,
-        &f.houses,
-        camera,
-        &encoder,
-        &table,
-        ExampleSpec {
-            proposals: Proposals::Segmentation,
-            judge: &Judge::DDN,
-            box_depth: true,
-        },
-    )
-    .unwrap();
+    let deep = labelled(true);
     let deep_shape = example_shape(&encoder, 6, true);
     assert_eq!(deep_shape.token_dim, shape.token_dim + 1);
     for (a, b) in frames.iter().zip(&deep) {
