@@ -758,6 +758,20 @@ pub struct CollectArgs {
     /// into OUT/shards/shard-I-of-N; `ddn merge OUT` joins the finished shards.
     #[arg(long, value_name = "I/N")]
     shard: Option<Shard>,
+    /// Expert noise (DART, beyond the paper), a probability in [0, 0.5]: at each step
+    /// before Done the action taken is, with this probability, a random move instead of the
+    /// expert's, whose action stays the label, and the expert plans again from where the
+    /// noise led. The trajectories then show the states beside the expert's path (walls,
+    /// blocked moves) with what to do there, which only DAgger rollouts showed before.
+    #[arg(long, default_value_t = 0.0, value_parser = parse_noise)]
+    noise: f32,
+}
+
+fn parse_noise(s: &str) -> std::result::Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(v) if (0.0..=0.5).contains(&v) => Ok(v),
+        _ => Err(format!("{s:?} is not a noise probability in [0, 0.5]")),
+    }
 }
 
 impl CollectArgs {
@@ -786,6 +800,7 @@ impl CollectArgs {
             frames: false,
             size,
             shard: None,
+            noise: 0.0,
         }
     }
 }
@@ -803,6 +818,7 @@ pub fn collect(args: CollectArgs) -> Result<()> {
         houses: args.houses,
         seed: args.seed,
         camera: CameraConfig::with_size(args.size, args.size),
+        noise: args.noise,
     };
     let mut identity = json!({
         "command": "collect",
@@ -857,6 +873,31 @@ pub fn collect(args: CollectArgs) -> Result<()> {
     );
     for (k, v) in &collected.skipped.0 {
         out!("  skipped ({k}): {v}");
+    }
+    if args.noise > 0.0 {
+        let noisy: usize = trajectories
+            .iter()
+            .map(|t| {
+                t.actions
+                    .iter()
+                    .zip(t.labels())
+                    .filter(|(a, l)| a != l)
+                    .count()
+            })
+            .sum();
+        let blocked: usize = trajectories
+            .iter()
+            .map(|t| {
+                let prev = ddn_policy::learned::prepare::previous_actions(t);
+                prev.iter()
+                    .filter(|&&p| usize::from(p) == ddn_policy::learned::model::BLOCKED_MOVE)
+                    .count()
+            })
+            .sum();
+        out!(
+            "  expert noise {}: {noisy} of the {steps} actions taken were noise; {blocked} moves blocked",
+            args.noise
+        );
     }
     Ok(())
 }

@@ -11,6 +11,8 @@ use ddn_sim_bridge::{
     Action, CameraConfig, Episode, EpisodeStart, Expert, ExpertConfig, HouseRef, HouseSplit,
     MAX_STEPS, Pose, SimConfig, Simulator, SkipCounts, targets_of,
 };
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -40,6 +42,18 @@ pub struct Trajectory {
     pub target_box: Option<BBox>,
     /// Planar path length, metres.
     pub path_m: f32,
+    /// The expert's action at each pose, where the actions taken are not all the expert's
+    /// (a collection with expert noise, [`CollectConfig::noise`]): what to imitate there.
+    /// None where the actions taken are the expert's own.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub labels: Option<Vec<Action>>,
+}
+
+impl Trajectory {
+    /// The action to imitate at each pose: the expert's.
+    pub fn labels(&self) -> &[Action] {
+        self.labels.as_deref().unwrap_or(&self.actions)
+    }
 }
 
 /// What to collect.
@@ -55,7 +69,31 @@ pub struct CollectConfig {
     pub seed: u64,
     /// The agent's camera (for the target box at Done).
     pub camera: CameraConfig,
+    /// Expert noise (DART, Laskey et al. 2017), a probability in [0, 0.5]: at each step
+    /// before Done the action taken is, with this probability, one of the five moves drawn
+    /// uniformly instead of the expert's; the label stays the expert's action
+    /// ([`Trajectory::labels`]) and the expert plans again from wherever the noise led. 0
+    /// (the default, and absent from configurations without it): the expert's own path.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub noise: f32,
 }
+
+fn is_zero(v: &f32) -> bool {
+    *v == 0.0
+}
+
+/// Steps of a noisy rollout after which no more noise is injected, so that the expert can
+/// finish within the step limit.
+const NOISE_STEPS: usize = MAX_STEPS as usize / 2;
+
+/// The actions expert noise draws from: every action but Done.
+const NOISE_ACTIONS: [Action; 5] = [
+    Action::MoveAhead,
+    Action::RotateLeft,
+    Action::RotateRight,
+    Action::LookUp,
+    Action::LookDown,
+];
 
 /// The short name of a house split in trajectory ids (`train/000012`).
 pub fn split_name(split: HouseSplit) -> &'static str {
@@ -127,6 +165,14 @@ pub fn collect_shard(
                     |attempt| keyed_seed(cfg.seed, &format!("{name}/{k}/{attempt}")),
                 );
                 let t = match episode {
+                    Some(e) if cfg.noise > 0.0 => {
+                        progress();
+                        let mut rng = ChaCha8Rng::seed_from_u64(keyed_seed(
+                            cfg.seed,
+                            &format!("{name}/{k}/noise"),
+                        ));
+                        Some(noisy(houses, sim_cfg, e, cfg.noise, expert, &mut rng)?)
+                    }
                     Some(e) => {
                         progress();
                         Some(replay(houses, sim_cfg, e)?)
@@ -160,6 +206,19 @@ fn replay(houses: &HouseSet, cfg: SimConfig, e: Episode) -> Result<Trajectory> {
     for a in &e.expert_actions[..e.expert_actions.len().saturating_sub(1)] {
         poses.push(sim.step(*a)?.observation.pose);
     }
+    let actions = e.expert_actions.clone();
+    finish(&mut sim, e, poses, actions, None)
+}
+
+/// The trajectory that ends where `sim` stands, with the satisfying object it sees best
+/// there (the largest within the success range) as its target.
+fn finish(
+    sim: &mut ddn_sim_bridge::EmbeddedSim,
+    e: Episode,
+    poses: Vec<Pose>,
+    actions: Vec<Action>,
+    labels: Option<Vec<Action>>,
+) -> Result<Trajectory> {
     let targets = targets_of(sim.house(), &e.satisfying_types);
     let views = sim.object_views()?;
     let best = views
@@ -171,11 +230,78 @@ fn replay(houses: &HouseSet, cfg: SimConfig, e: Episode) -> Result<Trajectory> {
         house: e.house,
         demand: e.demand,
         poses,
-        actions: e.expert_actions,
+        actions,
         target: best.map(|v| v.object_id.clone()),
         target_box: best.and_then(|v| v.bbox),
         path_m: e.shortest_path_m,
+        labels,
     })
+}
+
+/// An episode rolled out by the expert with noise in its hands ([`CollectConfig::noise`]):
+/// the states beside the expert's path (a wall ahead, a blocked move, a view turned away)
+/// with the expert's action there, which its own path never shows. The expert keeps its
+/// plan while its action is taken and plans again where the noise moved the agent. A
+/// rollout the expert cannot finish from where the noise left it (no plan, or the step
+/// limit) is replaced by the expert's own path.
+fn noisy(
+    houses: &HouseSet,
+    cfg: SimConfig,
+    e: Episode,
+    noise: f32,
+    expert: &mut Expert,
+    rng: &mut ChaCha8Rng,
+) -> Result<Trajectory> {
+    let prepared = houses.require(&e.house)?;
+    let mut sim = houses.simulator(&e.house, cfg)?;
+    let mut pose = sim
+        .reset(&EpisodeStart {
+            pose: e.start,
+            max_steps: MAX_STEPS,
+        })?
+        .pose;
+    let targets = targets_of(sim.house(), &e.satisfying_types);
+    let (mut poses, mut actions, mut labels) = (Vec::new(), Vec::new(), Vec::new());
+    let mut plan: Option<(Vec<Action>, Vec<Pose>)> = None;
+    loop {
+        let follows = plan
+            .as_ref()
+            .is_some_and(|(a, p)| !a.is_empty() && p.first() == Some(&pose));
+        if !follows {
+            plan = expert
+                .plan(prepared, pose, &targets)
+                .ok()
+                .map(|p| (p.actions, p.poses));
+        }
+        let Some((planned, planned_poses)) = plan.as_mut() else {
+            return replay(houses, cfg, e);
+        };
+        if actions.len() >= MAX_STEPS as usize {
+            return replay(houses, cfg, e);
+        }
+        let label = planned[0];
+        let action = if label != Action::Done
+            && actions.len() < NOISE_STEPS
+            && rng.random::<f32>() < noise
+        {
+            NOISE_ACTIONS[rng.random_range(0..NOISE_ACTIONS.len())]
+        } else {
+            label
+        };
+        poses.push(pose);
+        actions.push(action);
+        labels.push(label);
+        if action == Action::Done {
+            break;
+        }
+        if action == label {
+            planned.remove(0);
+            planned_poses.remove(0);
+        }
+        pose = sim.step(action)?.observation.pose;
+    }
+    let labels = (labels != actions).then_some(labels);
+    finish(&mut sim, e, poses, actions, labels)
 }
 
 /// Writes trajectories as JSON lines, atomically.

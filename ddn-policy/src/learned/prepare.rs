@@ -21,7 +21,7 @@ use crate::frames::rgb_image;
 use crate::learned::agent::DemandFeatures;
 use crate::learned::features::StepEncoder;
 use crate::learned::grounding::{Proposals, segmentation_boxes};
-use crate::learned::model::{ACTIONS, START_ACTION};
+use crate::learned::model::{ACTIONS, BLOCKED_MOVE, START_ACTION};
 use crate::learned::store::{StoredTrajectory, to_f16_bits};
 use crate::rollout::rollout;
 use crate::trajectory::Trajectory;
@@ -130,10 +130,16 @@ pub fn featurize(
                 Proposals::Learned => encoder.encode(&images, &demand)?,
                 Proposals::Segmentation => encoder.encode_boxes(&images, &true_boxes, &demand)?,
             };
-            let labels: Vec<u8> = t.actions.iter().map(|a| a.index() as u8).collect();
-            let prev: Vec<u8> = std::iter::once(START_ACTION as u8)
-                .chain(labels[..labels.len() - 1].iter().copied())
-                .collect();
+            let labels: Vec<u8> = t.labels().iter().map(|a| a.index() as u8).collect();
+            if labels.len() != t.actions.len() {
+                return Err(PolicyError::Episodes(format!(
+                    "trajectory {}: {} labels for {} actions (one expert action a step expected)",
+                    t.id,
+                    labels.len(),
+                    t.actions.len()
+                )));
+            }
+            let prev = previous_actions(t);
             let mut slots = Vec::new();
             let mut boxes = Vec::new();
             let mut global = Vec::new();
@@ -153,6 +159,27 @@ pub fn featurize(
                 in_view: None,
             })
         })
+        .collect()
+}
+
+/// The previous-action input at each step of `t`: [`START_ACTION`] first, then the action
+/// taken before (teacher forcing). Where a noisy collection's MoveAhead left the pose as it
+/// was, [`BLOCKED_MOVE`], as the agent reads it; the expert's own path has no blocked move,
+/// and its inputs are the previous labels, as before noise existed.
+pub fn previous_actions(t: &Trajectory) -> Vec<u8> {
+    let n = t.actions.len();
+    let taken = t.actions.iter().enumerate().take(n.saturating_sub(1));
+    std::iter::once(START_ACTION as u8)
+        .chain(taken.map(|(i, &a)| {
+            let blocked = t.labels.is_some()
+                && a == ddn_sim_bridge::Action::MoveAhead
+                && t.poses.get(i + 1) == t.poses.get(i);
+            if blocked {
+                BLOCKED_MOVE as u8
+            } else {
+                a.index() as u8
+            }
+        }))
         .collect()
 }
 

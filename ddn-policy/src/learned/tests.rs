@@ -426,6 +426,23 @@ fn train_cfg() -> PolicyTrainConfig {
 }
 
 #[test]
+fn a_blocked_move_needs_a_policy_with_the_collision_bit() {
+    let dev = Device::Cpu;
+    let mut data = store(3, 2);
+    data.trajectories[1].prev[2] = super::model::BLOCKED_MOVE as u8;
+    let e = PolicyTrainer::new(&tiny_cfg(), train_cfg(), data.clone(), "fp".into(), &dev)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains(&format!("trajectory {} step 2", data.trajectories[1].id))
+            && e.contains("blocked_move"),
+        "{e}"
+    );
+    PolicyTrainer::new(&tiny_blocked_cfg(), train_cfg(), data, "fp".into(), &dev).unwrap();
+}
+
+#[test]
 fn training_lowers_the_loss_and_resumes_bit_for_bit() {
     let dev = Device::Cpu;
     let data = store(24, 6);

@@ -351,6 +351,20 @@ impl PolicyTrainer {
                 model.demand_input()
             )));
         }
+        // A previous action the policy has no input for (a noisy collection's blocked move,
+        // for a policy without the collision bit).
+        let values = model.previous_actions();
+        if let Some((t, j)) = data.trajectories.iter().find_map(|t| {
+            t.prev
+                .iter()
+                .position(|&p| usize::from(p) >= values)
+                .map(|j| (t, j))
+        }) {
+            return Err(PolicyError::Model(format!(
+                "trajectory {} step {j}: previous action {} for a policy of {values} previous-action values (a blocked move needs PolicyConfig::blocked_move)",
+                t.id, t.prev[j]
+            )));
+        }
         if model.aux_in_view != (cfg.aux_weight > 0.0) {
             return Err(PolicyError::Model(format!(
                 "the in-view head and its loss go together: the policy {} one and the loss weight is {}",

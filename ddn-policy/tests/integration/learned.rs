@@ -78,18 +78,98 @@ fn training_trajectories(
     camera: CameraConfig,
     episodes: usize,
 ) -> (HouseSet, Vec<Trajectory>) {
+    noisy_trajectories(f, camera, episodes, 0.0)
+}
+
+/// [`training_trajectories`] with expert noise `noise`.
+fn noisy_trajectories(
+    f: &crate::Fixture,
+    camera: CameraConfig,
+    episodes: usize,
+    noise: f32,
+) -> (HouseSet, Vec<Trajectory>) {
     let cfg = CollectConfig {
         split: HouseSplit::Train,
         episodes,
         houses: 8,
         seed: 4,
         camera,
+        noise,
     };
     let train_houses = train_houses();
     let ts = collect_trajectories(&f.dataset, &cfg, &train_houses, &|| {})
         .unwrap()
         .trajectories;
     (train_houses, ts)
+}
+
+#[test]
+fn expert_noise_takes_random_moves_and_keeps_the_experts_labels() {
+    use ddn_policy::learned::model::BLOCKED_MOVE;
+    use ddn_policy::learned::prepare::previous_actions;
+    use ddn_sim_bridge::Action;
+
+    let f = fixture();
+    let camera = CameraConfig::with_size(48, 48);
+    let (houses, clean) = noisy_trajectories(f, camera, 12, 0.0);
+    let (_, ts) = noisy_trajectories(f, camera, 12, 0.4);
+    assert!(clean.iter().all(|t| t.labels.is_none()));
+    // The same draws: the episodes are those of the noiseless collection.
+    assert_eq!(
+        ts.iter()
+            .map(|t| (&t.id, &t.demand, t.poses[0]))
+            .collect::<Vec<_>>(),
+        clean
+            .iter()
+            .map(|t| (&t.id, &t.demand, t.poses[0]))
+            .collect::<Vec<_>>()
+    );
+    // Same seed, same bits.
+    assert_eq!(ts, noisy_trajectories(f, camera, 12, 0.4).1);
+    let mut noise_steps = 0;
+    for t in &ts {
+        let labels = t.labels();
+        assert_eq!(labels.len(), t.actions.len(), "{}", t.id);
+        assert_eq!(t.poses.len(), t.actions.len(), "{}", t.id);
+        assert_eq!(t.actions.last(), Some(&Action::Done), "{}", t.id);
+        assert_eq!(labels.last(), Some(&Action::Done), "{}", t.id);
+        for (a, l) in t.actions.iter().zip(labels) {
+            if a != l {
+                noise_steps += 1;
+                assert_ne!(*a, Action::Done, "{}", t.id);
+            }
+        }
+        // The poses are where the actions taken lead.
+        let mut sim = still_sim(&houses, &t.house, camera);
+        sim.reset(&ddn_sim_bridge::EpisodeStart {
+            pose: t.poses[0],
+            max_steps: 100,
+        })
+        .unwrap();
+        for (i, a) in t.actions[..t.actions.len() - 1].iter().enumerate() {
+            assert_eq!(
+                sim.step(*a).unwrap().observation.pose,
+                t.poses[i + 1],
+                "{}",
+                t.id
+            );
+        }
+        // The previous-action inputs: what was taken, a MoveAhead that did not move being
+        // a blocked move.
+        let prev = previous_actions(t);
+        assert_eq!(prev.len(), t.actions.len());
+        for (i, &p) in prev.iter().enumerate().skip(1) {
+            let blocked = t.actions[i - 1] == Action::MoveAhead && t.poses[i] == t.poses[i - 1];
+            let want = if blocked {
+                BLOCKED_MOVE
+            } else {
+                t.actions[i - 1].index()
+            };
+            assert_eq!(usize::from(p), want, "{} step {i}", t.id);
+        }
+    }
+    assert!(noise_steps > 0);
+    assert!(ts.iter().any(|t| t.labels.is_some()));
 }
 
 /// A random quick policy over `encoder`'s slots, with `proposals` and `demands`.
@@ -571,6 +651,7 @@ fn dagger_rollouts_record_the_in_view_targets_of_the_poses_they_visit() {
             target: None,
             target_box: None,
             path_m: 0.0,
+            labels: None,
         };
         let labels = in_view_labels(
             std::slice::from_ref(&replay),
