@@ -132,6 +132,24 @@ impl HouseSet {
         EmbeddedSim::new(cfg, prepared.clone())
     }
 
+    /// An embedded simulator in episode `e`'s house, reset to its start (the step limit
+    /// [`MAX_STEPS`](ddn_sim_bridge::MAX_STEPS)), and the pose it starts at.
+    pub fn simulator_at_start(
+        &self,
+        e: &Episode,
+        cfg: SimConfig,
+    ) -> Result<(EmbeddedSim, ddn_sim_bridge::Pose), SimError> {
+        let mut sim = self.simulator(&e.house, cfg)?;
+        let start = ddn_sim_bridge::Simulator::reset(
+            &mut sim,
+            &ddn_sim_bridge::EpisodeStart {
+                pose: e.start,
+                max_steps: ddn_sim_bridge::MAX_STEPS,
+            },
+        )?;
+        Ok((sim, start.pose))
+    }
+
     /// The houses prepared so far: all of [`generate`](Self::generate)'s, those of
     /// [`lazy`](Self::lazy)'s that were asked for.
     pub fn iter(&self) -> impl Iterator<Item = (&HouseRef, &PreparedHouse)> {

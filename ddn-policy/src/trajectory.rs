@@ -253,13 +253,7 @@ fn noisy(
     rng: &mut ChaCha8Rng,
 ) -> Result<Trajectory> {
     let prepared = houses.require(&e.house)?;
-    let mut sim = houses.simulator(&e.house, cfg)?;
-    let mut pose = sim
-        .reset(&EpisodeStart {
-            pose: e.start,
-            max_steps: MAX_STEPS,
-        })?
-        .pose;
+    let (mut sim, mut pose) = houses.simulator_at_start(&e, cfg)?;
     let targets = targets_of(sim.house(), &e.satisfying_types);
     let (mut poses, mut actions, mut labels) = (Vec::new(), Vec::new(), Vec::new());
     let mut plan: Option<(Vec<Action>, Vec<Pose>)> = None;

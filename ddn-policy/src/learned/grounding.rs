@@ -267,13 +267,7 @@ pub fn done_points(
     let per = episodes
         .par_iter()
         .map(|e| -> Result<Vec<FramePoint>> {
-            let mut sim = houses.simulator(&e.house, cfg)?;
-            let mut pose = sim
-                .reset(&EpisodeStart {
-                    pose: e.start,
-                    max_steps: MAX_STEPS,
-                })?
-                .pose;
+            let (mut sim, mut pose) = houses.simulator_at_start(e, cfg)?;
             for a in e.expert_actions.iter().filter(|a| **a != Action::Done) {
                 pose = sim.step(*a)?.observation.pose;
             }
