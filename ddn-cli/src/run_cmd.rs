@@ -292,11 +292,15 @@ impl Config {
             if skip.contains(&k.as_str()) {
                 continue;
             }
-            out.push(format!("--{}", k.replace('_', "-")));
-            out.push(match v {
-                Value::String(s) => s.clone(),
-                v => v.to_string(),
-            });
+            let flag = format!("--{}", k.replace('_', "-"));
+            match v {
+                // A switch: named when on, absent when off (so a key that is off leaves the
+                // command line, and the stage's fingerprint, as they were without it).
+                Value::Boolean(true) => out.push(flag),
+                Value::Boolean(false) => {}
+                Value::String(s) => out.extend([flag, s.clone()]),
+                v => out.extend([flag, v.to_string()]),
+            }
         }
         Ok(out)
     }

@@ -1933,6 +1933,22 @@ fn run_builds_every_stage_skips_what_is_done_and_reruns_what_changed() {
         9,
         "{stderr}"
     );
+    // A switch turned on is a flag of its stage's command, and reruns that stage and what
+    // reads it (a dry run: nothing runs).
+    let (stdout, stderr) = run(&["--set", "grounding.box_depth=true", "--dry-run"]);
+    let grounding = stdout
+        .lines()
+        .find(|l| l.starts_with("grounding "))
+        .unwrap_or_else(|| panic!("{stdout}{stderr}"));
+    assert!(
+        grounding.contains("settings changed, reruns") && grounding.contains(" --box-depth"),
+        "{stdout}"
+    );
+    let policy = stdout
+        .lines()
+        .find(|l| l.starts_with("policy/ddn "))
+        .unwrap();
+    assert!(policy.contains("done, skipped"), "{stdout}");
     // One evaluation setting changed: only the evaluation stages run again.
     let (stdout, stderr) = run(&["--set", "eval.seeds=2"]);
     assert_eq!(
