@@ -238,6 +238,49 @@ fn finish(
     })
 }
 
+/// The expert's next action wherever an agent stands that the expert does not drive (a
+/// policy in DAgger, noise in a collection): it keeps its plan while the agent follows
+/// it and plans again only where the pose left the plan.
+#[derive(Debug, Default)]
+pub(crate) struct ExpertGuide {
+    /// The rest of the plan: its actions and the pose before each.
+    plan: Option<(Vec<Action>, Vec<Pose>)>,
+}
+
+impl ExpertGuide {
+    /// The expert's action at `pose`; None where no plan reaches a target from there.
+    pub(crate) fn label(
+        &mut self,
+        expert: &mut Expert,
+        prepared: &ddn_sim_bridge::PreparedHouse,
+        pose: Pose,
+        targets: &[usize],
+    ) -> Option<Action> {
+        let follows = self
+            .plan
+            .as_ref()
+            .is_some_and(|(a, p)| !a.is_empty() && p.first() == Some(&pose));
+        if !follows {
+            self.plan = expert
+                .plan(prepared, pose, targets)
+                .ok()
+                .map(|p| (p.actions, p.poses));
+        }
+        self.plan.as_ref().map(|(a, _)| a[0])
+    }
+
+    /// After `action` was taken where the expert's was `label`: the plan moves on when
+    /// they agree. When they do not, it still holds if the pose did not change (a blocked
+    /// move, a look past the limit): the next [`label`](Self::label) replans only where
+    /// the pose left the plan.
+    pub(crate) fn taken(&mut self, action: Action, label: Action) {
+        if let Some((actions, poses)) = self.plan.as_mut().filter(|_| action == label) {
+            actions.remove(0);
+            poses.remove(0);
+        }
+    }
+}
+
 /// An episode rolled out by the expert with noise in its hands ([`CollectConfig::noise`]):
 /// the states beside the expert's path (a wall ahead, a blocked move, a view turned away)
 /// with the expert's action there, which its own path never shows. The expert keeps its
@@ -256,24 +299,14 @@ fn noisy(
     let (mut sim, mut pose) = houses.simulator_at_start(&e, cfg)?;
     let targets = targets_of(sim.house(), &e.satisfying_types);
     let (mut poses, mut actions, mut labels) = (Vec::new(), Vec::new(), Vec::new());
-    let mut plan: Option<(Vec<Action>, Vec<Pose>)> = None;
+    let mut guide = ExpertGuide::default();
     loop {
-        let follows = plan
-            .as_ref()
-            .is_some_and(|(a, p)| !a.is_empty() && p.first() == Some(&pose));
-        if !follows {
-            plan = expert
-                .plan(prepared, pose, &targets)
-                .ok()
-                .map(|p| (p.actions, p.poses));
-        }
-        let Some((planned, planned_poses)) = plan.as_mut() else {
-            return replay(houses, cfg, e);
-        };
         if actions.len() >= MAX_STEPS as usize {
             return replay(houses, cfg, e);
         }
-        let label = planned[0];
+        let Some(label) = guide.label(expert, prepared, pose, &targets) else {
+            return replay(houses, cfg, e);
+        };
         let action = if label != Action::Done
             && actions.len() < NOISE_STEPS
             && rng.random::<f32>() < noise
@@ -288,10 +321,7 @@ fn noisy(
         if action == Action::Done {
             break;
         }
-        if action == label {
-            planned.remove(0);
-            planned_poses.remove(0);
-        }
+        guide.taken(action, label);
         pose = sim.step(action)?.observation.pose;
     }
     let labels = (labels != actions).then_some(labels);

@@ -420,22 +420,12 @@ pub fn dagger_trajectories(
             let (mut labels, mut prev) = (Vec::new(), Vec::new());
             let (mut slots, mut boxes, mut global) = (Vec::new(), Vec::new(), Vec::new());
             let mut in_views = Vec::new();
-            let mut plan: Option<(Vec<Action>, Vec<ddn_sim_bridge::Pose>)> = None;
+            let mut guide = crate::trajectory::ExpertGuide::default();
             let mut success = false;
             while labels.len() < MAX_STEPS as usize {
-                let follows = plan
-                    .as_ref()
-                    .is_some_and(|(a, p)| !a.is_empty() && p.first() == Some(&obs.pose));
-                if !follows {
-                    plan = expert
-                        .plan(prepared, obs.pose, &targets)
-                        .ok()
-                        .map(|p| (p.actions, p.poses));
-                }
-                let Some((actions, poses)) = plan.as_mut() else {
+                let Some(label) = guide.label(&mut expert, prepared, obs.pose, &targets) else {
                     break;
                 };
-                let label = actions[0];
                 let frame = match &obs.frame {
                     Some(f) => f,
                     None => obs.frame.insert(sim.current_frame()?),
@@ -456,14 +446,7 @@ pub fn dagger_trajectories(
                     success = label == Action::Done;
                     break;
                 }
-                // Keep the rest of the plan when the policy took its step. When it did
-                // not, the plan still holds if the pose did not change (a blocked move, a
-                // look past the limit): the next step's check replans only where the pose
-                // left the plan.
-                if action == label {
-                    actions.remove(0);
-                    poses.remove(0);
-                }
+                guide.taken(action, label);
                 obs = sim.step(action)?.observation;
             }
             // What the policy read: the text feature, or the bag of the words.
