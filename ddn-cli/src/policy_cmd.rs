@@ -1082,10 +1082,12 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
     }
     let t_train = Instant::now();
     let mut timings = Timings::default();
+    // One copy of the training data, shared by each phase's trainer and the DAgger aggregate.
+    let train_store = Arc::new(train_store);
     let mut trainer = PolicyTrainer::new(
         &model,
         train_cfg.clone(),
-        train_store.clone(),
+        Arc::clone(&train_store),
         train_store_id.clone(),
         &device,
     )?;
@@ -1178,7 +1180,12 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
                     })?);
                 }
             }
-            aggregate.trajectories.extend(gathered.trajectories);
+            // The trainer before lets go of the aggregate, so it grows in place instead of
+            // being copied (two rounds' copies were 3 GB of the stage's 4.4 GB peak).
+            let (_, warm) = current.into_policy();
+            let mut grown = Arc::unwrap_or_clone(aggregate);
+            grown.trajectories.extend(gathered.trajectories);
+            aggregate = Arc::new(grown);
             let rollout_s = t_round.elapsed().as_secs_f64();
             timings.dagger_rollouts_s += rollout_s;
             note!(
@@ -1193,11 +1200,11 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
             let mut next = PolicyTrainer::new(
                 &model,
                 cfg,
-                aggregate.clone(),
+                Arc::clone(&aggregate),
                 format!("{train_store_id}+{id}"),
                 &device,
             )?;
-            next.warm_start(current.params())?;
+            next.warm_start(&warm)?;
             if let Some(tr) = &train_in_view {
                 next = next.with_in_view(tr.clone())?;
             }

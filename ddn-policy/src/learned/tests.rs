@@ -2,6 +2,8 @@
 
 #![allow(clippy::unwrap_used)]
 
+use std::sync::Arc;
+
 use candle_core::{Device, Tensor};
 use ddn_attribute::nn::missing_gradients;
 use rand::{RngExt, SeedableRng};
@@ -461,15 +463,34 @@ fn training_lowers_the_loss_and_resumes_bit_for_bit() {
     // Pause half way, save, resume in a new trainer: the same bits at the end.
     let dir = tempfile::tempdir().unwrap();
     let ck = dir.path().join("checkpoint.safetensors");
-    let mut b =
-        PolicyTrainer::new(&tiny_cfg(), train_cfg(), data.clone(), "fp".into(), &dev).unwrap();
+    // b and c share one store (as DAgger's rounds do) instead of each holding a copy.
+    let shared = Arc::new(data.clone());
+    let mut b = PolicyTrainer::new(
+        &tiny_cfg(),
+        train_cfg(),
+        Arc::clone(&shared),
+        "fp".into(),
+        &dev,
+    )
+    .unwrap();
     let half = b.total_steps() / 2;
     while b.steps_done() < half {
         b.step().unwrap();
     }
     b.save_checkpoint(&ck).unwrap();
-    let mut c =
-        PolicyTrainer::new(&tiny_cfg(), train_cfg(), data.clone(), "fp".into(), &dev).unwrap();
+    let mut c = PolicyTrainer::new(
+        &tiny_cfg(),
+        train_cfg(),
+        Arc::clone(&shared),
+        "fp".into(),
+        &dev,
+    )
+    .unwrap();
+    assert!(std::ptr::eq(b.data(), &*shared) && std::ptr::eq(c.data(), &*shared));
+    // A trainer turned into its policy lets go of the store, and its weights are its own.
+    let (_, b_params) = b.into_policy();
+    assert_eq!(Arc::strong_count(&shared), 2);
+    assert_ne!(b_params.export().unwrap(), a.params().export().unwrap());
     c.resume(&ck).unwrap();
     while !c.finished() {
         c.step().unwrap();

@@ -4,6 +4,7 @@
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
+use std::sync::Arc;
 
 use candle_core::{Device, Tensor};
 use ddn_attribute::nn::{
@@ -307,7 +308,9 @@ pub struct PolicyTrainer {
     params: Params,
     opt: AdamW,
     cfg: PolicyTrainConfig,
-    data: FeatureStore,
+    /// Shared, not owned: DAgger's rounds hand one aggregate from trainer to trainer, and a
+    /// copy of it per trainer was most of the policy stage's peak memory.
+    data: Arc<FeatureStore>,
     fingerprint: String,
     inflection: f32,
     /// Per trajectory of `data`, the in-view target of each step (an aux_in_view policy).
@@ -318,14 +321,16 @@ pub struct PolicyTrainer {
 }
 
 impl PolicyTrainer {
-    /// A trainer of a policy of `model` on `data` (whose identity is `fingerprint`).
+    /// A trainer of a policy of `model` on `data` (whose identity is `fingerprint`). The
+    /// store may be shared (`Arc<FeatureStore>`): the trainer only reads it.
     pub fn new(
         model: &PolicyConfig,
         cfg: PolicyTrainConfig,
-        data: FeatureStore,
+        data: impl Into<Arc<FeatureStore>>,
         fingerprint: String,
         device: &Device,
     ) -> Result<Self> {
+        let data = data.into();
         cfg.validate()?;
         if data.trajectories.is_empty() {
             return Err(PolicyError::Model("no training trajectories".into()));
@@ -464,6 +469,18 @@ impl PolicyTrainer {
     /// Its parameters.
     pub fn params(&self) -> &Params {
         &self.params
+    }
+
+    /// The policy and its parameters, the trainer's hold on its data (and its optimiser)
+    /// let go: a DAgger round extends the aggregate store in place once the trainer before it
+    /// no longer shares it, and warm-starts the next trainer from these parameters.
+    pub fn into_policy(self) -> (DdnPolicy, Params) {
+        (self.policy, self.params)
+    }
+
+    /// The data it trains on.
+    pub fn data(&self) -> &FeatureStore {
+        &self.data
     }
 
     /// The training log.
