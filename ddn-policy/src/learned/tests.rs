@@ -465,27 +465,23 @@ fn training_lowers_the_loss_and_resumes_bit_for_bit() {
     let ck = dir.path().join("checkpoint.safetensors");
     // b and c share one store (as DAgger's rounds do) instead of each holding a copy.
     let shared = Arc::new(data.clone());
-    let mut b = PolicyTrainer::new(
-        &tiny_cfg(),
-        train_cfg(),
-        Arc::clone(&shared),
-        "fp".into(),
-        &dev,
-    )
-    .unwrap();
+    let on_shared = || {
+        PolicyTrainer::new(
+            &tiny_cfg(),
+            train_cfg(),
+            Arc::clone(&shared),
+            "fp".into(),
+            &dev,
+        )
+        .unwrap()
+    };
+    let mut b = on_shared();
     let half = b.total_steps() / 2;
     while b.steps_done() < half {
         b.step().unwrap();
     }
     b.save_checkpoint(&ck).unwrap();
-    let mut c = PolicyTrainer::new(
-        &tiny_cfg(),
-        train_cfg(),
-        Arc::clone(&shared),
-        "fp".into(),
-        &dev,
-    )
-    .unwrap();
+    let mut c = on_shared();
     assert!(std::ptr::eq(b.data(), &*shared) && std::ptr::eq(c.data(), &*shared));
     // A trainer turned into its policy lets go of the store, and its weights are its own.
     let (_, b_params) = b.into_policy();
