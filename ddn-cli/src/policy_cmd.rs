@@ -1181,7 +1181,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
                 }
             }
             // The trainer before lets go of the aggregate, so it grows in place instead of
-            // being copied (two rounds' copies were 3 GB of the stage's 4.4 GB peak).
+            // being copied (a copy per trainer was most of the stage's peak memory).
             let (_, warm) = current.into_policy();
             let mut grown = Arc::unwrap_or_clone(aggregate);
             grown.trajectories.extend(gathered.trajectories);
