@@ -84,7 +84,8 @@ pub(crate) enum Command {
     LearningCurve(curve_cmd::CurveArgs),
     /// Two `ddn eval` folders that ran the same episodes, compared episode by episode: per
     /// setting and over all settings, B − A with a 95% interval, the episodes only one
-    /// agent solved, and the exact McNemar p-value.
+    /// agent solved, and the exact McNemar p-value; further pairs of folders (other seeds
+    /// of the same two recipes) are pooled, and spread over pairs with a t interval.
     Compare(compare_cmd::CompareArgs),
     /// Train a stage of DDN (attribute module, perception, policy, grounding selector) in a
     /// resumable run folder.

@@ -166,11 +166,27 @@ pub fn compare_records(
     b: &[EpisodeRecord],
     judge: Judge,
 ) -> Result<Vec<PairedComparison>> {
+    compare_pairs(&[(a, b)], judge)
+}
+
+/// The per-episode scores of every group (each setting, and `None` for all settings): A's
+/// and B's NSR, NSPL and SSR, in that order.
+type Scores = BTreeMap<Option<Setting>, [Vec<f64>; 6]>;
+
+/// Pairs one run of A with one run of B (as [`compare_records`] does) and appends their
+/// scores to `per`. `which` prefixes the errors ("" for a single pair).
+fn pair_into(
+    a: &[EpisodeRecord],
+    b: &[EpisodeRecord],
+    judge: Judge,
+    which: &str,
+    per: &mut Scores,
+) -> Result<()> {
     let (ia, ib) = (index(a, "A")?, index(b, "B")?);
     for (key, other, name) in [(&ia, &ib, "B"), (&ib, &ia, "A")] {
         if let Some(k) = key.keys().find(|k| !other.contains_key(*k)) {
             return Err(MetricsError::Unpaired(format!(
-                "episode {} (seed {}, {}) is in one run and not in {name}: compare runs of the same episode lists and seeds ({} records against {})",
+                "{which}episode {} (seed {}, {}) is in one run and not in {name}: compare runs of the same episode lists and seeds ({} records against {})",
                 k.2,
                 k.1,
                 k.0.label(),
@@ -179,12 +195,11 @@ pub fn compare_records(
             )));
         }
     }
-    let mut per: BTreeMap<Option<Setting>, [Vec<f64>; 6]> = BTreeMap::new();
     for (key, ra) in &ia {
         let rb = ib[key];
         if ra.demand != rb.demand {
             return Err(MetricsError::Unpaired(format!(
-                "episode {} (seed {}) has demand {:?} in A and {:?} in B: not the same episodes",
+                "{which}episode {} (seed {}) has demand {:?} in A and {:?} in B: not the same episodes",
                 key.2, key.1, ra.demand, rb.demand
             )));
         }
@@ -200,6 +215,32 @@ pub fn compare_records(
             v[5].push(bit(sb.selection));
         }
     }
+    Ok(())
+}
+
+/// Several pairs of runs compared as one: each pair is a run of A and a run of B on the
+/// same episodes (as in [`compare_records`]), typically the same two recipes trained with
+/// another seed each. The pairs' episodes are pooled, so the interval and the McNemar test
+/// are those of *these* trained agents on these episodes: they hold the training seeds
+/// fixed and do not measure how far another seed would land (that is
+/// [`spread_over_pairs`]). The pairs need not share episodes with each other. An error
+/// names the pair (from 1) when there is more than one.
+pub fn compare_pairs(
+    pairs: &[(&[EpisodeRecord], &[EpisodeRecord])],
+    judge: Judge,
+) -> Result<Vec<PairedComparison>> {
+    let mut per = Scores::new();
+    for (i, (a, b)) in pairs.iter().enumerate() {
+        let which = if pairs.len() > 1 {
+            format!("pair {}: ", i + 1)
+        } else {
+            String::new()
+        };
+        pair_into(a, b, judge, &which, &mut per)?;
+    }
+    if per.is_empty() {
+        return Err(MetricsError::NoEpisodes);
+    }
     let groups = Setting::ALL.iter().map(|&s| Some(s)).chain([None]);
     groups
         .filter_map(|g| per.get(&g).map(|v| (g, v)))
@@ -213,6 +254,138 @@ pub fn compare_records(
             })
         })
         .collect()
+}
+
+/// The two-sided 95% quantile of Student's t with `df` degrees of freedom (`df` ≥ 1): the
+/// tabled value to three decimals up to 30, above it the Cornish–Fisher expansion around
+/// the normal quantile (within 0.001 of the exact value there).
+pub fn student_t95(df: usize) -> f64 {
+    const TABLE: [f64; 30] = [
+        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160,
+        2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056,
+        2.052, 2.048, 2.045, 2.042,
+    ];
+    assert!(df >= 1, "Student's t needs at least one degree of freedom");
+    if df <= TABLE.len() {
+        return TABLE[df - 1];
+    }
+    let (z, n) = (Z95, df as f64);
+    let (z3, z5) = (z.powi(3), z.powi(5));
+    z + (z3 + z) / (4.0 * n)
+        + (5.0 * z5 + 16.0 * z3 + 3.0 * z) / (96.0 * n * n)
+        + (3.0 * z.powi(7) + 19.0 * z5 + 17.0 * z3 - 15.0 * z) / (384.0 * n.powi(3))
+}
+
+/// One metric's B − A over several pairs of runs, one difference a pair: how far the
+/// difference moves when both recipes are trained again.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PairSpread {
+    /// Each pair's B − A (its mean over the group's episodes), in the pairs' order.
+    pub diffs: Vec<f64>,
+    /// Their mean.
+    pub mean: f64,
+    /// Their standard deviation (n − 1 in the denominator; 0 for one pair).
+    pub sd: f64,
+    /// The t interval of the mean over pairs (mean ± t₀.₉₇₅(n − 1) · sd / √n), which
+    /// counts the training seeds as the sample; None for a single pair.
+    pub ci95: Option<(f64, f64)>,
+}
+
+impl PairSpread {
+    fn of(diffs: Vec<f64>) -> Self {
+        let n = diffs.len();
+        let mean = diffs.iter().sum::<f64>() / n as f64;
+        let (sd, ci95) = if n > 1 {
+            let var = diffs.iter().map(|d| (d - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
+            let half = student_t95(n - 1) * (var / n as f64).sqrt();
+            (var.sqrt(), Some((mean - half, mean + half)))
+        } else {
+            (0.0, None)
+        };
+        Self {
+            diffs,
+            mean,
+            sd,
+            ci95,
+        }
+    }
+}
+
+/// The three metrics' [`PairSpread`] in one setting (`None`: all settings pooled).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SpreadComparison {
+    /// The setting, or None for all settings together.
+    pub setting: Option<Setting>,
+    /// Navigation success.
+    pub nsr: PairSpread,
+    /// Success weighted by path length.
+    pub nspl: PairSpread,
+    /// Selection success.
+    pub ssr: PairSpread,
+}
+
+/// The spread of B − A over pairs of runs, from each pair's own comparison (one
+/// [`compare_records`] result a pair): per setting present in every pair, and over all
+/// settings. Where [`compare_pairs`] pools the episodes of the pairs, this takes each pair
+/// as one observation, so its interval also holds the variation between trainings.
+pub fn spread_over_pairs(per_pair: &[Vec<PairedComparison>]) -> Result<Vec<SpreadComparison>> {
+    let Some(first) = per_pair.first() else {
+        return Err(MetricsError::NoEpisodes);
+    };
+    let mut out = Vec::new();
+    for group in first.iter().map(|r| r.setting) {
+        let rows: Option<Vec<&PairedComparison>> = per_pair
+            .iter()
+            .map(|rows| rows.iter().find(|r| r.setting == group))
+            .collect();
+        let Some(rows) = rows else {
+            continue;
+        };
+        let of =
+            |f: fn(&PairedComparison) -> f64| PairSpread::of(rows.iter().map(|r| f(r)).collect());
+        out.push(SpreadComparison {
+            setting: group,
+            nsr: of(|r| r.nsr.diff),
+            nspl: of(|r| r.nspl.diff),
+            ssr: of(|r| r.ssr.diff),
+        });
+    }
+    Ok(out)
+}
+
+/// A markdown table of [`spread_over_pairs`]'s rows for agents named `a` and `b`, in
+/// percent: each pair's B − A, their mean and the t interval over pairs.
+pub fn spread_to_markdown(rows: &[SpreadComparison], a: &str, b: &str) -> String {
+    let mut s = format!(
+        "| setting | pairs | NSR {b} − {a}, each pair | mean (sd) | 95% CI over pairs | NSPL mean (95% CI) | SSR mean (95% CI) |\n|---|---:|---|---:|---:|---:|---:|\n"
+    );
+    let ci = |r: &PairSpread| {
+        r.ci95.map_or("-".to_owned(), |(lo, hi)| {
+            format!("({:+.2}, {:+.2})", 100.0 * lo, 100.0 * hi)
+        })
+    };
+    for r in rows {
+        let each: Vec<String> = r
+            .nsr
+            .diffs
+            .iter()
+            .map(|d| format!("{:+.2}", 100.0 * d))
+            .collect();
+        s.push_str(&format!(
+            "| {} | {} | {} | {:+.2} ({:.2}) | {} | {:+.2} {} | {:+.2} {} |\n",
+            r.setting.map_or("all settings", |x| x.label()),
+            r.nsr.diffs.len(),
+            each.join(", "),
+            100.0 * r.nsr.mean,
+            100.0 * r.nsr.sd,
+            ci(&r.nsr),
+            100.0 * r.nspl.mean,
+            ci(&r.nspl),
+            100.0 * r.ssr.mean,
+            ci(&r.ssr),
+        ));
+    }
+    s
 }
 
 /// A p-value for a table: three decimals, or two significant digits below 0.001 (where
@@ -418,5 +591,88 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("twice"), "{e}");
+    }
+
+    #[test]
+    fn student_t_is_tabled_then_expanded_and_falls_to_the_normal() {
+        assert_eq!(student_t95(1), 12.706);
+        assert_eq!(student_t95(2), 4.303);
+        // Exact values above the table: df 40 2.0211, 60 2.0003, 120 1.9799.
+        for (df, exact) in [(31, 2.0395), (40, 2.0211), (60, 2.0003), (120, 1.9799)] {
+            assert!(
+                (student_t95(df) - exact).abs() < 1e-3,
+                "df {df}: {}",
+                student_t95(df)
+            );
+        }
+        assert!(student_t95(30) > student_t95(31));
+        assert!((student_t95(100_000) - Z95).abs() < 1e-4);
+    }
+
+    #[test]
+    fn pairs_pool_their_episodes_and_spread_counts_each_pair_once() {
+        let s = Setting::ALL[0];
+        let run = |wins: &[bool]| -> Vec<EpisodeRecord> {
+            wins.iter()
+                .enumerate()
+                .map(|(i, &w)| record(s, &i.to_string(), 0, w))
+                .collect()
+        };
+        // Pair 1: B solves 2 more of 4; pair 2: 1 more; pair 3: the same.
+        let (a1, b1) = (run(&[false; 4]), run(&[true, true, false, false]));
+        let (a2, b2) = (
+            run(&[true, false, false, false]),
+            run(&[true, true, false, false]),
+        );
+        let (a3, b3) = (
+            run(&[true, false, false, false]),
+            run(&[false, true, false, false]),
+        );
+        let pairs: Vec<(&[EpisodeRecord], &[EpisodeRecord])> =
+            vec![(&a1, &b1), (&a2, &b2), (&a3, &b3)];
+        let pooled = compare_pairs(&pairs, Judge::DDN).unwrap();
+        let all = pooled.last().unwrap();
+        assert_eq!(all.setting, None);
+        assert_eq!(all.nsr.episodes, 12);
+        assert_eq!((all.nsr.only_a, all.nsr.only_b), (1, 4));
+        assert!((all.nsr.diff - 3.0 / 12.0).abs() < 1e-12);
+        // One pair alone is compare_records.
+        assert_eq!(
+            compare_pairs(&pairs[..1], Judge::DDN).unwrap(),
+            compare_records(&a1, &b1, Judge::DDN).unwrap()
+        );
+
+        let each: Vec<_> = pairs
+            .iter()
+            .map(|(a, b)| compare_records(a, b, Judge::DDN).unwrap())
+            .collect();
+        let spread = spread_over_pairs(&each).unwrap();
+        assert_eq!(spread.len(), 2);
+        let all = &spread[1].nsr;
+        assert_eq!(all.diffs, vec![0.5, 0.25, 0.0]);
+        assert!((all.mean - 0.25).abs() < 1e-12);
+        assert!((all.sd - 0.25).abs() < 1e-12);
+        let (lo, hi) = all.ci95.unwrap();
+        let half = 4.303 * 0.25 / 3f64.sqrt();
+        assert!((lo - (0.25 - half)).abs() < 1e-12 && (hi - (0.25 + half)).abs() < 1e-12);
+        let md = spread_to_markdown(&spread, "a", "b");
+        assert!(
+            md.contains("| all settings | 3 | +50.00, +25.00, +0.00 | +25.00 (25.00) |"),
+            "{md}"
+        );
+        // A single pair has no interval over pairs.
+        let one = spread_over_pairs(&each[..1]).unwrap();
+        assert_eq!((one[1].nsr.sd, one[1].nsr.ci95), (0.0, None));
+
+        // A bad pair is named.
+        let short = run(&[true]);
+        let bad: Vec<(&[EpisodeRecord], &[EpisodeRecord])> = vec![(&a1, &b1), (&a2, &short)];
+        let e = compare_pairs(&bad, Judge::DDN).unwrap_err().to_string();
+        assert!(e.contains("pair 2: episode"), "{e}");
+        assert!(matches!(
+            compare_pairs(&[], Judge::DDN),
+            Err(MetricsError::NoEpisodes)
+        ));
+        assert!(spread_over_pairs(&[]).is_err());
     }
 }

@@ -343,6 +343,26 @@ fn eval_writes_the_table_and_resumes() {
     let (code, _, stderr) = compare(&dir, &longer, &[]);
     assert_eq!(code, Some(1), "{stderr}");
     assert!(stderr.contains("is in one run and not in A"), "{stderr}");
+    // Two pairs (here the same pair twice): the pooled table holds both pairs' episodes,
+    // the table over pairs shows no spread; an odd number of folders is refused.
+    let json2 = out.path().join("compare2.json");
+    let (d, o) = (dir.to_str().unwrap(), oracle.to_str().unwrap());
+    let (code, stdout, stderr) = compare(&dir, &oracle, &[d, o, "--json", json2.to_str().unwrap()]);
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(
+        stdout.contains("2 pairs of runs, 48 episodes paired")
+            && stdout.contains("| all settings | 48 |"),
+        "{stdout}"
+    );
+    let doc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json2).unwrap()).unwrap();
+    assert_eq!(doc["pairs"].as_array().unwrap().len(), 2, "{doc}");
+    let spread = doc["spread"].as_array().unwrap().last().unwrap();
+    assert_eq!(spread["nsr"]["sd"].as_f64(), Some(0.0), "{spread}");
+    assert_eq!(spread["nsr"]["diffs"][0], all["nsr"]["diff"], "{spread}");
+    let (code, _, stderr) = compare(&dir, &oracle, &[d]);
+    assert_eq!(code, Some(1), "{stderr}");
+    assert!(stderr.contains("in pairs"), "{stderr}");
 
     // A record line appended twice (or two writers) is an error, never counted twice.
     let log = dir.join("records.jsonl");
