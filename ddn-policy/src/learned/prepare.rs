@@ -142,7 +142,8 @@ pub fn featurize(
             let prev = previous_actions(t);
             // Sized exactly: a store holds these for the whole run, and grown by doubling
             // they held up to twice their length. Computing the 8,000-trajectory store and
-            // training on it peaked at 4.12 GB so, 3.17 GB sized (the same logs and weights).
+            // training on it peaked at 4.12 GB with the slack and at 3.17 GB without it
+            // (the same logs and weights).
             let size = |v: fn(&StepFeatures) -> usize| feats.iter().map(v).sum::<usize>();
             let mut slots = Vec::with_capacity(size(|f| f.slots.len()));
             let mut boxes = Vec::with_capacity(size(|f| f.boxes.len()));
