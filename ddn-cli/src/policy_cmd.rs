@@ -20,7 +20,9 @@ use ddn_policy::learned::prepare::{
     Behaviour, IN_VIEW_PIXELS, closed_loop, closed_loop_rollouts, dagger_trajectories, featurize,
     in_view_labels, validation_episodes,
 };
-use ddn_policy::learned::store::{FeatureStore, StoreShape, build_store, build_store_shard};
+use ddn_policy::learned::store::{
+    FeatureStore, SlotStorage, StoreShape, build_store, build_store_shard,
+};
 use ddn_policy::learned::train::{
     PolicyTrainConfig, PolicyTrainer, ValidationEntry, offline_scores_and_in_view,
 };
@@ -187,6 +189,13 @@ pub struct PolicyArgs {
     /// and stop: the `features` stage of `ddn run`, shared by every policy row.
     #[arg(long)]
     features_only: bool,
+    /// Where the feature stores keep their slot features, nearly all of a store (16 KiB a
+    /// step): `disk` leaves them in the store's shard files and reads each batch's from
+    /// there (the page cache serves them after the first epoch), so the stage's memory does
+    /// not grow with the trajectories; `memory` holds them. The same bits either way: the
+    /// same weights and logs.
+    #[arg(long, value_name = "disk|memory", default_value = "disk")]
+    slots: SlotStorage,
     /// Each proposal's token also reads the front end's predicted log-depth of its box
     /// (`PolicyConfig::proposal_depth`; the perception run needs the depth head). Off by
     /// default: on the reported run it did not lower the Done calls made too far from the
@@ -248,6 +257,7 @@ impl PolicyArgs {
             model,
             size: 300,
             features_only: false,
+            slots: SlotStorage::Disk,
             proposal_depth: false,
             aux_in_view: None,
             shard: None,
@@ -917,6 +927,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
                 &id,
                 shape,
                 ts.len(),
+                args.slots,
                 &compute,
                 &progress,
             )?),
@@ -1161,6 +1172,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
                         ..shape
                     },
                     eps.len(),
+                    args.slots,
                     &|r| Ok(dagger_trajectories(&eps[r], houses, camera, models)?.0),
                     &|done| pb.set_position(done as u64),
                 )?

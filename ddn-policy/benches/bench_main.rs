@@ -239,7 +239,7 @@ fn learned(c: &mut Criterion) {
                 demand: demand.clone(),
                 labels: (0..n).map(|j| (j % 6) as u8).collect(),
                 prev: (0..n).map(|j| ((j + 5) % 7) as u8).collect(),
-                slots: to_f16_bits(&slots),
+                slots: to_f16_bits(&slots).into(),
                 // x0, y0, x1, y1, objectness, score and log-depth (BOX_FEATURES).
                 boxes: (0..n * 16)
                     .flat_map(|_| [0.1, 0.1, 0.4, 0.5, 0.3, 0.2, 0.5])

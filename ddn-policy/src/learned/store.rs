@@ -7,9 +7,19 @@
 //! which front end, which attribute module, which slot kind); a shard of another identity is
 //! an error naming the file and both identities, and a missing shard is computed, so an
 //! interrupted precompute resumes where it stopped.
+//!
+//! The slot features are nearly all of a store (16 KiB a step against under 1 KiB for the
+//! rest at 16 proposals of 512), so a store can leave them in its files
+//! ([`SlotStorage::Disk`]): each trajectory then holds where its slots lie in an open shard,
+//! and a batch reads them ([`Slots::extend_f32`]), from the page cache after the first
+//! epoch. Training reads the same bits either way, so the two give the same weights; only
+//! the memory differs (the 8,000- and 16,000-trajectory stores hold 2.2 and 4.4 GB of slots).
 
+use std::borrow::Cow;
 use std::collections::HashMap;
+use std::fs::File;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use half::f16;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
@@ -41,8 +51,8 @@ pub struct StoredTrajectory {
     pub labels: Vec<u8>,
     /// The action taken before each step ([`START_ACTION`](super::model::START_ACTION) first).
     pub prev: Vec<u8>,
-    /// steps × k × slot_dim, f16 bits.
-    pub slots: Vec<u16>,
+    /// steps × k × slot_dim, f16 bits, held or in a shard file.
+    pub slots: Slots,
     /// steps × k × [`BOX_FEATURES`].
     pub boxes: Vec<f32>,
     /// steps × global_dim.
@@ -65,6 +75,177 @@ impl StoredTrajectory {
     /// Whether it has no step.
     pub fn is_empty(&self) -> bool {
         self.labels.is_empty()
+    }
+}
+
+/// Where a store keeps its slot features: held in memory, or left in its shard files and
+/// read per batch (the trajectories' other inputs are held either way).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum SlotStorage {
+    /// Every trajectory's slots in memory.
+    Memory,
+    /// Each trajectory's slots read from its shard file when a batch needs them; a shard
+    /// computed in the run is written, then opened like one found on disk.
+    #[default]
+    Disk,
+}
+
+impl std::str::FromStr for SlotStorage {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "memory" => Ok(Self::Memory),
+            "disk" => Ok(Self::Disk),
+            _ => Err(format!("slot storage {s:?}: expected memory or disk")),
+        }
+    }
+}
+
+/// An open shard file that trajectories read their slot features from. The handle is the
+/// one whose contents were checked when the shard was opened: a shard replaced on disk
+/// afterwards (written atomically, by rename) leaves this one readable as it was.
+#[derive(Debug)]
+pub struct ShardFile {
+    path: PathBuf,
+    file: File,
+}
+
+impl ShardFile {
+    /// The shard's path.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    fn read_at(&self, buf: &mut [u8], offset: u64) -> std::io::Result<()> {
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::FileExt;
+            self.file.read_exact_at(buf, offset)
+        }
+        #[cfg(windows)]
+        {
+            use std::os::windows::fs::FileExt;
+            let mut done = 0;
+            while done < buf.len() {
+                match self
+                    .file
+                    .seek_read(&mut buf[done..], offset + done as u64)?
+                {
+                    0 => return Err(std::io::ErrorKind::UnexpectedEof.into()),
+                    n => done += n,
+                }
+            }
+            Ok(())
+        }
+        #[cfg(not(any(unix, windows)))]
+        {
+            use std::io::{Read, Seek, SeekFrom};
+            let _ = &self.file;
+            let mut f = File::open(&self.path)?;
+            f.seek(SeekFrom::Start(offset))?;
+            f.read_exact(buf)
+        }
+    }
+}
+
+/// A trajectory's slot features (steps × k × slot_dim f16 bits).
+#[derive(Clone, Debug)]
+pub enum Slots {
+    /// The bits, held.
+    Memory(Vec<u16>),
+    /// `len` values at byte `offset` of an open shard.
+    File {
+        /// The shard.
+        shard: Arc<ShardFile>,
+        /// Where the trajectory's first value starts, in bytes from the file's start.
+        offset: u64,
+        /// How many f16 values.
+        len: usize,
+    },
+}
+
+impl Default for Slots {
+    fn default() -> Self {
+        Self::Memory(Vec::new())
+    }
+}
+
+impl From<Vec<u16>> for Slots {
+    fn from(bits: Vec<u16>) -> Self {
+        Self::Memory(bits)
+    }
+}
+
+impl Slots {
+    /// How many f16 values.
+    pub fn len(&self) -> usize {
+        match self {
+            Self::Memory(v) => v.len(),
+            Self::File { len, .. } => *len,
+        }
+    }
+
+    /// Whether there is none.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Whether they are held in memory.
+    pub fn is_held(&self) -> bool {
+        matches!(self, Self::Memory(_))
+    }
+
+    /// The bytes of a file's slots, little-endian f16.
+    fn file_bytes(shard: &ShardFile, offset: u64, len: usize) -> Result<Vec<u8>> {
+        let mut bytes = vec![0u8; len * 2];
+        shard
+            .read_at(&mut bytes, offset)
+            .map_err(|source| PolicyError::Io {
+                path: shard.path.clone(),
+                source,
+            })?;
+        Ok(bytes)
+    }
+
+    /// The f16 bits: borrowed when held, read from the shard otherwise.
+    pub fn bits(&self) -> Result<Cow<'_, [u16]>> {
+        match self {
+            Self::Memory(v) => Ok(Cow::Borrowed(v)),
+            Self::File { shard, offset, len } => Ok(Cow::Owned(
+                Self::file_bytes(shard, *offset, *len)?
+                    .chunks_exact(2)
+                    .map(|c| u16::from_le_bytes([c[0], c[1]]))
+                    .collect(),
+            )),
+        }
+    }
+
+    /// The values as f32, appended to `out` (a batch's assembly).
+    pub fn extend_f32(&self, out: &mut Vec<f32>) -> Result<()> {
+        match self {
+            Self::Memory(v) => extend_f32(out, v),
+            Self::File { shard, offset, len } => out.extend(
+                Self::file_bytes(shard, *offset, *len)?
+                    .chunks_exact(2)
+                    .map(|c| f16::from_bits(u16::from_le_bytes([c[0], c[1]])).to_f32()),
+            ),
+        }
+        Ok(())
+    }
+
+    /// The same values, held in memory.
+    pub fn held(&self) -> Result<Self> {
+        Ok(Self::Memory(self.bits()?.into_owned()))
+    }
+}
+
+/// Equal when their values are (a file that cannot be read equals nothing).
+impl PartialEq for Slots {
+    fn eq(&self, other: &Self) -> bool {
+        match (self.bits(), other.bits()) {
+            (Ok(a), Ok(b)) => a == b,
+            _ => false,
+        }
     }
 }
 
@@ -149,7 +330,7 @@ pub fn write_shard(
                 ),
             ));
         }
-        slots.extend(t.slots.iter().flat_map(|v| v.to_le_bytes()));
+        slots.extend(t.slots.bits()?.iter().flat_map(|v| v.to_le_bytes()));
         boxes.extend(t.boxes.iter().flat_map(|v| v.to_le_bytes()));
         global.extend(t.global.iter().flat_map(|v| v.to_le_bytes()));
         demand.extend(t.demand.iter().flat_map(|v| v.to_le_bytes()));
@@ -247,12 +428,25 @@ fn canonical_metadata(bytes: &mut [u8]) {
     }
 }
 
-/// Reads one shard, refusing one of another identity.
+/// Reads one shard, refusing one of another identity; every trajectory's slots are held.
 pub fn read_shard(path: &Path, identity: &str) -> Result<(StoreShape, Vec<StoredTrajectory>)> {
-    let bytes = std::fs::read(path).map_err(|source| PolicyError::Io {
+    open_shard(path, identity, SlotStorage::Memory)
+}
+
+/// Reads one shard, refusing one of another identity, with its slots held or (`Disk`) left
+/// in the file, which stays open for them: its bytes are checked here, once.
+pub fn open_shard(
+    path: &Path,
+    identity: &str,
+    storage: SlotStorage,
+) -> Result<(StoreShape, Vec<StoredTrajectory>)> {
+    let io = |source| PolicyError::Io {
         path: path.to_owned(),
         source,
-    })?;
+    };
+    let mut file = File::open(path).map_err(io)?;
+    let mut bytes = Vec::new();
+    std::io::Read::read_to_end(&mut file, &mut bytes).map_err(io)?;
     let st = SafeTensors::deserialize(&bytes)
         .map_err(|e| bad(path, format!("not a feature shard: {e}")))?;
     let (_, header) = SafeTensors::read_metadata(&bytes)
@@ -306,10 +500,37 @@ pub fn read_shard(path: &Path, identity: &str) -> Result<(StoreShape, Vec<Stored
             .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
             .collect()
     };
-    let slots: Vec<u16> = tensor("slots", Dtype::F16)?
-        .chunks_exact(2)
-        .map(|c| u16::from_le_bytes([c[0], c[1]]))
-        .collect();
+    // The slots: held, or where they start in the file (the view borrows `bytes`, which
+    // hold the whole file, so its distance from their start is the offset).
+    let slot_view = st
+        .tensor("slots")
+        .map_err(|e| bad(path, format!("slots: {e}")))?;
+    if slot_view.dtype() != Dtype::F16 {
+        return Err(bad(
+            path,
+            format!(
+                "slots is {:?}, expected {:?}",
+                slot_view.dtype(),
+                Dtype::F16
+            ),
+        ));
+    }
+    let slot_offset = (slot_view.data().as_ptr() as usize - bytes.as_ptr() as usize) as u64;
+    let slot_count = slot_view.data().len() / 2;
+    let held: Option<Vec<u16>> = match storage {
+        SlotStorage::Memory => Some(
+            slot_view
+                .data()
+                .chunks_exact(2)
+                .map(|c| u16::from_le_bytes([c[0], c[1]]))
+                .collect(),
+        ),
+        SlotStorage::Disk => None,
+    };
+    let shard = Arc::new(ShardFile {
+        path: path.to_owned(),
+        file,
+    });
     let boxes = f32s(tensor("boxes", Dtype::F32)?);
     // An older shard's boxes gain a depth of 0.
     let boxes = if stored_box_features == BOX_FEATURES {
@@ -341,7 +562,7 @@ pub fn read_shard(path: &Path, identity: &str) -> Result<(StoreShape, Vec<Stored
         || labels.len() != steps
         || prev.len() != steps
         || in_view.as_ref().is_some_and(|v| v.len() != steps)
-        || slots.len() != steps * k * f
+        || slot_count != steps * k * f
         || boxes.len() != steps * k * BOX_FEATURES
         || global.len() != steps * g
         || demand.len() != ids.len() * dd
@@ -357,7 +578,14 @@ pub fn read_shard(path: &Path, identity: &str) -> Result<(StoreShape, Vec<Stored
             demand: demand[i * dd..(i + 1) * dd].to_vec(),
             labels: labels[r.clone()].to_vec(),
             prev: prev[r.clone()].to_vec(),
-            slots: slots[r.start * k * f..r.end * k * f].to_vec(),
+            slots: match &held {
+                Some(v) => Slots::Memory(v[r.start * k * f..r.end * k * f].to_vec()),
+                None => Slots::File {
+                    shard: Arc::clone(&shard),
+                    offset: slot_offset + (r.start * k * f * 2) as u64,
+                    len: len * k * f,
+                },
+            },
             boxes: boxes[r.start * k * BOX_FEATURES..r.end * k * BOX_FEATURES].to_vec(),
             global: global[r.start * g..r.end * g].to_vec(),
             in_view: in_view.as_ref().map(|v| v[r.clone()].to_vec()),
@@ -385,15 +613,21 @@ fn store_file(
     range: std::ops::Range<usize>,
     identity: &str,
     shape: StoreShape,
+    storage: SlotStorage,
     compute: &(dyn Fn(std::ops::Range<usize>) -> Result<Vec<StoredTrajectory>> + Sync),
 ) -> Result<Vec<StoredTrajectory>> {
     let path = shard_path(dir, i);
     if !path.exists() {
-        let ts = compute(range)?;
+        let ts = compute(range.clone())?;
         write_shard(&path, identity, shape, &ts)?;
-        return Ok(ts);
+        if storage == SlotStorage::Memory {
+            return Ok(ts);
+        }
+        // Let go of the computed slots: the trajectories read them from the file just
+        // written, as a later run would.
+        drop(ts);
     }
-    let (theirs, ts) = read_shard(&path, identity)?;
+    let (theirs, ts) = open_shard(&path, identity, storage)?;
     if theirs != shape || ts.len() != range.len() {
         return Err(bad(
             &path,
@@ -441,7 +675,7 @@ pub fn build_store_shard(
 ) -> Result<usize> {
     let mut mine = 0;
     for (i, range) in store_files(dir, count)?.filter(|(i, _)| shard.contains(*i)) {
-        mine += store_file(dir, i, range, identity, shape, compute)?.len();
+        mine += store_file(dir, i, range, identity, shape, SlotStorage::Disk, compute)?.len();
         progress(mine);
     }
     Ok(mine)
@@ -449,19 +683,24 @@ pub fn build_store_shard(
 
 /// Builds (or resumes) the store of `count` trajectories in `dir`: shard `i` holds
 /// trajectories `64 i ..`; shards already there (of this identity) are read, the others
-/// computed by `compute(range)` and written. `progress` gets the trajectories done.
+/// computed by `compute(range)` and written. `storage` says whether the slots are held or
+/// read from the shards per batch (the same values either way). `progress` gets the
+/// trajectories done.
 pub fn build_store(
     dir: &Path,
     identity: &str,
     shape: StoreShape,
     count: usize,
+    storage: SlotStorage,
     compute: &(dyn Fn(std::ops::Range<usize>) -> Result<Vec<StoredTrajectory>> + Sync),
     progress: &(dyn Fn(usize) + Sync),
 ) -> Result<FeatureStore> {
     let mut all = Vec::with_capacity(count);
     for (i, range) in store_files(dir, count)? {
         let end = range.end;
-        all.extend(store_file(dir, i, range, identity, shape, compute)?);
+        all.extend(store_file(
+            dir, i, range, identity, shape, storage, compute,
+        )?);
         progress(end);
     }
     Ok(FeatureStore {

@@ -11,8 +11,8 @@ use rand_chacha::ChaCha8Rng;
 
 use super::model::{ACTIONS, BOX_FEATURES, DdnPolicy, PolicyConfig, START_ACTION, StepBatch};
 use super::store::{
-    FeatureStore, SHARD_TRAJECTORIES, StoreShape, StoredTrajectory, build_store, build_store_shard,
-    read_shard, shard_path, to_f16_bits, write_shard,
+    FeatureStore, SHARD_TRAJECTORIES, SlotStorage, Slots, StoreShape, StoredTrajectory,
+    build_store, build_store_shard, read_shard, shard_path, to_f16_bits, write_shard,
 };
 use super::train::{
     PolicyTrainConfig, PolicyTrainer, batch_tensors, load_policy, offline_scores, save_policy,
@@ -184,7 +184,7 @@ fn trajectory(rng: &mut ChaCha8Rng, id: usize) -> StoredTrajectory {
             .collect(),
         labels,
         prev,
-        slots,
+        slots: slots.into(),
         boxes,
         // The last step's scene says "here" (its first global feature is 3), so Done is
         // learnable.
@@ -373,18 +373,131 @@ fn a_store_is_built_once_and_resumed_shard_by_shard() {
         calls.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
         Ok(data.trajectories[r].to_vec())
     };
-    let a = build_store(dir.path(), "x", shape(), n, &compute, &|_| {}).unwrap();
+    let a = build_store(
+        dir.path(),
+        "x",
+        shape(),
+        n,
+        SlotStorage::Memory,
+        &compute,
+        &|_| {},
+    )
+    .unwrap();
     assert_eq!(calls.load(std::sync::atomic::Ordering::SeqCst), 2);
     // Lose the second shard (an interrupted precompute): only it is computed again.
     std::fs::remove_file(shard_path(dir.path(), 1)).unwrap();
-    let b = build_store(dir.path(), "x", shape(), n, &compute, &|_| {}).unwrap();
+    let b = build_store(
+        dir.path(),
+        "x",
+        shape(),
+        n,
+        SlotStorage::Memory,
+        &compute,
+        &|_| {},
+    )
+    .unwrap();
     assert_eq!(calls.load(std::sync::atomic::Ordering::SeqCst), 3);
     assert_eq!(a.trajectories, b.trajectories);
     assert_eq!(a.trajectories, data.trajectories);
-    let e = build_store(dir.path(), "y", shape(), n, &compute, &|_| {})
+    let e = build_store(
+        dir.path(),
+        "y",
+        shape(),
+        n,
+        SlotStorage::Disk,
+        &compute,
+        &|_| {},
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("made from other inputs"), "{e}");
+}
+
+#[test]
+fn slots_left_on_disk_give_the_held_store_batch_for_batch() {
+    let dir = tempfile::tempdir().unwrap();
+    let n = SHARD_TRAJECTORIES + 7;
+    let data = store(n, 8);
+    let compute = |r: std::ops::Range<usize>| Ok(data.trajectories[r].to_vec());
+    // Computed on disk (written, then read back from the file) and found on disk.
+    let computed = build_store(
+        dir.path(),
+        "x",
+        shape(),
+        n,
+        SlotStorage::Disk,
+        &compute,
+        &|_| {},
+    )
+    .unwrap();
+    let never = |_: std::ops::Range<usize>| -> crate::error::Result<Vec<StoredTrajectory>> {
+        panic!("every file is there")
+    };
+    let found = build_store(
+        dir.path(),
+        "x",
+        shape(),
+        n,
+        SlotStorage::Disk,
+        &never,
+        &|_| {},
+    )
+    .unwrap();
+    let held = build_store(
+        dir.path(),
+        "x",
+        shape(),
+        n,
+        SlotStorage::Memory,
+        &never,
+        &|_| {},
+    )
+    .unwrap();
+    for store in [&computed, &found] {
+        assert!(store.trajectories.iter().all(|t| !t.slots.is_held()));
+        assert_eq!(store.trajectories, data.trajectories);
+    }
+    assert!(held.trajectories.iter().all(|t| t.slots.is_held()));
+    for (t, want) in found.trajectories.iter().zip(&data.trajectories) {
+        assert_eq!(t.slots.len(), want.slots.len());
+        assert_eq!(t.slots.held().unwrap(), want.slots);
+        assert_eq!(t.slots.bits().unwrap(), want.slots.bits().unwrap());
+    }
+    // A batch across both shards is the same tensors, bit for bit.
+    let idx = [3, SHARD_TRAJECTORIES + 6, 0, SHARD_TRAJECTORIES];
+    let dev = Device::Cpu;
+    let (a, b) = (
+        batch_tensors(&held, &idx, 2.0, &dev).unwrap(),
+        batch_tensors(&found, &idx, 2.0, &dev).unwrap(),
+    );
+    let bits = |t: &Tensor| -> Vec<u32> {
+        t.flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+            .into_iter()
+            .map(f32::to_bits)
+            .collect()
+    };
+    assert_eq!(bits(&a.steps.slots), bits(&b.steps.slots));
+    assert_eq!(bits(&a.steps.boxes), bits(&b.steps.boxes));
+    assert_eq!(bits(&a.targets), bits(&b.targets));
+    assert_eq!(a.weight.to_bits(), b.weight.to_bits());
+    // A shard cut short under an open store: its batch names the file.
+    let path = shard_path(dir.path(), 1);
+    std::fs::OpenOptions::new()
+        .write(true)
+        .open(&path)
+        .unwrap()
+        .set_len(100)
+        .unwrap();
+    let e = batch_tensors(&found, &[SHARD_TRAJECTORIES + 6], 2.0, &dev)
         .unwrap_err()
         .to_string();
-    assert!(e.contains("made from other inputs"), "{e}");
+    assert!(e.contains("shard-0001.safetensors"), "{e}");
+    // Its first shard still reads, and values equal across storage.
+    batch_tensors(&found, &[0], 2.0, &dev).unwrap();
+    assert_eq!(Slots::from(vec![1u16, 2, 3]), Slots::Memory(vec![1, 2, 3]));
 }
 
 #[test]
@@ -393,7 +506,16 @@ fn a_store_built_in_shards_is_the_unsharded_store_file_for_file() {
     let n = 3 * SHARD_TRAJECTORIES + 5;
     let data = store(n, 5);
     let compute = |r: std::ops::Range<usize>| Ok(data.trajectories[r].to_vec());
-    let a = build_store(whole.path(), "x", shape(), n, &compute, &|_| {}).unwrap();
+    let a = build_store(
+        whole.path(),
+        "x",
+        shape(),
+        n,
+        SlotStorage::Memory,
+        &compute,
+        &|_| {},
+    )
+    .unwrap();
     let mut held = 0;
     for s in crate::shard::Shard::all(3) {
         held += build_store_shard(parts.path(), "x", shape(), n, s, &compute, &|_| {}).unwrap();
@@ -411,7 +533,16 @@ fn a_store_built_in_shards_is_the_unsharded_store_file_for_file() {
     let never = |_: std::ops::Range<usize>| -> crate::error::Result<Vec<StoredTrajectory>> {
         panic!("every file is there")
     };
-    let b = build_store(parts.path(), "x", shape(), n, &never, &|_| {}).unwrap();
+    let b = build_store(
+        parts.path(),
+        "x",
+        shape(),
+        n,
+        SlotStorage::Disk,
+        &never,
+        &|_| {},
+    )
+    .unwrap();
     assert_eq!(a.trajectories, b.trajectories);
 }
 

@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{PolicyError, Result};
 use crate::learned::model::{ACTIONS, BOX_FEATURES, DdnPolicy, PolicyConfig, StepBatch, slot_mask};
-use crate::learned::store::{FeatureStore, StoredTrajectory, extend_f32};
+use crate::learned::store::{FeatureStore, StoredTrajectory};
 
 /// The checkpoint format of a policy run.
 pub const POLICY_FORMAT: &str = "ddn-policy/1";
@@ -190,7 +190,7 @@ pub fn batch_tensors(
     let mut weight = 0f32;
     for (bi, &i) in idx.iter().enumerate() {
         let tr: &StoredTrajectory = &store.trajectories[i];
-        extend_f32(&mut slots, &tr.slots);
+        tr.slots.extend_f32(&mut slots)?;
         boxes.extend_from_slice(&tr.boxes);
         global.extend_from_slice(&tr.global);
         for _ in 0..tr.len() {

@@ -10,7 +10,7 @@ use ddn_attribute::{AttributeConfig, AttributeModule, Backbone};
 use ddn_grounding::{FrontEnd, FrontEndConfig};
 use ddn_policy::eval::HouseSet;
 use ddn_policy::learned::prepare::{closed_loop, featurize};
-use ddn_policy::learned::store::extend_f32;
+use ddn_policy::learned::store::{Slots, extend_f32};
 use ddn_policy::learned::{DdnAgent, DdnModels, DemandTable, PolicyConfig, Proposals, StepEncoder};
 use ddn_policy::trajectory::{CollectConfig, Trajectory, collect_trajectories};
 use ddn_policy::{Agent, rollout};
@@ -249,11 +249,19 @@ fn act_at_first_pose(
 }
 
 /// Live slots equal stored f16 slots to f16 precision.
-fn assert_slots_match(live: &[f32], stored: &[u16]) {
+fn assert_slots_match(live: &[f32], stored: &Slots) {
     let mut stored0 = Vec::new();
-    extend_f32(&mut stored0, &stored[..live.len()]);
+    extend_f32(&mut stored0, &stored.bits().unwrap()[..live.len()]);
     for (a, b) in live.iter().zip(&stored0) {
         assert!((a - b).abs() <= 1e-2 * a.abs().max(1.0), "{a} vs {b}");
+    }
+}
+
+/// Computed slots are held (the store decides whether they stay so).
+fn held(slots: &Slots) -> &Vec<u16> {
+    match slots {
+        Slots::Memory(v) => v,
+        Slots::File { .. } => panic!("computed slots are held"),
     }
 }
 
@@ -294,7 +302,7 @@ fn the_agent_reads_what_training_stored_and_runs_without_privileges() {
         assert_eq!(s.labels.last(), Some(&5));
         assert_eq!(s.slots.len(), s.len() * 5 * 10);
         // Held for the whole run: no growth slack (it once doubled the store's memory).
-        assert_eq!(s.slots.capacity(), s.slots.len());
+        assert_eq!(held(&s.slots).capacity(), s.slots.len());
         assert_eq!(s.boxes.capacity(), s.boxes.len());
         assert_eq!(s.global.capacity(), s.global.len());
     }
@@ -629,7 +637,7 @@ fn dagger_rollouts_record_the_in_view_targets_of_the_poses_they_visit() {
     assert!(!stored.is_empty());
     // The aggregate holds them for the rest of the run: no growth slack.
     for s in &stored {
-        assert_eq!(s.slots.capacity(), s.slots.len(), "{}", s.id);
+        assert_eq!(held(&s.slots).capacity(), s.slots.len(), "{}", s.id);
         assert_eq!(s.boxes.capacity(), s.boxes.len(), "{}", s.id);
         assert_eq!(s.global.capacity(), s.global.len(), "{}", s.id);
     }
