@@ -179,8 +179,9 @@ impl EmbeddingCache {
                 serde_json::to_string(&self.texts).map_err(|e| bad(e.to_string()))?,
             ),
         ]);
-        let out = safetensors::serialize([("embeddings", view)], Some(meta))
+        let mut out = safetensors::serialize([("embeddings", view)], Some(meta))
             .map_err(|e| bad(e.to_string()))?;
+        crate::nn::checkpoint::canonical_metadata(&mut out);
         if let Some(dir) = self.path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(|e| bad(e.to_string()))?;
         }

@@ -114,9 +114,46 @@ pub fn save(
                 .map_err(|e| bad(path, e.to_string()))
         })
         .collect::<Result<Vec<_>>>()?;
-    let out =
+    let mut out =
         safetensors::serialize(views, Some(metadata)).map_err(|e| bad(path, e.to_string()))?;
+    canonical_metadata(&mut out);
     ddn_dataset::io::write_atomic(path, &out).map_err(|e| bad(path, e.to_string()))
+}
+
+/// Rewrites a safetensors header with its metadata keys sorted, in place (same length: the
+/// same entries in another order). `safetensors` writes the metadata map in hash order, which
+/// differs from one map to the next, so the same tensors and metadata would not be the same
+/// bytes twice. Every safetensors file the workspace writes goes through it.
+pub fn canonical_metadata(bytes: &mut [u8]) {
+    let Some(n) = bytes
+        .get(..8)
+        .and_then(|b| <[u8; 8]>::try_from(b).ok())
+        .map(|b| u64::from_le_bytes(b) as usize)
+    else {
+        return;
+    };
+    let Some(header) = bytes.get(8..8 + n) else {
+        return;
+    };
+    let Ok(mut value) = serde_json::from_slice::<serde_json::Value>(header) else {
+        return;
+    };
+    if let Some(meta) = value
+        .get_mut("__metadata__")
+        .and_then(serde_json::Value::as_object_mut)
+    {
+        let mut entries: Vec<(String, serde_json::Value)> =
+            std::mem::take(meta).into_iter().collect();
+        entries.sort_by(|a, b| a.0.cmp(&b.0));
+        meta.extend(entries);
+    }
+    let Ok(text) = serde_json::to_vec(&value) else {
+        return;
+    };
+    if text.len() <= n {
+        bytes[8..8 + text.len()].copy_from_slice(&text);
+        bytes[8 + text.len()..8 + n].fill(b' ');
+    }
 }
 
 /// Reads the checkpoint of `format` at `path` and verifies its checksum. Errors name the
@@ -295,6 +332,32 @@ mod tests {
         .unwrap_err()
         .to_string();
         assert!(e.contains("reserved"), "{e}");
+    }
+
+    #[test]
+    fn the_same_checkpoint_is_the_same_bytes() {
+        // The metadata map's hash order differs from one map to the next; the file must not.
+        let dir = tempfile::tempdir().unwrap();
+        let (tensors, _) = sample();
+        let meta = || -> HashMap<String, String> {
+            (0..12)
+                .map(|i| (format!("key{i}"), format!("v{i}")))
+                .collect()
+        };
+        let files: Vec<Vec<u8>> = (0..4)
+            .map(|i| {
+                let path = dir.path().join(format!("c{i}.safetensors"));
+                save(&path, "test/1", &tensors, meta()).unwrap();
+                std::fs::read(&path).unwrap()
+            })
+            .collect();
+        assert!(files.iter().all(|f| f == &files[0]));
+        assert_eq!(
+            load(&dir.path().join("c3.safetensors"), "test/1")
+                .unwrap()
+                .metadata["key11"],
+            "v11"
+        );
     }
 
     #[test]

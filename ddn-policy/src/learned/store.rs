@@ -389,43 +389,8 @@ pub fn write_shard(
     ]);
     let mut bytes =
         safetensors::serialize(tensors, Some(meta)).map_err(|e| bad(path, e.to_string()))?;
-    canonical_metadata(&mut bytes);
+    ddn_attribute::nn::checkpoint::canonical_metadata(&mut bytes);
     Ok(ddn_dataset::io::write_atomic(path, &bytes)?)
-}
-
-/// Rewrites a safetensors header with its metadata keys sorted, in place (same length: the
-/// same entries in another order). `safetensors` writes the metadata map in hash order, which
-/// differs from one map to the next, so the same store would not be the same bytes twice.
-fn canonical_metadata(bytes: &mut [u8]) {
-    let Some(n) = bytes
-        .get(..8)
-        .and_then(|b| <[u8; 8]>::try_from(b).ok())
-        .map(|b| u64::from_le_bytes(b) as usize)
-    else {
-        return;
-    };
-    let Some(header) = bytes.get(8..8 + n) else {
-        return;
-    };
-    let Ok(mut value) = serde_json::from_slice::<serde_json::Value>(header) else {
-        return;
-    };
-    if let Some(meta) = value
-        .get_mut("__metadata__")
-        .and_then(serde_json::Value::as_object_mut)
-    {
-        let mut entries: Vec<(String, serde_json::Value)> =
-            std::mem::take(meta).into_iter().collect();
-        entries.sort_by(|a, b| a.0.cmp(&b.0));
-        meta.extend(entries);
-    }
-    let Ok(text) = serde_json::to_vec(&value) else {
-        return;
-    };
-    if text.len() <= n {
-        bytes[8..8 + text.len()].copy_from_slice(&text);
-        bytes[8 + text.len()..8 + n].fill(b' ');
-    }
 }
 
 /// Reads one shard, refusing one of another identity; every trajectory's slots are held.
