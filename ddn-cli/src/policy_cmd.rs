@@ -858,10 +858,6 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
 
     // The feature stores (computed once, resumable shard by shard).
     let t_feat = Instant::now();
-    let demands = demand_table(
-        &encoder,
-        train.iter().chain(&val).map(|t| t.demand.as_str()),
-    )?;
     let store_id = |fp: &str| {
         let mut id = json!({"trajectories": fp, "perception": perception_fp, "attribute": attribute_fp,
                "slots": step_enc.kind(), "text_encoder": encoder.id(), "camera": args.size});
@@ -877,6 +873,11 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         if let Some(b) = boxes_tag {
             id["boxes"] = json!(b);
         }
+        // Each store's demand features are its own trajectories' demands, encoded as one
+        // set. A text's vector depends on its batch mates (padding changes its last bits),
+        // so a validation store encoded beside one run's training demands held other bits
+        // than the same store (same name) encoded beside another run's.
+        id["demands"] = json!("own set");
         id.to_string()
     };
     let features_dir = args
@@ -908,8 +909,10 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         );
         let id = store_id(fp);
         let dir = store_dir(name, &id);
+        // The store's own set (read from the text cache once encoded).
+        let own = demand_table(&encoder, ts.iter().map(|t| t.demand.as_str()))?;
         let compute = |r: std::ops::Range<usize>| {
-            featurize(&ts[r], houses, camera, &step_enc, proposals, &demands)
+            featurize(&ts[r], houses, camera, &step_enc, proposals, &own)
         };
         let progress = |done: usize| pb.set_position(done as u64);
         let built = match part {
@@ -1056,7 +1059,13 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         args.val_episodes,
         args.seed,
     )?;
-    let mut all_demands = demands.0.clone();
+    // The demands of closed-loop validation and DAgger's rollouts: the trajectories', then
+    // the validation episodes'.
+    let mut all_demands = demand_table(
+        &encoder,
+        train.iter().chain(&val).map(|t| t.demand.as_str()),
+    )?
+    .0;
     all_demands.extend(demand_table(&encoder, val_eps.iter().map(|e| e.demand.as_str()))?.0);
     let demand_feats: Arc<dyn ddn_policy::learned::DemandFeatures> =
         Arc::new(DemandTable(all_demands));

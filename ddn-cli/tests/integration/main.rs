@@ -1711,6 +1711,86 @@ fn train_policy_resumes_and_its_agent_evaluates() {
     );
 }
 
+/// A store is named by its inputs, so it must hold the same bits whichever run computed it:
+/// the validation store of two runs with other training trajectories is one store.
+#[test]
+fn a_validation_store_is_the_same_bits_beside_other_training_trajectories() {
+    let tmp = tempfile::tempdir().unwrap();
+    let m = model_dir();
+    let attribute = shared_attribute().join("attribute");
+    let perception = tmp.path().join("perception");
+    ddn_into(
+        &[
+            "train",
+            "perception",
+            "--frames",
+            "8",
+            "--steps",
+            "1",
+            "--batch",
+            "4",
+            "--houses",
+            "2",
+            "--eval-frames",
+            "2",
+            "--size",
+            "64",
+            "--refine-steps",
+            "1",
+            "--model",
+            &m,
+            "--attribute",
+            attribute.to_str().unwrap(),
+        ],
+        &perception,
+        None,
+    );
+    let stores = |episodes: &str| -> PathBuf {
+        let run = tmp.path().join(format!("run-{episodes}"));
+        let features = run.join("features");
+        let (a, p, f) = (
+            attribute.to_str().unwrap(),
+            perception.to_str().unwrap(),
+            features.to_str().unwrap(),
+        );
+        ddn_into(
+            &[
+                "train",
+                "policy",
+                "--features-only",
+                "--episodes",
+                episodes,
+                "--houses",
+                "6",
+                "--val-trajectories",
+                "4",
+                "--size",
+                "64",
+                "--model",
+                &m,
+                "--attribute",
+                a,
+                "--perception",
+                p,
+                "--features",
+                f,
+            ],
+            &run,
+            None,
+        );
+        let val: Vec<PathBuf> = std::fs::read_dir(&features)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.file_name().unwrap().to_string_lossy().starts_with("val-"))
+            .collect();
+        assert_eq!(val.len(), 1, "{val:?}");
+        val[0].clone()
+    };
+    let (a, b) = (stores("12"), stores("3"));
+    assert_eq!(a.file_name(), b.file_name());
+    same_bytes(&a, &b, &["shard-0000.safetensors"]);
+}
+
 fn same_bytes(a: &Path, b: &Path, files: &[&str]) {
     for f in files {
         let (x, y) = (
