@@ -98,8 +98,10 @@ fn learned(c: &mut Criterion) {
     use ddn_attribute::{AttributeConfig, AttributeModule};
     use ddn_grounding::{FrontEnd, FrontEndConfig};
     use ddn_policy::learned::agent::step_batch;
-    use ddn_policy::learned::store::{FeatureStore, StoreShape, StoredTrajectory, to_f16_bits};
-    use ddn_policy::learned::train::{PolicyTrainConfig, PolicyTrainer};
+    use ddn_policy::learned::store::{
+        FeatureStore, SlotStorage, StoreShape, StoredTrajectory, build_store, to_f16_bits,
+    };
+    use ddn_policy::learned::train::{PolicyTrainConfig, PolicyTrainer, batch_tensors};
     use ddn_policy::learned::{
         DdnAgent, DdnModels, DdnPolicy, DemandTable, PolicyConfig, StepEncoder,
     };
@@ -253,6 +255,29 @@ fn learned(c: &mut Criterion) {
         shape,
         trajectories,
     };
+    // A batch's inputs assembled from held slots and from slots read out of the store's
+    // shard files (the page cache serves them: the files were just written).
+    let dir = tempfile::tempdir().expect("tempdir");
+    let on_disk = build_store(
+        dir.path(),
+        "bench",
+        shape,
+        store.trajectories.len(),
+        SlotStorage::Disk,
+        &|r| Ok(store.trajectories[r].to_vec()),
+        &|_| {},
+    )
+    .expect("store");
+    let idx: Vec<usize> = (0..16).collect();
+    let mut g = c.benchmark_group("learned_batch");
+    g.throughput(Throughput::Elements(16 * 15));
+    for (name, s) in [("held", &store), ("disk", &on_disk)] {
+        g.bench_function(format!("batch_16x15_slots_{name}"), |b| {
+            b.iter(|| black_box(batch_tensors(s, &idx, 2.0, &dev).expect("batch")))
+        });
+    }
+    g.finish();
+
     let mut g = c.benchmark_group("learned_training");
     g.sample_size(10);
     g.throughput(Throughput::Elements(16 * 15));
