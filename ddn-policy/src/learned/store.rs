@@ -10,7 +10,7 @@
 //!
 //! The slot features are nearly all of a store (16 KiB a step against under 1 KiB for the
 //! rest at 16 proposals of 512), so a store can leave them in its files
-//! ([`SlotStorage::Disk`]): each trajectory then holds where its slots lie in an open shard,
+//! ([`SlotStorage::Disk`]): each trajectory then holds where its slots lie in its shard file,
 //! and a batch reads them ([`Slots::extend_f32`]), from the page cache after the first
 //! epoch. Training reads the same bits either way, so the two give the same weights; only
 //! the memory differs (the 8,000- and 16,000-trajectory stores hold 2.2 and 4.4 GB of slots).
@@ -101,50 +101,35 @@ impl std::str::FromStr for SlotStorage {
     }
 }
 
-/// An open shard file that trajectories read their slot features from. The handle is the
-/// one whose contents were checked when the shard was opened: a shard replaced on disk
-/// afterwards (written atomically, by rename) leaves this one readable as it was.
-#[derive(Debug)]
-pub struct ShardFile {
-    path: PathBuf,
-    file: File,
-}
-
-impl ShardFile {
-    /// The shard's path.
-    pub fn path(&self) -> &Path {
-        &self.path
+/// Reads `buf.len()` bytes at `offset` of the file at `path`, opened for this read only: a
+/// store keeps no file open, so the number of its shards is not bounded by the process's
+/// limit on open files. A shard is only ever rewritten whole, with the same bytes (stores are
+/// named by their inputs and written atomically), or deleted, which is an error naming it.
+fn read_at(path: &Path, buf: &mut [u8], offset: u64) -> std::io::Result<()> {
+    let file = File::open(path)?;
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::FileExt;
+        file.read_exact_at(buf, offset)
     }
-
-    fn read_at(&self, buf: &mut [u8], offset: u64) -> std::io::Result<()> {
-        #[cfg(unix)]
-        {
-            use std::os::unix::fs::FileExt;
-            self.file.read_exact_at(buf, offset)
-        }
-        #[cfg(windows)]
-        {
-            use std::os::windows::fs::FileExt;
-            let mut done = 0;
-            while done < buf.len() {
-                match self
-                    .file
-                    .seek_read(&mut buf[done..], offset + done as u64)?
-                {
-                    0 => return Err(std::io::ErrorKind::UnexpectedEof.into()),
-                    n => done += n,
-                }
+    #[cfg(windows)]
+    {
+        use std::os::windows::fs::FileExt;
+        let mut done = 0;
+        while done < buf.len() {
+            match file.seek_read(&mut buf[done..], offset + done as u64)? {
+                0 => return Err(std::io::ErrorKind::UnexpectedEof.into()),
+                n => done += n,
             }
-            Ok(())
         }
-        #[cfg(not(any(unix, windows)))]
-        {
-            use std::io::{Read, Seek, SeekFrom};
-            let _ = &self.file;
-            let mut f = File::open(&self.path)?;
-            f.seek(SeekFrom::Start(offset))?;
-            f.read_exact(buf)
-        }
+        Ok(())
+    }
+    #[cfg(not(any(unix, windows)))]
+    {
+        use std::io::{Read, Seek, SeekFrom};
+        let mut file = file;
+        file.seek(SeekFrom::Start(offset))?;
+        file.read_exact(buf)
     }
 }
 
@@ -153,10 +138,10 @@ impl ShardFile {
 pub enum Slots {
     /// The bits, held.
     Memory(Vec<u16>),
-    /// `len` values at byte `offset` of an open shard.
+    /// `len` values at byte `offset` of a shard file, read when asked for.
     File {
-        /// The shard.
-        shard: Arc<ShardFile>,
+        /// The shard's path.
+        shard: Arc<Path>,
         /// Where the trajectory's first value starts, in bytes from the file's start.
         offset: u64,
         /// How many f16 values.
@@ -196,14 +181,12 @@ impl Slots {
     }
 
     /// The bytes of a file's slots, little-endian f16.
-    fn file_bytes(shard: &ShardFile, offset: u64, len: usize) -> Result<Vec<u8>> {
+    fn file_bytes(shard: &Path, offset: u64, len: usize) -> Result<Vec<u8>> {
         let mut bytes = vec![0u8; len * 2];
-        shard
-            .read_at(&mut bytes, offset)
-            .map_err(|source| PolicyError::Io {
-                path: shard.path.clone(),
-                source,
-            })?;
+        read_at(shard, &mut bytes, offset).map_err(|source| PolicyError::Io {
+            path: shard.to_owned(),
+            source,
+        })?;
         Ok(bytes)
     }
 
@@ -399,7 +382,7 @@ pub fn read_shard(path: &Path, identity: &str) -> Result<(StoreShape, Vec<Stored
 }
 
 /// Reads one shard, refusing one of another identity, with its slots held or (`Disk`) left
-/// in the file, which stays open for them: its bytes are checked here, once.
+/// in the file, read from there when asked for: its bytes are checked here, once.
 pub fn open_shard(
     path: &Path,
     identity: &str,
@@ -409,9 +392,7 @@ pub fn open_shard(
         path: path.to_owned(),
         source,
     };
-    let mut file = File::open(path).map_err(io)?;
-    let mut bytes = Vec::new();
-    std::io::Read::read_to_end(&mut file, &mut bytes).map_err(io)?;
+    let bytes = std::fs::read(path).map_err(io)?;
     let st = SafeTensors::deserialize(&bytes)
         .map_err(|e| bad(path, format!("not a feature shard: {e}")))?;
     let (_, header) = SafeTensors::read_metadata(&bytes)
@@ -492,10 +473,7 @@ pub fn open_shard(
         ),
         SlotStorage::Disk => None,
     };
-    let shard = Arc::new(ShardFile {
-        path: path.to_owned(),
-        file,
-    });
+    let shard: Arc<Path> = Arc::from(path);
     let boxes = f32s(tensor("boxes", Dtype::F32)?);
     // An older shard's boxes gain a depth of 0.
     let boxes = if stored_box_features == BOX_FEATURES {
