@@ -540,6 +540,23 @@ pub fn grounding_curves(
 /// One line of [`learning_curve`]: its label and its points (x, y, ± standard error).
 pub type ErrorSeries = (String, Vec<(f64, f64, f64)>);
 
+/// A log axis's tick label: 1, 2 and 5 times a power of ten are written, the ticks between
+/// them left blank (written, 6,000 to 10,000 ran into each other).
+fn log_tick_label(v: f64) -> String {
+    if v.is_nan() || v <= 0.0 {
+        return String::new();
+    }
+    let mantissa = v / 10f64.powf(v.log10().floor());
+    if [1.0, 2.0, 5.0, 10.0]
+        .iter()
+        .any(|m| (mantissa - m).abs() < 1e-6 * m)
+    {
+        format!("{v:.0}")
+    } else {
+        String::new()
+    }
+}
+
 /// learning_curve.png: NSR of each setting (with ± one standard error) and their mean
 /// against the number of training trajectories on a log axis, and each reference agent's
 /// mean NSR as a dashed level.
@@ -573,7 +590,7 @@ pub fn learning_curve(
             .configure_mesh()
             .x_desc("training trajectories (log scale)")
             .y_desc("NSR")
-            .x_label_formatter(&|v| format!("{v:.0}"))
+            .x_label_formatter(&|v| log_tick_label(*v))
             .y_label_formatter(&|v| format!("{:.0}%", 100.0 * v))
             .label_style(("sans-serif", 14))
             .draw()?;
@@ -621,4 +638,22 @@ pub fn learning_curve(
         root.present()?;
         Ok(())
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::log_tick_label;
+
+    #[test]
+    fn a_log_axis_labels_one_two_and_five_times_powers_of_ten() {
+        let labels: Vec<String> = [
+            500.0, 600.0, 1000.0, 2000.0, 3000.0, 5000.0, 7000.0, 10000.0,
+        ]
+        .into_iter()
+        .map(log_tick_label)
+        .collect();
+        assert_eq!(labels, ["500", "", "1000", "2000", "", "5000", "", "10000"]);
+        assert_eq!(log_tick_label(0.0), "");
+        assert_eq!(log_tick_label(f64::NAN), "");
+    }
 }
