@@ -1010,37 +1010,44 @@ fn train_perception_pauses_resumes_and_scores() {
 /// `ddn train policy` on a handful of trajectories (behaviour cloning and one DAgger
 /// round): pause and resume give the log of a straight run; `ddn eval --agent ddn` runs
 /// the result; a mismatched or missing input is an error that names it.
+/// A perception run at tiny sizes (8 frames of 64 px, `steps` detector and refiner steps)
+/// into `out`, on the attribute run `attribute` and the text encoder `model`.
+fn tiny_perception(out: &Path, attribute: &Path, steps: &str, model: &str) {
+    ddn_into(
+        &[
+            "train",
+            "perception",
+            "--frames",
+            "8",
+            "--steps",
+            steps,
+            "--batch",
+            "4",
+            "--houses",
+            "2",
+            "--eval-frames",
+            "2",
+            "--size",
+            "64",
+            "--refine-steps",
+            steps,
+            "--model",
+            model,
+            "--attribute",
+            attribute.to_str().unwrap(),
+        ],
+        out,
+        None,
+    );
+}
+
 #[test]
 fn train_policy_resumes_and_its_agent_evaluates() {
     let tmp = tempfile::tempdir().unwrap();
     let m = model_dir();
     let attribute = shared_attribute().join("attribute");
     let perception = tmp.path().join("perception");
-    let o = ddn(&[
-        "train",
-        "perception",
-        "--frames",
-        "8",
-        "--steps",
-        "2",
-        "--batch",
-        "4",
-        "--houses",
-        "2",
-        "--eval-frames",
-        "2",
-        "--size",
-        "64",
-        "--refine-steps",
-        "2",
-        "--model",
-        &m,
-        "--attribute",
-        attribute.to_str().unwrap(),
-        "--out",
-        perception.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", text(&o).1);
+    tiny_perception(&perception, &attribute, "2", &m);
     let trajectories = tmp.path().join("trajectories");
     let features = tmp.path().join("features");
     // Behaviour cloning and, with `dagger`, one DAgger round.
@@ -1719,32 +1726,7 @@ fn a_validation_store_is_the_same_bits_beside_other_training_trajectories() {
     let m = model_dir();
     let attribute = shared_attribute().join("attribute");
     let perception = tmp.path().join("perception");
-    ddn_into(
-        &[
-            "train",
-            "perception",
-            "--frames",
-            "8",
-            "--steps",
-            "1",
-            "--batch",
-            "4",
-            "--houses",
-            "2",
-            "--eval-frames",
-            "2",
-            "--size",
-            "64",
-            "--refine-steps",
-            "1",
-            "--model",
-            &m,
-            "--attribute",
-            attribute.to_str().unwrap(),
-        ],
-        &perception,
-        None,
-    );
+    tiny_perception(&perception, &attribute, "1", &m);
     let stores = |episodes: &str| -> PathBuf {
         let run = tmp.path().join(format!("run-{episodes}"));
         let features = run.join("features");
@@ -2517,30 +2499,7 @@ fn clip_as_the_text_encoder_and_the_crop_embedder_trains_and_evaluates_the_agent
         "--out",
         attribute.to_str().unwrap(),
     ]);
-    ok(&[
-        "train",
-        "perception",
-        "--frames",
-        "8",
-        "--steps",
-        "2",
-        "--batch",
-        "4",
-        "--houses",
-        "2",
-        "--eval-frames",
-        "2",
-        "--size",
-        "64",
-        "--refine-steps",
-        "2",
-        "--model",
-        c,
-        "--attribute",
-        attribute.to_str().unwrap(),
-        "--out",
-        perception.to_str().unwrap(),
-    ]);
+    tiny_perception(&perception, &attribute, "2", c);
     let policy_args = |model: &str, out: &Path| -> Vec<String> {
         [
             "train",

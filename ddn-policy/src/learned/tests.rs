@@ -373,29 +373,22 @@ fn a_store_is_built_once_and_resumed_shard_by_shard() {
         calls.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
         Ok(data.trajectories[r].to_vec())
     };
-    let a = build_store(
-        dir.path(),
-        "x",
-        shape(),
-        n,
-        SlotStorage::Memory,
-        &compute,
-        &|_| {},
-    )
-    .unwrap();
+    let build = || {
+        build_store(
+            dir.path(),
+            "x",
+            shape(),
+            n,
+            SlotStorage::Memory,
+            &compute,
+            &|_| {},
+        )
+    };
+    let a = build().unwrap();
     assert_eq!(calls.load(std::sync::atomic::Ordering::SeqCst), 2);
     // Lose the second shard (an interrupted precompute): only it is computed again.
     std::fs::remove_file(shard_path(dir.path(), 1)).unwrap();
-    let b = build_store(
-        dir.path(),
-        "x",
-        shape(),
-        n,
-        SlotStorage::Memory,
-        &compute,
-        &|_| {},
-    )
-    .unwrap();
+    let b = build().unwrap();
     assert_eq!(calls.load(std::sync::atomic::Ordering::SeqCst), 3);
     assert_eq!(a.trajectories, b.trajectories);
     assert_eq!(a.trajectories, data.trajectories);
@@ -411,6 +404,14 @@ fn a_store_is_built_once_and_resumed_shard_by_shard() {
     .unwrap_err()
     .to_string();
     assert!(e.contains("made from other inputs"), "{e}");
+}
+
+/// The store of `n` trajectories already in `dir`, read without computing anything.
+fn found_store(dir: &std::path::Path, n: usize, storage: SlotStorage) -> FeatureStore {
+    let never = |_: std::ops::Range<usize>| -> crate::error::Result<Vec<StoredTrajectory>> {
+        panic!("every file is there")
+    };
+    build_store(dir, "x", shape(), n, storage, &never, &|_| {}).unwrap()
 }
 
 #[test]
@@ -430,29 +431,8 @@ fn slots_left_on_disk_give_the_held_store_batch_for_batch() {
         &|_| {},
     )
     .unwrap();
-    let never = |_: std::ops::Range<usize>| -> crate::error::Result<Vec<StoredTrajectory>> {
-        panic!("every file is there")
-    };
-    let found = build_store(
-        dir.path(),
-        "x",
-        shape(),
-        n,
-        SlotStorage::Disk,
-        &never,
-        &|_| {},
-    )
-    .unwrap();
-    let held = build_store(
-        dir.path(),
-        "x",
-        shape(),
-        n,
-        SlotStorage::Memory,
-        &never,
-        &|_| {},
-    )
-    .unwrap();
+    let found = found_store(dir.path(), n, SlotStorage::Disk);
+    let held = found_store(dir.path(), n, SlotStorage::Memory);
     for store in [&computed, &found] {
         assert!(store.trajectories.iter().all(|t| !t.slots.is_held()));
         assert_eq!(store.trajectories, data.trajectories);
@@ -530,19 +510,7 @@ fn a_store_built_in_shards_is_the_unsharded_store_file_for_file() {
         );
     }
     // Reading the sharded folder computes nothing.
-    let never = |_: std::ops::Range<usize>| -> crate::error::Result<Vec<StoredTrajectory>> {
-        panic!("every file is there")
-    };
-    let b = build_store(
-        parts.path(),
-        "x",
-        shape(),
-        n,
-        SlotStorage::Disk,
-        &never,
-        &|_| {},
-    )
-    .unwrap();
+    let b = found_store(parts.path(), n, SlotStorage::Disk);
     assert_eq!(a.trajectories, b.trajectories);
 }
 
