@@ -461,8 +461,12 @@ pub fn open_shard(
             ),
         ));
     }
-    let slot_offset = (slot_view.data().as_ptr() as usize - bytes.as_ptr() as usize) as u64;
     let slot_count = slot_view.data().len() / 2;
+    let slot_offset = (slot_view.data().as_ptr() as usize)
+        .checked_sub(bytes.as_ptr() as usize)
+        .filter(|&at| at + 2 * slot_count <= bytes.len())
+        .ok_or_else(|| bad(path, "its slots do not lie inside the file"))?
+        as u64;
     let held: Option<Vec<u16>> = match storage {
         SlotStorage::Memory => Some(
             slot_view
