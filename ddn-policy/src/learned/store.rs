@@ -103,8 +103,10 @@ impl std::str::FromStr for SlotStorage {
 
 /// Reads `buf.len()` bytes at `offset` of the file at `path`, opened for this read only: a
 /// store keeps no file open, so the number of its shards is not bounded by the process's
-/// limit on open files. A shard is only ever rewritten whole, with the same bytes (stores are
-/// named by their inputs and written atomically), or deleted, which is an error naming it.
+/// limit on open files. A shard is only ever replaced whole (stores are named by their inputs
+/// and written atomically) by one of the same layout, and of the same bytes where it is
+/// computed on the same kind of CPU (README, Conventions), or deleted, which is an error
+/// naming it.
 fn read_at(path: &Path, buf: &mut [u8], offset: u64) -> std::io::Result<()> {
     let file = File::open(path)?;
     #[cfg(unix)]
