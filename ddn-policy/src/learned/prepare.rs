@@ -140,10 +140,11 @@ pub fn featurize(
                 )));
             }
             let prev = previous_actions(t);
-            // Sized exactly: a store holds these for the whole run, and grown by doubling
-            // they held up to twice their length. Computing the 8,000-trajectory store and
-            // training on it peaked at 4.12 GB with the slack and at 3.17 GB without it
-            // (the same logs and weights).
+            // Sized exactly: a store that holds its slots (`SlotStorage::Memory`) keeps these
+            // for the whole run, and grown by doubling they held up to twice their length.
+            // Computing the 8,000-trajectory store and training on it with the slots held
+            // peaked at 4.12 GB with the slack and at 3.17 GB without it (the same logs and
+            // weights); with the slots on disk, the default, they are written and let go.
             let size = |v: fn(&StepFeatures) -> usize| feats.iter().map(v).sum::<usize>();
             let mut slots = Vec::with_capacity(size(|f| f.slots.len()));
             let mut boxes = Vec::with_capacity(size(|f| f.boxes.len()));
@@ -456,7 +457,9 @@ pub fn dagger_trajectories(
             }
             // What the policy read: the text feature, or the bag of the words.
             let demand = models.instruction(&e.demand, &models.demand_feature(&e.demand)?);
-            // The aggregate holds these for the rest of the run: no doubling slack.
+            // An aggregate that holds its slots (`SlotStorage::Memory`) keeps these for the
+            // rest of the run: no doubling slack. With the slots on disk they are written,
+            // let go and read back exactly sized.
             for v in [&mut labels, &mut prev, &mut in_views] {
                 v.shrink_to_fit();
             }

@@ -135,6 +135,13 @@ fn read_at(path: &Path, buf: &mut [u8], offset: u64) -> std::io::Result<()> {
     }
 }
 
+/// The little-endian u16s (stored f16 bits) of `bytes`.
+fn le_u16s(bytes: &[u8]) -> impl Iterator<Item = u16> + '_ {
+    bytes
+        .chunks_exact(2)
+        .map(|c| u16::from_le_bytes([c[0], c[1]]))
+}
+
 /// A trajectory's slot features (steps × k × slot_dim f16 bits).
 #[derive(Clone, Debug)]
 pub enum Slots {
@@ -197,10 +204,7 @@ impl Slots {
         match self {
             Self::Memory(v) => Ok(Cow::Borrowed(v)),
             Self::File { shard, offset, len } => Ok(Cow::Owned(
-                Self::file_bytes(shard, *offset, *len)?
-                    .chunks_exact(2)
-                    .map(|c| u16::from_le_bytes([c[0], c[1]]))
-                    .collect(),
+                le_u16s(&Self::file_bytes(shard, *offset, *len)?).collect(),
             )),
         }
     }
@@ -210,9 +214,8 @@ impl Slots {
         match self {
             Self::Memory(v) => extend_f32(out, v),
             Self::File { shard, offset, len } => out.extend(
-                Self::file_bytes(shard, *offset, *len)?
-                    .chunks_exact(2)
-                    .map(|c| f16::from_bits(u16::from_le_bytes([c[0], c[1]])).to_f32()),
+                le_u16s(&Self::file_bytes(shard, *offset, *len)?)
+                    .map(|b| f16::from_bits(b).to_f32()),
             ),
         }
         Ok(())
@@ -470,13 +473,7 @@ pub fn open_shard(
         .ok_or_else(|| bad(path, "its slots do not lie inside the file"))?
         as u64;
     let held: Option<Vec<u16>> = match storage {
-        SlotStorage::Memory => Some(
-            slot_view
-                .data()
-                .chunks_exact(2)
-                .map(|c| u16::from_le_bytes([c[0], c[1]]))
-                .collect(),
-        ),
+        SlotStorage::Memory => Some(le_u16s(slot_view.data()).collect()),
         SlotStorage::Disk => None,
     };
     let shard: Arc<Path> = Arc::from(path);

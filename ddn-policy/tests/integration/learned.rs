@@ -301,7 +301,8 @@ fn the_agent_reads_what_training_stored_and_runs_without_privileges() {
         assert_eq!(s.len(), t.actions.len());
         assert_eq!(s.labels.last(), Some(&5));
         assert_eq!(s.slots.len(), s.len() * 5 * 10);
-        // Held for the whole run: no growth slack (it once doubled the store's memory).
+        // A store that holds its slots keeps these for the whole run: no growth slack (it
+        // once doubled the store's memory).
         assert_eq!(held(&s.slots).capacity(), s.slots.len());
         assert_eq!(s.boxes.capacity(), s.boxes.len());
         assert_eq!(s.global.capacity(), s.global.len());
@@ -635,7 +636,7 @@ fn dagger_rollouts_record_the_in_view_targets_of_the_poses_they_visit() {
     let models = tiny_models(tiny_encoder(true), Proposals::Learned, table);
     let (stored, _) = dagger_trajectories(&eps, &train_houses, camera, &models).unwrap();
     assert!(!stored.is_empty());
-    // The aggregate holds them for the rest of the run: no growth slack.
+    // An aggregate that holds its slots keeps them for the rest of the run: no growth slack.
     for s in &stored {
         assert_eq!(held(&s.slots).capacity(), s.slots.len(), "{}", s.id);
         assert_eq!(s.boxes.capacity(), s.boxes.len(), "{}", s.id);
