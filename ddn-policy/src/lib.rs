@@ -53,6 +53,7 @@ mod error;
 pub mod eval;
 pub mod frames;
 pub mod learned;
+pub mod map;
 mod rollout;
 pub mod run;
 pub mod shard;
