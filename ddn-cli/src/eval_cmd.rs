@@ -14,7 +14,7 @@ use ddn_metrics::{EpisodeRecord, Judge, ResultsTable, Setting, Summary};
 use ddn_policy::eval::{
     EpisodeListConfig, EpisodeLists, Faults, HouseSet, RunFolder, evaluate, evaluate_with,
 };
-use ddn_policy::learned::{DdnAgent, DdnModels, Grounded, Grounder};
+use ddn_policy::learned::{DdnAgent, DdnModels, ExploreAgent, ExploreModels, Grounded, Grounder};
 use ddn_policy::shard::Shard;
 use ddn_policy::trajectory::{
     CollectConfig, TRAJECTORIES_FILE, Trajectory, collect_shard, split_name, write_trajectories,
@@ -51,6 +51,10 @@ pub enum AgentArg {
     /// The learned DDN agent of a `ddn train policy` run (--checkpoint DIR); no privileged
     /// facts. It names at Done the proposal with the highest attribute score.
     Ddn,
+    /// The modular DDN agent (beyond the paper): the --checkpoint run's front end and
+    /// attribute module recognise, a map of the predicted depth and frontier exploration
+    /// walk (--explore sets its thresholds); no privileged facts.
+    Explore,
 }
 
 #[derive(Debug, Args)]
@@ -98,6 +102,13 @@ pub struct EvalArgs {
     /// `ddn validate --done-gate` on validation houses.
     #[arg(long, value_name = "GATE")]
     done_gate: Option<ddn_policy::learned::DoneGate>,
+    /// The thresholds of `--agent explore`, `score=S[,depth=D][,approach=A][,floor=F]`:
+    /// Done where a proposal has an attribute score of at least S and a predicted depth of
+    /// at most D metres; it walks toward proposals of score A or more; predicted-depth
+    /// hits below F metres are floor (default 0.25). Choose them with `ddn validate
+    /// --agent explore --explore ...` on validation houses.
+    #[arg(long, value_name = "CONFIG")]
+    explore: Option<ddn_policy::learned::ExploreConfig>,
     /// The way of acting and the Done gate chosen on validation houses by `ddn validate
     /// --out DIR` (its DIR/choice.json), for the same `--checkpoint` weights; instead of
     /// `--acting` and `--done-gate`.
@@ -241,10 +252,10 @@ fn make_agent(
     agent: AgentArg,
     camera: CameraConfig,
     stream: u64,
-    ddn: Option<&DdnRun>,
+    learned: Option<&Learned>,
     grounder: Option<&Arc<Grounder>>,
 ) -> BoxedAgent {
-    let inner = own_agent(agent, camera, stream, ddn);
+    let inner = own_agent(agent, camera, stream, learned);
     match grounder {
         Some(g) => Box::new(Grounded::new(inner, g.clone())),
         None => inner,
@@ -256,16 +267,18 @@ fn own_agent(
     agent: AgentArg,
     camera: CameraConfig,
     stream: u64,
-    ddn: Option<&DdnRun>,
+    learned: Option<&Learned>,
 ) -> BoxedAgent {
-    match (agent, ddn) {
-        (AgentArg::Ddn, Some((name, models, acting))) => Box::new(DdnAgent::with_acting(
-            name.clone(),
-            models.clone(),
-            *acting,
-            stream,
-        )),
-        (AgentArg::Random, _) | (AgentArg::Ddn, None) => Box::new(RandomAgent::new(stream)),
+    match (agent, learned) {
+        (AgentArg::Ddn, Some(Learned::Ddn((name, models, acting)))) => Box::new(
+            DdnAgent::with_acting(name.clone(), models.clone(), *acting, stream),
+        ),
+        (AgentArg::Explore, Some(Learned::Explore(name, models))) => {
+            Box::new(ExploreAgent::new(name.clone(), models.clone(), stream))
+        }
+        (AgentArg::Random, _) | (AgentArg::Ddn | AgentArg::Explore, _) => {
+            Box::new(RandomAgent::new(stream))
+        }
         (AgentArg::Oracle, _) => Box::new(OracleAgent::new()),
         (AgentArg::Fbe, _) => Box::new(FbeAgent::new(camera, stream)),
     }
@@ -287,21 +300,39 @@ pub fn parse_weights(s: &str) -> std::result::Result<String, String> {
 /// The learned agent's name, models and how it acts.
 type DdnRun = (String, Arc<DdnModels>, ddn_policy::learned::Acting);
 
-/// The learned agent (`--agent ddn`) and its checkpoint's fingerprint.
+/// The agent made from a `--checkpoint` run: the learned policy, or the explorer on its
+/// step encoder.
+#[derive(Clone)]
+enum Learned {
+    Ddn(DdnRun),
+    Explore(String, Arc<ExploreModels>),
+}
+
+/// The learned agent (`--agent ddn` or `explore`) and its checkpoint's fingerprint.
 fn ddn_models(
     args: &EvalArgs,
     texts: &crate::policy_cmd::SharedTexts<'_>,
-) -> Result<Option<(DdnRun, String)>> {
+) -> Result<Option<(Learned, String)>> {
     let Some(dir) = &args.checkpoint else {
-        if matches!(args.agent, AgentArg::Ddn) {
+        if matches!(args.agent, AgentArg::Ddn | AgentArg::Explore) {
             anyhow::bail!(
-                "--agent ddn needs --checkpoint DIR, a folder written by `ddn train policy`"
+                "--agent {} needs --checkpoint DIR, a folder written by `ddn train policy`",
+                if matches!(args.agent, AgentArg::Ddn) {
+                    "ddn"
+                } else {
+                    "explore"
+                }
             );
         }
         return Ok(None);
     };
-    if !matches!(args.agent, AgentArg::Ddn) {
-        anyhow::bail!("--checkpoint is for --agent ddn only");
+    if !matches!(args.agent, AgentArg::Ddn | AgentArg::Explore) {
+        anyhow::bail!("--checkpoint is for --agent ddn and --agent explore only");
+    }
+    if matches!(args.agent, AgentArg::Explore) != args.explore.is_some() {
+        anyhow::bail!(
+            "--explore CONFIG sets the thresholds of --agent explore, which needs them (e.g. --explore score=0.7,depth=1.5,approach=0.6)"
+        );
     }
     let device = candle_core::Device::Cpu;
     let text = texts.encoder()?;
@@ -334,6 +365,15 @@ fn ddn_models(
         .with_done_gate(args.done_gate)
         .with_context(|| format!("--done-gate for the policy of {}", dir.display()))?,
     );
+    if let Some(config) = args.explore {
+        let camera = CameraConfig::with_size(args.size, args.size);
+        let explorer = ExploreModels::new(models, camera, config)
+            .with_context(|| format!("--agent explore on the stages of {}", dir.display()))?;
+        let name = format!("ddn-explore ({config})");
+        // The explorer reads the run's encoder, and with p= its policy's Done.
+        let fp = crate::policy_cmd::checkpoint_fingerprint(dir, &args.weights)?;
+        return Ok(Some((Learned::Explore(name, Arc::new(explorer)), fp)));
+    }
     let acting = args.acting.unwrap_or(spec.acting);
     let mut name = match args
         .weights
@@ -351,7 +391,7 @@ fn ddn_models(
         name = format!("{name} + Done gate ({g})");
     }
     Ok(Some((
-        (name, models, acting.acting()),
+        Learned::Ddn((name, models, acting.acting())),
         crate::policy_cmd::checkpoint_fingerprint(dir, &args.weights)?,
     )))
 }
@@ -383,6 +423,9 @@ pub fn eval(mut args: EvalArgs) -> Result<()> {
         anyhow::bail!(
             "--save-episodes draws the embedded simulator's frames; use it with --sim embedded"
         );
+    }
+    if args.explore.is_some() && !matches!(args.agent, AgentArg::Explore) {
+        anyhow::bail!("--explore CONFIG is for --agent explore only");
     }
     let camera = CameraConfig::with_size(args.size, args.size);
     let agent_arg = args.agent;
@@ -433,7 +476,7 @@ pub fn eval(mut args: EvalArgs) -> Result<()> {
         _ => format!(
             "Selector at Done: the agent's own ({}).",
             match agent_arg {
-                AgentArg::Ddn => "the attribute argmax",
+                AgentArg::Ddn | AgentArg::Explore => "the attribute argmax",
                 AgentArg::Oracle | AgentArg::Fbe => "the true box, privileged",
                 AgentArg::Random => "a random visible object's box, privileged",
             }
@@ -444,7 +487,10 @@ pub fn eval(mut args: EvalArgs) -> Result<()> {
         "ddn_version": env!("CARGO_PKG_VERSION"),
         "agent": name,
         "agent_checkpoint": ddn.as_ref().map(|d| d.1.clone()),
-        "acting": ddn.as_ref().map(|d| format!("{:?}", d.0.2)),
+        "acting": ddn.as_ref().and_then(|d| match &d.0 {
+            Learned::Ddn(r) => Some(format!("{:?}", r.2)),
+            Learned::Explore(..) => None,
+        }),
         "camera": {"width": camera.width, "height": camera.height},
         "dataset": args.dataset.describe(),
         "dataset_fingerprint": dataset_fingerprint(&dataset),
@@ -462,6 +508,9 @@ pub fn eval(mut args: EvalArgs) -> Result<()> {
     // Only gated agents name a gate, so folders written before the gate resume.
     if let Some(g) = args.done_gate {
         identity["done_gate"] = json!(g);
+    }
+    if let Some(c) = args.explore {
+        identity["explore"] = json!(c);
     }
     // Only runs with a selector name one, so folders written before selectors resume.
     if let Some((_, fp)) = &grounding {
@@ -614,7 +663,7 @@ fn save_episodes(
     lists: &EpisodeLists,
     houses: &HouseSet,
     camera: CameraConfig,
-    ddn: Option<&DdnRun>,
+    learned: Option<&Learned>,
     grounder: Option<&Arc<Grounder>>,
 ) -> Result<()> {
     let dir = run.path("episodes");
@@ -633,9 +682,9 @@ fn save_episodes(
             let mut sim = houses.simulator(&e.house, cfg)?;
             let stem = e.id.replace('/', "_");
             let gif = dir.join(format!("{stem}.gif"));
-            let r = match ddn {
+            let r = match learned {
                 // The learned agent's frames carry its proposals and their attribute scores.
-                Some((name, models, acting)) => {
+                Some(Learned::Ddn((name, models, acting))) => {
                     let mut agent = Recorder {
                         inner: DdnAgent::with_acting(
                             name.clone(),
@@ -667,9 +716,9 @@ fn save_episodes(
                     crate::images::write_gif(&gif, &frames)?;
                     r
                 }
-                None => {
+                _ => {
                     let mut agent =
-                        make_agent(args.agent, camera, keyed_seed(0, &e.id), None, grounder);
+                        make_agent(args.agent, camera, keyed_seed(0, &e.id), learned, grounder);
                     let r = rollout(&mut sim, e, &mut agent, 0, true)?;
                     crate::images::write_gif(&gif, &r.frames)?;
                     r

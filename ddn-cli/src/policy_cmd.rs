@@ -27,8 +27,8 @@ use ddn_policy::learned::train::{
     PolicyTrainConfig, PolicyTrainer, ValidationEntry, offline_scores_and_in_view,
 };
 use ddn_policy::learned::{
-    Acting, DdnAgent, DdnModels, DemandTable, PolicyConfig, Proposals, StepEncoder, Vocabulary,
-    WordsConfig,
+    Acting, DdnAgent, DdnModels, DemandTable, ExploreAgent, ExploreModels, PolicyConfig, Proposals,
+    StepEncoder, Vocabulary, WordsConfig,
 };
 use ddn_policy::trajectory::{TRAJECTORIES_FILE, Trajectory, read_trajectories};
 use ddn_sim_bridge::{CameraConfig, GeneratorConfig, HouseRef, HouseSplit};
@@ -1594,6 +1594,14 @@ pub struct ValidateArgs {
     /// `ddn eval --done-gate` takes it. Default: none. Each way of acting runs with each.
     #[arg(long, value_name = "GATE", value_parser = parse_gate)]
     done_gate: Vec<Option<ddn_policy::learned::DoneGate>>,
+    /// The agent to validate: the run's policy, or the modular explorer on the run's front
+    /// end and attribute module (beyond the paper), which runs once for each --explore.
+    #[arg(long, value_enum, default_value_t = ValidateAgent::Ddn)]
+    agent: ValidateAgent,
+    /// The explorer's thresholds to compare (repeatable, with --agent explore):
+    /// `score=S[,depth=D][,approach=A][,floor=F]`, as `ddn eval --explore` takes them.
+    #[arg(long, value_name = "CONFIG")]
+    explore: Vec<ddn_policy::learned::ExploreConfig>,
     /// Frame size of the camera, square (16..=1024).
     #[arg(long, default_value_t = 300, value_parser = RangedU64ValueParser::<u32>::new().range(crate::eval_cmd::SIZES))]
     size: u32,
@@ -1609,6 +1617,15 @@ pub struct ValidateArgs {
     out: Option<PathBuf>,
     #[command(flatten)]
     dataset: DatasetArg,
+}
+
+/// Which agent `ddn validate` runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ValidateAgent {
+    /// The run's policy.
+    Ddn,
+    /// The modular explorer on the run's step encoder.
+    Explore,
 }
 
 /// What `ddn validate --out DIR` writes as `DIR/choice.json`: the way of acting and the
@@ -1705,6 +1722,12 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
         spec.words.clone().map(Arc::new),
         device,
     )?;
+    if args.agent == ValidateAgent::Explore {
+        return validate_explorer(&args, &spec.name, Arc::new(models), &eps, &houses, t0);
+    }
+    if !args.explore.is_empty() {
+        bail!("--explore is for --agent explore");
+    }
     let gates = if args.done_gate.is_empty() {
         vec![None]
     } else {
@@ -1806,6 +1829,103 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
             acting,
             choice.done_gate.as_deref().unwrap_or("none"),
             dir.join("choice.json").display()
+        );
+    }
+    note!(
+        "{} validation episodes in {:.1} s",
+        eps.len(),
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+/// `ddn validate --agent explore`: the explorer once for each `--explore`, on the run's
+/// step encoder, with the same columns as the policy's rows; `--out DIR` writes the table
+/// as `DIR/validation.json` with the best row (the highest NSR, the first of a tie) named.
+fn validate_explorer(
+    args: &ValidateArgs,
+    run: &str,
+    ddn: Arc<DdnModels>,
+    eps: &[ddn_sim_bridge::Episode],
+    houses: &HouseSet,
+    t0: Instant,
+) -> Result<()> {
+    if args.explore.is_empty() {
+        bail!(
+            "--agent explore needs at least one --explore CONFIG (e.g. --explore score=0.7,depth=1.5,approach=0.6)"
+        );
+    }
+    if !args.acting.is_empty() || !args.done_gate.is_empty() {
+        bail!(
+            "--acting and --done-gate are the policy's; the explorer's Done is its --explore score and depth"
+        );
+    }
+    let camera = CameraConfig::with_size(args.size, args.size);
+    out!(
+        "| explorer on the stages of {run} | validation NSR | Done called | mean steps | MoveAhead | turns | looks | blocked moves | repeated blocks | positions | longest stay |"
+    );
+    out!("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+    let mut rows = Vec::new();
+    let mut best: Option<(f64, String)> = None;
+    for config in &args.explore {
+        let models = Arc::new(ExploreModels::new(ddn.clone(), camera, *config)?);
+        let t = Instant::now();
+        let (nsr, rollouts) = closed_loop_rollouts(eps, houses, camera, |e| {
+            ExploreAgent::new(
+                "ddn-explore",
+                models.clone(),
+                ddn_dataset::hash::keyed_seed(0, &e.id),
+            )
+        })?;
+        let nsr: f64 = nsr.to_string().parse().unwrap_or(f64::from(nsr));
+        let name = config.to_string();
+        if best.as_ref().is_none_or(|(b, _)| nsr > *b) {
+            best = Some((nsr, name.clone()));
+        }
+        let b = Behaviour::of(&rollouts);
+        let done = rollouts.iter().filter(|r| r.record.called_done).count();
+        let steps: u32 = rollouts.iter().map(|r| r.record.steps).sum();
+        let s = b.action_share;
+        rows.push(json!({
+            "explore": name,
+            "validation_nsr": nsr,
+            "done_called": done,
+            "episodes": rollouts.len(),
+            "mean_steps": f64::from(steps) / rollouts.len().max(1) as f64,
+            "seconds": t.elapsed().as_secs_f64(),
+        }));
+        out!(
+            "| {name} | {nsr:.3} | {done}/{} | {:.1} | {:.2} | {:.2} | {:.2} | {:.2} | {} | {:.1} | {:.1} |",
+            rollouts.len(),
+            f64::from(steps) / rollouts.len().max(1) as f64,
+            s[0],
+            s[1] + s[2],
+            s[3] + s[4],
+            b.blocked_moves,
+            b.repeated_blocked,
+            b.distinct_positions,
+            b.longest_stay
+        );
+    }
+    if let (Some(dir), Some((nsr, config))) = (&args.out, &best) {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        let doc = json!({
+            "agent": "explore",
+            "checkpoint": args.checkpoint.display().to_string(),
+            "weights": args.weights,
+            "episodes": eps.len(),
+            "seed": args.seed,
+            "seconds": t0.elapsed().as_secs_f64(),
+            "rows": rows,
+            "best": {"explore": config, "validation_nsr": nsr},
+        });
+        write_atomic(
+            &dir.join("validation.json"),
+            &serde_json::to_string_pretty(&doc)?,
+        )?;
+        note!(
+            "best explorer {config} (validation NSR {nsr:.3}): {}",
+            dir.join("validation.json").display()
         );
     }
     note!(

@@ -1345,6 +1345,105 @@ fn train_policy_resumes_and_its_agent_evaluates() {
     );
     assert_eq!(code, Some(2), "{stderr}");
     assert!(stderr.contains("--done-gate"), "{stderr}");
+    // The modular explorer on the run's stages: twice the same records, its thresholds in
+    // the table and the identity; compared on validation houses; misuse refused.
+    let explore = "score=0.5,depth=1.5,approach=0.4";
+    let explore_eval = |out: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "eval",
+            "--agent",
+            "explore",
+            "--episodes",
+            "2",
+            "--seeds",
+            "1",
+            "--houses",
+            "4",
+            "--size",
+            "64",
+            "--model",
+        ];
+        args.push(&m);
+        args.extend(["--checkpoint", c, "--out", out.to_str().unwrap()]);
+        args.extend_from_slice(extra);
+        let o = ddn(&args);
+        let (stdout, stderr) = text(&o);
+        (o.status.code(), stdout, stderr)
+    };
+    let x1 = tmp.path().join("explore1");
+    let (code, stdout, stderr) = explore_eval(&x1, &["--explore", explore]);
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(
+        stdout.contains(&format!("| ddn-explore ({explore}) |")),
+        "{stdout}"
+    );
+    assert!(log(&x1, "run.json").contains("\"explore\""));
+    let x2 = tmp.path().join("explore2");
+    let (code, _, stderr) = explore_eval(&x2, &["--explore", explore]);
+    assert_eq!(code, Some(0), "{stderr}");
+    assert_eq!(log(&x1, "records.jsonl"), log(&x2, "records.jsonl"));
+    let (code, _, stderr) = explore_eval(&tmp.path().join("explore-none"), &[]);
+    assert_eq!(code, Some(1), "{stderr}");
+    assert!(stderr.contains("--explore CONFIG"), "{stderr}");
+    // With p= the run's policy runs beside the walk and its Done probability joins the test.
+    let (code, stdout, stderr) = explore_eval(
+        &tmp.path().join("explore-p"),
+        &["--explore", "score=0.5,p=0.1,approach=0.4"],
+    );
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(
+        stdout.contains("| ddn-explore (score=0.5,p=0.1,approach=0.4) |"),
+        "{stdout}"
+    );
+    let (code, _, stderr) = explore_eval(
+        &tmp.path().join("explore-bad"),
+        &["--explore", "approach=0.4"],
+    );
+    assert_eq!(code, Some(2), "{stderr}");
+    assert!(
+        stderr.contains("says nothing of when to call Done"),
+        "{stderr}"
+    );
+    let (code, _, stderr) = eval(
+        &tmp.path().join("explore-ddn"),
+        &["--checkpoint", c, "--explore", explore],
+    );
+    assert_eq!(code, Some(1), "{stderr}");
+    assert!(stderr.contains("for --agent explore only"), "{stderr}");
+    let xv = tmp.path().join("explore-validation");
+    let o = validate(&[
+        "--agent",
+        "explore",
+        "--explore",
+        explore,
+        "--explore",
+        "score=0.9,depth=1",
+        "--out",
+        xv.to_str().unwrap(),
+    ]);
+    let (stdout, stderr) = text(&o);
+    assert!(o.status.success(), "{stderr}");
+    assert!(
+        stdout.contains(&format!("| {explore} |")) && stdout.contains("| score=0.9,depth=1 |"),
+        "{stdout}"
+    );
+    let table: serde_json::Value = serde_json::from_str(&log(&xv, "validation.json")).unwrap();
+    assert_eq!(table["rows"].as_array().unwrap().len(), 2, "{table}");
+    assert_eq!(table["agent"], "explore");
+    let o = validate(&[
+        "--agent",
+        "explore",
+        "--explore",
+        explore,
+        "--acting",
+        "greedy",
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        text(&o)
+            .1
+            .contains("--acting and --done-gate are the policy's")
+    );
     // A learning-curve point: the first 3 of the 6 trajectories, from the same feature
     // store; more than the set holds is refused by name.
     let half = tmp.path().join("first-3");

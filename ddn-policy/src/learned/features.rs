@@ -8,7 +8,7 @@ use ddn_attribute::nn::l2_normalize;
 use std::sync::Arc;
 
 use ddn_grounding::clip::ClipEncoder;
-use ddn_grounding::{FrontEnd, Percept, Perception, RgbImage};
+use ddn_grounding::{DepthGrid, FrontEnd, Percept, Perception, RgbImage};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{PolicyError, Result};
@@ -178,6 +178,25 @@ impl StepEncoder {
             out.extend(self.read(chunk, percepts, demand)?);
         }
         Ok(out)
+    }
+
+    /// The features of one image with the front end's own proposals, and the log-depth
+    /// grid its depth head predicts (None without one), from one forward pass.
+    pub fn encode_seen(
+        &self,
+        image: &RgbImage,
+        demand: &[f32],
+    ) -> Result<(StepFeatures, Option<DepthGrid>)> {
+        let images = std::slice::from_ref(image);
+        let fe = &self.front_end;
+        let heads = fe.infer(&fe.input_tensor(images)?)?;
+        let mut percepts = fe.percepts(&heads, images)?;
+        if let Some(c) = &self.clip {
+            ddn_grounding::clip::embed_crops(c, images, &mut percepts)?;
+        }
+        let depth = fe.depth_grids(&heads)?.and_then(|mut g| g.pop());
+        let mut f = self.read(images, percepts, demand)?;
+        Ok((f.remove(0), depth))
     }
 
     /// The features of `images` with segmentation proposals (privileged, * in tables): the

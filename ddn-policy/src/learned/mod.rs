@@ -2,8 +2,9 @@
 //! ([`features`]), the feature store its training reads ([`store`]), behaviour cloning
 //! ([`train`]), the data it learns from and the closed-loop checks ([`prepare`]: expert
 //! trajectories through the encoders, DAgger rollouts, validation episodes), the agent
-//! that runs it in evaluation ([`agent`]) and the visual-grounding selector's frames and
-//! wrapper ([`grounding`]).
+//! that runs it in evaluation ([`agent`]), the visual-grounding selector's frames and
+//! wrapper ([`grounding`]), and a modular agent that keeps the method's recognition and
+//! walks by a map instead of the policy ([`explore`], beyond the paper).
 //!
 //! Each step, the frame goes through the perception front end (k = 16 proposals with
 //! 384-d text-space embeddings and a global feature: 64 pooled features and, with the
@@ -59,6 +60,7 @@
 //! widths keep a run within minutes while keeping every stage of the architecture.
 
 pub mod agent;
+pub mod explore;
 pub mod features;
 pub mod grounding;
 pub mod model;
@@ -70,6 +72,7 @@ pub mod words;
 pub use agent::{
     Acting, DdnAgent, DdnModels, DemandFeatures, DemandTable, DoneGate, done_probability,
 };
+pub use explore::{ExploreAgent, ExploreConfig, ExploreModels};
 pub use features::{SlotKind, StepEncoder, StepFeatures};
 pub use grounding::{Grounded, Grounder, Proposals};
 pub use model::{DdnPolicy, PolicyConfig, StepBatch, WordsConfig};

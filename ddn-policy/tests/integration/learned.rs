@@ -15,7 +15,7 @@ use ddn_policy::learned::{DdnAgent, DdnModels, DemandTable, PolicyConfig, Propos
 use ddn_policy::trajectory::{CollectConfig, Trajectory, collect_trajectories};
 use ddn_policy::{Agent, rollout};
 use ddn_sim_bridge::{
-    CameraConfig, EmbeddedSim, HouseRef, HouseSplit, Observation, SimConfig, Simulator,
+    Action, CameraConfig, EmbeddedSim, HouseRef, HouseSplit, Observation, SimConfig, Simulator,
 };
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -893,4 +893,82 @@ fn a_depth_gate_is_refused_for_a_front_end_without_depth() {
             .with_done_gate(Some("score=0.3".parse().unwrap()))
             .is_ok()
     );
+}
+
+/// The explorer's runs of the fixture's first two episodes (48 × 48 frames) on given
+/// models and thresholds.
+fn explorer_rollouts(models: DdnModels, config: &str) -> Vec<ddn_policy::Rollout> {
+    use ddn_policy::learned::prepare::closed_loop_rollouts;
+    use ddn_policy::learned::{ExploreAgent, ExploreModels};
+    let f = fixture();
+    let camera = CameraConfig::with_size(48, 48);
+    let eps: Vec<_> = f.lists.episodes.iter().take(2).cloned().collect();
+    let explorer =
+        Arc::new(ExploreModels::new(Arc::new(models), camera, config.parse().unwrap()).unwrap());
+    closed_loop_rollouts(&eps, &f.houses, camera, |e| {
+        ExploreAgent::new("ddn-explore", explorer.clone(), e.id.len() as u64)
+    })
+    .unwrap()
+    .1
+}
+
+#[test]
+fn the_explorer_stops_by_its_thresholds_and_otherwise_explores_the_same_way_twice() {
+    let f = fixture();
+    let table = demands(f.lists.episodes.iter().map(|e| e.demand.clone()), 6);
+    let plain = models_with_done_bias(&table, 0.0);
+    // A test every frame with a proposal passes: Done at once.
+    stops_at_once(&explorer_rollouts(plain.clone(), "score=-1"));
+    // One no frame passes (depths are clamped to at least 0.1 m): it walks all its steps,
+    // the spin first (after setting its horizon), and moves on the sensor's map.
+    let never = "score=-1,depth=0.01,approach=-1,map=sensor,floor=0.05";
+    let walked = explorer_rollouts(plain.clone(), never);
+    for r in &walked {
+        assert!(!r.record.called_done);
+        assert_eq!(r.record.steps, 100);
+        let turns = r
+            .actions
+            .iter()
+            .skip_while(|a| matches!(a, Action::LookUp | Action::LookDown))
+            .take(12);
+        assert!(
+            turns.into_iter().all(|a| *a == Action::RotateRight),
+            "{:?}",
+            r.actions
+        );
+        let moved = r
+            .poses
+            .iter()
+            .any(|p| (p.ix, p.iz) != (r.poses[0].ix, r.poses[0].iz));
+        assert!(moved, "{:?}", r.actions);
+    }
+    assert_eq!(actions(&walked), actions(&explorer_rollouts(plain, never)));
+    // With p= the policy beside the walk decides too: a policy that always wants Done
+    // stops it where the score test passes, one that never does keeps it walking.
+    let eager = models_with_done_bias(&table, 100.0);
+    stops_at_once(&explorer_rollouts(eager, "score=-1,p=0.5"));
+    let shy = models_with_done_bias(&table, -100.0);
+    for r in explorer_rollouts(shy, "score=-1,p=0.5") {
+        assert!(!r.record.called_done && r.record.steps == 100);
+    }
+}
+
+#[test]
+fn the_explorer_needs_a_front_end_with_depth() {
+    use ddn_policy::learned::ExploreModels;
+    let f = fixture();
+    let table = demands(f.lists.episodes.iter().map(|e| e.demand.clone()), 6);
+    let dev = Device::Cpu;
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let front_end = FrontEnd::init(&tiny_front_end(0.0, false), &dev, &mut rng).unwrap();
+    let encoder = StepEncoder::new(front_end.0, None, &dev).unwrap();
+    let models = tiny_models(encoder, Proposals::Learned, table);
+    let e = ExploreModels::new(
+        models,
+        CameraConfig::with_size(48, 48),
+        "score=0.5".parse().unwrap(),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("no depth head"), "{e}");
 }
