@@ -212,7 +212,7 @@ fn learned(c: &mut Criterion) {
         )
         .expect("models"),
     );
-    let mut agent = DdnAgent::new("ddn", models);
+    let mut agent = DdnAgent::new("ddn", models.clone());
     agent
         .reset(&Task {
             demand: "I am thirsty.",
@@ -222,6 +222,36 @@ fn learned(c: &mut Criterion) {
     g.bench_function("agent_step_quick_300", |b| {
         b.iter(|| black_box(agent.act(&obs).expect("act")))
     });
+    // The explorer's step (perception, the map from predicted depth, the frontier path and
+    // the policy beside it for p=), past its first turn on the spot: acting on one frame
+    // over and over, its map stays that of the frame's view (a Done test no frame passes).
+    for (name, config) in [
+        ("explore_step_300", "depth=0.01,approach=0.7"),
+        ("explore_step_policy_300", "depth=0.01,p=0.5,approach=0.7"),
+    ] {
+        let config: ddn_policy::learned::ExploreConfig = config.parse().expect("config");
+        let explorer = Arc::new(
+            ddn_policy::learned::ExploreModels::new(
+                models.clone(),
+                CameraConfig::default(),
+                config,
+            )
+            .expect("explorer"),
+        );
+        let mut agent = ddn_policy::learned::ExploreAgent::new("ddn-explore", explorer, 0);
+        agent
+            .reset(&Task {
+                demand: "I am thirsty.",
+                oracle: None,
+            })
+            .expect("reset");
+        for _ in 0..16 {
+            agent.act(&obs).expect("act");
+        }
+        g.bench_function(name, |b| {
+            b.iter(|| black_box(agent.act(&obs).expect("act")))
+        });
+    }
     g.finish();
 
     let shape = StoreShape {
