@@ -312,6 +312,7 @@ enum Learned {
 fn ddn_models(
     args: &EvalArgs,
     texts: &crate::policy_cmd::SharedTexts<'_>,
+    grounder: Option<&Arc<Grounder>>,
 ) -> Result<Option<(Learned, String)>> {
     let Some(dir) = &args.checkpoint else {
         if matches!(args.agent, AgentArg::Ddn | AgentArg::Explore) {
@@ -367,7 +368,7 @@ fn ddn_models(
     );
     if let Some(config) = args.explore {
         let camera = CameraConfig::with_size(args.size, args.size);
-        let explorer = ExploreModels::new(models, camera, config)
+        let explorer = ExploreModels::new(models, grounder.cloned(), camera, config)
             .with_context(|| format!("--agent explore on the stages of {}", dir.display()))?;
         let name = format!("ddn-explore ({config})");
         // The explorer reads the run's encoder, and with p= its policy's Done.
@@ -432,8 +433,6 @@ pub fn eval(mut args: EvalArgs) -> Result<()> {
     let demands: Vec<&str> = dataset.demands().iter().map(|d| d.text.as_str()).collect();
     let device = candle_core::Device::Cpu;
     let texts = crate::policy_cmd::SharedTexts::new(&args.model, &demands, &device);
-    let ddn = ddn_models(&args, &texts)?;
-    let ddn_ref = ddn.as_ref().map(|(run, _)| run.clone());
     // A policy run folder that holds a selector run in grounding/ uses it by default.
     let grounding_dir = args.grounding.clone().or_else(|| {
         args.checkpoint
@@ -459,6 +458,8 @@ pub fn eval(mut args: EvalArgs) -> Result<()> {
         None => None,
     };
     let grounder = grounding.as_ref().map(|(g, _)| g.clone());
+    let ddn = ddn_models(&args, &texts, grounder.as_ref())?;
+    let ddn_ref = ddn.as_ref().map(|(run, _)| run.clone());
     let name = make_agent(agent_arg, camera, 0, ddn_ref.as_ref(), None)
         .name()
         .to_owned();

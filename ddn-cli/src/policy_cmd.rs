@@ -1602,6 +1602,10 @@ pub struct ValidateArgs {
     /// `score=S[,depth=D][,approach=A][,floor=F]`, as `ddn eval --explore` takes them.
     #[arg(long, value_name = "CONFIG")]
     explore: Vec<ddn_policy::learned::ExploreConfig>,
+    /// A selector run (`ddn train grounding`) whose pick's confidence the explorer's `vg=`
+    /// tests (with --agent explore).
+    #[arg(long, value_name = "DIR")]
+    grounding: Option<PathBuf>,
     /// Frame size of the camera, square (16..=1024).
     #[arg(long, default_value_t = 300, value_parser = RangedU64ValueParser::<u32>::new().range(crate::eval_cmd::SIZES))]
     size: u32,
@@ -1725,8 +1729,8 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
     if args.agent == ValidateAgent::Explore {
         return validate_explorer(&args, &spec.name, Arc::new(models), &eps, &houses, t0);
     }
-    if !args.explore.is_empty() {
-        bail!("--explore is for --agent explore");
+    if !args.explore.is_empty() || args.grounding.is_some() {
+        bail!("--explore and --grounding are for --agent explore");
     }
     let gates = if args.done_gate.is_empty() {
         vec![None]
@@ -1861,6 +1865,13 @@ fn validate_explorer(
         );
     }
     let camera = CameraConfig::with_size(args.size, args.size);
+    let device = candle_core::Device::Cpu;
+    let demands: Vec<&str> = eps.iter().map(|e| e.demand.as_str()).collect();
+    let texts = SharedTexts::new(&args.model, &demands, &device);
+    let grounder = match &args.grounding {
+        Some(dir) => Some(crate::grounding_cmd::load_grounder(dir, &texts, &device)?.0),
+        None => None,
+    };
     out!(
         "| explorer on the stages of {run} | validation NSR | Done called | mean steps | MoveAhead | turns | looks | blocked moves | repeated blocks | positions | longest stay |"
     );
@@ -1868,7 +1879,12 @@ fn validate_explorer(
     let mut rows = Vec::new();
     let mut best: Option<(f64, String)> = None;
     for config in &args.explore {
-        let models = Arc::new(ExploreModels::new(ddn.clone(), camera, *config)?);
+        let models = Arc::new(ExploreModels::new(
+            ddn.clone(),
+            grounder.clone(),
+            camera,
+            *config,
+        )?);
         let t = Instant::now();
         let (nsr, rollouts) = closed_loop_rollouts(eps, houses, camera, |e| {
             ExploreAgent::new(

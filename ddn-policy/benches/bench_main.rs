@@ -233,6 +233,7 @@ fn learned(c: &mut Criterion) {
         let explorer = Arc::new(
             ddn_policy::learned::ExploreModels::new(
                 models.clone(),
+                None,
                 CameraConfig::default(),
                 config,
             )

@@ -14,7 +14,9 @@
 //!   [`ExploreConfig`]'s thresholds (the learned agent's [`DoneGate`], here the whole
 //!   Done decision), and, with `p=P`, when the run's trained policy, run beside the walk on
 //!   the same frames and fed the explorer's own actions, gives Done a probability of at
-//!   least P: the policy as a learned recognizer of where to stop, its moves unused.
+//!   least P: the policy as a learned recognizer of where to stop, its moves unused; and,
+//!   with `vg=C`, where a trained visual-grounding selector picks a proposal with a
+//!   confidence of at least C.
 //! - **Approach**: a proposal whose score passes the approach threshold becomes a goal,
 //!   placed on the map at its box centre's predicted depth; the agent walks a
 //!   breadth-first path to within 0.9 m of it, turns to face it, and gives it up if no
@@ -40,7 +42,7 @@ use crate::error::{PolicyError, Result};
 use crate::frames::rgb_image;
 use crate::learned::agent::{DdnModels, DoneGate, done_probability, step_batch};
 use crate::learned::features::{StepEncoder, StepFeatures};
-use crate::learned::grounding::{Proposals, candidates};
+use crate::learned::grounding::{Grounder, Proposals, candidates};
 use crate::learned::model::START_ACTION;
 use crate::map::{MAX_RANGE_M, OccupancyMap, heading_offset, lift, steer};
 
@@ -68,6 +70,10 @@ pub struct ExploreConfig {
     /// Predicted-depth hits less than this high above the floor count as floor (the depth
     /// head's error puts floor hits some centimetres above or below it).
     pub floor_m: f32,
+    /// The least confidence of a trained selector's pick that lets Done stand (with a
+    /// selector given to [`ExploreModels::new`]); None: no selector test.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vg: Option<f32>,
     /// What the map is built from: the front end's predicted depth (RGB only, the default)
     /// or the simulator's depth image (an RGB-D agent, as AI2-THOR can render one).
     #[serde(default)]
@@ -97,6 +103,9 @@ impl std::fmt::Display for ExploreConfig {
         if self.floor_m != PREDICTED_FLOOR_M {
             write!(f, ",floor={}", self.floor_m)?;
         }
+        if let Some(c) = self.vg {
+            write!(f, ",vg={c}")?;
+        }
         if self.map == MapDepth::Sensor {
             write!(f, ",map=sensor")?;
         }
@@ -112,10 +121,11 @@ impl std::str::FromStr for ExploreConfig {
         let mut approach = None;
         let mut floor_m = PREDICTED_FLOOR_M;
         let mut map = MapDepth::Predicted;
+        let mut vg = None;
         for part in s.split(',') {
             let (key, value) = part.split_once('=').ok_or_else(|| {
                 format!(
-                    "{part:?} in {s:?} is not KEY=VALUE; an explorer is score=S[,depth=D][,p=P][,approach=A][,floor=F][,map=M]"
+                    "{part:?} in {s:?} is not KEY=VALUE; an explorer is score=S[,depth=D][,p=P][,vg=C][,approach=A][,floor=F][,map=M]"
                 )
             })?;
             let number = || {
@@ -143,6 +153,15 @@ impl std::str::FromStr for ExploreConfig {
                     }
                     floor_m = v;
                 }
+                "vg" => {
+                    let v = number()?;
+                    if !(0.0..=1.0).contains(&v) {
+                        return Err(format!(
+                            "vg={v} in {s:?}: a selector's confidence is a probability, in 0..=1"
+                        ));
+                    }
+                    vg = Some(v);
+                }
                 "map" => {
                     map = match value.trim() {
                         "predicted" => MapDepth::Predicted,
@@ -167,6 +186,7 @@ impl std::str::FromStr for ExploreConfig {
             done,
             approach,
             floor_m,
+            vg,
             map,
         })
     }
@@ -177,6 +197,7 @@ impl std::str::FromStr for ExploreConfig {
 /// thresholds.
 pub struct ExploreModels {
     ddn: Arc<DdnModels>,
+    grounder: Option<Arc<Grounder>>,
     camera: CameraConfig,
     config: ExploreConfig,
 }
@@ -193,12 +214,19 @@ impl ExploreModels {
     /// The explorer's models on a run's `ddn` models (their Done gate is not used: the
     /// explorer's is `config.done`). Errors when the front end has no depth head (the map
     /// is built from it, and the Done test reads it), or when the run's proposals are the
-    /// segmentation boxes.
+    /// segmentation boxes, or when `config` tests a selector's confidence (`vg=`) and no
+    /// `grounder` is given.
     pub fn new(
         ddn: Arc<DdnModels>,
+        grounder: Option<Arc<Grounder>>,
         camera: CameraConfig,
         config: ExploreConfig,
     ) -> Result<ExploreModels> {
+        if config.vg.is_some() && grounder.is_none() {
+            return Err(PolicyError::Model(format!(
+                "the explorer {config} tests a selector's confidence, and no selector was given (--grounding DIR)"
+            )));
+        }
         if !ddn.encoder().front_end().config().depth {
             return Err(PolicyError::Model(
                 "the explorer maps what it sees from the front end's predicted depth, and this front end has no depth head".into(),
@@ -211,6 +239,7 @@ impl ExploreModels {
         }
         Ok(ExploreModels {
             ddn,
+            grounder,
             camera,
             config,
         })
@@ -388,6 +417,15 @@ impl ExploreAgent {
         Ok(Some(done_probability(&logits)))
     }
 
+    /// Whether the selector's pick in `frame` is confident enough (always, without `vg=`).
+    fn selector_admits(&self, frame: &Frame) -> Result<bool> {
+        let (Some(least), Some(g)) = (self.models.config.vg, &self.models.grounder) else {
+            return Ok(true);
+        };
+        let (pick, _) = g.select(frame, &self.demand)?;
+        Ok(pick.is_some_and(|s| s.confidence >= least))
+    }
+
     fn give_up_goal(&mut self) {
         if let Some(g) = self.goal.take() {
             self.rejected.push(g.at);
@@ -468,7 +506,10 @@ impl Agent for ExploreAgent {
             .encode_seen(&rgb_image(frame)?, &self.demand)?;
         let p_done = self.shadow_step(&features, obs.last_action_success)?;
         let gate = self.models.config.done;
-        if p_done.is_none_or(|p| gate.wants_done(Action::Done, p)) && gate.admits(&features) {
+        if p_done.is_none_or(|p| gate.wants_done(Action::Done, p))
+            && gate.admits(&features)
+            && self.selector_admits(frame)?
+        {
             self.features = Some(features);
             self.last = Some((pose, Action::Done));
             return Ok(Action::Done);
@@ -571,6 +612,12 @@ mod tests {
         let err = err_of;
         assert!(err("approach=0.6").contains("nothing of when to call Done"));
         assert!(err("score=0.7,approach=2").contains("in -1..=1"));
+        let v: ExploreConfig = "score=0.7,vg=0.5".parse().unwrap();
+        assert_eq!(
+            (v.vg, v.to_string().as_str()),
+            (Some(0.5), "score=0.7,vg=0.5")
+        );
+        assert!(err("score=0.7,vg=1.5").contains("a probability"));
         let p: ExploreConfig = "p=0.3,approach=0.6".parse().unwrap();
         assert_eq!(p.done.min_done_prob, Some(0.3));
         assert_eq!(p.to_string(), "p=0.3,approach=0.6");

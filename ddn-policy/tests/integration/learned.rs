@@ -903,8 +903,9 @@ fn explorer_rollouts(models: DdnModels, config: &str) -> Vec<ddn_policy::Rollout
     let f = fixture();
     let camera = CameraConfig::with_size(48, 48);
     let eps: Vec<_> = f.lists.episodes.iter().take(2).cloned().collect();
-    let explorer =
-        Arc::new(ExploreModels::new(Arc::new(models), camera, config.parse().unwrap()).unwrap());
+    let explorer = Arc::new(
+        ExploreModels::new(Arc::new(models), None, camera, config.parse().unwrap()).unwrap(),
+    );
     closed_loop_rollouts(&eps, &f.houses, camera, |e| {
         ExploreAgent::new("ddn-explore", explorer.clone(), e.id.len() as u64)
     })
@@ -965,10 +966,25 @@ fn the_explorer_needs_a_front_end_with_depth() {
     let models = tiny_models(encoder, Proposals::Learned, table);
     let e = ExploreModels::new(
         models,
+        None,
         CameraConfig::with_size(48, 48),
         "score=0.5".parse().unwrap(),
     )
     .unwrap_err()
     .to_string();
     assert!(e.contains("no depth head"), "{e}");
+    // A selector test needs a selector.
+    let models = Arc::new(models_with_done_bias(
+        &demands(f.lists.episodes.iter().map(|e| e.demand.clone()), 6),
+        0.0,
+    ));
+    let e = ExploreModels::new(
+        models,
+        None,
+        CameraConfig::with_size(48, 48),
+        "score=0.5,vg=0.5".parse().unwrap(),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("no selector was given"), "{e}");
 }
