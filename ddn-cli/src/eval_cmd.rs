@@ -109,6 +109,13 @@ pub struct EvalArgs {
     /// --agent explore --explore ...` on validation houses.
     #[arg(long, value_name = "CONFIG")]
     explore: Option<ddn_policy::learned::ExploreConfig>,
+    /// Give the agent the oracle's stop (privileged, a starred row): Done as soon as a
+    /// satisfying object has pixels in the frame within 1.5 m, else the agent acts. It
+    /// measures how often the agent's walk passes a place where Done succeeds; give a
+    /// learned agent a Done gate no frame passes (`--done-gate score=-1,depth=0.01`, or
+    /// `--explore depth=0.01,...`) to take its own stop away.
+    #[arg(long)]
+    oracle_stop: bool,
     /// The way of acting and the Done gate chosen on validation houses by `ddn validate
     /// --out DIR` (its DIR/choice.json), for the same `--checkpoint` weights; instead of
     /// `--acting` and `--done-gate`.
@@ -254,8 +261,12 @@ fn make_agent(
     stream: u64,
     learned: Option<&Learned>,
     grounder: Option<&Arc<Grounder>>,
+    oracle_stop: bool,
 ) -> BoxedAgent {
-    let inner = own_agent(agent, camera, stream, learned);
+    let mut inner = own_agent(agent, camera, stream, learned);
+    if oracle_stop {
+        inner = Box::new(ddn_policy::OracleStop::new(inner));
+    }
     match grounder {
         Some(g) => Box::new(Grounded::new(inner, g.clone())),
         None => inner,
@@ -460,9 +471,16 @@ pub fn eval(mut args: EvalArgs) -> Result<()> {
     let grounder = grounding.as_ref().map(|(g, _)| g.clone());
     let ddn = ddn_models(&args, &texts, grounder.as_ref())?;
     let ddn_ref = ddn.as_ref().map(|(run, _)| run.clone());
-    let name = make_agent(agent_arg, camera, 0, ddn_ref.as_ref(), None)
-        .name()
-        .to_owned();
+    let name = make_agent(
+        agent_arg,
+        camera,
+        0,
+        ddn_ref.as_ref(),
+        None,
+        args.oracle_stop,
+    )
+    .name()
+    .to_owned();
     let caption = match (&grounding, &grounding_dir) {
         (Some((g, fp)), Some(dir)) => format!(
             "Selector at Done: {} on {} ({}, weights {fp}).",
@@ -477,6 +495,7 @@ pub fn eval(mut args: EvalArgs) -> Result<()> {
         _ => format!(
             "Selector at Done: the agent's own ({}).",
             match agent_arg {
+                _ if args.oracle_stop => "the true box, privileged",
                 AgentArg::Ddn | AgentArg::Explore => "the attribute argmax",
                 AgentArg::Oracle | AgentArg::Fbe => "the true box, privileged",
                 AgentArg::Random => "a random visible object's box, privileged",
@@ -512,6 +531,9 @@ pub fn eval(mut args: EvalArgs) -> Result<()> {
     }
     if let Some(c) = args.explore {
         identity["explore"] = json!(c);
+    }
+    if args.oracle_stop {
+        identity["oracle_stop"] = json!(true);
     }
     // Only runs with a selector name one, so folders written before selectors resume.
     if let Some((_, fp)) = &grounding {
@@ -570,6 +592,7 @@ pub fn eval(mut args: EvalArgs) -> Result<()> {
             keyed_seed(seed, &e.id),
             ddn_ref.as_ref(),
             grounder.as_ref(),
+            args.oracle_stop,
         )
     };
     let progress = |done: usize, _: usize| pb.set_position(done as u64);
@@ -685,7 +708,7 @@ fn save_episodes(
             let gif = dir.join(format!("{stem}.gif"));
             let r = match learned {
                 // The learned agent's frames carry its proposals and their attribute scores.
-                Some(Learned::Ddn((name, models, acting))) => {
+                Some(Learned::Ddn((name, models, acting))) if !args.oracle_stop => {
                     let mut agent = Recorder {
                         inner: DdnAgent::with_acting(
                             name.clone(),
@@ -718,8 +741,14 @@ fn save_episodes(
                     r
                 }
                 _ => {
-                    let mut agent =
-                        make_agent(args.agent, camera, keyed_seed(0, &e.id), learned, grounder);
+                    let mut agent = make_agent(
+                        args.agent,
+                        camera,
+                        keyed_seed(0, &e.id),
+                        learned,
+                        grounder,
+                        args.oracle_stop,
+                    );
                     let r = rollout(&mut sim, e, &mut agent, 0, true)?;
                     crate::images::write_gif(&gif, &r.frames)?;
                     r

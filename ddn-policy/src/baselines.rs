@@ -261,3 +261,72 @@ impl Agent for FbeAgent {
         Ok(self.recognizer.target_box(&obs.pose, frame))
     }
 }
+
+/// Any agent with the oracle's stop (privileged, a starred row): Done as soon as an object
+/// that satisfies the demand has pixels in the frame within 1.5 m, the test FBE\* stops by;
+/// otherwise the inner agent acts, with no privileged fact of its own. It measures how
+/// often an agent's walk passes a place where Done succeeds, whatever its own stop says.
+/// The inner agent's own Done stands; give it a stop that never fires (for the learned
+/// agents, a Done gate no frame passes, such as `score=-1,depth=0.01`) to measure its walk
+/// alone. At Done it names the true box.
+#[derive(Debug)]
+pub struct OracleStop<A> {
+    inner: A,
+    name: String,
+    recognizer: Recognizer,
+}
+
+impl<A: Agent<Error = PolicyError>> OracleStop<A> {
+    /// `inner` with the oracle's stop.
+    pub fn new(inner: A) -> OracleStop<A> {
+        let name = format!("{} + oracle stop*", inner.name());
+        OracleStop {
+            inner,
+            name,
+            recognizer: Recognizer::default(),
+        }
+    }
+}
+
+impl<A: Agent<Error = PolicyError>> Agent for OracleStop<A> {
+    type Error = PolicyError;
+
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn reset(&mut self, task: &Task<'_>) -> Result<(), PolicyError> {
+        self.recognizer.reset(task, "oracle stop")?;
+        // The inner agent gets the oracle's facts only if it is starred itself.
+        let inner_task = Task {
+            demand: task.demand,
+            oracle: if self.inner.privileged() {
+                task.oracle
+            } else {
+                None
+            },
+        };
+        self.inner.reset(&inner_task)
+    }
+
+    fn act(&mut self, obs: &Observation) -> Result<Action, PolicyError> {
+        if let Some(frame) = obs.frame.as_deref()
+            && self.recognizer.target_box(&obs.pose, frame).is_some()
+        {
+            return Ok(Action::Done);
+        }
+        self.inner.act(obs)
+    }
+
+    fn select_box(
+        &mut self,
+        obs: &Observation,
+        frame: &Frame,
+    ) -> Result<Option<BBox>, PolicyError> {
+        Ok(self.recognizer.target_box(&obs.pose, frame))
+    }
+
+    fn privileged(&self) -> bool {
+        true
+    }
+}

@@ -60,6 +60,6 @@ pub mod shard;
 pub mod trajectory;
 
 pub use agent::{Agent, Oracle, Task};
-pub use baselines::{FbeAgent, OracleAgent, RandomAgent};
+pub use baselines::{FbeAgent, OracleAgent, OracleStop, RandomAgent};
 pub use error::{PolicyError, Result};
 pub use rollout::{Rollout, RolloutError, rollout};

@@ -1410,6 +1410,15 @@ fn train_policy_resumes_and_its_agent_evaluates() {
     );
     assert_eq!(code, Some(1), "{stderr}");
     assert!(stderr.contains("for --agent explore only"), "{stderr}");
+    // The oracle's stop around the learned agent: a starred row that says so.
+    let os = tmp.path().join("oracle-stop");
+    let (code, stdout, stderr) = eval(
+        &os,
+        &["--checkpoint", c, "--weights", "bc-best", "--oracle-stop"],
+    );
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(stdout.contains("| ddn + oracle stop* |"), "{stdout}");
+    assert!(log(&os, "run.json").contains("\"oracle_stop\": true"));
     let xv = tmp.path().join("explore-validation");
     let o = validate(&[
         "--agent",

@@ -328,6 +328,102 @@ fn rollout_and_evaluate_drive_a_scripted_simulator() {
     assert_eq!(read_records(&dir.path().join("b.jsonl")).unwrap().len(), 1);
 }
 
+/// The oracle's stop ends an episode where a target first shows within 1.5 m, so around
+/// the oracle's own walk it succeeds every time in no more steps; it is starred, needs the
+/// oracle's facts, and keeps them from an inner agent that is not starred.
+#[test]
+fn the_oracle_stop_succeeds_where_a_target_first_shows() {
+    use ddn_policy::{Agent, OracleStop, Task};
+    let f = fixture();
+    let dir = tempfile::tempdir().unwrap();
+    let run = |name: &str, stop: bool| {
+        let mut records = RecordLog::open(&dir.path().join(name)).unwrap();
+        evaluate(
+            &f.lists.episodes,
+            &[0],
+            |h: &HouseRef| f.houses.simulator(h, sim_cfg(64)),
+            |_, _| -> Box<dyn Agent<Error = PolicyError> + Send> {
+                if stop {
+                    Box::new(OracleStop::new(OracleAgent::new()))
+                } else {
+                    Box::new(OracleAgent::new())
+                }
+            },
+            &mut records,
+            &|_, _| {},
+        )
+        .unwrap()
+    };
+    let (plain, stopped) = (run("a.jsonl", false), run("b.jsonl", true));
+    assert_eq!(plain.len(), stopped.len());
+    for (a, b) in plain.iter().zip(&stopped) {
+        assert!(Judge::DDN.score(b).navigation, "{}", b.episode_id);
+        assert!(
+            b.steps <= a.steps,
+            "{}: {} > {}",
+            b.episode_id,
+            b.steps,
+            a.steps
+        );
+    }
+    // Around an agent that only turns, every Done is the oracle's, and every one succeeds.
+    struct Spinner;
+    impl Agent for Spinner {
+        type Error = PolicyError;
+        fn name(&self) -> &str {
+            "spinner"
+        }
+        fn reset(&mut self, task: &Task<'_>) -> Result<(), PolicyError> {
+            assert!(
+                task.oracle.is_none(),
+                "a plain agent got the oracle's facts"
+            );
+            Ok(())
+        }
+        fn act(
+            &mut self,
+            _: &ddn_sim_bridge::Observation,
+        ) -> Result<ddn_sim_bridge::Action, PolicyError> {
+            Ok(ddn_sim_bridge::Action::RotateRight)
+        }
+        fn select_box(
+            &mut self,
+            _: &ddn_sim_bridge::Observation,
+            _: &ddn_sim_bridge::Frame,
+        ) -> Result<Option<ddn_metrics::BBox>, PolicyError> {
+            Ok(None)
+        }
+    }
+    let mut records = RecordLog::open(&dir.path().join("c.jsonl")).unwrap();
+    let spun = evaluate(
+        &f.lists.episodes,
+        &[0],
+        |h: &HouseRef| f.houses.simulator(h, sim_cfg(64)),
+        |_, _| OracleStop::new(Spinner),
+        &mut records,
+        &|_, _| {},
+    )
+    .unwrap();
+    for r in &spun {
+        assert!(
+            !r.called_done || Judge::DDN.score(r).navigation,
+            "{}",
+            r.episode_id
+        );
+        assert!(r.called_done || r.steps == 100, "{}", r.episode_id);
+    }
+    let mut agent = OracleStop::new(RandomAgent::new(1));
+    assert!(agent.privileged());
+    assert_eq!(agent.name(), "random + oracle stop*");
+    let e = agent
+        .reset(&Task {
+            demand: "I am thirsty.",
+            oracle: None,
+        })
+        .unwrap_err();
+    assert!(matches!(e, PolicyError::NoOracle(_)), "{e}");
+}
+
 /// The runner's shared types and the baselines can cross threads (checked when this
 /// compiles).
 #[test]
