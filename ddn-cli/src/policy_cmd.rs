@@ -1775,30 +1775,11 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
             best = Some((nsr, *acting, gate_str.clone()));
         }
         let gate = gate_str.unwrap_or_else(|| "none".to_owned());
-        let b = Behaviour::of(&rollouts);
-        let done = rollouts.iter().filter(|r| r.record.called_done).count();
-        let steps: u32 = rollouts.iter().map(|r| r.record.steps).sum();
-        let s = b.action_share;
-        rows.push(json!({
-            "acting": acting,
-            "done_gate": gate,
-            "validation_nsr": nsr,
-            "done_called": done,
-            "episodes": rollouts.len(),
-            "mean_steps": f64::from(steps) / rollouts.len().max(1) as f64,
-        }));
-        out!(
-            "| {acting:?} | {gate} | {nsr:.3} | {done}/{} | {:.1} | {:.2} | {:.2} | {:.2} | {:.2} | {} | {:.1} | {:.1} |",
-            rollouts.len(),
-            f64::from(steps) / rollouts.len().max(1) as f64,
-            s[0],
-            s[1] + s[2],
-            s[3] + s[4],
-            b.blocked_moves,
-            b.repeated_blocked,
-            b.distinct_positions,
-            b.longest_stay
-        );
+        let (mut row, cells) = validation_row(nsr, &rollouts);
+        row["acting"] = json!(acting);
+        row["done_gate"] = json!(gate);
+        rows.push(row);
+        out!("| {acting:?} | {gate} | {cells}");
     }
     if let (Some(dir), Some((nsr, acting, gate))) = (&args.out, best) {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
@@ -1841,6 +1822,35 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
         t0.elapsed().as_secs_f64()
     );
     Ok(())
+}
+
+/// One row of `ddn validate`'s table for rollouts of validation NSR `nsr`: its JSON
+/// (NSR, Done calls, episodes, mean steps) and its cells from the NSR on (how the agent
+/// moves: [`Behaviour`]), each cell followed by ` |`.
+fn validation_row(nsr: f64, rollouts: &[ddn_policy::Rollout]) -> (serde_json::Value, String) {
+    let b = Behaviour::of(rollouts);
+    let done = rollouts.iter().filter(|r| r.record.called_done).count();
+    let steps: u32 = rollouts.iter().map(|r| r.record.steps).sum();
+    let mean_steps = f64::from(steps) / rollouts.len().max(1) as f64;
+    let s = b.action_share;
+    let row = json!({
+        "validation_nsr": nsr,
+        "done_called": done,
+        "episodes": rollouts.len(),
+        "mean_steps": mean_steps,
+    });
+    let cells = format!(
+        "{nsr:.3} | {done}/{} | {mean_steps:.1} | {:.2} | {:.2} | {:.2} | {:.2} | {} | {:.1} | {:.1} |",
+        rollouts.len(),
+        s[0],
+        s[1] + s[2],
+        s[3] + s[4],
+        b.blocked_moves,
+        b.repeated_blocked,
+        b.distinct_positions,
+        b.longest_stay
+    );
+    (row, cells)
 }
 
 /// `ddn validate --agent explore`: the explorer once for each `--explore`, on the run's
@@ -1898,30 +1908,11 @@ fn validate_explorer(
         if best.as_ref().is_none_or(|(b, _)| nsr > *b) {
             best = Some((nsr, name.clone()));
         }
-        let b = Behaviour::of(&rollouts);
-        let done = rollouts.iter().filter(|r| r.record.called_done).count();
-        let steps: u32 = rollouts.iter().map(|r| r.record.steps).sum();
-        let s = b.action_share;
-        rows.push(json!({
-            "explore": name,
-            "validation_nsr": nsr,
-            "done_called": done,
-            "episodes": rollouts.len(),
-            "mean_steps": f64::from(steps) / rollouts.len().max(1) as f64,
-            "seconds": t.elapsed().as_secs_f64(),
-        }));
-        out!(
-            "| {name} | {nsr:.3} | {done}/{} | {:.1} | {:.2} | {:.2} | {:.2} | {:.2} | {} | {:.1} | {:.1} |",
-            rollouts.len(),
-            f64::from(steps) / rollouts.len().max(1) as f64,
-            s[0],
-            s[1] + s[2],
-            s[3] + s[4],
-            b.blocked_moves,
-            b.repeated_blocked,
-            b.distinct_positions,
-            b.longest_stay
-        );
+        let (mut row, cells) = validation_row(nsr, &rollouts);
+        row["explore"] = json!(name);
+        row["seconds"] = json!(t.elapsed().as_secs_f64());
+        rows.push(row);
+        out!("| {name} | {cells}");
     }
     if let (Some(dir), Some((nsr, config))) = (&args.out, &best) {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;

@@ -3,7 +3,7 @@
 
 use std::collections::VecDeque;
 
-use crate::map::{MAX_RANGE_M, OccupancyMap, lift, steer};
+use crate::map::{OccupancyMap, steer};
 
 use ddn_metrics::BBox;
 use ddn_sim_bridge::action::{LOOK_DEG, YAWS};
@@ -173,26 +173,8 @@ impl FbeAgent {
     }
 
     fn integrate(&mut self, pose: &Pose, frame: &Frame) {
-        let (w, h) = (frame.width as usize, frame.height as usize);
-        let step = (w / 50).max(1);
-        for v in (0..h).step_by(step) {
-            for u in (0..w).step_by(step) {
-                let z = frame.depth[v * w + u];
-                if !z.is_finite() || z > MAX_RANGE_M {
-                    continue;
-                }
-                let p = lift(
-                    &self.cam,
-                    pose,
-                    u as f32 + 0.5,
-                    v as f32 + 0.5,
-                    z,
-                    w as f32,
-                    h as f32,
-                );
-                self.map.add_hit([pose.x(), pose.z()], p, FBE_FLOOR_M);
-            }
-        }
+        self.map
+            .add_depth_image(&self.cam, pose, frame, FBE_FLOOR_M);
     }
 }
 

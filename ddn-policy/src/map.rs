@@ -11,7 +11,7 @@
 use std::collections::VecDeque;
 
 use ddn_sim_bridge::action::YAWS;
-use ddn_sim_bridge::{Action, CameraConfig, Pose};
+use ddn_sim_bridge::{Action, CameraConfig, Frame, Pose};
 
 /// Side of a cell in metres.
 pub const CELL_M: f32 = 0.1;
@@ -132,6 +132,38 @@ impl OccupancyMap {
             self.carve(eye, to, CellState::Free);
         } else if p[1] < OBSTACLE_TOP_M {
             self.carve(eye, to, CellState::Occupied);
+        }
+    }
+
+    /// Adds a camera depth image to the map: every 50th of its width in rows and columns
+    /// (every 6th pixel of a 300 px frame), each within [`MAX_RANGE_M`] lifted through
+    /// `cam` at `pose` and added by [`OccupancyMap::add_hit`] with floor band `floor_m`.
+    pub fn add_depth_image(
+        &mut self,
+        cam: &CameraConfig,
+        pose: &Pose,
+        frame: &Frame,
+        floor_m: f32,
+    ) {
+        let (w, h) = (frame.width as usize, frame.height as usize);
+        let step = (w / 50).max(1);
+        for v in (0..h).step_by(step) {
+            for u in (0..w).step_by(step) {
+                let z = frame.depth[v * w + u];
+                if !z.is_finite() || z > MAX_RANGE_M {
+                    continue;
+                }
+                let p = lift(
+                    cam,
+                    pose,
+                    u as f32 + 0.5,
+                    v as f32 + 0.5,
+                    z,
+                    w as f32,
+                    h as f32,
+                );
+                self.add_hit([pose.x(), pose.z()], p, floor_m);
+            }
         }
     }
 

@@ -1153,11 +1153,11 @@ fn train_policy_resumes_and_its_agent_evaluates() {
     assert!(stderr.contains("training.lr"), "{stderr}");
 
     // The agent on the fixed lists, twice the same.
-    let eval = |out: &Path, extra: &[&str]| {
+    let eval_agent = |agent: &str, out: &Path, extra: &[&str]| {
         let mut args = vec![
             "eval",
             "--agent",
-            "ddn",
+            agent,
             "--episodes",
             "2",
             "--seeds",
@@ -1175,6 +1175,7 @@ fn train_policy_resumes_and_its_agent_evaluates() {
         let (stdout, stderr) = text(&o);
         (o.status.code(), stdout, stderr)
     };
+    let eval = |out: &Path, extra: &[&str]| eval_agent("ddn", out, extra);
     let c = straight.to_str().unwrap();
     let e1 = tmp.path().join("eval1");
     let (code, stdout, stderr) = eval(&e1, &["--checkpoint", c, "--weights", "bc-best"]);
@@ -1349,26 +1350,9 @@ fn train_policy_resumes_and_its_agent_evaluates() {
     // the table and the identity; compared on validation houses; misuse refused.
     let explore = "score=0.5,depth=1.5,approach=0.4";
     let explore_eval = |out: &Path, extra: &[&str]| {
-        let mut args = vec![
-            "eval",
-            "--agent",
-            "explore",
-            "--episodes",
-            "2",
-            "--seeds",
-            "1",
-            "--houses",
-            "4",
-            "--size",
-            "64",
-            "--model",
-        ];
-        args.push(&m);
-        args.extend(["--checkpoint", c, "--out", out.to_str().unwrap()]);
+        let mut args = vec!["--checkpoint", c];
         args.extend_from_slice(extra);
-        let o = ddn(&args);
-        let (stdout, stderr) = text(&o);
-        (o.status.code(), stdout, stderr)
+        eval_agent("explore", out, &args)
     };
     let x1 = tmp.path().join("explore1");
     let (code, stdout, stderr) = explore_eval(&x1, &["--explore", explore]);

@@ -44,7 +44,7 @@ use crate::learned::agent::{DdnModels, DoneGate, done_probability, step_batch};
 use crate::learned::features::{StepEncoder, StepFeatures};
 use crate::learned::grounding::{Grounder, Proposals, candidates};
 use crate::learned::model::START_ACTION;
-use crate::map::{MAX_RANGE_M, OccupancyMap, heading_offset, lift, steer};
+use crate::map::{OccupancyMap, heading_offset, lift, steer};
 
 /// Steps the agent spends walking to one goal before it gives the goal up.
 pub const GOAL_PATIENCE: u32 = 30;
@@ -313,31 +313,6 @@ impl ExploreAgent {
         &self.map
     }
 
-    /// Adds every 6th pixel (of a 300 px frame) of the camera's depth image to the map.
-    fn integrate_sensor(&mut self, pose: &Pose, frame: &Frame) {
-        let (w, h) = (frame.width as usize, frame.height as usize);
-        let step = (w / 50).max(1);
-        for v in (0..h).step_by(step) {
-            for u in (0..w).step_by(step) {
-                let z = frame.depth[v * w + u];
-                if !z.is_finite() || z > MAX_RANGE_M {
-                    continue;
-                }
-                let p = lift(
-                    &self.models.camera,
-                    pose,
-                    u as f32 + 0.5,
-                    v as f32 + 0.5,
-                    z,
-                    w as f32,
-                    h as f32,
-                );
-                self.map
-                    .add_hit([pose.x(), pose.z()], p, self.models.config.floor_m);
-            }
-        }
-    }
-
     /// Adds the predicted depth grid of a `w` × `h` frame seen from `pose` to the map.
     fn integrate(&mut self, pose: &Pose, grid: &DepthGrid, w: f32, h: f32) {
         let cam = &self.models.camera;
@@ -515,7 +490,11 @@ impl Agent for ExploreAgent {
             return Ok(Action::Done);
         }
         match (self.models.config.map, &depth) {
-            (MapDepth::Sensor, _) => self.integrate_sensor(&pose, frame),
+            (MapDepth::Sensor, _) => {
+                let floor = self.models.config.floor_m;
+                self.map
+                    .add_depth_image(&self.models.camera, &pose, frame, floor);
+            }
             (MapDepth::Predicted, Some(grid)) => self.integrate(&pose, grid, w, h),
             (MapDepth::Predicted, None) => {}
         }

@@ -869,15 +869,21 @@ fn a_done_gate_reads_scores_and_depths_and_bad_gates_are_refused() {
     }
 }
 
-#[test]
-fn a_depth_gate_is_refused_for_a_front_end_without_depth() {
+/// [`tiny_models`] on a front end without a depth head (raw embeddings, the fixture's
+/// demands).
+fn depthless_models() -> Arc<DdnModels> {
     let f = fixture();
     let table = demands(f.lists.episodes.iter().map(|e| e.demand.clone()), 6);
     let dev = Device::Cpu;
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let front_end = FrontEnd::init(&tiny_front_end(0.0, false), &dev, &mut rng).unwrap();
     let encoder = StepEncoder::new(front_end.0, None, &dev).unwrap();
-    let models = Arc::unwrap_or_clone(tiny_models(encoder, Proposals::Learned, table));
+    tiny_models(encoder, Proposals::Learned, table)
+}
+
+#[test]
+fn a_depth_gate_is_refused_for_a_front_end_without_depth() {
+    let models = Arc::unwrap_or_clone(depthless_models());
     let depth = "score=0.3,depth=1.5".parse().unwrap();
     let e = models
         .clone()
@@ -958,14 +964,8 @@ fn the_explorer_stops_by_its_thresholds_and_otherwise_explores_the_same_way_twic
 fn the_explorer_needs_a_front_end_with_depth() {
     use ddn_policy::learned::ExploreModels;
     let f = fixture();
-    let table = demands(f.lists.episodes.iter().map(|e| e.demand.clone()), 6);
-    let dev = Device::Cpu;
-    let mut rng = ChaCha8Rng::seed_from_u64(1);
-    let front_end = FrontEnd::init(&tiny_front_end(0.0, false), &dev, &mut rng).unwrap();
-    let encoder = StepEncoder::new(front_end.0, None, &dev).unwrap();
-    let models = tiny_models(encoder, Proposals::Learned, table);
     let e = ExploreModels::new(
-        models,
+        depthless_models(),
         None,
         CameraConfig::with_size(48, 48),
         "score=0.5".parse().unwrap(),
