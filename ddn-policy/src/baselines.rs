@@ -3,10 +3,9 @@
 
 use std::collections::VecDeque;
 
-use crate::map::{OccupancyMap, steer};
+use crate::map::{OccupancyMap, look_around, steer};
 
 use ddn_metrics::BBox;
-use ddn_sim_bridge::action::{LOOK_DEG, YAWS};
 use ddn_sim_bridge::{Action, CameraConfig, Frame, Observation, Pose, VISIBILITY_M};
 
 use crate::error::PolicyError;
@@ -216,15 +215,8 @@ impl Agent for FbeAgent {
         {
             self.map.mark_blocked(&pose);
         }
-        let action = if pose.horizon_deg() != LOOK_DEG {
-            if pose.horizon_deg() < LOOK_DEG {
-                Action::LookDown
-            } else {
-                Action::LookUp
-            }
-        } else if self.spin < YAWS as u32 {
-            self.spin += 1;
-            Action::RotateRight
+        let action = if let Some(a) = look_around(&pose, &mut self.spin) {
+            a
         } else if let Some(wp) = self.map.frontier_waypoint(&pose) {
             steer(&pose, wp)
         } else {

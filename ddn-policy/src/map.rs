@@ -10,7 +10,7 @@
 
 use std::collections::VecDeque;
 
-use ddn_sim_bridge::action::YAWS;
+use ddn_sim_bridge::action::{LOOK_DEG, YAWS};
 use ddn_sim_bridge::{Action, CameraConfig, Frame, Pose};
 
 /// Side of a cell in metres.
@@ -270,6 +270,23 @@ pub fn lift(cam: &CameraConfig, pose: &Pose, u: f32, v: f32, z: f32, w: f32, h: 
     ]
 }
 
+/// How a frontier explorer starts: the camera to [`LOOK_DEG`] down (one look a step), then
+/// one full turn to the right on the spot, counted in `spun`; None once both are done.
+pub fn look_around(pose: &Pose, spun: &mut u32) -> Option<Action> {
+    if pose.horizon_deg() != LOOK_DEG {
+        Some(if pose.horizon_deg() < LOOK_DEG {
+            Action::LookDown
+        } else {
+            Action::LookUp
+        })
+    } else if *spun < YAWS as u32 {
+        *spun += 1;
+        Some(Action::RotateRight)
+    } else {
+        None
+    }
+}
+
 /// The action that steers an agent at `pose` toward `target` (x, z): MoveAhead when the
 /// nearest of the twelve headings points at it, else the shorter turn.
 pub fn steer(pose: &Pose, target: [f32; 2]) -> Action {
@@ -323,6 +340,21 @@ mod tests {
         // A blocked move marks the cell ahead.
         m.mark_blocked(&pose);
         assert_eq!(m.state([0.0, 0.3]), CellState::Occupied);
+    }
+
+    #[test]
+    fn looking_around_sets_the_camera_then_turns_once() {
+        let mut spun = 0;
+        let up = Pose::from_metres(0.0, 0.0, 0.0, 0.0);
+        assert_eq!(look_around(&up, &mut spun), Some(Action::LookDown));
+        let down = Pose::from_metres(0.0, 0.0, 0.0, 60.0);
+        assert_eq!(look_around(&down, &mut spun), Some(Action::LookUp));
+        let level = Pose::from_metres(0.0, 0.0, 0.0, 30.0);
+        for _ in 0..YAWS {
+            assert_eq!(look_around(&level, &mut spun), Some(Action::RotateRight));
+        }
+        assert_eq!(look_around(&level, &mut spun), None);
+        assert_eq!(spun, YAWS as u32);
     }
 
     #[test]

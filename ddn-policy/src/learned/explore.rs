@@ -32,7 +32,6 @@ use std::sync::Arc;
 use ddn_attribute::nn::LstmState;
 use ddn_grounding::{AttributeArgmax, DepthGrid, Selector};
 use ddn_metrics::BBox;
-use ddn_sim_bridge::action::{LOOK_DEG, YAWS};
 use ddn_sim_bridge::{Action, CameraConfig, Frame, Observation, Pose};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -44,7 +43,7 @@ use crate::learned::agent::{DdnModels, DoneGate, done_probability, step_batch};
 use crate::learned::features::{StepEncoder, StepFeatures};
 use crate::learned::grounding::{Grounder, Proposals, candidates};
 use crate::learned::model::START_ACTION;
-use crate::map::{OccupancyMap, heading_offset, lift, steer};
+use crate::map::{OccupancyMap, heading_offset, lift, look_around, steer};
 
 /// Steps the agent spends walking to one goal before it gives the goal up.
 pub const GOAL_PATIENCE: u32 = 30;
@@ -516,15 +515,8 @@ impl Agent for ExploreAgent {
             }
         }
         self.features = Some(features);
-        let action = if pose.horizon_deg() != LOOK_DEG {
-            if pose.horizon_deg() < LOOK_DEG {
-                Action::LookDown
-            } else {
-                Action::LookUp
-            }
-        } else if self.spin < YAWS as u32 {
-            self.spin += 1;
-            Action::RotateRight
+        let action = if let Some(a) = look_around(&pose, &mut self.spin) {
+            a
         } else if let Some(a) = self.toward_goal(&pose) {
             if let Some(g) = &mut self.goal {
                 g.steps += 1;
