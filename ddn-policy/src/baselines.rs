@@ -3,7 +3,7 @@
 
 use std::collections::VecDeque;
 
-use crate::map::{OccupancyMap, look_around, steer};
+use crate::map::{OccupancyMap, look_around};
 
 use ddn_metrics::BBox;
 use ddn_sim_bridge::{Action, CameraConfig, Frame, Observation, Pose, VISIBILITY_M};
@@ -215,13 +215,9 @@ impl Agent for FbeAgent {
         {
             self.map.mark_blocked(&pose);
         }
-        let action = if let Some(a) = look_around(&pose, &mut self.spin) {
-            a
-        } else if let Some(wp) = self.map.frontier_waypoint(&pose) {
-            steer(&pose, wp)
-        } else {
-            [Action::MoveAhead, Action::RotateLeft, Action::RotateRight]
-                [self.rng.random_range(0..3)]
+        let action = match look_around(&pose, &mut self.spin) {
+            Some(a) => a,
+            None => self.map.toward_frontier(&pose, &mut self.rng),
         };
         self.last = Some((pose, action));
         Ok(action)

@@ -253,6 +253,18 @@ impl OccupancyMap {
             self.is_frontier(c, r) && (p[0] - pose.x()).hypot(p[1] - pose.z()) > 0.75
         })
     }
+
+    /// The step toward the nearest frontier ([`OccupancyMap::frontier_waypoint`]); with
+    /// none left, a move or turn drawn from `rng`.
+    pub fn toward_frontier(&self, pose: &Pose, rng: &mut impl rand::Rng) -> Action {
+        use rand::RngExt;
+        match self.frontier_waypoint(pose) {
+            Some(wp) => steer(pose, wp),
+            None => {
+                [Action::MoveAhead, Action::RotateLeft, Action::RotateRight][rng.random_range(0..3)]
+            }
+        }
+    }
 }
 
 /// A depth sample at pixel (`u`, `v`) of a `w` × `h` frame, `z` metres along the view

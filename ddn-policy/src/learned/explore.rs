@@ -33,7 +33,7 @@ use ddn_attribute::nn::LstmState;
 use ddn_grounding::{AttributeArgmax, DepthGrid, Selector};
 use ddn_metrics::BBox;
 use ddn_sim_bridge::{Action, CameraConfig, Frame, Observation, Pose};
-use rand::{RngExt, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::agent::{Agent, Task};
@@ -522,11 +522,8 @@ impl Agent for ExploreAgent {
                 g.steps += 1;
             }
             a
-        } else if let Some(wp) = self.map.frontier_waypoint(&pose) {
-            steer(&pose, wp)
         } else {
-            [Action::MoveAhead, Action::RotateLeft, Action::RotateRight]
-                [self.rng.random_range(0..3)]
+            self.map.toward_frontier(&pose, &mut self.rng)
         };
         self.last = Some((pose, action));
         if let Some((_, prev)) = &mut self.shadow {
