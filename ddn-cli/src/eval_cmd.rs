@@ -707,38 +707,20 @@ fn save_episodes(
             let stem = e.id.replace('/', "_");
             let gif = dir.join(format!("{stem}.gif"));
             let r = match learned {
-                // The learned agent's frames carry its proposals and their attribute scores.
+                // The learned agents' frames carry their proposals and attribute scores.
                 Some(Learned::Ddn((name, models, acting))) if !args.oracle_stop => {
-                    let mut agent = Recorder {
-                        inner: DdnAgent::with_acting(
-                            name.clone(),
-                            models.clone(),
-                            *acting,
-                            keyed_seed(0, &e.id),
-                        ),
-                        seen: Vec::new(),
-                    };
-                    let r = match grounder {
-                        Some(g) => {
-                            let mut grounded = Grounded::new(&mut agent, g.clone());
-                            rollout(&mut sim, e, &mut grounded, 0, true)?
-                        }
-                        None => rollout(&mut sim, e, &mut agent, 0, true)?,
-                    };
-                    let frames = r
-                        .frames
-                        .iter()
-                        .zip(&agent.seen)
-                        .map(|(f, boxes)| {
-                            let rgb =
-                                crate::images::draw_boxes(f.rgb.clone(), f.width, f.height, boxes)?;
-                            let mut f = (**f).clone();
-                            f.rgb = rgb;
-                            Ok(Arc::new(f))
-                        })
-                        .collect::<Result<Vec<_>>>()?;
-                    crate::images::write_gif(&gif, &frames)?;
-                    r
+                    let agent = DdnAgent::with_acting(
+                        name.clone(),
+                        models.clone(),
+                        *acting,
+                        keyed_seed(0, &e.id),
+                    );
+                    record_episode(agent, &mut sim, e, grounder, &gif)?
+                }
+                Some(Learned::Explore(name, models)) if !args.oracle_stop => {
+                    let agent =
+                        ExploreAgent::new(name.clone(), models.clone(), keyed_seed(0, &e.id));
+                    record_episode(agent, &mut sim, e, grounder, &gif)?
                 }
                 _ => {
                     let mut agent = make_agent(
@@ -764,13 +746,66 @@ fn save_episodes(
     Ok(())
 }
 
-/// The learned agent, keeping each step's five best-scored proposals for the pictures.
-struct Recorder {
-    inner: DdnAgent,
+/// Runs episode `e` with `agent` (named by `grounder`'s selector when given) and writes
+/// its frames as the GIF `gif`, each with the five best-scored proposals of that step.
+fn record_episode<A: SeesFeatures>(
+    agent: A,
+    sim: &mut ddn_sim_bridge::EmbeddedSim,
+    e: &ddn_sim_bridge::Episode,
+    grounder: Option<&Arc<Grounder>>,
+    gif: &std::path::Path,
+) -> Result<ddn_policy::Rollout> {
+    let mut agent = Recorder {
+        inner: agent,
+        seen: Vec::new(),
+    };
+    let r = match grounder {
+        Some(g) => {
+            let mut grounded = Grounded::new(&mut agent, g.clone());
+            rollout(sim, e, &mut grounded, 0, true)?
+        }
+        None => rollout(sim, e, &mut agent, 0, true)?,
+    };
+    let frames = r
+        .frames
+        .iter()
+        .zip(&agent.seen)
+        .map(|(f, boxes)| {
+            let rgb = crate::images::draw_boxes(f.rgb.clone(), f.width, f.height, boxes)?;
+            let mut f = (**f).clone();
+            f.rgb = rgb;
+            Ok(Arc::new(f))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    crate::images::write_gif(gif, &frames)?;
+    Ok(r)
+}
+
+/// A learned agent whose last step's features (proposals and their attribute scores) can
+/// be drawn.
+trait SeesFeatures: Agent<Error = PolicyError> {
+    fn last_features(&self) -> Option<&ddn_policy::learned::StepFeatures>;
+}
+
+impl SeesFeatures for DdnAgent {
+    fn last_features(&self) -> Option<&ddn_policy::learned::StepFeatures> {
+        DdnAgent::last_features(self)
+    }
+}
+
+impl SeesFeatures for ExploreAgent {
+    fn last_features(&self) -> Option<&ddn_policy::learned::StepFeatures> {
+        ExploreAgent::last_features(self)
+    }
+}
+
+/// A learned agent, keeping each step's five best-scored proposals for the pictures.
+struct Recorder<A> {
+    inner: A,
     seen: Vec<Vec<(ddn_metrics::BBox, String)>>,
 }
 
-impl Agent for Recorder {
+impl<A: SeesFeatures> Agent for Recorder<A> {
     type Error = PolicyError;
     fn name(&self) -> &str {
         self.inner.name()

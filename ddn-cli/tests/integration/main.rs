@@ -1370,11 +1370,23 @@ fn train_policy_resumes_and_its_agent_evaluates() {
     assert_eq!(code, Some(1), "{stderr}");
     assert!(stderr.contains("--explore CONFIG"), "{stderr}");
     // With p= the run's policy runs beside the walk and its Done probability joins the test.
+    // Its episode pictures carry its proposals, as the policy's do.
+    let xp = tmp.path().join("explore-p");
     let (code, stdout, stderr) = explore_eval(
-        &tmp.path().join("explore-p"),
-        &["--explore", "score=0.5,p=0.1,approach=0.4"],
+        &xp,
+        &[
+            "--explore",
+            "score=0.5,p=0.1,approach=0.4",
+            "--save-episodes",
+            "1",
+        ],
     );
     assert_eq!(code, Some(0), "{stderr}");
+    assert!(
+        xp.join("episodes/seen-house-seen-instruction_0000.gif")
+            .is_file(),
+        "{stdout}"
+    );
     assert!(
         stdout.contains("| ddn-explore (score=0.5,p=0.1,approach=0.4) |"),
         "{stdout}"
