@@ -988,3 +988,39 @@ fn the_explorer_needs_a_front_end_with_depth() {
     .to_string();
     assert!(e.contains("no selector was given"), "{e}");
 }
+
+/// With no approach, no stop of its own and the sensor's map, the explorer is FBE\*'s walk:
+/// wrapped in the oracle's stop, it takes FBE\*'s actions step for step.
+#[test]
+fn the_explorer_without_approach_walks_fbes_walk_on_the_sensors_map() {
+    use ddn_policy::learned::prepare::closed_loop_rollouts;
+    use ddn_policy::learned::{ExploreAgent, ExploreModels};
+    use ddn_policy::{FbeAgent, OracleStop};
+    let f = fixture();
+    let table = demands(f.lists.episodes.iter().map(|e| e.demand.clone()), 6);
+    let camera = CameraConfig::with_size(48, 48);
+    let eps: Vec<_> = f.lists.episodes.iter().take(4).cloned().collect();
+    let explorer = Arc::new(
+        ExploreModels::new(
+            Arc::new(models_with_done_bias(&table, 0.0)),
+            None,
+            camera,
+            "depth=0.01,map=sensor,floor=0.05".parse().unwrap(),
+        )
+        .unwrap(),
+    );
+    let (_, walked) = closed_loop_rollouts(&eps, &f.houses, camera, |e| {
+        OracleStop::new(ExploreAgent::new("x", explorer.clone(), e.id.len() as u64))
+    })
+    .unwrap();
+    let (_, fbe) = closed_loop_rollouts(&eps, &f.houses, camera, |e| {
+        FbeAgent::new(camera, e.id.len() as u64)
+    })
+    .unwrap();
+    assert_eq!(actions(&walked), actions(&fbe));
+    assert!(
+        walked
+            .iter()
+            .any(|r| r.actions.contains(&Action::MoveAhead))
+    );
+}
