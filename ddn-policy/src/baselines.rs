@@ -3,7 +3,7 @@
 
 use std::collections::VecDeque;
 
-use crate::map::{OccupancyMap, look_around};
+use crate::map::{OccupancyMap, View, look_around};
 
 use ddn_metrics::BBox;
 use ddn_sim_bridge::{Action, CameraConfig, Frame, Observation, Pose, VISIBILITY_M};
@@ -170,11 +170,6 @@ impl FbeAgent {
             rng: ChaCha8Rng::seed_from_u64(seed),
         }
     }
-
-    fn integrate(&mut self, pose: &Pose, frame: &Frame) {
-        self.map
-            .add_depth_image(&self.cam, pose, frame, FBE_FLOOR_M);
-    }
 }
 
 impl Agent for FbeAgent {
@@ -208,7 +203,8 @@ impl Agent for FbeAgent {
         if self.recognizer.target_box(&pose, frame).is_some() {
             return Ok(Action::Done);
         }
-        self.integrate(&pose, frame);
+        let view = View::new(&self.cam, &pose, frame.width as f32, frame.height as f32);
+        self.map.add_depth_image(&view, frame, FBE_FLOOR_M);
         // A blocked move marks the cell ahead as an obstacle.
         if let Some((p, Action::MoveAhead)) = self.last
             && p == pose

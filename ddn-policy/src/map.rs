@@ -135,36 +135,35 @@ impl OccupancyMap {
         }
     }
 
-    /// Adds a camera depth image to the map: every 50th of its width in rows and columns
-    /// (every 6th pixel of a 300 px frame), each within [`MAX_RANGE_M`] lifted through
-    /// `cam` at `pose` and added by [`OccupancyMap::add_hit`] with floor band `floor_m`.
-    pub fn add_depth_image(
+    /// Adds depth samples (`u`, `v`, `z`: a point of `view`'s image and its depth along
+    /// the view axis in metres), each finite one within `max_range_m` lifted through
+    /// `view` and added by [`OccupancyMap::add_hit`] with floor band `floor_m`.
+    pub fn add_samples(
         &mut self,
-        cam: &CameraConfig,
-        pose: &Pose,
-        frame: &Frame,
+        view: &View,
+        samples: impl IntoIterator<Item = (f32, f32, f32)>,
+        max_range_m: f32,
         floor_m: f32,
     ) {
-        let (w, h) = (frame.width as usize, frame.height as usize);
-        let step = (w / 50).max(1);
-        for v in (0..h).step_by(step) {
-            for u in (0..w).step_by(step) {
-                let z = frame.depth[v * w + u];
-                if !z.is_finite() || z > MAX_RANGE_M {
-                    continue;
-                }
-                let p = lift(
-                    cam,
-                    pose,
-                    u as f32 + 0.5,
-                    v as f32 + 0.5,
-                    z,
-                    w as f32,
-                    h as f32,
-                );
-                self.add_hit([pose.x(), pose.z()], p, floor_m);
+        for (u, v, z) in samples {
+            if z.is_finite() && z <= max_range_m {
+                self.add_hit(view.eye_xz(), view.lift(u, v, z), floor_m);
             }
         }
+    }
+
+    /// Adds a camera depth image seen through `view` to the map: every 50th of its width
+    /// in rows and columns (every 6th pixel of a 300 px frame), each within
+    /// [`MAX_RANGE_M`] ([`OccupancyMap::add_samples`]).
+    pub fn add_depth_image(&mut self, view: &View, frame: &Frame, floor_m: f32) {
+        let (w, h) = (frame.width as usize, frame.height as usize);
+        let step = (w / 50).max(1);
+        let samples = (0..h).step_by(step).flat_map(|v| {
+            (0..w)
+                .step_by(step)
+                .map(move |u| (u as f32 + 0.5, v as f32 + 0.5, frame.depth[v * w + u]))
+        });
+        self.add_samples(view, samples, MAX_RANGE_M, floor_m);
     }
 
     /// Marks the cell 0.3 m ahead of `pose` as an obstacle (where a MoveAhead was blocked).
@@ -267,19 +266,47 @@ impl OccupancyMap {
     }
 }
 
-/// A depth sample at pixel (`u`, `v`) of a `w` × `h` frame, `z` metres along the view
-/// axis, lifted to the world (x, y, z; y up from the floor) for a camera `cam` at `pose`.
-pub fn lift(cam: &CameraConfig, pose: &Pose, u: f32, v: f32, z: f32, w: f32, h: f32) -> [f32; 3] {
-    let f = (h / 2.0) / (cam.vfov_deg.to_radians() / 2.0).tan();
-    let eye = [pose.x(), cam.eye_height_m, pose.z()];
-    let (fwd, right, up) = pose.camera_axes();
-    let xc = (u - w / 2.0) * z / f;
-    let yc = (h / 2.0 - v) * z / f;
-    [
-        eye[0] + xc * right[0] + yc * up[0] + z * fwd[0],
-        eye[1] + xc * right[1] + yc * up[1] + z * fwd[1],
-        eye[2] + xc * right[2] + yc * up[2] + z * fwd[2],
-    ]
+/// A camera at a pose, for lifting the points of its `w` × `h` image to the world: the
+/// focal length, the eye and the camera's axes, computed once a frame.
+#[derive(Clone, Copy, Debug)]
+pub struct View {
+    f: f32,
+    w: f32,
+    h: f32,
+    eye: [f32; 3],
+    axes: ([f32; 3], [f32; 3], [f32; 3]),
+}
+
+impl View {
+    /// The view of a camera `cam` at `pose` whose image is `w` × `h` pixels.
+    pub fn new(cam: &CameraConfig, pose: &Pose, w: f32, h: f32) -> View {
+        View {
+            f: (h / 2.0) / (cam.vfov_deg.to_radians() / 2.0).tan(),
+            w,
+            h,
+            eye: [pose.x(), cam.eye_height_m, pose.z()],
+            axes: pose.camera_axes(),
+        }
+    }
+
+    /// The eye's (x, z).
+    pub fn eye_xz(&self) -> [f32; 2] {
+        [self.eye[0], self.eye[2]]
+    }
+
+    /// The point at pixel (`u`, `v`), `z` metres along the view axis, in the world (x, y,
+    /// z; y up from the floor).
+    pub fn lift(&self, u: f32, v: f32, z: f32) -> [f32; 3] {
+        let (fwd, right, up) = self.axes;
+        let eye = self.eye;
+        let xc = (u - self.w / 2.0) * z / self.f;
+        let yc = (self.h / 2.0 - v) * z / self.f;
+        [
+            eye[0] + xc * right[0] + yc * up[0] + z * fwd[0],
+            eye[1] + xc * right[1] + yc * up[1] + z * fwd[1],
+            eye[2] + xc * right[2] + yc * up[2] + z * fwd[2],
+        ]
+    }
 }
 
 /// How a frontier explorer starts: the camera to [`LOOK_DEG`] down (one look a step), then
@@ -382,7 +409,7 @@ mod tests {
     fn a_lifted_centre_pixel_lies_along_the_view_axis() {
         let cam = CameraConfig::with_size(100, 100);
         let pose = Pose::from_metres(1.0, 2.0, 90.0, 0.0);
-        let p = lift(&cam, &pose, 50.0, 50.0, 3.0, 100.0, 100.0);
+        let p = View::new(&cam, &pose, 100.0, 100.0).lift(50.0, 50.0, 3.0);
         assert!(
             (p[0] - 4.0).abs() < 1e-4 && (p[2] - 2.0).abs() < 1e-4,
             "{p:?}"

@@ -184,6 +184,54 @@ impl DdnModels {
         &self.device
     }
 
+    /// One step of the policy on `features`, the policy's demand input `instruction`,
+    /// after action index `prev` ([`START_ACTION`] at an episode's first step), which
+    /// `moved` says did what it says: the logits, the next state, and the
+    /// previous-action input it read (a blocked move is its own value).
+    pub fn policy_step(
+        &self,
+        features: &StepFeatures,
+        instruction: &[f32],
+        prev: usize,
+        moved: bool,
+        state: &LstmState,
+    ) -> Result<(Vec<f32>, LstmState, usize)> {
+        let prev = match Action::from_index(prev) {
+            Some(a) => self.policy.config().previous_action(a, moved),
+            None => prev,
+        };
+        let batch = step_batch(features, instruction, prev, self.encoder.k(), &self.device)?;
+        let (logits, next) = self.policy.step(&batch, state)?;
+        Ok((logits.flatten_all()?.to_vec1()?, next, prev))
+    }
+
+    /// The box the attribute argmax names in `frame` for a demand of text feature
+    /// `demand`: among the proposals of `features` when given (the frame's, computed as
+    /// the agent acted), else of the frame encoded now.
+    pub fn argmax_box(
+        &self,
+        features: Option<&StepFeatures>,
+        frame: &Frame,
+        demand: &[f32],
+    ) -> Result<Option<BBox>> {
+        let encoded;
+        let features = match features {
+            Some(f) => f,
+            None => {
+                encoded = frame_features(&self.encoder, self.proposals, frame, demand)?;
+                &encoded
+            }
+        };
+        let c = candidates(
+            features,
+            demand,
+            self.encoder.k(),
+            frame.width,
+            frame.height,
+        );
+        Ok(AttributeArgmax.select(&c)?.map(|s| s.bbox))
+    }
+
     /// The policy's demand input for `demand`, whose text feature (what the attribute
     /// module reads) is `feature`: that feature, or the bag of the instruction's words for a
     /// policy that reads words (whose vocabulary [`DdnModels::new`] checked).
@@ -323,21 +371,17 @@ impl Agent for DdnAgent {
         })?;
         let m = &self.models;
         let features = frame_features(&m.encoder, m.proposals, frame, &self.demand)?;
-        // The previous action as the policy reads it: a blocked move is its own value.
-        let prev = match Action::from_index(self.prev) {
-            Some(a) => m
-                .policy
-                .config()
-                .previous_action(a, obs.last_action_success),
-            None => self.prev,
-        };
-        let batch = step_batch(&features, &self.instruction, prev, m.encoder.k(), &m.device)?;
         let state = match &self.state {
             Some(s) => s,
             None => return Err(PolicyError::Model("act before reset".into())),
         };
-        let (logits, next) = m.policy.step(&batch, state)?;
-        let logits: Vec<f32> = logits.flatten_all()?.to_vec1()?;
+        let (logits, next, prev) = m.policy_step(
+            &features,
+            &self.instruction,
+            self.prev,
+            obs.last_action_success,
+            state,
+        )?;
         let mut action = match self.acting {
             Acting::Greedy => greedy(&logits),
             Acting::Sample => sample(&logits, &mut self.rng),
@@ -365,23 +409,8 @@ impl Agent for DdnAgent {
     }
 
     fn select_box(&mut self, _obs: &Observation, frame: &Frame) -> Result<Option<BBox>> {
-        let encoded;
-        let features = match &self.last {
-            Some(f) => f,
-            None => {
-                let m = &self.models;
-                encoded = frame_features(&m.encoder, m.proposals, frame, &self.demand)?;
-                &encoded
-            }
-        };
-        let c = candidates(
-            features,
-            &self.demand,
-            self.models.encoder.k(),
-            frame.width,
-            frame.height,
-        );
-        Ok(AttributeArgmax.select(&c)?.map(|s| s.bbox))
+        self.models
+            .argmax_box(self.last.as_ref(), frame, &self.demand)
     }
 
     /// On segmentation proposals the agent reads the frame's instance ids, which no real

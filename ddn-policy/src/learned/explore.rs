@@ -30,7 +30,7 @@
 use std::sync::Arc;
 
 use ddn_attribute::nn::LstmState;
-use ddn_grounding::{AttributeArgmax, DepthGrid, Selector};
+use ddn_grounding::DepthGrid;
 use ddn_metrics::BBox;
 use ddn_sim_bridge::{Action, CameraConfig, Frame, Observation, Pose};
 use rand::SeedableRng;
@@ -39,11 +39,11 @@ use rand_chacha::ChaCha8Rng;
 use crate::agent::{Agent, Task};
 use crate::error::{PolicyError, Result};
 use crate::frames::rgb_image;
-use crate::learned::agent::{DdnModels, DoneGate, done_probability, step_batch};
+use crate::learned::agent::{DdnModels, DoneGate, done_probability};
 use crate::learned::features::{StepEncoder, StepFeatures};
-use crate::learned::grounding::{Grounder, Proposals, candidates};
+use crate::learned::grounding::{Grounder, Proposals};
 use crate::learned::model::START_ACTION;
-use crate::map::{OccupancyMap, heading_offset, lift, look_around, steer};
+use crate::map::{OccupancyMap, View, look_around, steer};
 
 /// Steps the agent spends walking to one goal before it gives the goal up.
 pub const GOAL_PATIENCE: u32 = 30;
@@ -312,34 +312,22 @@ impl ExploreAgent {
         &self.map
     }
 
-    /// Adds the predicted depth grid of a `w` × `h` frame seen from `pose` to the map.
-    fn integrate(&mut self, pose: &Pose, grid: &DepthGrid, w: f32, h: f32) {
-        let cam = &self.models.camera;
+    /// Adds the predicted depth grid of a frame seen through `view` to the map: each
+    /// cell's centre at its depth, within [`PREDICTED_RANGE_M`].
+    fn integrate(&mut self, view: &View, grid: &DepthGrid, w: f32, h: f32) {
         let side = grid.side as f32;
-        for (i, &l) in grid.log_depth.iter().enumerate() {
-            let z = l.exp();
-            if !z.is_finite() || z > PREDICTED_RANGE_M {
-                continue;
-            }
+        let samples = grid.log_depth.iter().enumerate().map(|(i, &l)| {
             let (r, c) = ((i / grid.side) as f32, (i % grid.side) as f32);
-            let p = lift(
-                cam,
-                pose,
-                (c + 0.5) * w / side,
-                (r + 0.5) * h / side,
-                z,
-                w,
-                h,
-            );
-            self.map
-                .add_hit([pose.x(), pose.z()], p, self.models.config.floor_m);
-        }
+            ((c + 0.5) * w / side, (r + 0.5) * h / side, l.exp())
+        });
+        self.map
+            .add_samples(view, samples, PREDICTED_RANGE_M, self.models.config.floor_m);
     }
 
     /// The most promising proposal of this frame to walk to: the highest score at least
     /// the approach threshold, placed at its box centre's predicted depth, away from the
     /// goals given up.
-    fn candidate(&self, pose: &Pose, f: &StepFeatures, w: f32, h: f32) -> Option<Goal> {
+    fn candidate(&self, view: &View, f: &StepFeatures) -> Option<Goal> {
         let a = self.models.config.approach?;
         f.scores
             .iter()
@@ -348,15 +336,7 @@ impl ExploreAgent {
             .filter_map(|(&score, p)| {
                 let z = p.log_depth?.exp();
                 let b = p.bbox;
-                let q = lift(
-                    &self.models.camera,
-                    pose,
-                    (b.x0 + b.x1) / 2.0,
-                    (b.y0 + b.y1) / 2.0,
-                    z,
-                    w,
-                    h,
-                );
+                let q = view.lift((b.x0 + b.x1) / 2.0, (b.y0 + b.y1) / 2.0, z);
                 let at = [q[0], q[2]];
                 let near_rejected = self
                     .rejected
@@ -377,16 +357,10 @@ impl ExploreAgent {
         let Some((state, prev)) = &self.shadow else {
             return Ok(None);
         };
-        let ddn = &self.models.ddn;
-        let policy = ddn.policy();
-        let prev = match Action::from_index(*prev) {
-            Some(a) => policy.config().previous_action(a, moved),
-            None => *prev,
-        };
-        let k = ddn.encoder().k();
-        let batch = step_batch(features, &self.instruction, prev, k, ddn.device())?;
-        let (logits, next) = policy.step(&batch, state)?;
-        let logits: Vec<f32> = logits.flatten_all()?.to_vec1()?;
+        let (logits, next, prev) =
+            self.models
+                .ddn
+                .policy_step(features, &self.instruction, *prev, moved, state)?;
         self.shadow = Some((next, prev));
         Ok(Some(done_probability(&logits)))
     }
@@ -406,34 +380,29 @@ impl ExploreAgent {
         }
     }
 
-    /// The move toward the current goal, or None when it is given up.
+    /// The move toward the current goal (counted against its patience), or None when it
+    /// is given up.
     fn toward_goal(&mut self, pose: &Pose) -> Option<Action> {
         let g = self.goal?;
         let dist = (g.at[0] - pose.x()).hypot(g.at[1] - pose.z());
-        if g.steps >= GOAL_PATIENCE {
-            self.give_up_goal();
-            return None;
-        }
-        if dist <= REACH_M {
+        let action = if g.steps >= GOAL_PATIENCE {
+            None
+        } else if dist <= REACH_M {
             // Close enough: face it; facing it without a Done, give it up.
-            return match heading_offset(pose, g.at) {
-                0 => {
-                    self.give_up_goal();
-                    None
-                }
-                1..=6 => Some(Action::RotateRight),
-                _ => Some(Action::RotateLeft),
-            };
+            Some(steer(pose, g.at)).filter(|a| *a != Action::MoveAhead)
+        } else {
+            self.map
+                .waypoint(pose, true, |_, _, p| {
+                    (p[0] - g.at[0]).hypot(p[1] - g.at[1]) <= REACH_M
+                })
+                .map(|wp| steer(pose, wp))
+        };
+        if action.is_none() {
+            self.give_up_goal();
+        } else if let Some(g) = self.goal.as_mut() {
+            g.steps += 1;
         }
-        match self.map.waypoint(pose, true, |_, _, p| {
-            (p[0] - g.at[0]).hypot(p[1] - g.at[1]) <= REACH_M
-        }) {
-            Some(wp) => Some(steer(pose, wp)),
-            None => {
-                self.give_up_goal();
-                None
-            }
-        }
+        action
     }
 }
 
@@ -488,13 +457,13 @@ impl Agent for ExploreAgent {
             self.last = Some((pose, Action::Done));
             return Ok(Action::Done);
         }
+        let view = View::new(&self.models.camera, &pose, w, h);
         match (self.models.config.map, &depth) {
             (MapDepth::Sensor, _) => {
                 let floor = self.models.config.floor_m;
-                self.map
-                    .add_depth_image(&self.models.camera, &pose, frame, floor);
+                self.map.add_depth_image(&view, frame, floor);
             }
-            (MapDepth::Predicted, Some(grid)) => self.integrate(&pose, grid, w, h),
+            (MapDepth::Predicted, Some(grid)) => self.integrate(&view, grid, w, h),
             (MapDepth::Predicted, None) => {}
         }
         if !obs.last_action_success
@@ -503,7 +472,7 @@ impl Agent for ExploreAgent {
         {
             self.map.mark_blocked(&pose);
         }
-        if let Some(c) = self.candidate(&pose, &features, w, h) {
+        if let Some(c) = self.candidate(&view, &features) {
             match &mut self.goal {
                 // The same place seen again: follow the newer estimate.
                 Some(g) if (g.at[0] - c.at[0]).hypot(g.at[1] - c.at[1]) <= REACH_M => {
@@ -518,9 +487,6 @@ impl Agent for ExploreAgent {
         let action = if let Some(a) = look_around(&pose, &mut self.spin) {
             a
         } else if let Some(a) = self.toward_goal(&pose) {
-            if let Some(g) = &mut self.goal {
-                g.steps += 1;
-            }
             a
         } else {
             self.map.toward_frontier(&pose, &mut self.rng)
@@ -533,26 +499,9 @@ impl Agent for ExploreAgent {
     }
 
     fn select_box(&mut self, _obs: &Observation, frame: &Frame) -> Result<Option<BBox>> {
-        let encoded;
-        let features = match &self.features {
-            Some(f) => f,
-            None => {
-                encoded = self
-                    .models
-                    .encoder()
-                    .encode_seen(&rgb_image(frame)?, &self.demand)?
-                    .0;
-                &encoded
-            }
-        };
-        let c = candidates(
-            features,
-            &self.demand,
-            self.models.encoder().k(),
-            frame.width,
-            frame.height,
-        );
-        Ok(AttributeArgmax.select(&c)?.map(|s| s.bbox))
+        self.models
+            .ddn
+            .argmax_box(self.features.as_ref(), frame, &self.demand)
     }
 }
 

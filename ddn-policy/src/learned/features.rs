@@ -8,7 +8,7 @@ use ddn_attribute::nn::l2_normalize;
 use std::sync::Arc;
 
 use ddn_grounding::clip::ClipEncoder;
-use ddn_grounding::{DepthGrid, FrontEnd, Percept, Perception, RgbImage};
+use ddn_grounding::{DepthGrid, FrontEnd, Heads, Percept, Perception, RgbImage};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{PolicyError, Result};
@@ -130,13 +130,16 @@ impl StepEncoder {
             .map_or(self.front_end.dim(), |c| c.shape().projection_dim)
     }
 
-    /// The front end's percepts of `images`, with CLIP crop embeddings when set.
-    fn perceive(&self, images: &[RgbImage]) -> Result<Vec<Percept>> {
-        let mut percepts = self.front_end.perceive_batch(images)?;
+    /// The front end's percepts of `images` (at least one) and its heads, with CLIP crop
+    /// embeddings when set.
+    fn perceive(&self, images: &[RgbImage]) -> Result<(Vec<Percept>, Heads)> {
+        let fe = &self.front_end;
+        let heads = fe.infer(&fe.input_tensor(images)?)?;
+        let mut percepts = fe.percepts(&heads, images)?;
         if let Some(c) = &self.clip {
             ddn_grounding::clip::embed_crops(c, images, &mut percepts)?;
         }
-        Ok(percepts)
+        Ok((percepts, heads))
     }
 
     /// The front end.
@@ -174,7 +177,7 @@ impl StepEncoder {
     pub fn encode(&self, images: &[RgbImage], demand: &[f32]) -> Result<Vec<StepFeatures>> {
         let mut out = Vec::with_capacity(images.len());
         for chunk in images.chunks(ENCODE_BATCH) {
-            let percepts = self.perceive(chunk)?;
+            let (percepts, _) = self.perceive(chunk)?;
             out.extend(self.read(chunk, percepts, demand)?);
         }
         Ok(out)
@@ -188,13 +191,11 @@ impl StepEncoder {
         demand: &[f32],
     ) -> Result<(StepFeatures, Option<DepthGrid>)> {
         let images = std::slice::from_ref(image);
-        let fe = &self.front_end;
-        let heads = fe.infer(&fe.input_tensor(images)?)?;
-        let mut percepts = fe.percepts(&heads, images)?;
-        if let Some(c) = &self.clip {
-            ddn_grounding::clip::embed_crops(c, images, &mut percepts)?;
-        }
-        let depth = fe.depth_grids(&heads)?.and_then(|mut g| g.pop());
+        let (percepts, heads) = self.perceive(images)?;
+        let depth = self
+            .front_end
+            .depth_grids(&heads)?
+            .and_then(|mut g| g.pop());
         let mut f = self.read(images, percepts, demand)?;
         Ok((f.remove(0), depth))
     }
