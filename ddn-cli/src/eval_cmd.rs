@@ -102,11 +102,14 @@ pub struct EvalArgs {
     /// `ddn validate --done-gate` on validation houses.
     #[arg(long, value_name = "GATE")]
     done_gate: Option<ddn_policy::learned::DoneGate>,
-    /// The thresholds of `--agent explore`, `score=S[,depth=D][,approach=A][,floor=F]`:
+    /// The thresholds of `--agent explore`,
+    /// `score=S[,depth=D][,p=P][,vg=C][,approach=A][,floor=F][,map=predicted|sensor]`:
     /// Done where a proposal has an attribute score of at least S and a predicted depth of
-    /// at most D metres; it walks toward proposals of score A or more; predicted-depth
-    /// hits below F metres are floor (default 0.25). Choose them with `ddn validate
-    /// --agent explore --explore ...` on validation houses.
+    /// at most D metres (and the run's policy gives Done a probability of at least P, and
+    /// the --grounding selector's pick a confidence of at least C); it walks toward
+    /// proposals of score A or more; depth hits below F metres are floor (default 0.25);
+    /// the map is built from the predicted depth (RGB, the default) or the depth image.
+    /// Choose them with `ddn validate --agent explore --explore ...` on validation houses.
     #[arg(long, value_name = "CONFIG")]
     explore: Option<ddn_policy::learned::ExploreConfig>,
     /// Give the agent the oracle's stop (privileged, a starred row): Done as soon as a
@@ -341,7 +344,8 @@ fn ddn_models(
     if !matches!(args.agent, AgentArg::Ddn | AgentArg::Explore) {
         anyhow::bail!("--checkpoint is for --agent ddn and --agent explore only");
     }
-    if matches!(args.agent, AgentArg::Explore) != args.explore.is_some() {
+    // (--explore with another agent is refused before this.)
+    if matches!(args.agent, AgentArg::Explore) && args.explore.is_none() {
         anyhow::bail!(
             "--explore CONFIG sets the thresholds of --agent explore, which needs them (e.g. --explore score=0.7,depth=1.5,approach=0.6)"
         );

@@ -566,6 +566,18 @@ impl<'a> SharedTexts<'a> {
         }
     }
 
+    /// [`SharedTexts::new`] with the encoder already loaded.
+    pub fn loaded(
+        encoder: crate::text_model::TextModel,
+        model: &'a Path,
+        demands: &'a [&'a str],
+        device: &'a candle_core::Device,
+    ) -> SharedTexts<'a> {
+        let texts = SharedTexts::new(model, demands, device);
+        texts.encoder.get_or_init(|| encoder);
+        texts
+    }
+
     /// The text encoder, loaded on the first call.
     pub fn encoder(&self) -> Result<&crate::text_model::TextModel> {
         if let Some(e) = self.encoder.get() {
@@ -1599,7 +1611,8 @@ pub struct ValidateArgs {
     #[arg(long, value_enum, default_value_t = ValidateAgent::Ddn)]
     agent: ValidateAgent,
     /// The explorer's thresholds to compare (repeatable, with --agent explore):
-    /// `score=S[,depth=D][,approach=A][,floor=F]`, as `ddn eval --explore` takes them.
+    /// `score=S[,depth=D][,p=P][,vg=C][,approach=A][,floor=F][,map=M]`, as `ddn eval
+    /// --explore` takes them.
     #[arg(long, value_name = "CONFIG")]
     explore: Vec<ddn_policy::learned::ExploreConfig>,
     /// A selector run (`ddn train grounding`) whose pick's confidence the explorer's `vg=`
@@ -1717,17 +1730,27 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
         args.episodes,
         args.seed,
     )?;
-    let table = demand_table(&text, eps.iter().map(|e| e.demand.as_str()))?;
+    // The episodes' demand features, and the text encoder kept for a selector's.
+    let demands: Vec<&str> = eps.iter().map(|e| e.demand.as_str()).collect();
+    let texts = SharedTexts::loaded(text, &args.model, &demands, &device);
     let models = DdnModels::new(
         enc,
         spec.boxes,
         policy,
-        Arc::new(table),
+        texts.table()?,
         spec.words.clone().map(Arc::new),
-        device,
+        device.clone(),
     )?;
     if args.agent == ValidateAgent::Explore {
-        return validate_explorer(&args, &spec.name, Arc::new(models), &eps, &houses, t0);
+        return validate_explorer(
+            &args,
+            &spec.name,
+            Arc::new(models),
+            &texts,
+            &eps,
+            &houses,
+            t0,
+        );
     }
     if !args.explore.is_empty() || args.grounding.is_some() {
         bail!("--explore and --grounding are for --agent explore");
@@ -1860,6 +1883,7 @@ fn validate_explorer(
     args: &ValidateArgs,
     run: &str,
     ddn: Arc<DdnModels>,
+    texts: &SharedTexts<'_>,
     eps: &[ddn_sim_bridge::Episode],
     houses: &HouseSet,
     t0: Instant,
@@ -1875,11 +1899,8 @@ fn validate_explorer(
         );
     }
     let camera = CameraConfig::with_size(args.size, args.size);
-    let device = candle_core::Device::Cpu;
-    let demands: Vec<&str> = eps.iter().map(|e| e.demand.as_str()).collect();
-    let texts = SharedTexts::new(&args.model, &demands, &device);
     let grounder = match &args.grounding {
-        Some(dir) => Some(crate::grounding_cmd::load_grounder(dir, &texts, &device)?.0),
+        Some(dir) => Some(crate::grounding_cmd::load_grounder(dir, texts, ddn.device())?.0),
         None => None,
     };
     out!(
