@@ -14,7 +14,9 @@ use ddn_metrics::{EpisodeRecord, Judge, ResultsTable, Setting, Summary};
 use ddn_policy::eval::{
     EpisodeListConfig, EpisodeLists, Faults, HouseSet, RunFolder, evaluate, evaluate_with,
 };
-use ddn_policy::learned::{DdnAgent, DdnModels, ExploreAgent, ExploreModels, Grounded, Grounder};
+use ddn_policy::learned::{
+    DdnAgent, DdnModels, ExploreAgent, ExploreModels, Grounded, Grounder, LearnedStop,
+};
 use ddn_policy::shard::Shard;
 use ddn_policy::trajectory::{
     CollectConfig, TRAJECTORIES_FILE, Trajectory, collect_shard, split_name, write_trajectories,
@@ -119,10 +121,25 @@ pub struct EvalArgs {
     /// `--explore depth=0.01,...`) to take its own stop away.
     #[arg(long)]
     oracle_stop: bool,
+    /// A learned stop (beyond the paper): before each step the --grounding selector, which
+    /// must abstain (`ddn train grounding --abstain`), reads the frame, and where its
+    /// confidence that a right proposal is in view is at least C (0..=1) the agent calls
+    /// Done and names that box; otherwise the agent acts. Give the policy `--done-gate
+    /// never` to leave the stop to the selector alone. Choose C with `ddn validate
+    /// --learned-stop` on validation houses.
+    #[arg(long, value_name = "C", value_parser = parse_probability, conflicts_with = "oracle_stop")]
+    learned_stop: Option<f32>,
+    /// A check on `--agent ddn`'s Done (beyond the paper): where the policy wants Done and
+    /// its gate lets it stand, the Done stands only if the --grounding selector, which must
+    /// abstain, is at least C (0..=1) sure that a right proposal is in view; otherwise the
+    /// agent takes its most likely move. The policy decides when, the selector vetoes;
+    /// --learned-stop is the other way round. Choose C with `ddn validate --stop-check`.
+    #[arg(long, value_name = "C", value_parser = parse_probability)]
+    stop_check: Option<f32>,
     /// The way of acting and the Done gate chosen on validation houses by `ddn validate
     /// --out DIR` (its DIR/choice.json), for the same `--checkpoint` weights; instead of
     /// `--acting` and `--done-gate`.
-    #[arg(long, value_name = "FILE", requires = "checkpoint", conflicts_with_all = ["acting", "done_gate"])]
+    #[arg(long, value_name = "FILE", requires = "checkpoint", conflicts_with_all = ["acting", "done_gate", "learned_stop", "stop_check"])]
     choice: Option<PathBuf>,
     /// A selector run (`ddn train grounding`): every agent names its box at Done with its
     /// trained selector in the Done frame (the paper evaluates every method so). Default:
@@ -264,15 +281,35 @@ fn make_agent(
     stream: u64,
     learned: Option<&Learned>,
     grounder: Option<&Arc<Grounder>>,
-    oracle_stop: bool,
+    stop: Stop<'_>,
 ) -> BoxedAgent {
     let mut inner = own_agent(agent, camera, stream, learned);
-    if oracle_stop {
+    if let Stop::Oracle = stop {
         inner = Box::new(ddn_policy::OracleStop::new(inner));
     }
-    match grounder {
-        Some(g) => Box::new(Grounded::new(inner, g.clone())),
-        None => inner,
+    match (stop, grounder) {
+        (Stop::Learned(s), _) => Box::new(Grounded::with_stop(inner, s)),
+        (_, Some(g)) => Box::new(Grounded::new(inner, g.clone())),
+        (_, None) => inner,
+    }
+}
+
+/// Who may call Done besides the agent itself.
+#[derive(Clone, Copy, Debug)]
+enum Stop<'a> {
+    /// Only the agent.
+    Own,
+    /// The oracle's stop (privileged).
+    Oracle,
+    /// A learned stop (its grounder also names the box).
+    Learned(&'a LearnedStop),
+}
+
+/// A probability in 0..=1.
+pub fn parse_probability(s: &str) -> std::result::Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(v) if (0.0..=1.0).contains(&v) => Ok(v),
+        _ => Err(format!("{s:?} is not a probability in 0..=1")),
     }
 }
 
@@ -327,6 +364,7 @@ fn ddn_models(
     args: &EvalArgs,
     texts: &crate::policy_cmd::SharedTexts<'_>,
     grounder: Option<&Arc<Grounder>>,
+    check: Option<LearnedStop>,
 ) -> Result<Option<(Learned, String)>> {
     let Some(dir) = &args.checkpoint else {
         if matches!(args.agent, AgentArg::Ddn | AgentArg::Explore) {
@@ -379,7 +417,8 @@ fn ddn_models(
             device,
         )?
         .with_done_gate(args.done_gate)
-        .with_context(|| format!("--done-gate for the policy of {}", dir.display()))?,
+        .with_context(|| format!("--done-gate for the policy of {}", dir.display()))?
+        .with_stop_check(check),
     );
     if let Some(config) = args.explore {
         let camera = CameraConfig::with_size(args.size, args.size);
@@ -406,6 +445,9 @@ fn ddn_models(
     if let Some(g) = args.done_gate {
         name = format!("{name} + Done gate ({g})");
     }
+    if let Some(c) = args.stop_check {
+        name = format!("{name} + stop check ({c})");
+    }
     Ok(Some((
         Learned::Ddn((name, models, acting.acting())),
         crate::policy_cmd::checkpoint_fingerprint(dir, &args.weights)?,
@@ -415,9 +457,11 @@ fn ddn_models(
 pub fn eval(mut args: EvalArgs) -> Result<()> {
     let t_start = std::time::Instant::now();
     if let (Some(file), Some(dir)) = (&args.choice, &args.checkpoint) {
-        let (acting, gate) = crate::policy_cmd::Choice::read_for(file, dir, &args.weights)?;
-        args.acting = Some(acting);
+        let (c, gate) = crate::policy_cmd::Choice::read_for(file, dir, &args.weights)?;
+        args.acting = Some(c.acting);
         args.done_gate = gate;
+        args.learned_stop = c.learned_stop;
+        args.stop_check = c.stop_check;
     }
     let dataset = args.dataset.load()?;
     let mut cfg = EpisodeListConfig::new(&dataset);
@@ -473,18 +517,42 @@ pub fn eval(mut args: EvalArgs) -> Result<()> {
         None => None,
     };
     let grounder = grounding.as_ref().map(|(g, _)| g.clone());
-    let ddn = ddn_models(&args, &texts, grounder.as_ref())?;
+    let learned_stop = match (args.learned_stop, &grounder) {
+        (None, _) => None,
+        (Some(_), None) => anyhow::bail!(
+            "--learned-stop C is the confidence of a selector: give --grounding DIR (a run of `ddn train grounding --abstain`)"
+        ),
+        (Some(c), Some(g)) => Some(LearnedStop::new(g.clone(), c).with_context(|| {
+            format!(
+                "--learned-stop with the selector of {}",
+                grounding_dir
+                    .as_ref()
+                    .map_or("--grounding".into(), |d| d.display().to_string())
+            )
+        })?),
+    };
+    let stop = match (&learned_stop, args.oracle_stop) {
+        (Some(s), _) => Stop::Learned(s),
+        (None, true) => Stop::Oracle,
+        (None, false) => Stop::Own,
+    };
+    let check = match (args.stop_check, &grounder) {
+        (None, _) => None,
+        (Some(_), None) => anyhow::bail!(
+            "--stop-check C is the confidence of a selector: give --grounding DIR (a run of `ddn train grounding --abstain`)"
+        ),
+        (Some(c), Some(g)) => Some(
+            LearnedStop::new(g.clone(), c).context("--stop-check with the --grounding selector")?,
+        ),
+    };
+    if check.is_some() && !matches!(args.agent, AgentArg::Ddn) {
+        anyhow::bail!("--stop-check checks the policy's Done: it is for --agent ddn");
+    }
+    let ddn = ddn_models(&args, &texts, grounder.as_ref(), check)?;
     let ddn_ref = ddn.as_ref().map(|(run, _)| run.clone());
-    let name = make_agent(
-        agent_arg,
-        camera,
-        0,
-        ddn_ref.as_ref(),
-        None,
-        args.oracle_stop,
-    )
-    .name()
-    .to_owned();
+    let name = make_agent(agent_arg, camera, 0, ddn_ref.as_ref(), None, stop)
+        .name()
+        .to_owned();
     let caption = match (&grounding, &grounding_dir) {
         (Some((g, fp)), Some(dir)) => format!(
             "Selector at Done: {} on {} ({}, weights {fp}).",
@@ -505,6 +573,13 @@ pub fn eval(mut args: EvalArgs) -> Result<()> {
                 AgentArg::Random => "a random visible object's box, privileged",
             }
         ),
+    };
+    let caption = match &learned_stop {
+        Some(s) => format!(
+            "{caption} Learned stop: Done where the selector's confidence that a right proposal is in view is at least {}.",
+            s.threshold()
+        ),
+        None => caption,
     };
     let mut identity = json!({
         "command": "eval",
@@ -538,6 +613,12 @@ pub fn eval(mut args: EvalArgs) -> Result<()> {
     }
     if args.oracle_stop {
         identity["oracle_stop"] = json!(true);
+    }
+    if let Some(c) = args.learned_stop {
+        identity["learned_stop"] = json!(c);
+    }
+    if let Some(c) = args.stop_check {
+        identity["stop_check"] = json!(c);
     }
     // Only runs with a selector name one, so folders written before selectors resume.
     if let Some((_, fp)) = &grounding {
@@ -596,7 +677,7 @@ pub fn eval(mut args: EvalArgs) -> Result<()> {
             keyed_seed(seed, &e.id),
             ddn_ref.as_ref(),
             grounder.as_ref(),
-            args.oracle_stop,
+            stop,
         )
     };
     let progress = |done: usize, _: usize| pb.set_position(done as u64);
@@ -679,7 +760,7 @@ pub fn eval(mut args: EvalArgs) -> Result<()> {
             &houses,
             camera,
             ddn_ref.as_ref(),
-            grounder.as_ref(),
+            (grounder.as_ref(), stop),
         )?;
     }
     Ok(())
@@ -692,7 +773,7 @@ fn save_episodes(
     houses: &HouseSet,
     camera: CameraConfig,
     learned: Option<&Learned>,
-    grounder: Option<&Arc<Grounder>>,
+    (grounder, stop): (Option<&Arc<Grounder>>, Stop<'_>),
 ) -> Result<()> {
     let dir = run.path("episodes");
     std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
@@ -719,12 +800,12 @@ fn save_episodes(
                         *acting,
                         keyed_seed(0, &e.id),
                     );
-                    record_episode(agent, &mut sim, e, grounder, &gif)?
+                    record_episode(agent, &mut sim, e, grounder, stop, &gif)?
                 }
                 Some(Learned::Explore(name, models)) if !args.oracle_stop => {
                     let agent =
                         ExploreAgent::new(name.clone(), models.clone(), keyed_seed(0, &e.id));
-                    record_episode(agent, &mut sim, e, grounder, &gif)?
+                    record_episode(agent, &mut sim, e, grounder, stop, &gif)?
                 }
                 _ => {
                     let mut agent = make_agent(
@@ -733,7 +814,7 @@ fn save_episodes(
                         keyed_seed(0, &e.id),
                         learned,
                         grounder,
-                        args.oracle_stop,
+                        stop,
                     );
                     let r = rollout(&mut sim, e, &mut agent, 0, true)?;
                     crate::images::write_gif(&gif, &r.frames)?;
@@ -757,18 +838,23 @@ fn record_episode<A: SeesFeatures>(
     sim: &mut ddn_sim_bridge::EmbeddedSim,
     e: &ddn_sim_bridge::Episode,
     grounder: Option<&Arc<Grounder>>,
+    stop: Stop<'_>,
     gif: &std::path::Path,
 ) -> Result<ddn_policy::Rollout> {
     let mut agent = Recorder {
         inner: agent,
         seen: Vec::new(),
     };
-    let r = match grounder {
-        Some(g) => {
+    let r = match (stop, grounder) {
+        (Stop::Learned(s), _) => {
+            let mut grounded = Grounded::with_stop(&mut agent, s);
+            rollout(sim, e, &mut grounded, 0, true)?
+        }
+        (_, Some(g)) => {
             let mut grounded = Grounded::new(&mut agent, g.clone());
             rollout(sim, e, &mut grounded, 0, true)?
         }
-        None => rollout(sim, e, &mut agent, 0, true)?,
+        (_, None) => rollout(sim, e, &mut agent, 0, true)?,
     };
     let frames = r
         .frames

@@ -20,7 +20,7 @@ use ddn_metrics::{Judge, Setting};
 use ddn_policy::eval::{EpisodeListConfig, HouseSet, make_episode_lists};
 use ddn_policy::learned::grounding::{
     ExampleSpec, FramePoint, GroundingFrame, done_points, example_shape, grounding_examples,
-    policy_done_points,
+    policy_done_points, policy_walk_points,
 };
 use ddn_policy::learned::prepare::draw_episodes;
 use ddn_policy::learned::{DdnModels, Grounder, Proposals, StepEncoder};
@@ -60,6 +60,10 @@ pub struct GroundingArgs {
     /// their jitters are used.
     #[arg(long, value_name = "DIR")]
     policy: Option<PathBuf>,
+    /// Which weights of the --policy run drive (best, bc-best, dagger-N-best): those of
+    /// the agent the selector will serve.
+    #[arg(long, default_value = "best", value_parser = crate::eval_cmd::parse_weights)]
+    policy_weights: String,
     /// Where the proposals come from: the front end's boxes (the method), or the true boxes
     /// of the objects in view embedded by its head (`segmentation`, privileged: the bound
     /// with perfect boxes; an evaluation with such a selector is starred).
@@ -76,6 +80,21 @@ pub struct GroundingArgs {
     /// Poses jittered around each expert's final pose by one or two random moves (0..=10).
     #[arg(long, default_value_t = 2, value_parser = RangedU64ValueParser::<usize>::new().range(0..=10))]
     jitter: usize,
+    /// Train a selector that abstains (beyond the paper): one more output, "none of these",
+    /// learned on every training frame, those where Done fails or no proposal is right
+    /// too. Its confidence is then the probability that a right proposal is in view, and
+    /// `ddn eval --learned-stop C` lets it decide when to call Done. With --policy, its
+    /// epoch is chosen on the frames of the policy's walks in validation houses.
+    #[arg(long)]
+    abstain: bool,
+    /// Training episodes the --policy run walks with its own stop taken away (its Done
+    /// gate `never`), whose frames teach an abstaining selector the walk a learned stop is
+    /// put on (0..=100000; with --abstain and --policy).
+    #[arg(long, default_value_t = 0, value_parser = RangedU64ValueParser::<usize>::new().range(0..=100_000))]
+    walk_episodes: usize,
+    /// Keep every S-th pose of each walk (1..=100).
+    #[arg(long, default_value_t = 4, value_parser = RangedU64ValueParser::<usize>::new().range(1..=100))]
+    walk_every: usize,
     /// Training episodes the --policy run drives for its own Done poses (1..=100000).
     #[arg(long, default_value_t = 400, value_parser = RangedU64ValueParser::<usize>::new().range(1..=100_000))]
     policy_episodes: usize,
@@ -230,6 +249,12 @@ fn check_fits(
     Ok(())
 }
 
+/// Validation-house episodes walked by the --policy run for an abstaining selector's
+/// validation frames (the first of the validation draw).
+const VAL_WALKS: usize = 100;
+/// The set of those frames.
+const VAL_WALK_SET: &str = "val-walk";
+
 /// A named set of frame points and the houses they are in.
 struct PointSet<'a> {
     name: String,
@@ -267,8 +292,10 @@ struct PointsFile {
 }
 
 /// Draws the episodes of every set and the points where Done succeeds in them: training
-/// (expert final poses, jitters, the policy's Done poses), validation (final poses and one
-/// jitter each) and each setting of the test lists (final poses).
+/// (expert final poses, jitters, the policy's Done poses, and for an abstaining selector the
+/// policy's walks), validation (final poses and one jitter each), each setting of the test
+/// lists (final poses), and for an abstaining selector with a policy the policy's walks in
+/// validation houses ([`VAL_WALK_SET`]).
 fn draw_points(
     args: &GroundingArgs,
     dataset: &ddn_dataset::Dataset,
@@ -300,6 +327,7 @@ fn draw_points(
     )?;
     let lists = make_episode_lists(dataset, list_cfg, test_houses)?;
     let mut train_points = done_points(&train_eps, train_houses, args.jitter, args.seed)?;
+    let mut val_walk = None;
     if let Some(dir) = &args.policy {
         let policy_eps = draw_episodes(
             dataset,
@@ -311,8 +339,32 @@ fn draw_points(
             "policy",
             "grounding-policy",
         )?;
-        let (pspec, penc, policy) = load_agent(dir, "best", text, device)?;
-        let table = demand_table(text, policy_eps.iter().map(|e| e.demand.as_str()))?;
+        let (pspec, penc, policy) = load_agent(dir, &args.policy_weights, text, device)?;
+        let walk_eps = if args.abstain {
+            draw_episodes(
+                dataset,
+                train_houses,
+                HouseSplit::Train,
+                args.houses,
+                args.walk_episodes.max(1),
+                args.seed,
+                "walk",
+                "grounding-walk",
+            )?
+            .into_iter()
+            .take(args.walk_episodes)
+            .collect()
+        } else {
+            Vec::new()
+        };
+        let table = demand_table(
+            text,
+            policy_eps
+                .iter()
+                .chain(&walk_eps)
+                .chain(val_eps.iter().take(VAL_WALKS))
+                .map(|e| e.demand.as_str()),
+        )?;
         let models = Arc::new(DdnModels::new(
             penc,
             pspec.boxes,
@@ -330,6 +382,28 @@ fn draw_points(
             t.elapsed().as_secs_f64()
         );
         train_points.extend(own);
+        if args.abstain {
+            let t = Instant::now();
+            let walks =
+                policy_walk_points(&walk_eps, train_houses, camera, &models, args.walk_every)?;
+            let val_walks = policy_walk_points(
+                &val_eps[..VAL_WALKS.min(val_eps.len())],
+                val_houses,
+                camera,
+                &models,
+                args.walk_every,
+            )?;
+            note!(
+                "the policy walked {} training and {} validation episodes without its stop: {} and {} poses ({:.1} s)",
+                walk_eps.len(),
+                VAL_WALKS.min(val_eps.len()),
+                walks.len(),
+                val_walks.len(),
+                t.elapsed().as_secs_f64()
+            );
+            train_points.extend(walks);
+            val_walk = Some(val_walks);
+        }
     }
     let mut sets = vec![
         ("train".to_owned(), 0, train_points),
@@ -351,6 +425,9 @@ fn draw_points(
             2,
             done_points(&eps, test_houses, 0, args.seed)?,
         ));
+    }
+    if let Some(points) = val_walk {
+        sets.push((VAL_WALK_SET.to_owned(), 1, points));
     }
     Ok(sets)
 }
@@ -389,6 +466,12 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
         proposals: args.proposals,
     };
     let proposals = args.proposals.proposals();
+    if args.walk_episodes > 0 && !(args.abstain && args.policy.is_some()) {
+        bail!(
+            "--walk-episodes {} walks the --policy run for an abstaining selector's frames: give --abstain and --policy DIR too",
+            args.walk_episodes
+        );
+    }
     if let Some(dir) = &args.policy
         && !dir.join(AGENT_FILE).exists()
     {
@@ -408,13 +491,14 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
     let policy_fp = args
         .policy
         .as_ref()
-        .map(|d| crate::policy_cmd::checkpoint_fingerprint(d, "best"))
+        .map(|d| crate::policy_cmd::checkpoint_fingerprint(d, &args.policy_weights))
         .transpose()?;
     let model = VgConfig {
         d_model: args.width,
         ffn_dim: 2 * args.width,
         dropout: args.dropout,
         box_depth: args.box_depth,
+        abstain: args.abstain,
         ..VgConfig::quick(
             encoder.front_end().dim(),
             encoder.slot_dim(),
@@ -431,6 +515,10 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
         seed: args.seed,
     };
     train_cfg.validate()?;
+    // Only an abstaining selector with a policy walks it, and only its identity names the
+    // walks, so folders written before the option resume.
+    let walks = (args.abstain && args.policy.is_some())
+        .then_some(json!([args.walk_episodes, args.walk_every]));
     let inputs = json!({
         "perception": perception_fp,
         "attribute": attribute_fp,
@@ -440,20 +528,21 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
         "seed": args.seed,
         "proposals": args.proposals,
     });
-    check_identity(
-        &out,
-        &json!({
-            "command": "train grounding",
-            "ddn_version": env!("CARGO_PKG_VERSION"),
-            "inputs": inputs,
-            "policy": policy_fp,
-            "episodes": [args.episodes, args.houses, args.jitter, args.policy_episodes],
-            "val_episodes": args.val_episodes,
-            "test_episodes": args.test_episodes,
-            "model": model,
-            "training": train_cfg,
-        }),
-    )?;
+    let mut identity = json!({
+        "command": "train grounding",
+        "ddn_version": env!("CARGO_PKG_VERSION"),
+        "inputs": inputs,
+        "policy": policy_fp,
+        "episodes": [args.episodes, args.houses, args.jitter, args.policy_episodes],
+        "val_episodes": args.val_episodes,
+        "test_episodes": args.test_episodes,
+        "model": model,
+        "training": train_cfg,
+    });
+    if let Some(w) = &walks {
+        identity["walks"] = w.clone();
+    }
+    check_identity(&out, &identity)?;
     write_atomic(
         &out.join(GROUNDING_FILE),
         &serde_json::to_string_pretty(&spec)?,
@@ -477,14 +566,17 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
     let houses = [&train_houses, &val_houses, &test_houses];
     // The points are cached: drawing the episodes and the policy's rollouts are most of
     // this stage's time, and a resumed run needs the same points.
-    let points_id = json!({
+    let mut points_id = json!({
         "inputs": inputs,
         "policy": policy_fp,
         "episodes": [args.episodes, args.houses, args.jitter, args.policy_episodes],
         "val_episodes": args.val_episodes,
         "test_episodes": args.test_episodes,
-    })
-    .to_string();
+    });
+    if let Some(w) = &walks {
+        points_id["walks"] = w.clone();
+    }
+    let points_id = points_id.to_string();
     let points_file = out.join("examples").join("points.json");
     let cached: Option<PointsFile> = std::fs::read_to_string(&points_file)
         .ok()
@@ -526,7 +618,11 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
         proposals,
         judge: &judge,
         box_depth: args.box_depth,
+        keep_failures: false,
     };
+    // An abstaining selector learns "none" from the training frames where Done fails, and
+    // is validated on the walks' frames, failures and all.
+    let keeps = |name: &str| (args.abstain && name == "train") || name == VAL_WALK_SET;
     let examples_dir = out.join("examples");
     std::fs::create_dir_all(&examples_dir)
         .with_context(|| format!("cannot create {}", examples_dir.display()))?;
@@ -538,7 +634,15 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
         if args.box_depth {
             identity["box_depth"] = json!(true);
         }
+        let keep_failures = keeps(&set.name);
+        if keep_failures {
+            identity["keep_failures"] = json!(true);
+        }
         let identity = identity.to_string();
+        let spec = ExampleSpec {
+            keep_failures,
+            ..spec
+        };
         let path = examples_dir.join(format!("{}.safetensors", set.name));
         let examples = if path.exists() {
             ExampleSet::load(&path, &identity)?
@@ -556,25 +660,51 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
             s.save(&path, &identity)?;
             s
         };
-        note!(
-            "{}: {} points, {} frames where Done succeeds, {} with a proposal that matches",
-            set.name,
-            set.points.len(),
-            examples.examples.len(),
-            examples.positive_frames()
-        );
+        if keep_failures {
+            note!(
+                "{}: {} frames, {} with a proposal that matches",
+                set.name,
+                examples.examples.len(),
+                examples.positive_frames()
+            );
+        } else {
+            note!(
+                "{}: {} points, {} frames where Done succeeds, {} with a proposal that matches",
+                set.name,
+                set.points.len(),
+                examples.examples.len(),
+                examples.positive_frames()
+            );
+        }
         built.push((identity, examples));
     }
     let examples_s = t_examples.elapsed().as_secs_f64();
 
     // Training, validated after every epoch; the best validation accuracy is kept.
-    let (train_id, train_set) = &built[0];
+    // What the sets hold, counted before the training set moves into the trainer.
+    let counts: Vec<(usize, usize)> = built
+        .iter()
+        .map(|(_, e)| (e.examples.len(), e.positive_frames()))
+        .collect();
+    let train_id = built[0].0.clone();
+    let train_set = std::mem::replace(&mut built[0].1, ExampleSet::new(shape, Vec::new())?);
     let val_set = &built[1].1;
+    let walk_set = sets
+        .iter()
+        .position(|s| s.name == VAL_WALK_SET)
+        .map(|i| &built[i].1);
+    // An abstaining selector with validation walks is chosen by its loss on them (lower is
+    // better); any other by its selection accuracy given a navigation success.
+    let by_stop = args.abstain && walk_set.is_some();
+    let merit = |v: &ddn_grounding::vg::VgValidation| match v.stop_loss {
+        Some(l) if by_stop => -l,
+        _ => v.accuracy,
+    };
     let mut trainer = VgTrainer::new(
         &model,
         train_cfg.clone(),
         train_set,
-        hash_hex(train_id),
+        hash_hex(&train_id),
         &device,
     )?;
     let ckpt = out.join("checkpoint.safetensors");
@@ -599,17 +729,21 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
         let best = trainer
             .validation()
             .iter()
-            .map(|v| v.accuracy)
+            .map(merit)
             .fold(f32::NEG_INFINITY, f32::max);
-        let v = trainer.validate(val_set)?;
-        if v.accuracy > best {
+        let v = trainer.validate(val_set, walk_set)?;
+        if merit(&v) > best {
             trainer.save_model(&out.join(VG_BEST))?;
         }
         val_s += tv.elapsed().as_secs_f64();
+        let stop = match (v.stop_loss, v.stop_accuracy) {
+            (Some(l), Some(a)) => format!(", on validation walks loss {l:.3} accuracy {a:.3}"),
+            _ => String::new(),
+        };
         crate::args::note_above(
             &pb,
             format_args!(
-                "epoch {}: train loss {:.3}, validation loss {:.3}, validation selection accuracy {:.3}",
+                "epoch {}: train loss {:.3}, validation loss {:.3}, validation selection accuracy {:.3}{stop}",
                 v.epoch, e.loss, v.loss, v.accuracy
             ),
         );
@@ -644,13 +778,40 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
     // Scores of the best weights on validation and on the test lists.
     let best = load_vg(&out.join(VG_BEST), &device)?;
     let mut rows = Vec::new();
-    for (set, (_, examples)) in sets.iter().zip(&built).skip(1) {
+    for (set, (_, examples)) in sets
+        .iter()
+        .zip(&built)
+        .skip(1)
+        .filter(|(s, _)| s.name != VAL_WALK_SET)
+    {
         rows.push((
             set.name.clone(),
             selection_scores(Some(&best), examples, &device)?,
         ));
     }
-    let md = scores_markdown(&rows);
+    let mut md = scores_markdown(&rows);
+    // An abstaining selector's stop on the validation walks: at each threshold, the share
+    // of frames where it would call Done, and of those how many hold a right proposal.
+    let stop_rows = match walk_set {
+        Some(w) if args.abstain => {
+            let p = ddn_grounding::vg::stop_probabilities(&best, w, &device)?;
+            let right: Vec<bool> = w.examples.iter().map(|e| e.has_positive()).collect();
+            let rows = stop_table(&p, &right);
+            md.push_str(&format!(
+                "\nThe learned stop on {} frames of the policy's walks in validation houses ({} with a right proposal):\n\n| threshold | frames at or above | precision | recall |\n|---:|---:|---:|---:|\n",
+                p.len(),
+                right.iter().filter(|r| **r).count()
+            ));
+            for r in &rows {
+                md.push_str(&format!(
+                    "| {} | {:.3} | {:.3} | {:.3} |\n",
+                    r.threshold, r.share, r.precision, r.recall
+                ));
+            }
+            Some(rows)
+        }
+        _ => None,
+    };
     out_raw!("{md}");
     let uu = sets
         .iter()
@@ -681,8 +842,9 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
     )?;
     let doc = json!({
         "selection_given_navigation_success": rows.iter().map(|(n, s)| json!({"set": n, "scores": s})).collect::<Vec<_>>(),
+        "stop_on_validation_walks": stop_rows,
         "training_frames": trainer.frames(),
-        "frames": built.iter().zip(&sets).map(|((_, e), s)| json!({"set": s.name, "points": s.points.len(), "done_succeeds": e.examples.len(), "with_matching_proposal": e.positive_frames()})).collect::<Vec<_>>(),
+        "frames": counts.iter().zip(&sets).map(|((n, p), s)| json!({"set": s.name, "points": s.points.len(), "done_succeeds": n, "with_matching_proposal": p})).collect::<Vec<_>>(),
         "points_s": points_s,
         "examples_s": examples_s,
         "training_s": train_s,
@@ -697,6 +859,42 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
         out.display()
     );
     Ok(())
+}
+
+/// One threshold of a learned stop on a set of frames.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+struct StopRow {
+    threshold: f32,
+    /// The share of frames whose confidence is at least the threshold.
+    share: f32,
+    /// Of those, the share with a right proposal.
+    precision: f32,
+    /// Of the frames with a right proposal, the share at or above the threshold.
+    recall: f32,
+}
+
+/// A learned stop's [`StopRow`]s at fixed thresholds, from each frame's confidence `p`
+/// and whether it holds a right proposal.
+fn stop_table(p: &[f32], right: &[bool]) -> Vec<StopRow> {
+    let positives = right.iter().filter(|r| **r).count();
+    [0.3f32, 0.5, 0.7, 0.8, 0.9, 0.95]
+        .into_iter()
+        .map(|threshold| {
+            let above: Vec<bool> = p
+                .iter()
+                .zip(right)
+                .filter(|(p, _)| **p >= threshold)
+                .map(|(_, r)| *r)
+                .collect();
+            let hits = above.iter().filter(|r| **r).count();
+            StopRow {
+                threshold,
+                share: above.len() as f32 / p.len().max(1) as f32,
+                precision: hits as f32 / above.len().max(1) as f32,
+                recall: hits as f32 / positives.max(1) as f32,
+            }
+        })
+        .collect()
 }
 
 /// The selection-accuracy table (percent of frames where Done succeeds).

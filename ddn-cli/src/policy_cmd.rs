@@ -1616,9 +1616,20 @@ pub struct ValidateArgs {
     #[arg(long, value_name = "CONFIG")]
     explore: Vec<ddn_policy::learned::ExploreConfig>,
     /// A selector run (`ddn train grounding`) whose pick's confidence the explorer's `vg=`
-    /// tests (with --agent explore).
+    /// tests (with --agent explore), or whose confidence --learned-stop reads.
     #[arg(long, value_name = "DIR")]
     grounding: Option<PathBuf>,
+    /// Learned stops to compare (repeatable, with --grounding DIR of an abstaining
+    /// selector): `none`, or the confidence C in 0..=1 at which the selector calls Done,
+    /// as `ddn eval --learned-stop` takes it. Each way of acting and gate runs with each
+    /// (give the policy `--done-gate never` to leave the stop to the selector alone).
+    #[arg(long, value_name = "C", value_parser = parse_stop)]
+    learned_stop: Vec<Option<f32>>,
+    /// Stop checks to compare (repeatable, with --grounding DIR of an abstaining
+    /// selector): `none`, or the confidence C the selector needs for the policy's Done to
+    /// stand, as `ddn eval --stop-check` takes it. Each row above runs with each.
+    #[arg(long, value_name = "C", value_parser = parse_stop)]
+    stop_check: Vec<Option<f32>>,
     /// Frame size of the camera, square (16..=1024).
     #[arg(long, default_value_t = 300, value_parser = RangedU64ValueParser::<u32>::new().range(crate::eval_cmd::SIZES))]
     size: u32,
@@ -1657,8 +1668,15 @@ pub struct Choice {
     /// weights.
     pub weights_fingerprint: String,
     pub acting: ActingArg,
-    /// `score=S[,depth=D][,p=P]`, or None: no gate.
+    /// `score=S[,depth=D][,p=P]` or `never`, or None: no gate.
     pub done_gate: Option<String>,
+    /// The learned stop's threshold (`ddn eval --learned-stop`), or None: no learned stop.
+    /// Choices written before it existed have none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub learned_stop: Option<f32>,
+    /// The stop check's threshold (`ddn eval --stop-check`), or None.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stop_check: Option<f32>,
     pub validation_nsr: f64,
     pub episodes: usize,
     pub seed: u64,
@@ -1670,7 +1688,7 @@ impl Choice {
         path: &Path,
         dir: &Path,
         weights: &str,
-    ) -> Result<(ActingArg, Option<ddn_policy::learned::DoneGate>)> {
+    ) -> Result<(Choice, Option<ddn_policy::learned::DoneGate>)> {
         let text = std::fs::read_to_string(path)
             .with_context(|| format!("cannot read the choice {}", path.display()))?;
         let c: Choice = serde_json::from_str(&text).with_context(|| {
@@ -1698,7 +1716,16 @@ impl Choice {
                 dir.display()
             );
         }
-        Ok((c.acting, gate))
+        Ok((c, gate))
+    }
+}
+
+/// `none` or a learned stop's threshold.
+fn parse_stop(s: &str) -> std::result::Result<Option<f32>, String> {
+    if s == "none" {
+        Ok(None)
+    } else {
+        crate::eval_cmd::parse_probability(s).map(Some)
     }
 }
 
@@ -1752,59 +1779,118 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
             t0,
         );
     }
-    if !args.explore.is_empty() || args.grounding.is_some() {
-        bail!("--explore and --grounding are for --agent explore");
+    if !args.explore.is_empty() {
+        bail!("--explore is for --agent explore");
     }
+    let stops = if args.learned_stop.is_empty() {
+        vec![None]
+    } else {
+        args.learned_stop.clone()
+    };
+    let checks = if args.stop_check.is_empty() {
+        vec![None]
+    } else {
+        args.stop_check.clone()
+    };
+    let wants_selector = stops.iter().chain(&checks).any(Option::is_some);
+    let grounder = match (&args.grounding, wants_selector) {
+        (Some(dir), true) => Some(crate::grounding_cmd::load_grounder(dir, &texts, &device)?.0),
+        (None, false) => None,
+        (Some(_), false) => {
+            bail!(
+                "--grounding is for --agent explore, or for the policy with --learned-stop C or --stop-check C"
+            )
+        }
+        (None, true) => {
+            bail!(
+                "--learned-stop C and --stop-check C need --grounding DIR, an abstaining selector"
+            )
+        }
+    };
+    let learned = |c: &Option<f32>| match (c, &grounder) {
+        (Some(c), Some(g)) => Ok(Some(ddn_policy::learned::LearnedStop::new(g.clone(), *c)?)),
+        _ => Ok(None),
+    };
+    let checks: Vec<Option<ddn_policy::learned::LearnedStop>> =
+        checks.iter().map(learned).collect::<Result<_>>()?;
+    let stops: Vec<Option<ddn_policy::learned::LearnedStop>> =
+        stops.iter().map(learned).collect::<Result<_>>()?;
     let gates = if args.done_gate.is_empty() {
         vec![None]
     } else {
         args.done_gate.clone()
     };
-    // One set of models per gate (they share the encoder's and policy's weights).
-    let gated: Vec<(Option<ddn_policy::learned::DoneGate>, Arc<DdnModels>)> = gates
+    // One set of models per gate and check (they share the encoder's and policy's weights).
+    let gated: Vec<(
+        Option<ddn_policy::learned::DoneGate>,
+        Option<f32>,
+        Arc<DdnModels>,
+    )> = gates
         .iter()
-        .map(|&g| Ok((g, Arc::new(models.clone().with_done_gate(g)?))))
+        .flat_map(|&g| checks.iter().map(move |c| (g, c)))
+        .map(|(g, c)| {
+            let m = models.clone().with_done_gate(g)?.with_stop_check(c.clone());
+            Ok((g, c.as_ref().map(|c| c.threshold()), Arc::new(m)))
+        })
         .collect::<Result<_>>()?;
     let camera = CameraConfig::with_size(args.size, args.size);
     out!(
-        "| {} ({}) acting | Done gate | validation NSR | Done called | mean steps | MoveAhead | turns | looks | blocked moves | repeated blocks | positions | longest stay |",
+        "| {} ({}) acting | Done gate | stop check | learned stop | validation NSR | Done called | mean steps | MoveAhead | turns | looks | blocked moves | repeated blocks | positions | longest stay |",
         spec.name,
         args.weights
     );
-    out!("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+    out!("|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     let actings = if args.acting.is_empty() {
         vec![ActingArg::Greedy, ActingArg::Sample, ActingArg::SampleMoves]
     } else {
         args.acting.clone()
     };
     let mut rows = Vec::new();
-    let mut best: Option<(f64, ActingArg, Option<String>)> = None;
-    for (acting, (gate, models)) in actings
+    // NSR, acting, gate, learned stop and stop check of the best row so far.
+    type Best = (f64, ActingArg, Option<String>, Option<f32>, Option<f32>);
+    let mut best: Option<Best> = None;
+    for ((acting, (gate, check, models)), stop) in actings
         .iter()
         .flat_map(|a| gated.iter().map(move |g| (a, g)))
+        .flat_map(|ag| stops.iter().map(move |s| (ag, s)))
     {
-        let (nsr, rollouts) = closed_loop_rollouts(&eps, &houses, camera, |e| {
+        let agent = |e: &ddn_sim_bridge::Episode| {
             DdnAgent::with_acting(
                 spec.name.clone(),
                 models.clone(),
                 acting.acting(),
                 ddn_dataset::hash::keyed_seed(0, &e.id),
             )
-        })?;
+        };
+        let (nsr, rollouts) = match stop {
+            Some(s) => closed_loop_rollouts(&eps, &houses, camera, |e| {
+                ddn_policy::learned::Grounded::with_stop(agent(e), s)
+            })?,
+            None => closed_loop_rollouts(&eps, &houses, camera, agent)?,
+        };
         let gate_str = gate.map(|g| g.to_string());
+        let threshold = stop.as_ref().map(|s| s.threshold());
         // The f32 share as its shortest decimal (0.05, not 0.0500000007).
         let nsr: f64 = nsr.to_string().parse().unwrap_or(f64::from(nsr));
-        if best.as_ref().is_none_or(|(b, _, _)| nsr > *b) {
-            best = Some((nsr, *acting, gate_str.clone()));
+        if best.as_ref().is_none_or(|(b, ..)| nsr > *b) {
+            best = Some((nsr, *acting, gate_str.clone(), threshold, *check));
         }
         let gate = gate_str.unwrap_or_else(|| "none".to_owned());
+        let stop_str = threshold.map_or("none".to_owned(), |c| c.to_string());
+        let check_str = check.map_or("none".to_owned(), |c| c.to_string());
         let (mut row, cells) = validation_row(nsr, &rollouts);
         row["acting"] = json!(acting);
         row["done_gate"] = json!(gate);
+        if let Some(c) = threshold {
+            row["learned_stop"] = json!(c);
+        }
+        if let Some(c) = check {
+            row["stop_check"] = json!(c);
+        }
         rows.push(row);
-        out!("| {acting:?} | {gate} | {cells}");
+        out!("| {acting:?} | {gate} | {check_str} | {stop_str} | {cells}");
     }
-    if let (Some(dir), Some((nsr, acting, gate))) = (&args.out, best) {
+    if let (Some(dir), Some((nsr, acting, gate, learned_stop, stop_check))) = (&args.out, best) {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
         let choice = Choice {
             checkpoint: args.checkpoint.display().to_string(),
@@ -1812,6 +1898,8 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
             weights_fingerprint: checkpoint_fingerprint(&args.checkpoint, &args.weights)?,
             acting,
             done_gate: gate,
+            learned_stop,
+            stop_check,
             validation_nsr: nsr,
             episodes: eps.len(),
             seed: args.seed,
@@ -1833,9 +1921,12 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
             &serde_json::to_string_pretty(&choice)?,
         )?;
         note!(
-            "chose {:?} acting, Done gate {} (validation NSR {nsr:.3}): {}",
+            "chose {:?} acting, Done gate {}, learned stop {} (validation NSR {nsr:.3}): {}",
             acting,
             choice.done_gate.as_deref().unwrap_or("none"),
+            choice
+                .learned_stop
+                .map_or("none".to_owned(), |c| c.to_string()),
             dir.join("choice.json").display()
         );
     }
@@ -1891,6 +1982,11 @@ fn validate_explorer(
     if args.explore.is_empty() {
         bail!(
             "--agent explore needs at least one --explore CONFIG (e.g. --explore score=0.7,depth=1.5,approach=0.6)"
+        );
+    }
+    if !args.learned_stop.is_empty() || !args.stop_check.is_empty() {
+        bail!(
+            "--learned-stop and --stop-check are for the policy; the explorer's own selector test is --explore vg=C"
         );
     }
     if !args.acting.is_empty() || !args.done_gate.is_empty() {

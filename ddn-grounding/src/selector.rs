@@ -133,7 +133,8 @@ pub struct Selection {
     pub index: usize,
     /// Its box, in the frame's pixels.
     pub bbox: BBox,
-    /// How sure the selector is: a probability for a classifier, the attribute score for
+    /// How sure the selector is: a probability for a classifier (for one that abstains,
+    /// the probability that some proposal is right), the attribute score for
     /// [`AttributeArgmax`].
     pub confidence: f32,
 }
@@ -145,6 +146,14 @@ pub trait Selector: Send + Sync {
 
     /// The chosen proposal, or None when there are no proposals.
     fn select(&self, candidates: &Candidates<'_>) -> Result<Option<Selection>>;
+
+    /// Whether its confidence is the probability that some proposal is right, learned
+    /// against frames where none is (a selector that can abstain; see
+    /// [`VgConfig::abstain`](crate::vg::VgConfig::abstain)): such a confidence can decide
+    /// when to call Done. False by default.
+    fn abstains(&self) -> bool {
+        false
+    }
 }
 
 impl<S: Selector + ?Sized> Selector for std::sync::Arc<S> {
@@ -153,6 +162,9 @@ impl<S: Selector + ?Sized> Selector for std::sync::Arc<S> {
     }
     fn select(&self, candidates: &Candidates<'_>) -> Result<Option<Selection>> {
         (**self).select(candidates)
+    }
+    fn abstains(&self) -> bool {
+        (**self).abstains()
     }
 }
 

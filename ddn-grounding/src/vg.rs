@@ -14,8 +14,19 @@
 //!
 //! Frames where no proposal matches are left out of training: no choice is right there, a
 //! navigation success with such a frame fails SSR whatever is chosen, and an abstain
-//! output would gain nothing (the agent must name a box at Done). They stay in the
-//! evaluation sets, so [`SelectionScores`] is the accuracy given a navigation success.
+//! output would gain nothing when the agent has already decided to call Done (it must
+//! name a box). They stay in the evaluation sets, so [`SelectionScores`] is the accuracy
+//! given a navigation success.
+//!
+//! **Abstaining (beyond the paper).** With [`VgConfig::abstain`] the model has one more
+//! output, "none of these", a logit read from the CLS output, in the same softmax as the
+//! proposals. It is trained on every frame: where a proposal is right its mass goes to the
+//! right proposals, elsewhere (no satisfying object in range, or none of the boxes on one)
+//! to "none". One minus the probability of "none" is then the probability that Done here
+//! succeeds with a right box, which makes the selector a learned stop: trained on the
+//! frames of the policy's own walks, it tells the agent *when* to call Done, not only
+//! which box to name (`ddn eval --learned-stop`). Its choice is still the most likely
+//! proposal, so at a Done it names a box as every selector does.
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -70,6 +81,11 @@ pub struct VgConfig {
     /// within 1.5 m. Off in configurations written before it existed.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub box_depth: bool,
+    /// Whether the model also scores "none of these" (see the [module docs](self)): its
+    /// logits have k + 1 columns, the last for none, and its confidence is one minus the
+    /// probability of none. Off in configurations written before it existed.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub abstain: bool,
 }
 
 impl VgConfig {
@@ -94,7 +110,13 @@ impl VgConfig {
             ffn_dim: 128,
             dropout: 0.1,
             box_depth: false,
+            abstain: false,
         }
+    }
+
+    /// Columns of the logits: k, and one more for "none" when the model abstains.
+    pub fn outputs(&self) -> usize {
+        self.k + usize::from(self.abstain)
     }
 
     /// Width of a proposal token's input: embedding, attribute feature, box, objectness,
@@ -157,6 +179,8 @@ pub struct VgModel {
     ln: LayerNorm,
     query: Linear,
     key: Linear,
+    /// The "none of these" logit from the CLS output (abstaining models only).
+    none: Option<Linear>,
 }
 
 impl VgModel {
@@ -184,6 +208,11 @@ impl VgModel {
         let ln = LayerNorm::new(s.pp("ln"), d)?;
         let query = Linear::new(s.pp("query"), d, d, rng)?;
         let key = Linear::new(s.pp("key"), d, d, rng)?;
+        let none = if cfg.abstain {
+            Some(Linear::new(s.pp("none"), d, 1, rng)?)
+        } else {
+            None
+        };
         Ok(VgModel {
             cfg: cfg.clone(),
             token1,
@@ -195,6 +224,7 @@ impl VgModel {
             ln,
             query,
             key,
+            none,
         })
     }
 
@@ -214,7 +244,8 @@ impl VgModel {
         &self.cfg
     }
 
-    /// Proposal logits (n, k), empty slots at −1e9; dropout masks from `rng` when training.
+    /// Proposal logits (n, k), empty slots at −1e9, and for an abstaining model a last
+    /// column for "none" ((n, k + 1)); dropout masks from `rng` when training.
     pub fn logits<R: Rng + ?Sized>(&self, b: &VgBatch, mut rng: Option<&mut R>) -> Result<Tensor> {
         let (n, k, w) = b.tokens.dims3()?;
         if k != self.cfg.k || w != self.cfg.token_dim() {
@@ -243,7 +274,35 @@ impl VgModel {
         let keys = self.key.forward(&x.narrow(1, 3, k)?)?; // (n, k, d)
         let logits =
             (keys.matmul(&q.transpose(1, 2)?.contiguous()?)?.squeeze(2)? / (d as f64).sqrt())?;
-        Ok(logits.broadcast_add(&((mask - 1.0)? * -MASKED)?)?)
+        let logits = logits.broadcast_add(&((mask - 1.0)? * -MASKED)?)?;
+        match &self.none {
+            Some(none) => {
+                let z = none.forward(&x.narrow(1, 0, 1)?.squeeze(1)?)?; // (n, 1)
+                Ok(Tensor::cat(&[&logits, &z], 1)?)
+            }
+            None => Ok(logits),
+        }
+    }
+
+    /// The targets of [`selection_loss`] for frames whose right proposals are `positives`
+    /// ((n, k) of 0/1): the flags themselves, and for an abstaining model a last column
+    /// that is 1 where no proposal is right ((n, k + 1)).
+    pub fn targets(&self, positives: &Tensor) -> Result<Tensor> {
+        if !self.cfg.abstain {
+            return Ok(positives.clone());
+        }
+        let none = (1.0 - positives.max_keepdim(1)?)?;
+        Ok(Tensor::cat(&[positives, &none], 1)?)
+    }
+
+    /// Whether choosing column `i` of the logits is right for example `e`: a right
+    /// proposal, or "none" (column k) where no proposal is right.
+    pub fn is_right(&self, e: &GroundingExample, i: usize) -> bool {
+        if self.cfg.abstain && i == self.cfg.k {
+            !e.has_positive()
+        } else {
+            e.is_right(i)
+        }
     }
 }
 
@@ -279,12 +338,27 @@ impl Selector for VgModel {
             .flatten_all()?
             .to_vec1()?;
         let n = c.len().min(cfg.k);
+        if cfg.abstain {
+            // The proposals and "none" in one softmax; the choice is the likeliest proposal.
+            let mut z = logits[..n].to_vec();
+            z.push(logits[cfg.k]);
+            let p = softmax(&z);
+            return Ok(argmax(&p[..n]).map(|i| Selection {
+                index: i,
+                bbox: c.percept.proposals[i].bbox,
+                confidence: 1.0 - p[n],
+            }));
+        }
         let p = softmax(&logits[..n]);
         Ok(argmax(&p).map(|i| Selection {
             index: i,
             bbox: c.percept.proposals[i].bbox,
             confidence: p[i],
         }))
+    }
+
+    fn abstains(&self) -> bool {
+        self.cfg.abstain
     }
 }
 
@@ -302,7 +376,8 @@ fn logsumexp(x: &Tensor) -> Result<Tensor> {
 }
 
 /// Per frame, −log of the probability mass the logits (n, k) put on the right proposals
-/// (`positives`, (n, k) of 0/1): (n,). Every frame needs a positive.
+/// (`positives`, (n, k) of 0/1): (n,). Every frame needs a positive (for an abstaining
+/// model, [`VgModel::targets`] gives every frame one).
 pub fn selection_loss(logits: &Tensor, positives: &Tensor) -> Result<Tensor> {
     let pos = (logits + ((positives - 1.0)? * -MASKED)?)?;
     Ok((logsumexp(logits)? - logsumexp(&pos)?)?)
@@ -587,6 +662,15 @@ pub struct VgValidation {
     pub loss: f32,
     /// Selection accuracy on all validation frames (given a navigation success).
     pub accuracy: f32,
+    /// For an abstaining model given the frames of validation walks: the mean loss over
+    /// all of them, "none" the target where no proposal is right (what the epoch of such
+    /// a model is chosen by).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stop_loss: Option<f32>,
+    /// On the same frames, the share where the likeliest output (a proposal or "none") is
+    /// right.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stop_accuracy: Option<f32>,
 }
 
 /// Selection accuracy given a navigation success, on a set of frames (every frame counts,
@@ -608,36 +692,86 @@ pub struct SelectionScores {
     pub oracle_box: f32,
 }
 
-/// The choices of `model` on every example of `set`, with each frame's mean loss where it
-/// has a right proposal.
-fn choices(
-    model: &VgModel,
-    set: &ExampleSet,
-    device: &Device,
-) -> Result<Vec<(usize, Option<f32>)>> {
+/// A model's outputs on one example.
+#[derive(Clone, Copy, Debug)]
+struct Choice {
+    /// The likeliest proposal (the box named at Done).
+    proposal: usize,
+    /// The likeliest output: a proposal, or k for "none" (an abstaining model).
+    output: usize,
+    /// The frame's loss, where it has a target: a right proposal, or for an abstaining
+    /// model every frame.
+    loss: Option<f32>,
+}
+
+/// The choices of `model` on every example of `set`.
+fn choices(model: &VgModel, set: &ExampleSet, device: &Device) -> Result<Vec<Choice>> {
     let idx: Vec<usize> = (0..set.examples.len()).collect();
+    let k = model.config().k;
     let mut out = Vec::with_capacity(idx.len());
     for chunk in idx.chunks(256) {
         let (batch, positives) = set.batch(chunk, device)?;
         let logits = model.logits::<ChaCha8Rng>(&batch, None)?;
-        let pick = logits.argmax(1)?.to_vec1::<u32>()?;
-        let loss = selection_loss(&logits, &positives)?.to_vec1::<f32>()?;
-        for ((&i, p), l) in chunk.iter().zip(pick).zip(loss) {
+        let proposal = logits.narrow(1, 0, k)?.argmax(1)?.to_vec1::<u32>()?;
+        let output = logits.argmax(1)?.to_vec1::<u32>()?;
+        let loss = selection_loss(&logits, &model.targets(&positives)?)?.to_vec1::<f32>()?;
+        for (((&i, p), o), l) in chunk.iter().zip(proposal).zip(output).zip(loss) {
             let e = &set.examples[i];
-            out.push((p as usize, e.has_positive().then_some(l)));
+            out.push(Choice {
+                proposal: p as usize,
+                output: o as usize,
+                loss: (model.config().abstain || e.has_positive()).then_some(l),
+            });
         }
     }
     Ok(out)
 }
 
-/// The share of `set`'s examples whose choice in `choices` is right.
-fn hit_rate(choices: &[(usize, Option<f32>)], set: &ExampleSet) -> f32 {
+/// The share of `set`'s examples whose chosen proposal in `choices` is right.
+fn hit_rate(choices: &[Choice], set: &ExampleSet) -> f32 {
     let hits = choices
         .iter()
         .zip(&set.examples)
-        .filter(|((p, _), e)| e.is_right(*p))
+        .filter(|(c, e)| e.is_right(c.proposal))
         .count();
     hits as f32 / set.examples.len().max(1) as f32
+}
+
+fn mean(v: impl Iterator<Item = f32>) -> f32 {
+    let (sum, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
+    sum / n.max(1) as f32
+}
+
+/// For each example of `set`, an abstaining `model`'s probability that some proposal is
+/// right (one minus that of "none": its confidence, what a learned stop compares with its
+/// threshold). Errors for a model that does not abstain.
+pub fn stop_probabilities(model: &VgModel, set: &ExampleSet, device: &Device) -> Result<Vec<f32>> {
+    let k = model.config().k;
+    if !model.config().abstain {
+        return GroundingError::invalid("abstain", "false".into(), "a selector that abstains");
+    }
+    let idx: Vec<usize> = (0..set.examples.len()).collect();
+    let mut out = Vec::with_capacity(idx.len());
+    for chunk in idx.chunks(256) {
+        let (batch, _) = set.batch(chunk, device)?;
+        let logits = model.logits::<ChaCha8Rng>(&batch, None)?;
+        let p = softmax_rows(&logits)?;
+        out.extend(
+            p.narrow(1, k, 1)?
+                .squeeze(1)?
+                .to_vec1::<f32>()?
+                .into_iter()
+                .map(|none| 1.0 - none),
+        );
+    }
+    Ok(out)
+}
+
+/// Softmax over the last axis of (n, m), row by row.
+fn softmax_rows(x: &Tensor) -> Result<Tensor> {
+    let m = x.max_keepdim(D::Minus1)?;
+    let e = x.broadcast_sub(&m)?.exp()?;
+    Ok(e.broadcast_div(&e.sum_keepdim(D::Minus1)?)?)
 }
 
 /// [`SelectionScores`] of `model` (if any) and the training-free selectors on `set`.
@@ -672,7 +806,8 @@ pub fn selection_scores(
     })
 }
 
-/// Trains a [`VgModel`] on the frames of an [`ExampleSet`] that have a right proposal.
+/// Trains a [`VgModel`] on the frames of an [`ExampleSet`] that have a right proposal (on
+/// every frame, for an abstaining model).
 pub struct VgTrainer {
     model: VgModel,
     params: Params,
@@ -687,17 +822,22 @@ pub struct VgTrainer {
 
 impl VgTrainer {
     /// A trainer of a selector of `model` on `data` (whose identity is `fingerprint`);
-    /// frames without a right proposal are left out.
+    /// frames without a right proposal are left out, unless the model abstains (they teach
+    /// it "none"). It takes the set, which holds most of a run's memory, rather than a copy.
     pub fn new(
         model: &VgConfig,
         cfg: VgTrainConfig,
-        data: &ExampleSet,
+        data: ExampleSet,
         fingerprint: String,
         device: &Device,
     ) -> Result<Self> {
         cfg.validate()?;
-        let data = data.with_positives();
-        if data.examples.is_empty() {
+        let data = if model.abstain {
+            data
+        } else {
+            data.with_positives()
+        };
+        if data.positive_frames() == 0 {
             return Err(GroundingError::Input(
                 "no training frame has a proposal that matches a satisfying object".into(),
             ));
@@ -740,7 +880,7 @@ impl VgTrainer {
         })
     }
 
-    /// Training frames (those with a right proposal).
+    /// Training frames (those with a right proposal, or all for an abstaining model).
     pub fn frames(&self) -> usize {
         self.data.examples.len()
     }
@@ -785,15 +925,42 @@ impl VgTrainer {
         &self.validation
     }
 
-    /// Scores the model on `set` and records the entry for the epoch just finished.
-    pub fn validate(&mut self, set: &ExampleSet) -> Result<VgValidation> {
+    /// Scores the model on `set` (frames where Done succeeds) and, for an abstaining
+    /// model, on the frames of validation walks `walks`, and records the entry for the
+    /// epoch just finished.
+    pub fn validate(
+        &mut self,
+        set: &ExampleSet,
+        walks: Option<&ExampleSet>,
+    ) -> Result<VgValidation> {
         let device = self.params.device().clone();
         let c = choices(&self.model, set, &device)?;
-        let losses: Vec<f32> = c.iter().filter_map(|(_, l)| *l).collect();
+        let (stop_loss, stop_accuracy) = match walks {
+            Some(w) if self.model.config().abstain => {
+                let cw = choices(&self.model, w, &device)?;
+                let right = cw
+                    .iter()
+                    .zip(&w.examples)
+                    .filter(|(c, e)| self.model.is_right(e, c.output))
+                    .count();
+                (
+                    Some(mean(cw.iter().filter_map(|c| c.loss))),
+                    Some(right as f32 / w.examples.len().max(1) as f32),
+                )
+            }
+            _ => (None, None),
+        };
         let v = VgValidation {
             epoch: self.step / self.steps_per_epoch().max(1),
-            loss: losses.iter().sum::<f32>() / losses.len().max(1) as f32,
+            loss: mean(
+                c.iter()
+                    .zip(&set.examples)
+                    .filter(|(_, e)| e.has_positive())
+                    .filter_map(|(c, _)| c.loss),
+            ),
             accuracy: hit_rate(&c, set),
+            stop_loss,
+            stop_accuracy,
         };
         self.validation.push(v);
         Ok(v)
@@ -811,12 +978,12 @@ impl VgTrainer {
         let (batch, positives) = self.data.batch(&idx, &device)?;
         let mut drop_rng = step_rng(self.cfg.seed, self.step);
         let logits = self.model.logits(&batch, Some(&mut drop_rng))?;
-        let loss = selection_loss(&logits, &positives)?.mean_all()?;
+        let loss = selection_loss(&logits, &self.model.targets(&positives)?)?.mean_all()?;
         let pick = logits.argmax(1)?.to_vec1::<u32>()?;
         let hits = idx
             .iter()
             .zip(pick)
-            .filter(|(i, p)| self.data.examples[**i].is_right(*p as usize))
+            .filter(|(i, p)| self.model.is_right(&self.data.examples[**i], *p as usize))
             .count();
         let lr = warmup_cosine(
             self.step,
@@ -923,6 +1090,7 @@ mod tests {
             ffn_dim: 16,
             dropout: 0.1,
             box_depth: false,
+            abstain: false,
         }
     }
 
@@ -940,6 +1108,12 @@ mod tests {
     /// the demand's first value (a rule the scores do not give away); some frames have
     /// fewer proposals, some none right.
     fn examples(n: usize, seed: u64) -> ExampleSet {
+        frames(n, seed, false)
+    }
+
+    /// As [`examples`]; with `visible_none`, the frames with no right proposal show it:
+    /// every proposal has the other sign (what an abstaining model can learn).
+    fn frames(n: usize, seed: u64, visible_none: bool) -> ExampleSet {
         let s = shape();
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let examples = (0..n)
@@ -958,7 +1132,8 @@ mod tests {
                     for v in row.iter_mut() {
                         *v = rng.random_range(-0.5..0.5);
                     }
-                    row[0] = if j == right { sign } else { -sign };
+                    let none = visible_none && i % 7 == 3;
+                    row[0] = if j == right && !none { sign } else { -sign };
                     row[s.token_dim - 2] = 0.5; // objectness
                 }
                 if i % 7 != 3 {
@@ -1023,14 +1198,20 @@ mod tests {
     fn training_lowers_the_loss_and_beats_the_scores() {
         let train = examples(192, 1);
         let val = examples(64, 2);
-        let mut t =
-            VgTrainer::new(&tiny(), train_cfg(25), &train, "t".into(), &Device::Cpu).unwrap();
+        let mut t = VgTrainer::new(
+            &tiny(),
+            train_cfg(25),
+            train.clone(),
+            "t".into(),
+            &Device::Cpu,
+        )
+        .unwrap();
         assert_eq!(t.frames(), train.with_positives().examples.len());
-        let first = t.validate(&val).unwrap();
+        let first = t.validate(&val, None).unwrap();
         while !t.finished() {
             t.step().unwrap();
         }
-        let last = t.validate(&val).unwrap();
+        let last = t.validate(&val, None).unwrap();
         assert!(last.loss < 0.5 * first.loss, "{first:?} → {last:?}");
         let s = selection_scores(Some(t.model()), &val, &Device::Cpu).unwrap();
         assert!(
@@ -1042,18 +1223,137 @@ mod tests {
     }
 
     #[test]
+    fn an_abstaining_selector_learns_when_no_proposal_is_right() {
+        let cfg = VgConfig {
+            abstain: true,
+            ..tiny()
+        };
+        assert_eq!(cfg.outputs(), cfg.k + 1);
+        // Configurations written before the option read as without it.
+        let old = serde_json::to_value(tiny()).unwrap();
+        assert!(old.get("abstain").is_none(), "{old}");
+        let train = frames(224, 1, true);
+        let val = frames(96, 2, true);
+        let mut t =
+            VgTrainer::new(&cfg, train_cfg(30), train.clone(), "t".into(), &Device::Cpu).unwrap();
+        // Every frame trains, those with no right proposal too.
+        assert_eq!(t.frames(), 224);
+        assert!(train.positive_frames() < 224);
+        // Every variable gets a gradient, the "none" head too, and the logits have k + 1
+        // columns.
+        let (batch, positives) = train.batch(&[0, 3, 10], &Device::Cpu).unwrap();
+        let logits = t.model().logits::<ChaCha8Rng>(&batch, None).unwrap();
+        assert_eq!(logits.dims(), &[3, 5]);
+        let targets = t
+            .model()
+            .targets(&positives)
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap();
+        assert_eq!(
+            targets[1][4], 1.0,
+            "frame 3 has no right proposal: {targets:?}"
+        );
+        assert_eq!(targets[0][4], 0.0, "{targets:?}");
+        let loss = selection_loss(&logits, &t.model().targets(&positives).unwrap())
+            .unwrap()
+            .mean_all()
+            .unwrap();
+        assert_eq!(
+            missing_gradients(t.params(), &loss.backward().unwrap()).unwrap(),
+            Vec::<String>::new()
+        );
+        let first = t.validate(&val, Some(&val)).unwrap();
+        while !t.finished() {
+            t.step().unwrap();
+        }
+        let last = t.validate(&val, Some(&val)).unwrap();
+        let (l0, l1) = (first.stop_loss.unwrap(), last.stop_loss.unwrap());
+        assert!(l1 < 0.5 * l0, "{first:?} → {last:?}");
+        assert!(last.stop_accuracy.unwrap() > 0.9, "{last:?}");
+        // Its confidence is low where no proposal is right and high where one is.
+        let m = t.model();
+        let conf = |e: &GroundingExample| {
+            let s = val.shape;
+            let percept = Percept {
+                proposals: (0..e.n)
+                    .map(|j| {
+                        let row = &e.tokens[j * s.token_dim..(j + 1) * s.token_dim];
+                        Proposal {
+                            bbox: BBox::new(0.0, 0.0, 8.0, 8.0),
+                            objectness: row[s.token_dim - 2],
+                            embedding: row[..3].to_vec(),
+                            log_depth: None,
+                        }
+                    })
+                    .collect(),
+                global: e.global.clone(),
+            };
+            let attributes: Vec<f32> = (0..e.n)
+                .flat_map(|j| e.tokens[j * s.token_dim + 3..j * s.token_dim + 7].to_vec())
+                .collect();
+            let scores = e.scores(s.token_dim);
+            let c = Candidates {
+                demand: &e.demand,
+                percept: &percept,
+                attributes: &attributes,
+                scores: &scores,
+                width: 8,
+                height: 8,
+            };
+            m.select(&c).unwrap().unwrap().confidence
+        };
+        let mean_of = |right: bool| {
+            let v: Vec<f32> = val
+                .examples
+                .iter()
+                .filter(|e| e.has_positive() == right)
+                .map(conf)
+                .collect();
+            v.iter().sum::<f32>() / v.len() as f32
+        };
+        let (with, without) = (mean_of(true), mean_of(false));
+        assert!(with > 0.8 && without < 0.2, "{with} {without}");
+        // The batched probabilities (on the stored tokens) tell the same apart.
+        let batched = stop_probabilities(m, &val, &Device::Cpu).unwrap();
+        assert_eq!(batched.len(), val.examples.len());
+        for (e, p) in val.examples.iter().zip(&batched) {
+            assert_eq!(e.has_positive(), *p > 0.5, "{} {p}", e.id);
+        }
+        let plain = VgModel::init(&tiny(), &Device::Cpu, &mut ChaCha8Rng::seed_from_u64(3))
+            .unwrap()
+            .0;
+        assert!(stop_probabilities(&plain, &val, &Device::Cpu).is_err());
+        assert!(m.abstains() && !AttributeArgmax.abstains());
+        // A model that does not abstain keeps k columns and its old loss.
+        assert_eq!(tiny().outputs(), tiny().k);
+    }
+
+    #[test]
     fn resume_gives_the_same_bits_and_other_runs_are_refused() {
         let dir = tempfile::tempdir().unwrap();
         let train = examples(48, 1);
         let ck = dir.path().join("c.safetensors");
-        let mut a =
-            VgTrainer::new(&tiny(), train_cfg(4), &train, "fp".into(), &Device::Cpu).unwrap();
+        let mut a = VgTrainer::new(
+            &tiny(),
+            train_cfg(4),
+            train.clone(),
+            "fp".into(),
+            &Device::Cpu,
+        )
+        .unwrap();
         for _ in 0..5 {
             a.step().unwrap();
         }
         a.save_checkpoint(&ck).unwrap();
-        let mut b =
-            VgTrainer::new(&tiny(), train_cfg(4), &train, "fp".into(), &Device::Cpu).unwrap();
+        let mut b = VgTrainer::new(
+            &tiny(),
+            train_cfg(4),
+            train.clone(),
+            "fp".into(),
+            &Device::Cpu,
+        )
+        .unwrap();
         b.resume(&ck).unwrap();
         while !a.finished() {
             a.step().unwrap();
@@ -1061,8 +1361,14 @@ mod tests {
         }
         assert_eq!(a.params().export().unwrap(), b.params().export().unwrap());
         assert_eq!(a.log(), b.log());
-        let mut other =
-            VgTrainer::new(&tiny(), train_cfg(5), &train, "fp".into(), &Device::Cpu).unwrap();
+        let mut other = VgTrainer::new(
+            &tiny(),
+            train_cfg(5),
+            train.clone(),
+            "fp".into(),
+            &Device::Cpu,
+        )
+        .unwrap();
         let e = other.resume(&ck).unwrap_err().to_string();
         assert!(
             e.contains("c.safetensors") && e.contains("train_config"),

@@ -1772,6 +1772,141 @@ fn train_policy_resumes_and_its_agent_evaluates() {
     );
     assert_eq!(code, Some(1), "{stderr}");
     assert!(stderr.contains("grounding.json"), "{stderr}");
+    // An abstaining selector, the learned stop: trained on the policy's walks too (every
+    // 20th pose of 100 steps: 5 a walk), its failures kept, its epochs chosen on the
+    // validation walks. Walks without it are refused.
+    let ga = tmp.path().join("grounding-abstain");
+    let (code, stdout, stderr) = grounding(
+        &ga,
+        &["--abstain", "--walk-episodes", "2", "--walk-every", "20"],
+    );
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(
+        stderr.contains(
+            "the policy walked 2 training and 3 validation episodes without its stop: 10 and 15 poses"
+        ),
+        "{stderr}"
+    );
+    assert!(
+        stdout.contains("The learned stop on 15 frames") && stdout.contains("| test-UU |"),
+        "{stdout}"
+    );
+    let run: serde_json::Value = serde_json::from_str(&log(&ga, "run.json")).unwrap();
+    assert_eq!(run["model"]["abstain"], true, "{run}");
+    assert_eq!(run["walks"], serde_json::json!([2, 20]), "{run}");
+    assert!(plain.get("walks").is_none() && plain["model"].get("abstain").is_none());
+    assert!(log(&ga, "validation.jsonl").contains("\"stop_loss\""));
+    let (code, _, stderr) = grounding(&tmp.path().join("g-walks"), &["--walk-episodes", "2"]);
+    assert_eq!(code, Some(1), "{stderr}");
+    assert!(stderr.contains("give --abstain and --policy"), "{stderr}");
+    // With it the policy, its own stop taken away, stops where the selector is sure; a
+    // threshold of 0 stops every episode at its first step.
+    let gas = ga.to_str().unwrap();
+    let stopped = |out: &str, threshold: &str| {
+        eval(
+            &tmp.path().join(out),
+            &[
+                "--checkpoint",
+                c,
+                "--weights",
+                "bc-best",
+                "--grounding",
+                gas,
+                "--done-gate",
+                "never",
+                "--learned-stop",
+                threshold,
+            ],
+        )
+    };
+    let (code, stdout, stderr) = stopped("eg-stop", "0.5");
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(
+        stdout.contains("| ddn + Done gate (never) + learned stop (0.5) |")
+            && stdout.contains("Learned stop: Done where the selector's confidence"),
+        "{stdout}"
+    );
+    assert!(log(&tmp.path().join("eg-stop"), "run.json").contains("\"learned_stop\""));
+    let (code, _, stderr) = stopped("eg-stop-0", "0");
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(stderr.contains(": 8 episodes, 8 steps;"), "{stderr}");
+    // A selector that does not abstain, none, and a threshold past 1 are refused.
+    let (code, _, stderr) = eval(
+        &tmp.path().join("eg-stop-plain"),
+        &[
+            "--checkpoint",
+            c,
+            "--grounding",
+            gs,
+            "--learned-stop",
+            "0.5",
+        ],
+    );
+    assert_eq!(code, Some(1), "{stderr}");
+    assert!(
+        stderr.contains("needs a selector that abstains"),
+        "{stderr}"
+    );
+    let (code, _, stderr) = eval(
+        &tmp.path().join("eg-stop-none"),
+        &["--checkpoint", c, "--learned-stop", "0.5"],
+    );
+    assert_eq!(code, Some(1), "{stderr}");
+    assert!(stderr.contains("give --grounding DIR"), "{stderr}");
+    let (code, _, stderr) = stopped("eg-stop-2", "2");
+    assert_eq!(code, Some(2), "{stderr}");
+    assert!(stderr.contains("not a probability in 0..=1"), "{stderr}");
+    // Thresholds compared on validation houses, beside none; the best goes to choice.json,
+    // which `eval --choice` then stops by.
+    let vstop = tmp.path().join("stop-choice");
+    let o = validate(&[
+        "--acting",
+        "greedy",
+        "--done-gate",
+        "never",
+        "--grounding",
+        gas,
+        "--learned-stop",
+        "none",
+        "--learned-stop",
+        "0",
+        "--out",
+        vstop.to_str().unwrap(),
+    ]);
+    let (stdout, stderr) = text(&o);
+    assert!(o.status.success(), "{stderr}");
+    assert!(
+        stdout.contains("| Greedy | never | none | none | ")
+            && stdout.contains("| Greedy | never | none | 0 | "),
+        "{stdout}"
+    );
+    let at_once = stdout
+        .lines()
+        .find(|l| l.starts_with("| Greedy | never | none | 0 |"))
+        .unwrap();
+    assert!(at_once.contains("| 2/2 | 1.0 |"), "{at_once}");
+    let choice: serde_json::Value = serde_json::from_str(&log(&vstop, "choice.json")).unwrap();
+    assert_eq!(choice["done_gate"], "never", "{choice}");
+    // The stop check: with a threshold of 1 no Done of the policy stands.
+    let (code, stdout, stderr) = eval(
+        &tmp.path().join("eg-check"),
+        &[
+            "--checkpoint",
+            c,
+            "--weights",
+            "bc-best",
+            "--grounding",
+            gas,
+            "--stop-check",
+            "1",
+        ],
+    );
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(stdout.contains("| ddn + stop check (1) |"), "{stdout}");
+    assert!(stderr.contains(": 8 episodes, 800 steps;"), "{stderr}");
+    let o = validate(&["--grounding", gas]);
+    assert!(!o.status.success());
+    assert!(text(&o).1.contains("--learned-stop C"), "{}", text(&o).1);
     // Missing pieces are named.
     let (code, _, stderr) = eval(&tmp.path().join("e4"), &[]);
     assert_eq!(code, Some(1), "{stderr}");

@@ -30,7 +30,7 @@ use ddn_sim_bridge::{Action, Frame, Observation};
 use crate::agent::{Agent, Task};
 use crate::error::{PolicyError, Result};
 use crate::learned::features::{StepEncoder, StepFeatures};
-use crate::learned::grounding::{Proposals, candidates, frame_features};
+use crate::learned::grounding::{LearnedStop, Proposals, candidates, frame_features};
 use crate::learned::model::{BOX_FEATURES, DdnPolicy, START_ACTION, StepBatch, greedy, slot_mask};
 use crate::learned::words::Vocabulary;
 
@@ -66,6 +66,7 @@ pub struct DdnModels {
     words: Option<Arc<Vocabulary>>,
     device: Device,
     gate: Option<DoneGate>,
+    check: Option<LearnedStop>,
 }
 
 impl DdnModels {
@@ -131,6 +132,7 @@ impl DdnModels {
             words,
             device,
             gate: None,
+            check: None,
         })
     }
 
@@ -152,6 +154,22 @@ impl DdnModels {
     /// The gate on the agents' Done.
     pub fn done_gate(&self) -> Option<DoneGate> {
         self.gate
+    }
+
+    /// The same models whose agents' Done, where the policy wants it and the gate lets it
+    /// stand, must also pass `check`: its abstaining selector at least its threshold sure
+    /// that a right proposal is in view (None: no check). Beyond the paper: the policy's
+    /// memory of the walk decides *that* it is time, the selector, trained on the walk's
+    /// frames, vetoes the Dones it does not believe; the opposite of a learned stop, which
+    /// calls Done on its own ([`Grounded::with_stop`](crate::learned::Grounded::with_stop)).
+    pub fn with_stop_check(mut self, check: Option<LearnedStop>) -> DdnModels {
+        self.check = check;
+        self
+    }
+
+    /// The check on the agents' Done.
+    pub fn stop_check(&self) -> Option<&LearnedStop> {
+        self.check.as_ref()
     }
 
     /// Frames to step features.
@@ -390,8 +408,19 @@ impl Agent for DdnAgent {
                 _ => sample(&logits[..Action::Done.index()], &mut self.rng),
             },
         };
-        if let Some(gate) = m.gate {
-            if gate.wants_done(action, done_probability(&logits)) && gate.admits(&features) {
+        if m.gate.is_some() || m.check.is_some() {
+            let wants = match m.gate {
+                Some(gate) => {
+                    gate.wants_done(action, done_probability(&logits)) && gate.admits(&features)
+                }
+                None => action == Action::Done,
+            };
+            let done = wants
+                && match &m.check {
+                    Some(c) => c.is_sure(frame, &self.demand)?,
+                    None => true,
+                };
+            if done {
                 action = Action::Done;
             } else if action == Action::Done {
                 let moves = &logits[..Action::Done.index()];
@@ -450,7 +479,9 @@ pub fn sample(logits: &[f32], rng: &mut impl rand::Rng) -> Action {
 /// also decides when the policy wants Done: when its Done probability is at least that,
 /// even where a move is more likely (imitation labels one Done a trajectory, so a policy
 /// trained on few trajectories may never make Done its most likely action). Written and
-/// parsed as `score=0.5,depth=1.5,p=0.2` (any of the three, at least one).
+/// parsed as `score=0.5,depth=1.5,p=0.2` (any of the three, at least one), or `never`:
+/// a gate no Done passes, which takes the policy's own stop away and leaves its walk (for
+/// `--oracle-stop` and `--learned-stop`).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct DoneGate {
     /// The least attribute score of a proposal that lets Done stand (a cosine, -1..=1);
@@ -462,12 +493,26 @@ pub struct DoneGate {
     /// when its way of acting picks it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub min_done_prob: Option<f32>,
+    /// No Done stands (the other fields are unused).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub never: bool,
 }
 
 impl DoneGate {
+    /// The gate no Done passes: the policy's walk without its stop.
+    pub const NEVER: DoneGate = DoneGate {
+        min_score: None,
+        max_depth: None,
+        min_done_prob: None,
+        never: true,
+    };
+
     /// Whether the Done of a step with features `f` stands (always, for a gate that tests
-    /// neither score nor depth).
+    /// neither score nor depth; never for [`DoneGate::NEVER`]).
     pub fn admits(&self, f: &StepFeatures) -> bool {
+        if self.never {
+            return false;
+        }
         if self.min_score.is_none() && self.max_depth.is_none() {
             return true;
         }
@@ -495,6 +540,9 @@ impl DoneGate {
 
 impl std::fmt::Display for DoneGate {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        if self.never {
+            return f.write_str("never");
+        }
         let mut parts = Vec::new();
         if let Some(s) = self.min_score {
             parts.push(format!("score={s}"));
@@ -513,12 +561,17 @@ impl std::str::FromStr for DoneGate {
     type Err = String;
 
     fn from_str(s: &str) -> std::result::Result<DoneGate, String> {
+        if s.trim() == "never" {
+            return Ok(DoneGate::NEVER);
+        }
         let mut score = None;
         let mut depth = None;
         let mut prob = None;
         for part in s.split(',') {
             let (key, value) = part.split_once('=').ok_or_else(|| {
-                format!("{part:?} in {s:?} is not KEY=VALUE; a gate is score=S[,depth=D][,p=P]")
+                format!(
+                    "{part:?} in {s:?} is not KEY=VALUE; a gate is score=S[,depth=D][,p=P] or never"
+                )
             })?;
             let v: f32 = value
                 .trim()
@@ -552,6 +605,7 @@ impl std::str::FromStr for DoneGate {
             min_score: score,
             max_depth: depth,
             min_done_prob: prob,
+            never: false,
         })
     }
 }

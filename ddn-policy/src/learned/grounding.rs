@@ -10,10 +10,18 @@
 //! object in the frame within 1.5 m); its label is every proposal with IoU > 0.5 with such
 //! an object's box ([`grounding_examples`]), the rule SSR applies.
 //!
+//! **Frames for a learned stop (beyond the paper).** A selector that abstains
+//! ([`VgConfig::abstain`](ddn_grounding::VgConfig::abstain)) learns when Done succeeds,
+//! so it also needs the frames where it does not: the frames of the policy's own walks with
+//! its stop taken away ([`policy_walk_points`]), the walk a learned stop is put on, and the
+//! Done poses above whether they succeed or not ([`ExampleSpec::keep_failures`]).
+//!
 //! **Using it.** [`Grounder`] is a selector with the step encoder whose features it reads
 //! (front end and attribute module, which must be the ones it was trained on); [`Grounded`]
 //! wraps any agent so that at Done the grounder names the box in the Done frame, which is
-//! how every row of a table is evaluated with one selector, as in the paper.
+//! how every row of a table is evaluated with one selector, as in the paper. With a stop
+//! threshold ([`Grounded::with_stop`]) the wrapper also calls Done itself where an
+//! abstaining grounder is that sure a right proposal is in view.
 
 use std::sync::Arc;
 
@@ -137,6 +145,12 @@ impl Grounder {
         self.selector.name()
     }
 
+    /// Whether its selector abstains ([`Selector::abstains`]): whether its confidence can
+    /// decide when to call Done.
+    pub fn abstains(&self) -> bool {
+        self.selector.abstains()
+    }
+
     /// Where its proposals come from.
     pub fn proposals(&self) -> Proposals {
         self.proposals
@@ -165,12 +179,17 @@ impl Grounder {
     }
 }
 
-/// Any agent, naming its box at Done with a [`Grounder`] instead of its own rule.
+/// Any agent, naming its box at Done with a [`Grounder`] instead of its own rule, and with
+/// a stop threshold ([`Grounded::with_stop`]) calling Done where the grounder is sure.
 #[derive(Debug)]
 pub struct Grounded<A> {
     inner: A,
     grounder: Arc<Grounder>,
     demand: Vec<f32>,
+    stop: Option<f32>,
+    name: Option<String>,
+    /// The box the grounder chose where the stop called Done.
+    chosen: Option<BBox>,
 }
 
 impl<A> Grounded<A> {
@@ -180,6 +199,76 @@ impl<A> Grounded<A> {
             inner,
             grounder,
             demand: Vec::new(),
+            stop: None,
+            name: None,
+            chosen: None,
+        }
+    }
+}
+
+/// A learned stop: a grounder whose selector abstains and the confidence at which it calls
+/// Done ([`Grounded::with_stop`]).
+#[derive(Clone, Debug)]
+pub struct LearnedStop {
+    grounder: Arc<Grounder>,
+    threshold: f32,
+}
+
+impl LearnedStop {
+    /// Errors unless the grounder's selector abstains (the confidence of one that does not
+    /// is a share among the proposals, not a probability that one is right) and `threshold`
+    /// is in 0..=1.
+    pub fn new(grounder: Arc<Grounder>, threshold: f32) -> Result<LearnedStop> {
+        if !grounder.abstains() {
+            return Err(PolicyError::Model(format!(
+                "a learned stop needs a selector that abstains (`ddn train grounding --abstain`); {:?} does not",
+                grounder.name()
+            )));
+        }
+        if !(0.0..=1.0).contains(&threshold) {
+            return Err(PolicyError::Model(format!(
+                "a learned stop's threshold is a probability in 0..=1, not {threshold}"
+            )));
+        }
+        Ok(LearnedStop {
+            grounder,
+            threshold,
+        })
+    }
+
+    /// The grounder.
+    pub fn grounder(&self) -> &Arc<Grounder> {
+        &self.grounder
+    }
+
+    /// The confidence at which it calls Done.
+    pub fn threshold(&self) -> f32 {
+        self.threshold
+    }
+
+    /// Whether its grounder is at least its threshold sure that a right proposal of
+    /// `frame` satisfies a demand of feature `demand` (never, in a frame with no
+    /// proposals).
+    pub fn is_sure(&self, frame: &Frame, demand: &[f32]) -> Result<bool> {
+        let (s, _) = self.grounder.select(frame, demand)?;
+        Ok(s.is_some_and(|s| s.confidence >= self.threshold))
+    }
+}
+
+impl<A: Agent<Error = PolicyError>> Grounded<A> {
+    /// `inner`, grounded by `stop`'s grounder, with its learned stop: before each step the
+    /// grounder reads the frame, and where its confidence that a right proposal is in view
+    /// is at least the threshold the agent calls Done and names that proposal; otherwise
+    /// `inner` acts (its own Done stands too: give a learned policy [`DoneGate::NEVER`] to
+    /// leave the stop to the grounder alone).
+    ///
+    /// [`DoneGate::NEVER`]: crate::learned::DoneGate::NEVER
+    pub fn with_stop(inner: A, stop: &LearnedStop) -> Grounded<A> {
+        let name = format!("{} + learned stop ({})", inner.name(), stop.threshold);
+        Grounded {
+            stop: Some(stop.threshold),
+            name: Some(name),
+            ..Grounded::new(inner, stop.grounder.clone())
         }
     }
 }
@@ -188,19 +277,31 @@ impl<A: Agent<Error = PolicyError>> Agent for Grounded<A> {
     type Error = PolicyError;
 
     fn name(&self) -> &str {
-        self.inner.name()
+        self.name.as_deref().unwrap_or_else(|| self.inner.name())
     }
 
     fn reset(&mut self, task: &Task<'_>) -> Result<()> {
         self.demand = self.grounder.demand(task.demand)?;
+        self.chosen = None;
         self.inner.reset(task)
     }
 
     fn act(&mut self, obs: &Observation) -> Result<Action> {
+        self.chosen = None;
+        if let (Some(threshold), Some(frame)) = (self.stop, obs.frame.as_deref()) {
+            let (s, _) = self.grounder.select(frame, &self.demand)?;
+            if let Some(s) = s.filter(|s| s.confidence >= threshold) {
+                self.chosen = Some(s.bbox);
+                return Ok(Action::Done);
+            }
+        }
         self.inner.act(obs)
     }
 
     fn select_box(&mut self, _obs: &Observation, frame: &Frame) -> Result<Option<BBox>> {
+        if let Some(b) = self.chosen {
+            return Ok(Some(b));
+        }
         Ok(self.grounder.select(frame, &self.demand)?.0.map(|s| s.bbox))
     }
 
@@ -322,6 +423,50 @@ pub fn policy_done_points(
     Ok(per.into_iter().flatten().collect())
 }
 
+/// Every `every`-th pose of the walks of the policy of `models` on `episodes`, its stop
+/// taken away ([`DoneGate::NEVER`](crate::learned::DoneGate::NEVER)): each walk runs its
+/// 100 steps, and the poses after steps `every`, 2 × `every`, … are kept (tagged
+/// `walk-<step>`). Acting greedily, as the evaluated agent does. In parallel, in order.
+pub fn policy_walk_points(
+    episodes: &[Episode],
+    houses: &HouseSet,
+    camera: CameraConfig,
+    models: &DdnModels,
+    every: usize,
+) -> Result<Vec<FramePoint>> {
+    if every == 0 {
+        return Err(PolicyError::Model(
+            "a walk's poses are kept every 1 or more steps, not every 0".into(),
+        ));
+    }
+    let models = Arc::new(
+        models
+            .clone()
+            .with_done_gate(Some(crate::learned::DoneGate::NEVER))?,
+    );
+    let cfg = SimConfig {
+        camera,
+        render: false,
+    };
+    let per = episodes
+        .par_iter()
+        .map(|e| -> Result<Vec<FramePoint>> {
+            let mut sim = houses.simulator(&e.house, cfg)?;
+            let mut agent = DdnAgent::new("policy", models.clone());
+            let r = run_episode(&mut sim, e, &mut agent)?;
+            // poses[0] is the start; poses[t] the pose after step t.
+            Ok(r.poses
+                .iter()
+                .enumerate()
+                .skip(every)
+                .step_by(every)
+                .map(|(t, p)| point(e, &format!("walk-{t}"), *p))
+                .collect())
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Ok(per.into_iter().flatten().collect())
+}
+
 /// A selector example with what made it.
 #[derive(Clone, Debug, PartialEq)]
 pub struct GroundingFrame {
@@ -359,12 +504,15 @@ pub struct ExampleSpec<'a> {
     pub judge: &'a Judge,
     /// Each token also reads its proposal's predicted log-depth.
     pub box_depth: bool,
+    /// Keep the points where Done would fail too, with no right proposal (the frames an
+    /// abstaining selector learns "none" from); otherwise they are left out.
+    pub keep_failures: bool,
 }
 
 /// The frame at each point through `encoder` with `spec.proposals`, labelled by
 /// `spec.judge`: the proposals with IoU above its threshold with the box of an object that
-/// makes Done succeed. Points where Done would not succeed are left out. In parallel, in
-/// order.
+/// makes Done succeed. Points where Done would not succeed are left out unless
+/// `spec.keep_failures`. In parallel, in order.
 pub fn grounding_examples(
     points: &[FramePoint],
     houses: &HouseSet,
@@ -377,6 +525,7 @@ pub fn grounding_examples(
         proposals,
         judge,
         box_depth: depth,
+        keep_failures,
     } = spec;
     if encoder.kind() != SlotKind::Attribute {
         return Err(PolicyError::Model(
@@ -403,14 +552,18 @@ pub fn grounding_examples(
                 .filter(|o| judge.is_target(o, &p.satisfying))
                 .filter_map(|o| o.bbox)
                 .collect();
-            if targets.is_empty() {
+            if targets.is_empty() && !keep_failures {
                 return Ok(None);
             }
             let frame = sim.current_frame()?;
             let demand = demands.feature(&p.demand)?;
             let f = frame_features(encoder, proposals, &frame, &demand)?;
             let c = candidates(&f, &demand, k, frame.width, frame.height);
-            let (tokens, _) = c.token_inputs(k, depth)?;
+            let (mut tokens, _) = c.token_inputs(k, depth)?;
+            if f.percept.proposals.is_empty() {
+                // No proposal gives no embedding width; the set's rows are all empty.
+                tokens = vec![0.0; k * example_shape(encoder, demand.len(), depth).token_dim];
+            }
             let proposals: Vec<BBox> = f.percept.proposals.iter().take(k).map(|q| q.bbox).collect();
             let mut positives = vec![0f32; k];
             for (i, b) in proposals.iter().enumerate() {

@@ -74,7 +74,7 @@ pub use agent::{
 };
 pub use explore::{ExploreAgent, ExploreConfig, ExploreModels};
 pub use features::{SlotKind, StepEncoder, StepFeatures};
-pub use grounding::{Grounded, Grounder, Proposals};
+pub use grounding::{Grounded, Grounder, LearnedStop, Proposals};
 pub use model::{DdnPolicy, PolicyConfig, StepBatch, WordsConfig};
 pub use words::Vocabulary;
 

@@ -441,6 +441,7 @@ fn selector_frames_are_labelled_by_the_judge_and_no_proposal_names_no_box() {
             proposals: Proposals::Segmentation,
             judge: &Judge::DDN,
             box_depth,
+            keep_failures: false,
         };
         grounding_examples(&points, &f.houses, camera, &encoder, &table, spec).unwrap()
     };
@@ -497,6 +498,165 @@ fn selector_frames_are_labelled_by_the_judge_and_no_proposal_names_no_box() {
     assert_eq!(r.record.predicted_box, None);
     let score = Judge::DDN.score(&r.record);
     assert!(score.navigation && !score.selection);
+}
+
+/// The learned stop: the policy's walk with its own stop taken away, as training frames
+/// (every `every`-th pose, the same twice; the frames where Done fails kept on request, with
+/// no right proposal), and the wrapper that calls Done at the first frame where an
+/// abstaining selector's confidence reaches the threshold and otherwise walks the walk.
+#[test]
+fn a_learned_stop_walks_the_policy_and_stops_where_its_selector_is_sure() {
+    use ddn_grounding::vg::{VgConfig, VgModel};
+    use ddn_grounding::{AttributeArgmax, Perception, Selector};
+    use ddn_metrics::Judge;
+    use ddn_policy::learned::grounding::{ExampleSpec, grounding_examples, policy_walk_points};
+    use ddn_policy::learned::{DoneGate, Grounded, Grounder, LearnedStop};
+    use ddn_sim_bridge::EpisodeStart;
+
+    let f = fixture();
+    let camera = CameraConfig::with_size(48, 48);
+    let encoder = tiny_encoder(true);
+    let eps: Vec<_> = f.lists.episodes.iter().take(3).cloned().collect();
+    let table = demands(eps.iter().map(|e| e.demand.clone()), 6);
+    let models = tiny_models(encoder.clone(), Proposals::Learned, table.clone());
+
+    let walk = policy_walk_points(&eps, &f.houses, camera, &models, 25).unwrap();
+    assert_eq!(walk.len(), 12, "100 steps a walk, a pose every 25");
+    assert!(walk[0].id.ends_with("/walk-25") && walk[3].id.ends_with("/walk-100"));
+    assert_eq!(
+        walk,
+        policy_walk_points(&eps, &f.houses, camera, &models, 25).unwrap()
+    );
+    let e = policy_walk_points(&eps, &f.houses, camera, &models, 0)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("every 0"), "{e}");
+    let spec = |keep_failures| ExampleSpec {
+        proposals: Proposals::Segmentation,
+        judge: &Judge::DDN,
+        box_depth: false,
+        keep_failures,
+    };
+    let kept = grounding_examples(&walk, &f.houses, camera, &encoder, &table, spec(true)).unwrap();
+    let dropped =
+        grounding_examples(&walk, &f.houses, camera, &encoder, &table, spec(false)).unwrap();
+    assert_eq!(kept.len(), walk.len());
+    let failures: Vec<_> = kept.iter().filter(|g| g.targets.is_empty()).collect();
+    assert_eq!(dropped.len(), walk.len() - failures.len());
+    assert!(
+        !failures.is_empty(),
+        "a random policy's walk passes frames where Done fails"
+    );
+    assert!(failures.iter().all(|g| !g.example.has_positive()));
+    // A front end that proposes nothing still gives rows of the set's width.
+    let blind = tiny_encoder_scored(true, 0.999_999);
+    let empty = grounding_examples(
+        &walk[..2],
+        &f.houses,
+        camera,
+        &blind,
+        &table,
+        ExampleSpec {
+            proposals: Proposals::Learned,
+            ..spec(true)
+        },
+    )
+    .unwrap();
+    let shape = ddn_policy::learned::grounding::example_shape(&blind, 6, false);
+    ddn_grounding::vg::ExampleSet::new(shape, empty.into_iter().map(|g| g.example).collect())
+        .unwrap();
+
+    // A selector that does not abstain cannot stop an agent.
+    let grounder = |selector: Arc<dyn Selector>| {
+        Arc::new(
+            Grounder::new(
+                encoder.clone(),
+                Proposals::Learned,
+                selector,
+                Arc::new(table.clone()),
+            )
+            .unwrap(),
+        )
+    };
+    let walker = Arc::new(
+        (*models)
+            .clone()
+            .with_done_gate(Some(DoneGate::NEVER))
+            .unwrap(),
+    );
+    let e = LearnedStop::new(grounder(Arc::new(AttributeArgmax)), 0.5)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("abstain") && e.contains("attribute argmax"),
+        "{e}"
+    );
+    let vg = VgModel::init(
+        &VgConfig {
+            abstain: true,
+            ..VgConfig::quick(
+                encoder.front_end().dim(),
+                encoder.slot_dim(),
+                6,
+                encoder.global_dim(),
+                encoder.k(),
+            )
+        },
+        &Device::Cpu,
+        &mut ChaCha8Rng::seed_from_u64(5),
+    )
+    .unwrap()
+    .0;
+    let g = grounder(Arc::new(vg));
+    assert!(LearnedStop::new(g.clone(), 1.5).is_err());
+
+    // The walk alone: 100 steps, no Done; the grounder's confidence at each pose.
+    let e0 = &eps[0];
+    let mut sim = still_sim(&f.houses, &e0.house, camera);
+    let alone = rollout(
+        &mut sim,
+        e0,
+        &mut DdnAgent::new("ddn", walker.clone()),
+        0,
+        false,
+    )
+    .unwrap();
+    assert!(!alone.record.called_done && alone.actions.len() == 100);
+    let demand = g.demand(&e0.demand).unwrap();
+    let sure: Vec<(f32, Option<ddn_metrics::BBox>)> = alone.poses[..100]
+        .iter()
+        .map(|&pose| {
+            sim.reset(&EpisodeStart {
+                pose,
+                max_steps: 100,
+            })
+            .unwrap();
+            let s = g.select(&sim.current_frame().unwrap(), &demand).unwrap().0;
+            s.map_or((-1.0, None), |s| (s.confidence, Some(s.bbox)))
+        })
+        .collect();
+    // The threshold of the tenth pose's confidence: Done at the first pose that reaches it,
+    // naming the box chosen there, after the walk's own moves.
+    let threshold = sure[9].0;
+    assert!(threshold > 0.0, "the tenth frame has proposals");
+    let at = sure.iter().position(|(c, _)| *c >= threshold).unwrap();
+    let stop = LearnedStop::new(g.clone(), threshold).unwrap();
+    let mut stopped = Grounded::with_stop(DdnAgent::new("ddn", walker.clone()), &stop);
+    assert_eq!(stopped.name(), format!("ddn + learned stop ({threshold})"));
+    let r = rollout(&mut sim, e0, &mut stopped, 0, false).unwrap();
+    assert!(r.record.called_done);
+    assert_eq!(r.actions.len(), at + 1);
+    assert_eq!(&r.actions[..at], &alone.actions[..at]);
+    assert_eq!(r.record.predicted_box, sure[at].1);
+    assert!(!stopped.privileged());
+    // A threshold no frame reaches leaves the walk as it was.
+    let top = sure.iter().map(|s| s.0).fold(f32::MIN, f32::max);
+    let high = LearnedStop::new(g, (top + 1.0) / 2.0).unwrap();
+    let mut never = Grounded::with_stop(DdnAgent::new("ddn", walker), &high);
+    if top < 1.0 {
+        let r = rollout(&mut sim, e0, &mut never, 0, false).unwrap();
+        assert_eq!(r.actions, alone.actions);
+    }
 }
 
 /// The models are checked once, when they are put together: an encoder of other widths,
@@ -755,13 +915,73 @@ fn the_done_gate_turns_a_refused_done_into_the_policys_best_move() {
     // its steps, and each step is the move the same policy takes when it never wants Done,
     // so a refused Done becomes the policy's most likely move and nothing else changes.
     let shut: DoneGate = "score=-1,depth=0.01".parse().unwrap();
-    let gated = run(eager.with_done_gate(Some(shut)).unwrap());
+    let gated = run(eager.clone().with_done_gate(Some(shut)).unwrap());
     let never = run(models_with_done_bias(&table, -100.0));
     for r in &gated {
         assert!(!r.record.called_done);
         assert_eq!(r.record.steps, 100);
     }
     assert_eq!(actions(&gated), actions(&never));
+    // `never` says so in a word, and walks the same walk.
+    let word: DoneGate = "never".parse().unwrap();
+    assert_eq!(word, DoneGate::NEVER);
+    assert_eq!(word.to_string(), "never");
+    assert_eq!(
+        actions(&run(eager.with_done_gate(Some(word)).unwrap())),
+        actions(&never)
+    );
+}
+
+/// The stop check: an eager policy's Done stands only where an abstaining selector is
+/// sure enough; a check every frame passes changes nothing, one none passes makes the
+/// policy walk as one that never wants Done, with or without a gate.
+#[test]
+fn the_stop_check_vetoes_the_dones_its_selector_does_not_believe() {
+    use ddn_grounding::Perception;
+    use ddn_grounding::vg::{VgConfig, VgModel};
+    use ddn_policy::learned::{DoneGate, Grounder, LearnedStop};
+    let (table, run) = gate_rollouts();
+    let eager = models_with_done_bias(&table, 100.0);
+    let never = run(models_with_done_bias(&table, -100.0));
+    let encoder = tiny_encoder(true);
+    let vg = VgModel::init(
+        &VgConfig {
+            abstain: true,
+            ..VgConfig::quick(
+                encoder.front_end().dim(),
+                encoder.slot_dim(),
+                6,
+                encoder.global_dim(),
+                encoder.k(),
+            )
+        },
+        &Device::Cpu,
+        &mut ChaCha8Rng::seed_from_u64(5),
+    )
+    .unwrap()
+    .0;
+    let grounder = Arc::new(
+        Grounder::new(
+            encoder,
+            Proposals::Learned,
+            Arc::new(vg),
+            Arc::new(table.clone()),
+        )
+        .unwrap(),
+    );
+    let check = |c: f32| Some(LearnedStop::new(grounder.clone(), c).unwrap());
+    // A check of 0 passes every frame with a proposal: the eager policy still stops at once.
+    stops_at_once(&run(eager.clone().with_stop_check(check(0.0))));
+    // A check of 1 passes none (a softmax never gives "none" nothing): no Done stands, and
+    // each refused Done is the move of the policy that never wants Done.
+    let vetoed = run(eager.clone().with_stop_check(check(1.0)));
+    assert_eq!(actions(&vetoed), actions(&never));
+    let gated = eager
+        .with_done_gate(Some("score=-1".parse::<DoneGate>().unwrap()))
+        .unwrap()
+        .with_stop_check(check(1.0));
+    assert_eq!(gated.stop_check().map(LearnedStop::threshold), Some(1.0));
+    assert_eq!(actions(&run(gated)), actions(&never));
 }
 
 #[test]
