@@ -1921,9 +1921,12 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
             &serde_json::to_string_pretty(&choice)?,
         )?;
         note!(
-            "chose {:?} acting, Done gate {}, learned stop {} (validation NSR {nsr:.3}): {}",
+            "chose {:?} acting, Done gate {}, stop check {}, learned stop {} (validation NSR {nsr:.3}): {}",
             acting,
             choice.done_gate.as_deref().unwrap_or("none"),
+            choice
+                .stop_check
+                .map_or("none".to_owned(), |c| c.to_string()),
             choice
                 .learned_stop
                 .map_or("none".to_owned(), |c| c.to_string()),

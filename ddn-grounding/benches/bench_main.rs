@@ -196,6 +196,16 @@ fn selector_benches(c: &mut Criterion, rng: &mut ChaCha8Rng) {
     g.bench_function("attribute_argmax_16_proposals", |b| {
         b.iter(|| black_box(AttributeArgmax.select(&cand).expect("select")))
     });
+    // The abstaining selector of the learned stop (box depth in its tokens, as trained).
+    let abstaining = VgConfig {
+        abstain: true,
+        box_depth: true,
+        ..cfg.clone()
+    };
+    let (stop, _) = VgModel::init(&abstaining, &Device::Cpu, rng).expect("selector");
+    g.bench_function("vg_abstain_16_proposals", |b| {
+        b.iter(|| black_box(stop.select(&cand).expect("select")))
+    });
     let (tokens, _) = cand.token_inputs(16, false).expect("tokens");
     let shape = ExampleShape {
         k: 16,

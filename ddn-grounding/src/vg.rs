@@ -1334,26 +1334,22 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let train = examples(48, 1);
         let ck = dir.path().join("c.safetensors");
-        let mut a = VgTrainer::new(
-            &tiny(),
-            train_cfg(4),
-            train.clone(),
-            "fp".into(),
-            &Device::Cpu,
-        )
-        .unwrap();
+        let trainer = |epochs| {
+            VgTrainer::new(
+                &tiny(),
+                train_cfg(epochs),
+                train.clone(),
+                "fp".into(),
+                &Device::Cpu,
+            )
+            .unwrap()
+        };
+        let mut a = trainer(4);
         for _ in 0..5 {
             a.step().unwrap();
         }
         a.save_checkpoint(&ck).unwrap();
-        let mut b = VgTrainer::new(
-            &tiny(),
-            train_cfg(4),
-            train.clone(),
-            "fp".into(),
-            &Device::Cpu,
-        )
-        .unwrap();
+        let mut b = trainer(4);
         b.resume(&ck).unwrap();
         while !a.finished() {
             a.step().unwrap();
@@ -1361,14 +1357,7 @@ mod tests {
         }
         assert_eq!(a.params().export().unwrap(), b.params().export().unwrap());
         assert_eq!(a.log(), b.log());
-        let mut other = VgTrainer::new(
-            &tiny(),
-            train_cfg(5),
-            train.clone(),
-            "fp".into(),
-            &Device::Cpu,
-        )
-        .unwrap();
+        let mut other = trainer(5);
         let e = other.resume(&ck).unwrap_err().to_string();
         assert!(
             e.contains("c.safetensors") && e.contains("train_config"),

@@ -405,22 +405,34 @@ pub fn policy_done_points(
     camera: CameraConfig,
     models: &Arc<DdnModels>,
 ) -> Result<Vec<FramePoint>> {
+    let per = greedy_rollouts(episodes, houses, camera, models, |e, r| {
+        r.record
+            .called_done
+            .then(|| point(e, "policy", *r.poses.last().unwrap_or(&e.start)))
+    })?;
+    Ok(per.into_iter().flatten().collect())
+}
+
+/// `keep` of each episode's rollout by the greedy agent of `models`. In parallel, in order.
+fn greedy_rollouts<T: Send>(
+    episodes: &[Episode],
+    houses: &HouseSet,
+    camera: CameraConfig,
+    models: &Arc<DdnModels>,
+    keep: impl Fn(&Episode, crate::Rollout) -> T + Sync,
+) -> Result<Vec<T>> {
     let cfg = SimConfig {
         camera,
         render: false,
     };
-    let per = episodes
+    episodes
         .par_iter()
-        .map(|e| -> Result<Option<FramePoint>> {
+        .map(|e| -> Result<T> {
             let mut sim = houses.simulator(&e.house, cfg)?;
             let mut agent = DdnAgent::new("policy", models.clone());
-            let r = run_episode(&mut sim, e, &mut agent)?;
-            Ok(r.record
-                .called_done
-                .then(|| point(e, "policy", *r.poses.last().unwrap_or(&e.start))))
+            Ok(keep(e, run_episode(&mut sim, e, &mut agent)?))
         })
-        .collect::<Result<Vec<_>>>()?;
-    Ok(per.into_iter().flatten().collect())
+        .collect()
 }
 
 /// Every `every`-th pose of the walks of the policy of `models` on `episodes`, its stop
@@ -444,26 +456,16 @@ pub fn policy_walk_points(
             .clone()
             .with_done_gate(Some(crate::learned::DoneGate::NEVER))?,
     );
-    let cfg = SimConfig {
-        camera,
-        render: false,
-    };
-    let per = episodes
-        .par_iter()
-        .map(|e| -> Result<Vec<FramePoint>> {
-            let mut sim = houses.simulator(&e.house, cfg)?;
-            let mut agent = DdnAgent::new("policy", models.clone());
-            let r = run_episode(&mut sim, e, &mut agent)?;
-            // poses[0] is the start; poses[t] the pose after step t.
-            Ok(r.poses
-                .iter()
-                .enumerate()
-                .skip(every)
-                .step_by(every)
-                .map(|(t, p)| point(e, &format!("walk-{t}"), *p))
-                .collect())
-        })
-        .collect::<Result<Vec<_>>>()?;
+    let per = greedy_rollouts(episodes, houses, camera, &models, |e, r| {
+        // poses[0] is the start; poses[t] the pose after step t.
+        r.poses
+            .iter()
+            .enumerate()
+            .skip(every)
+            .step_by(every)
+            .map(|(t, p)| point(e, &format!("walk-{t}"), *p))
+            .collect::<Vec<_>>()
+    })?;
     Ok(per.into_iter().flatten().collect())
 }
 

@@ -500,14 +500,32 @@ fn selector_frames_are_labelled_by_the_judge_and_no_proposal_names_no_box() {
     assert!(score.navigation && !score.selection);
 }
 
+/// A random selector that abstains, for the tiny encoder `encoder` (6-d demands).
+fn abstaining_selector(encoder: &StepEncoder) -> ddn_grounding::vg::VgModel {
+    use ddn_grounding::Perception;
+    use ddn_grounding::vg::{VgConfig, VgModel};
+    let cfg = VgConfig {
+        abstain: true,
+        ..VgConfig::quick(
+            encoder.front_end().dim(),
+            encoder.slot_dim(),
+            6,
+            encoder.global_dim(),
+            encoder.k(),
+        )
+    };
+    VgModel::init(&cfg, &Device::Cpu, &mut ChaCha8Rng::seed_from_u64(5))
+        .unwrap()
+        .0
+}
+
 /// The learned stop: the policy's walk with its own stop taken away, as training frames
 /// (every `every`-th pose, the same twice; the frames where Done fails kept on request, with
 /// no right proposal), and the wrapper that calls Done at the first frame where an
 /// abstaining selector's confidence reaches the threshold and otherwise walks the walk.
 #[test]
 fn a_learned_stop_walks_the_policy_and_stops_where_its_selector_is_sure() {
-    use ddn_grounding::vg::{VgConfig, VgModel};
-    use ddn_grounding::{AttributeArgmax, Perception, Selector};
+    use ddn_grounding::{AttributeArgmax, Selector};
     use ddn_metrics::Judge;
     use ddn_policy::learned::grounding::{ExampleSpec, grounding_examples, policy_walk_points};
     use ddn_policy::learned::{DoneGate, Grounded, Grounder, LearnedStop};
@@ -591,22 +609,7 @@ fn a_learned_stop_walks_the_policy_and_stops_where_its_selector_is_sure() {
         e.contains("abstain") && e.contains("attribute argmax"),
         "{e}"
     );
-    let vg = VgModel::init(
-        &VgConfig {
-            abstain: true,
-            ..VgConfig::quick(
-                encoder.front_end().dim(),
-                encoder.slot_dim(),
-                6,
-                encoder.global_dim(),
-                encoder.k(),
-            )
-        },
-        &Device::Cpu,
-        &mut ChaCha8Rng::seed_from_u64(5),
-    )
-    .unwrap()
-    .0;
+    let vg = abstaining_selector(&encoder);
     let g = grounder(Arc::new(vg));
     assert!(LearnedStop::new(g.clone(), 1.5).is_err());
 
@@ -937,29 +940,12 @@ fn the_done_gate_turns_a_refused_done_into_the_policys_best_move() {
 /// policy walk as one that never wants Done, with or without a gate.
 #[test]
 fn the_stop_check_vetoes_the_dones_its_selector_does_not_believe() {
-    use ddn_grounding::Perception;
-    use ddn_grounding::vg::{VgConfig, VgModel};
     use ddn_policy::learned::{DoneGate, Grounder, LearnedStop};
     let (table, run) = gate_rollouts();
     let eager = models_with_done_bias(&table, 100.0);
     let never = run(models_with_done_bias(&table, -100.0));
     let encoder = tiny_encoder(true);
-    let vg = VgModel::init(
-        &VgConfig {
-            abstain: true,
-            ..VgConfig::quick(
-                encoder.front_end().dim(),
-                encoder.slot_dim(),
-                6,
-                encoder.global_dim(),
-                encoder.k(),
-            )
-        },
-        &Device::Cpu,
-        &mut ChaCha8Rng::seed_from_u64(5),
-    )
-    .unwrap()
-    .0;
+    let vg = abstaining_selector(&encoder);
     let grounder = Arc::new(
         Grounder::new(
             encoder,
