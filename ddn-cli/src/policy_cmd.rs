@@ -1598,6 +1598,12 @@ pub struct ValidateArgs {
     /// Seed of the episode draw (the training run's --seed draws the same episodes).
     #[arg(long, default_value_t = 2023)]
     seed: u64,
+    /// The instructions of the episodes: the training ones (`seen`, as the training run's
+    /// own validation), or `held-out`: those of the attribute-val split that are neither
+    /// seen nor unseen, instructions the policy never trained on and the test lists never
+    /// use, where a choice's hold on new instructions shows.
+    #[arg(long, value_enum, default_value_t = InstructionsArg::Seen)]
+    instructions: InstructionsArg,
     /// The ways of acting to run (repeatable; default all three). The training run's own
     /// closed-loop validation acts by its --acting, greedy by default.
     #[arg(long, value_enum)]
@@ -1647,6 +1653,56 @@ pub struct ValidateArgs {
     dataset: DatasetArg,
 }
 
+/// Which instructions `ddn validate` draws.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum InstructionsArg {
+    /// The training instructions.
+    Seen,
+    /// The attribute-val instructions that are neither seen nor unseen.
+    HeldOut,
+}
+
+/// `dataset` with its seen split replaced by the held-out instructions (attribute-val,
+/// less seen and unseen), so that draws of seen instructions draw those; errors when there
+/// are none.
+fn held_out_instructions(dataset: &ddn_dataset::Dataset) -> Result<ddn_dataset::Dataset> {
+    use ddn_dataset::Split;
+    let splits = dataset.splits();
+    let nav: std::collections::HashSet<_> = splits
+        .get(Split::Seen)
+        .iter()
+        .chain(splits.get(Split::Unseen))
+        .copied()
+        .collect();
+    let held: Vec<_> = splits
+        .get(Split::AttributeVal)
+        .iter()
+        .copied()
+        .filter(|d| !nav.contains(d))
+        .collect();
+    if held.is_empty() {
+        bail!(
+            "dataset {}: every attribute-val instruction is seen or unseen; --instructions held-out has none to draw",
+            dataset.name()
+        );
+    }
+    note!(
+        "held-out instructions: {} of the {} attribute-val ones (the others are seen or unseen)",
+        held.len(),
+        splits.get(Split::AttributeVal).len()
+    );
+    let replaced = Split::ALL.iter().map(|&s| {
+        let ids = if s == Split::Seen {
+            held.clone()
+        } else {
+            splits.get(s).to_vec()
+        };
+        (s, ids)
+    });
+    Ok(dataset.with_splits(ddn_dataset::Splits::new(replaced))?)
+}
+
 /// Which agent `ddn validate` runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum ValidateAgent {
@@ -1680,6 +1736,17 @@ pub struct Choice {
     pub validation_nsr: f64,
     pub episodes: usize,
     pub seed: u64,
+    /// The instructions it was measured on; choices written before the option, seen.
+    #[serde(default = "seen_instructions", skip_serializing_if = "is_seen")]
+    pub instructions: InstructionsArg,
+}
+
+fn seen_instructions() -> InstructionsArg {
+    InstructionsArg::Seen
+}
+
+fn is_seen(i: &InstructionsArg) -> bool {
+    *i == InstructionsArg::Seen
 }
 
 impl Choice {
@@ -1745,6 +1812,10 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
         .context("cannot load the text encoder")?;
     let (spec, enc, policy) = load_agent(&args.checkpoint, &args.weights, &text, &device)?;
     let dataset = args.dataset.load()?;
+    let dataset = match args.instructions {
+        InstructionsArg::Seen => dataset,
+        InstructionsArg::HeldOut => held_out_instructions(&dataset)?,
+    };
     let houses = HouseSet::lazy(
         (0..200).map(|i| HouseSplit::Val.seed(i)),
         &GeneratorConfig::default(),
@@ -1903,12 +1974,14 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
             validation_nsr: nsr,
             episodes: eps.len(),
             seed: args.seed,
+            instructions: args.instructions,
         };
         let table = json!({
             "checkpoint": choice.checkpoint,
             "weights": choice.weights,
             "episodes": eps.len(),
             "seed": args.seed,
+            "instructions": args.instructions,
             "seconds": t0.elapsed().as_secs_f64(),
             "rows": rows,
         });

@@ -1887,6 +1887,25 @@ fn train_policy_resumes_and_its_agent_evaluates() {
     assert!(at_once.contains("| 2/2 | 1.0 |"), "{at_once}");
     let choice: serde_json::Value = serde_json::from_str(&log(&vstop, "choice.json")).unwrap();
     assert_eq!(choice["done_gate"], "never", "{choice}");
+    assert!(
+        choice.get("instructions").is_none(),
+        "seen, as before: {choice}"
+    );
+    // Validation on instructions neither the policy nor the test lists use.
+    let held = tmp.path().join("held-out");
+    let o = validate(&[
+        "--acting",
+        "greedy",
+        "--instructions",
+        "held-out",
+        "--out",
+        held.to_str().unwrap(),
+    ]);
+    let (_, stderr) = text(&o);
+    assert!(o.status.success(), "{stderr}");
+    assert!(stderr.contains("held-out instructions: "), "{stderr}");
+    let choice: serde_json::Value = serde_json::from_str(&log(&held, "choice.json")).unwrap();
+    assert_eq!(choice["instructions"], "held-out", "{choice}");
     // The stop check: with a threshold of 1 no Done of the policy stands.
     let (code, stdout, stderr) = eval(
         &tmp.path().join("eg-check"),
