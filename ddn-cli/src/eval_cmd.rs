@@ -294,6 +294,32 @@ fn make_agent(
     }
 }
 
+/// The learned stop that `flag` asks for at confidence `c` (None: not asked) with the
+/// selector `grounder` of the run in `dir`: an error naming the flag when it is asked
+/// without a selector or with one that does not abstain.
+pub fn selector_stop(
+    flag: &str,
+    c: Option<f32>,
+    grounder: Option<&Arc<Grounder>>,
+    dir: Option<&std::path::Path>,
+) -> Result<Option<LearnedStop>> {
+    let Some(c) = c else {
+        return Ok(None);
+    };
+    let Some(g) = grounder else {
+        anyhow::bail!(
+            "{flag} C is the confidence of a selector: give --grounding DIR (a run of `ddn train grounding --abstain`)"
+        );
+    };
+    let stop = LearnedStop::new(g.clone(), c).with_context(|| {
+        format!(
+            "{flag} with the selector of {}",
+            dir.map_or("--grounding".into(), |d| d.display().to_string())
+        )
+    })?;
+    Ok(Some(stop))
+}
+
 /// Who may call Done besides the agent itself.
 #[derive(Clone, Copy, Debug)]
 enum Stop<'a> {
@@ -517,34 +543,14 @@ pub fn eval(mut args: EvalArgs) -> Result<()> {
         None => None,
     };
     let grounder = grounding.as_ref().map(|(g, _)| g.clone());
-    let learned_stop = match (args.learned_stop, &grounder) {
-        (None, _) => None,
-        (Some(_), None) => anyhow::bail!(
-            "--learned-stop C is the confidence of a selector: give --grounding DIR (a run of `ddn train grounding --abstain`)"
-        ),
-        (Some(c), Some(g)) => Some(LearnedStop::new(g.clone(), c).with_context(|| {
-            format!(
-                "--learned-stop with the selector of {}",
-                grounding_dir
-                    .as_ref()
-                    .map_or("--grounding".into(), |d| d.display().to_string())
-            )
-        })?),
-    };
+    let dir = grounding_dir.as_deref();
+    let learned_stop = selector_stop("--learned-stop", args.learned_stop, grounder.as_ref(), dir)?;
     let stop = match (&learned_stop, args.oracle_stop) {
         (Some(s), _) => Stop::Learned(s),
         (None, true) => Stop::Oracle,
         (None, false) => Stop::Own,
     };
-    let check = match (args.stop_check, &grounder) {
-        (None, _) => None,
-        (Some(_), None) => anyhow::bail!(
-            "--stop-check C is the confidence of a selector: give --grounding DIR (a run of `ddn train grounding --abstain`)"
-        ),
-        (Some(c), Some(g)) => Some(
-            LearnedStop::new(g.clone(), c).context("--stop-check with the --grounding selector")?,
-        ),
-    };
+    let check = selector_stop("--stop-check", args.stop_check, grounder.as_ref(), dir)?;
     if check.is_some() && !matches!(args.agent, AgentArg::Ddn) {
         anyhow::bail!("--stop-check checks the policy's Done: it is for --agent ddn");
     }

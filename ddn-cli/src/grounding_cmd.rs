@@ -340,20 +340,17 @@ fn draw_points(
             "grounding-policy",
         )?;
         let (pspec, penc, policy) = load_agent(dir, &args.policy_weights, text, device)?;
-        let walk_eps = if args.abstain {
+        let walk_eps = if args.abstain && args.walk_episodes > 0 {
             draw_episodes(
                 dataset,
                 train_houses,
                 HouseSplit::Train,
                 args.houses,
-                args.walk_episodes.max(1),
+                args.walk_episodes,
                 args.seed,
                 "walk",
                 "grounding-walk",
             )?
-            .into_iter()
-            .take(args.walk_episodes)
-            .collect()
         } else {
             Vec::new()
         };

@@ -1654,10 +1654,11 @@ pub struct ValidateArgs {
 }
 
 /// Which instructions `ddn validate` draws.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum InstructionsArg {
     /// The training instructions.
+    #[default]
     Seen,
     /// The attribute-val instructions that are neither seen nor unseen.
     HeldOut,
@@ -1737,12 +1738,8 @@ pub struct Choice {
     pub episodes: usize,
     pub seed: u64,
     /// The instructions it was measured on; choices written before the option, seen.
-    #[serde(default = "seen_instructions", skip_serializing_if = "is_seen")]
+    #[serde(default, skip_serializing_if = "is_seen")]
     pub instructions: InstructionsArg,
-}
-
-fn seen_instructions() -> InstructionsArg {
-    InstructionsArg::Seen
 }
 
 fn is_seen(i: &InstructionsArg) -> bool {
@@ -1878,14 +1875,17 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
             )
         }
     };
-    let learned = |c: &Option<f32>| match (c, &grounder) {
-        (Some(c), Some(g)) => Ok(Some(ddn_policy::learned::LearnedStop::new(g.clone(), *c)?)),
-        _ => Ok(None),
+    let learned = |flag: &str, c: &Option<f32>| {
+        crate::eval_cmd::selector_stop(flag, *c, grounder.as_ref(), args.grounding.as_deref())
     };
-    let checks: Vec<Option<ddn_policy::learned::LearnedStop>> =
-        checks.iter().map(learned).collect::<Result<_>>()?;
-    let stops: Vec<Option<ddn_policy::learned::LearnedStop>> =
-        stops.iter().map(learned).collect::<Result<_>>()?;
+    let checks: Vec<Option<ddn_policy::learned::LearnedStop>> = checks
+        .iter()
+        .map(|c| learned("--stop-check", c))
+        .collect::<Result<_>>()?;
+    let stops: Vec<Option<ddn_policy::learned::LearnedStop>> = stops
+        .iter()
+        .map(|c| learned("--learned-stop", c))
+        .collect::<Result<_>>()?;
     let gates = if args.done_gate.is_empty() {
         vec![None]
     } else {

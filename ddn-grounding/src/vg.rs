@@ -755,23 +755,11 @@ pub fn stop_probabilities(model: &VgModel, set: &ExampleSet, device: &Device) ->
     for chunk in idx.chunks(256) {
         let (batch, _) = set.batch(chunk, device)?;
         let logits = model.logits::<ChaCha8Rng>(&batch, None)?;
-        let p = softmax_rows(&logits)?;
-        out.extend(
-            p.narrow(1, k, 1)?
-                .squeeze(1)?
-                .to_vec1::<f32>()?
-                .into_iter()
-                .map(|none| 1.0 - none),
-        );
+        // Masked slots sit at −1e9 and take no mass, as in `select`.
+        let rows: Vec<Vec<f32>> = logits.to_vec2()?;
+        out.extend(rows.iter().map(|r| 1.0 - softmax(r)[k]));
     }
     Ok(out)
-}
-
-/// Softmax over the last axis of (n, m), row by row.
-fn softmax_rows(x: &Tensor) -> Result<Tensor> {
-    let m = x.max_keepdim(D::Minus1)?;
-    let e = x.broadcast_sub(&m)?.exp()?;
-    Ok(e.broadcast_div(&e.sum_keepdim(D::Minus1)?)?)
 }
 
 /// [`SelectionScores`] of `model` (if any) and the training-free selectors on `set`.

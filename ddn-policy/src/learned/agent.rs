@@ -417,7 +417,7 @@ impl Agent for DdnAgent {
             };
             let done = wants
                 && match &m.check {
-                    Some(c) => c.is_sure(frame, &self.demand)?,
+                    Some(c) => c.sure(frame, &self.demand)?.is_some(),
                     None => true,
                 };
             if done {

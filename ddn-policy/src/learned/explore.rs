@@ -370,8 +370,7 @@ impl ExploreAgent {
         let (Some(least), Some(g)) = (self.models.config.vg, &self.models.grounder) else {
             return Ok(true);
         };
-        let (pick, _) = g.select(frame, &self.demand)?;
-        Ok(pick.is_some_and(|s| s.confidence >= least))
+        Ok(g.confident(frame, &self.demand, least)?.is_some())
     }
 
     fn give_up_goal(&mut self) {

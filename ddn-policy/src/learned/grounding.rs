@@ -166,6 +166,18 @@ impl Grounder {
         self.demands.feature(demand)
     }
 
+    /// The choice in `frame` for a demand of feature `demand` where its confidence is at
+    /// least `least` (None where it is less, or where the frame has no proposal).
+    pub fn confident(
+        &self,
+        frame: &Frame,
+        demand: &[f32],
+        least: f32,
+    ) -> Result<Option<Selection>> {
+        let (s, _) = self.select(frame, demand)?;
+        Ok(s.filter(|s| s.confidence >= least))
+    }
+
     /// The choice in `frame` for a demand of feature `demand`, and the frame's features.
     pub fn select(
         &self,
@@ -186,7 +198,7 @@ pub struct Grounded<A> {
     inner: A,
     grounder: Arc<Grounder>,
     demand: Vec<f32>,
-    stop: Option<f32>,
+    stop: Option<LearnedStop>,
     name: Option<String>,
     /// The box the grounder chose where the stop called Done.
     chosen: Option<BBox>,
@@ -246,12 +258,11 @@ impl LearnedStop {
         self.threshold
     }
 
-    /// Whether its grounder is at least its threshold sure that a right proposal of
-    /// `frame` satisfies a demand of feature `demand` (never, in a frame with no
-    /// proposals).
-    pub fn is_sure(&self, frame: &Frame, demand: &[f32]) -> Result<bool> {
-        let (s, _) = self.grounder.select(frame, demand)?;
-        Ok(s.is_some_and(|s| s.confidence >= self.threshold))
+    /// Its grounder's choice in `frame` for a demand of feature `demand` where the
+    /// grounder is at least its threshold sure that a right proposal is in view (None
+    /// where it is less sure, or where the frame has no proposal).
+    pub fn sure(&self, frame: &Frame, demand: &[f32]) -> Result<Option<Selection>> {
+        self.grounder.confident(frame, demand, self.threshold)
     }
 }
 
@@ -266,7 +277,7 @@ impl<A: Agent<Error = PolicyError>> Grounded<A> {
     pub fn with_stop(inner: A, stop: &LearnedStop) -> Grounded<A> {
         let name = format!("{} + learned stop ({})", inner.name(), stop.threshold);
         Grounded {
-            stop: Some(stop.threshold),
+            stop: Some(stop.clone()),
             name: Some(name),
             ..Grounded::new(inner, stop.grounder.clone())
         }
@@ -288,12 +299,11 @@ impl<A: Agent<Error = PolicyError>> Agent for Grounded<A> {
 
     fn act(&mut self, obs: &Observation) -> Result<Action> {
         self.chosen = None;
-        if let (Some(threshold), Some(frame)) = (self.stop, obs.frame.as_deref()) {
-            let (s, _) = self.grounder.select(frame, &self.demand)?;
-            if let Some(s) = s.filter(|s| s.confidence >= threshold) {
-                self.chosen = Some(s.bbox);
-                return Ok(Action::Done);
-            }
+        if let (Some(stop), Some(frame)) = (&self.stop, obs.frame.as_deref())
+            && let Some(s) = stop.sure(frame, &self.demand)?
+        {
+            self.chosen = Some(s.bbox);
+            return Ok(Action::Done);
         }
         self.inner.act(obs)
     }
