@@ -975,6 +975,12 @@ pub struct CollectArgs {
     /// blocked moves) with what to do there, which only DAgger rollouts showed before.
     #[arg(long, default_value_t = 0.0, value_parser = parse_noise)]
     noise: f32,
+    /// The instructions to draw: `seen` (the paper's training instructions), or `wide`
+    /// (beyond the paper): the seen and attribute-train instructions less every unseen and
+    /// attribute-val one, the language the attribute module learns from (`held-out`: the
+    /// attribute-val ones that are neither seen nor unseen, for validation).
+    #[arg(long, value_enum, default_value_t = crate::policy_cmd::InstructionsArg::Seen)]
+    pub instructions: crate::policy_cmd::InstructionsArg,
 }
 
 fn parse_noise(s: &str) -> std::result::Result<f32, String> {
@@ -1011,13 +1017,17 @@ impl CollectArgs {
             size,
             shard: None,
             noise: 0.0,
+            instructions: crate::policy_cmd::InstructionsArg::Seen,
         }
     }
 }
 
 pub fn collect(args: CollectArgs) -> Result<()> {
     let t0 = std::time::Instant::now();
-    let dataset = args.dataset.load()?;
+    if matches!(args.split, CollectSplit::Train) {
+        args.instructions.for_training()?;
+    }
+    let dataset = args.instructions.apply(args.dataset.load()?)?;
     let split = match args.split {
         CollectSplit::Train => HouseSplit::Train,
         CollectSplit::Val => HouseSplit::Val,
@@ -1038,6 +1048,10 @@ pub fn collect(args: CollectArgs) -> Result<()> {
         "dataset": args.dataset.describe(),
         "dataset_fingerprint": dataset_fingerprint(&dataset),
     });
+    // Only other instructions say so, so seen collections keep their identity.
+    if args.instructions != crate::policy_cmd::InstructionsArg::Seen {
+        identity["instructions"] = json!(args.instructions);
+    }
     let shard = args.shard.unwrap_or(Shard::WHOLE);
     let out = if shard.is_whole() {
         args.out.clone()

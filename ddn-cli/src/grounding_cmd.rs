@@ -140,6 +140,12 @@ pub struct GroundingArgs {
     /// Frame size of the camera, square (16..=1024).
     #[arg(long, default_value_t = 300, value_parser = RangedU64ValueParser::<u32>::new().range(crate::eval_cmd::SIZES))]
     size: u32,
+    /// The instructions of the training and validation episodes (the expert's, the
+    /// policy's and its walks'): `seen` (the paper's), or `wide` (beyond the paper): the
+    /// seen and attribute-train instructions less every unseen and attribute-val one, as
+    /// `ddn collect --instructions` takes them. The test lists keep theirs.
+    #[arg(long, value_enum, default_value_t = crate::policy_cmd::InstructionsArg::Seen)]
+    instructions: crate::policy_cmd::InstructionsArg,
     #[command(flatten)]
     dataset: DatasetArg,
 }
@@ -298,7 +304,7 @@ struct PointsFile {
 /// validation houses ([`VAL_WALK_SET`]).
 fn draw_points(
     args: &GroundingArgs,
-    dataset: &ddn_dataset::Dataset,
+    [dataset, test_dataset]: [&ddn_dataset::Dataset; 2],
     text: &crate::text_model::TextModel,
     list_cfg: &EpisodeListConfig,
     [train_houses, val_houses, test_houses]: [&HouseSet; 3],
@@ -325,7 +331,7 @@ fn draw_points(
         "val",
         "grounding-val",
     )?;
-    let lists = make_episode_lists(dataset, list_cfg, test_houses)?;
+    let lists = make_episode_lists(test_dataset, list_cfg, test_houses)?;
     let mut train_points = done_points(&train_eps, train_houses, args.jitter, args.seed)?;
     let mut val_walk = None;
     if let Some(dir) = &args.policy {
@@ -431,6 +437,7 @@ fn draw_points(
 
 pub fn grounding(args: GroundingArgs) -> Result<()> {
     let t0 = Instant::now();
+    args.instructions.for_training()?;
     let out = args.out.clone();
     let device = candle_core::Device::Cpu;
     let camera = CameraConfig::with_size(args.size, args.size);
@@ -539,6 +546,12 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
     if let Some(w) = &walks {
         identity["walks"] = w.clone();
     }
+    // Only other instructions say so, so folders of seen ones keep their identity.
+    let instructions = (args.instructions != crate::policy_cmd::InstructionsArg::Seen)
+        .then_some(json!(args.instructions));
+    if let Some(i) = &instructions {
+        identity["instructions"] = i.clone();
+    }
     check_identity(&out, &identity)?;
     write_atomic(
         &out.join(GROUNDING_FILE),
@@ -548,6 +561,7 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
     // Where Done succeeds: episodes in training, validation and test houses.
     let t_points = Instant::now();
     let dataset = args.dataset.load()?;
+    let drawn = args.instructions.apply(dataset.clone())?;
     // Each house is generated when a draw first picks it.
     let train_houses = HouseSet::lazy(
         (0..args.houses).map(|i| HouseSplit::Train.seed(i)),
@@ -573,6 +587,9 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
     if let Some(w) = &walks {
         points_id["walks"] = w.clone();
     }
+    if let Some(i) = &instructions {
+        points_id["instructions"] = i.clone();
+    }
     let points_id = points_id.to_string();
     let points_file = out.join("examples").join("points.json");
     let cached: Option<PointsFile> = std::fs::read_to_string(&points_file)
@@ -582,7 +599,15 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
     let named = match cached {
         Some(p) => p.sets,
         None => {
-            let sets = draw_points(&args, &dataset, &text, &list_cfg, houses, camera, &device)?;
+            let sets = draw_points(
+                &args,
+                [&drawn, &dataset],
+                &text,
+                &list_cfg,
+                houses,
+                camera,
+                &device,
+            )?;
             std::fs::create_dir_all(out.join("examples"))?;
             let file = PointsFile {
                 identity: points_id,

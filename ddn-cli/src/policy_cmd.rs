@@ -215,11 +215,22 @@ pub struct PolicyArgs {
     /// a run without --shard then finds every file there and computes nothing.
     #[arg(long, value_name = "I/N", requires = "features_only")]
     shard: Option<ddn_policy::shard::Shard>,
+    /// The instructions of the trajectories it collects, its closed-loop validation and
+    /// DAgger's rollouts: `seen` (the paper's), or `wide` (beyond the paper): the seen and
+    /// attribute-train instructions less every unseen and attribute-val one, as `ddn
+    /// collect --instructions` takes them. Given trajectories keep their own.
+    #[arg(long, value_enum, default_value_t = InstructionsArg::Seen)]
+    instructions: InstructionsArg,
     #[command(flatten)]
     dataset: DatasetArg,
 }
 
 impl PolicyArgs {
+    /// The dataset with the seen split replaced by `--instructions`.
+    fn dataset(&self) -> Result<ddn_dataset::Dataset> {
+        self.instructions.apply(self.dataset.load()?)
+    }
+
     /// The quick preset's defaults into `out` on the given earlier stages (what
     /// `ddn train grounding --policy DIR` trains when DIR holds no policy run).
     pub fn defaults(
@@ -261,6 +272,7 @@ impl PolicyArgs {
             proposal_depth: false,
             aux_in_view: None,
             shard: None,
+            instructions: InstructionsArg::Seen,
             dataset,
         }
     }
@@ -358,6 +370,10 @@ pub struct AgentSpec {
     pub words: Option<Vocabulary>,
     /// The dataset the run was trained on.
     pub dataset: String,
+    /// The instructions its collected trajectories, validation and DAgger rollouts drew
+    /// (runs written before it was recorded drew the seen ones).
+    #[serde(default, skip_serializing_if = "is_seen")]
+    pub instructions: InstructionsArg,
     /// How it acts unless `ddn eval --acting` says otherwise.
     pub acting: ActingArg,
 }
@@ -621,7 +637,7 @@ fn trajectories(
     let file = dir.join(TRAJECTORIES_FILE);
     if !file.exists() {
         note!("collecting {n} {split} trajectories into {}", dir.display());
-        crate::eval_cmd::collect(crate::eval_cmd::CollectArgs::new(
+        let mut c = crate::eval_cmd::CollectArgs::new(
             split == "train",
             n,
             houses,
@@ -629,7 +645,9 @@ fn trajectories(
             args.dataset.clone(),
             dir.to_owned(),
             args.size,
-        ))?;
+        );
+        c.instructions = args.instructions;
+        crate::eval_cmd::collect(c)?;
     }
     Ok(read_trajectories(&file)?)
 }
@@ -648,6 +666,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         PolicyPreset::Quick => (400, 12),
         PolicyPreset::Paper => (4000, 5),
     };
+    args.instructions.for_training()?;
     let episodes = args.episodes.unwrap_or(episodes);
     let epochs = args.epochs.unwrap_or(epochs);
     let camera = CameraConfig::with_size(args.size, args.size);
@@ -680,7 +699,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
     // --features-only runs still need it only to collect missing trajectories.
     let words = match args.ablation {
         Ablation::NoTextEncoder => {
-            let dataset = args.dataset.load()?;
+            let dataset = args.dataset()?;
             let v = Vocabulary::from_texts(
                 dataset
                     .split(ddn_dataset::Split::Seen)
@@ -708,7 +727,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         // The row says what was added to the method: the in-view head (a training-only
         // loss, so not starred), the segmentation boxes (privileged, starred).
         name: format!(
-            "{}{}{}",
+            "{}{}{}{}",
             args.ablation.agent_name(),
             if proposals == Proposals::Segmentation {
                 ", segmentation boxes*"
@@ -717,6 +736,11 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
             },
             if args.aux_in_view.is_some() {
                 " + in-view head"
+            } else {
+                ""
+            },
+            if args.instructions == InstructionsArg::Wide {
+                " + wide instructions"
             } else {
                 ""
             }
@@ -735,6 +759,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         boxes: proposals,
         words,
         dataset: args.dataset.describe(),
+        instructions: args.instructions,
         acting: args.acting,
     };
     if spec.clip_crops && encoder.clip().is_none() {
@@ -863,6 +888,9 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         }
         if let Some(v) = &spec.words {
             identity["words"] = json!(v.fingerprint());
+        }
+        if args.instructions != InstructionsArg::Seen {
+            identity["instructions"] = json!(args.instructions);
         }
         check_identity(&out, &identity)?;
         write_atomic(&out.join(AGENT_FILE), &serde_json::to_string_pretty(&spec)?)?;
@@ -1027,7 +1055,7 @@ pub fn policy(args: PolicyArgs) -> Result<()> {
         (0..200).map(|i| HouseSplit::Val.seed(i)),
         &GeneratorConfig::default(),
     );
-    let dataset = args.dataset.load()?;
+    let dataset = args.dataset()?;
     // The in-view head's targets, from the instance ids at the stored poses (privileged,
     // so training data only; the acting agent never reads the head).
     let (mut train_in_view, val_in_view) = match args.aux_in_view {
@@ -1653,7 +1681,7 @@ pub struct ValidateArgs {
     dataset: DatasetArg,
 }
 
-/// Which instructions `ddn validate` draws.
+/// Which instructions a command draws where it would draw the seen (training) ones.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum InstructionsArg {
@@ -1662,46 +1690,95 @@ pub enum InstructionsArg {
     Seen,
     /// The attribute-val instructions that are neither seen nor unseen.
     HeldOut,
+    /// The seen and attribute-train instructions, less every unseen and every
+    /// attribute-val one (beyond the paper): the language the attribute module already
+    /// learns from, for training.
+    Wide,
 }
 
-/// `dataset` with its seen split replaced by the held-out instructions (attribute-val,
-/// less seen and unseen), so that draws of seen instructions draw those; errors when there
-/// are none.
-fn held_out_instructions(dataset: &ddn_dataset::Dataset) -> Result<ddn_dataset::Dataset> {
-    use ddn_dataset::Split;
-    let splits = dataset.splits();
-    let nav: std::collections::HashSet<_> = splits
-        .get(Split::Seen)
-        .iter()
-        .chain(splits.get(Split::Unseen))
-        .copied()
-        .collect();
-    let held: Vec<_> = splits
-        .get(Split::AttributeVal)
-        .iter()
-        .copied()
-        .filter(|d| !nav.contains(d))
-        .collect();
-    if held.is_empty() {
-        bail!(
-            "dataset {}: every attribute-val instruction is seen or unseen; --instructions held-out has none to draw",
-            dataset.name()
-        );
+impl InstructionsArg {
+    /// Refuses `held-out` for a training command: those instructions are what `ddn
+    /// validate --instructions held-out` holds out.
+    pub fn for_training(self) -> Result<()> {
+        if self == InstructionsArg::HeldOut {
+            bail!(
+                "--instructions held-out: those are the instructions `ddn validate --instructions held-out` holds out; train on seen or wide"
+            );
+        }
+        Ok(())
     }
-    note!(
-        "held-out instructions: {} of the {} attribute-val ones (the others are seen or unseen)",
-        held.len(),
-        splits.get(Split::AttributeVal).len()
-    );
-    let replaced = Split::ALL.iter().map(|&s| {
-        let ids = if s == Split::Seen {
-            held.clone()
-        } else {
-            splits.get(s).to_vec()
+
+    /// `dataset` with its seen split replaced by these instructions, so that draws of seen
+    /// instructions draw them; errors when there are none. An instruction whose text,
+    /// trimmed and lowercased, is that of an excluded one is left out too.
+    pub fn apply(self, dataset: ddn_dataset::Dataset) -> Result<ddn_dataset::Dataset> {
+        use ddn_dataset::Split;
+        let splits = dataset.splits();
+        let (from, excluded): (Vec<Split>, Vec<Split>) = match self {
+            InstructionsArg::Seen => return Ok(dataset),
+            InstructionsArg::HeldOut => {
+                (vec![Split::AttributeVal], vec![Split::Seen, Split::Unseen])
+            }
+            InstructionsArg::Wide => (
+                vec![Split::Seen, Split::AttributeTrain],
+                vec![Split::Unseen, Split::AttributeVal],
+            ),
         };
-        (s, ids)
-    });
-    Ok(dataset.with_splits(ddn_dataset::Splits::new(replaced))?)
+        let text = |d: &ddn_dataset::DemandId| dataset.demand(*d).text.trim().to_lowercase();
+        let out: std::collections::HashSet<String> = excluded
+            .iter()
+            .flat_map(|&s| splits.get(s))
+            .map(text)
+            .collect();
+        let mut seen = std::collections::HashSet::new();
+        let ids: Vec<_> = from
+            .iter()
+            .flat_map(|&s| splits.get(s))
+            .copied()
+            .filter(|d| !out.contains(&text(d)) && seen.insert(*d))
+            .collect();
+        let name = serde_json::to_value(self)?;
+        if ids.is_empty() {
+            bail!(
+                "dataset {}: --instructions {} has no instruction to draw (every one of {} is also in {})",
+                dataset.name(),
+                name.as_str().unwrap_or("?"),
+                from.iter()
+                    .map(|s| s.to_string())
+                    .collect::<Vec<_>>()
+                    .join(" and "),
+                excluded
+                    .iter()
+                    .map(|s| s.to_string())
+                    .collect::<Vec<_>>()
+                    .join(" or ")
+            );
+        }
+        note!(
+            "{} instructions: {} of the {} of {} (less those also in {})",
+            name.as_str().unwrap_or("?"),
+            ids.len(),
+            from.iter().map(|&s| splits.get(s).len()).sum::<usize>(),
+            from.iter()
+                .map(|s| s.to_string())
+                .collect::<Vec<_>>()
+                .join(" and "),
+            excluded
+                .iter()
+                .map(|s| s.to_string())
+                .collect::<Vec<_>>()
+                .join(" or ")
+        );
+        let replaced = Split::ALL.iter().map(|&s| {
+            let v = if s == Split::Seen {
+                ids.clone()
+            } else {
+                splits.get(s).to_vec()
+            };
+            (s, v)
+        });
+        Ok(dataset.with_splits(ddn_dataset::Splits::new(replaced))?)
+    }
 }
 
 /// Which agent `ddn validate` runs.
@@ -1809,10 +1886,7 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
         .context("cannot load the text encoder")?;
     let (spec, enc, policy) = load_agent(&args.checkpoint, &args.weights, &text, &device)?;
     let dataset = args.dataset.load()?;
-    let dataset = match args.instructions {
-        InstructionsArg::Seen => dataset,
-        InstructionsArg::HeldOut => held_out_instructions(&dataset)?,
-    };
+    let dataset = args.instructions.apply(dataset)?;
     let houses = HouseSet::lazy(
         (0..200).map(|i| HouseSplit::Val.seed(i)),
         &GeneratorConfig::default(),
@@ -2142,6 +2216,72 @@ mod tests {
     use super::*;
     use ddn_attribute::nn::{Init, Params};
     use rand::SeedableRng;
+
+    #[test]
+    fn instructions_replace_the_seen_split_and_never_draw_an_excluded_one() {
+        use ddn_dataset::{Dataset, Demand, DemandId, ObjectType, Split, Splits};
+        let texts = [
+            "I am thirsty.",
+            "I want to sleep.",
+            "I need light.",
+            "I am cold.",
+            "I want to read.",
+            "I AM COLD. ",
+            "I am hungry.",
+            "I need a seat.",
+            "I want music.",
+        ];
+        let demands = texts
+            .iter()
+            .map(|t| Demand {
+                text: (*t).into(),
+                objects: vec![ObjectType::Cup],
+                lg: vec![],
+            })
+            .collect();
+        let ids = |v: &[u32]| v.iter().map(|&i| DemandId(i)).collect::<Vec<_>>();
+        let splits = Splits::new([
+            (Split::Seen, ids(&[0, 1, 2])),
+            (Split::Unseen, ids(&[3, 4])),
+            (Split::AttributeTrain, ids(&[1, 2, 3, 5, 6])),
+            (Split::AttributeVal, ids(&[4, 7])),
+            (Split::AttributeTest, ids(&[0, 8])),
+        ]);
+        let d = Dataset::new("t", demands, vec![], splits).unwrap();
+        let seen = |d: &Dataset| d.splits().get(Split::Seen).to_vec();
+        assert_eq!(
+            seen(&InstructionsArg::Seen.apply(d.clone()).unwrap()),
+            ids(&[0, 1, 2])
+        );
+        // Wide: seen and attribute-train, without the unseen 3, its case variant 5, or
+        // anything of attribute-val, each once.
+        let wide = InstructionsArg::Wide.apply(d.clone()).unwrap();
+        assert_eq!(seen(&wide), ids(&[0, 1, 2, 6]));
+        for s in [
+            Split::Unseen,
+            Split::AttributeTrain,
+            Split::AttributeVal,
+            Split::AttributeTest,
+        ] {
+            assert_eq!(wide.splits().get(s), d.splits().get(s), "{s}");
+        }
+        assert_eq!(
+            seen(&InstructionsArg::HeldOut.apply(d.clone()).unwrap()),
+            ids(&[7])
+        );
+        let none = d
+            .with_splits(Splits::new([
+                (Split::Seen, ids(&[0])),
+                (Split::Unseen, ids(&[3])),
+                (Split::AttributeVal, ids(&[0, 3])),
+            ]))
+            .unwrap();
+        let e = InstructionsArg::HeldOut
+            .apply(none)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("held-out has no instruction"), "{e}");
+    }
 
     #[test]
     fn a_params_fingerprint_follows_the_values_not_the_file() {

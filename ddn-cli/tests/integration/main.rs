@@ -641,6 +641,82 @@ fn collect_writes_expert_trajectories() {
     let first: serde_json::Value = serde_json::from_str(t.lines().next().unwrap()).unwrap();
     assert_eq!(first["actions"].as_array().unwrap().last().unwrap(), "Done");
     assert!(dir.join("frames").read_dir().unwrap().count() == 6);
+    // Wide instructions: seen and attribute-train, never an unseen or attribute-val one.
+    let wide = out.path().join("wide");
+    let collect = |split: &str, instructions: &str, dir: &Path| {
+        ddn(&[
+            "collect",
+            "--split",
+            split,
+            "--episodes",
+            "40",
+            "--houses",
+            "8",
+            "--size",
+            "64",
+            "--instructions",
+            instructions,
+            "--out",
+            dir.to_str().unwrap(),
+        ])
+    };
+    let o = collect("train", "wide", &wide);
+    let (_, stderr) = text(&o);
+    assert_eq!(o.status.code(), Some(0), "{stderr}");
+    let d = ddn_dataset::bundled().unwrap();
+    let splits = d.splits();
+    let count = |ss: &[ddn_dataset::Split]| -> std::collections::HashSet<String> {
+        ss.iter()
+            .flat_map(|&s| splits.get(s))
+            .map(|&i| d.demand(i).text.clone())
+            .collect()
+    };
+    use ddn_dataset::Split::*;
+    let (allowed, excluded) = (
+        count(&[Seen, AttributeTrain]),
+        count(&[Unseen, AttributeVal]),
+    );
+    let wide_n = allowed.iter().filter(|t| !excluded.contains(*t)).count();
+    assert!(
+        stderr.contains(&format!("wide instructions: {wide_n} of the ")),
+        "{stderr}"
+    );
+    let drawn: Vec<String> = std::fs::read_to_string(wide.join("trajectories.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            v["demand"].as_str().unwrap().to_owned()
+        })
+        .collect();
+    assert_eq!(drawn.len(), 40);
+    assert!(
+        drawn
+            .iter()
+            .all(|t| allowed.contains(t) && !excluded.contains(t))
+    );
+    let seen_only = count(&[Seen]);
+    assert!(
+        drawn.iter().any(|t| !seen_only.contains(t)),
+        "some drawn beyond the seen split: {drawn:?}"
+    );
+    let run: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(wide.join("run.json")).unwrap()).unwrap();
+    assert_eq!(run["instructions"], "wide", "{run}");
+    assert!(
+        std::fs::read_to_string(dir.join("run.json"))
+            .unwrap()
+            .find("instructions")
+            .is_none(),
+        "a seen collection keeps its identity"
+    );
+    // Training on the held-out instructions is refused; validation trajectories may use them.
+    let o = collect("train", "held-out", &out.path().join("held"));
+    let (_, stderr) = text(&o);
+    assert_eq!(o.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("train on seen or wide"), "{stderr}");
+    let o = collect("val", "held-out", &out.path().join("held"));
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o).1);
 }
 
 fn model_dir() -> String {
