@@ -39,6 +39,62 @@ pub fn fnv64_words(mut h: u64, bytes: &[u8]) -> u64 {
     (h ^ bytes.len() as u64).wrapping_mul(FNV_PRIME)
 }
 
+/// [`fnv64_words`] over bytes that arrive in pieces: [`Fnv64Words::finish`] gives what one
+/// call on their concatenation gives, however they were cut, so a file's checksum can be
+/// taken while its tensors are written a piece at a time.
+#[derive(Clone, Debug)]
+pub struct Fnv64Words {
+    h: u64,
+    pending: [u8; 8],
+    filled: usize,
+    len: u64,
+}
+
+impl Fnv64Words {
+    /// A hash that starts from `h`, as [`fnv64_words`]'s first argument.
+    pub fn new(h: u64) -> Fnv64Words {
+        Fnv64Words {
+            h,
+            pending: [0; 8],
+            filled: 0,
+            len: 0,
+        }
+    }
+
+    /// Mixes in the next piece.
+    pub fn update(&mut self, mut bytes: &[u8]) {
+        self.len += bytes.len() as u64;
+        if self.filled > 0 {
+            let take = (8 - self.filled).min(bytes.len());
+            self.pending[self.filled..self.filled + take].copy_from_slice(&bytes[..take]);
+            self.filled += take;
+            bytes = &bytes[take..];
+            if self.filled < 8 {
+                return;
+            }
+            self.h = (self.h ^ u64::from_le_bytes(self.pending)).wrapping_mul(FNV_PRIME);
+            self.filled = 0;
+        }
+        let mut words = bytes.chunks_exact(8);
+        for w in words.by_ref() {
+            let mut b = [0u8; 8];
+            b.copy_from_slice(w);
+            self.h = (self.h ^ u64::from_le_bytes(b)).wrapping_mul(FNV_PRIME);
+        }
+        let rest = words.remainder();
+        self.pending[..rest.len()].copy_from_slice(rest);
+        self.filled = rest.len();
+    }
+
+    /// The hash of every piece so far.
+    pub fn finish(self) -> u64 {
+        let h = self.pending[..self.filled]
+            .iter()
+            .fold(self.h, |h, &b| (h ^ u64::from(b)).wrapping_mul(FNV_PRIME));
+        (h ^ self.len).wrapping_mul(FNV_PRIME)
+    }
+}
+
 /// SplitMix64 finaliser of a combined key: decorrelates nested (seed, setting, index,
 /// attempt) streams, e.g. `splitmix(splitmix(seed, setting), splitmix(index, attempt))`.
 pub fn splitmix(a: u64, b: u64) -> u64 {
@@ -75,6 +131,27 @@ pub fn dataset_fingerprint(ds: &crate::Dataset) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn fnv64_words_in_pieces_is_fnv64_words_of_the_whole() {
+        let bytes: Vec<u8> = (0..203u32).map(|i| (i * 37 % 251) as u8).collect();
+        for n in [0, 1, 7, 8, 9, 64, 203] {
+            let whole = fnv64_words(FNV_OFFSET, &bytes[..n]);
+            for cut in [1, 3, 5, 8, 13] {
+                let mut s = Fnv64Words::new(FNV_OFFSET);
+                for piece in bytes[..n].chunks(cut) {
+                    s.update(piece);
+                    s.update(&[]);
+                }
+                assert_eq!(s.finish(), whole, "{n} bytes in pieces of {cut}");
+            }
+        }
+        assert_ne!(
+            fnv64_words(1, &bytes),
+            fnv64_words(FNV_OFFSET, &bytes),
+            "the start matters"
+        );
+    }
 
     #[test]
     fn known_values() {

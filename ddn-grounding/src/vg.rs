@@ -28,7 +28,7 @@
 //! which box to name (`ddn eval --learned-stop`). Its choice is still the most likely
 //! proposal, so at a Done it names a box as every selector does.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
 use candle_core::{D, DType, Device, Tensor};
@@ -483,83 +483,110 @@ impl ExampleSet {
         }
     }
 
-    /// Writes the set atomically with `identity` (what made it), checksummed.
+    /// Writes the set atomically with `identity` (what made it), checksummed. The tensors
+    /// are written from the examples a piece at a time ([`checkpoint::save_pieces`]), so
+    /// saving holds no second copy of the set.
     pub fn save(&self, path: &Path, identity: &str) -> Result<()> {
         let s = self.shape;
         let n = self.examples.len();
-        let cat = |f: &dyn Fn(&GroundingExample) -> &[f32]| -> Vec<f32> {
-            self.examples
-                .iter()
-                .flat_map(|e| f(e).iter().copied())
-                .collect()
+        type Field = fn(&GroundingExample) -> &[f32];
+        let column = |shape: Vec<usize>, f: Field| checkpoint::Pieces {
+            shape,
+            values: Box::new(move |sink| self.examples.iter().for_each(|e| sink(f(e)))),
         };
-        let counts: Vec<f32> = self.examples.iter().map(|e| e.n as f32).collect();
-        let tensors = checkpoint_tensors([
-            ("tokens", vec![n, s.k, s.token_dim], cat(&|e| &e.tokens)),
-            ("demand", vec![n, s.demand_dim], cat(&|e| &e.demand)),
-            ("global", vec![n, s.global_dim], cat(&|e| &e.global)),
-            ("positives", vec![n, s.k], cat(&|e| &e.positives)),
-            ("n", vec![n], counts),
+        let mut tensors = BTreeMap::from([
+            (
+                "tokens".to_owned(),
+                column(vec![n, s.k, s.token_dim], |e| &e.tokens),
+            ),
+            (
+                "demand".to_owned(),
+                column(vec![n, s.demand_dim], |e| &e.demand),
+            ),
+            (
+                "global".to_owned(),
+                column(vec![n, s.global_dim], |e| &e.global),
+            ),
+            (
+                "positives".to_owned(),
+                column(vec![n, s.k], |e| &e.positives),
+            ),
         ]);
+        tensors.insert(
+            "n".to_owned(),
+            checkpoint::Pieces {
+                shape: vec![n],
+                values: Box::new(|sink| {
+                    self.examples.iter().for_each(|e| sink(&[e.n as f32]));
+                }),
+            },
+        );
         let ids: Vec<&str> = self.examples.iter().map(|e| e.id.as_str()).collect();
         let meta = HashMap::from([
             ("identity".to_owned(), identity.to_owned()),
             ("shape".to_owned(), to_json(&s)?),
             ("ids".to_owned(), to_json(&ids)?),
         ]);
-        Ok(checkpoint::save(path, EXAMPLES_FORMAT, &tensors, meta)?)
+        Ok(checkpoint::save_pieces(
+            path,
+            EXAMPLES_FORMAT,
+            &tensors,
+            meta,
+        )?)
     }
 
     /// Reads a set written by [`ExampleSet::save`] with the same `identity`; a set of other
     /// inputs is refused naming both identities.
     pub fn load(path: &Path, identity: &str) -> Result<ExampleSet> {
-        let ck = checkpoint::load(path, EXAMPLES_FORMAT)?;
-        let theirs = ck
-            .metadata
-            .get("identity")
-            .map_or("(missing)", String::as_str);
-        if theirs != identity {
-            return Err(GroundingError::Checkpoint(format!(
-                "{}: examples of other inputs: {theirs} (now {identity}); delete the file to rebuild it",
-                path.display()
-            )));
-        }
-        let shape: ExampleShape = checkpoint::metadata_value(path, &ck.metadata, "shape")?;
-        let ids: Vec<String> = checkpoint::metadata_value(path, &ck.metadata, "ids")?;
-        let get = |name: &str, width: usize| -> Result<&[f32]> {
-            let (_, v) = ck.tensors.get(name).ok_or_else(|| {
-                GroundingError::Checkpoint(format!("{}: no tensor {name:?}", path.display()))
-            })?;
-            if v.len() != ids.len() * width {
+        checkpoint::load_with(path, EXAMPLES_FORMAT, |tensors, metadata| {
+            let theirs = metadata.get("identity").map_or("(missing)", String::as_str);
+            if theirs != identity {
                 return Err(GroundingError::Checkpoint(format!(
-                    "{}: tensor {name:?} holds {} values for {} examples of {width}",
-                    path.display(),
-                    v.len(),
-                    ids.len()
+                    "{}: examples of other inputs: {theirs} (now {identity}); delete the file to rebuild it",
+                    path.display()
                 )));
             }
-            Ok(v)
-        };
-        let (tw, s) = (shape.k * shape.token_dim, shape);
-        let (tokens, demand, global) = (
-            get("tokens", tw)?,
-            get("demand", s.demand_dim)?,
-            get("global", s.global_dim)?,
-        );
-        let (positives, counts) = (get("positives", s.k)?, get("n", 1)?);
-        let examples = ids
-            .into_iter()
-            .enumerate()
-            .map(|(i, id)| GroundingExample {
-                id,
-                tokens: tokens[i * tw..(i + 1) * tw].to_vec(),
-                demand: demand[i * s.demand_dim..(i + 1) * s.demand_dim].to_vec(),
-                global: global[i * s.global_dim..(i + 1) * s.global_dim].to_vec(),
-                positives: positives[i * s.k..(i + 1) * s.k].to_vec(),
-                n: counts[i] as usize,
-            })
-            .collect();
-        ExampleSet::new(shape, examples)
+            let shape: ExampleShape = checkpoint::metadata_value(path, metadata, "shape")?;
+            let ids: Vec<String> = checkpoint::metadata_value(path, metadata, "ids")?;
+            let get = |name: &str, width: usize| -> Result<&checkpoint::TensorBytes<'_>> {
+                let t = tensors.iter().find(|t| t.name == name).ok_or_else(|| {
+                    GroundingError::Checkpoint(format!("{}: no tensor {name:?}", path.display()))
+                })?;
+                if t.bytes.len() != ids.len() * width * 4 {
+                    return Err(GroundingError::Checkpoint(format!(
+                        "{}: tensor {name:?} holds {} values for {} examples of {width}",
+                        path.display(),
+                        t.bytes.len() / 4,
+                        ids.len()
+                    )));
+                }
+                Ok(t)
+            };
+            let (tw, s) = (shape.k * shape.token_dim, shape);
+            let (tokens, demand, global) = (
+                get("tokens", tw)?,
+                get("demand", s.demand_dim)?,
+                get("global", s.global_dim)?,
+            );
+            let (positives, counts) = (get("positives", s.k)?, get("n", 1)?);
+            // Every length was checked above, so each row is there.
+            let row = |t: &checkpoint::TensorBytes<'_>, i: usize, w: usize| {
+                t.values(i * w, w).unwrap_or_default()
+            };
+            let examples = ids
+                .into_iter()
+                .enumerate()
+                .map(|(i, id)| GroundingExample {
+                    id,
+                    tokens: row(tokens, i, tw),
+                    demand: row(demand, i, s.demand_dim),
+                    global: row(global, i, s.global_dim),
+                    positives: row(positives, i, s.k),
+                    n: row(counts, i, 1)[0] as usize,
+                })
+                .collect();
+            ExampleSet::new(shape, examples)
+        })
     }
 
     /// Examples `idx` as a batch and their (n, k) positive flags.
@@ -584,15 +611,6 @@ impl ExampleSet {
         let positives = Tensor::from_vec(pick(&|e| &e.positives), (n, s.k), device)?;
         Ok((batch, positives))
     }
-}
-
-fn checkpoint_tensors<const N: usize>(
-    items: [(&str, Vec<usize>, Vec<f32>); N],
-) -> ddn_attribute::nn::FlatTensors {
-    items
-        .into_iter()
-        .map(|(k, shape, v)| (k.to_owned(), (shape, v)))
-        .collect()
 }
 
 /// How a selector is trained.

@@ -16,8 +16,8 @@
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
-use ddn_dataset::hash::{FNV_OFFSET, fnv64_words};
-use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use ddn_dataset::hash::{FNV_OFFSET, Fnv64Words, fnv64_words};
+use safetensors::tensor::{Dtype, SafeTensors};
 
 use super::params::FlatTensors;
 use crate::error::{AttributeError, Result};
@@ -49,22 +49,20 @@ pub struct Checkpoint {
     pub metadata: HashMap<String, String>,
 }
 
-/// The checksum of tensors (name, shape and bytes each) and metadata, as written in files:
-/// `fnv64:` and 16 hex digits.
-fn checksum<'a>(
-    tensors: impl IntoIterator<Item = (&'a str, &'a [usize], &'a [u8])>,
-    metadata: &HashMap<String, String>,
-) -> String {
-    let mut h = FNV_OFFSET;
-    for (name, shape, bytes) in tensors {
-        h = fnv64_words(h, name.as_bytes());
-        let dims: Vec<u8> = shape
-            .iter()
-            .flat_map(|&d| (d as u64).to_le_bytes())
-            .collect();
-        h = fnv64_words(h, &dims);
-        h = fnv64_words(h, bytes);
-    }
+/// `h` mixed with a tensor's name and shape, the start of its share of the checksum; its
+/// bytes follow.
+fn mix_head(h: u64, name: &str, shape: &[usize]) -> u64 {
+    let h = fnv64_words(h, name.as_bytes());
+    let dims: Vec<u8> = shape
+        .iter()
+        .flat_map(|&d| (d as u64).to_le_bytes())
+        .collect();
+    fnv64_words(h, &dims)
+}
+
+/// `h` mixed with the metadata entries (key and value, in key order, the checksum left
+/// out), as written in files: `fnv64:` and 16 hex digits.
+fn finish_checksum(mut h: u64, metadata: &HashMap<String, String>) -> String {
     let sorted: BTreeMap<&String, &String> = metadata
         .iter()
         .filter(|(k, _)| k.as_str() != CHECKSUM_KEY)
@@ -74,6 +72,73 @@ fn checksum<'a>(
         h = fnv64_words(h, v.as_bytes());
     }
     format!("fnv64:{h:016x}")
+}
+
+/// The checksum of tensors (name, shape and bytes each, in the order given) and metadata.
+fn checksum<'a>(
+    tensors: impl IntoIterator<Item = (&'a str, &'a [usize], &'a [u8])>,
+    metadata: &HashMap<String, String>,
+) -> String {
+    let mut h = FNV_OFFSET;
+    for (name, shape, bytes) in tensors {
+        h = fnv64_words(mix_head(h, name, shape), bytes);
+    }
+    finish_checksum(h, metadata)
+}
+
+/// A function that hands a tensor's values to a sink, in pieces ([`Pieces::values`]).
+pub type ValuesFn<'a> = Box<dyn Fn(&mut dyn FnMut(&[f32])) + 'a>;
+
+/// A tensor to write with [`save_pieces`]: its shape, and a function that hands its values
+/// to a sink in row-major order, in as many pieces as it likes. It is called twice (once
+/// for the checksum, once to write), so it must give the same values both times; a large
+/// tensor spread over many owners (the frames of an example set) is then written without a
+/// flat copy.
+pub struct Pieces<'a> {
+    /// The tensor's shape.
+    pub shape: Vec<usize>,
+    /// Hands the values out.
+    pub values: ValuesFn<'a>,
+}
+
+/// How many values [`save_pieces`] turns into bytes at a time.
+const LE_CHUNK: usize = 16 * 1024;
+
+/// Calls `sink` with the little-endian bytes of `p`'s values, a bounded chunk at a time, and
+/// returns how many values there were.
+fn le_pieces(p: &Pieces<'_>, sink: &mut dyn FnMut(&[u8])) -> usize {
+    let mut buf = Vec::with_capacity(LE_CHUNK * 4);
+    let mut count = 0;
+    (p.values)(&mut |values: &[f32]| {
+        count += values.len();
+        for chunk in values.chunks(LE_CHUNK) {
+            buf.clear();
+            buf.extend(chunk.iter().flat_map(|x| x.to_le_bytes()));
+            sink(&buf);
+        }
+    });
+    count
+}
+
+/// A tensor's entry in a safetensors header: its shape and length, no data.
+struct HeaderOnly<'a> {
+    shape: &'a [usize],
+    len: usize,
+}
+
+impl safetensors::View for HeaderOnly<'_> {
+    fn dtype(&self) -> Dtype {
+        Dtype::F32
+    }
+    fn shape(&self) -> &[usize] {
+        self.shape
+    }
+    fn data(&self) -> std::borrow::Cow<'_, [u8]> {
+        std::borrow::Cow::Borrowed(&[])
+    }
+    fn data_len(&self) -> usize {
+        self.len
+    }
 }
 
 fn bad(path: &Path, message: String) -> AttributeError {
@@ -89,6 +154,32 @@ pub fn save(
     path: &Path,
     format: &str,
     tensors: &FlatTensors,
+    metadata: HashMap<String, String>,
+) -> Result<()> {
+    let pieces = tensors
+        .iter()
+        .map(|(k, (shape, flat))| {
+            let values: ValuesFn<'_> = Box::new(|sink| sink(flat));
+            (
+                k.clone(),
+                Pieces {
+                    shape: shape.clone(),
+                    values,
+                },
+            )
+        })
+        .collect();
+    save_pieces(path, format, &pieces, metadata)
+}
+
+/// [`save`] of tensors given in [`Pieces`]: the same file, byte for byte, written through a
+/// buffer with the checksum taken as the values pass, so no tensor is ever held flat or as
+/// bytes, and neither is the file. A tensor whose pieces do not fill its shape is an error,
+/// and `path` is then left as it was.
+pub fn save_pieces(
+    path: &Path,
+    format: &str,
+    tensors: &BTreeMap<String, Pieces<'_>>,
     mut metadata: HashMap<String, String>,
 ) -> Result<()> {
     for key in [FORMAT_KEY, CHECKSUM_KEY] {
@@ -97,27 +188,54 @@ pub fn save(
         }
     }
     metadata.insert(FORMAT_KEY.to_owned(), format.to_owned());
-    let bytes: Vec<(&str, &[usize], Vec<u8>)> = tensors
-        .iter()
-        .map(|(k, (shape, flat))| (k.as_str(), shape.as_slice(), f32_to_le(flat)))
-        .collect();
-    let sum = checksum(
-        bytes.iter().map(|(k, s, b)| (*k, *s, b.as_slice())),
-        &metadata,
-    );
-    metadata.insert(CHECKSUM_KEY.to_owned(), sum);
-    let views = bytes
-        .iter()
-        .map(|(k, shape, b)| {
-            TensorView::new(Dtype::F32, shape.to_vec(), b)
-                .map(|v| (*k, v))
-                .map_err(|e| bad(path, e.to_string()))
-        })
-        .collect::<Result<Vec<_>>>()?;
-    let mut out =
-        safetensors::serialize(views, Some(metadata)).map_err(|e| bad(path, e.to_string()))?;
-    canonical_metadata(&mut out);
-    ddn_dataset::io::write_atomic(path, &out).map_err(|e| bad(path, e.to_string()))
+    // The checksum, in name order (the order safetensors writes tensors of one dtype in).
+    let mut h = FNV_OFFSET;
+    for (name, p) in tensors {
+        let mut s = Fnv64Words::new(mix_head(h, name, &p.shape));
+        let count = le_pieces(p, &mut |b| s.update(b));
+        let want: usize = p.shape.iter().product();
+        if count != want {
+            return Err(bad(
+                path,
+                format!(
+                    "tensor {name:?} of shape {:?} wants {want} values, its pieces gave {count}",
+                    p.shape
+                ),
+            ));
+        }
+        h = s.finish();
+    }
+    metadata.insert(CHECKSUM_KEY.to_owned(), finish_checksum(h, &metadata));
+    // The header, as safetensors writes it (data lengths only), with its metadata sorted.
+    let heads = tensors.iter().map(|(k, p)| {
+        let len = p.shape.iter().product::<usize>() * 4;
+        (
+            k.as_str(),
+            HeaderOnly {
+                shape: &p.shape,
+                len,
+            },
+        )
+    });
+    let mut header =
+        safetensors::serialize(heads, Some(metadata)).map_err(|e| bad(path, e.to_string()))?;
+    canonical_metadata(&mut header);
+    ddn_dataset::io::write_atomic_with(path, |w| {
+        w.write_all(&header)?;
+        for p in tensors.values() {
+            let mut failed = None;
+            le_pieces(p, &mut |b| {
+                if failed.is_none() {
+                    failed = w.write_all(b).err();
+                }
+            });
+            if let Some(e) = failed {
+                return Err(e);
+            }
+        }
+        Ok(())
+    })
+    .map_err(|e| bad(path, e.to_string()))
 }
 
 /// Rewrites a safetensors header with its metadata keys sorted, in place (same length: the
@@ -160,8 +278,57 @@ pub fn canonical_metadata(bytes: &mut [u8]) {
 /// file: another format, a file of this format family that predates checksums, a damaged
 /// file ([`AttributeError::Checksum`]), a tensor that is not f32.
 pub fn load(path: &Path, format: &str) -> Result<Checkpoint> {
+    load_with(path, format, |views, metadata| {
+        let tensors = views
+            .iter()
+            .map(|v| (v.name.clone(), (v.shape.clone(), f32_from_le(v.bytes))))
+            .collect();
+        Ok(Checkpoint {
+            tensors,
+            metadata: metadata.clone(),
+        })
+    })
+}
+
+/// A verified tensor of a checkpoint as [`load_with`] lends it: its F32 values as
+/// little-endian bytes, in the file's buffer.
+#[derive(Clone, Debug)]
+pub struct TensorBytes<'a> {
+    /// The tensor's name.
+    pub name: String,
+    /// Its shape.
+    pub shape: Vec<usize>,
+    /// Its values' little-endian bytes.
+    pub bytes: &'a [u8],
+}
+
+impl TensorBytes<'_> {
+    /// Values `start..start + n` (counted in f32s), or None past the end.
+    pub fn values(&self, start: usize, n: usize) -> Option<Vec<f32>> {
+        self.bytes.get(start * 4..(start + n) * 4).map(f32_from_le)
+    }
+}
+
+/// [`load`] that lends the verified tensors (in name order) and the metadata to `read`
+/// instead of copying every tensor out: a reader that builds its own structures from them
+/// holds the file once and its structures, not a flat copy of every tensor too.
+pub fn load_with<T, E: From<AttributeError>>(
+    path: &Path,
+    format: &str,
+    read: impl FnOnce(&[TensorBytes<'_>], &HashMap<String, String>) -> std::result::Result<T, E>,
+) -> std::result::Result<T, E> {
     let bytes = std::fs::read(path).map_err(|e| bad(path, e.to_string()))?;
-    let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|e| bad(path, e.to_string()))?;
+    let (tensors, metadata) = verified(path, format, &bytes)?;
+    read(&tensors, &metadata)
+}
+
+/// The tensors and metadata of a checkpoint file's `bytes`, checked as [`load`] says.
+fn verified<'a>(
+    path: &Path,
+    format: &str,
+    bytes: &'a [u8],
+) -> Result<(Vec<TensorBytes<'a>>, HashMap<String, String>)> {
+    let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| bad(path, e.to_string()))?;
     let metadata = header.metadata().clone().unwrap_or_default();
     let found_format = metadata.get(FORMAT_KEY).map(String::as_str);
     let family = |f: &str| f.split('/').next().unwrap_or_default().to_owned();
@@ -182,7 +349,7 @@ pub fn load(path: &Path, format: &str) -> Result<Checkpoint> {
             format!("not a {format:?} checkpoint (format {found_format:?})"),
         ));
     }
-    let st = SafeTensors::deserialize(&bytes).map_err(|e| bad(path, e.to_string()))?;
+    let st = SafeTensors::deserialize(bytes).map_err(|e| bad(path, e.to_string()))?;
     let mut views = st.tensors();
     views.sort_by(|a, b| a.0.cmp(&b.0));
     let found = checksum(
@@ -196,7 +363,7 @@ pub fn load(path: &Path, format: &str) -> Result<Checkpoint> {
             found,
         });
     }
-    let mut tensors = BTreeMap::new();
+    let mut lent = Vec::with_capacity(views.len());
     for (name, view) in views {
         if view.dtype() != Dtype::F32 {
             return Err(bad(
@@ -204,9 +371,13 @@ pub fn load(path: &Path, format: &str) -> Result<Checkpoint> {
                 format!("tensor {name:?} is {:?}, want F32", view.dtype()),
             ));
         }
-        tensors.insert(name, (view.shape().to_vec(), f32_from_le(view.data())));
+        lent.push(TensorBytes {
+            shape: view.shape().to_vec(),
+            bytes: view.data(),
+            name,
+        });
     }
-    Ok(Checkpoint { tensors, metadata })
+    Ok((lent, metadata))
 }
 
 /// The metadata key of a training checkpoint's optimiser step.
@@ -294,6 +465,7 @@ pub fn metadata_value<T: serde::de::DeserializeOwned>(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use safetensors::tensor::TensorView;
 
     fn sample() -> (FlatTensors, HashMap<String, String>) {
         let tensors = FlatTensors::from([
@@ -332,6 +504,86 @@ mod tests {
         .unwrap_err()
         .to_string();
         assert!(e.contains("reserved"), "{e}");
+    }
+
+    #[test]
+    fn pieces_write_the_bytes_of_one_flat_serialization() {
+        // The file as it was written before pieces: every tensor's bytes, one safetensors
+        // buffer, its metadata sorted.
+        let dir = tempfile::tempdir().unwrap();
+        let (tensors, meta) = sample();
+        let mut full = meta.clone();
+        full.insert(FORMAT_KEY.to_owned(), "test/1".to_owned());
+        let bytes: Vec<(&str, &[usize], Vec<u8>)> = tensors
+            .iter()
+            .map(|(k, (shape, flat))| (k.as_str(), shape.as_slice(), f32_to_le(flat)))
+            .collect();
+        let sum = checksum(bytes.iter().map(|(k, s, b)| (*k, *s, b.as_slice())), &full);
+        full.insert(CHECKSUM_KEY.to_owned(), sum);
+        let views = bytes
+            .iter()
+            .map(|(k, shape, b)| (*k, TensorView::new(Dtype::F32, shape.to_vec(), b).unwrap()));
+        let mut reference = safetensors::serialize(views, Some(full)).unwrap();
+        canonical_metadata(&mut reference);
+        let path = dir.path().join("flat.safetensors");
+        save(&path, "test/1", &tensors, meta.clone()).unwrap();
+        assert_eq!(std::fs::read(&path).unwrap(), reference);
+        // The same values cut into other pieces: the same file.
+        let (b, w) = (&tensors["model.b"].1, &tensors["model.w"].1);
+        let cut = |v: &[usize], values: &[f32]| -> Vec<Vec<f32>> {
+            let mut out = Vec::new();
+            let mut at = 0;
+            for &n in v {
+                out.push(values[at..at + n].to_vec());
+                at += n;
+            }
+            out
+        };
+        let (bp, wp) = (cut(&[1, 0, 2], b), cut(&[5, 3], w));
+        fn piece(parts: &[Vec<f32>]) -> ValuesFn<'_> {
+            Box::new(move |sink| parts.iter().for_each(|p| sink(p)))
+        }
+        let pieces = BTreeMap::from([
+            (
+                "model.b".to_owned(),
+                Pieces {
+                    shape: vec![3],
+                    values: piece(&bp),
+                },
+            ),
+            (
+                "model.w".to_owned(),
+                Pieces {
+                    shape: vec![2, 4],
+                    values: piece(&wp),
+                },
+            ),
+        ]);
+        let path = dir.path().join("pieces.safetensors");
+        save_pieces(&path, "test/1", &pieces, meta.clone()).unwrap();
+        assert_eq!(std::fs::read(&path).unwrap(), reference);
+        // Pieces short of the shape: refused, and the file is left as it was.
+        let short = BTreeMap::from([(
+            "model.w".to_owned(),
+            Pieces {
+                shape: vec![2, 5],
+                values: piece(&wp),
+            },
+        )]);
+        let e = save_pieces(&path, "test/1", &short, meta)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("pieces.safetensors")
+                && e.contains("\"model.w\" of shape [2, 5] wants 10 values, its pieces gave 8"),
+            "{e}"
+        );
+        assert_eq!(std::fs::read(&path).unwrap(), reference);
+        assert_eq!(
+            std::fs::read_dir(dir.path()).unwrap().count(),
+            2,
+            "no temporary file left"
+        );
     }
 
     #[test]
