@@ -1629,9 +1629,12 @@ pub struct ValidateArgs {
     /// The instructions of the episodes: the training ones (`seen`, as the training run's
     /// own validation), or `held-out`: those of the attribute-val split that are neither
     /// seen nor unseen, instructions the policy never trained on and the test lists never
-    /// use, where a choice's hold on new instructions shows.
-    #[arg(long, value_enum, default_value_t = InstructionsArg::Seen)]
-    instructions: InstructionsArg,
+    /// use, where a choice's hold on new instructions shows (or `wide`, those `--instructions
+    /// wide` trains on). Repeatable: each set draws --episodes episodes, every row runs on
+    /// all of them, and its NSR (and the choice) pools them; each set's NSR is reported
+    /// too. Default: seen.
+    #[arg(long, value_enum)]
+    instructions: Vec<InstructionsArg>,
     /// The ways of acting to run (repeatable; default all three). The training run's own
     /// closed-loop validation acts by its --acting, greedy by default.
     #[arg(long, value_enum)]
@@ -1817,6 +1820,10 @@ pub struct Choice {
     /// The instructions it was measured on; choices written before the option, seen.
     #[serde(default, skip_serializing_if = "is_seen")]
     pub instructions: InstructionsArg,
+    /// The other instruction sets its episodes pooled (`ddn validate --instructions` given
+    /// more than once), each with as many episodes as the first.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub pooled_with: Vec<InstructionsArg>,
 }
 
 fn is_seen(i: &InstructionsArg) -> bool {
@@ -1886,19 +1893,41 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
         .context("cannot load the text encoder")?;
     let (spec, enc, policy) = load_agent(&args.checkpoint, &args.weights, &text, &device)?;
     let dataset = args.dataset.load()?;
-    let dataset = args.instructions.apply(dataset)?;
     let houses = HouseSet::lazy(
         (0..200).map(|i| HouseSplit::Val.seed(i)),
         &GeneratorConfig::default(),
     );
-    let eps = validation_episodes(
-        &dataset,
-        &houses,
-        HouseSplit::Val,
-        200,
-        args.episodes,
-        args.seed,
-    )?;
+    // The episodes of each instruction set, one after another; pooled sets' ids name their
+    // set (a single set keeps its ids, so its rows are those it had before pooling existed).
+    let mut sets: Vec<InstructionsArg> = Vec::new();
+    for &i in &args.instructions {
+        if !sets.contains(&i) {
+            sets.push(i);
+        }
+    }
+    if sets.is_empty() {
+        sets.push(InstructionsArg::Seen);
+    }
+    let mut eps = Vec::new();
+    let mut spans = Vec::new();
+    for &set in &sets {
+        let mut drawn = validation_episodes(
+            &set.apply(dataset.clone())?,
+            &houses,
+            HouseSplit::Val,
+            200,
+            args.episodes,
+            args.seed,
+        )?;
+        if sets.len() > 1 {
+            let name = serde_json::to_value(set)?;
+            for e in &mut drawn {
+                e.id = format!("{}/{}", name.as_str().unwrap_or("?"), e.id);
+            }
+        }
+        spans.push((set, eps.len()..eps.len() + drawn.len()));
+        eps.extend(drawn);
+    }
     // The episodes' demand features, and the text encoder kept for a selector's.
     let demands: Vec<&str> = eps.iter().map(|e| e.demand.as_str()).collect();
     let texts = SharedTexts::loaded(text, &args.model, &demands, &device);
@@ -2024,6 +2053,28 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
         let stop_str = threshold.map_or("none".to_owned(), |c| c.to_string());
         let check_str = check.map_or("none".to_owned(), |c| c.to_string());
         let (mut row, cells) = validation_row(nsr, &rollouts);
+        if spans.len() > 1 {
+            let by: serde_json::Map<String, serde_json::Value> = spans
+                .iter()
+                .map(|(set, r)| {
+                    let ok = rollouts[r.clone()]
+                        .iter()
+                        .filter(|x| ddn_metrics::Judge::DDN.score(&x.record).navigation)
+                        .count();
+                    let share = ok as f64 / r.len().max(1) as f64;
+                    let name = serde_json::to_value(set).unwrap_or_default();
+                    (name.as_str().unwrap_or("?").to_owned(), json!(share))
+                })
+                .collect();
+            note!(
+                "  by instructions: {}",
+                by.iter()
+                    .map(|(k, v)| format!("{k} {:.3}", v.as_f64().unwrap_or(0.0)))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+            row["by_instructions"] = serde_json::Value::Object(by);
+        }
         row["acting"] = json!(acting);
         row["done_gate"] = json!(gate);
         if let Some(c) = threshold {
@@ -2048,14 +2099,15 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
             validation_nsr: nsr,
             episodes: eps.len(),
             seed: args.seed,
-            instructions: args.instructions,
+            instructions: sets[0],
+            pooled_with: sets[1..].to_vec(),
         };
         let table = json!({
             "checkpoint": choice.checkpoint,
             "weights": choice.weights,
             "episodes": eps.len(),
             "seed": args.seed,
-            "instructions": args.instructions,
+            "instructions": if sets.len() == 1 { json!(sets[0]) } else { json!(sets) },
             "seconds": t0.elapsed().as_secs_f64(),
             "rows": rows,
         });

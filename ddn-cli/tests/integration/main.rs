@@ -1982,6 +1982,59 @@ fn train_policy_resumes_and_its_agent_evaluates() {
     assert!(stderr.contains("held-out instructions: "), "{stderr}");
     let choice: serde_json::Value = serde_json::from_str(&log(&held, "choice.json")).unwrap();
     assert_eq!(choice["instructions"], "held-out", "{choice}");
+    assert!(choice.get("pooled_with").is_none(), "{choice}");
+    let held_rows: serde_json::Value =
+        serde_json::from_str(&log(&held, "validation.json")).unwrap();
+    // Seen and held-out pooled: each set's episodes, every row on all of them, each set's
+    // NSR beside the pooled one, which is their mean.
+    let pooled = tmp.path().join("pooled");
+    let o = validate(&[
+        "--acting",
+        "greedy",
+        "--instructions",
+        "seen",
+        "--instructions",
+        "held-out",
+        "--instructions",
+        "seen",
+        "--out",
+        pooled.to_str().unwrap(),
+    ]);
+    let (_, stderr) = text(&o);
+    assert!(o.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("  by instructions: seen ") && stderr.contains(", held-out "),
+        "{stderr}"
+    );
+    let choice: serde_json::Value = serde_json::from_str(&log(&pooled, "choice.json")).unwrap();
+    assert!(choice.get("instructions").is_none(), "seen first: {choice}");
+    assert_eq!(
+        choice["pooled_with"],
+        serde_json::json!(["held-out"]),
+        "{choice}"
+    );
+    assert_eq!(choice["episodes"], 4, "{choice}");
+    let table: serde_json::Value = serde_json::from_str(&log(&pooled, "validation.json")).unwrap();
+    assert_eq!(
+        table["instructions"],
+        serde_json::json!(["seen", "held-out"]),
+        "{table}"
+    );
+    let row = &table["rows"][0];
+    let by = &row["by_instructions"];
+    let (seen, held_nsr) = (
+        by["seen"].as_f64().unwrap(),
+        by["held-out"].as_f64().unwrap(),
+    );
+    assert!(
+        (row["validation_nsr"].as_f64().unwrap() - (seen + held_nsr) / 2.0).abs() < 1e-6,
+        "{row}"
+    );
+    assert_eq!(
+        held_nsr,
+        held_rows["rows"][0]["validation_nsr"].as_f64().unwrap(),
+        "the held-out episodes as validated alone (greedy acting has no seed to differ by)"
+    );
     // The stop check: with a threshold of 1 no Done of the policy stands.
     let (code, stdout, stderr) = eval(
         &tmp.path().join("eg-check"),
