@@ -1741,36 +1741,24 @@ impl InstructionsArg {
             .filter(|d| !out.contains(&text(d)) && seen.insert(*d))
             .collect();
         let name = serde_json::to_value(self)?;
+        let name = name.as_str().unwrap_or("?");
+        let join = |ss: &[Split], with: &str| {
+            ss.iter()
+                .map(|s| s.to_string())
+                .collect::<Vec<_>>()
+                .join(with)
+        };
+        let (from_names, excluded_names) = (join(&from, " and "), join(&excluded, " or "));
         if ids.is_empty() {
             bail!(
-                "dataset {}: --instructions {} has no instruction to draw (every one of {} is also in {})",
-                dataset.name(),
-                name.as_str().unwrap_or("?"),
-                from.iter()
-                    .map(|s| s.to_string())
-                    .collect::<Vec<_>>()
-                    .join(" and "),
-                excluded
-                    .iter()
-                    .map(|s| s.to_string())
-                    .collect::<Vec<_>>()
-                    .join(" or ")
+                "dataset {}: --instructions {name} has no instruction to draw (every one of {from_names} is also in {excluded_names})",
+                dataset.name()
             );
         }
         note!(
-            "{} instructions: {} of the {} of {} (less those also in {})",
-            name.as_str().unwrap_or("?"),
+            "{name} instructions: {} of the {} of {from_names} (less those also in {excluded_names})",
             ids.len(),
-            from.iter().map(|&s| splits.get(s).len()).sum::<usize>(),
-            from.iter()
-                .map(|s| s.to_string())
-                .collect::<Vec<_>>()
-                .join(" and "),
-            excluded
-                .iter()
-                .map(|s| s.to_string())
-                .collect::<Vec<_>>()
-                .join(" or ")
+            from.iter().map(|&s| splits.get(s).len()).sum::<usize>()
         );
         let replaced = Split::ALL.iter().map(|&s| {
             let v = if s == Split::Seen {
