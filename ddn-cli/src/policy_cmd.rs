@@ -1809,7 +1809,7 @@ pub struct Choice {
     #[serde(default, skip_serializing_if = "is_seen")]
     pub instructions: InstructionsArg,
     /// The other instruction sets its episodes pooled (`ddn validate --instructions` given
-    /// more than once), each with as many episodes as the first.
+    /// more than once), each drawing `--episodes` of them; the NSR is the share of all.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub pooled_with: Vec<InstructionsArg>,
 }
@@ -1885,8 +1885,9 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
         (0..200).map(|i| HouseSplit::Val.seed(i)),
         &GeneratorConfig::default(),
     );
-    // The episodes of each instruction set, one after another; pooled sets' ids name their
-    // set (a single set keeps its ids, so its rows are those it had before pooling existed).
+    // The episodes of each instruction set, one after another, with the ids (and so the
+    // agents' seeds) they have when validated alone: a set's share of a pooled row is the
+    // row it gets alone, whatever the acting.
     let mut sets: Vec<InstructionsArg> = Vec::new();
     for &i in &args.instructions {
         if !sets.contains(&i) {
@@ -1899,7 +1900,7 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
     let mut eps = Vec::new();
     let mut spans = Vec::new();
     for &set in &sets {
-        let mut drawn = validation_episodes(
+        let drawn = validation_episodes(
             &set.apply(dataset.clone())?,
             &houses,
             HouseSplit::Val,
@@ -1907,12 +1908,6 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
             args.episodes,
             args.seed,
         )?;
-        if sets.len() > 1 {
-            let name = serde_json::to_value(set)?;
-            for e in &mut drawn {
-                e.id = format!("{}/{}", name.as_str().unwrap_or("?"), e.id);
-            }
-        }
         spans.push((set, eps.len()..eps.len() + drawn.len()));
         eps.extend(drawn);
     }
@@ -1928,6 +1923,9 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
         device.clone(),
     )?;
     if args.agent == ValidateAgent::Explore {
+        if sets.len() > 1 {
+            bail!("--agent explore validates one --instructions set at a time");
+        }
         return validate_explorer(
             &args,
             &spec.name,

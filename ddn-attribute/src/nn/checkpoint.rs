@@ -222,15 +222,23 @@ pub fn save_pieces(
     canonical_metadata(&mut header);
     ddn_dataset::io::write_atomic_with(path, |w| {
         w.write_all(&header)?;
-        for p in tensors.values() {
+        for (name, p) in tensors {
             let mut failed = None;
-            le_pieces(p, &mut |b| {
+            let count = le_pieces(p, &mut |b| {
                 if failed.is_none() {
                     failed = w.write_all(b).err();
                 }
             });
             if let Some(e) = failed {
                 return Err(e);
+            }
+            // Pieces that gave other values the second time would make a file whose length
+            // or checksum is wrong: refused, and the temporary file removed.
+            if count != p.shape.iter().product::<usize>() {
+                return Err(std::io::Error::new(
+                    std::io::ErrorKind::InvalidData,
+                    format!("tensor {name:?}: its pieces gave {count} values the second time"),
+                ));
             }
         }
         Ok(())

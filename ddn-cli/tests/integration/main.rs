@@ -2033,7 +2033,7 @@ fn train_policy_resumes_and_its_agent_evaluates() {
     assert_eq!(
         held_nsr,
         held_rows["rows"][0]["validation_nsr"].as_f64().unwrap(),
-        "the held-out episodes as validated alone (greedy acting has no seed to differ by)"
+        "the held-out episodes as validated alone (the same ids, so the same agent seeds)"
     );
     // The stop check: with a threshold of 1 no Done of the policy stands.
     let (code, stdout, stderr) = eval(
