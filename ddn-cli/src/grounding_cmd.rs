@@ -480,13 +480,16 @@ pub fn grounding(args: GroundingArgs) -> Result<()> {
         && !dir.join(AGENT_FILE).exists()
     {
         note!("training the quick policy into {}", dir.display());
-        crate::policy_cmd::policy(crate::policy_cmd::PolicyArgs::defaults(
-            dir.clone(),
-            args.dataset.clone(),
-            args.model.clone(),
-            perception_dir.clone(),
-            attribute_dir.clone(),
-        ))?;
+        crate::policy_cmd::policy(
+            crate::policy_cmd::PolicyArgs::defaults(
+                dir.clone(),
+                args.dataset.clone(),
+                args.model.clone(),
+                perception_dir.clone(),
+                attribute_dir.clone(),
+            )
+            .with_instructions(args.instructions),
+        )?;
     }
     let encoder = load_step_encoder(&spec.perception, Some(&spec.attribute), text.dim(), &device)?;
     let shape = example_shape(&encoder, text.dim(), args.box_depth);

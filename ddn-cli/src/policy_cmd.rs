@@ -226,6 +226,12 @@ pub struct PolicyArgs {
 }
 
 impl PolicyArgs {
+    /// These arguments drawing `instructions` (`--instructions`).
+    pub fn with_instructions(mut self, instructions: InstructionsArg) -> PolicyArgs {
+        self.instructions = instructions;
+        self
+    }
+
     /// The dataset with the seen split replaced by `--instructions`.
     fn dataset(&self) -> Result<ddn_dataset::Dataset> {
         self.instructions.apply(self.dataset.load()?)
