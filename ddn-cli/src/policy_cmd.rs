@@ -18,7 +18,7 @@ use ddn_grounding::clip::ClipEncoder;
 use ddn_policy::eval::HouseSet;
 use ddn_policy::learned::prepare::{
     Behaviour, IN_VIEW_PIXELS, closed_loop, closed_loop_rollouts, dagger_trajectories, featurize,
-    in_view_labels, validation_episodes,
+    in_view_labels, navigation_successes, validation_episodes,
 };
 use ddn_policy::learned::store::{
     FeatureStore, SlotStorage, StoreShape, build_store, build_store_shard,
@@ -1706,6 +1706,15 @@ pub enum InstructionsArg {
 }
 
 impl InstructionsArg {
+    /// Its name on the command line (`seen`, `held-out`, `wide`).
+    pub fn name(self) -> &'static str {
+        match self {
+            InstructionsArg::Seen => "seen",
+            InstructionsArg::HeldOut => "held-out",
+            InstructionsArg::Wide => "wide",
+        }
+    }
+
     /// Refuses `held-out` for a training command: those instructions are what `ddn
     /// validate --instructions held-out` holds out.
     pub fn for_training(self) -> Result<()> {
@@ -1746,8 +1755,7 @@ impl InstructionsArg {
             .copied()
             .filter(|d| !out.contains(&text(d)) && seen.insert(*d))
             .collect();
-        let name = serde_json::to_value(self)?;
-        let name = name.as_str().unwrap_or("?");
+        let name = self.name();
         let join = |ss: &[Split], with: &str| {
             ss.iter()
                 .map(|s| s.to_string())
@@ -1862,6 +1870,16 @@ impl Choice {
     }
 }
 
+/// The values of a repeatable flag whose `none` is None, or just None when it is not
+/// given (each row of `ddn validate` runs with each).
+fn or_none<T: Clone>(given: &[Option<T>]) -> Vec<Option<T>> {
+    if given.is_empty() {
+        vec![None]
+    } else {
+        given.to_vec()
+    }
+}
+
 /// `none` or a learned stop's threshold.
 fn parse_stop(s: &str) -> std::result::Result<Option<f32>, String> {
     if s == "none" {
@@ -1945,16 +1963,7 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
     if !args.explore.is_empty() {
         bail!("--explore is for --agent explore");
     }
-    let stops = if args.learned_stop.is_empty() {
-        vec![None]
-    } else {
-        args.learned_stop.clone()
-    };
-    let checks = if args.stop_check.is_empty() {
-        vec![None]
-    } else {
-        args.stop_check.clone()
-    };
+    let (stops, checks) = (or_none(&args.learned_stop), or_none(&args.stop_check));
     let wants_selector = stops.iter().chain(&checks).any(Option::is_some);
     let grounder = match (&args.grounding, wants_selector) {
         (Some(dir), true) => Some(crate::grounding_cmd::load_grounder(dir, &texts, &device)?.0),
@@ -1981,11 +1990,7 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
         .iter()
         .map(|c| learned("--learned-stop", c))
         .collect::<Result<_>>()?;
-    let gates = if args.done_gate.is_empty() {
-        vec![None]
-    } else {
-        args.done_gate.clone()
-    };
+    let gates = or_none(&args.done_gate);
     // One set of models per gate and check (they share the encoder's and policy's weights).
     let gated: Vec<(
         Option<ddn_policy::learned::DoneGate>,
@@ -2049,13 +2054,9 @@ pub fn validate(args: ValidateArgs) -> Result<()> {
             let by: serde_json::Map<String, serde_json::Value> = spans
                 .iter()
                 .map(|(set, r)| {
-                    let ok = rollouts[r.clone()]
-                        .iter()
-                        .filter(|x| ddn_metrics::Judge::DDN.score(&x.record).navigation)
-                        .count();
+                    let ok = navigation_successes(&rollouts[r.clone()]);
                     let share = ok as f64 / r.len().max(1) as f64;
-                    let name = serde_json::to_value(set).unwrap_or_default();
-                    (name.as_str().unwrap_or("?").to_owned(), json!(share))
+                    (set.name().to_owned(), json!(share))
                 })
                 .collect();
             note!(
@@ -2325,6 +2326,18 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("held-out has no instruction"), "{e}");
+        // The names written in notes and tables are those of the command line and files.
+        for i in [
+            InstructionsArg::Seen,
+            InstructionsArg::HeldOut,
+            InstructionsArg::Wide,
+        ] {
+            assert_eq!(serde_json::to_value(i).unwrap(), i.name());
+            assert_eq!(
+                <InstructionsArg as clap::ValueEnum>::from_str(i.name(), false),
+                Ok(i)
+            );
+        }
     }
 
     #[test]

@@ -722,17 +722,31 @@ struct Choice {
     loss: Option<f32>,
 }
 
-/// The choices of `model` on every example of `set`.
-fn choices(model: &VgModel, set: &ExampleSet, device: &Device) -> Result<Vec<Choice>> {
+/// `model`'s logits (no dropout) on every example of `set`, 256 at a time: `f` gets each
+/// batch's example indices, logits and positive flags.
+fn over_batches(
+    model: &VgModel,
+    set: &ExampleSet,
+    device: &Device,
+    mut f: impl FnMut(&[usize], &Tensor, &Tensor) -> Result<()>,
+) -> Result<()> {
     let idx: Vec<usize> = (0..set.examples.len()).collect();
-    let k = model.config().k;
-    let mut out = Vec::with_capacity(idx.len());
     for chunk in idx.chunks(256) {
         let (batch, positives) = set.batch(chunk, device)?;
         let logits = model.logits::<ChaCha8Rng>(&batch, None)?;
+        f(chunk, &logits, &positives)?;
+    }
+    Ok(())
+}
+
+/// The choices of `model` on every example of `set`.
+fn choices(model: &VgModel, set: &ExampleSet, device: &Device) -> Result<Vec<Choice>> {
+    let k = model.config().k;
+    let mut out = Vec::with_capacity(set.examples.len());
+    over_batches(model, set, device, |chunk, logits, positives| {
         let proposal = logits.narrow(1, 0, k)?.argmax(1)?.to_vec1::<u32>()?;
         let output = logits.argmax(1)?.to_vec1::<u32>()?;
-        let loss = selection_loss(&logits, &model.targets(&positives)?)?.to_vec1::<f32>()?;
+        let loss = selection_loss(logits, &model.targets(positives)?)?.to_vec1::<f32>()?;
         for (((&i, p), o), l) in chunk.iter().zip(proposal).zip(output).zip(loss) {
             let e = &set.examples[i];
             out.push(Choice {
@@ -741,7 +755,8 @@ fn choices(model: &VgModel, set: &ExampleSet, device: &Device) -> Result<Vec<Cho
                 loss: (model.config().abstain || e.has_positive()).then_some(l),
             });
         }
-    }
+        Ok(())
+    })?;
     Ok(out)
 }
 
@@ -768,15 +783,13 @@ pub fn stop_probabilities(model: &VgModel, set: &ExampleSet, device: &Device) ->
     if !model.config().abstain {
         return GroundingError::invalid("abstain", "false".into(), "a selector that abstains");
     }
-    let idx: Vec<usize> = (0..set.examples.len()).collect();
-    let mut out = Vec::with_capacity(idx.len());
-    for chunk in idx.chunks(256) {
-        let (batch, _) = set.batch(chunk, device)?;
-        let logits = model.logits::<ChaCha8Rng>(&batch, None)?;
+    let mut out = Vec::with_capacity(set.examples.len());
+    over_batches(model, set, device, |_, logits, _| {
         // Masked slots sit at −1e9 and take no mass, as in `select`.
         let rows: Vec<Vec<f32>> = logits.to_vec2()?;
         out.extend(rows.iter().map(|r| 1.0 - softmax(r)[k]));
-    }
+        Ok(())
+    })?;
     Ok(out)
 }
 

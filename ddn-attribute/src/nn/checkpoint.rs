@@ -101,6 +101,13 @@ pub struct Pieces<'a> {
     pub values: ValuesFn<'a>,
 }
 
+impl Pieces<'_> {
+    /// How many values its shape holds.
+    fn len(&self) -> usize {
+        self.shape.iter().product()
+    }
+}
+
 /// How many values [`save_pieces`] turns into bytes at a time.
 const LE_CHUNK: usize = 16 * 1024;
 
@@ -193,7 +200,7 @@ pub fn save_pieces(
     for (name, p) in tensors {
         let mut s = Fnv64Words::new(mix_head(h, name, &p.shape));
         let count = le_pieces(p, &mut |b| s.update(b));
-        let want: usize = p.shape.iter().product();
+        let want = p.len();
         if count != want {
             return Err(bad(
                 path,
@@ -208,12 +215,11 @@ pub fn save_pieces(
     metadata.insert(CHECKSUM_KEY.to_owned(), finish_checksum(h, &metadata));
     // The header, as safetensors writes it (data lengths only), with its metadata sorted.
     let heads = tensors.iter().map(|(k, p)| {
-        let len = p.shape.iter().product::<usize>() * 4;
         (
             k.as_str(),
             HeaderOnly {
                 shape: &p.shape,
-                len,
+                len: p.len() * 4,
             },
         )
     });
@@ -234,7 +240,7 @@ pub fn save_pieces(
             }
             // Pieces that gave other values the second time would make a file whose length
             // or checksum is wrong: refused, and the temporary file removed.
-            if count != p.shape.iter().product::<usize>() {
+            if count != p.len() {
                 return Err(std::io::Error::new(
                     std::io::ErrorKind::InvalidData,
                     format!("tensor {name:?}: its pieces gave {count} values the second time"),

@@ -299,11 +299,17 @@ where
             run_episode(&mut sim, e, &mut agent)
         })
         .collect::<Result<Vec<_>>>()?;
-    let ok = rollouts
+    let ok = navigation_successes(&rollouts);
+    Ok((ok as f32 / rollouts.len().max(1) as f32, rollouts))
+}
+
+/// How many of `rollouts` succeed by the DDN navigation rule (what [`closed_loop`]'s NSR
+/// counts).
+pub fn navigation_successes(rollouts: &[crate::Rollout]) -> usize {
+    rollouts
         .iter()
         .filter(|r| Judge::DDN.score(&r.record).navigation)
-        .count();
-    Ok((ok as f32 / rollouts.len().max(1) as f32, rollouts))
+        .count()
 }
 
 /// How an agent behaved over some rollouts: what it did, not whether it succeeded. For
